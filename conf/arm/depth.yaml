@@ -1,0 +1,2 @@
+# The depth-camera network (TTFS-encoded depth).
+name: depth

@@ -1,0 +1,2 @@
+# The event-camera network.
+name: event

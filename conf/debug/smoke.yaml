@@ -1,0 +1,16 @@
+# @package _global_
+# A run of under 3 minutes on 2 CPU cores: tiny dataset, short samples, 2 epochs.
+data:
+  n_subjects: 3
+  test_subjects: [2]
+  trials: 2
+  duration_ms: 600
+  render_hz: 250
+encoding:
+  sample_ms: 600
+  dt_ms: 10
+train:
+  epochs: 2
+  latency_samples: 3
+tracking:
+  experiment: snnstudy-smoke

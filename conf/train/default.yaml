@@ -1,0 +1,12 @@
+optimizer: adam              # adam | adamw | sgd
+lr: 0.01                     # paper: 0.05
+weight_decay: 0.0
+epochs: 15
+batch_size: 8
+seed: 0
+device: auto                 # auto (CUDA when present) | cpu | cuda | cuda:N
+num_threads: null            # torch CPU threads; null = torch's default
+loss:
+  true_rate: 0.2             # SpikeRate target of the labelled class
+  false_rate: 0.03           # ... and of the others
+latency_samples: 20          # test samples timed at batch 1 after training

@@ -1,0 +1,17 @@
+"""snnstudy: experiment orchestration and studies for spiking CNNs on event, depth and fused data."""
+
+from pathlib import Path
+
+__version__ = "0.1.0"
+
+
+def _find_conf() -> Path:
+    """Hydra's config root: conf/ beside the package in a checkout, inside it once installed."""
+    here = Path(__file__).resolve().parent
+    for candidate in (here.parent / "conf", here / "conf"):
+        if (candidate / "config.yaml").is_file():
+            return candidate
+    raise RuntimeError(f"snnstudy: no conf/config.yaml found beside or inside {here}; reinstall the package")
+
+
+CONF_DIR = _find_conf()

@@ -1,0 +1,124 @@
+"""The three arms (event, depth, fusion): which inputs each sees, its network, its checkpoints."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from snnstudy.data import Recording
+from snnstudy.encoding import DepthEncoder, EventEncoder
+from snnstudy.model import SCNN, CubaParams, FusionSCNN
+
+ARMS = ("event", "depth", "fusion")
+MODALITIES = {"event": ("event",), "depth": ("depth",), "fusion": ("event", "depth")}
+
+
+def modalities(arm: str) -> tuple[str, ...]:
+    if arm not in MODALITIES:
+        raise ValueError(f"arm.name={arm!r}: choose one of {list(ARMS)}")
+    return MODALITIES[arm]
+
+
+def encoders(encoding: Mapping, arm: str) -> list:
+    """One encoder per input of the arm, in the order the network takes them."""
+    make = {"event": EventEncoder.from_config, "depth": DepthEncoder.from_config}
+    return [make[m](encoding) for m in modalities(arm)]
+
+
+class ArmDataset(Dataset):
+    """Recordings encoded on the fly into the arm's spike tensors: (*inputs, label)."""
+
+    def __init__(self, recordings: Sequence[Recording], encoders: Sequence):
+        self.recordings = list(recordings)
+        self.encoders = list(encoders)
+
+    def __len__(self) -> int:
+        return len(self.recordings)
+
+    def __getitem__(self, i):
+        rec = self.recordings[i]
+        xs = [torch.from_numpy(enc(rec)) for enc in self.encoders]
+        return (*xs, torch.tensor(rec.label, dtype=torch.long))
+
+    def input_shapes(self) -> list[tuple[int, ...]]:
+        return [tuple(x.shape) for x in self[0][:-1]]
+
+
+def neuron_params(neuron: Mapping) -> CubaParams:
+    return CubaParams(
+        threshold=float(neuron["threshold"]),
+        current_decay=float(neuron["current_decay"]),
+        voltage_decay=float(neuron["voltage_decay"]),
+        tau_grad=float(neuron["tau_grad"]),
+        scale_grad=float(neuron["scale_grad"]),
+    )
+
+
+def _norm(neuron: Mapping) -> bool:
+    if neuron["norm"] not in ("mean_only", "none"):
+        raise ValueError(f"neuron.norm={neuron['norm']!r}: choose mean_only or none")
+    return neuron["norm"] == "mean_only"
+
+
+def build_model(cfg: Mapping, input_shapes: Sequence[tuple[int, ...]], n_classes: int) -> torch.nn.Module:
+    """The arm's network, sized from its input shapes (C, H, W, T)."""
+    arm, neuron, topo = cfg["arm"]["name"], cfg["neuron"], cfg["topology"]
+    params, dropout, norm = neuron_params(neuron), float(neuron["dropout"]), _norm(neuron)
+
+    def scnn(shape):
+        return SCNN(tuple(shape[:3]), n_classes, topo, params, dropout=dropout, norm=norm)
+
+    if arm == "fusion":
+        ev, dp = (scnn(s) for s in input_shapes)
+        return FusionSCNN(ev, dp, n_classes, hidden=int(topo["dense"]), params=params, dropout=dropout,
+                          norm=norm)
+    (shape,) = input_shapes
+    return scnn(shape)
+
+
+def save_checkpoint(path: Path, model: torch.nn.Module, arm: str, input_shapes, classes) -> Path:
+    torch.save(
+        {
+            "arm": arm,
+            "input_shapes": [list(s) for s in input_shapes],
+            "classes": list(classes),
+            "state_dict": model.state_dict(),
+        },
+        path,
+    )
+    return path
+
+
+def load_checkpoint(path: str | Path) -> dict:
+    path = Path(path)
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # truncated, not a torch file, ...
+        raise ValueError(f"cannot read checkpoint {path}: {exc}") from exc
+    if not isinstance(ckpt, dict) or "state_dict" not in ckpt or "arm" not in ckpt:
+        raise ValueError(f"{path} is not an snnstudy checkpoint (no 'arm'/'state_dict' entries)")
+    return ckpt
+
+
+def init_fusion(model: FusionSCNN, event_ckpt: dict, depth_ckpt: dict, classes: Sequence[str]) -> None:
+    """Start the fusion extractors from trained single-modality arms."""
+    for name, ckpt in (("event", event_ckpt), ("depth", depth_ckpt)):
+        if ckpt["arm"] != name:
+            raise ValueError(f"arm.init.{name}: the checkpoint is of the {ckpt['arm']!r} arm, not {name!r}")
+        if list(ckpt["classes"]) != list(classes):
+            raise ValueError(
+                f"arm.init.{name}: trained on classes {ckpt['classes']}, but this run has {list(classes)}"
+            )
+    model.load_extractors(event_ckpt["state_dict"], depth_ckpt["state_dict"])
+
+
+def chance(classes: Sequence[str]) -> float:
+    return 1.0 / len(classes)
+
+
+def class_balance(recordings: Sequence[Recording], n_classes: int) -> np.ndarray:
+    return np.bincount([r.label for r in recordings], minlength=n_classes)

@@ -1,0 +1,410 @@
+"""Spike encodings for both sensors (paper section "SIGNAL ENCODING").
+
+Event streams already are spikes and only need binning onto the simulation grid; depth frames
+are turned into spikes by time-to-first-spike (TTFS) coding inside each frame's time window.
+Every encoder returns float32 arrays laid out (C, H, W, T), time last, without a batch axis,
+so the model can stack samples itself. Polarity channels are always ordered [OFF, ON] so that
+event and depth inputs line up channel for channel in the fusion network.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from snnstudy.data.types import EVENT_DTYPE
+
+__all__ = [
+    "EVENT_DTYPE",
+    "events_to_spikes",
+    "depth_to_spikes",
+    "depth_ttfs_times",
+    "downsample_depth",
+    "EventEncoder",
+    "DepthEncoder",
+]
+
+# Tolerance (in bins) when flooring float times, so that a time that is mathematically on a bin
+# edge (e.g. (1 - 1600/4000) / 30 s = 20 ms, computed as 19.999999999999996 ms) is not pushed
+# into the previous bin by rounding error.
+_EPS_BINS = 1e-9
+
+_ACCUMULATE = ("binary", "count")
+_TRANSFORMS = ("linear", "log")
+_ORDERINGS = ("paper", "near_first")
+_D_MAX_MODES = ("frame", "fixed")
+_POLARITIES = ("none", "frame_difference")
+
+
+def _check_choice(name: str, value, allowed: tuple[str, ...]) -> None:
+    if value not in allowed:
+        raise ValueError(f"{name} must be one of {allowed}, got {value!r}")
+
+
+def _check_positive(name: str, value) -> float:
+    value = float(value)
+    if not np.isfinite(value) or value <= 0:
+        raise ValueError(f"{name} must be a positive finite number, got {value!r}")
+    return value
+
+
+def _check_grid(dt_ms, sample_ms) -> int:
+    """Validate the time grid once for both encoders; returns the number of bins T."""
+    dt_ms = _check_positive("dt_ms", dt_ms)
+    sample_ms = float(sample_ms)
+    if not np.isfinite(sample_ms) or sample_ms < dt_ms:
+        raise ValueError(f"sample_ms ({sample_ms!r}) must be finite and at least dt_ms ({dt_ms!r})")
+    return int(round(sample_ms / dt_ms))
+
+
+def _check_size(name: str, size) -> tuple[int, int]:
+    try:
+        width, height = (int(v) for v in size)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a (width, height) pair, got {size!r}") from None
+    if width <= 0 or height <= 0:
+        raise ValueError(f"{name} must be positive (width, height), got {size!r}")
+    return width, height
+
+
+# --------------------------------------------------------------------------------------------
+# Events
+# --------------------------------------------------------------------------------------------
+
+
+def events_to_spikes(
+    events: np.ndarray,
+    sensor_size: tuple[int, int],
+    size: tuple[int, int],
+    dt_ms: float,
+    sample_ms: float,
+    t0_us: int = 0,
+    accumulate: str = "binary",
+) -> np.ndarray:
+    """Bin an event stream into a (2, H', W', T) spike tensor.
+
+    Channel 0 holds OFF events (p == 0), channel 1 ON events (p > 0). ``sensor_size`` and
+    ``size`` are (width, height). Coordinates are scaled as ``x * W' // W`` so any ratio works;
+    "binary" keeps at most one spike per cell (SNN inputs are spikes), "count" keeps counts.
+    Only events with ``t0_us <= t < t0_us + sample_ms * 1000`` are used.
+    """
+    _check_choice("accumulate", accumulate, _ACCUMULATE)
+    n_bins = _check_grid(dt_ms, sample_ms)
+    sensor_w, sensor_h = _check_size("sensor_size", sensor_size)
+    out_w, out_h = _check_size("size", size)
+    names = getattr(getattr(events, "dtype", None), "names", None)
+    if names is None or not {"x", "y", "t", "p"} <= set(names):
+        raise ValueError(
+            f"events must be a structured array with fields x, y, t, p (EVENT_DTYPE), "
+            f"got dtype {getattr(events, 'dtype', type(events))}"
+        )
+    events = events.reshape(-1)
+    n_cells = 2 * out_h * out_w * n_bins
+    if events.size == 0:
+        return np.zeros((2, out_h, out_w, n_bins), dtype=np.float32)
+
+    x = events["x"].astype(np.int64)
+    y = events["y"].astype(np.int64)
+    x_min, x_max, y_min, y_max = x.min(), x.max(), y.min(), y.max()
+    if x_min < 0 or y_min < 0 or x_max >= sensor_w or y_max >= sensor_h:
+        raise ValueError(
+            f"event coordinates outside the sensor: x in [{x_min}, {x_max}], "
+            f"y in [{y_min}, {y_max}] (max x={x_max}, max y={y_max}), but "
+            f"sensor_size (width, height) = ({sensor_w}, {sensor_h})"
+        )
+
+    t_rel = events["t"].astype(np.int64) - int(t0_us)
+    keep = (t_rel >= 0) & (t_rel < float(sample_ms) * 1000.0)
+    t_bin = np.floor(t_rel[keep] / (float(dt_ms) * 1000.0) + _EPS_BINS).astype(np.int64)
+    in_grid = t_bin < n_bins  # round(sample/dt) may give fewer bins than the window covers
+    t_bin = t_bin[in_grid]
+    xs = x[keep][in_grid] * out_w // sensor_w
+    ys = y[keep][in_grid] * out_h // sensor_h
+    ch = (events["p"][keep][in_grid] > 0).astype(np.int64)
+
+    flat = ((ch * out_h + ys) * out_w + xs) * n_bins + t_bin
+    if accumulate == "binary":
+        out = np.zeros(n_cells, dtype=np.float32)
+        out[flat] = 1.0
+    else:
+        out = np.bincount(flat, minlength=n_cells).astype(np.float32)
+    return out.reshape(2, out_h, out_w, n_bins)
+
+
+# --------------------------------------------------------------------------------------------
+# Depth
+# --------------------------------------------------------------------------------------------
+
+
+def _block_sum(a: np.ndarray, axis: int, n_out: int, dtype=np.float32) -> np.ndarray:
+    """Sum input cells that map to the same output cell, ``o = floor(i * n_out / n_in)``.
+
+    The mapping repeats every ``n_in / gcd`` inputs, so for usual ratios (2, 2.5, ...) the sum
+    is a handful of strided-slice additions, far faster than ``reduceat`` on small blocks, and
+    it accumulates straight from the input dtype (no full-size float copy). Awkward ratios with
+    long periods fall back to ``reduceat``; upsampling replicates (nearest neighbour).
+    """
+    n_in = a.shape[axis]
+    if n_out == n_in:
+        return a.astype(dtype, copy=False)
+    if n_out > n_in:
+        return np.take(a, np.arange(n_out) * n_in // n_out, axis=axis).astype(dtype, copy=False)
+    owner = np.arange(n_in) * n_out // n_in
+    g = math.gcd(n_in, n_out)
+    p_in, p_out = n_in // g, n_out // g
+    if p_in > 8:
+        starts = np.flatnonzero(np.r_[True, owner[1:] != owner[:-1]])
+        return np.add.reduceat(a, starts, axis=axis, dtype=dtype)
+    shape = list(a.shape)
+    shape[axis] = n_out
+    out = np.zeros(shape, dtype=dtype)
+    lead = (slice(None),) * axis
+    for j in range(p_in):  # loop over the offsets within one period, not over pixels
+        dst = out[lead + (slice(int(owner[j]), None, p_out),)]
+        np.add(dst, a[lead + (slice(j, None, p_in),)], out=dst, casting="unsafe")
+    return out
+
+
+def downsample_depth(frames: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """Area-resize (F, H, W) depth to (F, H', W') averaging only valid (non-zero) pixels.
+
+    Plain averaging would mix "no return" zeros into real depths and invent near objects at
+    edges; a block without any valid pixel stays 0 (no return). Returns float32 (ample for
+    millimetres, and half the memory traffic of float64 in the encoder).
+    """
+    frames = np.asarray(frames)
+    if frames.ndim != 3:
+        raise ValueError(f"frames must have shape (F, H, W), got shape {frames.shape}")
+    out_w, out_h = _check_size("size", size)
+    if frames.shape[1:] == (out_h, out_w):
+        return frames.astype(np.float32)
+    valid = frames > 0
+    if not np.issubdtype(frames.dtype, np.unsignedinteger):
+        frames = np.where(valid, frames, 0)  # keeps negative / NaN junk out of the block sums
+    # Integer accumulators are exact and faster than casting into float adds; uint32 holds
+    # sums of up to 65536 uint16 pixels per block. Width first: it shrinks the array early.
+    small_int = np.issubdtype(frames.dtype, np.integer) and frames.dtype.itemsize <= 2
+    acc = np.uint32 if small_int else np.float64
+    total = _block_sum(_block_sum(frames, 2, out_w, acc), 1, out_h, acc)
+    valid = valid.view(np.uint8)
+    count = _block_sum(_block_sum(valid, 2, out_w, np.uint32), 1, out_h, np.uint32)
+    mean = total.astype(np.float32)
+    return np.divide(mean, count, out=np.zeros_like(mean), where=count > 0)
+
+
+def depth_ttfs_times(
+    depth: np.ndarray,
+    d_max,
+    window_s: float,
+    transform: str = "linear",
+    ordering: str = "paper",
+) -> np.ndarray:
+    """TTFS spike time in seconds after the frame start for every pixel (NaN = no spike).
+
+    Paper (linear): ``t_s = (1 - d / d_max) * T_s``, far pixels first; "near_first" mirrors it
+    to ``(d / d_max) * T_s``; "log" replaces the ratio by ``log1p(d) / log1p(d_max)``. ``d`` is
+    clipped to [0, d_max] so every time lies in [0, T_s]. ``d_max`` is a scalar, one value
+    per frame (shape (F,)) for (F, H, W) input, or any array broadcastable to ``depth``.
+    Zero (no return), negative or NaN depth never spikes, nor does anything when d_max <= 0.
+    """
+    _check_choice("transform", transform, _TRANSFORMS)
+    _check_choice("ordering", ordering, _ORDERINGS)
+    window_s = _check_positive("window_s", window_s)
+    t = np.array(depth, dtype=np.float64)  # own copy, worked on in place
+    d_max = np.asarray(d_max, dtype=np.float64)
+    if d_max.ndim == 1 and t.ndim == 3:
+        if d_max.shape[0] != t.shape[0]:
+            raise ValueError(f"d_max has {d_max.shape[0]} values but depth has {t.shape[0]} frames")
+        d_max = d_max[:, None, None]
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        no_spike = ~(t > 0)  # zero (no return), negative and NaN depth never spike
+        usable_max = np.isfinite(d_max) & (d_max > 0)
+        if not np.all(usable_max):
+            no_spike = no_spike | ~usable_max
+        np.minimum(t, d_max, out=t)  # the lower clip at 0 is moot: t <= 0 becomes NaN
+        if transform == "log":
+            np.log1p(t, out=t)
+            scale = window_s / np.log1p(d_max)
+        else:
+            scale = window_s / d_max
+        if ordering == "paper":  # (1 - r) * T_s, folded into one multiply-add
+            t *= -scale
+            t += window_s
+        else:
+            t *= scale
+        t[no_spike] = np.nan
+    return t
+
+
+def depth_to_spikes(
+    frames: np.ndarray,
+    frame_t_us: np.ndarray,
+    fps: float,
+    size: tuple[int, int],
+    dt_ms: float,
+    sample_ms: float,
+    t0_us: int = 0,
+    transform: str = "linear",
+    ordering: str = "paper",
+    d_max: str = "frame",
+    d_max_mm: float = 4000.0,
+    polarity: str = "frame_difference",
+    min_change_mm: float = 20.0,
+    window_ms: float | None = None,
+) -> np.ndarray:
+    """TTFS-encode depth frames into a (C, H', W', T) spike tensor.
+
+    Each frame k whose start ``t_k`` lies in [t0, t0 + sample) owns the window
+    [t_k, t_k + T_s) with ``T_s = 1 / fps`` (or ``window_ms``); each valid pixel spikes at most
+    once in it, at ``t_k + t_s`` from :func:`depth_ttfs_times` on the resized frame. A spike
+    at exactly ``T_s`` is kept in the last bin of that window rather than leaking into the next.
+
+    polarity="none" gives one channel. polarity="frame_difference" gives [OFF, ON]: ON where
+    depth grew by >= ``min_change_mm`` since frame k-1, OFF where it shrank by as much (the
+    paper's excitatory/inhibitory split); pixels without return in either frame stay silent.
+    Frame k-1 may lie before t0 (it is only a reference); frame 0 of the array has none and
+    emits nothing. Several spikes of one pixel in one bin (windows shorter than dt) count as 1.
+    """
+    _check_choice("transform", transform, _TRANSFORMS)
+    _check_choice("ordering", ordering, _ORDERINGS)
+    _check_choice("d_max", d_max, _D_MAX_MODES)
+    _check_choice("polarity", polarity, _POLARITIES)
+    n_bins = _check_grid(dt_ms, sample_ms)
+    fps = _check_positive("fps", fps)
+    out_w, out_h = _check_size("size", size)
+    window_s = 1.0 / fps if window_ms is None else _check_positive("window_ms", window_ms) / 1e3
+    if d_max == "fixed":
+        d_max_mm = _check_positive("d_max_mm", d_max_mm)
+    min_change_mm = float(min_change_mm)
+    if not np.isfinite(min_change_mm) or min_change_mm < 0:
+        raise ValueError(f"min_change_mm must be >= 0, got {min_change_mm!r}")
+
+    frames = np.asarray(frames)
+    if frames.ndim != 3:
+        raise ValueError(f"frames must have shape (F, H, W), got shape {frames.shape}")
+    if frames.dtype == np.bool_ or not (
+        np.issubdtype(frames.dtype, np.integer) or np.issubdtype(frames.dtype, np.floating)
+    ):
+        raise ValueError(f"frames must hold depth in millimetres (uint16 expected), got dtype {frames.dtype}")
+    frame_t_us = np.asarray(frame_t_us)
+    if frame_t_us.shape != (frames.shape[0],):
+        raise ValueError(
+            f"frame_t_us must have shape ({frames.shape[0]},) to match {frames.shape[0]} "
+            f"frames, got shape {frame_t_us.shape}"
+        )
+    if frame_t_us.size > 1 and np.any(np.diff(frame_t_us) < 0):
+        raise ValueError("frame_t_us must be sorted in non-decreasing order")
+
+    n_ch = 1 if polarity == "none" else 2
+    dt_us = float(dt_ms) * 1e3
+    rel_us = frame_t_us.astype(np.float64) - float(t0_us)
+    in_win = np.flatnonzero((rel_us >= 0) & (rel_us < float(sample_ms) * 1e3))
+    if in_win.size == 0:
+        return np.zeros((n_ch, out_h, out_w, n_bins), dtype=np.float32)
+    lo, hi = int(in_win[0]), int(in_win[-1]) + 1  # contiguous: frame times are sorted
+
+    # Resize only what is needed: the frames in the window plus the reference frame before.
+    first = lo - 1 if (polarity == "frame_difference" and lo > 0) else lo
+    used = frames[first:hi]
+    if not np.issubdtype(used.dtype, np.unsignedinteger):
+        if not np.all(np.isfinite(used)) or used.min() < 0:
+            raise ValueError("frames must be finite and non-negative (0 = no return)")
+    depth = downsample_depth(used, (out_w, out_h))
+
+    # Work pixel-major (H', W', F): the final scatter then writes each pixel's spikes at
+    # increasing addresses of the time-last output instead of sweeping it once per frame.
+    n_frames = hi - lo
+    depth = np.ascontiguousarray(depth.transpose(1, 2, 0))
+    cur = depth[:, :, lo - first :]
+    if d_max == "frame":
+        dmax = cur.reshape(-1, n_frames).max(axis=0)  # 0 for empty frames -> no spikes
+    else:
+        dmax = np.full(n_frames, d_max_mm)
+    t_s = depth_ttfs_times(cur, dmax.reshape(1, 1, n_frames), window_s, transform, ordering)
+
+    # Spike bin for every pixel of every frame at once; NaN (no spike) propagates and is
+    # rejected by the range test below.
+    start_bins = rel_us[lo:hi].reshape(1, 1, n_frames) / dt_us
+    last_bin = np.ceil(start_bins + window_s * 1e6 / dt_us - _EPS_BINS) - 1
+    with np.errstate(invalid="ignore"):
+        b = t_s
+        b *= 1e6 / dt_us
+        b += start_bins
+        b += _EPS_BINS
+        np.floor(b, out=b)
+        np.minimum(b, last_bin, out=b)  # a spike at exactly T_s stays in its own window
+        in_grid = (b >= 0) & (b < n_bins)
+
+    # Scatter through flat indices: flatnonzero + take is several times faster than boolean
+    # indexing of the 3-D arrays, and there are no python loops over pixels.
+    plane = out_h * out_w * n_bins
+    b += (np.arange(out_h * out_w, dtype=np.float64) * n_bins).reshape(out_h, out_w, 1)
+    pos = b.reshape(-1)
+    if polarity == "none":
+        hits = [(0, np.flatnonzero(in_grid))]
+    else:
+        if first == lo:  # frame 0 of the recording: no reference frame
+            prev = np.concatenate([np.zeros_like(cur[:, :, :1]), cur[:, :, :-1]], axis=2)
+        else:
+            prev = depth[:, :, :-1]
+        diff = cur - prev
+        both = in_grid & (prev > 0)  # in_grid implies the current pixel is valid
+        on = both & (diff > 0) & (diff >= min_change_mm)  # depth increased: ON, channel 1
+        off = both & (diff < 0) & (-diff >= min_change_mm)  # depth decreased: OFF, channel 0
+        hits = [(0, np.flatnonzero(off)), (1, np.flatnonzero(on))]
+    out = np.zeros(n_ch * plane, dtype=np.float32)
+    for ch, idx in hits:
+        out[pos.take(idx).astype(np.int64) + ch * plane] = 1.0
+    return out.reshape(n_ch, out_h, out_w, n_bins)
+
+
+# --------------------------------------------------------------------------------------------
+# Thin transforms: an ``encoding`` config bound to the pure functions, applied to a Recording.
+# --------------------------------------------------------------------------------------------
+
+
+class EventEncoder:
+    """Recording -> event spike tensor (2, H, W, T), from the ``encoding`` config."""
+
+    def __init__(self, size, dt_ms, sample_ms, accumulate="binary"):
+        self.size = _check_size("encoding.event_size", size)
+        self.dt_ms, self.sample_ms, self.accumulate = float(dt_ms), float(sample_ms), accumulate
+        _check_grid(self.dt_ms, self.sample_ms)
+        _check_choice("encoding.event_accumulate", accumulate, _ACCUMULATE)
+
+    @classmethod
+    def from_config(cls, enc) -> EventEncoder:
+        return cls(enc["event_size"], enc["dt_ms"], enc["sample_ms"], enc.get("event_accumulate", "binary"))
+
+    def __call__(self, rec) -> np.ndarray:
+        if rec.events is None:
+            raise ValueError(f"recording (subject {rec.subject}, trial {rec.trial}) has no events")
+        return events_to_spikes(rec.events, rec.event_size, self.size, self.dt_ms, self.sample_ms,
+                                accumulate=self.accumulate)
+
+
+class DepthEncoder:
+    """Recording -> depth TTFS spike tensor (C, H, W, T), from the ``encoding`` config."""
+
+    KEYS = ("transform", "ordering", "d_max", "d_max_mm", "polarity", "min_change_mm", "window_ms")
+
+    def __init__(self, size, dt_ms, sample_ms, **options):
+        self.size = _check_size("encoding.depth_size", size)
+        self.dt_ms, self.sample_ms = float(dt_ms), float(sample_ms)
+        _check_grid(self.dt_ms, self.sample_ms)
+        _check_choice("encoding.transform", options.get("transform", "linear"), _TRANSFORMS)
+        _check_choice("encoding.ordering", options.get("ordering", "paper"), _ORDERINGS)
+        _check_choice("encoding.d_max", options.get("d_max", "frame"), _D_MAX_MODES)
+        _check_choice("encoding.polarity", options.get("polarity", "frame_difference"), _POLARITIES)
+        self.options = options
+
+    @classmethod
+    def from_config(cls, enc) -> DepthEncoder:
+        return cls(enc["depth_size"], enc["dt_ms"], enc["sample_ms"], **{k: enc[k] for k in cls.KEYS if k in enc})
+
+    def __call__(self, rec) -> np.ndarray:
+        if rec.depth is None:
+            raise ValueError(f"recording (subject {rec.subject}, trial {rec.trial}) has no depth frames")
+        return depth_to_spikes(rec.depth, rec.depth_t_us, rec.fps, self.size, self.dt_ms, self.sample_ms,
+                               **self.options)

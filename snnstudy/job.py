@@ -1,0 +1,116 @@
+"""One job: load data, encode, build the arm, train, evaluate, and record it all in MLflow."""
+
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from omegaconf import DictConfig, OmegaConf
+from torch.utils.data import DataLoader
+
+from snnstudy import arms, plots, tracking
+from snnstudy.data import load_dataset
+from snnstudy.train import evaluate, fit, measure_latency, pick_device, seed_everything
+
+log = logging.getLogger(__name__)
+
+
+def _output_dir(cfg: DictConfig) -> Path:
+    try:
+        from hydra.core.hydra_config import HydraConfig
+
+        return Path(HydraConfig.get().runtime.output_dir)
+    except ValueError:  # not under @hydra.main (tests, compose API)
+        out = Path(cfg.get("output_dir") or Path.cwd() / "outputs" / time.strftime("%Y-%m-%d/%H-%M-%S"))
+        out.mkdir(parents=True, exist_ok=True)
+        return out
+
+
+def run(cfg: DictConfig, output_dir: str | Path | None = None, progress: bool = True,
+        on_epoch=None, parent_run_id: str | None = None, extra_tags: dict | None = None) -> dict:
+    """Train and record one arm; returns the final metrics (and the MLflow run id)."""
+    out = Path(output_dir) if output_dir else _output_dir(cfg)
+    out.mkdir(parents=True, exist_ok=True)
+    arm = cfg.arm.name
+    arms.modalities(arm)  # fail fast on an unknown arm
+    seed_everything(int(cfg.train.seed))
+    if cfg.train.get("num_threads"):
+        torch.set_num_threads(int(cfg.train.num_threads))
+    device = pick_device(cfg.train.device)
+
+    split = load_dataset(cfg.data, cfg.cache_dir, progress=progress)
+    missing = set(arms.modalities(arm)) - set(split.modalities)
+    if missing:
+        raise ValueError(f"arm={arm} needs {sorted(missing)} data, which data={cfg.data.name} does not have")
+    encs = arms.encoders(cfg.encoding, arm)
+    train_ds, test_ds = arms.ArmDataset(split.train, encs), arms.ArmDataset(split.test, encs)
+    shapes = train_ds.input_shapes()
+    n_classes = len(split.classes)
+    log.info("arm=%s: %d train / %d test recordings, %d classes, inputs %s on %s",
+             arm, len(train_ds), len(test_ds), n_classes, shapes, device)
+
+    model = arms.build_model(cfg, shapes, n_classes)
+    init_tags = {}
+    if arm == "fusion":
+        init = cfg.arm.init
+        if (init.event is None) != (init.depth is None):
+            raise ValueError("arm.init: give both event and depth checkpoints, or neither (from scratch)")
+        if init.event is not None:
+            ckpts = {}
+            for m in ("event", "depth"):
+                path, source = tracking.resolve_checkpoint(init[m], m, cfg.tracking)
+                ckpts[m] = arms.load_checkpoint(path)
+                init_tags[f"snnstudy.init.{m}"] = source
+            arms.init_fusion(model, ckpts["event"], ckpts["depth"], split.classes)
+        model.freeze_extractors(bool(cfg.arm.freeze_extractors))
+    model.to(device)
+
+    gen = torch.Generator().manual_seed(int(cfg.train.seed))
+    bs = int(cfg.train.batch_size)
+    train_loader = DataLoader(train_ds, batch_size=bs, shuffle=True, generator=gen)
+    test_loader = DataLoader(test_ds, batch_size=bs, shuffle=False)
+
+    resolved = OmegaConf.to_container(cfg, resolve=True)
+    (out / "config.yaml").write_text(OmegaConf.to_yaml(resolved))
+    tags = {tracking.ARM_TAG: arm, "snnstudy.data": str(cfg.data.name), **init_tags, **(extra_tags or {})}
+    with tracking.Run(cfg.tracking, tags, tracking.flatten(resolved), run_name=cfg.tracking.run_name or arm,
+                      parent_run_id=parent_run_id) as rec:
+        rec.log_artifact(out / "config.yaml")
+
+        def epoch_done(epoch, metrics):
+            rec.log_metrics(metrics, step=epoch)
+            if on_epoch is not None:
+                on_epoch(epoch, metrics)
+
+        history = fit(model, train_loader, test_loader, cfg.train, device, on_epoch=epoch_done,
+                      progress=progress)
+        ckpt = arms.save_checkpoint(out / "model.pt", model, arm, shapes, split.classes)
+        if cfg.tracking.log_model:
+            rec.log_artifact(ckpt)
+
+        from snnstudy.model import SpikeRate
+
+        loss_fn = SpikeRate(float(cfg.train.loss.true_rate), float(cfg.train.loss.false_rate))
+        final = evaluate(model, test_loader, loss_fn, device)
+        cm = plots.confusion_matrix(final["y_true"], final["y_pred"], n_classes)
+        rec.log_figure(plots.confusion_figure(cm, split.classes, f"{arm} arm, test"), "confusion_matrix.png")
+        rec.log_figure(plots.accuracy_figure(history, n_classes, f"{arm} arm"), "accuracy.png")
+        rec.log_text("\n".join(",".join(map(str, row)) for row in cm), "confusion_matrix.csv")
+
+        times = measure_latency(model, test_ds, int(cfg.train.latency_samples), device)
+        sample_ms = float(cfg.encoding.sample_ms)
+        summary = {
+            "test/accuracy": final["accuracy"],
+            "test/loss": final["loss"],
+            "latency/sample_ms": float(times.mean()),
+            "latency/p95_sample_ms": float(np.percentile(times, 95)),
+            "latency/realtime_factor": sample_ms / float(times.mean()),
+        }
+        rec.log_metrics({k: v for k, v in summary.items() if k.startswith("latency/")}, step=len(history))
+        log.info("arm=%s done: test accuracy %.1f%% (chance %.1f%%), %.1f ms per %.0f ms sample (x%.1f real time); run %s",
+                 arm, 100 * final["accuracy"], 100 / n_classes, summary["latency/sample_ms"], sample_ms,
+                 summary["latency/realtime_factor"], rec.run_id)
+    return {**summary, "run_id": rec.run_id, "history": history, "checkpoint": str(ckpt)}

@@ -1,0 +1,194 @@
+"""SLAYER-style blocks: synapse -> CUBA neuron -> dropout -> 1-step output delay.
+
+Synapses run once over all N*T frames (time folded into the batch). Folding a time-last tensor
+whose memory is time-major is a free view, and unfolding the conv output back to time-last is a
+free view too, so after the first layer no block copies its input to reach the synapse.
+
+Float mode uses the raw weights. Exact (lava fixed-point) mode will quantize them in
+``effective_weight`` (``clamp(round(32 w)/32, -4, 254/64)`` with straight-through rounding).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .neuron import CubaLIF, CubaParams
+
+
+def to_time_major(x: torch.Tensor, dtype: torch.dtype | None = None) -> torch.Tensor:
+    """Same logical (N, C, ..., T) tensor, memory laid out (N, T, C, ...), in one pass.
+
+    Converting uint8/bool input and reordering it share the single copy.
+    """
+    dims = (0, x.dim() - 1, *range(1, x.dim() - 1))
+    inverse = (0, *range(2, x.dim()), 1)
+    moved = x.permute(dims)
+    if dtype is None:
+        dtype = x.dtype if x.is_floating_point() else torch.get_default_dtype()
+    return moved.to(dtype=dtype, memory_format=torch.contiguous_format).permute(inverse)
+
+
+def fold_time(x: torch.Tensor) -> torch.Tensor:
+    """(N, C, H, W, T) -> (N*T, C, H, W); a view when x is time-major in memory."""
+    n, c, h, w, t = x.shape
+    return x.permute(0, 4, 1, 2, 3).reshape(n * t, c, h, w)
+
+
+def unfold_time(y: torch.Tensor, n: int) -> torch.Tensor:
+    """(N*T, C, H, W) -> (N, C, H, W, T) as a view (memory stays time-major)."""
+    nt, c, h, w = y.shape
+    return y.view(n, nt // n, c, h, w).permute(0, 2, 3, 4, 1)
+
+
+def delay_shift(s: torch.Tensor) -> torch.Tensor:
+    """lava's 1-step output delay: ``out[..., 0] = 0``, ``out[..., t] = s[..., t-1]``."""
+    out = torch.empty_like(s)
+    out[..., 0] = 0
+    out[..., 1:] = s[..., :-1]
+    return out
+
+
+def _as_float(x: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+    return x if x.is_floating_point() else x.to(dtype)
+
+
+class SpikeDropout(nn.Module):
+    """Dropout of whole neurons for a whole sample: one mask per (sample, neuron), constant in time.
+
+    ``mask`` (0/1, broadcastable to ``(N, C, [H, W,] 1)``) may be given explicitly, e.g. to replay
+    a reference; an explicit mask is applied even in eval mode.
+    """
+
+    def __init__(self, p: float = 0.0) -> None:
+        super().__init__()
+        if not 0.0 <= p < 1.0:
+            raise ValueError(f"dropout p must be in [0, 1), got {p}")
+        self.p = float(p)
+
+    def extra_repr(self) -> str:
+        return f"p={self.p}"
+
+    def forward(self, s: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+        if mask is None:
+            if not self.training or self.p == 0.0:
+                return s
+            mask = torch.empty(s.shape[:-1] + (1,), dtype=s.dtype, device=s.device)
+            mask.bernoulli_(1.0 - self.p)
+        else:
+            mask = mask.to(dtype=s.dtype, device=s.device)
+            if mask.dim() == s.dim() - 1:
+                mask = mask.unsqueeze(-1)
+        return s * (mask * (1.0 / (1.0 - self.p)))
+
+
+class SpikingBlock(nn.Module):
+    """synapse -> neuron -> dropout -> 1-step delay; subclasses define ``synapse``."""
+
+    def __init__(self, params: CubaParams, channels: int, norm: bool, dropout: float) -> None:
+        super().__init__()
+        self.neuron = CubaLIF(params, num_channels=channels, norm=norm)
+        self.dropout = SpikeDropout(dropout)
+
+    def synapse(self, x: torch.Tensor) -> torch.Tensor:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def forward(self, x: torch.Tensor, drop_mask: torch.Tensor | None = None) -> torch.Tensor:
+        # The dropout mask is constant in time, so dropout and the 1-step delay commute; the
+        # neuron emits already-delayed spikes (same result as delay_shift(dropout(s))).
+        return self.dropout(self.neuron(self.synapse(x), delay=True), drop_mask)
+
+
+class _WeightedBlock(SpikingBlock):
+    def effective_weight(self) -> torch.Tensor:
+        """Weight the synapse uses. Float mode: raw. Exact mode hook: quantize here."""
+        return self.weight
+
+
+class Pool(SpikingBlock):
+    """SUM pool (fixed weight ``weight_scale``), stride = kernel, neuron without norm."""
+
+    def __init__(
+        self, kernel: int, params: CubaParams, weight_scale: float = 1.0, dropout: float = 0.0
+    ) -> None:
+        super().__init__(params, channels=None, norm=False, dropout=dropout)
+        self.kernel = int(kernel)
+        self.weight_scale = float(weight_scale)
+
+    def extra_repr(self) -> str:
+        return f"kernel={self.kernel}, weight_scale={self.weight_scale}"
+
+    def synapse(self, x: torch.Tensor) -> torch.Tensor:
+        xf = _as_float(fold_time(x), torch.get_default_dtype())
+        # divisor_override=1 turns avg_pool into an exact sum (no 1/k^2 rounding).
+        y = F.avg_pool2d(xf, self.kernel, stride=self.kernel, divisor_override=1)
+        if self.weight_scale != 1.0:
+            y = y * self.weight_scale
+        return unfold_time(y, x.shape[0])
+
+
+class Conv(_WeightedBlock):
+    """2-D conv synapse (no bias, torch default init) on (N, C, H, W, T)."""
+
+    def __init__(
+        self,
+        in_ch: int,
+        out_ch: int,
+        kernel: int,
+        params: CubaParams,
+        padding: int | None = None,
+        norm: bool = True,
+        dropout: float = 0.1,
+    ) -> None:
+        super().__init__(params, channels=out_ch, norm=norm, dropout=dropout)
+        self.in_channels, self.out_channels = int(in_ch), int(out_ch)
+        self.kernel = int(kernel)
+        self.padding = self.kernel // 2 if padding is None else int(padding)
+        self.weight = nn.Parameter(torch.empty(self.out_channels, self.in_channels, self.kernel, self.kernel))
+        nn.init.kaiming_uniform_(self.weight, a=math.sqrt(5))  # = nn.Conv2d's default
+
+    def extra_repr(self) -> str:
+        return f"{self.in_channels}, {self.out_channels}, kernel={self.kernel}, padding={self.padding}"
+
+    def synapse(self, x: torch.Tensor) -> torch.Tensor:
+        w = self.effective_weight()
+        y = F.conv2d(_as_float(fold_time(x), w.dtype), w, padding=self.padding)
+        return unfold_time(y, x.shape[0])
+
+
+class Dense(_WeightedBlock):
+    """Fully connected synapse (no bias, torch default init) on (N, C, T)."""
+
+    def __init__(
+        self,
+        in_features: int,
+        out_features: int,
+        params: CubaParams,
+        norm: bool = True,
+        dropout: float = 0.1,
+    ) -> None:
+        super().__init__(params, channels=out_features, norm=norm, dropout=dropout)
+        self.in_features, self.out_features = int(in_features), int(out_features)
+        self.weight = nn.Parameter(torch.empty(self.out_features, self.in_features))
+        nn.init.kaiming_uniform_(self.weight, a=math.sqrt(5))  # = nn.Linear's default
+
+    def extra_repr(self) -> str:
+        return f"{self.in_features}, {self.out_features}"
+
+    def synapse(self, x: torch.Tensor) -> torch.Tensor:
+        if x.dim() != 3:
+            raise ValueError(f"Dense expects (N, C, T), got shape {tuple(x.shape)}")
+        w = self.effective_weight()
+        # (N, T, C) @ w.T -> (N, T, out); transposing back is a view, memory stays time-major.
+        return F.linear(_as_float(x, w.dtype).transpose(1, 2), w).transpose(1, 2)
+
+
+class Flatten(nn.Module):
+    """(N, C, H, W, T) -> (N, C*H*W, T) in C, H, W order; no neuron, no delay."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        n, c, h, w, t = x.shape
+        return x.permute(0, 4, 1, 2, 3).reshape(n, t, c * h * w).transpose(1, 2)

@@ -1,0 +1,217 @@
+"""The paper's spiking CNN and the two-stream (event + depth) fusion network."""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from collections.abc import Mapping
+
+import torch
+from torch import nn
+
+from .blocks import Conv, Dense, Flatten, Pool, to_time_major
+from .neuron import CubaParams
+
+
+def _pool_size(topology: Mapping, key: str) -> int:
+    value = topology[key] if key in topology else 1
+    k = int(value)
+    if k < 1 or k != value:
+        raise ValueError(f"topology[{key!r}] must be a positive integer, got {value!r}")
+    return k
+
+
+def _conv_spec(topology: Mapping, key: str) -> tuple[int, int, int]:
+    if key not in topology:
+        raise ValueError(f"topology is missing {key!r}")
+    spec = topology[key]
+    try:
+        channels, kernel = int(spec["channels"]), int(spec["kernel"])
+    except (KeyError, TypeError) as exc:
+        raise ValueError(f"topology[{key!r}] needs 'channels' and 'kernel', got {spec!r}") from exc
+    padding = int(spec["padding"]) if "padding" in spec else kernel // 2
+    if channels < 1 or kernel < 1 or padding < 0:
+        raise ValueError(f"topology[{key!r}] has invalid values {spec!r}")
+    return channels, kernel, padding
+
+
+def _check_time(a: torch.Tensor, b: torch.Tensor, what: str) -> None:
+    if a.shape[0] != b.shape[0] or a.shape[-1] != b.shape[-1]:
+        raise ValueError(
+            f"{what}: batch and time must match, got shapes {tuple(a.shape)} and {tuple(b.shape)}"
+        )
+
+
+class SCNN(nn.Module):
+    """Pool -> Conv -> Pool -> Conv -> Pool -> Flatten (``features``), then Dense -> Dense (``head``).
+
+    Pools of size 1 are left out. Input (N, C, H, W, T), any dtype (spike counts as uint8 are
+    converted once, together with the time-major reordering); output spikes (N, n_classes, T).
+    """
+
+    def __init__(
+        self,
+        in_shape: tuple[int, int, int],
+        n_classes: int,
+        topology: Mapping,
+        params: CubaParams | None = None,
+        dropout: float = 0.1,
+        norm: bool = True,
+    ) -> None:
+        super().__init__()
+        params = CubaParams() if params is None else params
+        c, h, w = (int(v) for v in in_shape)
+        self.in_shape = (c, h, w)
+        self.n_classes = int(n_classes)
+        self.params = params
+        layers: OrderedDict[str, nn.Module] = OrderedDict()
+
+        def pool(key: str) -> None:
+            nonlocal h, w
+            k = _pool_size(topology, key)
+            if k == 1:
+                return
+            if h // k == 0 or w // k == 0:
+                raise ValueError(
+                    f"topology[{key!r}]={k} leaves a zero-size map: {h}x{w} -> {h // k}x{w // k} "
+                    f"(in_shape={self.in_shape})"
+                )
+            h, w = h // k, w // k
+            layers[key] = Pool(k, params)
+
+        def conv(key: str) -> None:
+            nonlocal c, h, w
+            channels, kernel, padding = _conv_spec(topology, key)
+            h, w = h + 2 * padding - kernel + 1, w + 2 * padding - kernel + 1
+            if h <= 0 or w <= 0:
+                raise ValueError(f"topology[{key!r}] leaves a zero-size map ({h}x{w})")
+            layers[key] = Conv(c, channels, kernel, params, padding=padding, norm=norm, dropout=dropout)
+            c = channels
+
+        pool("input_pool")
+        conv("conv1")
+        pool("pool1")
+        conv("conv2")
+        pool("pool2")
+        layers["flatten"] = Flatten()
+        self.features = nn.Sequential(layers)
+        self.feature_shape = (c, h, w)
+        self.feature_size = c * h * w
+
+        if "dense" not in topology:
+            raise ValueError("topology is missing 'dense'")
+        hidden = int(topology["dense"])
+        self.head = nn.Sequential(
+            OrderedDict(
+                dense1=Dense(self.feature_size, hidden, params, norm=norm, dropout=dropout),
+                dense2=Dense(hidden, self.n_classes, params, norm=norm, dropout=0.0),
+            )
+        )
+
+    def _dtype(self) -> torch.dtype:
+        return next(self.parameters()).dtype
+
+    def extract(self, x: torch.Tensor) -> torch.Tensor:
+        """Feature spikes (N, feature_size, T)."""
+        if x.dim() != 5 or tuple(x.shape[1:4]) != self.in_shape:
+            raise ValueError(f"expected input (N, {self.in_shape}, T), got {tuple(x.shape)}")
+        return self.features(to_time_major(x, self._dtype()))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.head(self.extract(x))
+
+
+class FusionSCNN(nn.Module):
+    """Two SCNN feature extractors (event, depth) whose spikes are concatenated into a new head.
+
+    The extractors are the very ``features`` modules of the given SCNNs (shared, not copied).
+    Frozen extractors also stay in eval mode, so their norm statistics and dropout stay fixed.
+    """
+
+    def __init__(
+        self,
+        event: SCNN,
+        depth: SCNN,
+        n_classes: int,
+        hidden: int = 512,
+        params: CubaParams | None = None,
+        dropout: float = 0.1,
+        norm: bool = True,
+    ) -> None:
+        super().__init__()
+        params = event.params if params is None else params
+        self.params = params
+        self.event_in_shape, self.depth_in_shape = event.in_shape, depth.in_shape
+        self.event_features = event.features
+        self.depth_features = depth.features
+        self.event_feature_size, self.depth_feature_size = event.feature_size, depth.feature_size
+        self.feature_size = event.feature_size + depth.feature_size
+        self.n_classes = int(n_classes)
+        self.head = nn.Sequential(
+            OrderedDict(
+                dense1=Dense(self.feature_size, int(hidden), params, norm=norm, dropout=dropout),
+                dense2=Dense(int(hidden), self.n_classes, params, norm=norm, dropout=0.0),
+            )
+        )
+        self._frozen = False
+
+    def _dtype(self) -> torch.dtype:
+        return next(self.head.parameters()).dtype
+
+    def forward(self, x_event: torch.Tensor, x_depth: torch.Tensor) -> torch.Tensor:
+        for name, x, shape in (
+            ("x_event", x_event, self.event_in_shape),
+            ("x_depth", x_depth, self.depth_in_shape),
+        ):
+            if x.dim() != 5 or tuple(x.shape[1:4]) != shape:
+                raise ValueError(f"{name}: expected (N, {shape}, T), got {tuple(x.shape)}")
+        _check_time(x_event, x_depth, "FusionSCNN inputs")
+        fe = self.event_features(to_time_major(x_event, self._dtype()))
+        fd = self.depth_features(to_time_major(x_depth, self._dtype()))
+        _check_time(fe, fd, "FusionSCNN features")
+        # Concatenate the (N, T, F) views so the result stays time-major for the Dense synapse.
+        joined = torch.cat([fe.transpose(1, 2), fd.transpose(1, 2)], dim=2).transpose(1, 2)
+        return self.head(joined)
+
+    @staticmethod
+    def _load(target: nn.Module, state_dict: Mapping[str, torch.Tensor], which: str) -> list:
+        prefix = "features."
+        source = {k[len(prefix) :]: v for k, v in state_dict.items() if k.startswith(prefix)}
+        own = target.state_dict()
+        for key, value in own.items():
+            if key not in source:
+                raise ValueError(
+                    f"{which} state_dict is missing key {prefix + key!r} (shape {tuple(value.shape)})"
+                )
+            if tuple(source[key].shape) != tuple(value.shape):
+                raise ValueError(
+                    f"{which} state_dict key {prefix + key!r} has shape {tuple(source[key].shape)}, "
+                    f"expected {tuple(value.shape)}"
+                )
+        extra = sorted(set(source) - set(own))
+        if extra:
+            raise ValueError(f"{which} state_dict has unexpected key {prefix + extra[0]!r}")
+        return [(own[k], source[k]) for k in own]
+
+    def load_extractors(
+        self, event_state_dict: Mapping[str, torch.Tensor], depth_state_dict: Mapping[str, torch.Tensor]
+    ) -> None:
+        """Copy ``features.*`` of trained SCNN state_dicts; validates both before copying any."""
+        pairs = self._load(self.event_features, event_state_dict, "event")
+        pairs += self._load(self.depth_features, depth_state_dict, "depth")
+        with torch.no_grad():
+            for dst, src in pairs:
+                dst.copy_(src)
+
+    def freeze_extractors(self, flag: bool = True) -> None:
+        """Stop (or restart) training the extractors; frozen ones are kept in eval mode."""
+        self._frozen = bool(flag)
+        for module in (self.event_features, self.depth_features):
+            module.requires_grad_(not self._frozen)
+        self.train(self.training)
+
+    def train(self, mode: bool = True) -> FusionSCNN:
+        super().train(mode)
+        if self._frozen:
+            self.event_features.eval()
+            self.depth_features.eval()
+        return self

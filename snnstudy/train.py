@@ -1,0 +1,141 @@
+"""Training and evaluation of one network: epochs, metrics, latency. Knows nothing of tracking."""
+
+from __future__ import annotations
+
+import math
+import random
+import time
+from collections.abc import Callable, Mapping
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader
+
+from snnstudy.model import SpikeRate, predict
+
+
+class NonFiniteLossError(RuntimeError):
+    """The loss became NaN or infinite: the run cannot go on."""
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+def pick_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    dev = torch.device(name)
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"train.device={name!r} but CUDA is not available; use auto or cpu")
+    return dev
+
+
+def make_optimizer(params, cfg: Mapping) -> torch.optim.Optimizer:
+    name, lr, wd = cfg["optimizer"], float(cfg["lr"]), float(cfg.get("weight_decay", 0.0))
+    if name == "adam":
+        return torch.optim.Adam(params, lr=lr, weight_decay=wd)
+    if name == "adamw":
+        return torch.optim.AdamW(params, lr=lr, weight_decay=wd)
+    if name == "sgd":
+        return torch.optim.SGD(params, lr=lr, momentum=0.9, weight_decay=wd)
+    raise ValueError(f"train.optimizer={name!r}: choose adam, adamw or sgd")
+
+
+def _to(batch, device):
+    *inputs, label = batch
+    return [x.to(device, non_blocking=True) for x in inputs], label.to(device)
+
+
+@torch.no_grad()
+def evaluate(model, loader: DataLoader, loss_fn, device) -> dict:
+    """Mean loss per sample, accuracy, and the labels and predictions of every sample."""
+    model.eval()
+    total, n, y_true, y_pred = 0.0, 0, [], []
+    for batch in loader:
+        inputs, label = _to(batch, device)
+        out = model(*inputs)
+        total += float(loss_fn(out, label))
+        n += len(label)
+        y_true.append(label.cpu())
+        y_pred.append(predict(out).cpu())
+    y_true, y_pred = torch.cat(y_true).numpy(), torch.cat(y_pred).numpy()
+    return {"loss": total / max(n, 1), "accuracy": float((y_true == y_pred).mean()), "y_true": y_true,
+            "y_pred": y_pred}
+
+
+def fit(
+    model: torch.nn.Module,
+    train_loader: DataLoader,
+    test_loader: DataLoader,
+    cfg: Mapping,
+    device: torch.device,
+    on_epoch: Callable[[int, dict], None] | None = None,
+    progress: bool = True,
+) -> list[dict]:
+    """Train for cfg.epochs; after each epoch call ``on_epoch(epoch, metrics)``.
+
+    ``on_epoch`` may raise to stop early (a pruner does); the history so far is kept by the caller.
+    """
+    from tqdm.auto import tqdm
+
+    loss_fn = SpikeRate(float(cfg["loss"]["true_rate"]), float(cfg["loss"]["false_rate"]))
+    opt = make_optimizer([p for p in model.parameters() if p.requires_grad], cfg)
+    history: list[dict] = []
+    epochs = int(cfg["epochs"])
+    bar = tqdm(range(1, epochs + 1), desc="epochs", unit="epoch", disable=not progress)
+    for epoch in bar:
+        model.train()
+        total, correct, n = 0.0, 0, 0
+        inner = tqdm(train_loader, desc=f"epoch {epoch}/{epochs}", unit="batch", leave=False,
+                     disable=not progress)
+        for b, batch in enumerate(inner):
+            inputs, label = _to(batch, device)
+            out = model(*inputs)
+            loss = loss_fn(out, label)
+            if not math.isfinite(float(loss)):
+                raise NonFiniteLossError(
+                    f"train loss is {float(loss)} at epoch {epoch}, batch {b} "
+                    f"(train.lr={cfg['lr']} may be too high)"
+                )
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            total += float(loss)
+            n += len(label)
+            correct += int((predict(out) == label).sum())
+            inner.set_postfix(loss=f"{total / n:.4f}")
+        test = evaluate(model, test_loader, loss_fn, device)
+        metrics = {
+            "train/loss": total / max(n, 1),
+            "train/accuracy": correct / max(n, 1),
+            "test/loss": test["loss"],
+            "test/accuracy": test["accuracy"],
+        }
+        history.append({"epoch": epoch, **metrics})
+        bar.set_postfix(loss=f"{metrics['train/loss']:.4f}", test_acc=f"{metrics['test/accuracy']:.3f}")
+        if on_epoch is not None:
+            on_epoch(epoch, metrics)
+    return history
+
+
+@torch.inference_mode()
+def measure_latency(model, dataset, n_samples: int, device: torch.device) -> np.ndarray:
+    """Wall time (ms) to run the network on single test samples, batch 1, after one warm-up."""
+    model.eval()
+    n = min(n_samples, len(dataset))
+    times = []
+    for i in range(-1, n):
+        *inputs, _ = dataset[max(i, 0)]
+        inputs = [torch.as_tensor(x)[None].to(device) for x in inputs]
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+        t0 = time.perf_counter()
+        model(*inputs)
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+        if i >= 0:
+            times.append((time.perf_counter() - t0) * 1000.0)
+    return np.asarray(times)

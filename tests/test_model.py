@@ -1,0 +1,467 @@
+"""Behavioural tests of the float-mode SLAYER CUBA core (neuron, blocks, networks, loss)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from types import MappingProxyType
+
+import pytest
+import torch
+
+from snnstudy.model import SCNN, CubaLIF, CubaParams, FusionSCNN, SpikeRate, predict
+from snnstudy.model.blocks import Conv, Dense, Flatten, Pool, SpikeDropout, delay_shift, to_time_major
+from snnstudy.model.neuron import SPIKE_EPS, LeakyIntegrator
+
+ORACLE = Path("/work/shared/reference/lava_cuba_paper.npz")
+PAPER_TOPOLOGY = {
+    "input_pool": 4,
+    "conv1": {"channels": 16, "kernel": 5},
+    "pool1": 2,
+    "conv2": {"channels": 32, "kernel": 3},
+    "pool2": 2,
+    "dense": 512,
+}
+TINY_TOPOLOGY = {
+    "input_pool": 1,
+    "conv1": {"channels": 4, "kernel": 3},
+    "pool1": 2,
+    "conv2": {"channels": 8, "kernel": 3},
+    "pool2": 1,
+    "dense": 32,
+}
+
+
+# ---------------------------------------------------------------------------------------------
+# Naive per-step autograd reference, written from the spec independently of the module code.
+
+
+class _RefSpike(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, v, theta, tau, scale):
+        ctx.save_for_backward(v)
+        ctx.consts = (theta, tau, scale)
+        return (v >= theta).to(v.dtype)
+
+    @staticmethod
+    def backward(ctx, g):
+        (v,) = ctx.saved_tensors
+        theta, tau, scale = ctx.consts
+        return g * scale / (2 * tau) * torch.exp(-torch.abs(v - theta) / tau), None, None, None
+
+
+def reference_cuba(z, p: CubaParams, norm: bool = False):
+    """Per-step CUBA with autograd; the reset is detached (ignored in backward) as in SLAYER."""
+    theta = p.threshold + 0.01 / 4096
+    tau = 100 * p.tau_grad * p.threshold
+    scale = 0.1 * p.scale_grad
+    steps = z.shape[-1]
+    u, currents = torch.zeros_like(z[..., 0]), []
+    for t in range(steps):
+        u = (1 - p.current_decay) * u + z[..., t]
+        currents.append(u)
+    cur = torch.stack(currents, dim=-1)
+    if norm:
+        mu = cur.mean(dim=[0, *range(2, cur.dim())])
+        cur = cur - mu.view(1, -1, *([1] * (cur.dim() - 2)))
+    v_state, spikes, volts = torch.zeros_like(z[..., 0]), [], []
+    for t in range(steps):
+        v = (1 - p.voltage_decay) * v_state + cur[..., t]
+        s = _RefSpike.apply(v, theta, tau, scale)
+        v_state = v - (v * s).detach()  # hard reset, gradient passes as if no reset
+        spikes.append(s)
+        volts.append(v)
+    return cur, torch.stack(volts, -1), torch.stack(spikes, -1)
+
+
+DECAYS = [(1.0, 0.3), (0.5, 0.3), (0.1, 0.05), (0.0, 1.0), (0.25, 0.0)]
+
+
+@pytest.mark.parametrize("current_decay,voltage_decay", DECAYS)
+@pytest.mark.parametrize("shape", [(2, 3, 17), (2, 3, 4, 5, 9)])
+@pytest.mark.parametrize("norm", [False, True])
+def test_neuron_matches_naive_autograd_reference(current_decay, voltage_decay, shape, norm):
+    torch.manual_seed(hash((current_decay, voltage_decay, shape, norm)) % 2**31)
+    p = CubaParams(current_decay=current_decay, voltage_decay=voltage_decay)
+    z = (torch.randn(shape, dtype=torch.float64) * 1.2 + 0.4).requires_grad_()
+    z_ref = z.detach().clone().requires_grad_()
+    neuron = CubaLIF(p, num_channels=shape[1], norm=norm).double()
+    u, v, s = neuron.dynamics(z)
+    u_ref, v_ref, s_ref = reference_cuba(z_ref, p, norm=norm)
+    assert s.sum() > 0, "test input should make the neuron spike"
+    torch.testing.assert_close(u, u_ref, rtol=0, atol=1e-12)
+    torch.testing.assert_close(v, v_ref, rtol=0, atol=1e-12)
+    assert torch.equal(s, s_ref)
+    weight = torch.randn(shape, dtype=torch.float64)
+    (g,) = torch.autograd.grad((s * weight).sum(), z)
+    (g_ref,) = torch.autograd.grad((s_ref * weight).sum(), z_ref)
+    assert g.abs().max() > 0
+    torch.testing.assert_close(g, g_ref, rtol=1e-10, atol=1e-12)
+
+
+@pytest.mark.parametrize("a", [0.0, 0.3, 0.95, 1.0])
+def test_leaky_integrator_gradcheck(a):
+    x = torch.randn(2, 3, 7, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda inp: LeakyIntegrator.apply(inp, a), (x,))
+    y = LeakyIntegrator.apply(x, a)
+    expected = torch.zeros_like(x[..., 0])
+    for t in range(x.shape[-1]):
+        expected = a * expected + x[..., t]
+        torch.testing.assert_close(y[..., t], expected)
+
+
+def test_time_loops_are_custom_functions_not_per_step_graph():
+    z = torch.randn(2, 3, 50, requires_grad=True)
+    s = CubaLIF(CubaParams(current_decay=0.5))(z)
+    assert type(s.grad_fn).__name__ == "SpikingVoltageBackward"
+    assert type(s.grad_fn.next_functions[0][0]).__name__ == "LeakyIntegratorBackward"
+
+
+def test_identity_current_when_current_decay_is_one():
+    z = torch.randn(2, 3, 5)
+    neuron = CubaLIF(CubaParams(current_decay=1.0))
+    assert neuron.current(z) is z
+
+
+def test_constant_input_spike_train_by_hand():
+    # v: 0.5, 0.85, 1.095, 1.2665 -> spike (reset) -> 0.5, 0.85, ... period 4.
+    p = CubaParams(threshold=1.25, current_decay=1.0, voltage_decay=0.3)
+    z = torch.full((1, 1, 12), 0.5, dtype=torch.float64)
+    _, v, s = CubaLIF(p).dynamics(z)
+    assert s[0, 0].nonzero().flatten().tolist() == [3, 7, 11]
+    torch.testing.assert_close(v[0, 0, :4], torch.tensor([0.5, 0.85, 1.095, 1.2665], dtype=torch.float64))
+    torch.testing.assert_close(v[0, 0, 4:8], v[0, 0, :4])
+
+
+def test_current_decay_by_hand():
+    p = CubaParams(current_decay=0.5, voltage_decay=1.0, threshold=10.0)
+    z = torch.tensor([[[1.0, 0.0, 0.0, 2.0]]], dtype=torch.float64)
+    u, v, s = CubaLIF(p).dynamics(z)
+    torch.testing.assert_close(u[0, 0], torch.tensor([1.0, 0.5, 0.25, 2.125], dtype=torch.float64))
+    torch.testing.assert_close(v, u)  # voltage_decay 1: no voltage memory
+    assert s.sum() == 0
+
+
+def test_hard_reset_and_threshold_eps():
+    p = CubaParams(threshold=1.25, voltage_decay=0.3)
+    z = torch.tensor([[[2.0, 0.0, 0.3, 1.25, 0.0]]], dtype=torch.float64)
+    _, v, s = CubaLIF(p).dynamics(z)
+    # spike at 0, reset to 0 (not 1.4), then 0.3 leaks into the 1.25 input: 0.21 + 1.25 -> spike.
+    torch.testing.assert_close(v[0, 0], torch.tensor([2.0, 0.0, 0.3, 1.46, 0.0], dtype=torch.float64))
+    assert s[0, 0].tolist() == [1.0, 0.0, 0.0, 1.0, 0.0]
+    # Exactly at threshold does not spike: float mode includes lava's eps.
+    _, _, s_eq = CubaLIF(p).dynamics(torch.full((1, 1, 1), 1.25, dtype=torch.float64))
+    _, _, s_above = CubaLIF(p).dynamics(torch.full((1, 1, 1), 1.25 + 2 * SPIKE_EPS, dtype=torch.float64))
+    assert s_eq.item() == 0.0 and s_above.item() == 1.0
+
+
+def test_delayed_spikes_and_gradients_match_explicit_shift():
+    p = CubaParams(current_decay=0.4)
+    z = (torch.randn(2, 3, 4, 4, 11, dtype=torch.float64) + 0.6).requires_grad_()
+    neuron = CubaLIF(p)
+    weight = torch.randn_like(z)
+    plain = delay_shift(neuron(z))
+    fused = neuron(z, delay=True)
+    assert torch.equal(plain, fused)
+    assert torch.all(fused[..., 0] == 0)
+    (g_plain,) = torch.autograd.grad((plain * weight).sum(), z)
+    (g_fused,) = torch.autograd.grad((fused * weight).sum(), z)
+    torch.testing.assert_close(g_plain, g_fused, rtol=1e-12, atol=1e-14)
+
+
+def test_block_output_is_neuron_output_delayed_by_one_step():
+    torch.manual_seed(0)
+    block = Dense(6, 5, CubaParams(), norm=False, dropout=0.0).double()
+    x = (torch.rand(3, 6, 20) < 0.5).double()
+    out = block(x)
+    spikes = block.neuron(block.synapse(x))
+    assert spikes.sum() > 0
+    assert torch.all(out[..., 0] == 0)
+    assert torch.equal(out[..., 1:], spikes[..., :-1])
+
+
+def test_dropout_mask_constant_over_time_and_scaled():
+    torch.manual_seed(0)
+    drop = SpikeDropout(0.5)
+    s = torch.ones(64, 3, 2, 2, 10)
+    out = drop(s)
+    assert set(out.unique().tolist()) <= {0.0, 2.0}
+    assert torch.equal(out, out[..., :1].expand_as(out))  # one decision per (sample, neuron)
+    assert 0.3 < (out[..., 0] > 0).float().mean() < 0.7
+    drop.eval()
+    assert torch.equal(drop(s), s)
+    mask = torch.tensor([[1, 0, 1]], dtype=torch.uint8)
+    torch.testing.assert_close(
+        SpikeDropout(0.2)(torch.ones(1, 3, 4), mask),
+        torch.tensor([1.25, 0.0, 1.25]).view(1, 3, 1).expand(1, 3, 4),
+    )
+
+
+def test_conv_block_dropout_with_explicit_mask():
+    torch.manual_seed(0)
+    block = Conv(2, 4, 3, CubaParams(), norm=False, dropout=0.25).double()
+    x = (torch.rand(2, 2, 6, 6, 12) < 0.4).double()
+    mask = (torch.rand(2, 4, 6, 6) < 0.5).double()
+    out = block(x, mask)
+    ref = delay_shift(block.neuron(block.synapse(x))) * mask.unsqueeze(-1) / 0.75
+    assert ref.sum() > 0
+    torch.testing.assert_close(out, ref)
+
+
+def test_mean_only_norm_train_and_eval():
+    torch.manual_seed(0)
+    neuron = CubaLIF(CubaParams(), num_channels=3, norm=True).double()
+    z1 = torch.randn(4, 3, 5, 5, 8, dtype=torch.float64) + torch.tensor([1.0, -2.0, 0.5]).view(1, 3, 1, 1, 1)
+    z2 = torch.randn(4, 3, 5, 5, 8, dtype=torch.float64) * 2
+    mu1, mu2 = z1.mean(dim=(0, 2, 3, 4)), z2.mean(dim=(0, 2, 3, 4))
+    u, _, _ = neuron.dynamics(z1)
+    torch.testing.assert_close(u, z1 - mu1.view(1, 3, 1, 1, 1))
+    torch.testing.assert_close(neuron.running_mean, 0.1 * mu1)
+    neuron.dynamics(z2)
+    torch.testing.assert_close(neuron.running_mean, 0.9 * 0.1 * mu1 + 0.1 * mu2)
+    assert "running_mean" in dict(neuron.named_buffers())
+    neuron.eval()
+    before = neuron.running_mean.clone()
+    u_eval, _, _ = neuron.dynamics(z1)
+    torch.testing.assert_close(u_eval, z1 - before.view(1, 3, 1, 1, 1))
+    assert torch.equal(neuron.running_mean, before)
+
+
+def test_pool_is_exact_sum_pool_with_weight_scale():
+    x = (torch.rand(2, 3, 9, 9, 5) < 0.5).double()
+    block = Pool(3, CubaParams(), weight_scale=0.5)
+    z = block.synapse(x)
+    assert z.shape == (2, 3, 3, 3, 5)
+    expected = 0.5 * x[:, :, :9, :9].reshape(2, 3, 3, 3, 3, 3, 5).sum(dim=(3, 5))
+    assert torch.equal(z, expected)
+    assert not hasattr(block.neuron, "running_mean")
+
+
+def test_flatten_order_and_time_major_layout_is_transparent():
+    x = torch.randn(2, 3, 4, 5, 6)
+    flat = Flatten()(x)
+    assert torch.equal(flat, x.reshape(2, 60, 6))
+    assert torch.equal(Flatten()(to_time_major(x)), flat)
+    xu = (torch.rand(2, 3, 4, 5, 6) < 0.5).to(torch.uint8)
+    tm = to_time_major(xu, torch.float64)
+    assert tm.dtype == torch.float64 and torch.equal(tm, xu.double())
+
+
+def test_conv_and_dense_synapses_fold_time_correctly():
+    torch.manual_seed(0)
+    conv = Conv(2, 3, 3, CubaParams(), norm=False).double()
+    x = torch.randn(2, 2, 5, 5, 4, dtype=torch.float64)
+    z = conv.synapse(x)
+    for t in range(4):
+        ref = torch.nn.functional.conv2d(x[..., t], conv.weight, padding=1)
+        torch.testing.assert_close(z[..., t], ref)
+    dense = Dense(7, 3, CubaParams()).double()
+    xd = torch.randn(2, 7, 4, dtype=torch.float64)
+    torch.testing.assert_close(dense.synapse(xd), torch.einsum("oi,nit->not", dense.weight, xd))
+
+
+def test_spike_rate_loss_by_hand():
+    spikes = torch.zeros(2, 3, 4)
+    spikes[0, 0, 0] = 1
+    spikes[0, 1, :2] = 1
+    label = torch.tensor([1, 0])
+    # sample 0: rates (0.25, 0.5, 0) vs (0.03, 0.2, 0.03); sample 1: zeros vs (0.2, 0.03, 0.03)
+    expected = 0.22**2 + 0.3**2 + 0.03**2 + 0.2**2 + 2 * 0.03**2
+    assert SpikeRate()(spikes, label).item() == pytest.approx(expected, rel=1e-6)
+    assert predict(spikes).tolist() == [1, 0]
+    # moving window 2 on [1, 0, 1, 1]: causal means 0.5, 0.5, 0.5, 1.0 vs 0.2, summed over time.
+    train = torch.tensor([[[1.0, 0.0, 1.0, 1.0]]])
+    loss = SpikeRate(moving_window=2)(train, torch.tensor([0]))
+    assert loss.item() == pytest.approx(3 * 0.3**2 + 0.8**2, rel=1e-6)
+
+
+def _param_count(module):
+    return sum(p.numel() for p in module.parameters())
+
+
+@pytest.mark.parametrize("in_shape,feature_size", [((2, 64, 64), 32 * 4 * 4), ((2, 120, 160), 32 * 7 * 10)])
+def test_scnn_shapes_paper_topology(in_shape, feature_size):
+    net = SCNN(in_shape, 11, PAPER_TOPOLOGY, CubaParams())
+    assert net.feature_size == feature_size
+    assert [type(m).__name__ for m in net.features] == ["Pool", "Conv", "Pool", "Conv", "Pool", "Flatten"]
+    x = (torch.rand(2, *in_shape, 3) < 0.2).to(torch.uint8)
+    out = net(x)
+    assert out.shape == (2, 11, 3)
+    assert net.extract(x).shape == (2, feature_size, 3)
+    assert set(out.unique().tolist()) <= {0.0, 1.0}  # last layer has no dropout
+    assert net.head.dense2.dropout.p == 0.0 and net.head.dense1.dropout.p == 0.1
+
+
+def test_scnn_accepts_dictconfig_and_skips_unit_pools():
+    omegaconf = pytest.importorskip("omegaconf")
+    topo = omegaconf.OmegaConf.create({**TINY_TOPOLOGY, "input_pool": 1})
+    net = SCNN((2, 8, 8), 3, topo, CubaParams())
+    assert "input_pool" not in dict(net.features.named_children())
+    assert net.feature_size == 8 * 4 * 4
+    net2 = SCNN((2, 8, 8), 3, MappingProxyType(TINY_TOPOLOGY), CubaParams())
+    assert _param_count(net2) == _param_count(net)
+
+
+def test_scnn_rejects_zero_size_map():
+    with pytest.raises(ValueError, match="pool2"):
+        SCNN((2, 16, 16), 3, {**PAPER_TOPOLOGY, "input_pool": 4, "pool1": 2, "pool2": 4}, CubaParams())
+    with pytest.raises(ValueError, match="input_pool"):
+        SCNN((2, 3, 64), 3, PAPER_TOPOLOGY, CubaParams())
+
+
+def _tiny(in_channels=2, topology=TINY_TOPOLOGY, seed=0):
+    torch.manual_seed(seed)
+    return SCNN((in_channels, 8, 8), 4, topology, CubaParams(), dropout=0.0)
+
+
+def test_fusion_load_extractors_copies_exactly_and_rejects_mismatch():
+    trained_event, trained_depth = _tiny(2, seed=1), _tiny(1, seed=2)
+    # give the norms non-trivial statistics
+    trained_event(torch.rand(2, 2, 8, 8, 5) < 0.5)
+    trained_depth(torch.rand(2, 1, 8, 8, 5) < 0.5)
+    fusion = FusionSCNN(_tiny(2, seed=3), _tiny(1, seed=4), n_classes=5, hidden=16)
+    fusion.load_extractors(trained_event.state_dict(), trained_depth.state_dict())
+    for extractor, source in ((fusion.event_features, trained_event), (fusion.depth_features, trained_depth)):
+        src = source.state_dict()
+        for key, value in extractor.state_dict().items():
+            assert torch.equal(value, src["features." + key]), key
+    assert fusion.feature_size == trained_event.feature_size + trained_depth.feature_size
+    out = fusion(torch.rand(2, 2, 8, 8, 6) < 0.5, torch.rand(2, 1, 8, 8, 6) < 0.5)
+    assert out.shape == (2, 5, 6)
+
+    wide = _tiny(2, {**TINY_TOPOLOGY, "conv1": {"channels": 6, "kernel": 3}})
+    before = {k: v.clone() for k, v in fusion.state_dict().items()}
+    with pytest.raises(ValueError, match=r"features\.conv1\.weight"):
+        fusion.load_extractors(wide.state_dict(), trained_depth.state_dict())
+    missing = {k: v for k, v in trained_depth.state_dict().items() if k != "features.conv2.weight"}
+    with pytest.raises(ValueError, match=r"features\.conv2\.weight"):
+        fusion.load_extractors(trained_event.state_dict(), missing)
+    for k, v in fusion.state_dict().items():  # failed loads change nothing
+        assert torch.equal(v, before[k]), k
+    with pytest.raises(ValueError, match="time"):
+        fusion(torch.rand(2, 2, 8, 8, 6) < 0.5, torch.rand(2, 1, 8, 8, 7) < 0.5)
+
+
+def test_fusion_freeze_extractors():
+    fusion = FusionSCNN(_tiny(2), _tiny(1), n_classes=3, hidden=8)
+    fusion.freeze_extractors(True)
+    fusion.train()
+    assert not any(p.requires_grad for p in fusion.event_features.parameters())
+    assert not any(p.requires_grad for p in fusion.depth_features.parameters())
+    assert all(p.requires_grad for p in fusion.head.parameters())
+    assert not fusion.event_features.training and fusion.head.training
+    fusion.freeze_extractors(False)
+    assert all(p.requires_grad for p in fusion.parameters()) and fusion.event_features.training
+
+
+def test_tiny_scnn_overfits_toy_problem():
+    net = _tiny(2)
+    gen = torch.Generator().manual_seed(1)
+    x = (torch.rand(4, 2, 8, 8, 16, generator=gen) < 0.3).float()
+    y = torch.arange(4)
+    opt = torch.optim.Adam(net.parameters(), lr=0.05)
+    loss_fn = SpikeRate()
+    losses = []
+    for _ in range(35):
+        loss = loss_fn(net(x), y)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    assert min(losses[-5:]) < 0.5 * losses[0], losses
+
+
+def test_gradients_reach_first_conv():
+    net = _tiny(2)
+    x = (torch.rand(2, 2, 8, 8, 10) < 0.3).float()
+    SpikeRate()(net(x), torch.tensor([0, 1])).backward()
+    assert net.features.conv1.weight.grad.abs().sum() > 0
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+def test_cuda_matches_cpu():
+    net = _tiny(2).double()
+    x = (torch.rand(2, 2, 8, 8, 10) < 0.3).double()
+    y = torch.tensor([0, 1])
+    loss = SpikeRate()(net(x), y)
+    loss.backward()
+    grads = [p.grad.clone() for p in net.parameters()]
+    net.zero_grad()
+    net_gpu = net.cuda()
+    loss_gpu = SpikeRate()(net_gpu(x.cuda()), y.cuda())
+    loss_gpu.backward()
+    assert loss_gpu.item() == pytest.approx(loss.item(), rel=1e-9)
+    for g, p in zip(grads, net_gpu.parameters(), strict=True):
+        torch.testing.assert_close(p.grad.cpu(), g, rtol=1e-6, atol=1e-9)
+
+
+# ---------------------------------------------------------------------------------------------
+# lava-dl oracle (optional file). Float mode uses lava's quantized weights w_q32 / 32; it then
+# differs from lava only by fixed-point state rounding and, with norm, lava's quantized mean.
+
+
+@pytest.fixture(scope="module")
+def oracle():
+    if not ORACLE.exists():
+        pytest.skip(f"oracle file {ORACLE} is absent")
+    import numpy as np
+
+    data = np.load(ORACLE)
+    meta = json.loads(str(data["README"]))
+    assert meta["neuron"]["threshold"] == 1.25
+    return {k: torch.from_numpy(data[k]) for k in data.files if k != "README"}
+
+
+def _oracle_block(case, oracle):
+    w = oracle[f"{case}/w_q32"].double() / 32
+    if case.startswith("dense"):
+        block = Dense(
+            w.shape[1], w.shape[0], CubaParams(), norm=case != "dense", dropout=0.1 if "drop" in case else 0.0
+        )
+    else:
+        block = Conv(w.shape[1], w.shape[0], w.shape[2], CubaParams(), norm=case == "conv_norm", dropout=0.0)
+    block = block.double()
+    with torch.no_grad():
+        block.weight.copy_(w.reshape(block.weight.shape))
+    return block
+
+
+@pytest.mark.parametrize("case", ["dense", "conv", "dense_norm", "dense_drop", "conv_norm"])
+def test_float_mode_agrees_with_lava_oracle(case, oracle):
+    block = _oracle_block(case, oracle)
+    x = oracle[f"{case}/x"].double().requires_grad_()
+    mask = oracle.get(f"{case}/drop_mask")
+    out = block(x if x.dim() == 3 else to_time_major(x), mask)
+    ref = oracle[f"{case}/out"].double()
+    agree = torch.isclose(out, ref, rtol=1e-6, atol=1e-6).double().mean().item()
+    loss = SpikeRate()(out.flatten(1, -2) if out.dim() == 5 else out, oracle[f"{case}/label"])
+    if block.neuron.norm:  # lava subtracts a quantized mean: a few borderline spikes differ
+        assert agree >= 0.95
+        torch.testing.assert_close(
+            block.neuron.running_mean, oracle[f"{case}/running_mean_after"].double(), rtol=1e-5, atol=1e-6
+        )
+        return
+    assert agree >= 0.999
+    assert loss.item() == pytest.approx(oracle[f"{case}/loss"].item(), rel=1e-4)
+    loss.backward()
+    for name, grad in (("grad_x", x.grad), ("grad_w", block.weight.grad)):
+        ref_grad = oracle[f"{case}/{name}"].double().reshape(grad.shape)
+        assert ((grad - ref_grad).norm() / ref_grad.norm()).item() < 1e-3, name
+
+
+def test_pool_agrees_with_lava_oracle(oracle):
+    x = oracle["pool4/x"].double().requires_grad_()
+    block = Pool(4, CubaParams())
+    out = block(to_time_major(x))
+    assert torch.equal(out, oracle["pool4/out"].double())
+    loss = SpikeRate()(out.flatten(1, -2), oracle["pool4/label"])
+    assert loss.item() == pytest.approx(oracle["pool4/loss"].item(), rel=1e-5)
+    loss.backward()
+    ref = oracle["pool4/grad_x"].double()
+    assert ((x.grad - ref).norm() / ref.norm()).item() < 1e-3
+
+
+def test_gesture_pool_and_flatten_agree_with_lava_oracle(oracle):
+    x = oracle["gesture/x"].double()
+    assert torch.equal(Pool(4, CubaParams())(to_time_major(x)), oracle["gesture/block0_out"].double())
+    assert torch.equal(Flatten()(oracle["gesture/block4_out"]), oracle["gesture/block5_out"])
