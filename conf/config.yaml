@@ -11,7 +11,7 @@ defaults:
   - _self_
 
 # Where generated / decoded datasets are cached (shared by every run and working directory).
-cache_dir: ${oc.env:SNNSTUDY_CACHE_DIR,~/.cache/snnstudy}
+cache_dir: ${oc.env:SNNSTUDY_CACHE_DIR,'~/.cache/snnstudy'}
 
 hydra:
   run:
@@ -31,5 +31,5 @@ hydra:
       python -m snnstudy +debug=smoke          a run of under 3 minutes
       python -m snnstudy --cfg job             print the composed config
     footer: |
-      Records go to ./mlflow.db (browse with: mlflow ui --backend-store-uri sqlite:///$PWD/mlflow.db).
+      Records go to ./mlflow.db (browse with: mlflow ui --backend-store-uri sqlite:///$$PWD/mlflow.db).
       Run outputs go to ./outputs; the dataset cache to ${cache_dir}.

@@ -95,15 +95,16 @@ def fit(
             inputs, label = _to(batch, device)
             out = model(*inputs)
             loss = loss_fn(out, label)
-            if not math.isfinite(float(loss)):
+            value = loss.item()
+            if not math.isfinite(value):
                 raise NonFiniteLossError(
-                    f"train loss is {float(loss)} at epoch {epoch}, batch {b} "
+                    f"train loss is {value} at epoch {epoch}, batch {b} "
                     f"(train.lr={cfg['lr']} may be too high)"
                 )
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
-            total += float(loss)
+            total += value
             n += len(label)
             correct += int((predict(out) == label).sum())
             inner.set_postfix(loss=f"{total / n:.4f}")

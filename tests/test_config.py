@@ -3,7 +3,7 @@
 import pytest
 from conftest import run_cli
 from hydra import compose, initialize_config_dir
-from omegaconf import OmegaConf
+from omegaconf import OmegaConf, open_dict
 
 from snnstudy import CONF_DIR
 
@@ -28,7 +28,10 @@ def test_every_option_composes_and_resolves(group, option):
     from hydra.core.hydra_config import HydraConfig
 
     HydraConfig.instance().set_config(cfg)  # so ${hydra:...} resolves
-    OmegaConf.to_container(cfg, resolve=True, throw_on_missing=True)
+    with open_dict(cfg):
+        del cfg["hydra"]
+    resolved = OmegaConf.to_container(cfg, resolve=True, throw_on_missing=True)
+    assert resolved["tracking"]["uri"].startswith("sqlite:////")  # absolute path
 
 
 def test_defaults_are_the_papers_neuron():

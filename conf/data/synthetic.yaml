@@ -24,7 +24,7 @@ contrast: 0.2                # log-intensity contrast threshold
 contrast_mismatch: 0.04      # per-pixel threshold spread (relative std)
 refractory_us: 1000
 noise_rate_hz: 0.2           # background activity per pixel
-depth_noise: 0.004           # sigma = depth_noise * z^2 (z in metres)
+depth_noise: 0.0006          # sigma = depth_noise * z^2 (z in metres)
 depth_dropout: 0.02          # fraction of random missing depth returns
 depth_range_mm: 4000
 baseline_m: 0.06             # depth camera beside the event camera

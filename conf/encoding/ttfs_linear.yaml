@@ -11,5 +11,5 @@ ordering: paper              # paper (far first, as the formula gives) | near_fi
 d_max: frame                 # frame (max depth of each frame, the paper) | fixed
 d_max_mm: 4000               # used when d_max=fixed
 polarity: frame_difference   # none (1 channel) | frame_difference (OFF/ON from depth changes)
-min_change_mm: 20            # smallest depth change that counts for frame_difference
+min_change_mm: 30            # smallest depth change that counts for frame_difference
 window_ms: null              # TTFS window; null = 1/fps (the paper's T_s)

@@ -6,3 +6,6 @@ pool1: 2
 conv2: {channels: 32, kernel: 3}
 pool2: 2
 dense: 512
+# Init scale of conv/dense weights (lava's weight_scale; torch's default init times this).
+# At 1 sparse spike inputs leave the deeper layers silent at init and training stalls.
+weight_scale: 4.0

@@ -1,7 +1,7 @@
 optimizer: adam              # adam | adamw | sgd
 lr: 0.01                     # paper: 0.05
 weight_decay: 0.0
-epochs: 15
+epochs: 10
 batch_size: 8
 seed: 0
 device: auto                 # auto (CUDA when present) | cpu | cuda | cuda:N

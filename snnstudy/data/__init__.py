@@ -52,7 +52,11 @@ SOURCES = {"synthetic": _synthetic}
 
 def load_dataset(cfg: Mapping, cache_dir: str | Path, progress: bool = True) -> Split:
     """Recordings of the configured source, split into train and test subjects."""
+    if not isinstance(cfg, dict):  # an omegaconf DictConfig
+        from omegaconf import OmegaConf
+
+        cfg = OmegaConf.to_container(cfg, resolve=True)
     name = cfg.get("name")
     if name not in SOURCES:
         raise ValueError(f"data.name={name!r} is not a known source; choose one of {sorted(SOURCES)}")
-    return SOURCES[name](dict(cfg), Path(cache_dir).expanduser(), progress)
+    return SOURCES[name](cfg, Path(cache_dir).expanduser(), progress)

@@ -65,7 +65,7 @@ class SyntheticConfig:
     contrast_mismatch: float = 0.04
     refractory_us: int = 1000
     noise_rate_hz: float = 0.2
-    depth_noise: float = 0.004  # sigma = depth_noise * z^2 (metres)
+    depth_noise: float = 0.0006 # sigma = depth_noise * z^2 (metres)
     depth_dropout: float = 0.02
     depth_range_mm: int = 4000
     baseline_m: float = 0.06
@@ -432,10 +432,10 @@ def _generate_one(args):
 
     n_render = int(round(duration_s * cfg.render_hz)) + 1
     t_render = np.linspace(0.0, duration_s, n_render)
-    depth_t_us = np.arange(0, duration_us, int(round(1e6 / cfg.fps)), dtype=np.int64)
-    offset_us = int(rng.integers(0, 2000))  # the depth camera's trigger skew
-    depth_t_us = depth_t_us + offset_us
-    depth_t_us = depth_t_us[depth_t_us < duration_us]
+    # Every recording has the same number of frames; the depth camera's trigger skew (< 2 ms)
+    # keeps the last one inside the recording.
+    n_frames = max(int(duration_s * cfg.fps), 1)
+    depth_t_us = np.round(np.arange(n_frames) * 1e6 / cfg.fps).astype(np.int64) + int(rng.integers(0, 2000))
     t_all = np.concatenate([t_render, depth_t_us / 1e6])
     ends, radii, albedo = _body_capsules(name, t_all, start, length, subj, rng)
 
@@ -475,6 +475,15 @@ def _jobs(cfg: SyntheticConfig):
 
 def _write(path: Path, cfg: SyntheticConfig, jobs, results):
     tmp = path.with_suffix(f".tmp{os.getpid()}")
+    try:
+        _write_file(tmp, cfg, jobs, results)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    os.replace(tmp, path)
+
+
+def _write_file(tmp: Path, cfg: SyntheticConfig, jobs, results):
     import h5py
 
     with h5py.File(tmp, "w") as f:
@@ -493,7 +502,6 @@ def _write(path: Path, cfg: SyntheticConfig, jobs, results):
         f["trial"] = np.array([j[4] for j in jobs], np.int64)
         f.attrs["n"] = n
         f.attrs["complete"] = True
-    os.replace(tmp, path)
 
 
 def generate(cfg: SyntheticConfig, cache_dir: str | Path, workers: int | None = None, progress=True) -> Path:

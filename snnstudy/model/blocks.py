@@ -102,6 +102,14 @@ class SpikingBlock(nn.Module):
         return self.dropout(self.neuron(self.synapse(x), delay=True), drop_mask)
 
 
+def _init_weight(weight: nn.Parameter, scale: float) -> None:
+    """torch's default init (uniform +-1/sqrt(fan_in)) times lava's ``weight_scale``: sparse
+    spike inputs leave a network at scale 1 silent, and a silent network learns slowly."""
+    nn.init.kaiming_uniform_(weight, a=math.sqrt(5))
+    with torch.no_grad():
+        weight.mul_(float(scale))
+
+
 class _WeightedBlock(SpikingBlock):
     def effective_weight(self) -> torch.Tensor:
         """Weight the synapse uses. Float mode: raw. Exact mode hook: quantize here."""
@@ -142,13 +150,14 @@ class Conv(_WeightedBlock):
         padding: int | None = None,
         norm: bool = True,
         dropout: float = 0.1,
+        weight_scale: float = 1.0,
     ) -> None:
         super().__init__(params, channels=out_ch, norm=norm, dropout=dropout)
         self.in_channels, self.out_channels = int(in_ch), int(out_ch)
         self.kernel = int(kernel)
         self.padding = self.kernel // 2 if padding is None else int(padding)
         self.weight = nn.Parameter(torch.empty(self.out_channels, self.in_channels, self.kernel, self.kernel))
-        nn.init.kaiming_uniform_(self.weight, a=math.sqrt(5))  # = nn.Conv2d's default
+        _init_weight(self.weight, weight_scale)
 
     def extra_repr(self) -> str:
         return f"{self.in_channels}, {self.out_channels}, kernel={self.kernel}, padding={self.padding}"
@@ -169,11 +178,12 @@ class Dense(_WeightedBlock):
         params: CubaParams,
         norm: bool = True,
         dropout: float = 0.1,
+        weight_scale: float = 1.0,
     ) -> None:
         super().__init__(params, channels=out_features, norm=norm, dropout=dropout)
         self.in_features, self.out_features = int(in_features), int(out_features)
         self.weight = nn.Parameter(torch.empty(self.out_features, self.in_features))
-        nn.init.kaiming_uniform_(self.weight, a=math.sqrt(5))  # = nn.Linear's default
+        _init_weight(self.weight, weight_scale)
 
     def extra_repr(self) -> str:
         return f"{self.in_features}, {self.out_features}"

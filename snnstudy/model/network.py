@@ -64,6 +64,7 @@ class SCNN(nn.Module):
         self.n_classes = int(n_classes)
         self.params = params
         layers: OrderedDict[str, nn.Module] = OrderedDict()
+        scale = float(topology.get("weight_scale", 1.0))
 
         def pool(key: str) -> None:
             nonlocal h, w
@@ -84,7 +85,8 @@ class SCNN(nn.Module):
             h, w = h + 2 * padding - kernel + 1, w + 2 * padding - kernel + 1
             if h <= 0 or w <= 0:
                 raise ValueError(f"topology[{key!r}] leaves a zero-size map ({h}x{w})")
-            layers[key] = Conv(c, channels, kernel, params, padding=padding, norm=norm, dropout=dropout)
+            layers[key] = Conv(c, channels, kernel, params, padding=padding, norm=norm, dropout=dropout,
+                                weight_scale=scale)
             c = channels
 
         pool("input_pool")
@@ -102,8 +104,8 @@ class SCNN(nn.Module):
         hidden = int(topology["dense"])
         self.head = nn.Sequential(
             OrderedDict(
-                dense1=Dense(self.feature_size, hidden, params, norm=norm, dropout=dropout),
-                dense2=Dense(hidden, self.n_classes, params, norm=norm, dropout=0.0),
+                dense1=Dense(self.feature_size, hidden, params, norm=norm, dropout=dropout, weight_scale=scale),
+                dense2=Dense(hidden, self.n_classes, params, norm=norm, dropout=0.0, weight_scale=scale),
             )
         )
 
@@ -136,6 +138,7 @@ class FusionSCNN(nn.Module):
         params: CubaParams | None = None,
         dropout: float = 0.1,
         norm: bool = True,
+        weight_scale: float = 1.0,
     ) -> None:
         super().__init__()
         params = event.params if params is None else params
@@ -148,8 +151,10 @@ class FusionSCNN(nn.Module):
         self.n_classes = int(n_classes)
         self.head = nn.Sequential(
             OrderedDict(
-                dense1=Dense(self.feature_size, int(hidden), params, norm=norm, dropout=dropout),
-                dense2=Dense(int(hidden), self.n_classes, params, norm=norm, dropout=0.0),
+                dense1=Dense(self.feature_size, int(hidden), params, norm=norm, dropout=dropout,
+                             weight_scale=weight_scale),
+                dense2=Dense(int(hidden), self.n_classes, params, norm=norm, dropout=0.0,
+                             weight_scale=weight_scale),
             )
         )
         self._frozen = False
