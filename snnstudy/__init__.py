@@ -6,9 +6,9 @@ __version__ = "0.1.0"
 
 
 def _find_conf() -> Path:
-    """Hydra's config root: conf/ beside the package in a checkout, inside it once installed."""
+    """Hydra's config root: inside the package once installed, conf/ beside it in a checkout."""
     here = Path(__file__).resolve().parent
-    for candidate in (here.parent / "conf", here / "conf"):
+    for candidate in (here / "conf", here.parent / "conf"):
         if (candidate / "config.yaml").is_file():
             return candidate
     raise RuntimeError(f"snnstudy: no conf/config.yaml found beside or inside {here}; reinstall the package")

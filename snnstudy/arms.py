@@ -41,7 +41,9 @@ class ArmDataset(Dataset):
 
     def __getitem__(self, i):
         rec = self.recordings[i]
-        xs = [torch.from_numpy(enc(rec)) for enc in self.encoders]
+        # Spikes travel as uint8 (4x less host memory and transfer at paper scale, T=2000);
+        # the network converts them to float once, on its device.
+        xs = [torch.from_numpy(np.minimum(enc(rec), 255).astype(np.uint8)) for enc in self.encoders]
         return (*xs, torch.tensor(rec.label, dtype=torch.long))
 
     def input_shapes(self) -> list[tuple[int, ...]]:
@@ -115,10 +117,3 @@ def init_fusion(model: FusionSCNN, event_ckpt: dict, depth_ckpt: dict, classes: 
             )
     model.load_extractors(event_ckpt["state_dict"], depth_ckpt["state_dict"])
 
-
-def chance(classes: Sequence[str]) -> float:
-    return 1.0 / len(classes)
-
-
-def class_balance(recordings: Sequence[Recording], n_classes: int) -> np.ndarray:
-    return np.bincount([r.label for r in recordings], minlength=n_classes)

@@ -2,8 +2,9 @@
 threshold: 1.25
 current_decay: 1.0
 voltage_decay: 0.3
-# Surrogate gradient in lava-dl's convention: tau = tau_grad * threshold, scale = scale_grad.
-# lava's default (1, 1) is nearly flat and early layers do not train; these train (see README).
+# Surrogate gradient ds/dv = scale/(2 tau) exp(-|v - threshold|/tau) in lava-dl's convention:
+# tau = 100 * tau_grad * threshold, scale = 0.1 * scale_grad. lava's default (1, 1) is nearly
+# flat (peak 4e-4) and early layers do not train; these (lava's tutorials') do.
 tau_grad: 0.03
 scale_grad: 3.0
 dropout: 0.1
