@@ -20,6 +20,9 @@ hydra:
     dir: multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}
   job:
     chdir: false
+  # No .hydra/ copy of the overrides: they may hold database passwords. The run's resolved
+  # config (passwords masked) is written beside its outputs and logged to MLflow instead.
+  output_subdir: null
   help:
     app_name: snnstudy
     header: |

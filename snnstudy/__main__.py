@@ -1,4 +1,5 @@
-"""`python -m snnstudy`: compose conf/config.yaml with the command line and train one arm."""
+"""`python -m snnstudy`: compose conf/config.yaml with the command line; train one arm, or run a
+study when a sweep is selected (`+sweep=NAME`)."""
 
 import hydra
 from omegaconf import DictConfig
@@ -7,10 +8,16 @@ from snnstudy import CONF_DIR
 
 
 @hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name="config")
-def _app(cfg: DictConfig) -> float | None:
-    from snnstudy.job import run  # heavy imports only once a job really runs (fast --help)
+def _app(cfg: DictConfig) -> None:
+    # Heavy imports only once a job really runs (keeps --help fast).
+    if "sweep" in cfg:
+        from snnstudy.study import optimize
 
-    return run(cfg)
+        optimize(cfg)
+    else:
+        from snnstudy.job import run
+
+        run(cfg)
 
 
 def main() -> None:

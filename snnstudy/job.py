@@ -30,8 +30,13 @@ def _output_dir(cfg: DictConfig) -> Path:
 
 
 def run(cfg: DictConfig, output_dir: str | Path | None = None, progress: bool = True,
-        on_epoch=None, parent_run_id: str | None = None, extra_tags: dict | None = None) -> dict:
-    """Train and record one arm; returns the final metrics (and the MLflow run id)."""
+        on_epoch=None, parent_run_id: str | None = None, extra_tags: dict | None = None,
+        on_start=None, run_name: str | None = None) -> dict:
+    """Train and record one arm; returns the final metrics (and the MLflow run id).
+
+    ``on_epoch(epoch, metrics)`` may raise ``tracking.StoppedEarly`` to prune the run;
+    ``on_start(run_id)`` learns the MLflow run id as soon as it exists.
+    """
     out = Path(output_dir) if output_dir else _output_dir(cfg)
     out.mkdir(parents=True, exist_ok=True)
     arm = cfg.arm.name
@@ -56,12 +61,16 @@ def run(cfg: DictConfig, output_dir: str | Path | None = None, progress: bool = 
     init_tags = {}
     if arm == "fusion":
         init = cfg.arm.init
-        if (init.event is None) != (init.depth is None):
-            raise ValueError("arm.init: give both event and depth checkpoints, or neither (from scratch)")
-        if init.event is not None:
+        if init.source not in ("arms", "scratch"):
+            raise ValueError(f"arm.init.source={init.source!r}: choose arms or scratch")
+        if init.source == "arms":
+            where = {**cfg.tracking, "experiment": init.experiment or cfg.tracking.experiment}
             ckpts = {}
             for m in ("event", "depth"):
-                path, source = tracking.resolve_checkpoint(init[m], m, cfg.tracking)
+                if init[m] is None:
+                    raise ValueError(f"arm.init.{m} is null: name a run id, a model.pt or latest "
+                                     f"(or set arm.init.source=scratch)")
+                path, source = tracking.resolve_checkpoint(init[m], m, where)
                 ckpts[m] = arms.load_checkpoint(path)
                 init_tags[f"snnstudy.init.{m}"] = source
             arms.init_fusion(model, ckpts["event"], ckpts["depth"], split.classes)
@@ -74,10 +83,13 @@ def run(cfg: DictConfig, output_dir: str | Path | None = None, progress: bool = 
     test_loader = DataLoader(test_ds, batch_size=bs, shuffle=False)
 
     resolved = OmegaConf.to_container(cfg, resolve=True)
-    (out / "config.yaml").write_text(OmegaConf.to_yaml(resolved))
-    tags = {tracking.ARM_TAG: arm, "snnstudy.data": str(cfg.data.name), **init_tags, **(extra_tags or {})}
-    with tracking.Run(cfg.tracking, tags, tracking.flatten(resolved), run_name=cfg.tracking.run_name or arm,
-                      parent_run_id=parent_run_id) as rec:
+    (out / "config.yaml").write_text(tracking.redact(OmegaConf.to_yaml(resolved)))
+    tags = {tracking.ARM_TAG: arm, tracking.KIND_TAG: "run", "snnstudy.data": str(cfg.data.name), **init_tags,
+            **(extra_tags or {})}
+    with tracking.Run(cfg.tracking, tags, tracking.flatten(resolved),
+                      run_name=run_name or cfg.tracking.run_name or arm, parent_run_id=parent_run_id) as rec:
+        if on_start is not None:
+            on_start(rec.run_id)
         rec.log_artifact(out / "config.yaml")
 
         def epoch_done(epoch, metrics):

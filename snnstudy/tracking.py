@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 import tempfile
 import traceback
 from collections.abc import Mapping
@@ -13,18 +14,37 @@ from mlflow.entities import Metric, Param, RunStatus, RunTag
 from mlflow.tracking import MlflowClient
 
 ARM_TAG = "snnstudy.arm"
+STATE_TAG = "snnstudy.state"  # complete | pruned | failed
+KIND_TAG = "snnstudy.kind"  # run | trial | study
+
+_URL_PASSWORD = re.compile(r"(?P<head>[a-zA-Z][a-zA-Z0-9+.-]*://[^:/@\s]+):(?P<pw>[^@\s]+)@")
+
+
+class StoppedEarly(Exception):  # noqa: N818 - a state, not an error
+    """Raised to stop a run on purpose (a pruner did): recorded as pruned, not failed."""
+
+
+def redact(text: str) -> str:
+    """Mask the password of any ``scheme://user:password@host`` URL in ``text``."""
+    return _URL_PASSWORD.sub(lambda m: f"{m['head']}:***@", str(text))
 
 
 def flatten(d: Mapping, prefix: str = "") -> dict[str, str]:
-    """Dotted keys of a nested mapping; lists become their string form."""
+    """Dotted keys of a nested mapping (passwords in URLs masked); lists become strings."""
     out: dict[str, str] = {}
     for k, v in d.items():
         key = f"{prefix}{str(k).lstrip('+~')}"
         if isinstance(v, Mapping):
             out.update(flatten(v, key + "."))
         else:
-            out[key] = str(v)
+            out[key] = redact(str(v))
     return out
+
+
+def log_params(c: MlflowClient, run_id: str, params: Mapping[str, str]) -> None:
+    items = [Param(k, v[:6000]) for k, v in params.items()]
+    for i in range(0, len(items), 100):  # MLflow takes at most 100 params per batch
+        c.log_batch(run_id, params=items[i : i + 100])
 
 
 def client(uri: str) -> MlflowClient:
@@ -57,21 +77,25 @@ class Run:
             all_tags["mlflow.parentRunId"] = parent_run_id
         run = self.client.create_run(self.experiment_id, run_name=run_name, tags=all_tags)
         self.run_id = run.info.run_id
-        items = [Param(k, v[:6000]) for k, v in params.items()]
-        for i in range(0, len(items), 100):
-            self.client.log_batch(self.run_id, params=items[i : i + 100])
+        log_params(self.client, self.run_id, params)
 
     def __enter__(self) -> Run:
         return self
 
     def __exit__(self, exc_type, exc, tb):
         if exc is None:
+            self.client.set_tag(self.run_id, STATE_TAG, "complete")
             self.client.set_terminated(self.run_id, RunStatus.to_string(RunStatus.FINISHED))
             return False
-        status = "KILLED" if isinstance(exc, KeyboardInterrupt) else "FAILED"
+        if isinstance(exc, StoppedEarly):
+            self.client.set_tag(self.run_id, STATE_TAG, "pruned")
+            self.client.set_tag(self.run_id, "snnstudy.pruned", redact(str(exc))[:5000])
+            self.client.set_terminated(self.run_id, "KILLED")
+            return False
         text = "".join(traceback.format_exception_only(exc_type, exc)).strip()
-        self.client.set_tag(self.run_id, "snnstudy.error", text[:5000])
-        self.client.set_terminated(self.run_id, status)
+        self.client.set_tag(self.run_id, STATE_TAG, "failed")
+        self.client.set_tag(self.run_id, "snnstudy.error", redact(text)[:5000])
+        self.client.set_terminated(self.run_id, "KILLED" if isinstance(exc, KeyboardInterrupt) else "FAILED")
         return False
 
     def log_metrics(self, metrics: Mapping[str, float], step: int = 0) -> None:
@@ -109,7 +133,8 @@ def resolve_checkpoint(spec: str, arm: str, tracking: Mapping) -> tuple[Path, st
         exp = c.get_experiment_by_name(tracking["experiment"])
         runs = [] if exp is None else c.search_runs(
             [exp.experiment_id],
-            filter_string=f"tags.`{ARM_TAG}` = '{arm}' and attributes.status = 'FINISHED'",
+            filter_string=f"tags.`{ARM_TAG}` = '{arm}' and tags.`{KIND_TAG}` = 'run' "
+                          "and attributes.status = 'FINISHED'",
             order_by=["attributes.start_time DESC"],
             max_results=1,
         )

@@ -44,6 +44,16 @@ def make_optimizer(params, cfg: Mapping) -> torch.optim.Optimizer:
     raise ValueError(f"train.optimizer={name!r}: choose adam, adamw or sgd")
 
 
+def make_schedule(opt, name: str, epochs: int):
+    """Per-epoch learning-rate schedule; cosine decay keeps late epochs from blowing up the
+    spike activity that a constant, high lr tends to cause."""
+    if name in (None, "none"):
+        return None
+    if name == "cosine":
+        return torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(epochs, 1))
+    raise ValueError(f"train.schedule={name!r}: choose cosine or none")
+
+
 def _to(batch, device):
     *inputs, label = batch
     return [x.to(device, non_blocking=True) for x in inputs], label.to(device)
@@ -85,6 +95,8 @@ def fit(
     opt = make_optimizer([p for p in model.parameters() if p.requires_grad], cfg)
     history: list[dict] = []
     epochs = int(cfg["epochs"])
+    sched = make_schedule(opt, cfg.get("schedule", "none"), epochs)
+    clip = cfg.get("grad_clip")
     bar = tqdm(range(1, epochs + 1), desc="epochs", unit="epoch", disable=not progress)
     for epoch in bar:
         model.train()
@@ -103,11 +115,15 @@ def fit(
                 )
             opt.zero_grad(set_to_none=True)
             loss.backward()
+            if clip:
+                torch.nn.utils.clip_grad_norm_(model.parameters(), float(clip))
             opt.step()
             total += value
             n += len(label)
             correct += int((predict(out) == label).sum())
             inner.set_postfix(loss=f"{total / n:.4f}")
+        if sched is not None:
+            sched.step()
         test = evaluate(model, test_loader, loss_fn, device)
         metrics = {
             "train/loss": total / max(n, 1),

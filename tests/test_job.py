@@ -90,8 +90,13 @@ def test_fusion_latest_and_bad_sources(store, event_and_depth):
     assert tags["snnstudy.init.depth"] == dp["run_id"]
     with pytest.raises(ValueError, match="arm.init.event"):
         _run(store, "fusion-bad", "arm=fusion", "arm.init.event=nope", "arm.init.depth=latest")
-    with pytest.raises(ValueError, match="both"):
-        _run(store, "fusion-half", "arm=fusion", "arm.init.event=latest")
+    with pytest.raises(ValueError, match="arm.init.depth is null.*scratch"):
+        _run(store, "fusion-half", "arm=fusion", "arm.init.depth=null")
+    scratch = _run(store, "fusion-scratch", "arm=fusion", "arm.init.source=scratch", "arm.init.depth=null")
+    tags = MlflowClient(f"sqlite:///{store['root']}/mlflow.db").get_run(scratch["run_id"]).data.tags
+    assert not any(k.startswith("snnstudy.init.") for k in tags)
+    with pytest.raises(ValueError, match="arm.init.source='both'"):
+        _run(store, "fusion-typo", "arm=fusion", "arm.init.source=both")
     with pytest.raises(ValueError, match="depth.*not 'event'|not 'depth'"):
         _run(store, "fusion-swap", "arm=fusion", f"arm.init.event={dp['run_id']}", f"arm.init.depth={ev['run_id']}")
 

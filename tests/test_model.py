@@ -13,7 +13,7 @@ from snnstudy.model import SCNN, CubaLIF, CubaParams, FusionSCNN, SpikeRate, pre
 from snnstudy.model.blocks import Conv, Dense, Flatten, Pool, SpikeDropout, delay_shift, to_time_major
 from snnstudy.model.neuron import SPIKE_EPS, LeakyIntegrator
 
-ORACLE = Path("/work/shared/reference/lava_cuba_paper.npz")
+ORACLE = Path(__file__).parent / "data" / "lava_cuba_paper.npz"
 PAPER_TOPOLOGY = {
     "input_pool": 4,
     "conv1": {"channels": 16, "kernel": 5},
@@ -465,3 +465,173 @@ def test_gesture_pool_and_flatten_agree_with_lava_oracle(oracle):
     x = oracle["gesture/x"].double()
     assert torch.equal(Pool(4, CubaParams())(to_time_major(x)), oracle["gesture/block0_out"].double())
     assert torch.equal(Flatten()(oracle["gesture/block4_out"]), oracle["gesture/block5_out"])
+
+
+# ---------------------------------------------------------------------------------------------
+# Exact (lava fixed-point) mode against an independent integer reference written from the spec.
+
+
+def _naive_exact(z: torch.Tensor, p: CubaParams, norm: bool):
+    """Integer CUBA per the spec, in numpy int64, one neuron array per step."""
+    import numpy as np
+
+    dc, dv = round(4096 * p.current_decay), round(4096 * p.voltage_decay)
+    theta = int(p.threshold * 64) / 64
+
+    def rstz(x):
+        return np.sign(x) * (np.abs(x) >> 12)
+
+    zn = z.detach().numpy()
+    steps = zn.shape[-1]
+    U = np.zeros(zn.shape, dtype=np.int64)
+    prev = np.zeros(zn.shape[:-1], dtype=np.int64)
+    for t in range(steps):
+        prev = rstz(prev * (4096 - dc)) + np.trunc(4096 * zn[..., t]).astype(np.int64)
+        U[..., t] = prev
+    u = U / 4096
+    if norm:
+        axes = (0, *range(2, u.ndim))
+        mu = u.mean(axis=axes)
+        u = u - (np.clip(np.round(32 * mu), -128, 127) / 32).reshape(1, -1, *[1] * (u.ndim - 2))
+    V = np.zeros(u.shape, dtype=np.int64)
+    vs = np.zeros(u.shape[:-1], dtype=np.int64)
+    for t in range(steps):
+        v = rstz(vs * (4096 - dv)) + np.trunc(4096 * u[..., t]).astype(np.int64)
+        V[..., t] = v
+        vs = np.where(v / 4096 >= theta + 0.01 / 4096, 0, v)
+    return u, V / 4096, (V / 4096 >= theta + 0.01 / 4096).astype(np.float64)
+
+
+EXACT_DECAYS = [(1.0, 0.3), (0.5, 0.3), (0.1, 0.05), (0.0, 1.0), (0.25, 0.0), (0.73, 0.11)]
+
+
+@pytest.mark.parametrize("current_decay,voltage_decay", EXACT_DECAYS)
+@pytest.mark.parametrize("norm", [False, True])
+def test_exact_neuron_matches_integer_reference(current_decay, voltage_decay, norm):
+    torch.manual_seed(7)
+    p = CubaParams(threshold=1.1, current_decay=current_decay, voltage_decay=voltage_decay, mode="exact")
+    z = (torch.randn(3, 4, 3, 3, 23, dtype=torch.float64) * 0.8 + 0.3).requires_grad_()
+    neuron = CubaLIF(p, num_channels=4, norm=norm).double()
+    u, v, s = neuron.dynamics(z)
+    u_ref, v_ref, s_ref = _naive_exact(z, p, norm)
+    assert s.sum() > 0 and (s == 0).any()
+    assert torch.equal(u, torch.from_numpy(u_ref))
+    assert torch.equal(v, torch.from_numpy(v_ref))
+    assert torch.equal(s, torch.from_numpy(s_ref))
+    # backward: per-step autograd with straight-through roundings and the quantized fractions
+    weight = torch.randn_like(z)
+    (g,) = torch.autograd.grad((s * weight).sum(), z)
+    zr = z.detach().clone().requires_grad_()
+    ac, av = p.retain_current, p.retain_voltage
+    u_exact, v_exact = torch.from_numpy(u_ref), torch.from_numpy(v_ref)
+    prev, cur = torch.zeros_like(zr[..., 0]), []
+    for t in range(zr.shape[-1]):
+        prev = ac * prev + zr[..., t]
+        cur.append(prev)
+    cur = torch.stack(cur, -1)
+    if norm:
+        cur = cur - cur.mean(dim=(0, 2, 3, 4), keepdim=True)
+    cur = cur + (u_exact - cur).detach()
+    state, spikes = torch.zeros_like(zr[..., 0]), []
+    for t in range(zr.shape[-1]):
+        vt = av * state + cur[..., t]
+        vt = vt + (v_exact[..., t] - vt).detach()
+        st = _RefSpike.apply(vt, p.spike_threshold, p.surrogate_tau, p.surrogate_scale)
+        state = vt - (vt * st).detach()
+        spikes.append(st)
+    (g_ref,) = torch.autograd.grad((torch.stack(spikes, -1) * weight).sum(), zr)
+    assert g.abs().max() > 0
+    torch.testing.assert_close(g, g_ref, rtol=1e-9, atol=1e-12)
+
+
+def test_exact_mode_plumbing_and_quantized_constants():
+    p = CubaParams(threshold=1.26, current_decay=0.3, voltage_decay=0.3, mode="exact")
+    assert p.current_decay_int == 1229 and p.retain_voltage == 2867 / 4096
+    assert p.threshold_q == 80 / 64 and p.threshold_int == 80 * 64
+    assert CubaLIF(CubaParams(), mode="exact").mode == "exact"
+    assert CubaLIF(p).mode == "exact" and CubaLIF(p, mode="float").params.threshold_q == 1.26
+    with pytest.raises(ValueError, match="mode"):
+        CubaParams(mode="fixed")
+    with pytest.raises(NotImplementedError, match="sparse"):
+        CubaLIF(CubaParams(), mode="sparse")
+    net = SCNN((2, 8, 8), 3, TINY_TOPOLOGY, CubaParams(mode="exact"))
+    modes = {m.neuron.mode for m in net.modules() if hasattr(m, "neuron")}
+    assert modes == {"exact"}
+
+
+def test_exact_threshold_eps_and_hard_reset_by_hand():
+    p = CubaParams(threshold=1.25, current_decay=1.0, voltage_decay=1.0, mode="exact")
+    z = torch.tensor([[[1.25, 1.25 + 1 / 4096, 0.5]]], dtype=torch.float64)
+    _, v, s = CubaLIF(p).dynamics(z)
+    assert s.tolist() == [[[0.0, 1.0, 0.0]]]  # exactly at theta: no spike (eps), one LSB over: spike
+    # voltage_decay 0.3: V = rstz(V * 2867) + trunc(4096 z): 0.9 -> 3686; 3686*2867/4096 = 2580.02
+    # -> 2580; 1805.9 -> 1805, -3686 -> -1881; -1881*2867/4096 = -1316.6 -> -1316 (toward zero)
+    p2 = CubaParams(voltage_decay=0.3, mode="exact")
+    _, v2, _ = CubaLIF(p2).dynamics(torch.tensor([[[0.9, 0.0, -0.9, 0.0]]], dtype=torch.float64))
+    assert (v2 * 4096).tolist() == [[[3686.0, 2580.0, -1881.0, -1316.0]]]
+
+
+def test_exact_weight_quantization_straight_through():
+    from snnstudy.model.neuron import quantize_8bit
+
+    w = torch.tensor([0.01, 0.015625, 0.03, -5.0, 3.97, 4.5, -0.0468], requires_grad=True)
+    q = quantize_8bit(w)
+    assert (q * 32).tolist() == [0.0, 0.0, 1.0, -128.0, 127.0, 127.0, -1.0]  # half-to-even at 0.5
+    q.sum().backward()
+    assert w.grad.tolist() == [1.0, 1.0, 1.0, 0.0, 1.0, 0.0, 1.0]
+    block = Dense(4, 2, CubaParams(mode="exact"), norm=False)
+    with torch.no_grad():
+        block.weight.copy_(torch.tensor([[0.1, -0.2, 0.33, 9.0], [0.0, 0.01, -0.02, 0.04]]))
+    assert torch.equal(block.effective_weight() * 32, torch.tensor([[3.0, -6.0, 11.0, 127.0], [0, 0, -1.0, 1.0]]))
+    block.eval()
+    assert torch.equal(block.effective_weight() * 32, torch.tensor([[3.0, -6.0, 11.0, 127.0], [0, 0, -1.0, 1.0]]))
+
+
+def test_exact_norm_subtracts_quantized_mean_and_tracks_raw_mean():
+    neuron = CubaLIF(CubaParams(mode="exact"), num_channels=2, norm=True).double()
+    z = torch.zeros(1, 2, 4, dtype=torch.float64)
+    z[0, 0] = torch.tensor([0.5, 0.25, 0.0, 0.0])  # mean 0.1875 -> q8 = 6/32
+    z[0, 1] = 10.0  # mean 10 -> clamped to 254/64
+    u, _, _ = neuron.dynamics(z)
+    torch.testing.assert_close(u[0, 0], z[0, 0] - 6 / 32)
+    torch.testing.assert_close(u[0, 1], z[0, 1] - 254 / 64)
+    torch.testing.assert_close(neuron.running_mean, torch.tensor([0.01875, 1.0], dtype=torch.float64))
+    neuron.eval()
+    u_eval, _, _ = neuron.dynamics(z)
+    torch.testing.assert_close(u_eval[0, 0], z[0, 0] - 1 / 32)  # q8(0.01875) = round(0.6)/32
+
+
+def test_axonal_delay_shifts_per_channel_with_gradients():
+    from snnstudy.model.blocks import AxonalDelay
+
+    delay = AxonalDelay(3).double()
+    with torch.no_grad():
+        delay.delay.copy_(torch.tensor([0.0, 2.7, 70.0]))  # integer part; clamped to 62
+    assert delay.integer_delay().tolist() == [0, 2, 62]
+    x = torch.randn(2, 3, 8, dtype=torch.float64, requires_grad=True)
+    out = delay(x)
+    assert torch.equal(out[:, 0], x[:, 0])
+    assert torch.equal(out[:, 1, 2:], x[:, 1, :-2]) and torch.all(out[:, 1, :2] == 0)
+    assert torch.all(out[:, 2] == 0)
+    g = torch.randn_like(out)
+    out.backward(g)
+    assert torch.equal(x.grad[:, 1, :-2], g[:, 1, 2:]) and torch.all(x.grad[:, 1, -2:] == 0)
+    slope = out.detach() - torch.nn.functional.pad(out.detach()[..., :-1], (1, 0))
+    torch.testing.assert_close(delay.delay.grad, -(g * slope).sum(dim=(0, 2)))
+    block = Dense(4, 3, CubaParams(mode="exact"), norm=False, dropout=0.0, delay=True)
+    assert block(torch.ones(1, 4, 5)).shape == (1, 3, 5)
+
+
+def test_exact_block_dropout_mask_and_sum_pool():
+    torch.manual_seed(3)
+    p = CubaParams(mode="exact")
+    block = Conv(2, 3, 3, p, norm=True, dropout=0.2).double()
+    x = (torch.rand(2, 2, 5, 5, 9) < 0.5).double()
+    mask = (torch.rand(2, 3, 5, 5) < 0.5).double()
+    probe = Conv(2, 3, 3, p, norm=True, dropout=0.0).double()
+    probe.load_state_dict(block.state_dict())
+    ref = probe(x) * mask.unsqueeze(-1) / 0.8
+    assert ref.sum() > 0
+    torch.testing.assert_close(block(x, mask), ref)
+    pool = Pool(2, p, weight_scale=0.51)  # exact mode quantizes the pool weight: 0.51 -> 16/32
+    assert pool.pool_weight() == 0.5

@@ -2,8 +2,10 @@
 # final two dense layers.
 name: fusion
 init:
-  # Each: a checkpoint path (model.pt), an MLflow run id, "latest" (the newest finished
-  # run of that arm in this experiment), or null to start from scratch.
-  event: null
-  depth: null
-freeze_extractors: false
+  source: arms               # arms: start the extractors from trained event/depth runs | scratch
+  # Each: a checkpoint path (model.pt), an MLflow run id, or "latest" (the newest finished
+  # run of that arm, outside studies, in init.experiment).
+  event: latest
+  depth: latest
+  experiment: null           # where "latest" looks; null = tracking.experiment
+freeze_extractors: false     # train only the fusion head

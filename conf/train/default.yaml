@@ -1,6 +1,8 @@
 optimizer: adam              # adam | adamw | sgd
 lr: 0.01                     # paper: 0.05
 weight_decay: 0.0
+schedule: cosine             # cosine (decay to 0 over the epochs) | none
+grad_clip: null              # max gradient norm; null = no clipping
 epochs: 10
 batch_size: 8
 seed: 0

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from .types import EVENT_DTYPE, Recording
@@ -18,6 +18,7 @@ class Split:
     test: list[Recording]
     classes: list[str]
     modalities: tuple[str, ...]  # which sensors the recordings carry: "event", "depth"
+    skipped: list[str] = field(default_factory=list)  # "path: reason" of files left out
 
 
 def _synthetic(cfg: Mapping, cache_dir: Path, progress: bool) -> Split:
@@ -47,7 +48,20 @@ def _synthetic(cfg: Mapping, cache_dir: Path, progress: bool) -> Split:
     )
 
 
-SOURCES = {"synthetic": _synthetic}
+def _real(cfg: Mapping, cache_dir: Path, progress: bool) -> Split:
+    from .sources import load_split
+
+    return load_split(cfg, cache_dir, progress)
+
+
+SOURCES = {
+    "synthetic": _synthetic,
+    "dvs_gesture": _real,
+    "utd_mhad": _real,
+    "utd_kinect2": _real,
+    "rosbag": _real,
+    "multi": _real,
+}
 
 
 def load_dataset(cfg: Mapping, cache_dir: str | Path, progress: bool = True) -> Split:

@@ -4,8 +4,9 @@ Synapses run once over all N*T frames (time folded into the batch). Folding a ti
 whose memory is time-major is a free view, and unfolding the conv output back to time-last is a
 free view too, so after the first layer no block copies its input to reach the synapse.
 
-Float mode uses the raw weights. Exact (lava fixed-point) mode will quantize them in
-``effective_weight`` (``clamp(round(32 w)/32, -4, 254/64)`` with straight-through rounding).
+Float mode uses the raw weights. Exact (lava fixed-point) mode, chosen by ``params.mode``,
+quantizes them in ``effective_weight`` in training and eval (``clamp(round(32 w)/32, -4,
+254/64)``, straight-through rounding, zero gradient where clamped), and the pool's weight too.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .neuron import CubaLIF, CubaParams
+from .neuron import MAX_DELAY, CubaLIF, CubaParams, quantize_8bit
 
 
 def to_time_major(x: torch.Tensor, dtype: torch.dtype | None = None) -> torch.Tensor:
@@ -85,13 +86,76 @@ class SpikeDropout(nn.Module):
         return s * (mask * (1.0 / (1.0 - self.p)))
 
 
-class SpikingBlock(nn.Module):
-    """synapse -> neuron -> dropout -> 1-step delay; subclasses define ``synapse``."""
+class AxonalDelay(nn.Module):
+    """lava's learnable axonal delay: one delay per channel (dim 1), integer part used,
+    clamped to ``[0, MAX_DELAY]``. ``out[..., t] = x[..., t - d]`` with zeros before t = d.
 
-    def __init__(self, params: CubaParams, channels: int, norm: bool, dropout: float) -> None:
+    Gradient to x: shifted back. Gradient to the delay: ``-sum_t g[t] (out[t] - out[t-1])``
+    (a later arrival moves the train right, the backward difference estimates the slope).
+    """
+
+    def __init__(self, channels: int, init: float = 0.0) -> None:
+        super().__init__()
+        self.delay = nn.Parameter(torch.full((int(channels),), float(init)))
+
+    def integer_delay(self) -> torch.Tensor:
+        return self.delay.detach().clamp(0, MAX_DELAY).floor().long()
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return _Shift.apply(x, self.delay, self.integer_delay())
+
+
+def shift_channels(x: torch.Tensor, delays: torch.Tensor) -> torch.Tensor:
+    """``out[:, c, ..., t] = x[:, c, ..., t - delays[c]]`` (zeros before), one pass per distinct delay."""
+    out = torch.zeros_like(x)
+    steps = x.shape[-1]
+    for d in torch.unique(delays).tolist():
+        sel = (delays == d).nonzero().flatten()
+        if d >= steps:
+            continue
+        src = x.index_select(1, sel)
+        out.index_copy_(1, sel, torch.cat([torch.zeros_like(src[..., :d]), src[..., : steps - d]], -1)
+                        if d else src)
+    return out
+
+
+class _Shift(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x, delay, d):
+        out = shift_channels(x, d)
+        ctx.delay_dtype = delay.dtype
+        ctx.save_for_backward(out, d)
+        return out
+
+    @staticmethod
+    def backward(ctx, g):
+        out, d = ctx.saved_tensors
+        steps = g.shape[-1]
+        # adjoint of the shift: g_x[t] = g[t + d]
+        gx = torch.flip(shift_channels(torch.flip(g, [-1]), d), [-1])
+        slope = out - F.pad(out[..., :-1], (1, 0))
+        dims = [0, *range(2, g.dim())]
+        g_delay = -(g * slope).sum(dim=dims) if steps > 1 else torch.zeros(d.shape, dtype=g.dtype)
+        return gx, g_delay.to(ctx.delay_dtype), None
+
+
+class SpikingBlock(nn.Module):
+    """synapse -> neuron -> dropout -> 1-step delay -> optional axonal delay; subclasses define
+    ``synapse``. The neuron's numerics (float or lava-exact) follow ``params.mode``."""
+
+    def __init__(
+        self, params: CubaParams, channels: int, norm: bool, dropout: float, delay: bool = False
+    ) -> None:
         super().__init__()
         self.neuron = CubaLIF(params, num_channels=channels, norm=norm)
         self.dropout = SpikeDropout(dropout)
+        if delay and channels is None:
+            raise ValueError("an axonal delay needs a channel count")
+        self.delay = AxonalDelay(channels) if delay else None
+
+    @property
+    def exact(self) -> bool:
+        return self.neuron.params.exact
 
     def synapse(self, x: torch.Tensor) -> torch.Tensor:  # pragma: no cover - abstract
         raise NotImplementedError
@@ -99,7 +163,8 @@ class SpikingBlock(nn.Module):
     def forward(self, x: torch.Tensor, drop_mask: torch.Tensor | None = None) -> torch.Tensor:
         # The dropout mask is constant in time, so dropout and the 1-step delay commute; the
         # neuron emits already-delayed spikes (same result as delay_shift(dropout(s))).
-        return self.dropout(self.neuron(self.synapse(x), delay=True), drop_mask)
+        out = self.dropout(self.neuron(self.synapse(x), delay=True), drop_mask)
+        return out if self.delay is None else self.delay(out)
 
 
 def _init_weight(weight: nn.Parameter, scale: float) -> None:
@@ -112,8 +177,8 @@ def _init_weight(weight: nn.Parameter, scale: float) -> None:
 
 class _WeightedBlock(SpikingBlock):
     def effective_weight(self) -> torch.Tensor:
-        """Weight the synapse uses. Float mode: raw. Exact mode hook: quantize here."""
-        return self.weight
+        """Weight the synapse uses. Float mode: raw. Exact mode: lava's 8-bit ``q8(w)``."""
+        return quantize_8bit(self.weight) if self.exact else self.weight
 
 
 class Pool(SpikingBlock):
@@ -133,9 +198,16 @@ class Pool(SpikingBlock):
         xf = _as_float(fold_time(x), torch.get_default_dtype())
         # divisor_override=1 turns avg_pool into an exact sum (no 1/k^2 rounding).
         y = F.avg_pool2d(xf, self.kernel, stride=self.kernel, divisor_override=1)
-        if self.weight_scale != 1.0:
-            y = y * self.weight_scale
+        scale = self.pool_weight()
+        if scale != 1.0:
+            y = y * scale
         return unfold_time(y, x.shape[0])
+
+    def pool_weight(self) -> float:
+        """The pool's fixed weight; exact mode quantizes it like every lava synapse weight."""
+        if self.exact:
+            return float(quantize_8bit(torch.tensor(self.weight_scale, dtype=torch.float64)))
+        return self.weight_scale
 
 
 class Conv(_WeightedBlock):
@@ -151,8 +223,9 @@ class Conv(_WeightedBlock):
         norm: bool = True,
         dropout: float = 0.1,
         weight_scale: float = 1.0,
+        delay: bool = False,
     ) -> None:
-        super().__init__(params, channels=out_ch, norm=norm, dropout=dropout)
+        super().__init__(params, channels=out_ch, norm=norm, dropout=dropout, delay=delay)
         self.in_channels, self.out_channels = int(in_ch), int(out_ch)
         self.kernel = int(kernel)
         self.padding = self.kernel // 2 if padding is None else int(padding)
@@ -179,8 +252,9 @@ class Dense(_WeightedBlock):
         norm: bool = True,
         dropout: float = 0.1,
         weight_scale: float = 1.0,
+        delay: bool = False,
     ) -> None:
-        super().__init__(params, channels=out_features, norm=norm, dropout=dropout)
+        super().__init__(params, channels=out_features, norm=norm, dropout=dropout, delay=delay)
         self.in_features, self.out_features = int(in_features), int(out_features)
         self.weight = nn.Parameter(torch.empty(self.out_features, self.in_features))
         _init_weight(self.weight, weight_scale)

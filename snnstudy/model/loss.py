@@ -44,6 +44,9 @@ class SpikeRate(nn.Module):
         return self.false_rate + (self.true_rate - self.false_rate) * one_hot
 
     def forward(self, spikes: torch.Tensor, label: torch.Tensor) -> torch.Tensor:
+        """spikes (N, K, T) or (N, C, H, W, T) (flattened to K = C*H*W, as lava does)."""
+        if spikes.dim() > 3:
+            spikes = spikes.flatten(1, -2)
         if spikes.dim() != 3 or label.shape != spikes.shape[:1]:
             raise ValueError(
                 f"expected spikes (N, K, T) and label (N,), got {tuple(spikes.shape)}, {tuple(label.shape)}"

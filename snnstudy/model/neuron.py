@@ -12,7 +12,7 @@ the conv output), so each ``x[..., t]`` is contiguous per sample and outputs cre
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 from torch import nn
@@ -22,19 +22,35 @@ from torch.autograd.function import once_differentiable
 #: at ``threshold`` does not spike, as in lava; the surrogate is centred on ``threshold + eps``.
 SPIKE_EPS = 0.01 / 4096
 
-#: Only "float" exists now; "exact" (lava fixed point) is meant to slot in as another mode.
-MODES = ("float",)
+#: ``float``: float states, raw weights -- differentiable-friendly, fastest, for training studies.
+#: ``exact``: lava-dl 0.6.0's fixed-point CPU numerics bit for bit (integer states in 1/4096,
+#: integer decays, 8-bit weights and norm mean) -- for reproducing SLAYER results and for
+#: networks meant for Loihi/Lava export. The two differ only by these roundings.
+MODES = ("float", "exact")
+
+#: Fixed-point scales of lava-dl's CUBA neuron: states and decays in 1/4096, weights in 1/64.
+STATE_SCALE = 4096
+WEIGHT_SCALE = 64
+#: lava's axonal delay limit (steps).
+MAX_DELAY = 62
+#: Round-toward-zero right shift by 12 == truncating integer division by this.
+_SHIFT = 4096
 
 
 @dataclass(frozen=True)
 class CubaParams:
-    """CUBA neuron hyper-parameters in lava-dl conventions (decays are the *lost* fraction)."""
+    """CUBA neuron hyper-parameters in lava-dl conventions (decays are the *lost* fraction).
+
+    ``mode`` picks the numerics (see ``MODES``); every derived constant below already accounts
+    for it, so the kernels just read ``retain_current``/``retain_voltage``/``spike_threshold``.
+    """
 
     threshold: float = 1.25
     current_decay: float = 1.0
     voltage_decay: float = 0.3
     tau_grad: float = 0.03
     scale_grad: float = 3.0
+    mode: str = "float"
 
     def __post_init__(self) -> None:
         for name in ("current_decay", "voltage_decay"):
@@ -45,16 +61,59 @@ class CubaParams:
             raise ValueError(f"threshold must be > 0, got {self.threshold}")
         if self.tau_grad <= 0:
             raise ValueError(f"tau_grad must be > 0, got {self.tau_grad}")
+        if self.mode not in MODES:
+            raise ValueError(f"neuron mode must be one of {MODES}, got {self.mode!r}")
+        if self.mode == "exact" and int(self.threshold * WEIGHT_SCALE) <= 0:
+            raise ValueError(f"threshold {self.threshold} quantizes to 0 in exact mode (step 1/64)")
+
+    @property
+    def exact(self) -> bool:
+        return self.mode == "exact"
+
+    # -- fixed-point constants (exact mode) ---------------------------------------------------
+    @property
+    def current_decay_int(self) -> int:
+        """lava stores ``round(4096 * decay)``; the state keeps ``(4096 - D) / 4096``."""
+        return int(round(STATE_SCALE * self.current_decay))
+
+    @property
+    def voltage_decay_int(self) -> int:
+        return int(round(STATE_SCALE * self.voltage_decay))
+
+    @property
+    def threshold_q(self) -> float:
+        """Threshold as the neuron uses it: lava truncates it to the 1/64 weight grid."""
+        return int(self.threshold * WEIGHT_SCALE) / WEIGHT_SCALE if self.exact else self.threshold
+
+    @property
+    def threshold_int(self) -> int:
+        """Exact mode spikes iff the integer voltage V (units 1/4096) is ``> threshold_int``:
+        ``V / 4096 >= theta + 0.01/4096`` for integer V."""
+        return int(self.threshold * WEIGHT_SCALE) * (STATE_SCALE // WEIGHT_SCALE)
+
+    # -- what the kernels use -----------------------------------------------------------------
+    @property
+    def retain_current(self) -> float:
+        """Fraction of the current kept per step; also the backward scan's factor."""
+        if self.exact:
+            return (STATE_SCALE - self.current_decay_int) / STATE_SCALE
+        return 1.0 - self.current_decay
+
+    @property
+    def retain_voltage(self) -> float:
+        if self.exact:
+            return (STATE_SCALE - self.voltage_decay_int) / STATE_SCALE
+        return 1.0 - self.voltage_decay
 
     @property
     def spike_threshold(self) -> float:
-        """Float-mode comparison level: lava's ``theta + eps``."""
-        return self.threshold + SPIKE_EPS
+        """Comparison level (and surrogate centre): lava's ``theta + eps``."""
+        return self.threshold_q + SPIKE_EPS
 
     @property
     def surrogate_tau(self) -> float:
         """lava scales the surrogate width with the threshold: ``100 * tau_grad * theta``."""
-        return 100.0 * self.tau_grad * self.threshold
+        return 100.0 * self.tau_grad * self.threshold_q
 
     @property
     def surrogate_scale(self) -> float:
@@ -84,17 +143,59 @@ def _scan_(out: torch.Tensor, x: torch.Tensor, a: float, reverse: bool = False) 
     return out
 
 
+def _native_for(x: torch.Tensor):
+    """The C kernel library if it can run on x (CPU, float32/64), else None (torch path)."""
+    if x.device.type != "cpu" or x.dtype not in (torch.float32, torch.float64) or x.dim() < 2:
+        return None
+    from . import native
+
+    return native.lib()
+
+
+def time_major(x: torch.Tensor) -> torch.Tensor:
+    """(N, ..., T) time-last -> contiguous (N, T, ...) memory; a free view for the blocks' tensors."""
+    return x.movedim(-1, 1).contiguous()
+
+
+def time_last_empty(like_tm: torch.Tensor) -> torch.Tensor:
+    """An empty (N, T, ...) contiguous buffer shaped like ``like_tm``."""
+    return torch.empty_like(like_tm, memory_format=torch.contiguous_format)
+
+
+def _dims(x_tm: torch.Tensor) -> tuple[int, int, int]:
+    n, steps = x_tm.shape[:2]
+    return n, steps, x_tm[0, 0].numel()
+
+
+def _suffix(x: torch.Tensor) -> str:
+    return "f32" if x.dtype == torch.float32 else "f64"
+
+
+def native_scan(lib, x: torch.Tensor, a: float, reverse: bool) -> torch.Tensor:
+    """``y[t] = a y[t -/+ 1] + x[t]`` over the last axis in one C call; returns time-last."""
+    xt = time_major(x)
+    y = time_last_empty(xt)
+    getattr(lib, f"scan_{_suffix(x)}")(xt.data_ptr(), y.data_ptr(), *_dims(xt), float(a), int(reverse))
+    return y.movedim(1, -1)
+
+
 class LeakyIntegrator(torch.autograd.Function):
     """Linear recurrence ``y[t] = a y[t-1] + x[t]``; backward is the same scan reversed."""
 
     @staticmethod
     def forward(ctx, x: torch.Tensor, a: float) -> torch.Tensor:
         ctx.a = float(a)
+        lib = _native_for(x)
+        if lib is not None:
+            return native_scan(lib, x, ctx.a, reverse=False)
         return _scan_(torch.empty_like(x), x, ctx.a)
 
     @staticmethod
     @once_differentiable
     def backward(ctx, grad: torch.Tensor):
+        lib = _native_for(grad)
+        if lib is not None:
+            return native_scan(lib, grad, ctx.a, reverse=True), None
         return _scan_(torch.empty_like(grad), grad, ctx.a, reverse=True), None
 
 
@@ -109,8 +210,19 @@ class SpikingVoltage(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, u: torch.Tensor, params: CubaParams, delay: bool = False):
-        a = 1.0 - params.voltage_decay
+        a = params.retain_voltage
         theta = params.spike_threshold
+        ctx.params, ctx.delay = params, delay
+        lib = _native_for(u)
+        if lib is not None:
+            ut = time_major(u)
+            vt, st = time_last_empty(ut), time_last_empty(ut)
+            getattr(lib, f"float_voltage_fwd_{_suffix(u)}")(
+                ut.data_ptr(), vt.data_ptr(), st.data_ptr(), *_dims(ut), a, theta, int(delay))
+            v, spikes = vt.movedim(1, -1), st.movedim(1, -1)
+            ctx.save_for_backward(v)
+            ctx.mark_non_differentiable(v)
+            return spikes, v
         v = torch.empty_like(u)
         state = torch.zeros_like(u[..., 0])  # post-reset voltage of the previous step
         keep = torch.empty_like(state)  # float 0/1: a bool mask costs a cast per step
@@ -135,13 +247,147 @@ class SpikingVoltage(torch.autograd.Function):
     def backward(ctx, grad_spikes: torch.Tensor, _grad_voltage: torch.Tensor):
         (v,) = ctx.saved_tensors
         params: CubaParams = ctx.params
+        lib = _native_for(v)
+        if lib is not None and grad_spikes.dtype == v.dtype:
+            vt, gt = time_major(v), time_major(grad_spikes)
+            out = time_last_empty(vt)
+            tau = params.surrogate_tau
+            getattr(lib, f"float_voltage_bwd_{_suffix(v)}")(
+                vt.data_ptr(), gt.data_ptr(), out.data_ptr(), *_dims(vt), params.retain_voltage,
+                params.spike_threshold, tau, params.surrogate_scale / (2 * tau), int(ctx.delay))
+            return out.movedim(1, -1), None, None
         g = surrogate(v, params)
         if ctx.delay:
             g[..., :-1].mul_(grad_spikes[..., 1:])
             g[..., -1] = 0
         else:
             g.mul_(grad_spikes)
-        return _scan_(g, g, 1.0 - params.voltage_decay, reverse=True), None, None
+        return _scan_(g, g, params.retain_voltage, reverse=True), None, None
+
+
+# ---------------------------------------------------------------------------------------------
+# Exact mode: lava-dl's fixed-point recurrences. States are int64 per step (lava uses int32; the
+# wider type only differs where lava would overflow). Every rounding is straight-through in
+# backward, which uses the same scans as float mode with the quantized retained fractions.
+
+
+def _rstz_mul(state: torch.Tensor, keep: int) -> torch.Tensor:
+    """``sign(x) * (|x * keep| >> 12)``: truncating division by 4096."""
+    return torch.div(state * keep, _SHIFT, rounding_mode="trunc")
+
+
+def exact_current_forward(
+    z: torch.Tensor, params: CubaParams, state: torch.Tensor | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``U[t] = rstz(U[t-1] (4096 - Dc)) + trunc(4096 z[t])``; returns (U/4096 in z's dtype, U[T-1]).
+
+    ``state`` is the integer U of the step before (None: zero)."""
+    keep = STATE_SCALE - params.current_decay_int
+    lib = _native_for(z) if state is None else None
+    if lib is not None:
+        zt = time_major(z)
+        out = time_last_empty(zt)
+        getattr(lib, f"exact_current_fwd_{_suffix(z)}")(zt.data_ptr(), out.data_ptr(), *_dims(zt), keep)
+        out = out.movedim(1, -1)
+        return out, (out[..., -1] * STATE_SCALE).to(torch.int64)
+    dtype = z.dtype if z.is_floating_point() else torch.get_default_dtype()
+    out = torch.empty(z.shape, dtype=dtype, device=z.device)
+    u_state = state
+    for t in range(z.shape[-1]):
+        zi = (z[..., t] * STATE_SCALE).to(torch.int64)  # float -> int truncates toward zero
+        u_state = zi if (u_state is None or keep == 0) else _rstz_mul(u_state, keep) + zi
+        out[..., t].copy_(u_state).div_(STATE_SCALE)  # exact: int -> float, then a power of 2
+    if u_state is None:
+        u_state = torch.zeros(z.shape[:-1], dtype=torch.int64, device=z.device)
+    return out, u_state
+
+
+def exact_voltage_forward(
+    u: torch.Tensor, params: CubaParams, state: torch.Tensor | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``V[t] = rstz(Vs[t-1] (4096 - Dv)) + trunc(4096 u[t])``, spike iff ``V > threshold_int``,
+    hard reset ``Vs = 0``. Returns (pre-reset V/4096, post-reset integer state after the last step).
+    """
+    keep = STATE_SCALE - params.voltage_decay_int
+    theta = params.threshold_int
+    v = torch.empty_like(u)
+    vs = state
+    for t in range(u.shape[-1]):
+        ui = (u[..., t] * STATE_SCALE).to(torch.int64)
+        vt = ui if (vs is None or keep == 0) else _rstz_mul(vs, keep) + ui
+        v[..., t].copy_(vt).div_(STATE_SCALE)
+        vs = vt.masked_fill(vt > theta, 0)
+    if vs is None:
+        vs = torch.zeros(u.shape[:-1], dtype=torch.int64, device=u.device)
+    return v, vs
+
+
+def spikes_from_voltage(v: torch.Tensor, params: CubaParams, delay: bool) -> torch.Tensor:
+    """Float 0/1 spikes ``v >= theta + eps`` (exact mode: ``V > threshold_int``, the same for the
+    dyadic ``v = V/4096``), optionally shifted one step later."""
+    level = params.threshold_int / STATE_SCALE if params.exact else params.spike_threshold
+    compare = torch.gt if params.exact else torch.ge
+    spikes = torch.empty_like(v)
+    if delay:
+        spikes[..., 0] = 0
+        compare(v[..., :-1], level, out=spikes[..., 1:])
+    else:
+        compare(v, level, out=spikes)
+    return spikes
+
+
+class ExactCurrent(torch.autograd.Function):
+    """Fixed-point current integrator; backward ``g[t] = a g[t+1] + g_out[t]``, a = (4096-Dc)/4096."""
+
+    @staticmethod
+    def forward(ctx, z: torch.Tensor, params: CubaParams) -> torch.Tensor:
+        ctx.a = params.retain_current
+        return exact_current_forward(z, params)[0]
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad: torch.Tensor):
+        if ctx.a == 0.0:
+            return grad, None
+        return LeakyIntegrator.backward(ctx, grad)
+
+
+class ExactSpikingVoltage(torch.autograd.Function):
+    """Fixed-point voltage with threshold and hard reset; backward as ``SpikingVoltage``."""
+
+    @staticmethod
+    def forward(ctx, u: torch.Tensor, params: CubaParams, delay: bool = False):
+        ctx.params, ctx.delay = params, delay
+        lib = _native_for(u)
+        if lib is not None:
+            ut = time_major(u)
+            vt, st = time_last_empty(ut), time_last_empty(ut)
+            getattr(lib, f"exact_voltage_fwd_{_suffix(u)}")(
+                ut.data_ptr(), vt.data_ptr(), st.data_ptr(), *_dims(ut),
+                STATE_SCALE - params.voltage_decay_int, params.threshold_int, int(delay))
+            v, spikes = vt.movedim(1, -1), st.movedim(1, -1)
+            ctx.save_for_backward(v)
+            ctx.mark_non_differentiable(v)
+            return spikes, v
+        v, _ = exact_voltage_forward(u, params)
+        spikes = spikes_from_voltage(v, params, delay)
+        ctx.save_for_backward(v)
+        ctx.mark_non_differentiable(v)
+        return spikes, v
+
+    backward = SpikingVoltage.backward
+
+
+#: lava's 8-bit quantizer (weights and the norm mean): step 2/64, range [-256, 254]/64.
+Q8_STEP = 2.0 / WEIGHT_SCALE
+Q8_MIN, Q8_MAX = -256.0 / WEIGHT_SCALE, 254.0 / WEIGHT_SCALE
+
+
+def quantize_8bit(x: torch.Tensor) -> torch.Tensor:
+    """``clamp(round(32 x) / 32, -4, 254/64)``: straight-through rounding, zero gradient where
+    the rounded value is clamped (torch.round is half-to-even, as in lava)."""
+    rounded = x + (torch.round(x / Q8_STEP) * Q8_STEP - x).detach()
+    return rounded.clamp(Q8_MIN, Q8_MAX)
 
 
 class MeanCenter(torch.autograd.Function):
@@ -165,11 +411,45 @@ class MeanCenter(torch.autograd.Function):
         return grad - grad.mean(dim=ctx.dims, keepdim=True)
 
 
+class QuantMeanCenter(torch.autograd.Function):
+    """Exact mode: ``u - q8(mean_c(u))``. The mean's rounding is straight-through, so backward is
+    ``g - mean_c(g)`` except in channels whose mean was clamped (there the mean has no gradient).
+    Returns (centred u, unquantized per-channel mean, which is what the running mean tracks)."""
+
+    @staticmethod
+    def forward(ctx, u: torch.Tensor):
+        dims = [0, *range(2, u.dim())]
+        mu = u.mean(dim=dims)
+        q = torch.round(mu / Q8_STEP) * Q8_STEP
+        inside = (q >= Q8_MIN) & (q <= Q8_MAX)
+        ctx.dims = dims
+        ctx.save_for_backward(inside)
+        ctx.mark_non_differentiable(mu)
+        return u - q.clamp(Q8_MIN, Q8_MAX).view(1, -1, *([1] * (u.dim() - 2))), mu
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad: torch.Tensor, _grad_mu: torch.Tensor):
+        (inside,) = ctx.saved_tensors
+        mean = grad.mean(dim=ctx.dims, keepdim=True)
+        return grad - mean * inside.to(grad.dtype).view(1, -1, *([1] * (grad.dim() - 2)))
+
+
 class CubaLIF(nn.Module):
     """CUBA LIF layer: current integrator -> optional mean-only batch norm -> spiking voltage.
 
-    States start at zero on every call (no persistent state). The norm acts on the current, per
-    channel (dim 1), between current and voltage, as in lava-dl.
+    States start at zero on every call (no persistent state; see ``snnstudy.model.stream`` for
+    chunked inference). The norm acts on the current, per channel (dim 1), between current and
+    voltage, as in lava-dl.
+
+    ``mode`` (default: ``params.mode``) selects float or lava-exact numerics:
+
+    * ``float``: float states, ``v >= theta + eps``, backward factors ``1 - decay``, norm
+      subtracts the plain batch mean. Use it for fast training studies.
+    * ``exact``: lava-dl 0.6.0 bit for bit: integer states in 1/4096 with truncating shifts,
+      decays ``round(4096 d)``, threshold on the 1/64 grid, norm subtracts
+      ``q8(mean) = round(32 mean)/32`` (the running mean is kept unquantized, as lava does);
+      backward uses the quantized decays. Use it to reproduce SLAYER numbers or for Lava export.
     """
 
     momentum = 0.1
@@ -179,29 +459,42 @@ class CubaLIF(nn.Module):
         params: CubaParams,
         num_channels: int | None = None,
         norm: bool = False,
-        mode: str = "float",
+        mode: str | None = None,
     ) -> None:
         super().__init__()
-        if mode not in MODES:
+        if mode is not None and mode not in MODES:
             raise NotImplementedError(f"neuron mode {mode!r} is not implemented (have {MODES})")
+        if mode is not None and mode != params.mode:
+            params = replace(params, mode=mode)
         if norm and num_channels is None:
             raise ValueError("norm=True needs num_channels")
         self.params = params
-        self.mode = mode
         self.num_channels = num_channels
         self.norm = bool(norm)
         if self.norm:
             self.register_buffer("running_mean", torch.zeros(int(num_channels)))
 
+    @property
+    def mode(self) -> str:
+        return self.params.mode
+
     def extra_repr(self) -> str:
-        return f"{self.params}, num_channels={self.num_channels}, norm={self.norm}, mode={self.mode!r}"
+        return f"{self.params}, num_channels={self.num_channels}, norm={self.norm}"
 
     def current(self, z: torch.Tensor) -> torch.Tensor:
-        """Synaptic current; identity (no loop, no copy) when current_decay == 1."""
-        a = 1.0 - self.params.current_decay
+        """Synaptic current. Float mode: identity (no loop, no copy) when current_decay == 1."""
+        if self.params.exact:
+            return ExactCurrent.apply(z, self.params)
+        a = self.params.retain_current
         if a == 0.0:
             return z
         return LeakyIntegrator.apply(z, a)
+
+    def norm_offset(self) -> torch.Tensor:
+        """What eval mode subtracts per channel: the running mean (exact mode: ``q8`` of it)."""
+        if self.params.exact:
+            return quantize_8bit(self.running_mean)
+        return self.running_mean
 
     def normalize(self, u: torch.Tensor) -> torch.Tensor:
         """Mean-only batch norm; gradient flows through the batch mean in training."""
@@ -210,13 +503,13 @@ class CubaLIF(nn.Module):
         if u.shape[1] != self.num_channels:
             raise ValueError(f"expected {self.num_channels} channels, got shape {tuple(u.shape)}")
         if self.training:
-            centred, mu = MeanCenter.apply(u)
+            centred, mu = (QuantMeanCenter if self.params.exact else MeanCenter).apply(u)
             with torch.no_grad():
                 self.running_mean.mul_(1.0 - self.momentum).add_(
                     mu.to(self.running_mean.dtype), alpha=self.momentum
                 )
             return centred
-        return u - self.running_mean.to(u.dtype).view(1, -1, *([1] * (u.dim() - 2)))
+        return u - self.norm_offset().to(u.dtype).view(1, -1, *([1] * (u.dim() - 2)))
 
     def dynamics(
         self, z: torch.Tensor, delay: bool = False
@@ -225,7 +518,8 @@ class CubaLIF(nn.Module):
         if z.dim() < 3:
             raise ValueError(f"expected (N, C, ..., T), got shape {tuple(z.shape)}")
         u = self.normalize(self.current(z))
-        spikes, voltage = SpikingVoltage.apply(u, self.params, bool(delay))
+        voltage_fn = ExactSpikingVoltage if self.params.exact else SpikingVoltage
+        spikes, voltage = voltage_fn.apply(u, self.params, bool(delay))
         return u, voltage, spikes
 
     def forward(self, z: torch.Tensor, delay: bool = False) -> torch.Tensor:

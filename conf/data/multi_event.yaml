@@ -1,0 +1,8 @@
+# Event arm pretraining: DVS-Gesture + the bags on a shared vocabulary; each source keeps its
+# own split protocol. Each entry is merged over conf/data/<name>.yaml.
+name: multi
+vocabulary: core            # core | extended (conf/_vocabulary/sets.yaml)
+on_error: skip
+sources:
+  - {name: dvs_gesture}
+  - {name: rosbag, modalities: [event]}

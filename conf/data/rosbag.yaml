@@ -1,0 +1,19 @@
+# Event + depth ROS bags (ROS1 .bag, ROS2 folders / .db3 / .mcap), e.g. ATIS + RealSense.
+name: rosbag
+root: ${oc.env:SNNSTUDY_ROSBAG_ROOT,null}   # a bag, or a folder searched recursively for bags
+event_topic: null           # null = auto (Prophesee/dvs EventArray, EventPacket EVT3)
+depth_topic: null           # null = auto (a sensor_msgs/Image topic with "depth" in its name)
+modalities: [event, depth]  # topics that must be present
+labels: csv                 # csv: <bag>_labels.csv (DVS-Gesture columns, us from bag start)
+                            # per_bag: one label per bag from bag_labels or the parent folder
+bag_labels: {}              # bag stem -> class name (labels=per_bag)
+classes: [right_hand_wave, left_hand_wave, hand_clapping, right_arm_clockwise,
+          right_arm_counter_clockwise, swipe_left, swipe_right, push, arm_cross, throw]
+subject_pattern: '(?:user|subject|s)(\d+)'   # subject number from the bag name
+test_subjects: []
+fps: null                   # null = from the depth stamps
+window_ms: null
+crop: null
+vocabulary: null
+on_error: skip
+cache: true

@@ -1,0 +1,14 @@
+# UTD Kinect-V2 action dataset (Chen 2016): aA_sS_tT_depth_K2.mat, (424, 512, F) uint16 mm.
+name: utd_kinect2
+root: ${oc.env:SNNSTUDY_UTD_KINECT2_ROOT,null}   # folder of aA_sS_tT_depth_K2.mat files
+variable: depth_K2
+test_subjects: [2, 4, 6]     # cross-subject: odd subjects train, even test
+fps: 30
+# Only a1 and a10 are verified; a2-a9 are placeholders: replace them with the release's names.
+actions: [right_hand_high_wave, action_2, action_3, action_4, action_5, action_6, action_7,
+          action_8, action_9, hand_clap]
+window_ms: null
+crop: null
+vocabulary: null
+on_error: skip
+cache: true

@@ -1,0 +1,33 @@
+# @package _global_
+# Fusion: start from the trained arms or from scratch, frozen extractors or not, and lr.
+# "arms" uses the newest finished event and depth runs of the main experiment: train them
+# first (python -m snnstudy arm=event; python -m snnstudy arm=depth).
+defaults:
+  - override /arm: fusion
+
+arm:
+  init:
+    experiment: snnstudy
+train:
+  epochs: 5
+tracking:
+  experiment: study-fusion
+
+sweep:
+  name: fusion
+  objectives:
+    - {metric: test/accuracy, direction: maximize}
+  study_name: ${.name}         # the Optuna study (and MLflow parent run) name
+  n_trials: 10                 # total over every run of this command (resume continues)
+  timeout_s: 2700              # no new trial starts after this many seconds
+  sampler: tpe                 # tpe | random | grid | cmaes | nsga2
+  pruner: median               # median | hyperband | none
+  pruner_warmup_epochs: 2      # epochs before the pruner may stop a trial
+  pruner_startup_trials: 3     # trials that always run to the end first (median)
+  seed: 0
+  storage: sqlite:///${hydra:runtime.cwd}/optuna.db
+  n_workers: 1                 # worker processes on this machine
+  params:
+    arm.init.source: choice(arms, scratch)
+    arm.freeze_extractors: choice(true, false)
+    train.lr: tag(log, interval(0.001, 0.05))

@@ -1,0 +1,32 @@
+# @package _global_
+# CUBA LIF neuron and surrogate gradient around the paper's values (on the event arm, the
+# fastest to train).
+defaults:
+  - override /arm: event
+
+train:
+  epochs: 6
+tracking:
+  experiment: study-neuron
+
+sweep:
+  name: neuron
+  objectives:
+    - {metric: test/accuracy, direction: maximize}
+  study_name: ${.name}         # the Optuna study (and MLflow parent run) name
+  n_trials: 12                 # total over every run of this command (resume continues)
+  timeout_s: 2700              # no new trial starts after this many seconds
+  sampler: tpe                 # tpe | random | grid | cmaes | nsga2
+  pruner: median               # median | hyperband | none
+  pruner_warmup_epochs: 2      # epochs before the pruner may stop a trial
+  pruner_startup_trials: 3     # trials that always run to the end first (median)
+  seed: 0
+  storage: sqlite:///${hydra:runtime.cwd}/optuna.db
+  n_workers: 1                 # worker processes on this machine
+  params:
+    neuron.threshold: interval(0.5, 2.0)
+    neuron.voltage_decay: interval(0.05, 0.6)
+    neuron.current_decay: interval(0.2, 1.0)
+    neuron.tau_grad: tag(log, interval(0.01, 0.3))
+    neuron.scale_grad: interval(0.5, 5.0)
+    neuron.dropout: interval(0.0, 0.3)

@@ -1,0 +1,305 @@
+"""``python -m snnstudy.bench``: time the paper's SCNN on this machine against a plain-PyTorch
+reference of the same network, measured in the same run.
+
+Each (case, implementation) runs in a fresh subprocess, so ``peak_rss_mib`` is that case's own
+peak (``ru_maxrss``), not the largest case so far. Prints one JSON line per case::
+
+    {"case": "train", "mode": "float", "batch": 8, "T": 500, "ms_per_sample": ...,
+     "ref_ms_per_sample": ..., "ratio": ..., "peak_rss_mib": ..., "ref_peak_rss_mib": ...,
+     "device": "cpu", ...}
+
+The reference is what a careful plain-PyTorch user writes: synapses applied to all time steps at
+once (time folded into the batch), the CUBA neuron a per-step loop under autograd. Ratios
+(ours / reference) are the figures to trust on a noisy shared machine; both sides are medians of
+``--repeats`` runs after ``--warmup`` runs.
+
+Inputs are Bernoulli spike trains of ``--density`` events per pixel and step (DVS gestures at 1 ms
+bins are ~1-2 %); the layer spike rates are printed so silent-network artefacts are visible.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import statistics
+import subprocess
+import sys
+import time
+from collections import OrderedDict
+
+import torch
+import torch.nn.functional as F
+
+PAPER_TOPOLOGY = {
+    "input_pool": 4,
+    "conv1": {"channels": 16, "kernel": 5},
+    "pool1": 2,
+    "conv2": {"channels": 32, "kernel": 3},
+    "pool2": 2,
+    "dense": 512,
+    "weight_scale": 4.0,
+}
+IN_SHAPE = (2, 128, 128)
+N_CLASSES = 11
+#: (case, batch, T) of the issue; modes are run for each where they apply.
+DEFAULT_CASES = ["train:8:100", "train:8:500", "infer:8:500", "infer:1:2000"]
+TRAIN_MODES = ("float", "exact")
+INFER_MODES = ("float", "exact", "event")
+
+
+# ---------------------------------------------------------------------------------------------
+# Plain-PyTorch reference (float semantics, per-step autograd neuron)
+
+
+class _RefSpike(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, v, theta, tau, scale):
+        ctx.save_for_backward(v)
+        ctx.consts = (theta, tau, scale)
+        return (v >= theta).to(v.dtype)
+
+    @staticmethod
+    def backward(ctx, g):
+        (v,) = ctx.saved_tensors
+        theta, tau, scale = ctx.consts
+        return g * (scale / (2 * tau)) * torch.exp(-(v - theta).abs() / tau), None, None, None
+
+
+def _ref_neuron(z, p, norm: bool, training: bool):
+    """Per-step CUBA LIF under autograd; z (N, T, ...) time-major; returns delayed spikes."""
+    theta, tau, scale = p.spike_threshold, p.surrogate_tau, p.surrogate_scale
+    a_c, a_v = 1 - p.current_decay, 1 - p.voltage_decay
+    steps = z.shape[1]
+    if a_c != 0:
+        cur, u = [], torch.zeros_like(z[:, 0])
+        for t in range(steps):
+            u = a_c * u + z[:, t]
+            cur.append(u)
+        z = torch.stack(cur, 1)
+    if norm and training:
+        z = z - z.mean(dim=[0, 1, *range(3, z.dim())], keepdim=True)
+    v_state = torch.zeros_like(z[:, 0])
+    spikes = [torch.zeros_like(v_state)]  # 1-step output delay
+    for t in range(steps - 1):
+        v = a_v * v_state + z[:, t]
+        s = _RefSpike.apply(v, theta, tau, scale)
+        v_state = v - (v * s).detach()
+        spikes.append(s)
+    return torch.stack(spikes, 1)
+
+
+class ReferenceSCNN(torch.nn.Module):
+    """The paper network in plain PyTorch; input (N, T, C, H, W) float (time-major)."""
+
+    def __init__(self, ours) -> None:
+        super().__init__()
+        self.p = ours.params
+        self.pools = {}
+        self.weights = torch.nn.ParameterDict()
+        self.norm = ours.head.dense1.neuron.norm
+        self.layers = []
+        for name, block in [*ours.features.named_children(), *ours.head.named_children()]:
+            kind = type(block).__name__
+            if kind == "Pool":
+                self.layers.append(("pool", name, block.kernel))
+            elif kind == "Conv":
+                self.weights[name] = torch.nn.Parameter(block.weight.detach().clone())
+                self.layers.append(("conv", name, block.padding))
+            elif kind == "Dense":
+                self.weights[name] = torch.nn.Parameter(block.weight.detach().clone())
+                self.layers.append(("dense", name, None))
+            elif kind == "Flatten":
+                self.layers.append(("flatten", name, None))
+
+    def forward(self, x):
+        n, steps = x.shape[:2]
+        for kind, name, arg in self.layers:
+            if kind == "flatten":
+                x = x.reshape(n, steps, -1)
+                continue
+            if kind == "dense":
+                z = F.linear(x, self.weights[name])
+                norm = self.norm
+            else:
+                frames = x.reshape(n * steps, *x.shape[2:])
+                if kind == "pool":
+                    y = F.avg_pool2d(frames, arg, stride=arg) * (arg * arg)
+                    norm = False
+                else:
+                    y = F.conv2d(frames, self.weights[name], padding=arg)
+                    norm = self.norm
+                z = y.reshape(n, steps, *y.shape[1:])
+            x = _ref_neuron(z, self.p, norm, self.training)
+        return x.transpose(1, 2)
+
+
+# ---------------------------------------------------------------------------------------------
+
+
+def _spikes(batch: int, steps: int, density: float, seed: int = 0) -> torch.Tensor:
+    gen = torch.Generator().manual_seed(seed)
+    return (torch.rand(batch, *IN_SHAPE, steps, generator=gen) < density).to(torch.uint8)
+
+
+def _build(mode: str, device: str):
+    from snnstudy.model import SCNN, CubaParams
+
+    torch.manual_seed(0)
+    params = CubaParams(mode="exact" if mode == "exact" else "float")
+    return SCNN(IN_SHAPE, N_CLASSES, PAPER_TOPOLOGY, params, dropout=0.1, norm=True).to(device)
+
+
+def _timed(fn, warmup: int, repeats: int, device: str) -> list[float]:
+    times = []
+    for i in range(warmup + repeats):
+        if device.startswith("cuda"):
+            torch.cuda.synchronize()
+        t0 = time.perf_counter()
+        fn()
+        if device.startswith("cuda"):
+            torch.cuda.synchronize()
+        if i >= warmup:
+            times.append(time.perf_counter() - t0)
+    return times
+
+
+def _layer_rates(net, x) -> dict:
+    """Mean spike rate of each block's output (eval mode) -- to show the network is not silent."""
+    rates, hooks = {}, []
+    for name, mod in [*net.features.named_children(), *net.head.named_children()]:
+        if hasattr(mod, "neuron"):
+            hooks.append(mod.register_forward_hook(
+                lambda _m, _i, out, name=name: rates.__setitem__(name, round(out.float().mean().item(), 4))))
+    with torch.no_grad():
+        net.eval()
+        net(x)
+    for h in hooks:
+        h.remove()
+    return rates
+
+
+def worker(spec: dict) -> dict:
+    """Run one measurement in this process; returns the JSON record."""
+    torch.set_num_threads(spec["threads"]) if spec.get("threads") else None
+    device, case, impl = spec["device"], spec["case"], spec["impl"]
+    batch, steps = spec["batch"], spec["T"]
+    mode = spec["mode"]
+    x_cpu = _spikes(batch, steps, spec["density"])
+    net = _build(mode, device)
+    record = {}
+    if impl == "ref":
+        from snnstudy.model.blocks import to_time_major
+
+        model = ReferenceSCNN(net).to(device)
+        x = to_time_major(x_cpu.to(device), torch.float32).permute(0, 4, 1, 2, 3)  # (N, T, C, H, W) view
+    else:
+        model = net
+        x = x_cpu.to(device)
+    label = torch.arange(batch, device=device) % N_CLASSES
+    if case == "train":
+        from snnstudy.model import SpikeRate
+
+        loss_fn = SpikeRate()
+        opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+        model.train()
+
+        def step():
+            out = model(x)
+            loss = loss_fn(out, label)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+    else:
+        model.eval()
+        if impl == "ours" and mode == "event":
+            from snnstudy.model.event import EventSCNN
+
+            engine = EventSCNN(net)
+
+            def step():
+                engine(x)
+        else:
+            def step():
+                with torch.no_grad():
+                    model(x)
+    times = _timed(step, spec["warmup"], spec["repeats"], device)
+    record["ms_per_sample"] = 1000 * statistics.median(times) / batch
+    record["runs_ms_per_sample"] = [round(1000 * t / batch, 2) for t in times]
+    record["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    if impl == "ours" and spec.get("rates"):
+        record["layer_rates"] = _layer_rates(_build(mode, device), x)
+    return record
+
+
+def _run_sub(spec: dict) -> dict:
+    cmd = [sys.executable, "-m", "snnstudy.bench", "--worker", json.dumps(spec)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=os.environ.copy())
+    if proc.returncode != 0:
+        raise RuntimeError(f"bench worker {spec} failed:\n{proc.stderr[-4000:]}")
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def _parse_case(text: str) -> tuple[str, int, int]:
+    try:
+        case, batch, steps = text.split(":")
+        if case not in ("train", "infer"):
+            raise ValueError
+        return case, int(batch), int(steps)
+    except ValueError:
+        raise SystemExit(f"--cases: {text!r} is not train|infer:BATCH:T") from None
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m snnstudy.bench", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--device", default="cpu", help="cpu or cuda[:i]")
+    ap.add_argument("--cases", default=",".join(DEFAULT_CASES), help="comma list of train|infer:BATCH:T")
+    ap.add_argument("--modes", default=None, help="comma list of float,exact,event (default: all that apply)")
+    ap.add_argument("--repeats", type=int, default=3, help="timed runs per case (median reported)")
+    ap.add_argument("--warmup", type=int, default=1)
+    ap.add_argument("--density", type=float, default=0.02, help="input events per pixel per step")
+    ap.add_argument("--no-ref", action="store_true", help="skip the plain-PyTorch reference")
+    ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    ap.add_argument("--worker", help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.worker:
+        print(json.dumps(worker(json.loads(args.worker))))
+        return 0
+    if args.device.startswith("cuda") and not torch.cuda.is_available():
+        raise SystemExit("--device cuda: no CUDA device here")
+    modes = None if args.modes is None else args.modes.split(",")
+    for m in modes or []:
+        if m not in INFER_MODES:
+            raise SystemExit(f"--modes: unknown mode {m!r} (choose from {INFER_MODES})")
+    for text in args.cases.split(","):
+        case, batch, steps = _parse_case(text)
+        base = {"device": args.device, "case": case, "batch": batch, "T": steps, "density": args.density,
+                "warmup": args.warmup, "repeats": args.repeats, "threads": args.threads}
+        ref = None
+        if not args.no_ref:
+            ref = _run_sub({**base, "impl": "ref", "mode": "float"})
+        for mode in (TRAIN_MODES if case == "train" else INFER_MODES):
+            if modes is not None and mode not in modes:
+                continue
+            if mode == "event" and args.device != "cpu":
+                continue  # the event-driven engine is a CPU path
+            ours = _run_sub({**base, "impl": "ours", "mode": mode, "rates": mode != "event"})
+            line = OrderedDict(case=case, mode=mode, batch=batch, T=steps,
+                               ms_per_sample=round(ours["ms_per_sample"], 2),
+                               ref_ms_per_sample=None if ref is None else round(ref["ms_per_sample"], 2),
+                               ratio=None if ref is None else round(ours["ms_per_sample"] / ref["ms_per_sample"], 4),
+                               peak_rss_mib=round(ours["peak_rss_mib"], 1),
+                               ref_peak_rss_mib=None if ref is None else round(ref["peak_rss_mib"], 1),
+                               device=args.device, density=args.density, repeats=args.repeats,
+                               runs_ms_per_sample=ours["runs_ms_per_sample"],
+                               ref_runs_ms_per_sample=None if ref is None else ref["runs_ms_per_sample"],
+                               threads=torch.get_num_threads() if not args.threads else args.threads)
+            if "layer_rates" in ours:
+                line["layer_rates"] = ours["layer_rates"]
+            print(json.dumps(line), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,273 @@
+"""The data CLI: inspect a file, index a release, export the synthetic dataset, benchmark decoders.
+
+    python -m snnstudy.data inspect PATH [--event-topic T] [--depth-topic T]
+    python -m snnstudy.data index ROOT --dataset NAME [--set key=value ...]
+    python -m snnstudy.data export --format dvs_gesture|utd_mhad|rosbag1|rosbag2 OUT [--set key=value ...]
+    python -m snnstudy.data bench [--events N]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .readers import DataFormatError, sniff
+
+LIGHTS = ("fluorescent", "fluorescent_led", "lab", "led", "natural")
+
+
+def _event_stats(ev: np.ndarray, width: int, height: int, triggers: int = 0) -> dict:
+    return {
+        "events": int(len(ev)),
+        "on": int(np.count_nonzero(ev["p"])),
+        "off": int(len(ev) - np.count_nonzero(ev["p"])),
+        "triggers": int(triggers),
+        "t_first_us": int(ev["t"][0]) if len(ev) else None,
+        "t_last_us": int(ev["t"][-1]) if len(ev) else None,
+        "width": int(width),
+        "height": int(height),
+    }
+
+
+def _depth_stats(depth: np.ndarray) -> dict:
+    return {
+        "frames": int(depth.shape[0]),
+        "shape": list(depth.shape),
+        "dtype": str(depth.dtype),
+        "min": int(depth.min()) if depth.size else None,
+        "max": int(depth.max()) if depth.size else None,
+    }
+
+
+def inspect(path: str | Path, event_topic: str | None = None, depth_topic: str | None = None) -> dict:
+    """One JSON-able summary of an event, depth or bag file."""
+    path = Path(path)
+    fmt = sniff(path)
+    out: dict = {"path": str(path), "format": fmt}
+    if fmt.startswith("aedat"):
+        from .readers.aedat import read_aedat
+
+        ev, info = read_aedat(path)
+        out.update(_event_stats(ev, info.width, info.height))
+        out.update(packets=info.packets, skipped_packets={str(k): v for k, v in info.skipped_packets.items()},
+                   truncated=info.truncated)
+    elif fmt.startswith("mat_"):
+        from .readers.utd import read_depth_mat
+
+        depth = read_depth_mat(path)
+        out.update(_depth_stats(depth))
+        out["stored_shape"] = [depth.shape[1], depth.shape[2], depth.shape[0]]  # MATLAB (H, W, F)
+    elif fmt.startswith("rosbag"):
+        from .readers.rosbag import read_bag
+
+        bag = read_bag(path, event_topic, depth_topic)
+        out["topics"] = bag.topics
+        out["event_topic"], out["depth_topic"] = bag.event_topic, bag.depth_topic
+        if bag.events is not None:
+            out.update(_event_stats(bag.events, bag.width, bag.height, len(bag.triggers)))
+            out["triggers_by_value"] = {str(v): int(np.count_nonzero(bag.triggers["p"] == v)) for v in (0, 1)}
+        if bag.depth is not None:
+            out.update(_depth_stats(bag.depth))
+        out["duration_us"] = bag.duration_us
+    elif fmt == "labels_csv":
+        from .readers.dvs_gesture import read_labels
+
+        rows = read_labels(path, None)
+        out.update(rows=len(rows), classes=sorted({int(c) for c in rows[:, 0]}))
+    return out
+
+
+def _data_cfg(name: str, root: str | None, sets: list[str]) -> dict:
+    from omegaconf import OmegaConf
+
+    from .sources import CONF_DIR
+
+    f = CONF_DIR / "data" / f"{name}.yaml"
+    if not f.exists():
+        raise SystemExit(f"unknown dataset {name!r}: no {f}")
+    cfg = OmegaConf.load(f)
+    if root is not None:
+        cfg.root = root
+    cfg.merge_with_dotlist(list(sets))
+    return OmegaConf.to_container(cfg, resolve=True)
+
+
+def export(fmt: str, out: Path, sets: list[str], cache_dir: Path, progress: bool = False) -> dict:
+    """Write the synthetic dataset in a real layout; returns what was written and the data
+    overrides that train on it through the real readers."""
+    import dataclasses
+
+    from omegaconf import OmegaConf
+
+    from . import synthetic
+    from .sources import CONF_DIR
+
+    base = OmegaConf.load(CONF_DIR / "data" / "synthetic.yaml")
+    base.merge_with_dotlist(list(sets))
+    cfg = OmegaConf.to_container(base, resolve=True)
+    fields = {f.name for f in dataclasses.fields(synthetic.SyntheticConfig)}
+    sc = synthetic.SyntheticConfig(
+        **{k: (tuple(v) if isinstance(v, list) else v) for k, v in cfg.items() if k in fields}
+    )
+    path = synthetic.generate(sc, cache_dir, workers=cfg.get("workers"), progress=progress)
+    recs, classes = synthetic.load(path)
+    test_subjects = sorted(int(s) + 1 for s in cfg.get("test_subjects", []))
+    return export_recordings(fmt, out, recs, classes, test_subjects)
+
+
+def export_recordings(fmt: str, out: Path, recs, classes: list[str], test_subjects: list[int],
+                      gap_us: int = 200_000) -> dict:
+    """Recordings (0-based subject/trial) in a real layout; subjects are written 1-based."""
+    from . import writers
+
+    out.mkdir(parents=True, exist_ok=True)
+    files = []
+    overrides = [f"data.classes=[{','.join(classes)}]", f"data.test_subjects=[{','.join(map(str, test_subjects))}]"]
+    if fmt == "utd_mhad":
+        for r in recs:
+            p = out / f"a{r.label + 1}_s{r.subject + 1}_t{r.trial + 1}_depth.mat"
+            files.append(str(writers.write_utd_mat(p, r.depth)))
+        overrides = ["data=utd_mhad", f"data.root={out}", f"data.actions=[{','.join(classes)}]",
+                     overrides[1], f"data.fps={recs[0].fps:g}"]
+        return {"format": fmt, "files": len(files), "overrides": overrides}
+    groups: dict[tuple[int, int], list] = {}
+    for r in recs:
+        groups.setdefault((r.subject, r.trial), []).append(r)
+    if fmt == "dvs_gesture":
+        if max(t for _, t in groups) >= len(LIGHTS):
+            raise SystemExit(f"export dvs_gesture: at most {len(LIGHTS)} trials per subject (one per lighting)")
+        root = out / "DvsGesture"
+        root.mkdir(exist_ok=True)
+        train, test = [], []
+        for (s, t), rs in sorted(groups.items()):
+            ev, rows, _, _ = _concat(rs, gap_us)
+            name = f"user{s + 1:02d}_{LIGHTS[t]}"
+            writers.write_aedat31(root / f"{name}.aedat", ev)
+            writers.write_labels_csv(root / f"{name}_labels.csv", rows)
+            (test if s + 1 in test_subjects else train).append(f"{name}.aedat")
+            files.append(name)
+        (root / "trials_to_train.txt").write_text("".join(f + "\n" for f in train))
+        (root / "trials_to_test.txt").write_text("".join(f + "\n" for f in test))
+        w, h = recs[0].event_size
+        overrides = ["data=dvs_gesture", f"data.root={root}", overrides[0], f"data.sensor_size=[{w},{h}]"]
+        return {"format": fmt, "files": len(files), "overrides": overrides}
+    if fmt in ("rosbag1", "rosbag2"):
+        for (s, t), rs in sorted(groups.items()):
+            ev, rows, depth, depth_t = _concat(rs, gap_us)
+            t_first = min(int(ev["t"][0]) if len(ev) else 1 << 62, int(depth_t[0]))
+            ev["t"] -= t_first
+            depth_t = depth_t - t_first
+            rows = [(c, a - t_first, b - t_first) for c, a, b in rows]
+            stem = f"s{s + 1}_t{t + 1}"
+            bag = out / (f"{stem}.bag" if fmt == "rosbag1" else stem)
+            if bag.exists():
+                raise SystemExit(f"export: {bag} exists; choose an empty OUT")
+            writers.write_rosbag(bag, 1 if fmt == "rosbag1" else 2, ev, rs[0].event_size, depth, depth_t)
+            writers.write_labels_csv(out / f"{stem}_labels.csv", rows)
+            files.append(str(bag))
+        overrides = ["data=rosbag", f"data.root={out}", *overrides, f"data.fps={recs[0].fps:g}"]
+        return {"format": fmt, "files": len(files), "overrides": overrides}
+    raise SystemExit(f"export: unknown --format {fmt!r} (dvs_gesture, utd_mhad, rosbag1, rosbag2)")
+
+
+def _concat(recs, gap_us):
+    """One continuous recording of several samples, gap_us apart, with their label rows."""
+    from .types import EVENT_DTYPE
+
+    evs, rows, depths, dts = [], [], [], []
+    off = 0
+    for r in sorted(recs, key=lambda r: r.label):
+        if r.events is not None:
+            e = r.events.copy()
+            e["t"] += off
+            evs.append(e)
+        if r.depth is not None:
+            depths.append(r.depth)
+            dts.append(r.depth_t_us.astype(np.int64) + off)
+        rows.append((r.label + 1, off, off + r.duration_us))
+        off += r.duration_us + gap_us
+    ev = np.concatenate(evs) if evs else np.zeros(0, EVENT_DTYPE)
+    depth = np.concatenate(depths) if depths else None
+    depth_t = np.concatenate(dts) if dts else None
+    return ev, rows, depth, depth_t
+
+
+def bench(n_events: int = 5_000_000, repeats: int = 3) -> dict:
+    """Decode rates of the AEDAT 3.1 reader and the EVT3 decoder on generated streams."""
+    import tempfile
+
+    from .readers.aedat import read_aedat31
+    from .readers.evt3 import Evt3Decoder, encode_evt3
+    from .types import EVENT_DTYPE
+    from .writers import write_aedat31
+
+    rng = np.random.default_rng(0)
+    ev = np.zeros(n_events, EVENT_DTYPE)
+    ev["x"], ev["y"] = rng.integers(0, 128, n_events), rng.integers(0, 128, n_events)
+    ev["p"] = rng.integers(0, 2, n_events)
+    ev["t"] = np.cumsum(rng.integers(0, 3, n_events))
+    res = {"events": n_events}
+    with tempfile.TemporaryDirectory() as d:
+        p = write_aedat31(Path(d) / "bench.aedat", ev)
+        best = min(_timed(lambda: read_aedat31(p, sensor_size=(128, 128))) for _ in range(repeats))
+        res["aedat31_Mev_s"] = round(n_events / best / 1e6, 1)
+    big = ev.copy()
+    big["x"], big["y"] = rng.integers(0, 640, n_events), rng.integers(0, 480, n_events)
+    buf = encode_evt3(big)
+    best = min(_timed(lambda: Evt3Decoder().decode(buf)) for _ in range(repeats))
+    res["evt3_Mev_s"] = round(n_events / best / 1e6, 1)
+    res["evt3_words_per_event"] = len(buf) // 2 / n_events
+    return res
+
+
+def _timed(fn) -> float:
+    t = time.perf_counter()
+    fn()
+    return time.perf_counter() - t
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m snnstudy.data", description=__doc__.split("\n")[0])
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    p = sub.add_parser("inspect", help="summarise one file (JSON)")
+    p.add_argument("path")
+    p.add_argument("--event-topic")
+    p.add_argument("--depth-topic")
+    p = sub.add_parser("index", help="count the samples of a release (JSON)")
+    p.add_argument("root")
+    p.add_argument("--dataset", required=True, help="dvs_gesture | utd_mhad | utd_kinect2 | rosbag")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a data key")
+    p = sub.add_parser("export", help="write the synthetic dataset in a real layout")
+    p.add_argument("out")
+    p.add_argument("--format", required=True, choices=["dvs_gesture", "utd_mhad", "rosbag1", "rosbag2"])
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a synthetic key")
+    p.add_argument("--cache-dir", default=os.environ.get("SNNSTUDY_CACHE_DIR", "~/.cache/snnstudy"))
+    p = sub.add_parser("bench", help="decode rates in M events/s")
+    p.add_argument("--events", type=int, default=5_000_000)
+    a = ap.parse_args(argv)
+    try:
+        if a.cmd == "inspect":
+            res = inspect(a.path, a.event_topic, a.depth_topic)
+        elif a.cmd == "index":
+            from .sources import index
+
+            res = index(_data_cfg(a.dataset, a.root, a.set))
+        elif a.cmd == "export":
+            res = export(a.format, Path(a.out), a.set, Path(a.cache_dir).expanduser())
+        else:
+            res = bench(a.events)
+    except (DataFormatError, FileNotFoundError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(json.dumps(res, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

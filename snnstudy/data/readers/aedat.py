@@ -1,0 +1,207 @@
+"""AEDAT 2.0 (jAER) and 3.1 (cAER/DV) event files, decoded in bulk with numpy.
+
+The version is always sniffed from the first header line; the two layouts share nothing but
+the ``#`` header convention.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..types import EVENT_DTYPE
+from .errors import DataFormatError
+
+PACKET_HEADER = np.dtype(
+    [
+        ("type", "<i2"),
+        ("source", "<i2"),
+        ("size", "<i4"),
+        ("ts_offset", "<i4"),
+        ("ts_overflow", "<i4"),
+        ("capacity", "<i4"),
+        ("number", "<i4"),
+        ("valid", "<i4"),
+    ]
+)
+POLARITY_EVENT = 1
+# Sensor sizes of the cameras a 3.1 ``#Source`` line may name, as (width, height).
+KNOWN_SENSORS = {"DVS128": (128, 128), "DAVIS240": (240, 180), "DAVIS346": (346, 260), "DVXPLORER": (640, 480)}
+
+
+@dataclass
+class AedatInfo:
+    """What was found besides the events: enough for ``inspect`` and for error reports."""
+
+    version: str
+    header: list[str]
+    width: int
+    height: int
+    packets: int = 0
+    skipped_packets: dict[int, int] = field(default_factory=dict)  # event type -> count
+    truncated: bool = False
+
+
+def _read_header(path: Path, buf: bytes) -> tuple[list[str], int]:
+    """Header lines (without line ends) and the offset of the first binary byte."""
+    lines, pos = [], 0
+    while pos < len(buf) and buf[pos : pos + 1] == b"#":
+        end = buf.find(b"\n", pos)
+        if end < 0:
+            raise DataFormatError(path, "header line without a line end (truncated header?)")
+        lines.append(buf[pos:end].rstrip(b"\r").decode("latin-1"))
+        pos = end + 1
+        if lines[-1].startswith("#!END-HEADER"):
+            break
+    return lines, pos
+
+
+def sniff_version(path: str | Path) -> str:
+    """'2.0', '3.1', ... from the ``#!AER-DAT`` magic; raises if the file has none."""
+    path = Path(path)
+    with open(path, "rb") as f:
+        first = f.readline(64)
+    if not first.startswith(b"#!AER-DAT"):
+        raise DataFormatError(path, f"not an AEDAT file (magic {first[:12]!r}, expected b'#!AER-DAT')")
+    return first[9:].strip().decode("latin-1")
+
+
+def read_aedat(path: str | Path, **kw) -> tuple[np.ndarray, AedatInfo]:
+    """Events of an AEDAT 2.0 or 3.x file, whichever the magic says."""
+    version = sniff_version(path)
+    if version.startswith("3."):
+        return read_aedat31(path, **kw)
+    if version.startswith("2."):
+        kw.pop("honour_valid", None)
+        return read_aedat2(path, **kw)
+    raise DataFormatError(path, f"AEDAT version {version!r} is not supported (2.0 and 3.1 are)")
+
+
+def read_aedat31(
+    path: str | Path, sensor_size: tuple[int, int] | None = None, honour_valid: bool = False
+) -> tuple[np.ndarray, AedatInfo]:
+    """Polarity events of an AEDAT 3.1 file.
+
+    Other packet types (special, frame, IMU) are skipped by their declared size. The valid bit
+    is ignored by default because common writers leave it 0; ``honour_valid`` drops invalid
+    events. Coordinates are checked against ``sensor_size`` (width, height), or the size of the
+    camera named in the ``#Source`` line.
+    """
+    path = Path(path)
+    buf = path.read_bytes()
+    if not buf.startswith(b"#!AER-DAT3"):
+        raise DataFormatError(path, f"not an AEDAT 3.x file (magic {buf[:12]!r})")
+    header, pos = _read_header(path, buf)
+    if not header or not header[-1].startswith("#!END-HEADER"):
+        raise DataFormatError(path, "AEDAT 3.1 header has no #!END-HEADER line")
+    if sensor_size is None:
+        for line in header:
+            if line.startswith("#Source"):
+                name = line.split(":", 1)[-1].strip().upper()
+                sensor_size = next((s for k, s in KNOWN_SENSORS.items() if name.startswith(k)), None)
+    info = AedatInfo(version="3.1", header=header, width=0, height=0)
+    chunks, overflows = [], []
+    n = len(buf)
+    while pos < n:
+        if n - pos < PACKET_HEADER.itemsize:
+            warnings.warn(f"{path}: {n - pos} trailing bytes after the last packet ignored", stacklevel=2)
+            info.truncated = True
+            break
+        h = np.frombuffer(buf, PACKET_HEADER, 1, pos)[0]
+        size, cap, num = int(h["size"]), int(h["capacity"]), int(h["number"])
+        if size <= 0 or cap < 0 or num < 0 or num > cap:
+            raise DataFormatError(
+                path,
+                f"garbled packet header at byte {pos}: size={size} capacity={cap} number={num}",
+            )
+        start, stop = pos + PACKET_HEADER.itemsize, pos + PACKET_HEADER.itemsize + cap * size
+        info.packets += 1
+        if stop > n:
+            have = (n - start) // size
+            warnings.warn(
+                f"{path}: last packet truncated ({have} of {cap} events present); reading what is there",
+                stacklevel=2,
+            )
+            info.truncated = True
+            num = min(num, have)
+        etype = int(h["type"])
+        if etype == POLARITY_EVENT:
+            if size != 8 or int(h["ts_offset"]) != 4:
+                raise DataFormatError(
+                    path, f"polarity packet at byte {pos} has event size {size}, ts offset {h['ts_offset']}"
+                )
+            chunks.append(np.frombuffer(buf, "<u4", 2 * num, start))
+            overflows.append((int(h["ts_overflow"]), num))
+        else:
+            info.skipped_packets[etype] = info.skipped_packets.get(etype, 0) + 1
+        pos = stop
+    # Decode packet by packet straight into the output: each packet's words stay in cache.
+    ev = np.empty(sum(len(c) for c in chunks) // 2, EVENT_DTYPE)
+    valid = np.empty(len(ev), bool) if honour_valid else None
+    at = 0
+    for raw, (over, num) in zip(chunks, overflows, strict=True):
+        data, ts = raw[0::2], raw[1::2].view("<i4")
+        out = ev[at : at + num]
+        out["x"] = data >> 17
+        out["y"] = (data >> 2) & 0x7FFF
+        out["p"] = (data >> 1) & 1
+        out["t"] = ts if not over else ts + (np.int64(over) << 31)
+        if valid is not None:
+            valid[at : at + num] = data & 1
+        at += num
+    if valid is not None:
+        ev = ev[valid]
+    _set_size(path, ev, info, sensor_size)
+    return ev, info
+
+
+def _set_size(path, ev, info, sensor_size):
+    if sensor_size is not None:
+        w, h = (int(s) for s in sensor_size)
+        if len(ev):
+            mx, my = int(ev["x"].max()), int(ev["y"].max())
+            if mx >= w or my >= h:
+                raise DataFormatError(
+                    path, f"event coordinates up to x={mx}, y={my} exceed the sensor size {w}x{h}"
+                )
+    elif len(ev):
+        w, h = int(ev["x"].max()) + 1, int(ev["y"].max()) + 1
+    else:
+        w = h = 0
+    info.width, info.height = w, h
+
+
+def read_aedat2(path: str | Path, sensor_size: tuple[int, int] | None = (128, 128)) -> tuple[np.ndarray, AedatInfo]:
+    """Events of a jAER AEDAT 2.0 DVS128 file, in 3.1's orientation.
+
+    jAER stores big-endian ``(address, timestamp)`` pairs; its DVS128 extractor mirrors x and
+    puts the y origin at the bottom, and marks ON events with address bit 0 = 0. We undo both so
+    a scene looks the same as from a 3.1 (DVS-Gesture) file: top-left origin, p = 1 for ON.
+    """
+    path = Path(path)
+    buf = path.read_bytes()
+    if not buf.startswith(b"#!AER-DAT2"):
+        raise DataFormatError(path, f"not an AEDAT 2.0 file (magic {buf[:12]!r})")
+    header, pos = _read_header(path, buf)
+    info = AedatInfo(version="2.0", header=header, width=0, height=0)
+    rest = (len(buf) - pos) % 8
+    if rest:
+        warnings.warn(f"{path}: {rest} trailing bytes (a truncated last event) ignored", stacklevel=2)
+        info.truncated = True
+    raw = np.frombuffer(buf, ">u4", (len(buf) - pos) // 8 * 2, pos)
+    addr, ts = raw[0::2], raw[1::2]
+    ev = np.empty(len(addr), EVENT_DTYPE)
+    w, h = sensor_size or (128, 128)
+    ev["x"] = (w - 1) - ((addr >> 1) & 0x7F)
+    ev["y"] = (h - 1) - ((addr >> 8) & 0x7F)
+    ev["p"] = 1 - (addr & 1)
+    ev["t"] = ts.astype(np.int64)
+    if len(ev) and np.any(np.diff(ev["t"]) < 0):
+        # jAER timestamps are 32-bit and wrap after ~71 min; unwrap the wraps we can see.
+        wraps = np.concatenate([[0], np.cumsum(np.diff(ev["t"]) < -(1 << 31))])
+        ev["t"] += wraps.astype(np.int64) << 32
+    _set_size(path, ev, info, (w, h))
+    return ev, info

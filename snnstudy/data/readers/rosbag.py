@@ -1,0 +1,379 @@
+"""Event + depth ROS bags (ROS1 ``.bag``, ROS2 ``.db3`` / ``.mcap``) via rosbags.
+
+Message types are registered from the bag's own connection definitions (rosbags' AnyReader);
+the event-camera types we know are added as a fallback for ROS2 bags that store none. Events
+and depth frames are put on one clock: the ROS time of the recording, in microseconds from the
+first message of either stream.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..types import EVENT_DTYPE
+from .errors import DataFormatError
+from .evt3 import TRIGGER_DTYPE, Evt3Decoder
+
+# Message definitions of the event-camera types (field layouts from the drivers' public .msg files).
+MSG_DEFS = {
+    "prophesee_event_msgs/msg/Event": "uint16 x\nuint16 y\ntime ts\nbool polarity\n",
+    "prophesee_event_msgs/msg/EventArray": (
+        "std_msgs/Header header\nuint32 height\nuint32 width\nprophesee_event_msgs/Event[] events\n"
+    ),
+    "dvs_msgs/msg/Event": "uint16 x\nuint16 y\ntime ts\nbool polarity\n",
+    "dvs_msgs/msg/EventArray": "std_msgs/Header header\nuint32 height\nuint32 width\ndvs_msgs/Event[] events\n",
+    "prophesee_event_msgs/msg/PropheseeEvent": "uint16 x\nuint16 y\nbool p\nint64 t\n",
+    "prophesee_event_msgs/msg/PropheseeEventBuffer": (
+        "std_msgs/Header header\nprophesee_event_msgs/PropheseeEvent[] events\n"
+    ),
+    "event_camera_msgs/msg/EventPacket": (
+        "std_msgs/Header header\nuint32 height\nuint32 width\nuint64 seq\nuint64 time_base\n"
+        "string encoding\nbool is_bigendian\nuint8[] events\n"
+    ),
+    "event_array_msgs/msg/EventArray": (
+        "std_msgs/Header header\nuint32 height\nuint32 width\nuint64 seq\nuint64 time_base\n"
+        "string encoding\nbool is_bigendian\nuint8[] events\n"
+    ),
+}
+EVENT_TYPES = tuple(MSG_DEFS)
+PACKET_TYPES = ("event_camera_msgs/msg/EventPacket", "event_array_msgs/msg/EventArray")
+IMAGE_TYPE = "sensor_msgs/msg/Image"
+
+
+def typestore_with_event_msgs(ros2: bool):
+    """A rosbags typestore that knows the standard messages plus the event-camera ones."""
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+    ts = get_typestore(Stores.ROS2_HUMBLE if ros2 else Stores.ROS1_NOETIC)
+    types = {}
+    for name, text in MSG_DEFS.items():
+        types.update(get_types_from_msg(text, name))
+    ts.register(types)
+    return ts
+
+
+@dataclass
+class BagData:
+    """Both streams of one bag on one clock (us since ``t0_ns``, the earliest stamp)."""
+
+    path: str
+    format: str
+    topics: dict[str, str]
+    t0_ns: int = 0
+    event_topic: str | None = None
+    events: np.ndarray | None = None
+    triggers: np.ndarray | None = None
+    width: int = 0
+    height: int = 0
+    depth_topic: str | None = None
+    depth: np.ndarray | None = None
+    depth_t_us: np.ndarray | None = None
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def duration_us(self) -> int:
+        ends = []
+        if self.events is not None and len(self.events):
+            ends.append(int(self.events["t"][-1]))
+        if self.depth_t_us is not None and len(self.depth_t_us):
+            ends.append(int(self.depth_t_us[-1]))
+        return max(ends) + 1 if ends else 0
+
+
+def bag_format(path: Path) -> str:
+    """'rosbag1' or 'rosbag2' by layout; rosbag2 is a directory (metadata.yaml) or a lone .db3/.mcap."""
+    if path.is_dir() or path.suffix in (".db3", ".mcap"):
+        return "rosbag2"
+    with open(path, "rb") as f:
+        magic = f.read(13)
+    if magic != b"#ROSBAG V2.0\n":
+        raise DataFormatError(path, f"not a ROS1 bag (magic {magic!r}, expected b'#ROSBAG V2.0\\n')")
+    return "rosbag1"
+
+
+def _open(path: Path):
+    from rosbags.highlevel import AnyReader
+
+    fmt = bag_format(path)
+    try:
+        reader = AnyReader([path], default_typestore=typestore_with_event_msgs(fmt == "rosbag2"))
+        reader.open()
+    except Exception as exc:  # rosbags raises its own error types for corrupt bags
+        raise DataFormatError(path, f"cannot open bag: {exc}") from exc
+    return reader, fmt
+
+
+def list_topics(path: str | Path) -> dict[str, str]:
+    reader, _ = _open(Path(path))
+    try:
+        return {c.topic: c.msgtype for c in reader.connections}
+    finally:
+        reader.close()
+
+
+def _pick(path, topics, wanted, kinds, what, prefer):
+    if wanted:
+        if wanted not in topics:
+            raise DataFormatError(path, f"{what} topic {wanted!r} not in bag (topics: {topics})")
+        if topics[wanted] not in kinds:
+            raise DataFormatError(path, f"{what} topic {wanted!r} has type {topics[wanted]}, expected one of {kinds}")
+        return wanted
+    cands = sorted(t for t, ty in topics.items() if ty in kinds and (what != "depth" or "depth" in t))
+    if not cands:
+        return None
+    for word in prefer:
+        best = [t for t in cands if word in t]
+        if best:
+            return best[0]
+    return cands[0]
+
+
+def _stamp_ns(msg, recv_ns):
+    st = getattr(getattr(msg, "header", None), "stamp", None)
+    ns = int(st.sec) * 1_000_000_000 + int(st.nanosec) if st is not None else 0
+    return ns if ns > 0 else recv_ns
+
+
+_ROS1_EVENT = np.dtype([("x", "<u2"), ("y", "<u2"), ("s", "<u4"), ("ns", "<u4"), ("p", "u1")])
+# CDR aligns each field to its size relative to the payload: the first Event of an array is
+# 14 bytes (13 + 1 padding), every further one 16 (2 padding bytes before the 4-byte stamp).
+_CDR_FIRST = np.dtype({"names": ["x", "y", "s", "ns", "p"], "formats": ["<u2", "<u2", "<i4", "<u4", "u1"],
+                       "offsets": [0, 2, 4, 8, 12], "itemsize": 14})
+_CDR_REST = np.dtype({"names": ["x", "y", "s", "ns", "p"], "formats": ["<u2", "<u2", "<i4", "<u4", "u1"],
+                      "offsets": [0, 2, 6, 10, 14], "itemsize": 16})
+
+
+def _event_array_layout(raw, cdr: bool):
+    """(events offset, count, height, width) of a serialised (dvs|prophesee) EventArray, or None."""
+    buf = memoryview(raw)
+    base = 4 if cdr else 0  # CDR payloads start with a 4-byte encapsulation header
+    hdr = 8 if cdr else 12  # ROS1 Header has a uint32 seq before the stamp
+    if len(buf) < base + hdr + 4:
+        return None
+    flen = int.from_bytes(buf[base + hdr : base + hdr + 4], "little")
+    off = base + hdr + 4 + flen
+    if cdr:
+        off = base + ((off - base + 3) & ~3)
+    if off + 12 > len(buf):
+        return None
+    height = int.from_bytes(buf[off : off + 4], "little")
+    width = int.from_bytes(buf[off + 4 : off + 8], "little")
+    n = int.from_bytes(buf[off + 8 : off + 12], "little")
+    off += 12
+    size = (13 * n) if not cdr else (0 if n == 0 else 13 if n == 1 else 16 * n - 3)
+    if off + size != len(buf):
+        return None
+    return off, n, height, width
+
+
+def _event_array_raw(raw, cdr: bool):
+    """Fast path: events (x, y, stamp ns, p) and (width, height) of a serialised EventArray."""
+    lay = _event_array_layout(raw, cdr)
+    if lay is None:
+        return None
+    off, n, height, width = lay
+    ev = np.empty(n, EVENT_DTYPE)
+    ns = np.empty(n, np.int64)
+    if not cdr:
+        a = np.frombuffer(raw, _ROS1_EVENT, n, off)
+        parts = [(slice(0, n), a)]
+    else:
+        # the last element lacks its trailing padding byte: pad a copy by one
+        body = bytes(memoryview(raw)[off:]) + b"\0"
+        parts = [(slice(0, min(n, 1)), np.frombuffer(body, _CDR_FIRST, min(n, 1)))]
+        if n > 1:
+            parts.append((slice(1, n), np.frombuffer(body, _CDR_REST, n - 1, 14)))
+    for sl, a in parts:
+        ev["x"][sl], ev["y"][sl], ev["p"][sl] = a["x"], a["y"], a["p"]
+        ns[sl] = a["s"].astype(np.int64) * 1_000_000_000 + a["ns"]
+    return ev, ns, width, height
+
+
+def event_array_bytes(events: np.ndarray, ns: np.ndarray, stamp_ns: int, width: int, height: int,
+                      cdr: bool, frame_id: str = "camera", seq: int = 0) -> bytes:
+    """Serialise a (dvs|prophesee) EventArray in bulk; the layout the fast reader expects."""
+    fid = frame_id.encode() + (b"\0" if cdr else b"")
+    sec, nsec = divmod(int(stamp_ns), 1_000_000_000)
+    if cdr:
+        head = b"\x00\x01\x00\x00" + np.array([sec, nsec, len(fid)], "<u4").tobytes() + fid
+        head += b"\0" * (-(len(head) - 4) % 4)
+    else:
+        head = np.array([seq, sec, nsec, len(fid)], "<u4").tobytes() + fid
+    n = len(events)
+    head += np.array([height, width, n], "<u4").tobytes()
+    s, sub = np.divmod(np.asarray(ns, np.int64), 1_000_000_000)
+    if not cdr:
+        a = np.empty(n, _ROS1_EVENT)
+        a["x"], a["y"], a["s"], a["ns"], a["p"] = events["x"], events["y"], s, sub, events["p"] > 0
+        return head + a.tobytes()
+    body = bytearray(0 if n == 0 else 14 + 16 * (n - 1))
+    if n:
+        first = np.frombuffer(body, _CDR_FIRST, 1, 0)
+        rest = np.frombuffer(body, _CDR_REST, n - 1, 14)
+        for sl, a in ((slice(0, 1), first), (slice(1, n), rest)):
+            a["x"], a["y"], a["s"], a["ns"] = events["x"][sl], events["y"][sl], s[sl], sub[sl]
+            a["p"] = events["p"][sl] > 0
+    return head + bytes(body[: (16 * n - 3) if n > 1 else 13 * n])
+
+
+def read_bag(
+    path: str | Path,
+    event_topic: str | None = None,
+    depth_topic: str | None = None,
+    need: tuple[str, ...] = (),
+) -> BagData:
+    """Decode the event and depth topics of a bag (auto-detected unless named).
+
+    ``need`` lists the modalities ("event", "depth") whose absence is an error.
+    """
+    path = Path(path)
+    reader, fmt = _open(path)
+    try:
+        topics = {c.topic: c.msgtype for c in reader.connections}
+        out = BagData(path=str(path), format=fmt, topics=topics)
+        out.event_topic = _pick(path, topics, event_topic, EVENT_TYPES, "event", ("cd_events", "events"))
+        out.depth_topic = _pick(
+            path, topics, depth_topic, (IMAGE_TYPE,), "depth", ("image_rect_raw", "aligned_depth", "depth")
+        )
+        for mod, topic in (("event", out.event_topic), ("depth", out.depth_topic)):
+            if mod in need and topic is None:
+                raise DataFormatError(path, f"no {mod} topic found (topics: {topics})")
+        ev_ns, trig_ns, depth_ns = _read_streams(reader, path, out)
+    finally:
+        reader.close()
+    firsts = [a[0] for a in (ev_ns, trig_ns, depth_ns) if a is not None and len(a)]
+    out.t0_ns = int(min(firsts)) if firsts else 0
+    if out.events is not None:
+        out.events["t"] = (ev_ns - out.t0_ns) // 1000
+        out.triggers["t"] = (trig_ns - out.t0_ns) // 1000
+    if out.depth is not None:
+        out.depth_t_us = (depth_ns - out.t0_ns) // 1000
+    return out
+
+
+def _read_streams(reader, path, out: BagData):
+    ev_conns = [c for c in reader.connections if c.topic == out.event_topic]
+    dp_conns = [c for c in reader.connections if c.topic == out.depth_topic]
+    chunks, sensor_chunks, stamps = [], [], []
+    frames, frame_ns = [], []
+    decoder = Evt3Decoder()
+    sensor_clock = False
+    evt3_bufs, evt3_stamps, evt3_words = [], [], []
+    for conn, recv_ns, raw in reader.messages(connections=ev_conns + dp_conns):
+        if conn.topic == out.depth_topic:
+            msg = reader.deserialize(raw, conn.msgtype)
+            frames.append(_image_mm(path, msg))
+            frame_ns.append(_stamp_ns(msg, recv_ns))
+            continue
+        mt = conn.msgtype
+        if mt in PACKET_TYPES:
+            msg = reader.deserialize(raw, mt)
+            if msg.encoding != "evt3":
+                raise DataFormatError(path, f"{conn.topic}: event encoding {msg.encoding!r} not supported (evt3 is)")
+            out.width, out.height = int(msg.width), int(msg.height)
+            data = np.asarray(msg.events, np.uint8)
+            if len(data) % 2:
+                raise DataFormatError(path, f"{conn.topic}: EVT3 packet of odd length {len(data)}")
+            evt3_bufs.append(data)
+            evt3_words.append(len(data) // 2)
+            evt3_stamps.append(_stamp_ns(msg, recv_ns))
+            continue
+        fast = None if mt.endswith("PropheseeEventBuffer") else _event_array_raw(raw, reader.is2)
+        if fast is not None:
+            ev, ns, out.width, out.height = fast
+        else:
+            msg = reader.deserialize(raw, mt)
+            evs = msg.events
+            if hasattr(msg, "width"):
+                out.width, out.height = int(msg.width), int(msg.height)
+            n = len(evs)
+            ev = np.empty(n, EVENT_DTYPE)
+            ev["x"] = [e.x for e in evs]
+            ev["y"] = [e.y for e in evs]
+            if n and hasattr(evs[0], "ts"):
+                ns = np.array([e.ts.sec * 1_000_000_000 + e.ts.nanosec for e in evs], np.int64)
+                ev["p"] = [e.polarity for e in evs]
+            else:  # PropheseeEvent: int64 t in sensor microseconds, mapped to ROS time below
+                sensor_clock = True
+                ns = np.array([e.t for e in evs], np.int64) * 1000
+                ev["p"] = [e.p for e in evs]
+                if n:
+                    stamps.append(_stamp_ns(msg, recv_ns) - int(ns[-1]))
+        chunks.append(ev)
+        sensor_chunks.append(ns)
+    ev_ns = trig_ns = None
+    if evt3_bufs:
+        words = np.concatenate(evt3_bufs)
+        # State carries across messages, so one pass over the concatenated stream equals
+        # message-by-message decoding.
+        cd, trig = decoder.decode(words)
+        offset = _sensor_offset_evt3(words, evt3_words, evt3_stamps)
+        out.events, out.triggers = cd, trig
+        ev_ns = cd["t"] * 1000 + offset
+        trig_ns = trig["t"] * 1000 + offset
+    elif out.event_topic is not None:
+        out.events = np.concatenate(chunks) if chunks else np.zeros(0, EVENT_DTYPE)
+        ev_ns = np.concatenate(sensor_chunks) if sensor_chunks else np.zeros(0, np.int64)
+        if sensor_clock and stamps:
+            ev_ns = ev_ns + int(np.median(stamps))
+        order = np.argsort(ev_ns, kind="stable")
+        if np.any(np.diff(order) != 1):
+            out.events, ev_ns = out.events[order], ev_ns[order]
+        out.triggers = np.zeros(0, TRIGGER_DTYPE)
+        trig_ns = np.zeros(0, np.int64)
+    depth_ns = None
+    if frames:
+        shapes = {f.shape for f in frames}
+        if len(shapes) > 1:
+            raise DataFormatError(path, f"{out.depth_topic}: depth frames change size {sorted(shapes)}")
+        order = np.argsort(frame_ns, kind="stable")
+        out.depth = np.stack([frames[i] for i in order])
+        depth_ns = np.asarray(frame_ns, np.int64)[order]
+    elif out.depth_topic is not None:
+        out.depth = np.zeros((0, 0, 0), np.uint16)
+        depth_ns = np.zeros(0, np.int64)
+    if out.event_topic and out.events is not None and out.width == 0 and len(out.events):
+        out.width, out.height = int(out.events["x"].max()) + 1, int(out.events["y"].max()) + 1
+    return ev_ns, trig_ns, depth_ns
+
+
+def _sensor_offset_evt3(words: np.ndarray, counts: list[int], stamps: list[int]) -> int:
+    """ROS ns minus sensor ns, from the header stamp and the last clock word of each packet.
+
+    Drivers stamp a packet when it is handed over, i.e. after its last event; the median over
+    packets removes jitter.
+    """
+    w = np.frombuffer(words, "<u2")
+    dec = Evt3Decoder()
+    ends = np.cumsum(counts)
+    start = 0
+    diffs = []
+    for end, st in zip(ends, stamps, strict=True):
+        cd, _ = dec.decode(w[start:end].view(np.uint8))
+        start = end
+        if len(cd):
+            diffs.append(st - int(cd["t"][-1]) * 1000)
+    return int(np.median(diffs)) if diffs else 0
+
+
+def _image_mm(path, msg) -> np.ndarray:
+    """A depth Image as (H, W) uint16 millimetres (16UC1 as is, 32FC1 metres scaled)."""
+    h, w, step = int(msg.height), int(msg.width), int(msg.step)
+    data = np.asarray(msg.data, np.uint8)
+    enc = msg.encoding.upper()
+    if enc in ("16UC1", "MONO16"):
+        item, dt = 2, np.dtype(">u2" if msg.is_bigendian else "<u2")
+    elif enc == "32FC1":
+        item, dt = 4, np.dtype(">f4" if msg.is_bigendian else "<f4")
+    else:
+        raise DataFormatError(path, f"depth image encoding {msg.encoding!r} not supported (16UC1, 32FC1)")
+    if len(data) < h * step or step < w * item:
+        raise DataFormatError(path, f"depth image {w}x{h} step {step} has only {len(data)} bytes")
+    img = data[: h * step].reshape(h, step)[:, : w * item].copy().view(dt).reshape(h, w)
+    if enc == "32FC1":
+        mm = np.nan_to_num(img.astype(np.float64) * 1000.0, nan=0.0, posinf=0.0, neginf=0.0)
+        return np.clip(np.rint(mm), 0, 65535).astype(np.uint16)
+    return img.astype(np.uint16)

@@ -1,0 +1,175 @@
+"""Writers for the real datasets' layouts, so every reader can be tested on files we generate
+and the synthetic dataset can be exported as DVS-Gesture, UTD-MHAD or a ROS bag release."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from .readers.aedat import PACKET_HEADER, POLARITY_EVENT
+from .readers.rosbag import IMAGE_TYPE, event_array_bytes, typestore_with_event_msgs
+
+EVENT_ARRAY = "prophesee_event_msgs/msg/EventArray"
+
+
+def write_aedat31(
+    path: str | Path,
+    events: np.ndarray,
+    source: str = "DVS128",
+    packet_events: int = 4096,
+    line_end: str = "\r\n",
+    valid: bool = False,
+    extra_packets: Sequence[tuple[int, bytes]] = (),
+) -> Path:
+    """An AEDAT 3.1 file of polarity packets (cAER layout).
+
+    Time beyond 31 bits goes into each packet's ``eventTSOverflow``; packets never straddle an
+    overflow. ``extra_packets`` are ``(event type, payload)`` packets of other types written
+    first, for testing that readers skip them. ``valid`` sets the valid bit (the DVS-Gesture
+    release leaves it 0).
+    """
+    path = Path(path)
+    t = events["t"].astype(np.int64)
+    if len(t) and (t.min() < 0 or np.any(np.diff(t) < 0)):
+        raise ValueError(f"{path}: events must have sorted, non-negative timestamps")
+    data = (
+        (events["x"].astype(np.uint32) << 17)
+        | (events["y"].astype(np.uint32) << 2)
+        | ((events["p"] > 0).astype(np.uint32) << 1)
+        | np.uint32(bool(valid))
+    )
+    lines = ["#!AER-DAT3.1", "#Format: RAW", f"#Source 1: {source}", "#Start-Time: 1970-01-01 00:00:00 (TZ+0000)",
+             "#!END-HEADER"]
+    with open(path, "wb") as f:
+        f.write("".join(ln + line_end for ln in lines).encode())
+        for etype, payload in extra_packets:
+            size = 8
+            n = len(payload) // size
+            f.write(_packet_header(etype, size, 0, n))
+            f.write(payload[: n * size])
+        over = t >> 31
+        bounds = np.flatnonzero(np.diff(over)) + 1
+        for lo, hi in zip(np.r_[0, bounds], np.r_[bounds, len(t)], strict=True):
+            for a in range(lo, hi, packet_events):
+                b = min(a + packet_events, hi)
+                f.write(_packet_header(POLARITY_EVENT, 8, int(over[a]), b - a))
+                rec = np.empty((b - a, 2), "<u4")
+                rec[:, 0] = data[a:b]
+                rec[:, 1] = (t[a:b] & 0x7FFFFFFF).astype(np.uint32)
+                f.write(rec.tobytes())
+    return path
+
+
+def _packet_header(etype: int, size: int, overflow: int, n: int) -> bytes:
+    h = np.zeros(1, PACKET_HEADER)
+    h["type"], h["source"], h["size"], h["ts_offset"] = etype, 1, size, 4
+    h["ts_overflow"], h["capacity"], h["number"], h["valid"] = overflow, n, n, n
+    return h.tobytes()
+
+
+def write_labels_csv(path: str | Path, rows: Sequence[tuple[int, int, int]]) -> Path:
+    """A DVS-Gesture labels CSV (1-based class, start and end in microseconds), LF line ends."""
+    path = Path(path)
+    text = "class,startTime_usec,endTime_usec\n" + "".join(f"{int(c)},{int(s)},{int(e)}\n" for c, s, e in rows)
+    path.write_text(text)
+    return path
+
+
+def write_utd_mat(path: str | Path, depth: np.ndarray, variable: str = "d_depth", version: str = "v5") -> Path:
+    """A UTD-style depth MAT file from (F, H, W) uint16 mm: v5 as (H, W, F), or v7.3-like HDF5
+    (MATLAB's transposed (F, W, H) storage) for testing the h5py path."""
+    path = Path(path)
+    depth = np.asarray(depth, np.uint16)
+    if depth.ndim != 3:
+        raise ValueError(f"{path}: depth must be (F, H, W), got shape {depth.shape}")
+    if version == "v5":
+        import scipy.io
+
+        scipy.io.savemat(path, {variable: np.moveaxis(depth, 0, 2)}, format="5", do_compression=True)
+    elif version == "v7.3":
+        import h5py
+
+        # MATLAB v7.3: a 512-byte user block with the MAT text header, then HDF5.
+        with h5py.File(path, "w", userblock_size=512) as f:
+            f.create_dataset(variable, data=np.transpose(depth, (0, 2, 1)), compression="gzip")
+        with open(path, "r+b") as f:
+            f.write(b"MATLAB 7.3 MAT-file, Platform: GLNXA64, Created by snnstudy HDF5 schema 1.00 .".ljust(116))
+    else:
+        raise ValueError(f"{path}: version must be 'v5' or 'v7.3', got {version!r}")
+    return path
+
+
+def write_rosbag(
+    path: str | Path,
+    version: int,
+    events: np.ndarray | None,
+    event_size: tuple[int, int],
+    depth: np.ndarray | None = None,
+    depth_t_us: np.ndarray | None = None,
+    t0_ns: int = 1_700_000_000_000_000_000,
+    event_topic: str = "/prophesee/camera/cd_events_buffer",
+    depth_topic: str = "/camera/depth/image_rect_raw",
+    message_us: int = 10_000,
+    storage: str = "sqlite3",
+    event_msgtype: str = EVENT_ARRAY,
+) -> Path:
+    """A ROS1 (``version=1``) or ROS2 (``version=2``) bag with Prophesee EventArray messages
+    (one per ``message_us`` of events, stamped at its end) and 16UC1 depth Images.
+
+    Times are ``t0_ns + t_us * 1000`` on the ROS clock. The message definitions are stored in
+    the bag, as real recorders do. ``event_msgtype`` may be ``dvs_msgs/msg/EventArray``, which
+    has the same fields.
+    """
+    path = Path(path)
+    ros2 = version == 2
+    if version not in (1, 2):
+        raise ValueError(f"{path}: ROS bag version must be 1 or 2, got {version!r}")
+    ts = typestore_with_event_msgs(ros2)
+    if ros2:
+        from rosbags.rosbag2 import StoragePlugin, Writer
+
+        plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
+        writer = Writer(path, version=9, storage_plugin=plugin)
+    else:
+        from rosbags.rosbag1 import Writer
+
+        writer = Writer(path)
+    msgs = []  # (time ns, kind, payload)
+    if events is not None:
+        t = events["t"].astype(np.int64)
+        ns = t0_ns + t * 1000
+        bins = t // message_us
+        cuts = np.flatnonzero(np.diff(bins)) + 1
+        for k, (a, b) in enumerate(zip(np.r_[0, cuts], np.r_[cuts, len(t)], strict=True)):
+            if b <= a:
+                continue
+            stamp = int(ns[b - 1])
+            msgs.append((stamp, "ev", event_array_bytes(events[a:b], ns[a:b], stamp, *event_size, cdr=ros2, seq=k)))
+    if depth is not None:
+        img_cls = ts.types[IMAGE_TYPE]
+        hdr_cls, time_cls = ts.types["std_msgs/msg/Header"], ts.types["builtin_interfaces/msg/Time"]
+        f, h, w = depth.shape
+        for i in range(f):
+            stamp = t0_ns + int(depth_t_us[i]) * 1000
+            sec, nsec = divmod(stamp, 1_000_000_000)
+            hkw = {"stamp": time_cls(sec=sec, nanosec=nsec), "frame_id": "camera_depth_optical_frame"}
+            if not ros2:
+                hkw["seq"] = i
+            msg = img_cls(
+                header=hdr_cls(**hkw), height=h, width=w, encoding="16UC1", is_bigendian=0, step=2 * w,
+                data=np.ascontiguousarray(depth[i], "<u2").view(np.uint8).reshape(-1),
+            )
+            raw = ts.serialize_cdr(msg, IMAGE_TYPE) if ros2 else ts.serialize_ros1(msg, IMAGE_TYPE)
+            msgs.append((stamp, "depth", bytes(raw)))
+    msgs.sort(key=lambda m: m[0])
+    with writer:
+        conns = {}
+        if events is not None:
+            conns["ev"] = writer.add_connection(event_topic, event_msgtype, typestore=ts)
+        if depth is not None:
+            conns["depth"] = writer.add_connection(depth_topic, IMAGE_TYPE, typestore=ts)
+        for stamp, kind, raw in msgs:
+            writer.write(conns[kind], stamp, raw)
+    return path

@@ -1,0 +1,236 @@
+"""The data CLI (inspect / index / export / bench) and the real sources behind load_dataset."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from omegaconf import OmegaConf
+
+from snnstudy.data import load_dataset
+from snnstudy.data import sources as src
+from snnstudy.data.__main__ import export_recordings, main
+from snnstudy.data.types import EVENT_DTYPE, Recording
+
+DATA = Path(__file__).parent / "data"
+BAG = Path(__file__).resolve().parents[2] / "shared" / "data" / "rosbag1_evt3" / "test_events_1.bag"
+CLASSES = ["right_hand_wave", "hand_clapping", "push"]
+
+
+def _run(capsys, *args):
+    rc = main([str(a) for a in args])
+    cap = capsys.readouterr()
+    return rc, (json.loads(cap.out) if rc == 0 else None), cap.err
+
+
+def _recs(subjects=3, trials=2, depth=True, events=True, seed=0):
+    rng = np.random.default_rng(seed)
+    out = []
+    for s in range(subjects):
+        for t in range(trials):
+            for c in range(len(CLASSES)):
+                n = 500 + 50 * c
+                ev = None
+                if events:
+                    ev = np.zeros(n, EVENT_DTYPE)
+                    ev["x"], ev["y"] = rng.integers(0, 128, n), rng.integers(0, 128, n)
+                    ev["p"], ev["t"] = rng.integers(0, 2, n), np.sort(rng.integers(0, 400_000, n))
+                d = rng.integers(0, 4000, (12, 12, 16)).astype(np.uint16) if depth else None
+                dt = (np.arange(12) * 33_333).astype(np.int64) if depth else None
+                out.append(Recording(c, s, t, 400_000, events=ev, event_size=(128, 128) if events else None,
+                                     depth=d, depth_t_us=dt, fps=30.0 if depth else None))
+    return out
+
+
+def _cfg(overrides, **extra):
+    """A data config as Hydra would compose it from export's suggested overrides."""
+    name = next(o.split("=", 1)[1] for o in overrides if o.startswith("data="))
+    cfg = OmegaConf.load(src.CONF_DIR / "data" / f"{name}.yaml")
+    cfg.merge_with_dotlist([o[5:] for o in overrides if o.startswith("data.")])
+    cfg = OmegaConf.to_container(cfg, resolve=True)
+    cfg.update(extra)
+    return cfg
+
+
+def _key(r):
+    return (r.subject, r.trial, r.label)
+
+
+# ---------------------------------------------------------------- inspect
+
+
+def test_inspect_aedat2_real(capsys):
+    rc, out, _ = _run(capsys, "inspect", DATA / "aedat2_dvs128" / "alex_walking_again.aedat")
+    assert rc == 0 and out["format"] == "aedat2.0"
+    assert out["events"] == 19_182 and out["on"] + out["off"] == 19_182 and out["triggers"] == 0
+    assert round((out["t_last_us"] - out["t_first_us"]) / 1e6, 3) == 6.887
+    assert (out["width"], out["height"]) == (128, 128)
+
+
+def test_inspect_utd_real(capsys):
+    rc, out, _ = _run(capsys, "inspect", DATA / "utd_mhad" / "a20_s4_t3_depth.mat")
+    assert rc == 0 and out["format"] == "mat_v5"
+    assert out["frames"] == 41 and out["shape"] == [41, 240, 320] and out["stored_shape"] == [240, 320, 41]
+    assert out["dtype"] == "uint16" and out["min"] == 0 and 1000 < out["max"] < 8000
+
+
+@pytest.mark.skipif(not BAG.exists(), reason="shared bag not available")
+def test_inspect_bag_real(capsys):
+    rc, out, _ = _run(capsys, "inspect", BAG)
+    assert rc == 0 and out["format"] == "rosbag1"
+    assert out["topics"] == {"/event_camera/events": "event_camera_msgs/msg/EventPacket"}
+    assert (out["events"], out["on"], out["off"], out["triggers"]) == (343_474, 125_183, 218_291, 4_157)
+    assert (out["width"], out["height"]) == (640, 480)
+
+
+def test_inspect_bad_input_names_file(capsys, tmp_path):
+    p = tmp_path / "broken.aedat"
+    p.write_bytes(b"#!AER-DAT3.1\r\n#!END-HEADER\r\n" + b"\x01\x00\x01\x00" + b"\xff" * 24)
+    rc, _, err = _run(capsys, "inspect", p)
+    assert rc == 2 and "broken.aedat" in err and "garbled packet header" in err
+
+
+# ---------------------------------------------------------------- export -> real readers -> Split
+
+
+def _same(split_recs, originals, field):
+    got = {_key(r): getattr(r, field) for r in split_recs}
+    for r in originals:
+        assert np.array_equal(got[_key(r)], getattr(r, field)), _key(r)
+
+
+@pytest.mark.parametrize("fmt", ["dvs_gesture", "utd_mhad", "rosbag1", "rosbag2"])
+def test_export_then_load_gives_the_same_recordings(tmp_path, capsys, fmt):
+    recs = _recs(depth=fmt != "dvs_gesture", events=fmt != "utd_mhad")
+    res = export_recordings(fmt, tmp_path / "out", recs, CLASSES, test_subjects=[3])
+    cfg = _cfg(res["overrides"])
+    split = load_dataset(cfg, tmp_path / "cache", progress=False)
+    assert split.classes == CLASSES and split.skipped == []
+    assert len(split.train) == 12 and len(split.test) == 6
+    assert {r.subject for r in split.test} == {3}
+    # subjects come back 1-based; compare on the original 0-based keys
+    for r in split.train + split.test:
+        r.subject -= 1
+        if fmt != "utd_mhad":
+            r.trial = r.trial if fmt == "dvs_gesture" else r.trial % 2
+    if fmt == "utd_mhad":
+        for r in split.train + split.test:
+            r.trial -= 1
+    if fmt != "utd_mhad":
+        _same(split.train + split.test, recs, "events")
+        assert all(r.event_size == (128, 128) for r in split.train)
+    if fmt != "dvs_gesture":
+        _same(split.train + split.test, recs, "depth")
+        assert split.modalities == (("depth",) if fmt == "utd_mhad" else ("event", "depth"))
+    # index agrees without decoding
+    root = cfg["root"]
+    sets = [f"{o[5:]}" for o in res["overrides"] if o.startswith("data.") and not o.startswith("data.root")]
+    args = ["index", root, "--dataset", cfg["name"]] + [a for s in sets for a in ("--set", s)]
+    rc, out, _ = _run(capsys, *args)
+    assert rc == 0 and out["samples"] == 18 and out["splits"] == {"train": 12, "test": 6}
+    assert out["classes"] == CLASSES and out["subjects"] == [1, 2, 3]
+
+
+def test_skip_and_report_or_fail(tmp_path):
+    recs = _recs(depth=False)
+    res = export_recordings("dvs_gesture", tmp_path / "out", recs, CLASSES, test_subjects=[3])
+    cfg = _cfg(res["overrides"])
+    bad = Path(cfg["root"]) / "user02_fluorescent.aedat"
+    bad.write_bytes(b"#!AER-DAT3.1\r\n#!END-HEADER\r\n" + b"\x01\x00\x01\x00" + b"\xff" * 24)
+    (Path(cfg["root"]) / "user01_fluorescent_led_labels.csv").write_text(
+        "class,startTime_usec,endTime_usec\n1,1000,2000\n2,99000000,99100000\n")
+    split = load_dataset({**cfg, "cache": False}, tmp_path / "c", progress=False)
+    assert len(split.skipped) == 2
+    assert any("user02_fluorescent.aedat" in s and "garbled" in s for s in split.skipped)
+    assert any("user01_fluorescent_led.aedat" in s and "outside the recording" in s for s in split.skipped)
+    assert len(split.train) + len(split.test) == 18 - 6
+    with pytest.raises(src.DataFormatError, match="user01_fluorescent_led.aedat: label row 2"):
+        load_dataset({**cfg, "cache": False, "on_error": "fail"}, tmp_path / "c", progress=False)
+
+
+def test_cache_skips_decoding(tmp_path, monkeypatch):
+    recs = _recs(depth=False)
+    res = export_recordings("dvs_gesture", tmp_path / "out", recs, CLASSES, test_subjects=[3])
+    cfg = _cfg(res["overrides"])
+    first = load_dataset(cfg, tmp_path / "cache", progress=False)
+
+    def boom(*a, **k):
+        raise AssertionError("decoded again")
+
+    monkeypatch.setattr(src, "read_aedat", boom)
+    again = load_dataset({**cfg, "on_error": "fail"}, tmp_path / "cache", progress=False)  # not a preprocessing key
+    assert [len(r.events) for r in again.train] == [len(r.events) for r in first.train]
+    with pytest.raises(AssertionError, match="decoded again"):
+        load_dataset({**cfg, "on_error": "fail", "window_ms": 100}, tmp_path / "cache", progress=False)
+    # touching a source file invalidates its cache entry
+    monkeypatch.undo()
+    import os
+
+    p = Path(cfg["root"]) / "user01_fluorescent.aedat"
+    before = src.cache_key(cfg, [p])
+    os.utime(p, ns=(p.stat().st_atime_ns, p.stat().st_mtime_ns + 10**9))
+    assert src.cache_key(cfg, [p]) != before
+    assert src.cache_key({**cfg, "on_error": "fail"}, [p]) == src.cache_key(cfg, [p])
+    windowed = load_dataset({**cfg, "window_ms": 100}, tmp_path / "cache", progress=False)
+    assert all(r.events["t"].max() < 100_000 for r in windowed.train if len(r.events))
+
+
+def test_vocabulary_and_multi_source(tmp_path):
+    recs = _recs()
+    dvs = export_recordings("dvs_gesture", tmp_path / "dvs", recs, CLASSES, test_subjects=[3])
+    bags = export_recordings("rosbag1", tmp_path / "bags", recs, CLASSES, test_subjects=[3])
+    dcfg, bcfg = _cfg(dvs["overrides"]), _cfg(bags["overrides"])
+    core = src.vocabulary("core")
+    one = load_dataset({**dcfg, "vocabulary": "core"}, tmp_path / "c", progress=False)
+    assert one.classes == core
+    # "push" is not a DVS-Gesture class name: dropped; the other two are in core
+    assert sorted({core[r.label] for r in one.train}) == ["hand_clapping", "right_hand_wave"]
+    multi = {
+        "name": "multi",
+        "vocabulary": "core",
+        "sources": [
+            {"name": "dvs_gesture", "root": dcfg["root"], "classes": CLASSES},
+            {"name": "rosbag", "root": bcfg["root"], "classes": CLASSES, "test_subjects": [3],
+             "modalities": ["event"]},
+        ],
+    }
+    split = load_dataset(multi, tmp_path / "c", progress=False)
+    assert split.modalities == ("event",) and split.classes == core
+    assert len(split.train) == 2 * 8 and len(split.test) == 2 * 4
+    with pytest.raises(ValueError, match="vocabulary"):
+        load_dataset({**multi, "vocabulary": None}, tmp_path / "c", progress=False)
+
+
+def test_real_utd_release(tmp_path):
+    cfg = OmegaConf.to_container(OmegaConf.load(src.CONF_DIR / "data" / "utd_mhad.yaml"))
+    split = load_dataset({**cfg, "root": str(DATA / "utd_mhad"), "cache": False}, tmp_path, progress=False)
+    assert len(split.train) == 2 and len(split.test) == 1  # s1 train, s4 test
+    assert sorted(r.depth.shape[0] for r in split.train + split.test) == [41, 48, 67]
+    assert split.classes[split.test[0].label] == "catch"  # a20
+    core = load_dataset({**cfg, "root": str(DATA / "utd_mhad"), "cache": False, "vocabulary": "core"}, tmp_path)
+    assert core.train == [] and core.test == []  # swipe_left, draw_x, catch are not core gestures
+
+
+def test_missing_root_is_clear(tmp_path, monkeypatch):
+    monkeypatch.delenv("SNNSTUDY_DVS_GESTURE_ROOT", raising=False)
+    cfg = OmegaConf.to_container(OmegaConf.load(src.CONF_DIR / "data" / "dvs_gesture.yaml"), resolve=True)
+    with pytest.raises(ValueError, match="data.root must point at the dvs_gesture release"):
+        load_dataset(cfg, tmp_path)
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        load_dataset({**cfg, "root": str(tmp_path / "nope")}, tmp_path)
+
+
+def test_cli_export_synthetic_tiny(tmp_path, capsys):
+    sets = ["n_subjects=2", "test_subjects=[1]", "trials=1", "classes=[right_hand_wave,push]",
+            "duration_ms=200", "render_hz=100", "workers=1"]
+    args = ["export", tmp_path / "out", "--format", "rosbag2", "--cache-dir", tmp_path / "cache"]
+    rc, out, err = _run(capsys, *args, *[a for s in sets for a in ("--set", s)])
+    assert rc == 0, err
+    assert out["files"] == 2 and "data=rosbag" in out["overrides"]
+    split = load_dataset(_cfg(out["overrides"]), tmp_path / "cache", progress=False)
+    assert split.classes == ["right_hand_wave", "push"] and len(split.train) == 2 and len(split.test) == 2
+
+
+def test_bench_reports_rates(capsys):
+    rc, out, _ = _run(capsys, "bench", "--events", "200000")
+    assert rc == 0 and out["aedat31_Mev_s"] > 0 and out["evt3_Mev_s"] > 0

@@ -1,0 +1,403 @@
+"""Readers on the real sample files (exact counts) and on hand-made bad input."""
+
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from snnstudy.data.readers import DataFormatError, sniff
+from snnstudy.data.readers import dvs_gesture as dg
+from snnstudy.data.readers.aedat import read_aedat, read_aedat2, read_aedat31
+from snnstudy.data.readers.evt3 import Evt3Decoder, encode_evt3
+from snnstudy.data.readers.rosbag import _image_mm, read_bag
+from snnstudy.data.readers.utd import parse_name, read_depth_mat
+from snnstudy.data.types import EVENT_DTYPE
+from snnstudy.data.writers import write_aedat31, write_utd_mat
+
+DATA = Path(__file__).parent / "data"
+BAG = Path(__file__).resolve().parents[2] / "shared" / "data" / "rosbag1_evt3" / "test_events_1.bag"
+needs_bag = pytest.mark.skipif(not BAG.exists(), reason=f"{BAG} not available")
+
+
+def _events(n, w=128, h=128, t_max=1_000_000, seed=0):
+    rng = np.random.default_rng(seed)
+    ev = np.zeros(n, EVENT_DTYPE)
+    ev["x"], ev["y"], ev["p"] = rng.integers(0, w, n), rng.integers(0, h, n), rng.integers(0, 2, n)
+    ev["t"] = np.sort(rng.integers(0, t_max, n))
+    return ev
+
+
+# ---------------------------------------------------------------- AEDAT 3.1
+
+
+@pytest.mark.parametrize(
+    "name, n, first",
+    [("aedat1_for_testing", 12, (0, 0, 10, 1)), ("aedat2_led", 18, (0, 0, 10, 1)),
+     ("aedat3_fluorescent", 5, (127, 126, 15, 1))],
+)
+def test_aedat31_thirdparty_counts(name, n, first):
+    ev, info = read_aedat(DATA / "aedat31_thirdparty" / f"{name}.aedat")
+    assert info.version == "3.1" and len(ev) == n
+    assert tuple(ev[0].tolist()) == first
+    assert np.all(np.diff(ev["t"]) >= 0)
+
+
+def test_aedat31_slices_match_other_project():
+    """ugurcancakal/DVSGesture's test asserts these clipped sequences (start <= t < end)."""
+    d = DATA / "aedat31_thirdparty"
+    ev, _ = read_aedat(d / "aedat1_for_testing.aedat")
+    rows = dg.read_labels(d / "aedat1_for_testing_labels.csv")
+    segs = dg.slice_rows(ev, rows, "x")
+    got = [[(int(e["t"]) + s, int(e["x"]), int(e["y"]), int(e["p"])) for e in seg] for _, seg, s, _ in segs]
+    assert got == [
+        [(25, 10, 20, 0), (38, 120, 59, 1), (48, 5, 9, 0)],
+        [(102865, 15, 19, 1), (102898, 28, 36, 0), (119579, 32, 44, 1)],
+        [],
+    ]
+
+
+def test_aedat31_lf_and_crlf_headers_equal(tmp_path):
+    ev = _events(3000)
+    a = write_aedat31(tmp_path / "crlf.aedat", ev, line_end="\r\n")
+    b = write_aedat31(tmp_path / "lf.aedat", ev, line_end="\n")
+    assert b"\r\n" not in b.read_bytes()[:80]
+    ea, eb = read_aedat31(a)[0], read_aedat31(b)[0]
+    assert np.array_equal(ea, ev) and np.array_equal(eb, ev)
+
+
+def test_aedat31_timestamp_overflow(tmp_path):
+    ev = _events(1000)
+    ev["t"] += (1 << 31) - 500_000  # crosses the 31-bit boundary halfway
+    p = write_aedat31(tmp_path / "o.aedat", ev, packet_events=300)
+    got, info = read_aedat31(p)
+    assert np.array_equal(got["t"], ev["t"]) and got["t"].max() > (1 << 31)
+
+
+def test_aedat31_skips_other_packets(tmp_path):
+    ev = _events(100)
+    special = np.array([0x12345678, 7] * 3, "<u4").tobytes()  # would decode as garbage polarity
+    p = write_aedat31(tmp_path / "s.aedat", ev, extra_packets=[(0, special), (2, b"\0" * 64)])
+    got, info = read_aedat31(p)
+    assert np.array_equal(got, ev)
+    assert info.skipped_packets == {0: 1, 2: 1}
+
+
+def test_aedat31_valid_bit(tmp_path):
+    ev = _events(50)
+    p0 = write_aedat31(tmp_path / "v0.aedat", ev, valid=False)
+    p1 = write_aedat31(tmp_path / "v1.aedat", ev, valid=True)
+    assert len(read_aedat31(p0)[0]) == 50  # ignored by default
+    assert len(read_aedat31(p0, honour_valid=True)[0]) == 0
+    assert len(read_aedat31(p1, honour_valid=True)[0]) == 50
+
+
+def test_aedat31_truncated_last_packet_warns(tmp_path):
+    ev = _events(1000)
+    p = write_aedat31(tmp_path / "t.aedat", ev, packet_events=400)
+    p.write_bytes(p.read_bytes()[:-8 * 150 - 3])  # cut 150 events and a bit
+    with pytest.warns(UserWarning, match="truncated"):
+        got, info = read_aedat31(p)
+    assert info.truncated and len(got) == 1000 - 151
+    assert np.array_equal(got, ev[: len(got)])
+
+
+def test_aedat31_coordinates_checked(tmp_path):
+    ev = _events(20, w=200)
+    p = write_aedat31(tmp_path / "c.aedat", ev)
+    with pytest.raises(DataFormatError, match=r"c\.aedat.*exceed the sensor size 128x128"):
+        read_aedat31(p, sensor_size=(128, 128))
+    assert read_aedat31(p, sensor_size=(240, 180))[1].width == 240
+
+
+def test_aedat31_garbled_and_wrong_magic(tmp_path):
+    p = write_aedat31(tmp_path / "g.aedat", _events(100))
+    buf = bytearray(p.read_bytes())
+    hdr = buf.index(b"#!END-HEADER") + len(b"#!END-HEADER\r\n")
+    buf[hdr + 4 : hdr + 8] = (0).to_bytes(4, "little")  # eventSize = 0
+    p.write_bytes(bytes(buf))
+    with pytest.raises(DataFormatError, match=r"g\.aedat: garbled packet header"):
+        read_aedat(p)
+    q = tmp_path / "m.aedat"
+    q.write_bytes(b"RIFF....not an aedat")
+    with pytest.raises(DataFormatError, match=r"m\.aedat: not an AEDAT file"):
+        read_aedat(q)
+    r = tmp_path / "v.aedat"
+    r.write_bytes(b"#!AER-DAT9.0\r\n")
+    with pytest.raises(DataFormatError, match="version '9.0' is not supported"):
+        read_aedat(r)
+
+
+# ---------------------------------------------------------------- AEDAT 2.0
+
+
+def test_aedat2_alex_exact():
+    p = DATA / "aedat2_dvs128" / "alex_walking_again.aedat"
+    ev, info = read_aedat(p)  # sniffed as 2.0
+    assert info.version == "2.0"
+    assert len(ev) == 19_182
+    assert round((int(ev["t"][-1]) - int(ev["t"][0])) / 1e6, 3) == 6.887
+    assert (info.width, info.height) == (128, 128)
+    # orientation: raw jAER address -> 3.1 (top-left origin, x as the sensor reads it)
+    buf = p.read_bytes()
+    raw = np.frombuffer(buf[len(buf) - 8 * 19_182 :], ">u4")[0::2]
+    assert np.array_equal(ev["x"], 127 - ((raw >> 1) & 0x7F))
+    assert np.array_equal(ev["y"], 127 - ((raw >> 8) & 0x7F))
+    assert np.array_equal(ev["p"], 1 - (raw & 1))
+
+
+def test_aedat2_rejects_31(tmp_path):
+    with pytest.raises(DataFormatError, match="not an AEDAT 2.0 file"):
+        read_aedat2(DATA / "aedat31_thirdparty" / "aedat1_for_testing.aedat")
+
+
+# ---------------------------------------------------------------- DVS-Gesture
+
+
+def test_dvs_labels_real_file():
+    rows = dg.read_labels(DATA / "dvsgesture_labels" / "user01_natural_labels.csv")
+    assert rows.shape == (12, 3)
+    assert list(rows[:, 0]).count(8) == 2  # class 8 twice: kept as two samples
+    assert len(dg.CLASSES) == 11 and dg.CLASSES[7] == "arm_roll"
+
+
+def test_dvs_overlapping_rows_sliced_independently():
+    ev = _events(2000, t_max=100_000)
+    rows = np.array([[1, 10_000, 60_000], [2, 40_000, 90_000], [1, 10_000, 60_000]])
+    segs = dg.slice_rows(ev, rows, "f")
+    t = ev["t"]
+    for (c, seg, s, e), row in zip(segs, rows, strict=True):
+        assert c == row[0] and len(seg) == np.count_nonzero((t >= s) & (t < e))
+        assert seg["t"].min() >= 0 and seg["t"].max() < e - s
+    assert np.array_equal(segs[0][1], segs[2][1])
+
+
+def test_dvs_row_outside_recording():
+    ev = _events(100, t_max=1_000_000)
+    with pytest.raises(DataFormatError, match=r"u\.aedat: label row 2 .* outside the recording"):
+        dg.slice_rows(ev, np.array([[1, 10_000, 50_000], [3, 5_000_000, 6_000_000]]), "u.aedat")
+
+
+def test_dvs_bad_label_files(tmp_path):
+    p = tmp_path / "x_labels.csv"
+    p.write_text("klass,a,b\n1,2,3\n")
+    with pytest.raises(DataFormatError, match="labels header"):
+        dg.read_labels(p)
+    p.write_text("class,startTime_usec,endTime_usec\n12,0,10\n")
+    with pytest.raises(DataFormatError, match=r"line 2: class 12 outside 1\.\.11"):
+        dg.read_labels(p)
+    p.write_text("class,startTime_usec,endTime_usec\n1,zero,10\n")
+    with pytest.raises(DataFormatError, match="line 2: expected 3 integers"):
+        dg.read_labels(p)
+
+
+def test_dvs_release_layout_and_official_split(tmp_path):
+    root = tmp_path / "DvsGesture"
+    root.mkdir()
+    for name in ("user01_natural", "user23_lab", "user24_led", "user29_fluorescent_led"):
+        (root / f"{name}.aedat").write_bytes(b"")
+    (root / "notes.aedat").write_bytes(b"")
+    trials = dg.find_trials(tmp_path)
+    assert [(t.user, t.light) for t in trials] == [(1, "natural"), (23, "lab"), (24, "led"),
+                                                   (29, "fluorescent_led")]
+    split = dg.official_split(tmp_path, trials)
+    assert [t.user for t in split["train"]] == [1, 23] and [t.user for t in split["test"]] == [24, 29]
+    (root / "trials_to_train.txt").write_text("user24_led.aedat\n")
+    (root / "trials_to_test.txt").write_text("user01_natural.aedat\n")
+    split = dg.official_split(tmp_path, trials)
+    assert [t.user for t in split["train"]] == [24] and [t.user for t in split["test"]] == [1]
+
+
+# ---------------------------------------------------------------- UTD
+
+
+@pytest.mark.parametrize("name, frames", [("a1_s1_t1", 48), ("a20_s4_t3", 41), ("a8_s1_t3", 67)])
+def test_utd_real_files(name, frames):
+    vol = read_depth_mat(DATA / "utd_mhad" / f"{name}_depth.mat")
+    assert vol.shape == (frames, 240, 320) and vol.dtype == np.uint16
+    assert 0 < vol.max() < 8000 and vol.min() == 0  # millimetres, background zeroed
+    import scipy.io
+
+    raw = scipy.io.loadmat(DATA / "utd_mhad" / f"{name}_depth.mat")["d_depth"]
+    assert raw.shape == (240, 320, frames)  # as stored: (H, W, F)
+    assert np.array_equal(vol[3], raw[:, :, 3])
+
+
+def test_utd_parse_name():
+    assert parse_name("a20_s4_t3_depth.mat") == (20, 4, 3)
+    assert parse_name("a1_s6_t5_depth_K2.mat") == (1, 6, 5)
+    with pytest.raises(DataFormatError, match="does not match"):
+        parse_name("swipe_s4_t3_depth.mat")
+
+
+def test_utd_v73_hdf5_transposed(tmp_path):
+    vol = np.random.default_rng(1).integers(0, 4000, (5, 424, 512)).astype(np.uint16)
+    p = write_utd_mat(tmp_path / "a1_s1_t1_depth_K2.mat", vol, "depth_K2", version="v7.3")
+    import h5py
+
+    with h5py.File(p) as f:
+        assert f["depth_K2"].shape == (5, 512, 424)  # MATLAB's transposed storage
+    assert np.array_equal(read_depth_mat(p), vol)
+
+
+def test_utd_missing_variable_and_garbage(tmp_path):
+    import scipy.io
+
+    p = tmp_path / "a1_s1_t1_depth.mat"
+    scipy.io.savemat(p, {"d_skel": np.zeros((20, 3, 4))})
+    with pytest.raises(DataFormatError, match=r"a1_s1_t1_depth\.mat: no variable d_depth or depth_K2 .*d_skel"):
+        read_depth_mat(p)
+    q = tmp_path / "a2_s1_t1_depth.mat"
+    q.write_bytes(b"MATLAB 5.0 MAT-file" + b"\0" * 300)
+    with pytest.raises(DataFormatError, match=r"a2_s1_t1_depth\.mat: corrupt MAT v5"):
+        read_depth_mat(q)
+    r = tmp_path / "a3_s1_t1_depth.mat"
+    r.write_bytes(b"hello")
+    with pytest.raises(DataFormatError, match="not a MATLAB MAT-file"):
+        read_depth_mat(r)
+
+
+# ---------------------------------------------------------------- EVT3
+
+
+def _ref_evt3(words):
+    """Plain-Python EVT3 state machine (spec order), the reference for the vectorised one."""
+    y = None
+    base = pol = 0
+    high = low = None
+    epoch = 0
+    cd, trig = [], []
+    for w in words:
+        typ, pay = w >> 12, w & 0xFFF
+        if typ == 0x8:
+            if high is not None and pay < high:
+                epoch += 1
+            high, low = pay, 0
+        elif typ == 0x6:
+            low = pay
+        elif typ == 0x0:
+            y = pay & 0x7FF
+        elif typ == 0x3:
+            base, pol = pay & 0x7FF, pay >> 11
+        elif typ in (0x2, 0x4, 0x5):
+            t = None if high is None else (epoch << 24) + (high << 12) + low
+            if typ == 0x2:
+                if t is not None and y is not None:
+                    cd.append((pay & 0x7FF, y, t, pay >> 11))
+            else:
+                nb = 12 if typ == 0x4 else 8
+                if t is not None and y is not None:
+                    cd += [(base + i, y, t, pol) for i in range(nb) if pay >> i & 1]
+                base += nb
+        elif typ == 0xA and high is not None:
+            trig.append(((epoch << 24) + (high << 12) + low, pay & 1, pay >> 8))
+    return cd, trig
+
+
+def _random_evt3(n, seed):
+    rng = np.random.default_rng(seed)
+    kinds = rng.choice([0x0, 0x2, 0x3, 0x4, 0x5, 0x6, 0x8, 0xA, 0xE], n, p=[.15, .3, .08, .1, .07, .12, .1, .04, .04])
+    pay = rng.integers(0, 0x1000, n)
+    # TIME_HIGH mostly increasing, with one wrap back
+    highs = np.cumsum(kinds == 0x8) * 37 % 4096
+    pay = np.where(kinds == 0x8, highs, pay)
+    pay = np.where(kinds == 0x3, pay & 0x8FF, pay)  # base x small enough for 640 wide
+    return ((kinds << 12) | pay).astype("<u2")
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_evt3_matches_reference_and_is_stateful(seed):
+    words = _random_evt3(30_000, seed)
+    cd_ref, trig_ref = _ref_evt3(words.tolist())
+    dec = Evt3Decoder()
+    dec.CHUNK = 997  # force many internal chunks too
+    parts = [dec.decode(words[a:b].tobytes()) for a, b in ((0, 1), (1, 5000), (5000, 5001), (5001, 30_000))]
+    cd = np.concatenate([p[0] for p in parts])
+    trig = np.concatenate([p[1] for p in parts])
+    assert [tuple(e) for e in cd.tolist()] == cd_ref
+    assert [tuple(e) for e in trig.tolist()] == trig_ref
+    assert len(cd_ref) > 10_000 and len(trig_ref) > 100
+
+
+def test_evt3_encode_roundtrip():
+    ev = _events(5000, 640, 480, t_max=40_000_000)  # > 2**24 us: clock rollovers
+    trig = np.zeros(3, [("t", "<i8"), ("p", "u1"), ("id", "u1")])
+    trig["t"], trig["p"], trig["id"] = [5, 20_000_000, 39_000_000], [1, 0, 1], [0, 2, 0]
+    cd, tr = Evt3Decoder().decode(encode_evt3(ev, trig))
+    assert np.array_equal(cd, ev)
+    assert np.array_equal(tr["t"], trig["t"]) and np.array_equal(tr["id"], trig["id"])
+
+
+@needs_bag
+def test_evt3_real_bag_counts():
+    """event_camera_py's own tests assert these numbers for this bag."""
+    bag = read_bag(BAG)
+    assert bag.format == "rosbag1" and bag.event_topic == "/event_camera/events"
+    assert bag.topics == {"/event_camera/events": "event_camera_msgs/msg/EventPacket"}
+    assert (bag.width, bag.height) == (640, 480)
+    ev, tr = bag.events, bag.triggers
+    assert np.count_nonzero(ev["p"] == 0) == 218_291
+    assert np.count_nonzero(ev["p"] == 1) == 125_183
+    assert np.count_nonzero(tr["p"] == 0) == 2_078 and np.count_nonzero(tr["p"] == 1) == 2_079
+    # sensor-time sum over CD + trigger events, message by message
+    from rosbags.highlevel import AnyReader
+
+    dec, total = Evt3Decoder(), 0
+    with AnyReader([BAG]) as r:
+        for c, _, raw in r.messages():
+            cd, trig = dec.decode(r.deserialize(raw, c.msgtype).events)
+            total += int(cd["t"].sum()) + int(trig["t"].sum())
+    assert total == 2_885_601_049_874
+    assert 2.0e6 < bag.duration_us < 2.2e6 and ev["t"].min() >= 0
+
+
+@needs_bag
+def test_bag_without_expected_topic():
+    with pytest.raises(DataFormatError, match=r"test_events_1\.bag: no depth topic found .*event_camera"):
+        read_bag(BAG, need=("event", "depth"))
+    with pytest.raises(DataFormatError, match=r"depth topic '/camera/depth' not in bag"):
+        read_bag(BAG, depth_topic="/camera/depth")
+
+
+def test_bag_truncated_or_wrong_magic(tmp_path):
+    p = tmp_path / "bad.bag"
+    p.write_bytes(b"#ROSBAG V2.0\n" + b"\x01" * 40)
+    with pytest.raises(DataFormatError, match=r"bad\.bag: cannot open bag"):
+        read_bag(p)
+    q = tmp_path / "q.bag"
+    q.write_bytes(b"#ROSBAG V1.2\n")
+    with pytest.raises(DataFormatError, match=r"q\.bag: not a ROS1 bag"):
+        read_bag(q)
+
+
+class _Img:
+    def __init__(self, arr, enc, big=False, pad=0):
+        self.height, self.width = arr.shape
+        self.encoding, self.is_bigendian = enc, big
+        rowb = arr.astype(arr.dtype.newbyteorder(">" if big else "<")).tobytes()
+        item = arr.dtype.itemsize
+        rows = [rowb[i * self.width * item : (i + 1) * self.width * item] + b"\0" * pad for i in range(self.height)]
+        self.step = self.width * item + pad
+        self.data = np.frombuffer(b"".join(rows), np.uint8)
+
+
+def test_depth_image_encodings():
+    mm = np.array([[0, 1000], [2500, 65535]], np.uint16)
+    assert np.array_equal(_image_mm("x", _Img(mm, "16UC1", pad=6)), mm)
+    assert np.array_equal(_image_mm("x", _Img(mm, "16UC1", big=True)), mm)
+    m = np.array([[np.nan, 1.0], [2.5, 0.0004]], np.float32)
+    assert np.array_equal(_image_mm("x", _Img(m, "32FC1")), [[0, 1000], [2500, 0]])
+    with pytest.raises(DataFormatError, match="encoding 'rgb8' not supported"):
+        _image_mm("cam.bag", _Img(mm, "rgb8"))
+
+
+def test_sniff(tmp_path):
+    assert sniff(DATA / "aedat2_dvs128" / "alex_walking_again.aedat") == "aedat2.0"
+    assert sniff(DATA / "aedat31_thirdparty" / "aedat2_led.aedat") == "aedat3.1"
+    assert sniff(DATA / "utd_mhad" / "a1_s1_t1_depth.mat") == "mat_v5"
+    (tmp_path / "z").write_bytes(b"\x00garbage")
+    with pytest.raises(DataFormatError, match="unknown format"):
+        sniff(tmp_path / "z")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        read_aedat(DATA / "aedat31_thirdparty" / "aedat2_led.aedat")  # no spurious warnings

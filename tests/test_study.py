@@ -1,0 +1,173 @@
+"""Studies: the sweep grammar, validation, workers, resume, failures, killed workers."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import optuna
+import pytest
+from conftest import TINY_DATA
+from mlflow.tracking import MlflowClient
+from optuna.trial import TrialState
+
+from snnstudy import study as st
+
+
+def _sample(param, n=60):
+    s = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=0))
+    return [param.suggest(s.ask()) for _ in range(n)]
+
+
+def test_range_excludes_stop_like_hydra():
+    p = st.parse_space({"x": "range(1,3)"})["x"]
+    assert (p.kind, p.low, p.high) == ("int", 1, 2)
+    assert set(_sample(p)) == {"1", "2"}
+    p = st.parse_space({"x": "range(0, 10, 4)"})["x"]
+    assert set(_sample(p)) == {"0", "4", "8"}
+
+
+def test_grammar_maps_to_optuna_distributions():
+    space = st.parse_space({
+        "a": "choice(ttfs_linear, ttfs_log)",
+        "b": "interval(0.5, 2.0)",
+        "c": "int(interval(1, 5))",
+        "d": "tag(log, interval(1e-4, 1e-1))",
+        "e": "choice([64,64], [32,32])",
+        "f": "choice(5, 10)",
+    })
+    assert space["a"].kind == "categorical" and space["a"].choices == ("ttfs_linear", "ttfs_log")
+    assert space["b"].kind == "float" and not space["b"].log
+    assert all(0.5 <= float(v) <= 2.0 for v in _sample(space["b"]))
+    assert space["c"].kind == "int" and set(_sample(space["c"])) == {"1", "2", "3", "4", "5"}
+    assert space["d"].log and all(1e-4 <= float(v) <= 1e-1 for v in _sample(space["d"]))
+    assert set(_sample(space["e"])) == {"[64,64]", "[32,32]"}
+    assert space["f"].choices == (5, 10)  # native values reach Optuna (plots, importances)
+
+
+def test_nested_params_from_the_command_line():
+    assert set(st.parse_space({"encoding": {"polarity": "choice(none, frame_difference)"}})) == {
+        "encoding.polarity"}
+
+
+def test_not_a_sweep_is_rejected():
+    with pytest.raises(ValueError, match="sweep.params.x"):
+        st.parse_space({"x": "3"})
+
+
+def test_unknown_key_or_option_fails_before_any_trial():
+    base = ["+sweep=depth_encoding"]
+    with pytest.raises(ValueError, match="encoding.polarty"):
+        st.validate_space(st.parse_space({"encoding.polarty": "choice(none, frame_difference)"}), base)
+    with pytest.raises(ValueError, match="ttfs_cubic"):
+        st.validate_space(st.parse_space({"encoding": "choice(ttfs_linear, ttfs_cubic)"}), base)
+    with pytest.raises(ValueError, match="neuron.treshold"):
+        st.validate_space(st.parse_space({"neuron.treshold": "interval(0.5, 2.0)"}), base)
+    st.validate_space(st.parse_space({"neuron.threshold": "interval(0.5, 2.0)"}), base)
+
+
+SPACE = "{encoding.dt_ms: 'choice(10, 20)', encoding.sample_ms: 'choice(200, 300)'}"
+
+
+def _study_cmd(root, *extra, space=SPACE):
+    return [
+        sys.executable, "-m", "snnstudy", "+sweep=event_encoding", *TINY_DATA,
+        f"tracking.uri=sqlite:///{root}/mlflow.db", f"cache_dir={root}/cache",
+        "~sweep.params", f"+sweep.params={space}",  # replace the search space from the CLI
+        *extra,
+    ]
+
+
+def _run(cmd, cwd, timeout=400):
+    res = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=timeout)
+    assert res.returncode == 0, res.stderr[-3000:]
+    return res
+
+
+def _trials(root):
+    return optuna.load_study(study_name="event_encoding", storage=f"sqlite:///{root}/optuna.db").trials
+
+
+def test_two_workers_then_resume(tmp_path):
+    _run(_study_cmd(tmp_path, "sweep.n_trials=3", "sweep.n_workers=2"), tmp_path)
+    trials = _trials(tmp_path)
+    assert len(trials) == 3 and all(t.state in (TrialState.COMPLETE, TrialState.PRUNED) for t in trials)
+    c = MlflowClient(f"sqlite:///{tmp_path}/mlflow.db")
+    exp = c.get_experiment_by_name("study-event_encoding")
+    runs = c.search_runs([exp.experiment_id])
+    parents = [r for r in runs if r.data.tags.get("snnstudy.kind") == "study"]
+    children = [r for r in runs if r.data.tags.get("snnstudy.kind") == "trial"]
+    assert len(parents) == 1 and len(children) == 3
+    parent = parents[0].info.run_id
+    assert {r.data.tags["mlflow.parentRunId"] for r in children} == {parent}
+    assert sorted(int(r.data.tags["snnstudy.trial"]) for r in children) == [0, 1, 2]
+    assert {r.data.tags["snnstudy.state"] for r in children} <= {"complete", "pruned"}
+    assert all(r.data.tags["snnstudy.study"] == "event_encoding" for r in children)
+    assert "trials.csv" in {a.path for a in c.list_artifacts(parent)}
+
+    res = _run(_study_cmd(tmp_path, "sweep.n_trials=4"), tmp_path)
+    trials = _trials(tmp_path)
+    assert [t.number for t in trials] == [0, 1, 2, 3]  # exactly one more; numbers go on
+    assert "3/4 trials so far" in res.stdout + res.stderr  # resumed, not restarted
+    runs = c.search_runs([exp.experiment_id])
+    assert len([r for r in runs if r.data.tags.get("snnstudy.kind") == "study"]) == 1  # parent reused
+    assert len([r for r in runs if r.data.tags.get("snnstudy.kind") == "trial"]) == 4
+
+
+def test_a_failing_trial_is_recorded_and_the_study_goes_on(tmp_path):
+    cmd = _study_cmd(tmp_path, "sweep.n_trials=3", "sweep.sampler=grid",
+                     space="{train.optimizer: 'choice(adam, rmsprop)', encoding.dt_ms: 'choice(10, 20)'}")
+    _run(cmd, tmp_path)
+    trials = _trials(tmp_path)
+    failed = [t for t in trials if t.state == TrialState.FAIL]
+    assert failed and all("rmsprop" in t.user_attrs["error"] for t in failed)
+    assert any(t.state == TrialState.COMPLETE for t in trials) and len(trials) == 3
+    c = MlflowClient(f"sqlite:///{tmp_path}/mlflow.db")
+    runs = c.search_runs([c.get_experiment_by_name("study-event_encoding").experiment_id],
+                         "tags.`snnstudy.state` = 'failed'")
+    assert runs and "rmsprop" in runs[0].data.tags["snnstudy.error"]
+
+
+def test_killed_worker_loses_nothing(tmp_path):
+    cmd = _study_cmd(tmp_path, "sweep.n_trials=3", "sweep.n_workers=2", "++sweep.heartbeat_s=1",
+                     "++sweep.grace_s=4", "train.epochs=3")
+    proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    victim, deadline = None, time.time() + 240
+    while victim is None and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.5)
+        try:
+            for t in _trials(tmp_path):
+                if t.state == TrialState.RUNNING and "worker" in t.user_attrs and "mlflow_run_id" in t.user_attrs:
+                    victim = t
+                    break
+        except Exception:  # the study does not exist yet
+            continue
+    assert victim is not None, "no running trial seen"
+    os.kill(int(victim.user_attrs["worker"].rsplit(":", 1)[1]), signal.SIGKILL)
+    out, err = proc.communicate(timeout=400)
+    assert proc.returncode == 0, err[-3000:]
+    trials = _trials(tmp_path)
+    killed = next(t for t in trials if t.number == victim.number)
+    assert killed.state == TrialState.FAIL and "error" not in killed.user_attrs
+    retry = [t for t in trials if t.system_attrs.get("failed_trial") == victim.number]
+    assert len(retry) == 1 and retry[0].state == TrialState.COMPLETE and retry[0].params == victim.params
+    assert len([t for t in trials if t.state == TrialState.COMPLETE]) == 3
+    run = MlflowClient(f"sqlite:///{tmp_path}/mlflow.db").get_run(victim.user_attrs["mlflow_run_id"])
+    assert run.info.status == "KILLED" and run.data.tags["snnstudy.state"] == "failed"
+
+
+@pytest.mark.skipif(not os.environ.get("SNNSTUDY_TEST_POSTGRES"),
+                    reason="set SNNSTUDY_TEST_POSTGRES=postgresql+psycopg2://user:pw@host/db (CI does)")
+def test_postgres_storage_with_two_workers(tmp_path):
+    url = os.environ["SNNSTUDY_TEST_POSTGRES"]
+    name = f"pg{os.getpid()}"
+    res = _run(_study_cmd(tmp_path, "sweep.n_trials=2", "sweep.n_workers=2", f"sweep.storage={url}",
+                          f"sweep.study_name={name}"), tmp_path)
+    study = optuna.load_study(study_name=name, storage=url)
+    assert len(study.trials) == 2 and all(t.state == TrialState.COMPLETE for t in study.trials)
+    password = url.split("://", 1)[1].split("@", 1)[0].split(":", 1)[1]
+    assert password not in res.stdout + res.stderr
+    c = MlflowClient(f"sqlite:///{tmp_path}/mlflow.db")
+    for r in c.search_runs([c.get_experiment_by_name("study-event_encoding").experiment_id]):
+        assert all(password not in v for v in r.data.params.values())
