@@ -232,5 +232,38 @@ def test_cli_export_synthetic_tiny(tmp_path, capsys):
 
 
 def test_bench_reports_rates(capsys):
-    rc, out, _ = _run(capsys, "bench", "--events", "200000")
+    args = ["bench", "--events", "200000", "--files", "3"] + (["--bag", BAG] if BAG.exists() else [])
+    rc, out, _ = _run(capsys, *args)
     assert rc == 0 and out["aedat31_Mev_s"] > 0 and out["evt3_Mev_s"] > 0
+    assert out["release_files"] == 3 and out["release_samples"] == 30
+    assert out["index_s"] > 0 and out["cached_load_s"] < out["first_load_s"]
+    if BAG.exists():
+        assert out["bag_events"] == 343_474 and out["bag_evt3_Mev_s"] > 0
+
+
+def test_cached_samples_are_memory_mapped_and_ordered(tmp_path):
+    recs = _recs()
+    res = export_recordings("rosbag2", tmp_path / "out", recs, CLASSES, test_subjects=[3])
+    cfg = _cfg(res["overrides"])
+    first = load_dataset(cfg, tmp_path / "cache", progress=False)
+    again = load_dataset(cfg, tmp_path / "cache", progress=False)
+    for a, b in zip(first.train + first.test, again.train + again.test, strict=True):
+        assert (a.subject, a.label, a.trial, a.duration_us, a.fps) == (b.subject, b.label, b.trial,
+                                                                       b.duration_us, b.fps)
+        assert np.array_equal(a.events, b.events) and np.array_equal(a.depth, b.depth)
+        assert np.array_equal(a.depth_t_us, b.depth_t_us)
+    rec = again.train[0]
+    assert isinstance(rec.events.base, np.memmap) or isinstance(rec.events, np.memmap)
+    assert isinstance(rec.depth.base, np.memmap) or isinstance(rec.depth, np.memmap)
+    rec.events["x"][:] = 0  # copy-on-write: the cache file is not changed
+    third = load_dataset(cfg, tmp_path / "cache", progress=False)
+    assert np.array_equal(third.train[0].events, first.train[0].events)
+    # one canonical order, the embedded dataset's: subject, class, trial
+    keys = [(r.subject, r.label, r.trial) for r in again.train]
+    assert keys == sorted(keys) and len(set(keys)) == len(keys)
+
+
+def test_export_debug_preset_unknown(tmp_path, capsys):
+    rc, _, err = _run(capsys, "export", tmp_path / "o", "--format", "utd_mhad", "--debug", "nope",
+                      "--cache-dir", tmp_path)
+    assert rc == 2 and "nope" in err

@@ -16,8 +16,19 @@ from snnstudy.data.types import EVENT_DTYPE
 from snnstudy.data.writers import write_aedat31, write_utd_mat
 
 DATA = Path(__file__).parent / "data"
-BAG = Path(__file__).resolve().parents[2] / "shared" / "data" / "rosbag1_evt3" / "test_events_1.bag"
+SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"  # ../shared/data beside the repo
+BAG = SHARED / "rosbag1_evt3" / "test_events_1.bag"
 needs_bag = pytest.mark.skipif(not BAG.exists(), reason=f"{BAG} not available")
+
+
+@pytest.fixture(params=["copy", "shared"])
+def real(request) -> Path:
+    """The real sample files: the copies in tests/data, and ../shared/data when it is there."""
+    if request.param == "copy":
+        return DATA
+    if not SHARED.is_dir():
+        pytest.skip(f"{SHARED} not available (the copies in tests/data are tested)")
+    return SHARED
 
 
 def _events(n, w=128, h=128, t_max=1_000_000, seed=0):
@@ -36,16 +47,16 @@ def _events(n, w=128, h=128, t_max=1_000_000, seed=0):
     [("aedat1_for_testing", 12, (0, 0, 10, 1)), ("aedat2_led", 18, (0, 0, 10, 1)),
      ("aedat3_fluorescent", 5, (127, 126, 15, 1))],
 )
-def test_aedat31_thirdparty_counts(name, n, first):
-    ev, info = read_aedat(DATA / "aedat31_thirdparty" / f"{name}.aedat")
+def test_aedat31_thirdparty_counts(real, name, n, first):
+    ev, info = read_aedat(real / "aedat31_thirdparty" / f"{name}.aedat")
     assert info.version == "3.1" and len(ev) == n
     assert tuple(ev[0].tolist()) == first
     assert np.all(np.diff(ev["t"]) >= 0)
 
 
-def test_aedat31_slices_match_other_project():
+def test_aedat31_slices_match_other_project(real):
     """ugurcancakal/DVSGesture's test asserts these clipped sequences (start <= t < end)."""
-    d = DATA / "aedat31_thirdparty"
+    d = real / "aedat31_thirdparty"
     ev, _ = read_aedat(d / "aedat1_for_testing.aedat")
     rows = dg.read_labels(d / "aedat1_for_testing_labels.csv")
     segs = dg.slice_rows(ev, rows, "x")
@@ -131,12 +142,14 @@ def test_aedat31_garbled_and_wrong_magic(tmp_path):
 # ---------------------------------------------------------------- AEDAT 2.0
 
 
-def test_aedat2_alex_exact():
-    p = DATA / "aedat2_dvs128" / "alex_walking_again.aedat"
+def test_aedat2_alex_exact(real):
+    p = real / "aedat2_dvs128" / "alex_walking_again.aedat"
     ev, info = read_aedat(p)  # sniffed as 2.0
     assert info.version == "2.0"
     assert len(ev) == 19_182
     assert round((int(ev["t"][-1]) - int(ev["t"][0])) / 1e6, 3) == 6.887
+    assert (int(ev["t"][0]), int(ev["t"][-1])) == (41_306_606, 48_193_156)
+    assert int(ev["p"].sum()) == 7_102 and len(info.header) == 84
     assert (info.width, info.height) == (128, 128)
     # orientation: raw jAER address -> 3.1 (top-left origin, x as the sensor reads it)
     buf = p.read_bytes()
@@ -154,10 +167,11 @@ def test_aedat2_rejects_31(tmp_path):
 # ---------------------------------------------------------------- DVS-Gesture
 
 
-def test_dvs_labels_real_file():
-    rows = dg.read_labels(DATA / "dvsgesture_labels" / "user01_natural_labels.csv")
+def test_dvs_labels_real_file(real):
+    rows = dg.read_labels(real / "dvsgesture_labels" / "user01_natural_labels.csv")
     assert rows.shape == (12, 3)
-    assert list(rows[:, 0]).count(8) == 2  # class 8 twice: kept as two samples
+    assert rows[:, 0].tolist() == [1, 2, 3, 5, 4, 6, 7, 8, 8, 9, 10, 11]  # class 8 twice: two samples
+    assert rows[0].tolist() == [1, 53_036_986, 59_508_469] and rows[-1].tolist() == [11, 171_367_247, 177_991_967]
     assert len(dg.CLASSES) == 11 and dg.CLASSES[7] == "arm_roll"
 
 
@@ -212,13 +226,13 @@ def test_dvs_release_layout_and_official_split(tmp_path):
 
 
 @pytest.mark.parametrize("name, frames", [("a1_s1_t1", 48), ("a20_s4_t3", 41), ("a8_s1_t3", 67)])
-def test_utd_real_files(name, frames):
-    vol = read_depth_mat(DATA / "utd_mhad" / f"{name}_depth.mat")
+def test_utd_real_files(real, name, frames):
+    vol = read_depth_mat(real / "utd_mhad" / f"{name}_depth.mat")
     assert vol.shape == (frames, 240, 320) and vol.dtype == np.uint16
     assert 0 < vol.max() < 8000 and vol.min() == 0  # millimetres, background zeroed
     import scipy.io
 
-    raw = scipy.io.loadmat(DATA / "utd_mhad" / f"{name}_depth.mat")["d_depth"]
+    raw = scipy.io.loadmat(real / "utd_mhad" / f"{name}_depth.mat")["d_depth"]
     assert raw.shape == (240, 320, frames)  # as stored: (H, W, F)
     assert np.array_equal(vol[3], raw[:, :, 3])
 
@@ -401,3 +415,41 @@ def test_sniff(tmp_path):
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         read_aedat(DATA / "aedat31_thirdparty" / "aedat2_led.aedat")  # no spurious warnings
+
+
+def test_evt3_compact_stream_with_vectors_roundtrip():
+    """A sensor-like stream (time / row words on change, VECT_BASE_X + VECT_12 runs) decodes
+    to the same events, in one buffer or split anywhere (state carried across buffers)."""
+    rng = np.random.default_rng(3)
+    n = 20_000
+    ev = np.zeros(n, EVENT_DTYPE)
+    ev["t"] = np.sort(rng.integers(0, 1000, n)) * 20_000 + 7  # shared times, past 2**24 us
+    ev["y"], ev["p"] = rng.integers(0, 4, n), rng.integers(0, 2, n)  # few rows: vectors form
+    ev["x"] = rng.integers(0, 96, n) + 500
+    ev = np.unique(np.sort(ev, order=["t", "y", "p", "x"]))
+    ev = np.sort(ev, order=["t", "y", "p", "x"])
+    buf = encode_evt3(ev, compact=True)
+    typ = np.frombuffer(buf, "<u2") >> 12
+    assert np.count_nonzero(typ == 0x4) > 100 and len(buf) / 2 < 2 * len(ev)
+    cd, _, idx = Evt3Decoder().decode(buf, with_index=True)
+    assert np.array_equal(cd, ev)
+    assert np.all(np.diff(idx) >= 0) and idx[-1] < len(buf) // 2
+    assert set(typ[idx].tolist()) <= {0x2, 0x4}  # each event points at its ADDR_X / VECT_12 word
+    dec = Evt3Decoder()
+    cuts = [0, 3, 1001, 1002, 7777, len(buf) // 2]
+    parts = [dec.decode(buf[2 * a : 2 * b]) for a, b in zip(cuts, cuts[1:], strict=False)]
+    assert np.array_equal(np.concatenate([p[0] for p in parts]), ev)
+    assert [tuple(e) for e in cd.tolist()] == _ref_evt3(np.frombuffer(buf, "<u2").tolist())[0]
+    with pytest.raises(ValueError, match="no triggers"):
+        encode_evt3(ev, np.zeros(1, [("t", "<i8"), ("p", "u1"), ("id", "u1")]), compact=True)
+
+
+def test_bag_damaged_inside(tmp_path):
+    from snnstudy.data.writers import write_rosbag
+
+    ev = _events(5000)
+    p = write_rosbag(tmp_path / "a.bag", 1, ev, (128, 128), np.zeros((10, 4, 4), np.uint16), np.arange(10) * 33_333)
+    b = p.read_bytes()
+    (tmp_path / "half.bag").write_bytes(b[: len(b) // 2])
+    with pytest.raises(DataFormatError, match=r"half\.bag: cannot (open bag|read messages)"):
+        read_bag(tmp_path / "half.bag")

@@ -3,7 +3,7 @@
     python -m snnstudy.data inspect PATH [--event-topic T] [--depth-topic T]
     python -m snnstudy.data index ROOT --dataset NAME [--set key=value ...]
     python -m snnstudy.data export --format dvs_gesture|utd_mhad|rosbag1|rosbag2 OUT [--set key=value ...]
-    python -m snnstudy.data bench [--events N]
+    python -m snnstudy.data bench [--events N] [--bag BAG] [--files N]
 """
 
 from __future__ import annotations
@@ -98,9 +98,14 @@ def _data_cfg(name: str, root: str | None, sets: list[str]) -> dict:
     return OmegaConf.to_container(cfg, resolve=True)
 
 
-def export(fmt: str, out: Path, sets: list[str], cache_dir: Path, progress: bool = False) -> dict:
+def export(fmt: str, out: Path, sets: list[str], cache_dir: Path, progress: bool = False,
+           debug: str | None = None) -> dict:
     """Write the synthetic dataset in a real layout; returns what was written and the data
-    overrides that train on it through the real readers."""
+    overrides that train on it through the real readers.
+
+    ``debug`` names a conf/debug preset (``smoke``) whose ``data`` keys are applied first, so
+    the export is the very dataset that ``python -m snnstudy +debug=smoke`` trains on.
+    """
     import dataclasses
 
     from omegaconf import OmegaConf
@@ -109,6 +114,11 @@ def export(fmt: str, out: Path, sets: list[str], cache_dir: Path, progress: bool
     from .sources import CONF_DIR
 
     base = OmegaConf.load(CONF_DIR / "data" / "synthetic.yaml")
+    if debug:
+        preset = CONF_DIR / "debug" / f"{debug}.yaml"
+        if not preset.exists():
+            raise ValueError(f"export --debug {debug}: no {preset}")
+        base = OmegaConf.merge(base, OmegaConf.load(preset).get("data") or {})
     base.merge_with_dotlist(list(sets))
     cfg = OmegaConf.to_container(base, resolve=True)
     fields = {f.name for f in dataclasses.fields(synthetic.SyntheticConfig)}
@@ -176,6 +186,10 @@ def export_recordings(fmt: str, out: Path, recs, classes: list[str], test_subjec
     raise SystemExit(f"export: unknown --format {fmt!r} (dvs_gesture, utd_mhad, rosbag1, rosbag2)")
 
 
+def _quote(override: str) -> str:
+    return f"'{override}'" if any(c in override for c in "[],= ") and "=[" in override else override
+
+
 def _concat(recs, gap_us):
     """One continuous recording of several samples, gap_us apart, with their label rows."""
     from .types import EVENT_DTYPE
@@ -198,8 +212,9 @@ def _concat(recs, gap_us):
     return ev, rows, depth, depth_t
 
 
-def bench(n_events: int = 5_000_000, repeats: int = 3) -> dict:
-    """Decode rates of the AEDAT 3.1 reader and the EVT3 decoder on generated streams."""
+def bench(n_events: int = 5_000_000, repeats: int = 3, bag: str | None = None, files: int = 100) -> dict:
+    """Decode rates of the AEDAT 3.1 reader and the EVT3 decoder, and the time to index and
+    load a ``files``-file DVS-Gesture-layout release before and after it is cached."""
     import tempfile
 
     from .readers.aedat import read_aedat31
@@ -212,18 +227,79 @@ def bench(n_events: int = 5_000_000, repeats: int = 3) -> dict:
     ev["x"], ev["y"] = rng.integers(0, 128, n_events), rng.integers(0, 128, n_events)
     ev["p"] = rng.integers(0, 2, n_events)
     ev["t"] = np.cumsum(rng.integers(0, 3, n_events))
-    res = {"events": n_events}
+    res: dict = {"events": n_events}
     with tempfile.TemporaryDirectory() as d:
         p = write_aedat31(Path(d) / "bench.aedat", ev)
         best = min(_timed(lambda: read_aedat31(p, sensor_size=(128, 128))) for _ in range(repeats))
         res["aedat31_Mev_s"] = round(n_events / best / 1e6, 1)
-    big = ev.copy()
+    # EVT3 as a sensor writes it (time and row words on change, vectors where events share a
+    # row block), ~8 events per microsecond at random pixels of a 640x480 sensor
+    big = np.zeros(n_events, EVENT_DTYPE)
     big["x"], big["y"] = rng.integers(0, 640, n_events), rng.integers(0, 480, n_events)
-    buf = encode_evt3(big)
+    big["p"], big["t"] = rng.integers(0, 2, n_events), np.sort(rng.integers(0, n_events // 8, n_events))
+    big = np.sort(big, order=["t", "y", "p", "x"])
+    buf = encode_evt3(big, compact=True)
     best = min(_timed(lambda: Evt3Decoder().decode(buf)) for _ in range(repeats))
     res["evt3_Mev_s"] = round(n_events / best / 1e6, 1)
-    res["evt3_words_per_event"] = len(buf) // 2 / n_events
+    res["evt3_words_per_event"] = round(len(buf) / 2 / n_events, 2)
+    if bag:
+        res.update(_bench_bag(Path(bag), repeats))
+    res.update(_bench_release(files))
     return res
+
+
+def _bench_bag(path: Path, repeats: int) -> dict:
+    """EVT3 decode rate on the packets of a real bag (message by message, state carried)."""
+    from rosbags.highlevel import AnyReader
+
+    from .readers.evt3 import Evt3Decoder
+    from .readers.rosbag import PACKET_TYPES
+
+    with AnyReader([path]) as r:
+        conns = [c for c in r.connections if c.msgtype in PACKET_TYPES]
+        bufs = [np.asarray(r.deserialize(raw, c.msgtype).events, np.uint8) for c, _, raw in r.messages(conns)]
+
+    def run():
+        dec = Evt3Decoder()
+        return sum(len(dec.decode(b)[0]) for b in bufs)
+
+    n = run()
+    best = min(_timed(run) for _ in range(repeats))
+    return {"bag_events": n, "bag_evt3_Mev_s": round(n / best / 1e6, 1),
+            "bag_words_per_event": round(sum(len(b) for b in bufs) / 2 / max(n, 1), 2)}
+
+
+def _bench_release(files: int, events_per_file: int = 100_000, rows: int = 10) -> dict:
+    """Index and load a generated DVS-Gesture-layout release, then load it again from the cache."""
+    import tempfile
+
+    from . import load_dataset
+    from .sources import index
+    from .types import EVENT_DTYPE
+    from .writers import write_aedat31, write_labels_csv
+
+    rng = np.random.default_rng(1)
+    with tempfile.TemporaryDirectory() as d:
+        root = Path(d) / "DvsGesture"
+        root.mkdir()
+        span = 6_000_000
+        for k in range(files):
+            ev = np.zeros(events_per_file, EVENT_DTYPE)
+            ev["x"], ev["y"] = rng.integers(0, 128, events_per_file), rng.integers(0, 128, events_per_file)
+            ev["p"], ev["t"] = rng.integers(0, 2, events_per_file), np.sort(rng.integers(0, span, events_per_file))
+            name = f"user{k // len(LIGHTS) + 1:02d}_{LIGHTS[k % len(LIGHTS)]}"
+            write_aedat31(root / f"{name}.aedat", ev)
+            step = span // rows
+            write_labels_csv(root / f"{name}_labels.csv",
+                             [(1 + i % 11, i * step, (i + 1) * step - 1000) for i in range(rows)])
+        cfg = _data_cfg("dvs_gesture", str(root), [])
+        t_index = _timed(lambda: index(cfg))
+        cache = Path(d) / "cache"
+        first = _timed(lambda: load_dataset(cfg, cache, progress=False))
+        again = min(_timed(lambda: load_dataset(cfg, cache, progress=False)) for _ in range(3))
+    return {"release_files": files, "release_samples": files * rows, "index_s": round(t_index, 3),
+            "first_load_s": round(first, 3), "cached_load_s": round(again, 4),
+            "cached_speedup": round(first / again, 1)}
 
 
 def _timed(fn) -> float:
@@ -247,9 +323,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("out")
     p.add_argument("--format", required=True, choices=["dvs_gesture", "utd_mhad", "rosbag1", "rosbag2"])
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a synthetic key")
+    p.add_argument("--debug", metavar="PRESET", help="apply conf/debug/PRESET.yaml's data keys first (smoke)")
     p.add_argument("--cache-dir", default=os.environ.get("SNNSTUDY_CACHE_DIR", "~/.cache/snnstudy"))
     p = sub.add_parser("bench", help="decode rates in M events/s")
     p.add_argument("--events", type=int, default=5_000_000)
+    p.add_argument("--bag", help="also time EVT3 decoding on this bag's EventPacket messages")
+    p.add_argument("--files", type=int, default=100, help="files in the generated release (index / cache)")
     a = ap.parse_args(argv)
     try:
         if a.cmd == "inspect":
@@ -259,9 +338,11 @@ def main(argv: list[str] | None = None) -> int:
 
             res = index(_data_cfg(a.dataset, a.root, a.set))
         elif a.cmd == "export":
-            res = export(a.format, Path(a.out), a.set, Path(a.cache_dir).expanduser())
+            res = export(a.format, Path(a.out), a.set, Path(a.cache_dir).expanduser(), debug=a.debug)
+            res["train"] = "python -m snnstudy " + ("+debug=" + a.debug + " " if a.debug else "") + " ".join(
+                _quote(o) for o in res["overrides"])
         else:
-            res = bench(a.events)
+            res = bench(a.events, bag=a.bag, files=a.files)
     except (DataFormatError, FileNotFoundError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -24,11 +24,11 @@ from .readers import dvs_gesture, utd
 from .readers.aedat import read_aedat
 from .readers.errors import DataFormatError
 from .readers.rosbag import read_bag
-from .types import Recording
+from .types import EVENT_DTYPE, Recording
 
 log = logging.getLogger(__name__)
 
-CACHE_VERSION = 1
+CACHE_VERSION = 2
 
 
 def _conf_dir() -> Path:
@@ -350,24 +350,48 @@ def cache_key(cfg: Mapping, files: list[Path], samples: list[Sample] = ()) -> st
 
 
 def _save(path: Path, pairs: list[tuple[Sample, Recording]], skipped: list[str]):
+    """One HDF5 file per source: every sample's events in one contiguous dataset (and depth in
+    another when all frames share a shape), so a later load memory-maps them instead of reading."""
     import h5py
 
     tmp = path.with_suffix(".tmp")
+    evs = [rec.events for _, rec in pairs if rec.events is not None]
+    deps = [rec.depth for _, rec in pairs if rec.depth is not None]
     with h5py.File(tmp, "w") as f:
+        f.attrs["version"] = CACHE_VERSION
         f.attrs["skipped"] = json.dumps(skipped)
-        meta = []
-        for i, (smp, rec) in enumerate(pairs):
-            g = f.create_group(str(i))
+        ev_index, dp_index, meta = [0], [0], []
+        for smp, rec in pairs:
             if rec.events is not None:
-                g.create_dataset("events", data=rec.events)
+                ev_index.append(ev_index[-1] + len(rec.events))
             if rec.depth is not None:
-                g.create_dataset("depth", data=rec.depth, compression="lzf")
-                g.create_dataset("depth_t_us", data=rec.depth_t_us)
+                dp_index.append(dp_index[-1] + len(rec.depth))
             meta.append([str(smp.path), smp.label, int(smp.subject), int(smp.trial), smp.split,
                          int(rec.duration_us), [int(v) for v in rec.event_size] if rec.event_size else None,
-                         float(rec.fps) if rec.fps else None])
+                         float(rec.fps) if rec.fps else None, rec.events is not None, rec.depth is not None])
         f.attrs["meta"] = json.dumps(meta)
+        # contiguous (no chunks, no filters): memory-mappable at the dataset's file offset
+        f.create_dataset("events", data=np.concatenate(evs) if evs else np.zeros(0, EVENT_DTYPE))
+        f.create_dataset("event_index", data=np.array(ev_index, np.int64))
+        if deps:
+            if len({d.shape[1:] for d in deps}) == 1:
+                f.create_dataset("depth", data=np.concatenate(deps))
+            else:  # frames of different sizes within one source: one dataset per sample
+                g = f.create_group("depth_parts")
+                for i, d in enumerate(deps):
+                    g.create_dataset(str(i), data=d)
+            f.create_dataset("depth_t_us", data=np.concatenate(
+                [rec.depth_t_us for _, rec in pairs if rec.depth is not None]).astype(np.int64))
+        f.create_dataset("depth_index", data=np.array(dp_index, np.int64))
     tmp.replace(path)
+
+
+def _mapped(path: Path, ds) -> np.ndarray:
+    """A copy-on-write memory map of a contiguous HDF5 dataset (read into memory otherwise)."""
+    offset = ds.id.get_offset()
+    if offset is None or ds.size == 0 or ds.chunks is not None or ds.compression is not None:
+        return ds[()]
+    return np.memmap(path, dtype=ds.dtype, mode="c", offset=offset, shape=ds.shape)
 
 
 def _load(path: Path) -> tuple[list[tuple[Sample, Recording]], list[str]]:
@@ -375,15 +399,28 @@ def _load(path: Path) -> tuple[list[tuple[Sample, Recording]], list[str]]:
 
     out = []
     with h5py.File(path, "r") as f:
+        if int(f.attrs.get("version", 0)) != CACHE_VERSION:
+            raise ValueError(f"cache version {f.attrs.get('version')} != {CACHE_VERSION}")
         meta = json.loads(f.attrs["meta"])
         skipped = json.loads(f.attrs["skipped"])
-        for i, (p, label, subj, trial, split, dur, size, fps) in enumerate(meta):
-            g = f[str(i)]
-            ev = g["events"][:] if "events" in g else None
-            depth = g["depth"][:] if "depth" in g else None
-            dt = g["depth_t_us"][:] if "depth_t_us" in g else None
+        events, ev_index = _mapped(path, f["events"]), f["event_index"][()]
+        dp_index = f["depth_index"][()]
+        depth = _mapped(path, f["depth"]) if "depth" in f else None
+        parts = f.get("depth_parts")
+        depth_t = f["depth_t_us"][()] if "depth_t_us" in f else None
+        ei = di = 0
+        for p, label, subj, trial, split, dur, size, fps, has_ev, has_dp in meta:
+            ev = dt = dp = None
+            if has_ev:
+                ev = events[ev_index[ei] : ev_index[ei + 1]]
+                ei += 1
+            if has_dp:
+                a, b = dp_index[di], dp_index[di + 1]
+                dp = depth[a:b] if depth is not None else parts[str(di)][()]
+                dt = depth_t[a:b]
+                di += 1
             rec = Recording(0, subj, trial, dur, events=ev, event_size=tuple(size) if size else None,
-                            depth=depth, depth_t_us=dt, fps=fps)
+                            depth=dp, depth_t_us=dt, fps=fps)
             out.append((Sample(Path(p), label, subj, trial, split), rec))
     return out, skipped
 
@@ -445,8 +482,15 @@ def load_split(cfg: Mapping, cache_dir: Path | None, progress: bool = False):
             continue
         rec.label = names.index(label)
         (test if smp.split == "test" else train).append(rec)
+    # one canonical order (subject, class, trial), the embedded dataset's, whatever the file order
+    train.sort(key=_order)
+    test.sort(key=_order)
     return Split(train=train, test=test, classes=list(names), modalities=_modalities(cfg, train + test),
                  skipped=skipped)
+
+
+def _order(rec: Recording) -> tuple[int, int, int]:
+    return rec.subject, rec.label, rec.trial
 
 
 def _modalities(cfg, recs) -> tuple[str, ...]:

@@ -24,147 +24,172 @@ ADDR_Y, ADDR_X, VECT_BASE_X, VECT_12, VECT_8, TIME_LOW, TIME_HIGH, EXT_TRIGGER =
 _BITS = np.arange(12, dtype=np.uint16)
 
 
+def _cumsum(mask: np.ndarray) -> np.ndarray:
+    """Inclusive running count of a boolean mask as int32.
+
+    numpy's accumulate is a scalar loop (~2.5 ns a word); torch's CPU cumsum is several times
+    faster, so long masks use it when torch is importable (it is a dependency of the package).
+    """
+    if len(mask) >= _TORCH_MIN:
+        torch = _torch()
+        if torch is not None:
+            return torch.cumsum(torch.from_numpy(mask.view(np.uint8)), 0, dtype=torch.int32).numpy()
+    return np.cumsum(mask, dtype=np.int32)
+
+
+_TORCH_MIN = 4096
+_TORCH: list = []
+
+
+def _torch():
+    if not _TORCH:
+        try:
+            import torch
+        except ImportError:  # pragma: no cover - torch is a dependency
+            torch = None
+        _TORCH.append(torch)
+    return _TORCH[0]
+
+
 class Evt3Decoder:
     """Decodes consecutive EVT3 buffers; state (row, time, base column) persists between calls.
 
     Events before the first TIME_HIGH of the stream have no defined time and are dropped, as
-    are events before the first ADDR_Y (no defined row). The 24-bit clock is unwrapped: a
-    TIME_HIGH that goes backwards counts one rollover of 2**24 us.
+    are events before the first ADDR_Y (no defined row). A TIME_HIGH starts a new time with low
+    bits 0 until the next TIME_LOW. The 24-bit clock is unwrapped: a TIME_HIGH that goes
+    backwards counts one rollover of 2**24 us.
     """
 
+    CHUNK = 1 << 15  # words per vectorised step: temporaries stay in cache, torch cumsum stays serial
+    _UNKNOWN = -(1 << 50)  # time base before the first TIME_HIGH (any time built on it is < 0)
+
     def __init__(self):
-        self.y = -1
+        self.y = -1  # current row, -1 before the first ADDR_Y
         self.base_x = 0
         self.vpol = 0
         self.high = -1  # last TIME_HIGH payload, -1 before the first
-        self.low = 0
-        self.epoch = 0
-        self.words = 0
-        self._ar = np.zeros(0, np.int32)
+        self.epoch = 0  # 2**24 us rollovers seen
+        self.hbase = self._UNKNOWN  # (epoch << 24) | (high << 12)
+        self.t = self._UNKNOWN  # current full time
+        self.words = 0  # words decoded so far (the stream position of the next word)
 
-    CHUNK = 1 << 18  # words per vectorised step: keeps temporaries in cache
+    def decode(self, buf, with_index: bool = False):
+        """CD events (EVENT_DTYPE, t in sensor microseconds) and external triggers of one buffer.
 
-    def decode(self, buf) -> tuple[np.ndarray, np.ndarray]:
-        """CD events (EVENT_DTYPE, t in sensor microseconds) and external triggers of one buffer."""
-        b = np.asarray(buf, np.uint8) if not isinstance(buf, bytes | bytearray | memoryview) else buf
+        ``with_index`` also returns each CD event's word position in the whole stream.
+        """
+        b = buf if isinstance(buf, bytes | bytearray | memoryview) else np.ascontiguousarray(buf, np.uint8)
         w = np.frombuffer(b, "<u2", len(b) // 2)
-        self.words += len(w)
-        if len(w) <= self.CHUNK:
-            return self._decode(w)
-        parts = [self._decode(w[i : i + self.CHUNK]) for i in range(0, len(w), self.CHUNK)]
-        return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
+        parts = [self._decode(w[i : i + self.CHUNK]) for i in range(0, len(w), self.CHUNK)] or [self._decode(w)]
+        if len(parts) == 1:
+            ev, trig, idx = parts[0]
+        else:
+            ev, trig, idx = (np.concatenate([p[k] for p in parts]) for k in range(3))
+        return (ev, trig, idx) if with_index else (ev, trig)
 
-    def _decode(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _decode(self, w: np.ndarray):
         n = len(w)
+        at = self.words
+        self.words += n
         if n == 0:
-            return np.zeros(0, EVENT_DTYPE), np.zeros(0, TRIGGER_DTYPE)
-        if len(self._ar) < n:
-            self._ar = np.arange(n, dtype=np.int32)
-        ar = self._ar[:n]
+            return np.zeros(0, EVENT_DTYPE), np.zeros(0, TRIGGER_DTYPE), np.zeros(0, np.int64)
         typ = w >> 12
-        pay = (w & 0xFFF).astype(np.int32)
-
-        def last(mask):  # index of the last word of a kind at or before each word, -1 if none
-            return np.maximum.accumulate(np.where(mask, ar, -1))
-
-        # Forward-filled state via ranks: rank[i] = how many state words of a kind are at or
-        # before word i, so state at i is values[rank[i]] with values[0] the carried state.
-        is_high = typ == TIME_HIGH
-        is_low = typ == TIME_LOW
+        # --- time: a full time for every TIME_LOW / TIME_HIGH word, then ranked onto events
+        is_t = (typ == TIME_LOW) | (typ == TIME_HIGH)
+        tw = w[np.flatnonzero(is_t)]
+        th = tw >= (TIME_HIGH << 12)  # the time words are 0x6... or 0x8...
+        tp = (tw & 0xFFF).astype(np.int64)
+        hpos = np.flatnonzero(th)
+        highs = tp[hpos]
+        hbase = np.empty(len(highs) + 1, np.int64)
+        hbase[0] = self.hbase
+        if len(highs):
+            prev = np.empty_like(highs)
+            prev[0], prev[1:] = self.high, highs[:-1]
+            epochs = self.epoch + np.cumsum((highs < prev) & (prev >= 0))
+            hbase[1:] = (epochs << 24) | (highs << 12)
+            self.high, self.epoch, self.hbase = int(highs[-1]), int(epochs[-1]), int(hbase[-1])
+        tv = np.empty(len(tw) + 1, np.int64)  # tv[r]: time after the r-th time word (0: carried)
+        tv[0] = self.t
+        tv[1:] = hbase[_cumsum(th)] + tp  # a TIME_LOW adds its low bits to the last TIME_HIGH
+        tv[1 + hpos] = hbase[1:]  # a TIME_HIGH itself: low bits 0
+        self.t = int(tv[-1])
+        rt = _cumsum(is_t)
+        # --- row
         is_y = typ == ADDR_Y
-        hpos, lpos, ypos = np.flatnonzero(is_high), np.flatnonzero(is_low), np.flatnonzero(is_y)
-        rh = np.cumsum(is_high, dtype=np.int32)
-        rl = np.cumsum(is_low, dtype=np.int32)
-        ry = np.cumsum(is_y, dtype=np.int32)
-        highs = pay[hpos].astype(np.int64)
-        prev = np.concatenate([[self.high], highs[:-1]])
-        epochs = self.epoch + np.cumsum((highs < prev) & (prev >= 0))
-        # time base after each TIME_HIGH (index 0: carried), and the low bits of each TIME_LOW
-        hbase = np.concatenate([[(self.epoch << 24) | (max(self.high, 0) << 12)], (epochs << 24) | (highs << 12)])
-        hknown = np.concatenate([[self.high >= 0], np.ones(len(hpos), bool)])
-        hposx = np.concatenate([[-1], hpos])
-        lows = np.concatenate([[self.low], pay[lpos]])
-        lposx = np.concatenate([[-1], lpos])
-        yvals = np.concatenate([[self.y], pay[ypos] & 0x7FF])
-
-        def time_at(i):
-            h, lo = rh[i], rl[i]
-            # the low bits count only if that TIME_LOW follows the governing TIME_HIGH
-            low = np.where(lposx[lo] > hposx[h], lows[lo], np.where(h > 0, 0, lows[lo]))
-            return hbase[h] + low, hknown[h]
-
-        def y_at(i):
-            return yvals[ry[i]]
-
-        is_base = typ == VECT_BASE_X
-        is_x = typ == ADDR_X
-        is_v = (typ == VECT_12) | (typ == VECT_8)
-        ib = last(is_base) if is_v.any() else None
+        yv = np.empty(np.count_nonzero(is_y) + 1, np.int32)
+        yv[0] = self.y
+        yv[1:] = w[np.flatnonzero(is_y)] & 0x7FF
+        self.y = int(yv[-1])
+        ry = _cumsum(is_y)
 
         # --- single CD events (ADDR_X), the bulk of most streams
-        xi = np.flatnonzero(is_x)
-        tx, okx = time_at(xi)
-        yx = y_at(xi)
-        okx &= yx >= 0
-        parts = []
-        px = pay[xi]
-        parts.append((xi[okx], px[okx] & 0x7FF, yx[okx], tx[okx], px[okx] >> 11))
+        xi = np.flatnonzero(typ == ADDR_X)
+        tx, yx, wx = tv[rt[xi]], yv[ry[xi]], w[xi]
+        ok = (tx >= 0) & (yx >= 0)
+        if not ok.all():
+            xi, tx, yx, wx = xi[ok], tx[ok], yx[ok], wx[ok]
         # --- vector events: 12 / 8 bit masks from a running base column
-        if ib is not None:
-            inc = np.where(typ == VECT_12, 12, np.where(typ == VECT_8, 8, 0)).astype(np.int32)
+        is_bv = (typ >= VECT_BASE_X) & (typ <= VECT_8)
+        if is_bv.any():
+            bv = np.flatnonzero(is_bv)
+            st, wb = typ[bv], w[bv]
+            isb = st == VECT_BASE_X
+            inc = np.where(st == VECT_12, 12, np.where(st == VECT_8, 8, 0))
             cum = np.cumsum(inc)
-            vi = np.flatnonzero(is_v)
-            bi = ib[vi]
-            bic = np.maximum(bi, 0)
-            col0 = np.where(bi >= 0, (pay[bic] & 0x7FF) + (cum[vi] - inc[vi]) - cum[bic],
-                            self.base_x + cum[vi] - inc[vi])
-            vp = np.where(bi >= 0, pay[bic] >> 11, self.vpol)
-            tv, okv = time_at(vi)
-            yv = y_at(vi)
-            okv &= yv >= 0
-            mask = np.where(typ[vi] == VECT_12, pay[vi], pay[vi] & 0xFF)
-            mask[~okv] = 0
+            seg = np.cumsum(isb)  # 0: the base carried from the previous buffer
+            segbase = np.concatenate(([self.base_x], wb[isb] & 0x7FF)).astype(np.int64)
+            segpol = np.concatenate(([self.vpol], (wb[isb] >> 11) & 1)).astype(np.uint8)
+            segcum = np.concatenate(([0], cum[isb]))
+            col0 = segbase[seg] + (cum - inc) - segcum[seg]
+            last = seg[-1]
+            self.base_x = int(segbase[last] + cum[-1] - segcum[last])
+            self.vpol = int(segpol[last])
+            vm = ~isb
+            vi, col0, vpol = bv[vm], col0[vm], segpol[seg[vm]]
+            tv_, yv_ = tv[rt[vi]], yv[ry[vi]]
+            mask = np.where(st[vm] == VECT_12, wb[vm] & 0xFFF, wb[vm] & 0xFF)
+            mask[(tv_ < 0) | (yv_ < 0)] = 0
             rows, bits = np.nonzero((mask[:, None] >> _BITS) & 1)
-            parts.append((vi[rows], col0[rows] + bits, yv[rows], tv[rows], vp[rows]))
-            last_b = ib[-1]
-            if last_b >= 0:
-                self.base_x = int((pay[last_b] & 0x7FF) + cum[-1] - cum[last_b])
-                self.vpol = int(pay[last_b] >> 11)
-            else:
-                self.base_x = int(self.base_x + cum[-1])
-        elif is_base.any():
-            lb = int(np.flatnonzero(is_base)[-1])
-            self.base_x, self.vpol = int(pay[lb] & 0x7FF), int(pay[lb] >> 11)
-
-        if len(parts) == 1:
-            _, xs, ys, ts, ps = parts[0]
+            vwi = vi[rows]
+            nx, nv = len(xi), len(vwi)
+            px = np.arange(nx) + np.searchsorted(vwi, xi)  # merge in stream order
+            pv = np.arange(nv) + np.searchsorted(xi, vwi)
+            ev = np.empty(nx + nv, EVENT_DTYPE)
+            for name, a, b, dt in (("x", wx & 0x7FF, col0[rows] + bits, np.uint16), ("y", yx, yv_[rows], np.uint16),
+                                   ("t", tx, tv_[rows], np.int64), ("p", (wx >> 11) & 1, vpol[rows], np.uint8)):
+                col = np.empty(nx + nv, dt)  # scatter into a plain array, then one strided copy
+                col[px], col[pv] = a, b
+                ev[name] = col
+            idx = np.empty(nx + nv, np.int64)
+            idx[px], idx[pv] = xi, vwi
         else:
-            order = np.argsort(np.concatenate([p[0] for p in parts]), kind="stable")
-            xs, ys, ts, ps = (np.concatenate([p[k] for p in parts])[order] for k in range(1, 5))
-        ev = np.empty(len(xs), EVENT_DTYPE)
-        ev["x"], ev["y"], ev["t"], ev["p"] = xs, ys, ts, ps
-
+            ev = np.empty(len(xi), EVENT_DTYPE)
+            ev["x"], ev["y"], ev["t"], ev["p"] = wx & 0x7FF, yx, tx, (wx >> 11) & 1
+            idx = xi.astype(np.int64)
+        idx += at
+        # --- external triggers
         ti = np.flatnonzero(typ == EXT_TRIGGER)
-        tt, okt = time_at(ti)
-        ti, tt = ti[okt], tt[okt]
-        trig = np.empty(len(ti), TRIGGER_DTYPE)
-        trig["t"], trig["p"], trig["id"] = tt, pay[ti] & 1, pay[ti] >> 8
-
-        # --- carry state to the next buffer
-        end = np.array([n - 1])
-        self.y = int(y_at(end)[0])
-        t_end, _ = time_at(end)
-        if len(highs):
-            self.high, self.epoch = int(highs[-1]), int(epochs[-1])
-        self.low = int(t_end[0] & 0xFFF)  # carried low bits (0 right after a TIME_HIGH)
-        return ev, trig
+        tt, wt = tv[rt[ti]], w[ti]
+        okt = tt >= 0
+        trig = np.empty(np.count_nonzero(okt), TRIGGER_DTYPE)
+        trig["t"], trig["p"], trig["id"] = tt[okt], wt[okt] & 1, (wt[okt] >> 8) & 0xF
+        return ev, trig, idx
 
 
-def encode_evt3(events: np.ndarray, triggers: np.ndarray | None = None) -> bytes:
-    """A plain EVT3 stream (TIME_HIGH/TIME_LOW/ADDR_Y/ADDR_X words) for tests and benchmarks.
+def encode_evt3(events: np.ndarray, triggers: np.ndarray | None = None, compact: bool = False) -> bytes:
+    """An EVT3 stream of ``events`` (sorted by time), for tests, exports and benchmarks.
 
-    Events must be sorted by time. Vector words are not produced; the decoder handles them.
+    The plain form writes TIME_HIGH, TIME_LOW, ADDR_Y, ADDR_X for every event (and merges
+    ``triggers`` in by time). ``compact`` writes what a sensor does: time and row words only
+    when they change, and VECT_BASE_X + VECT_12 words for runs of events that share time, row
+    and polarity within one 12-column block (so the stream must be sorted by (t, y, p, x) for
+    vectors to form).
     """
+    if compact:
+        if triggers is not None and len(triggers):
+            raise ValueError("encode_evt3: compact streams carry no triggers")
+        return _encode_compact(events)
     t = events["t"].astype(np.int64)
     n = len(events)
     hi, lo = (t >> 12) & 0xFFF, t & 0xFFF
@@ -185,4 +210,49 @@ def encode_evt3(events: np.ndarray, triggers: np.ndarray | None = None) -> bytes
         order = np.argsort(keys, kind="stable")
         groups = [words[i] if i < n else tw[i - n] for i in order]
         out = np.concatenate(groups) if groups else out
+    return out.astype("<u2").tobytes()
+
+
+def _encode_compact(events: np.ndarray) -> bytes:
+    n = len(events)
+    if n == 0:
+        return b""
+    t = events["t"].astype(np.int64)
+    x, y, p = (events[k].astype(np.int64) for k in ("x", "y", "p"))
+    blk = x // 12
+    # a group: consecutive events with equal (t, y, p, x // 12) and increasing x
+    new = np.ones(n, bool)
+    new[1:] = (t[1:] != t[:-1]) | (y[1:] != y[:-1]) | (p[1:] != p[:-1]) | (blk[1:] != blk[:-1]) | (x[1:] <= x[:-1])
+    g = np.flatnonzero(new)
+    size = np.diff(np.r_[g, n])
+    gt, gy, gp, gx = t[g], y[g], p[g], x[g]
+    first = np.zeros(len(g), bool)
+    first[0] = True
+    new_high = first.copy()
+    new_high[1:] = (gt[1:] >> 12) != (gt[:-1] >> 12)
+    new_low = first.copy()
+    new_low[1:] = gt[1:] != gt[:-1]
+    new_low |= new_high & ((gt & 0xFFF) != 0)
+    new_y = first.copy()
+    new_y[1:] = gy[1:] != gy[:-1]
+    vec = size > 1
+    nw = new_high.astype(np.int64) + new_low + new_y + 1 + vec
+    start = np.r_[0, np.cumsum(nw)[:-1]]
+    out = np.empty(int(nw.sum()), np.uint16)
+    pos = start.copy()
+    for flag, word in (
+        (new_high, (TIME_HIGH << 12) | ((gt >> 12) & 0xFFF)),
+        (new_low, (TIME_LOW << 12) | (gt & 0xFFF)),
+        (new_y, (ADDR_Y << 12) | (gy & 0x7FF)),
+    ):
+        out[pos[flag]] = word[flag]
+        pos += flag
+    single = ~vec
+    out[pos[single]] = ((ADDR_X << 12) | (gp << 11) | gx)[single]
+    base = blk[g] * 12
+    out[pos[vec]] = ((VECT_BASE_X << 12) | (gp << 11) | base)[vec]
+    member = np.repeat(np.arange(len(g)), size)
+    mask = np.zeros(len(g), np.int64)
+    np.bitwise_or.at(mask, member, 1 << (x - base[member]))
+    out[pos[vec] + 1] = ((VECT_12 << 12) | mask)[vec]
     return out.astype("<u2").tobytes()

@@ -241,7 +241,12 @@ def read_bag(
         for mod, topic in (("event", out.event_topic), ("depth", out.depth_topic)):
             if mod in need and topic is None:
                 raise DataFormatError(path, f"no {mod} topic found (topics: {topics})")
-        ev_ns, trig_ns, depth_ns = _read_streams(reader, path, out)
+        try:
+            ev_ns, trig_ns, depth_ns = _read_streams(reader, path, out)
+        except DataFormatError:
+            raise
+        except Exception as exc:  # a damaged chunk or message deep inside the bag
+            raise DataFormatError(path, f"cannot read messages: {type(exc).__name__}: {exc}") from exc
     finally:
         reader.close()
     firsts = [a[0] for a in (ev_ns, trig_ns, depth_ns) if a is not None and len(a)]
@@ -309,8 +314,8 @@ def _read_streams(reader, path, out: BagData):
         words = np.concatenate(evt3_bufs)
         # State carries across messages, so one pass over the concatenated stream equals
         # message-by-message decoding.
-        cd, trig = decoder.decode(words)
-        offset = _sensor_offset_evt3(words, evt3_words, evt3_stamps)
+        cd, trig, idx = decoder.decode(words, with_index=True)
+        offset = _sensor_offset_evt3(cd, idx, evt3_words, evt3_stamps)
         out.events, out.triggers = cd, trig
         ev_ns = cd["t"] * 1000 + offset
         trig_ns = trig["t"] * 1000 + offset
@@ -340,23 +345,20 @@ def _read_streams(reader, path, out: BagData):
     return ev_ns, trig_ns, depth_ns
 
 
-def _sensor_offset_evt3(words: np.ndarray, counts: list[int], stamps: list[int]) -> int:
-    """ROS ns minus sensor ns, from the header stamp and the last clock word of each packet.
+def _sensor_offset_evt3(cd: np.ndarray, idx: np.ndarray, counts: list[int], stamps: list[int]) -> int:
+    """ROS ns minus sensor ns, from the header stamp and the last CD event of each packet.
 
     Drivers stamp a packet when it is handed over, i.e. after its last event; the median over
-    packets removes jitter.
+    packets removes jitter. ``idx`` is each event's word position in the concatenated stream.
     """
-    w = np.frombuffer(words, "<u2")
-    dec = Evt3Decoder()
-    ends = np.cumsum(counts)
-    start = 0
-    diffs = []
-    for end, st in zip(ends, stamps, strict=True):
-        cd, _ = dec.decode(w[start:end].view(np.uint8))
-        start = end
-        if len(cd):
-            diffs.append(st - int(cd["t"][-1]) * 1000)
-    return int(np.median(diffs)) if diffs else 0
+    ends = np.cumsum(np.asarray(counts, np.int64))
+    starts = ends - np.asarray(counts, np.int64)
+    last = np.searchsorted(idx, ends, side="left") - 1  # last event before each packet's end
+    has = (last >= 0) & (idx[np.maximum(last, 0)] >= starts) if len(idx) else np.zeros(len(ends), bool)
+    if not has.any():
+        return 0
+    diffs = np.asarray(stamps, np.int64)[has] - cd["t"][last[has]] * 1000
+    return int(np.median(diffs))
 
 
 def _image_mm(path, msg) -> np.ndarray:
