@@ -147,7 +147,7 @@ def _build(mode: str, device: str):
     from snnstudy.model import SCNN, CubaParams
 
     torch.manual_seed(0)
-    params = CubaParams(mode="exact" if mode == "exact" else "float")
+    params = CubaParams(mode="float" if mode == "float" else "exact")  # event runs exact numerics
     return SCNN(IN_SHAPE, N_CLASSES, PAPER_TOPOLOGY, params, dropout=0.1, norm=True).to(device)
 
 

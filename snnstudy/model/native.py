@@ -27,6 +27,8 @@ _SOURCE = r"""
 #include <math.h>
 #include <stdlib.h>
 #include <string.h>
+#include <omp.h>
+#include <sched.h>
 
 /* ---- dense-path recurrences, time-major (N, T, M) ------------------------------------- */
 #define DEFINE_FLOAT_KERNELS(T_, SUF)                                                          \
@@ -129,100 +131,290 @@ DEFINE_FLOAT_KERNELS(float, f32)
 DEFINE_FLOAT_KERNELS(double, f64)
 
 /* ---- event-driven exact-mode network ---------------------------------------------------- */
+/* Integer lava-exact CUBA numerics (int32 states in 1/4096, lava's own width). Only active
+   inputs touch their fan-out (scatter of weight rows); every neuron of a layer is updated each
+   step. All blocks emit with lava's 1-step delay, so within one step the layers are independent:
+   layer l at step t reads layer l-1's spike list of step t-1, kept in a ring of `ring` slots
+   indexed by the global step. States and rings persist across calls (streaming); the caller
+   zeroes them to reset.
+   Batch >= threads: samples run in parallel. Fewer samples than threads: the layers are split
+   into contiguous stages, one thread each, pipelined through the rings (a stage waits only when
+   its input is not produced yet or its output ring is full: no per-step barrier). */
+#if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__) && defined(__linux__)
+#define SNN_CLONES __attribute__((target_clones("avx512f", "avx2", "default")))
+#else
+#define SNN_CLONES
+#endif
+
 typedef struct {
     int64_t type;                    /* 0 pool, 1 conv, 2 dense */
     int64_t in_c, in_h, in_w, out_c, out_h, out_w, k, pad;
     int64_t keep_c, keep_v, theta;   /* integer decays kept (4096 - D), threshold in 1/4096 */
-    const int32_t* w;                /* pool: w[0]; conv: [in_c][k][k][out_c]; dense: [in][out] */
-    const int64_t* bias;             /* [out_c] subtracted from U (1/4096 units) or NULL */
+    int64_t stage;                   /* pipeline stage (thread) when batch < threads */
+    int64_t in_cf;                   /* input ids are channel-first (c*H*W + pix), else pix*C + c */
+    int64_t ring;                    /* slots of the spike-list ring (>= 2) */
+    const int32_t* w;                /* pool: w[0]; conv: [in_c][k][k][out_c]; dense: [in][out] (1/32) */
+    const int32_t* map;              /* input id -> pool: output neuron or -1; conv: (ci, y, x) */
+    const int32_t* bias;             /* [n] subtracted from U (1/4096 units), per neuron */
     int32_t* acc;                    /* [B][n] synaptic input, 1/32 units, channel-last */
-    int64_t* u; int64_t* v;          /* [B][n] states (post-reset v) */
-    int32_t* spk; int64_t* nspk;     /* [B][n] last step's spike list (the 1-step delay) */
+    int32_t* u; int32_t* v;          /* [B][n] states (v post-reset) */
+    int32_t* spk;                    /* [B][ring][n] spike lists by step */
+    int64_t* nspk;                   /* [B][ring] */
     int64_t* count;                  /* [B] spikes emitted by this layer */
 } layer_t;
 
-static void scatter(const layer_t* L, int32_t* acc, const int32_t* idx, const int32_t* cnt, int64_t ne) {
-    const int64_t oc = L->out_c, k = L->k;
+static inline void add_row(int32_t* restrict a, const int32_t* restrict w, int64_t n, int32_t c) {
+    /* fixed widths let the compiler emit straight vector code for the usual channel counts */
+    if (c == 1) {
+        switch (n) {
+        case 8: for (int o = 0; o < 8; ++o) a[o] += w[o]; return;
+        case 16: for (int o = 0; o < 16; ++o) a[o] += w[o]; return;
+        case 32: for (int o = 0; o < 32; ++o) a[o] += w[o]; return;
+        case 64: for (int o = 0; o < 64; ++o) a[o] += w[o]; return;
+        default: for (int64_t o = 0; o < n; ++o) a[o] += w[o]; return;
+        }
+    }
+    for (int64_t o = 0; o < n; ++o) a[o] += c * w[o];
+}
+
+SNN_CLONES static void scatter(const layer_t* L, int32_t* restrict acc, const int32_t* idx, const uint8_t* cnt, int64_t ne) {
+    const int64_t oc = L->out_c, k = L->k, pad = L->pad, oh = L->out_h, ow = L->out_w;
+    const int32_t* map = L->map;
+    if (L->type == 2) {
+        for (int64_t j = 0; j < ne; ++j) add_row(acc, L->w + (int64_t)idx[j] * oc, oc, cnt ? (int32_t)cnt[j] : 1);
+        return;
+    }
+    if (L->type == 0) {
+        const int32_t w0 = L->w[0];
+        for (int64_t j = 0; j < ne; ++j) {
+            const int32_t o = map[idx[j]];
+            if (o >= 0) acc[o] += (cnt ? (int32_t)cnt[j] : 1) * w0;
+        }
+        return;
+    }
     for (int64_t j = 0; j < ne; ++j) {
-        const int64_t id = idx[j];
-        const int32_t c = cnt ? cnt[j] : 1;
-        if (L->type == 2) {
-            const int32_t* wp = L->w + id * oc;
-            for (int64_t o = 0; o < oc; ++o) acc[o] += c * wp[o];
-        } else if (L->type == 0) {
-            const int64_t ci = id % L->in_c, pix = id / L->in_c;
-            const int64_t y = pix / L->in_w, x = pix % L->in_w, oy = y / k, ox = x / k;
-            if (oy < L->out_h && ox < L->out_w) acc[(oy * L->out_w + ox) * oc + ci] += c * L->w[0];
-        } else {
-            const int64_t ci = id % L->in_c, pix = id / L->in_c;
-            const int64_t y = pix / L->in_w, x = pix % L->in_w;
-            for (int64_t ky = 0; ky < k; ++ky) {
-                const int64_t oy = y + L->pad - ky;
-                if (oy < 0 || oy >= L->out_h) continue;
-                for (int64_t kx = 0; kx < k; ++kx) {
-                    const int64_t ox = x + L->pad - kx;
-                    if (ox < 0 || ox >= L->out_w) continue;
-                    const int32_t* wp = L->w + ((ci * k + ky) * k + kx) * oc;
-                    int32_t* ap = acc + (oy * L->out_w + ox) * oc;
-                    for (int64_t o = 0; o < oc; ++o) ap[o] += c * wp[o];
-                }
-            }
+        const int32_t* m = map + 3 * (int64_t)idx[j];
+        const int64_t ci = m[0], y = m[1], x = m[2];
+        const int32_t c = cnt ? (int32_t)cnt[j] : 1;
+        /* taps with 0 <= y + pad - ky < oh, 0 <= x + pad - kx < ow */
+        const int64_t ky0 = y + pad - oh + 1 > 0 ? y + pad - oh + 1 : 0, ky1 = y + pad < k - 1 ? y + pad : k - 1;
+        const int64_t kx0 = x + pad - ow + 1 > 0 ? x + pad - ow + 1 : 0, kx1 = x + pad < k - 1 ? x + pad : k - 1;
+        for (int64_t ky = ky0; ky <= ky1; ++ky) {
+            int32_t* arow = acc + ((y + pad - ky) * ow + (x + pad)) * oc;
+            const int32_t* wrow = L->w + (ci * k + ky) * k * oc;
+            for (int64_t kx = kx0; kx <= kx1; ++kx) add_row(arow - kx * oc, wrow + kx * oc, oc, c);
         }
     }
 }
 
-static int64_t update(const layer_t* L, int32_t* acc, int64_t* u, int64_t* v, int32_t* spk) {
-    const int64_t oc = L->out_c, n = L->out_h * L->out_w * oc;
+/* rstz(x * keep) == trunc(x * (keep / 4096)) computed in double: the product is exact (< 2^53),
+   so this is bit-identical to the integer shift and vectorizes. */
+static inline void update_span(const int32_t* restrict bias, int32_t* restrict acc, int32_t* restrict u,
+                               int32_t* restrict v, uint8_t* restrict fire, int64_t m, double kc, double kv,
+                               int32_t th, int with_current) {
+    if (with_current) {
+        for (int64_t i = 0; i < m; ++i) {
+            const int32_t U = acc[i] * 128 + (int32_t)((double)u[i] * kc);
+            acc[i] = 0;
+            u[i] = U;
+            const int32_t V = U - bias[i] + (int32_t)((double)v[i] * kv);
+            const int32_t s = V > th;
+            v[i] = s ? 0 : V;
+            fire[i] = (uint8_t)s;
+        }
+    } else {  /* current_decay 1: no current memory */
+        for (int64_t i = 0; i < m; ++i) {
+            const int32_t V = acc[i] * 128 - bias[i] + (int32_t)((double)v[i] * kv);
+            acc[i] = 0;
+            const int32_t s = V > th;
+            v[i] = s ? 0 : V;
+            fire[i] = (uint8_t)s;
+        }
+    }
+}
+
+/* rstz(x * keep) == trunc(x * (keep / 4096)) computed in double: the product is exact (< 2^53),
+   so this is bit-identical to the integer shift and vectorizes. Neurons go in blocks of 64: a
+   vector pass, then the block's 0/1 fire bytes packed into a 64-bit mask and listed by ctz. */
+SNN_CLONES static int64_t update(const layer_t* L, int32_t* restrict acc, int32_t* restrict u, int32_t* restrict v,
+                                 int32_t* restrict spk, uint8_t* restrict fire_unused) {
+    (void)fire_unused;
+    const int64_t n = L->out_h * L->out_w * L->out_c;
+    const double kc = (double)L->keep_c / 4096.0, kv = (double)L->keep_v / 4096.0;
+    const int32_t th = (int32_t)L->theta;
+    const int with_current = L->keep_c != 0;
+    uint8_t fire[64];
     int64_t ns = 0;
-    for (int64_t i = 0; i < n; ++i) {
-        int64_t U = (int64_t)acc[i] * 128;
-        acc[i] = 0;
-        if (L->keep_c) U += (u[i] * L->keep_c) / 4096;
-        u[i] = U;
-        if (L->bias) U -= L->bias[i % oc];
-        int64_t V = U;
-        if (L->keep_v) V += (v[i] * L->keep_v) / 4096;
-        if (V > L->theta) { spk[ns++] = (int32_t)i; V = 0; }
-        v[i] = V;
+    for (int64_t i0 = 0; i0 < n; i0 += 64) {
+        const int64_t m = n - i0 < 64 ? n - i0 : 64;
+        update_span(L->bias + i0, acc + i0, u + i0, v + i0, fire, m, kc, kv, th, with_current);
+        if (m < 64) memset(fire + m, 0, 64 - m);
+        uint64_t mask = 0;
+        for (int j = 0; j < 8; ++j) {
+            uint64_t word; memcpy(&word, fire + 8 * j, 8);
+            mask |= ((word * 0x0102040810204080ULL) >> 56) << (8 * j);
+        }
+        while (mask) { spk[ns++] = (int32_t)(i0 + __builtin_ctzll(mask)); mask &= mask - 1; }
     }
     return ns;
 }
 
-/* frames: [B][T][n_in] int32 input counts (channel-last); out: [B][K][T] float spikes (after
-   the last block's 1-step delay); the first output step comes from the carried spike list. */
-void snn_event_run(layer_t* layers, int64_t n_layers, const int32_t* frames, int64_t batch,
-                   int64_t steps, int64_t n_in, float* out, int32_t* scratch_idx, int32_t* scratch_cnt) {
-    _Pragma("omp parallel for schedule(dynamic)")
-    for (int64_t b = 0; b < batch; ++b) {
-        int32_t* ev = scratch_idx + b * n_in; int32_t* evc = scratch_cnt + b * n_in;
-        const layer_t* last = &layers[n_layers - 1];
-        const int64_t K = last->out_c * last->out_h * last->out_w;
-        float* ob = out + b * K * steps;
-        for (int64_t t = 0; t < steps; ++t) {
-            /* the delayed output at t is the last layer's spike list from t - 1 */
-            { const int64_t nl = last->out_h * last->out_w * last->out_c;
-              const int32_t* sp = last->spk + b * nl;
-              for (int64_t j = 0; j < last->nspk[b]; ++j) ob[(int64_t)sp[j] * steps + t] = 1.0f; }
-            for (int64_t l = n_layers - 1; l >= 0; --l) {
-                const layer_t* L = &layers[l];
-                const int64_t n = L->out_h * L->out_w * L->out_c;
-                int32_t* acc = L->acc + b * n;
-                if (l == 0) {
-                    const int32_t* f = frames + (b * steps + t) * n_in;
-                    int64_t ne = 0;
-                    for (int64_t i = 0; i < n_in; ++i) if (f[i]) { ev[ne] = (int32_t)i; evc[ne++] = f[i]; }
-                    scatter(L, acc, ev, evc, ne);
-                } else {
-                    const layer_t* P = &layers[l - 1];
-                    const int64_t np = P->out_h * P->out_w * P->out_c;
-                    scatter(L, acc, P->spk + b * np, NULL, P->nspk[b]);
-                }
-                int64_t ns = update(L, acc, L->u + b * n, L->v + b * n, L->spk + b * n);
-                L->nspk[b] = ns;
-                L->count[b] += ns;
+/* input events of one sample in CSR by local step: ids [off[t], off[t+1]) */
+typedef struct { int64_t* off; int32_t* id; uint8_t* cnt; } csr_t;
+
+/* rows [r0, r1) of a time-last uint8 sample x[n_in][steps] -> CSR by step (ids ascending) */
+static void build_csr(const uint8_t* x, int64_t steps, int64_t r0, int64_t r1, csr_t* out) {
+    int64_t cap = 1024, ne = 0;
+    int32_t* id = (int32_t*)malloc(cap * sizeof(int32_t));
+    int32_t* tt = (int32_t*)malloc(cap * sizeof(int32_t));
+    uint8_t* cn = (uint8_t*)malloc(cap);
+    for (int64_t r = r0; r < r1; ++r) {
+        const uint8_t* row = x + r * steps;
+        int64_t t = 0;
+        for (int64_t t = 0; t < steps; t += 8) {
+            uint64_t word = 0;
+            if (t + 8 <= steps) memcpy(&word, row + t, 8);
+            else for (int64_t q = t; q < steps; ++q) word |= (uint64_t)row[q] << (8 * (q - t));
+            if (!word) continue;
+            /* high bit of every nonzero byte */
+            uint64_t mask = (((word & 0x7f7f7f7f7f7f7f7fULL) + 0x7f7f7f7f7f7f7f7fULL) | word) & 0x8080808080808080ULL;
+            if (ne + 8 > cap) {
+                cap *= 2;
+                id = (int32_t*)realloc(id, cap * sizeof(int32_t));
+                tt = (int32_t*)realloc(tt, cap * sizeof(int32_t));
+                cn = (uint8_t*)realloc(cn, cap);
+            }
+            while (mask) {
+                const int64_t q = t + (__builtin_ctzll(mask) >> 3);
+                id[ne] = (int32_t)r; tt[ne] = (int32_t)q; cn[ne++] = row[q];
+                mask &= mask - 1;
             }
         }
     }
+    out->off = (int64_t*)calloc(steps + 1, sizeof(int64_t));
+    for (int64_t j = 0; j < ne; ++j) out->off[tt[j] + 1]++;
+    for (int64_t t = 0; t < steps; ++t) out->off[t + 1] += out->off[t];
+    int64_t* pos = (int64_t*)malloc((steps + 1) * sizeof(int64_t));
+    memcpy(pos, out->off, (steps + 1) * sizeof(int64_t));
+    out->id = (int32_t*)malloc((ne ? ne : 1) * sizeof(int32_t));
+    out->cnt = (uint8_t*)malloc(ne ? ne : 1);
+    for (int64_t j = 0; j < ne; ++j) { const int64_t q = pos[tt[j]]++; out->id[q] = id[j]; out->cnt[q] = cn[j]; }
+    free(pos); free(id); free(tt); free(cn);
+}
+
+static void free_csr(csr_t* c) { free(c->off); free(c->id); free(c->cnt); }
+
+static inline int64_t layer_n(const layer_t* L) { return L->out_h * L->out_w * L->out_c; }
+
+static void layer_step(layer_t* layers, int64_t l, int64_t b, int64_t tg, const csr_t* in, int64_t nparts,
+                       int64_t tl, uint8_t* fire) {
+    layer_t* L = &layers[l];
+    const int64_t n = layer_n(L), cur = tg % L->ring;
+    int32_t* acc = L->acc + b * n;
+    if (l == 0) {
+        for (int64_t p = 0; p < nparts; ++p) {
+            const int64_t a = in[p].off[tl], e = in[p].off[tl + 1];
+            scatter(L, acc, in[p].id + a, in[p].cnt + a, e - a);
+        }
+    } else if (tg > 0) {
+        const layer_t* P = &layers[l - 1];
+        const int64_t np = layer_n(P), prev = (tg - 1) % P->ring;
+        scatter(L, acc, P->spk + (b * P->ring + prev) * np, NULL, P->nspk[b * P->ring + prev]);
+    }
+    const int64_t ns = update(L, acc, L->u + b * n, L->v + b * n, L->spk + (b * L->ring + cur) * n, fire);
+    L->nspk[b * L->ring + cur] = ns;
+    L->count[b] += ns;
+}
+
+static void emit(const layer_t* last, int64_t b, int64_t tg, int64_t tl, int64_t steps, float* ob) {
+    /* the delayed output at step t is the last layer's spike list of step t - 1 */
+    if (tg == 0) return;
+    const int64_t n = layer_n(last), prev = (tg - 1) % last->ring;
+    const int32_t* sp = last->spk + (b * last->ring + prev) * n;
+    for (int64_t j = 0; j < last->nspk[b * last->ring + prev]; ++j) ob[(int64_t)sp[j] * steps + tl] = 1.0f;
+}
+
+static void wait_until(volatile int64_t* counter, int64_t at_least) {
+    int spins = 0;
+    while (__atomic_load_n(counter, __ATOMIC_ACQUIRE) < at_least) {
+        if (++spins > 64) { sched_yield(); spins = 0; }
+    }
+}
+
+/* x: [B][n_in][steps] uint8 counts, time-last (the model's (N, C, H, W, T) layout); t0: global
+   index of the first step; out: [B][K][steps] float, zeroed by the caller. */
+void snn_event_run(layer_t* layers, int64_t n_layers, const uint8_t* x, int64_t batch, int64_t steps,
+                   int64_t n_in, int64_t t0, float* out, int64_t nthreads) {
+    const layer_t* last = &layers[n_layers - 1];
+    const int64_t K = layer_n(last);
+    int64_t nmax = 0, nstages = 1;
+    for (int64_t l = 0; l < n_layers; ++l) {
+        if (layer_n(&layers[l]) > nmax) nmax = layer_n(&layers[l]);
+        if (layers[l].stage + 1 > nstages) nstages = layers[l].stage + 1;
+    }
+    if (nthreads < 1) nthreads = 1;
+    if (batch >= nthreads || nthreads == 1 || nstages == 1) {
+        _Pragma("omp parallel for schedule(dynamic) num_threads(nthreads)")
+        for (int64_t b = 0; b < batch; ++b) {
+            uint8_t* fire = (uint8_t*)malloc(nmax + 8);
+            csr_t in; build_csr(x + b * n_in * steps, steps, 0, n_in, &in);
+            float* ob = out + b * K * steps;
+            for (int64_t tl = 0; tl < steps; ++tl) {
+                const int64_t tg = t0 + tl;
+                emit(last, b, tg, tl, steps, ob);
+                for (int64_t l = 0; l < n_layers; ++l) layer_step(layers, l, b, tg, &in, 1, tl, fire);
+            }
+            free_csr(&in); free(fire);
+        }
+        return;
+    }
+    /* pipelined stages: stage s may run step t once stage s-1 finished step t-1, and must not
+       overwrite a ring slot stage s+1 has still to read (ring of its last layer) */
+    csr_t* parts = (csr_t*)malloc(nstages * sizeof(csr_t));
+    int64_t* done = (int64_t*)calloc(nstages * 8, sizeof(int64_t));  /* one cache line each */
+    int64_t* lo = (int64_t*)malloc(nstages * sizeof(int64_t));
+    int64_t* hi = (int64_t*)malloc(nstages * sizeof(int64_t));
+    for (int64_t s = 0; s < nstages; ++s) { lo[s] = n_layers; hi[s] = -1; }
+    for (int64_t l = 0; l < n_layers; ++l) {
+        const int64_t s = layers[l].stage;
+        if (l < lo[s]) lo[s] = l;
+        if (l > hi[s]) hi[s] = l;
+    }
+    for (int64_t b = 0; b < batch; ++b) {
+        for (int64_t s = 0; s < nstages; ++s) done[s * 8] = 0;
+        _Pragma("omp parallel num_threads(nstages)")
+        {
+            const int64_t s = omp_get_thread_num(), nt = omp_get_num_threads();
+            uint8_t* fire = (uint8_t*)malloc(nmax + 8);
+            build_csr(x + b * n_in * steps, steps, n_in * s / nt, n_in * (s + 1) / nt, &parts[s]);
+            _Pragma("omp barrier")
+            if (nt == nstages) {
+                float* ob = out + b * K * steps;
+                const int64_t out_ring = hi[s] >= 0 ? layers[hi[s]].ring : 2;
+                for (int64_t tl = 0; tl < steps; ++tl) {
+                    const int64_t tg = t0 + tl;
+                    if (s > 0) wait_until(&done[(s - 1) * 8], tl);
+                    if (s + 1 < nstages) wait_until(&done[(s + 1) * 8], tl - out_ring + 2);
+                    for (int64_t l = lo[s]; l <= hi[s]; ++l) {
+                        if (l == n_layers - 1) emit(last, b, tg, tl, steps, ob);
+                        layer_step(layers, l, b, tg, parts, nt, tl, fire);
+                    }
+                    __atomic_store_n(&done[s * 8], tl + 1, __ATOMIC_RELEASE);
+                }
+            } else if (s == 0) {  /* got fewer threads than stages: run the sample serially */
+                float* ob = out + b * K * steps;
+                for (int64_t tl = 0; tl < steps; ++tl) {
+                    const int64_t tg = t0 + tl;
+                    emit(last, b, tg, tl, steps, ob);
+                    for (int64_t l = 0; l < n_layers; ++l) layer_step(layers, l, b, tg, parts, nt, tl, fire);
+                }
+            }
+            _Pragma("omp barrier")
+            free(fire);
+            free_csr(&parts[s]);
+        }
+    }
+    free(parts); free(done); free(lo); free(hi);
 }
 """
 
@@ -276,12 +468,13 @@ def _declare(h) -> None:
         getattr(h, f"scan_{suf}").argtypes = [p, p, i64, i64, i64, f64, i32]
         getattr(h, f"exact_current_fwd_{suf}").argtypes = [p, p, i64, i64, i64, i64]
         getattr(h, f"exact_voltage_fwd_{suf}").argtypes = [p, p, p, i64, i64, i64, i64, i64, i32]
-    h.snn_event_run.argtypes = [p, i64, p, i64, i64, i64, p, p, p]
+    h.snn_event_run.argtypes = [p, i64, p, i64, i64, i64, i64, p, i64]
 
 
 class Layer(ctypes.Structure):
     """Mirror of the C ``layer_t``."""
 
     _fields_ = [(name, ctypes.c_int64) for name in (
-        "type", "in_c", "in_h", "in_w", "out_c", "out_h", "out_w", "k", "pad", "keep_c", "keep_v", "theta")] + [
-        (name, ctypes.c_void_p) for name in ("w", "bias", "acc", "u", "v", "spk", "nspk", "count")]
+        "type", "in_c", "in_h", "in_w", "out_c", "out_h", "out_w", "k", "pad", "keep_c", "keep_v", "theta",
+        "stage", "in_cf", "ring")] + [
+        (name, ctypes.c_void_p) for name in ("w", "map", "bias", "acc", "u", "v", "spk", "nspk", "count")]

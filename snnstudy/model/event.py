@@ -1,0 +1,376 @@
+"""Event-driven inference of an SCNN: only active inputs touch their fan-out.
+
+The engine runs lava-dl's exact (fixed-point) CUBA numerics with integer arithmetic, so the
+order in which spikes are accumulated cannot change a single bit: its spikes are exactly those
+of the dense path of the same network in exact mode (``as_exact(net)(x)`` in eval mode; the
+tests check this spike for spike). A float-mode network is run with its exact-mode numerics.
+
+Per step and layer it scatters the weight rows of the previous layer's spikes (a sum-pool input
+pixel adds to one neuron, a conv input to ``k*k*out_c``, a dense input to ``out``), then updates
+every neuron of the layer (current, norm offset as a bias, voltage, threshold, hard reset).
+Because every block emits with lava's 1-step delay, the layers of one step are independent; with
+fewer samples than threads they run in parallel, one barrier per step.
+
+State persists across calls (``feed``), so a sample fed in chunks gives exactly the spikes of one
+pass; ``reset`` (or ``__call__``) starts from zero. Two back ends compute the same values:
+
+* the C kernel ``snn_event_run`` of ``snnstudy.model.native`` (int32 states, OpenMP), and
+* a pure-torch fallback (int64 states, ``index_add_`` of precomputed fan-out tables), used when
+  no C compiler is available or ``SNNSTUDY_NATIVE=0``.
+"""
+
+from __future__ import annotations
+
+import copy
+import ctypes
+import os
+from dataclasses import dataclass, replace
+
+import torch
+from torch import nn
+
+from .blocks import Conv, Dense, Flatten, Pool, quantize_8bit
+from .neuron import STATE_SCALE, WEIGHT_SCALE, CubaParams
+
+_TYPES = {"pool": 0, "conv": 1, "dense": 2}
+
+
+def as_exact(net: nn.Module) -> nn.Module:
+    """A deep copy of ``net`` whose every neuron uses lava-exact numerics (weights shared by value)."""
+    twin = copy.deepcopy(net)
+    for mod in twin.modules():
+        params = getattr(mod, "params", None)
+        if isinstance(params, CubaParams):
+            mod.params = replace(params, mode="exact")
+    return twin
+
+
+@dataclass
+class _Layer:
+    kind: str
+    in_shape: tuple[int, int, int]  # (C, H, W) of the input ids
+    out_shape: tuple[int, int, int]  # (C, H, W); dense: (out, 1, 1)
+    k: int
+    pad: int
+    params: CubaParams
+    weight: torch.Tensor  # int32, C layout: pool (1,), conv (in_c, k, k, out_c), dense (in, out)
+    bias: torch.Tensor  # int32 (out_c,), 1/4096 units
+    in_cf: bool  # input ids channel-first (c*H*W + pix) rather than channel-last (pix*C + c)
+
+    @property
+    def n_out(self) -> int:
+        c, h, w = self.out_shape
+        return c * h * w
+
+    @property
+    def n_in(self) -> int:
+        c, h, w = self.in_shape
+        return c * h * w
+
+    @property
+    def keep_c(self) -> int:
+        return STATE_SCALE - self.params.current_decay_int
+
+    @property
+    def keep_v(self) -> int:
+        return STATE_SCALE - self.params.voltage_decay_int
+
+    @property
+    def theta(self) -> int:
+        return self.params.threshold_int
+
+    def cost(self) -> float:
+        """Rough work per step (updates + vectorised scatter at a 10 % input rate + scanning the
+        input), to balance the pipeline stages."""
+        fan = {"pool": 1, "conv": self.k * self.k * self.out_shape[0], "dense": self.out_shape[0]}[self.kind]
+        return self.n_out + 0.1 * self.n_in * fan / 8 + (self.n_in if self.in_cf else 0) / 8
+
+
+def _q32(w: torch.Tensor) -> torch.Tensor:
+    """lava's 8-bit weight in 1/32 units (int32)."""
+    return torch.round(quantize_8bit(w.detach().double()) * (WEIGHT_SCALE // 2)).to(torch.int32)
+
+
+def _bias(block) -> torch.Tensor:
+    n = block.neuron
+    if not n.norm:
+        return None
+    offset = quantize_8bit(n.running_mean.detach().double())
+    return torch.round(offset * STATE_SCALE).to(torch.int32)
+
+
+def _layers_of(net: nn.Module) -> list[_Layer]:
+    """The spiking blocks of an SCNN (``features`` then ``head``) as event-engine layers."""
+    blocks = [*net.features.children(), *net.head.children()]
+    c, h, w = net.in_shape
+    layers: list[_Layer] = []
+    flat_from: tuple[int, int, int] | None = None  # (C, H, W) before a Flatten
+    for block in blocks:
+        if isinstance(block, Flatten):
+            flat_from = (c, h, w)
+            c, h, w = c * h * w, 1, 1
+            continue
+        if getattr(block, "delay", None) is not None:
+            raise NotImplementedError("the event engine does not support axonal delays")
+        params = replace(block.neuron.params, mode="exact")
+        in_shape, in_cf = (c, h, w), not layers
+        if isinstance(block, Pool):
+            k = block.kernel
+            out = (c, h // k, w // k)
+            weight = torch.tensor([round(float(quantize_8bit(torch.tensor(block.weight_scale, dtype=torch.float64)))
+                                         * WEIGHT_SCALE // 2)], dtype=torch.int32)
+            layer = _Layer("pool", in_shape, out, k, 0, params, weight, torch.zeros(c, dtype=torch.int32), in_cf)
+        elif isinstance(block, Conv):
+            k, pad = block.kernel, block.padding
+            out = (block.out_channels, h + 2 * pad - k + 1, w + 2 * pad - k + 1)
+            weight = _q32(block.weight).permute(1, 2, 3, 0).contiguous()  # (in, kh, kw, out)
+            layer = _Layer("conv", in_shape, out, k, pad, params, weight, None, in_cf)
+        elif isinstance(block, Dense):
+            wq = _q32(block.weight)  # (out, in) with in in the model's C, H, W order
+            if flat_from is not None and layers:
+                fc, fh, fw = flat_from  # ids of a conv/pool layer are channel-last
+                wq = wq.view(-1, fc, fh, fw).permute(0, 2, 3, 1).reshape(wq.shape[0], -1)
+            weight = wq.t().contiguous()
+            layer = _Layer("dense", (block.in_features, 1, 1), (block.out_features, 1, 1), 1, 0, params,
+                           weight, None, True)
+            flat_from = None
+        else:
+            raise TypeError(f"unsupported block {type(block).__name__}")
+        if layer.bias is None:
+            bias = _bias(block)
+            layer.bias = torch.zeros(layer.out_shape[0], dtype=torch.int32) if bias is None else bias
+        layers.append(layer)
+        c, h, w = layer.out_shape
+    if not layers or layers[-1].kind != "dense":
+        raise ValueError("the event engine expects a network ending in a dense layer")
+    return layers
+
+
+def _threads(requested: int | None) -> int:
+    if requested:
+        return int(requested)
+    return max(1, torch.get_num_threads())
+
+
+class EventSCNN:
+    """Event-driven, stateful exact-mode inference of an ``SCNN`` (its current weights and norm
+    statistics are copied at construction).
+
+    ``engine(x)`` resets and runs a whole sample; ``engine.feed(chunk)`` continues from the state
+    left by the previous call. Input (N, C, H, W, T) spike counts (any integer or 0/1 float
+    dtype, values 0..255); output float spikes (N, n_classes, T).
+    """
+
+    #: spike lists buffered between pipeline stages (how far one stage may run ahead)
+    RING = 64
+
+    def __init__(self, net: nn.Module, threads: int | None = None, backend: str = "auto") -> None:
+        if backend not in ("auto", "native", "torch"):
+            raise ValueError(f"backend must be auto, native or torch, got {backend!r}")
+        self.in_shape = tuple(net.in_shape)
+        self.layers = _layers_of(net)
+        self.n_classes = self.layers[-1].out_shape[0]
+        self.threads = _threads(threads)
+        lib = None
+        if backend != "torch":
+            from . import native
+
+            lib = native.lib()
+            if lib is None and backend == "native":
+                raise RuntimeError("the native kernel library is unavailable (no C compiler or SNNSTUDY_NATIVE=0)")
+        self._lib = lib
+        self.batch = 0
+        self.steps_done = 0
+        self._tables = None
+        self._maps = None
+        if lib is None:
+            self._tables = [_fan_table(layer) for layer in self.layers]
+        self._assign_owners()
+
+    @property
+    def backend(self) -> str:
+        return "native" if self._lib is not None else "torch"
+
+    def _assign_owners(self) -> None:
+        """Contiguous pipeline stages (one thread each, used when batch < threads) that minimise
+        the largest stage's estimated work; the last layer of a stage feeds the next stage
+        through a ring of ``RING`` spike lists, every other layer through 2."""
+        costs = [layer.cost() for layer in self.layers]
+        n, k = len(costs), min(self.threads, len(costs))
+        best: dict = {}
+
+        def solve(i: int, parts: int):  # (max stage cost, cut points) for layers i.. in `parts` stages
+            if (i, parts) in best:
+                return best[i, parts]
+            if parts == 1:
+                result = (sum(costs[i:]), [])
+            else:
+                result = None
+                for j in range(i + 1, n - parts + 2):
+                    sub, cuts = solve(j, parts - 1)
+                    cand = (max(sum(costs[i:j]), sub), [j, *cuts])
+                    if result is None or cand[0] < result[0]:
+                        result = cand
+            best[i, parts] = result
+            return result
+
+        cuts = solve(0, k)[1] if k > 1 else []
+        self._stage = [sum(1 for c in cuts if c <= i) for i in range(n)]
+        self._ring = [self.RING if (i + 1 in cuts) else 2 for i in range(n)]
+
+    # -- state -------------------------------------------------------------------------------
+    def reset(self, batch: int) -> None:
+        """Zero all states for ``batch`` samples."""
+        self.batch = int(batch)
+        self.steps_done = 0
+        b = self.batch
+        self.state = []
+        for layer, ring in zip(self.layers, self._ring, strict=True):
+            n = layer.n_out
+            if self._lib is not None:
+                st = dict(acc=torch.zeros(b, n, dtype=torch.int32), u=torch.zeros(b, n, dtype=torch.int32),
+                          v=torch.zeros(b, n, dtype=torch.int32), spk=torch.zeros(b, ring, n, dtype=torch.int32),
+                          nspk=torch.zeros(b, ring, dtype=torch.int64), count=torch.zeros(b, dtype=torch.int64))
+            else:
+                st = dict(u=torch.zeros(b, n, dtype=torch.int64), v=torch.zeros(b, n, dtype=torch.int64),
+                          spikes=torch.zeros(b, n, dtype=torch.bool), count=torch.zeros(b, dtype=torch.int64))
+            self.state.append(st)
+        if self._lib is not None:
+            from .native import Layer
+
+            self._structs = (Layer * len(self.layers))()
+            self._bias_full = [layer.bias.repeat(layer.n_out // layer.out_shape[0]).contiguous()
+                               for layer in self.layers]
+            if self._maps is None:
+                self._maps = [_input_map(layer) for layer in self.layers]
+            for i, (s, layer, st, stage, ring, bias) in enumerate(zip(
+                    self._structs, self.layers, self.state, self._stage, self._ring, self._bias_full, strict=True)):
+                (s.in_c, s.in_h, s.in_w), (s.out_c, s.out_h, s.out_w) = layer.in_shape, layer.out_shape
+                s.type, s.k, s.pad = _TYPES[layer.kind], layer.k, layer.pad
+                s.keep_c, s.keep_v, s.theta = layer.keep_c, layer.keep_v, layer.theta
+                s.stage, s.in_cf, s.ring = stage, int(layer.in_cf), ring
+                s.w, s.bias = layer.weight.data_ptr(), bias.data_ptr()
+                s.map = None if self._maps[i] is None else self._maps[i].data_ptr()
+                for name in ("acc", "u", "v", "spk", "nspk", "count"):
+                    setattr(s, name, st[name].data_ptr())
+
+    def spike_counts(self) -> list[int]:
+        """Spikes emitted by each layer since the last reset, summed over the batch."""
+        return [int(st["count"].sum()) for st in self.state]
+
+    # -- running -----------------------------------------------------------------------------
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        self.reset(x.shape[0])
+        return self.feed(x)
+
+    def feed(self, x: torch.Tensor) -> torch.Tensor:
+        """Run the next ``T`` steps of the current samples (state carried from the last call)."""
+        if x.dim() != 5 or tuple(x.shape[1:4]) != self.in_shape:
+            raise ValueError(f"expected input (N, {self.in_shape}, T), got {tuple(x.shape)}")
+        if x.shape[0] != self.batch:
+            if self.steps_done:
+                raise ValueError(f"batch changed from {self.batch} to {x.shape[0]} mid-stream; call reset")
+            self.reset(x.shape[0])
+        x = x.detach().cpu()
+        if x.dtype != torch.uint8:
+            if x.is_floating_point() and bool(((x != x.round()) | (x < 0) | (x > 255)).any()):
+                raise ValueError("event input must be integer spike counts in 0..255")
+            x = x.to(torch.uint8)
+        x = x.contiguous()
+        out = self._run_native(x) if self._lib is not None else self._run_torch(x)
+        self.steps_done += x.shape[-1]
+        return out
+
+    def _run_native(self, x: torch.Tensor) -> torch.Tensor:
+        n, steps = x.shape[0], x.shape[-1]
+        out = torch.zeros(n, self.n_classes, steps, dtype=torch.float32)
+        n_in = x[0, ..., 0].numel()
+        self._lib.snn_event_run(ctypes.cast(self._structs, ctypes.c_void_p), len(self.layers), x.data_ptr(),
+                                n, steps, n_in, self.steps_done, out.data_ptr(), self.threads)
+        return out
+
+    def _run_torch(self, x: torch.Tensor) -> torch.Tensor:
+        n, steps = x.shape[0], x.shape[-1]
+        frames = x.reshape(n, -1, steps)
+        out = torch.zeros(n, self.n_classes, steps, dtype=torch.float32)
+        for t in range(steps):
+            out[:, :, t] = self.state[-1]["spikes"].float()
+            # every layer reads its input's spikes of the step before: take them all first
+            inputs = [frames[:, :, t].to(torch.int64)] + [st["spikes"].clone() for st in self.state[:-1]]
+            for layer, table, st, inp in zip(self.layers, self._tables, self.state, inputs, strict=True):
+                acc = _scatter_torch(layer, table, inp, n)
+                cur = acc * (STATE_SCALE // (WEIGHT_SCALE // 2))
+                if layer.keep_c:
+                    cur = cur + torch.div(st["u"] * layer.keep_c, STATE_SCALE, rounding_mode="trunc")
+                st["u"] = cur
+                volt = cur - layer.bias.to(torch.int64).repeat(layer.n_out // layer.out_shape[0])
+                volt = volt + torch.div(st["v"] * layer.keep_v, STATE_SCALE, rounding_mode="trunc")
+                fire = volt > layer.theta
+                st["v"] = volt.masked_fill(fire, 0)
+                st["spikes"] = fire
+                st["count"] += fire.sum(dim=1)
+        return out
+
+
+def _decode(layer: _Layer) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(channel, row, column) of every input id of a pool/conv layer."""
+    ic, ih, iw = layer.in_shape
+    ids = torch.arange(layer.n_in)
+    if layer.in_cf:
+        ci, pix = ids // (ih * iw), ids % (ih * iw)
+    else:
+        ci, pix = ids % ic, ids // ic
+    return ci, pix // iw, pix % iw
+
+
+def _input_map(layer: _Layer) -> torch.Tensor | None:
+    """The C kernel's input decoding table: pool: target neuron or -1; conv: (ci, y, x)."""
+    if layer.kind == "dense":
+        return None
+    if layer.kind == "pool":
+        idx = _fan_table(layer)[0][:, 0]
+        return torch.where(idx == layer.n_out, -1, idx).to(torch.int32).contiguous()
+    return torch.stack(_decode(layer), 1).to(torch.int32).contiguous()
+
+
+def _fan_table(layer: _Layer) -> tuple[torch.Tensor, torch.Tensor]:
+    """For every input id: the flat output ids it feeds (``n_out`` = nowhere) and the weights."""
+    ic, ih, iw = layer.in_shape
+    oc, oh, ow = layer.out_shape
+    if layer.kind == "dense":
+        return torch.arange(oc).expand(layer.n_in, oc), layer.weight.to(torch.int64)
+    ci, y, x = _decode(layer)
+    if layer.kind == "pool":
+        oy, ox = y // layer.k, x // layer.k
+        ok = (oy < oh) & (ox < ow)
+        idx = torch.where(ok, (oy * ow + ox) * oc + ci, layer.n_out).unsqueeze(1)
+        return idx, torch.full_like(idx, int(layer.weight[0]))
+    k = layer.k
+    ky = torch.arange(k).view(1, k, 1, 1)
+    kx = torch.arange(k).view(1, 1, k, 1)
+    o = torch.arange(oc).view(1, 1, 1, oc)
+    oy = y.view(-1, 1, 1, 1) + layer.pad - ky
+    ox = x.view(-1, 1, 1, 1) + layer.pad - kx
+    ok = (oy >= 0) & (oy < oh) & (ox >= 0) & (ox < ow)
+    idx = torch.where(ok, (oy * ow + ox) * oc + o, layer.n_out)
+    w = layer.weight.to(torch.int64)[ci]  # (n_in, k, k, oc)
+    return idx.reshape(layer.n_in, -1), w.reshape(layer.n_in, -1)
+
+
+def _scatter_torch(layer: _Layer, table, inp: torch.Tensor, n: int) -> torch.Tensor:
+    """Synaptic input (n, n_out) in 1/32 units from the active entries of ``inp`` (n, n_in)."""
+    idx, w = table
+    b, i = inp.nonzero(as_tuple=True)
+    acc = torch.zeros(n * (layer.n_out + 1), dtype=torch.int64)
+    if b.numel():
+        mult = inp[b, i].to(torch.int64).unsqueeze(1)
+        acc.index_add_(0, (idx[i] + (b * (layer.n_out + 1)).unsqueeze(1)).flatten(), (w[i] * mult).flatten())
+    return acc.view(n, layer.n_out + 1)[:, : layer.n_out]
+
+
+def native_available() -> bool:
+    if os.environ.get("SNNSTUDY_NATIVE", "1") == "0":
+        return False
+    from . import native
+
+    return native.lib() is not None

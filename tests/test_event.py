@@ -1,0 +1,108 @@
+"""Event-driven inference: same spikes as the dense exact-mode path, spike for spike."""
+
+import pytest
+import torch
+
+from snnstudy.model import SCNN, CubaParams
+from snnstudy.model.event import EventSCNN, as_exact, native_available
+
+TOPO = {"input_pool": 2, "conv1": {"channels": 4, "kernel": 3}, "pool1": 2,
+        "conv2": {"channels": 6, "kernel": 3}, "pool2": 1, "dense": 16, "weight_scale": 8.0}
+BACKENDS = ["torch"] + (["native"] if native_available() else [])
+
+
+def trained_net(params: CubaParams, topo=TOPO, in_shape=(2, 16, 16), seed=0) -> SCNN:
+    """A small SCNN whose norms hold nonzero running means (a few training-mode passes)."""
+    torch.manual_seed(seed)
+    net = SCNN(in_shape, 5, topo, params, dropout=0.1)
+    net.train()
+    with torch.no_grad():
+        for _ in range(3):
+            net((torch.rand(4, *in_shape, 30) < 0.15).to(torch.uint8))
+    return net.eval()
+
+
+def spikes(n, t, shape=(2, 16, 16), density=0.12, counts=False, seed=1):
+    gen = torch.Generator().manual_seed(seed)
+    x = (torch.rand(n, *shape, t, generator=gen) < density).to(torch.uint8)
+    if counts:
+        x = x * torch.randint(1, 4, x.shape, generator=gen, dtype=torch.uint8)
+    return x
+
+
+def dense_exact(net, x):
+    with torch.no_grad():
+        return as_exact(net).eval()(x)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("current_decay,voltage_decay", [(1.0, 0.3), (0.5, 0.1), (0.25, 0.0)])
+def test_event_matches_dense_exact_spike_for_spike(backend, current_decay, voltage_decay):
+    net = trained_net(CubaParams(current_decay=current_decay, voltage_decay=voltage_decay))
+    assert bool((net.head.dense1.neuron.running_mean != 0).any())
+    x = spikes(3, 50, counts=True)
+    ref = dense_exact(net, x)
+    assert ref.sum() > 20  # not a silent network
+    eng = EventSCNN(net, threads=2, backend=backend)
+    out = eng(x)
+    assert out.dtype == torch.float32 and out.shape == ref.shape
+    assert torch.equal(out, ref)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("threads,batch", [(1, 2), (2, 1), (3, 1), (2, 4)])
+def test_event_threads_and_pipeline_give_identical_spikes(backend, threads, batch):
+    net = trained_net(CubaParams(mode="exact"))
+    x = spikes(batch, 40)
+    out = EventSCNN(net, threads=threads, backend=backend)(x)
+    assert torch.equal(out, dense_exact(net, x))
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_event_no_pools_padding_zero_and_flat_first_layer_order(backend):
+    topo = {"conv1": {"channels": 3, "kernel": 3, "padding": 0}, "conv2": {"channels": 4, "kernel": 2},
+            "dense": 8, "weight_scale": 6.0}
+    net = trained_net(CubaParams(), topo=topo, in_shape=(2, 7, 9))
+    x = spikes(2, 35, shape=(2, 7, 9), density=0.3)
+    ref = dense_exact(net, x)
+    assert ref.sum() > 0
+    assert torch.equal(EventSCNN(net, backend=backend)(x), ref)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_event_state_persists_across_feeds_and_resets(backend):
+    net = trained_net(CubaParams())
+    x = spikes(2, 60)
+    eng = EventSCNN(net, backend=backend)
+    whole = eng(x)
+    parts = [eng(x[..., :7])] + [eng.feed(x[..., a:b]) for a, b in ((7, 8), (8, 31), (31, 60))]
+    assert torch.equal(torch.cat(parts, -1), whole)
+    assert eng.steps_done == 60
+    assert torch.equal(eng(x), whole)  # __call__ resets
+    counts = eng.spike_counts()
+    # the last layer also counts the spikes of the final step, which the 1-step delay holds back
+    assert len(counts) == 6 and int(whole.sum()) <= counts[-1] <= int(whole.sum()) + 2 * 5
+    with pytest.raises(ValueError, match="batch changed"):
+        eng.feed(x[:1, ..., :5])
+
+
+def test_event_backends_agree_and_count_spikes():
+    if not native_available():
+        pytest.skip("no C compiler")
+    net = trained_net(CubaParams(current_decay=0.7))
+    x = spikes(2, 45, counts=True)
+    a, b = EventSCNN(net, backend="native"), EventSCNN(net, backend="torch")
+    assert torch.equal(a(x), b(x))
+    assert a.spike_counts() == b.spike_counts()
+    assert all(c > 0 for c in a.spike_counts()[:-1])
+
+
+def test_event_rejects_bad_input():
+    net = trained_net(CubaParams())
+    eng = EventSCNN(net, backend="torch")
+    with pytest.raises(ValueError, match="expected input"):
+        eng(torch.zeros(1, 2, 8, 8, 5))
+    with pytest.raises(ValueError, match="integer spike counts"):
+        eng(torch.full((1, 2, 16, 16, 3), 0.5))
+    with pytest.raises(ValueError, match="backend"):
+        EventSCNN(net, backend="gpu")
