@@ -1,5 +1,5 @@
-"""`python -m snnstudy`: compose conf/config.yaml with the command line; train one arm, or run a
-study when a sweep is selected (`+sweep=NAME`)."""
+"""`python -m snnstudy`: compose conf/config.yaml with the command line; train one arm, run a
+study when a sweep is selected (`+sweep=NAME`), or a pipeline of arms (`+experiment=paper`)."""
 
 import hydra
 from omegaconf import DictConfig
@@ -10,7 +10,13 @@ from snnstudy import CONF_DIR
 @hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name="config")
 def _app(cfg: DictConfig) -> None:
     # Heavy imports only once a job really runs (keeps --help fast).
-    if "sweep" in cfg:
+    if "sweep" in cfg and "pipeline" in cfg:
+        raise SystemExit("choose a sweep (+sweep=...) or a pipeline (+experiment=...), not both")
+    if "pipeline" in cfg:
+        from snnstudy.pipeline import run_pipeline
+
+        run_pipeline(cfg)
+    elif "sweep" in cfg:
         from snnstudy.study import optimize
 
         optimize(cfg)

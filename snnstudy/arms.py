@@ -57,6 +57,7 @@ def neuron_params(neuron: Mapping) -> CubaParams:
         voltage_decay=float(neuron["voltage_decay"]),
         tau_grad=float(neuron["tau_grad"]),
         scale_grad=float(neuron["scale_grad"]),
+        mode=str(neuron.get("mode", "float")),
     )
 
 

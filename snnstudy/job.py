@@ -29,6 +29,37 @@ def _output_dir(cfg: DictConfig) -> Path:
         return out
 
 
+def arm_data(data: DictConfig, arm: str) -> DictConfig:
+    """The data config of one arm. ``name: per_arm`` (data=paper) holds one per arm, under one
+    ``root``; it is checked here so a missing download is named before anything is decoded."""
+    if data.name != "per_arm":
+        return data
+    if arm not in data:
+        raise ValueError(f"data={data.get('label', 'per_arm')} has no data for arm={arm} (has "
+                         f"{[k for k in ('event', 'depth', 'fusion') if k in data]})")
+    layout = dict(data.layout)
+    where = "\n".join(f"  <root>/{folder}/  {what}" for folder, what in layout.items())
+    if not data.root:
+        raise ValueError(f"data.root is not set. data={data.get('label', 'per_arm')} reads the paper's datasets; "
+                         f"download them and put them in one folder as\n{where}\nthen pass data.root=<that "
+                         f"folder> (or set SNNSTUDY_DATA_ROOT). To run the recipe on the embedded dataset "
+                         f"instead: data=synthetic")
+    root = Path(str(data.root)).expanduser()
+    needed = [str(f) for f in data.get("needs", {}).get(arm, layout)]
+    missing = [f for f in needed if not (root / f).exists()]
+    if missing:
+        raise FileNotFoundError(f"data.root={root}: missing {', '.join(f'{root / f}/' for f in missing)} for "
+                                f"arm={arm}. Download:\n" + "\n".join(f"  <root>/{f}/  {layout[f]}" for f in missing))
+    return data[arm]
+
+
+def _data_label(data: DictConfig) -> str:
+    if data.name == "multi":
+        names = "+".join(str(s.name) for s in data.sources)
+        return f"{names} ({data.vocabulary})"
+    return str(data.name) + (f" ({data.vocabulary})" if data.get("vocabulary") else "")
+
+
 def run(cfg: DictConfig, output_dir: str | Path | None = None, progress: bool = True,
         on_epoch=None, parent_run_id: str | None = None, extra_tags: dict | None = None,
         on_start=None, run_name: str | None = None) -> dict:
@@ -46,10 +77,14 @@ def run(cfg: DictConfig, output_dir: str | Path | None = None, progress: bool = 
         torch.set_num_threads(int(cfg.train.num_threads))
     device = pick_device(cfg.train.device)
 
-    split = load_dataset(cfg.data, cfg.cache_dir, progress=progress)
+    data_cfg = arm_data(cfg.data, arm)
+    split = load_dataset(data_cfg, cfg.cache_dir, progress=progress)
+    if split.skipped:
+        log.warning("data: %d file(s) skipped (listed in the run's skipped_files.txt), e.g. %s",
+                    len(split.skipped), split.skipped[0])
     missing = set(arms.modalities(arm)) - set(split.modalities)
     if missing:
-        raise ValueError(f"arm={arm} needs {sorted(missing)} data, which data={cfg.data.name} does not have")
+        raise ValueError(f"arm={arm} needs {sorted(missing)} data, which data={data_cfg.name} does not have")
     encs = arms.encoders(cfg.encoding, arm)
     train_ds, test_ds = arms.ArmDataset(split.train, encs), arms.ArmDataset(split.test, encs)
     shapes = train_ds.input_shapes()
@@ -84,13 +119,17 @@ def run(cfg: DictConfig, output_dir: str | Path | None = None, progress: bool = 
 
     resolved = OmegaConf.to_container(cfg, resolve=True)
     (out / "config.yaml").write_text(tracking.redact(OmegaConf.to_yaml(resolved)))
-    tags = {tracking.ARM_TAG: arm, tracking.KIND_TAG: "run", "snnstudy.data": str(cfg.data.name), **init_tags,
-            **(extra_tags or {})}
+    tags = {tracking.ARM_TAG: arm, tracking.KIND_TAG: "run", "snnstudy.data": _data_label(data_cfg),
+            "snnstudy.classes": str(n_classes), **tracking.provenance(), **init_tags, **(extra_tags or {})}
     with tracking.Run(cfg.tracking, tags, tracking.flatten(resolved),
                       run_name=run_name or cfg.tracking.run_name or arm, parent_run_id=parent_run_id) as rec:
         if on_start is not None:
             on_start(rec.run_id)
         rec.log_artifact(out / "config.yaml")
+        rec.log_text("\n".join(split.classes), "classes.txt")
+        if split.skipped:
+            rec.log_text("\n".join(split.skipped), "skipped_files.txt")
+            rec.set_tags({"snnstudy.skipped_files": str(len(split.skipped))})
 
         def epoch_done(epoch, metrics):
             rec.log_metrics(metrics, step=epoch)
@@ -113,6 +152,7 @@ def run(cfg: DictConfig, output_dir: str | Path | None = None, progress: bool = 
         rec.log_text("\n".join(",".join(map(str, row)) for row in cm), "confusion_matrix.csv")
 
         times = measure_latency(model, test_ds, int(cfg.train.latency_samples), device)
+        rec.log_text("\n".join(f"{t:.4f}" for t in times), "latency_ms.txt")
         sample_ms = float(cfg.encoding.sample_ms)
         summary = {
             "test/accuracy": final["accuracy"],

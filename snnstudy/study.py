@@ -27,7 +27,8 @@ from pathlib import Path
 import optuna
 from optuna.trial import TrialState
 
-from snnstudy import CONF_DIR, tracking
+from snnstudy import tracking
+from snnstudy.compose import command_overrides, compose
 
 log = logging.getLogger(__name__)
 
@@ -147,16 +148,12 @@ def _flat(params: Mapping, prefix: str = "") -> dict[str, str]:
 def validate_space(space: Mapping[str, Param], base_overrides: Sequence[str]) -> None:
     """Compose once per categorical option (and once for each range end) so an unknown key or
     option fails before any trial starts, naming it."""
-    from hydra import compose
-
-    with _hydra():
-        compose("config", overrides=list(base_overrides))
+    compose(base_overrides)
     for p in space.values():
         values = [format_value(x) for x in (p.choices if p.kind == "categorical" else (p.low, p.high))]
         for value in values:
             try:
-                with _hydra():
-                    cfg = compose("config", overrides=[*base_overrides, f"{p.key}={value}"])
+                cfg = compose([*base_overrides, f"{p.key}={value}"])
             except Exception as exc:
                 raise ValueError(f"sweep.params.{p.key}={value}: {exc}") from exc
             if p.kind != "categorical" and not _exists(cfg, p.key):
@@ -167,19 +164,6 @@ def _exists(cfg, key: str) -> bool:
     from omegaconf import OmegaConf
 
     return OmegaConf.select(cfg, key, default="__missing__", throw_on_missing=False) != "__missing__"
-
-
-@contextlib.contextmanager
-def _hydra():
-    """A compose context that works inside @hydra.main and in fresh worker processes."""
-    from hydra import initialize_config_dir
-    from hydra.core.global_hydra import GlobalHydra
-
-    if GlobalHydra.instance().is_initialized():
-        yield
-        return
-    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
-        yield
 
 
 # --------------------------------------------------------------------------------------------
@@ -336,13 +320,10 @@ def _close_orphans(study: optuna.Study, tracking_cfg: Mapping) -> None:
 
 
 def _run_trial(spec: WorkerSpec, space: dict[str, Param], study: optuna.Study, trial: optuna.Trial):
-    from hydra import compose
-
     from snnstudy.job import run
 
     sampled = [f"{p.key}={p.suggest(trial)}" for p in space.values()]
-    with _hydra():
-        cfg = compose("config", overrides=[*spec.base_overrides, *sampled])
+    cfg = compose([*spec.base_overrides, *sampled])
     primary = spec.objectives[0][0]
     prune = len(spec.objectives) == 1
 
@@ -413,24 +394,13 @@ def worker_loop(spec: WorkerSpec) -> int:
 
 def _base_overrides(cfg) -> list[str]:
     """The user's overrides, with every interpolation a worker cannot resolve made explicit."""
-    from hydra.core.hydra_config import HydraConfig
-
-    task = list(HydraConfig.get().overrides.task)
-    pinned = {
+    return command_overrides({
         "tracking.uri": cfg.tracking.uri,
         "tracking.artifact_root": cfg.tracking.artifact_root,
         "tracking.experiment": cfg.tracking.experiment,
         "cache_dir": cfg.cache_dir,
         "sweep.storage": cfg.sweep.storage,
-    }
-    kept = [o for o in task if o.split("=", 1)[0].lstrip("+~") not in pinned]
-    return kept + [f"++{k}={_quote(v)}" for k, v in pinned.items()]
-
-
-def _quote(v) -> str:
-    if isinstance(v, str):
-        return "'" + v.replace("\\", "\\\\").replace("'", "\\'") + "'"
-    return format_value(v)
+    })
 
 
 def _parent_run(study: optuna.Study, cfg, tracking_cfg) -> str:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
 import tempfile
@@ -27,6 +28,41 @@ class StoppedEarly(Exception):  # noqa: N818 - a state, not an error
 def redact(text: str) -> str:
     """Mask the password of any ``scheme://user:password@host`` URL in ``text``."""
     return _URL_PASSWORD.sub(lambda m: f"{m['head']}:***@", str(text))
+
+
+def provenance() -> dict[str, str]:
+    """Tags that say what produced a record: the code's commit, the machine, the command."""
+    import platform
+    import subprocess
+    import sys
+
+    import torch
+
+    here = Path(__file__).resolve().parent
+    commit = "unknown"
+    try:
+        rev = subprocess.run(["git", "-C", str(here), "rev-parse", "HEAD"], capture_output=True, text=True,
+                             timeout=10)
+        if rev.returncode == 0:
+            commit = rev.stdout.strip()
+            dirty = subprocess.run(["git", "-C", str(here), "status", "--porcelain", "--untracked-files=no"],
+                                   capture_output=True, text=True, timeout=10).stdout.strip()
+            commit += "-dirty" if dirty else ""
+    except (OSError, subprocess.SubprocessError):
+        pass
+    cpu = platform.processor() or platform.machine()
+    with contextlib.suppress(OSError):
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else "none"
+    return {
+        "snnstudy.commit": commit,
+        "snnstudy.machine": f"{platform.node()}: {os.cpu_count()} x {cpu}, GPU {gpu}, "
+                            f"Python {platform.python_version()}, torch {torch.__version__}",
+        "snnstudy.command": redact(" ".join(["python -m snnstudy", *sys.argv[1:]]))[:5000],
+    }
 
 
 def flatten(d: Mapping, prefix: str = "") -> dict[str, str]:

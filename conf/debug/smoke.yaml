@@ -9,8 +9,10 @@ data:
 encoding:
   sample_ms: 600
   dt_ms: 10
+debug:
+  epochs: 2                  # also caps each arm of a pipeline (+experiment=...)
 train:
-  epochs: 2
+  epochs: ${debug.epochs}
   latency_samples: 3
 tracking:
   experiment: snnstudy-smoke

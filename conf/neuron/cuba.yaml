@@ -8,4 +8,7 @@ voltage_decay: 0.3
 tau_grad: 0.03
 scale_grad: 3.0
 dropout: 0.1
+# float: float states and weights (fast; studies) | exact: lava-dl 0.6.0's fixed-point numerics
+# bit for bit (8-bit weights, integer states), to reproduce SLAYER results or export to Lava.
+mode: float
 norm: mean_only              # mean_only | none

@@ -1,0 +1,174 @@
+"""The paper's recipe as one command: event arm, then depth arm, then the fusion arm initialised
+from both, repeated per seed, recorded as linked MLflow runs under one pipeline parent run.
+
+The parent run is found again by the pipeline's name and a fingerprint of its config, so the same
+command resumes an interrupted pipeline at the first arm that has no finished run, and adding
+seeds only trains the new ones. Another config under the same name starts a new parent run.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import math
+from collections.abc import Mapping
+from pathlib import Path
+
+from omegaconf import DictConfig, OmegaConf
+
+from snnstudy import tracking
+from snnstudy.compose import command_overrides, compose
+
+log = logging.getLogger(__name__)
+
+PIPELINE_TAG = "snnstudy.pipeline"
+SEED_TAG = "snnstudy.seed"
+FINGERPRINT_TAG = "snnstudy.fingerprint"
+ARMS = ("event", "depth", "fusion")
+#: Keys that do not change what a pipeline computes (where it is recorded, how many seeds).
+_NOT_FINGERPRINTED = ("tracking", "cache_dir", "pipeline.seeds", "train.device", "train.num_threads", "arm",
+                      "train.epochs", "train.seed")
+
+
+def fingerprint(cfg: DictConfig) -> str:
+    raw = OmegaConf.to_container(cfg, resolve=False)
+    for key in _NOT_FINGERPRINTED:  # dropped before resolving: tracking needs @hydra.main's cwd
+        node, *rest = key.split(".")
+        if rest:
+            raw.get(node, {}).pop(rest[0], None)
+        else:
+            raw.pop(node, None)
+    resolved = OmegaConf.to_container(OmegaConf.create(raw), resolve=True)
+    text = json.dumps(resolved, sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def _check(p: Mapping) -> list[str]:
+    arms = [str(a) for a in p["arms"]]
+    unknown = [a for a in arms if a not in ARMS]
+    if unknown or not arms:
+        raise ValueError(f"pipeline.arms={arms}: each must be one of {list(ARMS)}")
+    if "fusion" in arms and not {"event", "depth"} <= set(arms[: arms.index("fusion")]):
+        raise ValueError("pipeline.arms: fusion starts from the event and depth arms, so both must come before it")
+    for a in arms:
+        if a not in p["epochs"] or int(p["epochs"][a]) < 1:
+            raise ValueError(f"pipeline.epochs.{a}: give a number of epochs >= 1")
+    seeds = list(p["seeds"])
+    if not seeds or len(set(seeds)) != len(seeds):
+        raise ValueError(f"pipeline.seeds={seeds}: give distinct seeds")
+    return arms
+
+
+def find_parent(c, experiment_id: str, name: str, fp: str | None = None):
+    """The newest pipeline parent run of this name (and fingerprint), or None."""
+    flt = f"tags.`{tracking.KIND_TAG}` = 'pipeline' and tags.`{PIPELINE_TAG}` = '{name}'"
+    if fp:
+        flt += f" and tags.`{FINGERPRINT_TAG}` = '{fp}'"
+    runs = c.search_runs([experiment_id], flt, order_by=["attributes.start_time DESC"], max_results=1)
+    return runs[0] if runs else None
+
+
+def arm_runs(c, experiment_id: str, parent_id: str) -> dict[tuple[int, str], object]:
+    """Finished arm runs of one pipeline, by (seed, arm); the newest wins."""
+    flt = f"tags.`mlflow.parentRunId` = '{parent_id}' and attributes.status = 'FINISHED'"
+    done = {}
+    for r in c.search_runs([experiment_id], flt, order_by=["attributes.start_time ASC"], max_results=5000):
+        done[(int(r.data.tags[SEED_TAG]), r.data.tags[tracking.ARM_TAG])] = r
+    return done
+
+
+def run_pipeline(cfg: DictConfig) -> dict:
+    """`python -m snnstudy +experiment=paper`: train the arms in order per seed; summarise."""
+    from hydra.core.hydra_config import HydraConfig
+
+    from snnstudy.job import arm_data, run
+
+    p = OmegaConf.to_container(cfg.pipeline, resolve=True)
+    arms = _check(p)
+    name, seeds = str(p["name"]), [int(s) for s in p["seeds"]]
+    for arm in arms:  # a missing download is named before hours of training
+        arm_data(cfg.data, arm)
+    fp = fingerprint(cfg)
+    tr = OmegaConf.to_container(cfg.tracking, resolve=True)
+    c = tracking.client(tr["uri"])
+    exp = tracking.experiment_id(c, tr["experiment"], tr.get("artifact_root"))
+    parent = find_parent(c, exp, name, fp)
+    if parent is None:
+        tags = {tracking.KIND_TAG: "pipeline", PIPELINE_TAG: name, FINGERPRINT_TAG: fp, **tracking.provenance()}
+        parent_id = c.create_run(exp, run_name=name, tags=tags).info.run_id
+        tracking.log_params(c, parent_id, tracking.flatten(OmegaConf.to_container(cfg, resolve=True)))
+        log.info("pipeline %s: new parent run %s", name, parent_id)
+    else:
+        parent_id = parent.info.run_id
+        c.update_run(parent_id, status="RUNNING")
+        log.info("pipeline %s: resuming parent run %s", name, parent_id)
+
+    base = command_overrides(
+        {"tracking.uri": tr["uri"], "tracking.artifact_root": tr.get("artifact_root"),
+         "tracking.experiment": tr["experiment"], "cache_dir": cfg.cache_dir},
+        drop=("arm", "train.epochs", "train.seed", "arm.init.event", "arm.init.depth", "arm.init.source",
+              "pipeline.seeds"),
+    )
+    out_root = Path(HydraConfig.get().runtime.output_dir)
+    try:
+        for seed in seeds:
+            for arm in arms:
+                done = arm_runs(c, exp, parent_id)
+                if (seed, arm) in done:
+                    log.info("pipeline %s: seed %d %s arm already finished (run %s)", name, seed, arm,
+                             done[(seed, arm)].info.run_id)
+                    continue
+                overrides = [*base, f"arm={arm}", f"train.epochs={int(p['epochs'][arm])}", f"train.seed={seed}"]
+                if arm == "fusion":
+                    overrides += ["arm.init.source=arms", f"arm.init.event={done[(seed, 'event')].info.run_id}",
+                                  f"arm.init.depth={done[(seed, 'depth')].info.run_id}"]
+                log.info("pipeline %s: seed %d, %s arm, %s epochs", name, seed, arm, p["epochs"][arm])
+                run(compose(overrides), output_dir=out_root / f"seed{seed}-{arm}", parent_run_id=parent_id,
+                    extra_tags={PIPELINE_TAG: name, SEED_TAG: str(seed)}, run_name=f"{name}-{arm}-seed{seed}")
+    except BaseException as exc:
+        c.set_tag(parent_id, "snnstudy.error", tracking.redact(f"{type(exc).__name__}: {exc}")[:5000])
+        c.set_terminated(parent_id, "KILLED" if isinstance(exc, KeyboardInterrupt) else "FAILED")
+        raise
+    summary = summarise(c, exp, parent_id, arms, seeds)
+    c.set_terminated(parent_id, "FINISHED")
+    print(format_summary(name, summary))
+    return summary
+
+
+def summarise(c, experiment_id: str, parent_id: str, arms, seeds) -> dict:
+    """Mean and std over seeds of each arm's final metrics, logged to the parent run."""
+    done = arm_runs(c, experiment_id, parent_id)
+    summary = {}
+    metrics = {}
+    for arm in arms:
+        runs = [done[(s, arm)] for s in seeds if (s, arm) in done]
+        stats = {}
+        for key in ("train/accuracy", "test/accuracy", "latency/sample_ms"):
+            vals = [r.data.metrics[key] for r in runs if key in r.data.metrics]
+            if vals:
+                mean = sum(vals) / len(vals)
+                std = math.sqrt(sum((v - mean) ** 2 for v in vals) / (len(vals) - 1)) if len(vals) > 1 else 0.0
+                stats[key] = {"mean": mean, "std": std, "n": len(vals)}
+                metrics[f"{arm}/{key.replace('/', '_')}_mean"] = mean
+                metrics[f"{arm}/{key.replace('/', '_')}_std"] = std
+        summary[arm] = {"runs": [r.info.run_id for r in runs], **stats}
+    for k, v in metrics.items():
+        c.log_metric(parent_id, k, v)
+    c.log_text(parent_id, json.dumps(summary, indent=2), "summary.json")
+    return summary
+
+
+def format_summary(name: str, summary: Mapping) -> str:
+    lines = [f"\npipeline {name}: mean +- std over seeds",
+             f"{'arm':<8} {'runs':>4} {'train acc':>16} {'test acc':>16} {'ms/sample':>12}"]
+
+    def cell(stats, key, scale=100.0, unit="%"):
+        if key not in stats:
+            return "-"
+        return f"{scale * stats[key]['mean']:.1f} +- {scale * stats[key]['std']:.1f}{unit}"
+
+    for arm, s in summary.items():
+        lines.append(f"{arm:<8} {len(s['runs']):>4} {cell(s, 'train/accuracy'):>16} {cell(s, 'test/accuracy'):>16} "
+                     f"{cell(s, 'latency/sample_ms', 1.0, ''):>12}")
+    return "\n".join(lines)
