@@ -434,7 +434,7 @@ def _compile(target: Path) -> None:
         src = Path(tmp) / "snnstudy_native.c"
         src.write_text(_SOURCE)
         out = Path(tmp) / target.name
-        cmd = [cc, "-O3", "-fopenmp", "-shared", "-fPIC", "-o", str(out), str(src), "-lm"]
+        cmd = [cc, "-O3", "-ffp-contract=off", "-fopenmp", "-shared", "-fPIC", "-o", str(out), str(src), "-lm"]
         subprocess.run(cmd, check=True, capture_output=True, timeout=120)
         os.replace(out, target)  # atomic: concurrent first uses never load a half-written file
 

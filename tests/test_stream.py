@@ -1,0 +1,96 @@
+"""Streaming inference: chunks give exactly the spikes of one pass; per-chunk latency."""
+
+import pytest
+import torch
+
+from snnstudy.model import SCNN, CubaParams
+from snnstudy.model.event import as_exact
+from snnstudy.model.stream import StreamingSCNN
+
+TOPO = {"input_pool": 2, "conv1": {"channels": 4, "kernel": 3}, "pool1": 2,
+        "conv2": {"channels": 6, "kernel": 3}, "pool2": 1, "dense": 16, "weight_scale": 8.0}
+CHUNKINGS = [[1, 9, 30, 20], [25, 25, 10], [7] * 8 + [4]]
+
+
+def make_net(params: CubaParams) -> SCNN:
+    torch.manual_seed(0)
+    net = SCNN((2, 16, 16), 5, TOPO, params, dropout=0.1)
+    net.train()
+    with torch.no_grad():
+        for _ in range(3):
+            net((torch.rand(4, 2, 16, 16, 30) < 0.15).to(torch.uint8))
+    return net.eval()
+
+
+def sample(n=2, t=60, seed=3):
+    gen = torch.Generator().manual_seed(seed)
+    return (torch.rand(n, 2, 16, 16, t, generator=gen) < 0.12).to(torch.uint8)
+
+
+def feed_in(stream, x, sizes):
+    stream.reset(x.shape[0])
+    outs, a = [], 0
+    for size in sizes:
+        outs.append(stream.feed(x[..., a : a + size]))
+        a += size
+    assert a == x.shape[-1]
+    return torch.cat(outs, -1)
+
+
+@pytest.mark.parametrize("native", ["1", "0"])
+@pytest.mark.parametrize("current_decay", [1.0, 0.6])
+def test_float_dense_stream_equals_one_pass(monkeypatch, native, current_decay):
+    from snnstudy.model import native as native_mod
+
+    monkeypatch.setattr(native_mod, "_TRIED", native == "0" or native_mod._TRIED)
+    if native == "0":
+        monkeypatch.setattr(native_mod, "_LIB", None)
+    net = make_net(CubaParams(current_decay=current_decay))
+    x = sample()
+    with torch.no_grad():
+        whole = net(x)
+    assert whole.sum() > 20
+    stream = StreamingSCNN(net)
+    assert stream.engine == "dense"
+    for sizes in CHUNKINGS:
+        assert torch.equal(feed_in(stream, x, sizes), whole)
+
+
+@pytest.mark.parametrize("current_decay", [1.0, 0.6])
+def test_exact_event_stream_equals_one_dense_pass(current_decay):
+    net = as_exact(make_net(CubaParams(current_decay=current_decay))).eval()
+    x = sample()
+    with torch.no_grad():
+        whole = net(x)
+    assert whole.sum() > 20
+    stream = StreamingSCNN(net, threads=2)
+    assert stream.engine == "event"
+    for sizes in CHUNKINGS:
+        assert torch.equal(feed_in(stream, x, sizes), whole)
+    assert torch.equal(stream.run(x, 13), whole)
+
+
+def test_latency_report_per_chunk():
+    net = make_net(CubaParams())
+    stream = StreamingSCNN(net, engine="event", dt_ms=10.0)
+    x = sample(n=1, t=40)
+    stream.run(x, 10)
+    rep = stream.latency_report()
+    assert rep["chunks"] == 4 and len(rep["chunk_ms"]) == 4 and rep["steps"] == 40
+    assert all(v > 0 for v in rep["chunk_ms"])
+    assert rep["median_chunk_ms"] <= rep["p95_chunk_ms"] <= rep["max_chunk_ms"]
+    assert rep["realtime_factor"] == pytest.approx(400.0 / sum(stream.latencies_ms))
+    stream.reset()
+    assert stream.latency_report() == {"chunks": 0}
+
+
+def test_stream_rejects_misuse():
+    net = make_net(CubaParams())
+    stream = StreamingSCNN(net)
+    stream.feed(sample(n=2, t=5))
+    with pytest.raises(ValueError, match="batch changed"):
+        stream.feed(sample(n=1, t=5))
+    with pytest.raises(ValueError, match="engine"):
+        StreamingSCNN(net, engine="gpu")
+    with pytest.raises(ValueError, match="event engine"):
+        StreamingSCNN(as_exact(net), engine="dense")
