@@ -267,3 +267,23 @@ def test_export_debug_preset_unknown(tmp_path, capsys):
     rc, _, err = _run(capsys, "export", tmp_path / "o", "--format", "utd_mhad", "--debug", "nope",
                       "--cache-dir", tmp_path)
     assert rc == 2 and "nope" in err
+
+
+def test_partial_source_config_gets_its_dataset_defaults(tmp_path, capsys):
+    """data=paper's per-arm entries name only the source and its root: the rest comes from
+    conf/data/<name>.yaml (classes, split protocol, topics)."""
+    recs = _recs()
+    res = export_recordings("rosbag1", tmp_path / "bags", recs, CLASSES, test_subjects=[3])
+    root = _cfg(res["overrides"])["root"]
+    split = load_dataset({"name": "rosbag", "root": root, "test_subjects": [3], "vocabulary": "core"},
+                         tmp_path / "c", progress=False)
+    defaults = src.source_defaults("rosbag")
+    assert split.classes == src.vocabulary("core") and split.modalities == ("event", "depth")
+    # CSV class ids 1..3 name the default classes' first three; two of those are core gestures
+    native = [defaults["classes"][i] for i in range(3)]
+    want = sorted(c for c in native if c in src.vocabulary("core"))
+    assert sorted({split.classes[r.label] for r in split.train}) == want
+    rc, out, _ = _run(capsys, "index", root, "--dataset", "rosbag")
+    assert rc == 0 and out["samples"] == 18
+    with pytest.raises(ValueError, match="unknown source 'nope'"):
+        load_dataset({"name": "multi", "vocabulary": "core", "sources": [{"name": "nope"}]}, tmp_path)

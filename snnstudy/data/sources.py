@@ -223,6 +223,7 @@ def _skip(cfg: Mapping, skipped: list[str], exc: Exception):
 def index(cfg: Mapping) -> dict:
     """Counts for ``python -m snnstudy.data index``: samples, classes, subjects, split sizes."""
     skipped: list[str] = []
+    cfg = with_defaults(cfg)
     samples, classes = INDEXERS[cfg["name"]](cfg, skipped)
     return {
         "dataset": cfg["name"],
@@ -470,6 +471,7 @@ def load_split(cfg: Mapping, cache_dir: Path | None, progress: bool = False):
 
     if cfg["name"] == "multi":
         return _load_multi(cfg, cache_dir, progress)
+    cfg = with_defaults(cfg)
     pairs, skipped, classes = decode_source(cfg, cache_dir, progress)
     names, to_shared = classes, None
     if cfg.get("vocabulary"):
@@ -498,6 +500,12 @@ def _modalities(cfg, recs) -> tuple[str, ...]:
     if cfg["name"] == "rosbag":
         mods = tuple(m for m in mods if all((r.events if m == "event" else r.depth) is not None for r in recs))
     return mods
+
+
+def with_defaults(cfg: Mapping) -> dict:
+    """``cfg`` over conf/data/<name>.yaml, so a partial source config (e.g. only name and root,
+    as in data=paper's per-arm entries) gets the classes, split and topics of its dataset."""
+    return {**source_defaults(cfg.get("name")), **cfg}
 
 
 def source_defaults(name: str | None) -> dict:
