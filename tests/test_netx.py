@@ -1,0 +1,121 @@
+"""Lava netx (.net) export: the documented layout, and a round trip that gives the same spikes."""
+
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+import torch
+
+from snnstudy import netx
+from snnstudy.model import SCNN, CubaParams, FusionSCNN
+from snnstudy.model.blocks import quantize_8bit
+from snnstudy.model.event import EventSCNN, as_exact
+
+TINY = Path(__file__).parent / "data" / "lava_netx_tiny.net"
+TOPO = {"input_pool": 2, "conv1": {"channels": 4, "kernel": 3}, "pool1": 2,
+        "conv2": {"channels": 6, "kernel": 3}, "pool2": 1, "dense": 16, "weight_scale": 8.0}
+
+
+def tree(path) -> dict:
+    """{dataset path: (dtype str, shape, value, string info)} of an HDF5 file."""
+    out = {}
+
+    def visit(name, obj):
+        if isinstance(obj, h5py.Dataset):
+            t = obj.id.get_type()
+            info = (t.is_variable_str(), t.get_cset()) if isinstance(t, h5py.h5t.TypeStringID) else None
+            out[name] = (obj.dtype.str if obj.dtype.kind != "O" else "O", obj.shape, obj[()], info)
+
+    with h5py.File(path, "r") as f:
+        f.visititems(visit)
+    return out
+
+
+PARAMS = CubaParams(current_decay=0.75, voltage_decay=0.2)
+
+
+def make_net(params=PARAMS, topo=TOPO, in_shape=(2, 16, 16)):
+    torch.manual_seed(0)
+    net = SCNN(in_shape, 5, topo, params, dropout=0.1)
+    net.train()
+    with torch.no_grad():
+        for _ in range(3):
+            net((torch.rand(4, *in_shape, 30) < 0.15).to(torch.uint8))
+    return net.eval()
+
+
+def test_reference_file_round_trips_to_an_identical_tree(tmp_path):
+    """Load lava-dl's own export, export it again: every dataset, dtype, shape, value and string
+    type as lava wrote them."""
+    net = netx.load(TINY)
+    out = netx.export(net, tmp_path / "again.net")
+    ref, mine = tree(TINY), tree(out)
+    assert sorted(mine) == sorted(ref)
+    for key, (dtype, shape, value, info) in ref.items():
+        m_dtype, m_shape, m_value, m_info = mine[key]
+        assert (m_dtype, m_shape, m_info) == (dtype, shape, info), key
+        assert np.array_equal(np.asarray(m_value), np.asarray(value)), key
+    assert [type(b).__name__ for b in [*net.features, *net.head]] == \
+        ["Pool", "Conv", "Pool", "Flatten", "Dense", "Dense"]
+    assert net.head[0].delay is not None  # the delay=True dense block
+
+
+def test_export_layout_of_an_scnn(tmp_path):
+    net = make_net()
+    path = netx.export(net, tmp_path / "m.net")
+    with h5py.File(path, "r") as f:
+        types = [f[f"layer/{i}/type"][0].decode() for i in range(len(f["layer"]))]
+        assert types == ["input", "pool", "conv", "pool", "conv", "flatten", "dense", "dense"]
+        assert list(f["layer/0/shape"][()]) == [2, 16, 16]
+        conv = f["layer/2"]
+        w = quantize_8bit(net.features.conv1.weight.detach().double()) * 64
+        assert conv["weight"].dtype == np.float32
+        assert np.array_equal(conv["weight"][()], w.float().numpy())
+        assert np.all(conv["weight"][()] % 2 == 0)
+        bias = -quantize_8bit(net.features.conv1.neuron.running_mean.double()) * 64
+        assert np.array_equal(conv["bias"][()], bias.float().numpy()) and np.any(conv["bias"][()] != 0)
+        assert list(conv["shape"][()]) == [4, 8, 8] and int(conv["inChannels"][()]) == 2
+        assert list(conv["padding"][()]) == [1, 1] and list(conv["kernelSize"][()]) == [3, 3]
+        assert list(f["layer/1/weight"][()].flatten()) == [64.0] * 4
+        assert list(f["layer/5/shape"][()]) == [6 * 4 * 4, 1, 1]
+        dense = f["layer/7"]
+        assert list(dense["shape"][()]) == [5] and dense["weight"].shape == (5, 16)
+        n = dense["neuron"]
+        assert (int(n["iDecay"][()]), int(n["vDecay"][()]), int(n["vThMant"][()])) == (3072, 819, 80)
+        assert n["type"][()] == b"CUBA" and not bool(n["gradedSpike"][()]) and int(n["refDelay"][()]) == 1
+        assert "pool" not in f["layer/6"]["type"][0].decode()
+
+
+@pytest.mark.parametrize("mode", ["float", "exact"])
+def test_round_trip_gives_the_same_spikes(tmp_path, mode):
+    net = make_net(CubaParams(current_decay=0.75, voltage_decay=0.2, mode=mode))
+    loaded = netx.load(netx.export(net, tmp_path / "m.net"))
+    assert loaded.params.exact and not loaded.training
+    x = (torch.rand(2, 2, 16, 16, 50, generator=torch.Generator().manual_seed(4)) < 0.12).to(torch.uint8)
+    with torch.no_grad():
+        ref = as_exact(net).eval()(x)
+        out = loaded(x)
+    assert ref.sum() > 20
+    assert torch.equal(out, ref)
+    assert torch.equal(EventSCNN(loaded)(x), ref)
+
+
+def test_pool_free_network_exports_without_pool_layers(tmp_path):
+    topo = {"conv1": {"channels": 3, "kernel": 3}, "conv2": {"channels": 4, "kernel": 3}, "dense": 8}
+    net = make_net(topo=topo, in_shape=(1, 6, 6))
+    path = netx.export(net, tmp_path / "nopool.net")
+    with h5py.File(path, "r") as f:
+        types = [f[f"layer/{i}/type"][0].decode() for i in range(len(f["layer"]))]
+    assert types == ["input", "conv", "conv", "flatten", "dense", "dense"]
+    x = (torch.rand(1, 1, 6, 6, 30) < 0.3).to(torch.uint8)
+    with torch.no_grad():
+        assert torch.equal(netx.load(path)(x), as_exact(net).eval()(x))
+
+
+def test_export_refuses_fusion():
+    a, b = make_net(), make_net()
+    fusion = FusionSCNN(a, b, 5, hidden=8)
+    assert not netx.exportable(fusion) and netx.exportable(a)
+    with pytest.raises(TypeError, match="no netx form"):
+        netx.export(fusion, "unused.net")
