@@ -91,8 +91,33 @@ def read_aedat31(
     camera named in the ``#Source`` line.
     """
     path = Path(path)
-    buf = path.read_bytes()
-    if not buf.startswith(b"#!AER-DAT3"):
+    with open(path, "rb") as f, _mapped(f) as buf:
+        return _read_aedat31(path, buf, sensor_size, honour_valid)
+
+
+class _mapped:
+    """The file's bytes memory-mapped (no copy of a large file); ``b""`` for an empty file."""
+
+    def __init__(self, f):
+        import mmap
+        import os
+
+        size = os.fstat(f.fileno()).st_size
+        self.map = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) if size else None
+
+    def __enter__(self):
+        return self.map if self.map is not None else b""
+
+    def __exit__(self, *exc):
+        if self.map is not None:
+            try:
+                self.map.close()
+            except BufferError:  # views still held by an error's traceback: GC closes it
+                pass
+
+
+def _read_aedat31(path: Path, buf, sensor_size, honour_valid) -> tuple[np.ndarray, AedatInfo]:
+    if not buf[:10].startswith(b"#!AER-DAT3"):
         raise DataFormatError(path, f"not an AEDAT 3.x file (magic {buf[:12]!r})")
     header, pos = _read_header(path, buf)
     if not header or not header[-1].startswith("#!END-HEADER"):
@@ -182,8 +207,12 @@ def read_aedat2(path: str | Path, sensor_size: tuple[int, int] | None = (128, 12
     a scene looks the same as from a 3.1 (DVS-Gesture) file: top-left origin, p = 1 for ON.
     """
     path = Path(path)
-    buf = path.read_bytes()
-    if not buf.startswith(b"#!AER-DAT2"):
+    with open(path, "rb") as f, _mapped(f) as buf:
+        return _read_aedat2(path, buf, sensor_size)
+
+
+def _read_aedat2(path: Path, buf, sensor_size) -> tuple[np.ndarray, AedatInfo]:
+    if not buf[:10].startswith(b"#!AER-DAT2"):
         raise DataFormatError(path, f"not an AEDAT 2.0 file (magic {buf[:12]!r})")
     header, pos = _read_header(path, buf)
     info = AedatInfo(version="2.0", header=header, width=0, height=0)
