@@ -259,13 +259,19 @@ def _bench_bag(path: Path, repeats: int) -> dict:
         conns = [c for c in r.connections if c.msgtype in PACKET_TYPES]
         bufs = [np.asarray(r.deserialize(raw, c.msgtype).events, np.uint8) for c, _, raw in r.messages(conns)]
 
-    def run():
+    def stream():  # as read_bag decodes: the packets' bytes in order, one decoder
+        return len(Evt3Decoder().decode(np.concatenate(bufs))[0])
+
+    def per_message():  # as a live subscriber would: one call per message, state carried
         dec = Evt3Decoder()
         return sum(len(dec.decode(b)[0]) for b in bufs)
 
-    n = run()
-    best = min(_timed(run) for _ in range(repeats))
-    return {"bag_events": n, "bag_evt3_Mev_s": round(n / best / 1e6, 1),
+    n = stream()
+    assert per_message() == n
+    best = min(_timed(stream) for _ in range(repeats))
+    best_msg = min(_timed(per_message) for _ in range(repeats))
+    return {"bag_events": n, "bag_messages": len(bufs), "bag_evt3_Mev_s": round(n / best / 1e6, 1),
+            "bag_evt3_per_message_Mev_s": round(n / best_msg / 1e6, 1),
             "bag_words_per_event": round(sum(len(b) for b in bufs) / 2 / max(n, 1), 2)}
 
 

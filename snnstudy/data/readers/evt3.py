@@ -24,33 +24,6 @@ ADDR_Y, ADDR_X, VECT_BASE_X, VECT_12, VECT_8, TIME_LOW, TIME_HIGH, EXT_TRIGGER =
 _BITS = np.arange(12, dtype=np.uint16)
 
 
-def _cumsum(mask: np.ndarray) -> np.ndarray:
-    """Inclusive running count of a boolean mask as int32.
-
-    numpy's accumulate is a scalar loop (~2.5 ns a word); torch's CPU cumsum is several times
-    faster, so long masks use it when torch is importable (it is a dependency of the package).
-    """
-    if len(mask) >= _TORCH_MIN:
-        torch = _torch()
-        if torch is not None:
-            return torch.cumsum(torch.from_numpy(mask.view(np.uint8)), 0, dtype=torch.int32).numpy()
-    return np.cumsum(mask, dtype=np.int32)
-
-
-_TORCH_MIN = 4096
-_TORCH: list = []
-
-
-def _torch():
-    if not _TORCH:
-        try:
-            import torch
-        except ImportError:  # pragma: no cover - torch is a dependency
-            torch = None
-        _TORCH.append(torch)
-    return _TORCH[0]
-
-
 class Evt3Decoder:
     """Decodes consecutive EVT3 buffers; state (row, time, base column) persists between calls.
 
@@ -60,7 +33,7 @@ class Evt3Decoder:
     backwards counts one rollover of 2**24 us.
     """
 
-    CHUNK = 1 << 15  # words per vectorised step: temporaries stay in cache, torch cumsum stays serial
+    CHUNK = 1 << 15  # words per vectorised step (< 2**16, see ranks): temporaries stay in cache
     _UNKNOWN = -(1 << 50)  # time base before the first TIME_HIGH (any time built on it is < 0)
 
     def __init__(self):
@@ -111,21 +84,30 @@ class Evt3Decoder:
             self.high, self.epoch, self.hbase = int(highs[-1]), int(epochs[-1]), int(hbase[-1])
         tv = np.empty(len(tw) + 1, np.int64)  # tv[r]: time after the r-th time word (0: carried)
         tv[0] = self.t
-        tv[1:] = hbase[_cumsum(th)] + tp  # a TIME_LOW adds its low bits to the last TIME_HIGH
+        tv[1:] = hbase[np.cumsum(th)] + tp  # a TIME_LOW adds its low bits to the last TIME_HIGH
         tv[1 + hpos] = hbase[1:]  # a TIME_HIGH itself: low bits 0
         self.t = int(tv[-1])
-        rt = _cumsum(is_t)
         # --- row
         is_y = typ == ADDR_Y
         yv = np.empty(np.count_nonzero(is_y) + 1, np.int32)
         yv[0] = self.y
         yv[1:] = w[np.flatnonzero(is_y)] & 0x7FF
         self.y = int(yv[-1])
-        ry = _cumsum(is_y)
+        # running counts of time words (low 16 bits) and row words (high 16 bits) in one pass:
+        # numpy's cumsum is a scalar loop, so one is cheaper than two (CHUNK < 2**16)
+        ranks = is_y.astype(np.int32)
+        ranks <<= 16
+        ranks += is_t
+
+        np.cumsum(ranks, out=ranks)
+
+        def state(i):  # (time, row) in force at word positions i
+            r = ranks[i]
+            return tv[r & 0xFFFF], yv[r >> 16]
 
         # --- single CD events (ADDR_X), the bulk of most streams
         xi = np.flatnonzero(typ == ADDR_X)
-        tx, yx, wx = tv[rt[xi]], yv[ry[xi]], w[xi]
+        (tx, yx), wx = state(xi), w[xi]
         ok = (tx >= 0) & (yx >= 0)
         if not ok.all():
             xi, tx, yx, wx = xi[ok], tx[ok], yx[ok], wx[ok]
@@ -147,7 +129,7 @@ class Evt3Decoder:
             self.vpol = int(segpol[last])
             vm = ~isb
             vi, col0, vpol = bv[vm], col0[vm], segpol[seg[vm]]
-            tv_, yv_ = tv[rt[vi]], yv[ry[vi]]
+            tv_, yv_ = state(vi)
             mask = np.where(st[vm] == VECT_12, wb[vm] & 0xFFF, wb[vm] & 0xFF)
             mask[(tv_ < 0) | (yv_ < 0)] = 0
             rows, bits = np.nonzero((mask[:, None] >> _BITS) & 1)
@@ -170,7 +152,7 @@ class Evt3Decoder:
         idx += at
         # --- external triggers
         ti = np.flatnonzero(typ == EXT_TRIGGER)
-        tt, wt = tv[rt[ti]], w[ti]
+        tt, wt = state(ti)[0], w[ti]
         okt = tt >= 0
         trig = np.empty(np.count_nonzero(okt), TRIGGER_DTYPE)
         trig["t"], trig["p"], trig["id"] = tt[okt], wt[okt] & 1, (wt[okt] >> 8) & 0xF
