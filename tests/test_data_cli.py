@@ -287,3 +287,44 @@ def test_partial_source_config_gets_its_dataset_defaults(tmp_path, capsys):
     assert rc == 0 and out["samples"] == 18
     with pytest.raises(ValueError, match="unknown source 'nope'"):
         load_dataset({"name": "multi", "vocabulary": "core", "sources": [{"name": "nope"}]}, tmp_path)
+
+
+def test_utd_kinect2_v73_release_with_crop_and_resize(tmp_path):
+    """Kinect-V2 files as MAT v7.3 (HDF5): indexed by name, read transposed, cropped and resized
+    per source (valid pixels averaged, as the encoder does) before caching."""
+    from snnstudy.data.writers import write_utd_mat
+    from snnstudy.encoding import downsample_depth
+
+    rng = np.random.default_rng(5)
+    vols = {}
+    for a, s, t in [(1, 1, 1), (10, 2, 1), (1, 3, 2), (10, 4, 5)]:
+        vol = rng.integers(0, 4000, (4, 424, 512)).astype(np.uint16)
+        vol[:, :10] = 0  # holes stay holes
+        vols[(a, s, t)] = vol
+        write_utd_mat(tmp_path / f"a{a}_s{s}_t{t}_depth_K2.mat", vol, "depth_K2", version="v7.3")
+    cfg = {"name": "utd_kinect2", "root": str(tmp_path), "cache": False, "crop": [0, 0, 512, 400],
+           "resize": [128, 100]}
+    split = load_dataset(cfg, tmp_path / "c", progress=False)
+    assert [r.subject for r in split.train] == [1, 3] and [r.subject for r in split.test] == [2, 4]
+    names = src.source_defaults("utd_kinect2")["actions"]
+    assert [names[r.label] for r in split.train] == ["right_hand_high_wave"] * 2
+    assert [names[r.label] for r in split.test] == ["hand_clap"] * 2
+    rec = split.test[1]
+    assert rec.depth.shape == (4, 100, 128) and rec.depth.dtype == np.uint16
+    want = np.rint(downsample_depth(vols[(10, 4, 5)][:, :400], (128, 100))).astype(np.uint16)
+    assert np.array_equal(rec.depth, want) and rec.depth[:, :2].max() == 0
+    with pytest.raises(ValueError, match="data.resize"):
+        load_dataset({**cfg, "resize": [128]}, tmp_path / "c", progress=False)
+
+
+def test_resize_events_per_modality(tmp_path):
+    recs = _recs(subjects=2, trials=1)
+    res = export_recordings("rosbag1", tmp_path / "bags", recs, CLASSES, test_subjects=[2])
+    cfg = _cfg(res["overrides"], resize={"event": [32, 16], "depth": None}, cache=False)
+    split = load_dataset(cfg, tmp_path / "c", progress=False)
+    by_key = {(r.subject - 1, r.label): r for r in split.train + split.test}
+    for r in recs:
+        got = by_key[(r.subject, r.label)]
+        assert got.event_size == (32, 16) and np.array_equal(got.depth, r.depth)
+        assert np.array_equal(got.events["x"], r.events["x"] * 32 // 128)
+        assert np.array_equal(got.events["y"], r.events["y"] * 16 // 128)

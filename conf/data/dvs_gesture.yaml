@@ -7,6 +7,7 @@ sensor_size: [128, 128]     # (width, height); coordinates are checked against i
 honour_valid: false         # the release leaves the AEDAT valid bit 0
 window_ms: null             # keep only the first window_ms of each sample (null = all)
 crop: null                  # [x0, y0, width, height] before the encoder's resize
+resize: null                # [width, height]: scale to this (e.g. the network input) before caching
 vocabulary: null            # null = own classes | core | extended (conf/_vocabulary)
 on_error: skip              # skip (and list in the run record) | fail
 cache: true                 # HDF5 cache of decoded samples under cache_dir/decoded

@@ -14,6 +14,7 @@ test_subjects: []
 fps: null                   # null = from the depth stamps
 window_ms: null
 crop: null
+resize: null                # [w, h] for both, or {event: [w, h], depth: [w, h]}: scale before caching
 vocabulary: null
 on_error: skip
 cache: true

@@ -9,6 +9,7 @@ actions: [right_hand_high_wave, action_2, action_3, action_4, action_5, action_6
           action_8, action_9, hand_clap]
 window_ms: null
 crop: null
+resize: null                # [width, height]: scale to this (e.g. the network input) before caching
 vocabulary: null
 on_error: skip
 cache: true

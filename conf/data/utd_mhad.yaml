@@ -10,6 +10,7 @@ actions: [swipe_left, swipe_right, wave, clap, throw, arm_cross, basketball_shoo
           sit2stand, stand2sit, lunge, squat]
 window_ms: null
 crop: null                  # [x0, y0, width, height]
+resize: null                # [width, height]: scale to this (e.g. the network input) before caching
 vocabulary: null
 on_error: skip
 cache: true

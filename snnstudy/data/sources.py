@@ -41,7 +41,7 @@ def _conf_dir() -> Path:
 CONF_DIR = _conf_dir()
 VOCAB_DIR = CONF_DIR / "_vocabulary"
 # Keys that change what is decoded; anything else (e.g. on_error) does not touch the cache.
-PREPROCESS_KEYS = ("window_ms", "crop", "sensor_size", "fps", "event_topic", "depth_topic", "honour_valid",
+PREPROCESS_KEYS = ("window_ms", "crop", "resize", "sensor_size", "fps", "event_topic", "depth_topic", "honour_valid",
                    "labels", "bag_labels", "subject_pattern", "classes", "actions", "variable")
 
 
@@ -259,6 +259,41 @@ def _crop_depth(depth: np.ndarray, crop):
     return np.ascontiguousarray(depth[:, y0 : y0 + h, x0 : x0 + w])
 
 
+def _resize_for(cfg: Mapping, modality: str):
+    """``data.resize``: [width, height] for every modality, or {event: [w, h], depth: [w, h]}."""
+    r = cfg.get("resize")
+    if isinstance(r, Mapping):
+        r = r.get(modality)
+    if r is not None and (len(r) != 2 or min(int(v) for v in r) < 1):
+        raise ValueError(f"data.resize={cfg.get('resize')!r}: give [width, height] or {{event: [w, h], depth: [w, h]}}")
+    return r
+
+
+def _resize_events(ev: np.ndarray, size, resize):
+    """Scale coordinates to ``resize`` (width, height) as the encoder does (``x * W' // W``)."""
+    if not resize or ev is None or size is None:
+        return ev, size
+    w, h = (int(v) for v in resize)
+    if (w, h) == tuple(size):
+        return ev, size
+    ev = ev.copy()
+    ev["x"] = ev["x"].astype(np.int64) * w // int(size[0])
+    ev["y"] = ev["y"].astype(np.int64) * h // int(size[1])
+    return ev, (w, h)
+
+
+def _resize_depth(depth: np.ndarray | None, resize):
+    """Area-resize depth to ``resize`` (width, height), averaging valid pixels only (the
+    encoder's rule), back to uint16 millimetres."""
+    if not resize or depth is None or depth.shape[1:] == (int(resize[1]), int(resize[0])):
+        return depth
+    from snnstudy.encoding import downsample_depth
+
+    if len(depth) == 0:
+        return np.zeros((0, int(resize[1]), int(resize[0])), np.uint16)
+    return np.rint(downsample_depth(depth, (int(resize[0]), int(resize[1])))).astype(np.uint16)
+
+
 def _window(ev, depth, depth_t, window_ms):
     if not window_ms:
         return ev, depth, depth_t
@@ -283,11 +318,13 @@ def _decode_file(cfg: Mapping, path: Path, samples: list[Sample]) -> list[tuple[
         segs = dvs_gesture.slice_rows(ev, rows, path, row_numbers=[s.row for s in samples])
         for smp, (_, seg, s, e) in zip(samples, segs, strict=True):
             seg, csize = _crop_events(seg, size, crop)
+            seg, csize = _resize_events(seg, csize, _resize_for(cfg, "event"))
             seg, _, _ = _window(seg, None, None, window_ms)
             dur = e - s if not window_ms else min(e - s, int(float(window_ms) * 1000))
             out.append((smp, Recording(0, smp.subject, smp.trial, dur, events=seg, event_size=csize)))
     elif name in ("utd_mhad", "utd_kinect2"):
         depth = _crop_depth(utd.read_depth_mat(path, cfg.get("variable")), crop)
+        depth = _resize_depth(depth, _resize_for(cfg, "depth"))
         fps = float(cfg.get("fps", 30))
         t = np.round(np.arange(len(depth)) * 1e6 / fps).astype(np.int64)
         _, depth, t = _window(None, depth, t, window_ms)
@@ -314,9 +351,11 @@ def _decode_file(cfg: Mapping, path: Path, samples: list[Sample]) -> list[tuple[
                 ev = bag.events[i:j].copy()
                 ev["t"] -= s
                 ev, size = _crop_events(ev, (bag.width, bag.height), crop)
+                ev, size = _resize_events(ev, size, _resize_for(cfg, "event"))
             if bag.depth is not None:
                 keep = (bag.depth_t_us >= s) & (bag.depth_t_us < e)
-                depth, dt = _crop_depth(bag.depth[keep], crop), bag.depth_t_us[keep] - s
+                depth = _resize_depth(_crop_depth(bag.depth[keep], crop), _resize_for(cfg, "depth"))
+                dt = bag.depth_t_us[keep] - s
             ev, depth, dt = _window(ev, depth, dt, window_ms)
             dur = e - s if not window_ms else min(e - s, int(float(window_ms) * 1000))
             out.append((smp, Recording(0, smp.subject, smp.trial, dur, events=ev, event_size=size,
