@@ -328,3 +328,40 @@ def test_resize_events_per_modality(tmp_path):
         assert got.event_size == (32, 16) and np.array_equal(got.depth, r.depth)
         assert np.array_equal(got.events["x"], r.events["x"] * 32 // 128)
         assert np.array_equal(got.events["y"], r.events["y"] * 16 // 128)
+
+
+def test_rosbag_one_label_per_bag_and_inspect(tmp_path, capsys):
+    """labels=per_bag: the class from data.bag_labels, else the bag's folder; ROS1 files and
+    ROS2 folders are found; inspect reports the bag's topics and both streams."""
+    from snnstudy.data.writers import write_rosbag
+
+    recs = _recs(subjects=2, trials=1)
+    root = tmp_path / "bags"
+    for r in recs:
+        folder = root / CLASSES[r.label]
+        folder.mkdir(parents=True, exist_ok=True)
+        stem = f"user{r.subject + 1}_t{r.trial + 1}"
+        if r.label == 2:  # a ROS2 folder whose class comes from bag_labels, not its folder
+            write_rosbag(root / "misc" / stem, 2, r.events, r.event_size, r.depth, r.depth_t_us)
+        else:
+            write_rosbag(folder / f"{stem}.bag", 1, r.events, r.event_size, r.depth, r.depth_t_us)
+    cfg = {"name": "rosbag", "root": str(root), "labels": "per_bag", "classes": CLASSES,
+           "bag_labels": {}, "test_subjects": [2], "cache": False}
+    split = load_dataset(cfg, tmp_path / "c", progress=False)
+    assert len(split.skipped) == 2 and all("misc" in s and "no label" in s for s in split.skipped)
+    assert sorted((r.subject, CLASSES[r.label]) for r in split.train) == [(1, "hand_clapping"),
+                                                                            (1, "right_hand_wave")]
+    got = {(r.subject, r.label): r for r in split.train + split.test}
+    for r in recs:
+        if r.label != 2:
+            assert np.array_equal(got[(r.subject + 1, r.label)].events, r.events)
+    cfg["bag_labels"] = {"user1_t1": "push", "user2_t1": "push"}  # applies to every bag with that stem
+    split = load_dataset(cfg, tmp_path / "c", progress=False)
+    assert split.skipped == [] and {CLASSES[r.label] for r in split.train} == {"push"}
+    rc, out, _ = _run(capsys, "inspect", root / "misc" / "user1_t1")
+    assert rc == 0 and out["format"] == "rosbag2"
+    assert out["topics"] == {"/prophesee/camera/cd_events_buffer": "prophesee_event_msgs/msg/EventArray",
+                             "/camera/depth/image_rect_raw": "sensor_msgs/msg/Image"}
+    r = next(r for r in recs if r.subject == 0 and r.label == 2)
+    assert out["events"] == len(r.events) and out["frames"] == 12 and out["shape"] == [12, 12, 16]
+    assert out["dtype"] == "uint16" and out["width"] == 128
