@@ -196,6 +196,7 @@ def test_vocabulary_and_multi_source(tmp_path):
     }
     split = load_dataset(multi, tmp_path / "c", progress=False)
     assert split.modalities == ("event",) and split.classes == core
+    assert all(r.depth is None for r in split.train + split.test)  # only the configured modality kept
     assert len(split.train) == 2 * 8 and len(split.test) == 2 * 4
     with pytest.raises(ValueError, match="vocabulary"):
         load_dataset({**multi, "vocabulary": None}, tmp_path / "c", progress=False)

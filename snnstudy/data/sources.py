@@ -42,7 +42,7 @@ CONF_DIR = _conf_dir()
 VOCAB_DIR = CONF_DIR / "_vocabulary"
 # Keys that change what is decoded; anything else (e.g. on_error) does not touch the cache.
 PREPROCESS_KEYS = ("window_ms", "crop", "resize", "sensor_size", "fps", "event_topic", "depth_topic", "honour_valid",
-                   "labels", "bag_labels", "subject_pattern", "classes", "actions", "variable")
+                   "labels", "bag_labels", "subject_pattern", "classes", "actions", "variable", "modalities")
 
 
 @dataclass
@@ -345,14 +345,16 @@ def _decode_file(cfg: Mapping, path: Path, samples: list[Sample]) -> list[tuple[
                                             f"the recording [0, {span[1]}] us")
             ev = depth = dt = None
             size = None
-            if bag.events is not None:
+            # both streams are decoded (the clock's origin is the earlier of them), only the
+            # configured modalities are kept
+            if bag.events is not None and "event" in need:
                 t = bag.events["t"]
                 i, j = np.searchsorted(t, [s, e])
                 ev = bag.events[i:j].copy()
                 ev["t"] -= s
                 ev, size = _crop_events(ev, (bag.width, bag.height), crop)
                 ev, size = _resize_events(ev, size, _resize_for(cfg, "event"))
-            if bag.depth is not None:
+            if bag.depth is not None and "depth" in need:
                 keep = (bag.depth_t_us >= s) & (bag.depth_t_us < e)
                 depth = _resize_depth(_crop_depth(bag.depth[keep], crop), _resize_for(cfg, "depth"))
                 dt = bag.depth_t_us[keep] - s
