@@ -453,3 +453,12 @@ def test_bag_damaged_inside(tmp_path):
     (tmp_path / "half.bag").write_bytes(b[: len(b) // 2])
     with pytest.raises(DataFormatError, match=r"half\.bag: cannot (open bag|read messages)"):
         read_bag(tmp_path / "half.bag")
+
+
+def test_copies_equal_shared():
+    """tests/data holds unmodified copies of ../shared/data (see PROVENANCE.md)."""
+    if not SHARED.is_dir():
+        pytest.skip(f"{SHARED} not available")
+    for sub in ("aedat2_dvs128", "aedat31_thirdparty", "dvsgesture_labels", "utd_mhad"):
+        for p in (SHARED / sub).iterdir():
+            assert (DATA / sub / p.name).read_bytes() == p.read_bytes(), p
