@@ -161,9 +161,13 @@ class SpikingBlock(nn.Module):
         raise NotImplementedError
 
     def forward(self, x: torch.Tensor, drop_mask: torch.Tensor | None = None) -> torch.Tensor:
+        return self.activate(self.synapse(x), drop_mask)
+
+    def activate(self, z: torch.Tensor, drop_mask: torch.Tensor | None = None) -> torch.Tensor:
+        """Everything after the synapse: neuron, dropout, delays, for synaptic input z."""
         # The dropout mask is constant in time, so dropout and the 1-step delay commute; the
         # neuron emits already-delayed spikes (same result as delay_shift(dropout(s))).
-        out = self.dropout(self.neuron(self.synapse(x), delay=True), drop_mask)
+        out = self.dropout(self.neuron(z, delay=True), drop_mask)
         return out if self.delay is None else self.delay(out)
 
 
@@ -202,6 +206,18 @@ class Pool(SpikingBlock):
         if scale != 1.0:
             y = y * scale
         return unfold_time(y, x.shape[0])
+
+    def synapse_raw(self, x: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+        """The sum pool straight on a raw (N, C, H, W, T) input in its own layout (e.g. uint8
+        spike counts, time-last): the big input is read once, never converted to float or
+        reordered; only the k*k times smaller result is. Exact: sums of small integers."""
+        n, c, h, w, t = x.shape
+        k = self.kernel
+        ho, wo = h // k, w // k
+        xs = x[:, :, : ho * k, : wo * k].reshape(n, c, ho, k, wo, k, t)
+        y = xs.sum(dim=(3, 5), dtype=dtype)
+        scale = self.pool_weight()
+        return y.mul_(scale) if scale != 1.0 else y
 
     def pool_weight(self) -> float:
         """The pool's fixed weight; exact mode quantizes it like every lava synapse weight."""

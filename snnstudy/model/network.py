@@ -41,6 +41,18 @@ def _check_time(a: torch.Tensor, b: torch.Tensor, what: str) -> None:
         )
 
 
+def run_features(features: nn.Sequential, x: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+    """Apply ``features`` to a raw input. A leading sum pool runs on the sparse input itself
+    (no float copy of the full-size input); otherwise the input is converted once, time-major."""
+    blocks = list(features.children())
+    if blocks and isinstance(blocks[0], Pool) and not x.requires_grad:
+        out = blocks[0].activate(blocks[0].synapse_raw(x, dtype))
+        for block in blocks[1:]:
+            out = block(out)
+        return out
+    return features(to_time_major(x, dtype))
+
+
 class SCNN(nn.Module):
     """Pool -> Conv -> Pool -> Conv -> Pool -> Flatten (``features``), then Dense -> Dense (``head``).
 
@@ -116,7 +128,7 @@ class SCNN(nn.Module):
         """Feature spikes (N, feature_size, T)."""
         if x.dim() != 5 or tuple(x.shape[1:4]) != self.in_shape:
             raise ValueError(f"expected input (N, {self.in_shape}, T), got {tuple(x.shape)}")
-        return self.features(to_time_major(x, self._dtype()))
+        return run_features(self.features, x, self._dtype())
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.head(self.extract(x))
@@ -170,8 +182,8 @@ class FusionSCNN(nn.Module):
             if x.dim() != 5 or tuple(x.shape[1:4]) != shape:
                 raise ValueError(f"{name}: expected (N, {shape}, T), got {tuple(x.shape)}")
         _check_time(x_event, x_depth, "FusionSCNN inputs")
-        fe = self.event_features(to_time_major(x_event, self._dtype()))
-        fd = self.depth_features(to_time_major(x_depth, self._dtype()))
+        fe = run_features(self.event_features, x_event, self._dtype())
+        fd = run_features(self.depth_features, x_depth, self._dtype())
         _check_time(fe, fd, "FusionSCNN features")
         # Concatenate the (N, T, F) views so the result stays time-major for the Dense synapse.
         joined = torch.cat([fe.transpose(1, 2), fd.transpose(1, 2)], dim=2).transpose(1, 2)

@@ -249,13 +249,18 @@ class SpikingVoltage(torch.autograd.Function):
         params: CubaParams = ctx.params
         lib = _native_for(v)
         if lib is not None and grad_spikes.dtype == v.dtype:
-            vt, gt = time_major(v), time_major(grad_spikes)
-            out = time_last_empty(vt)
-            tau = params.surrogate_tau
-            getattr(lib, f"float_voltage_bwd_{_suffix(v)}")(
-                vt.data_ptr(), gt.data_ptr(), out.data_ptr(), *_dims(vt), params.retain_voltage,
-                params.spike_threshold, tau, params.surrogate_scale / (2 * tau), int(ctx.delay))
-            return out.movedim(1, -1), None, None
+            # surrogate and product in torch (vectorised exp, threads), then the reverse scan in
+            # C in place: scalar libm exp in the kernel cost more than the rest of the backward
+            g = surrogate(v, params)
+            if ctx.delay:
+                g[..., :-1].mul_(grad_spikes[..., 1:])
+                g[..., -1] = 0
+            else:
+                g.mul_(grad_spikes)
+            gt = time_major(g)  # a view: g has v's time-major memory
+            getattr(lib, f"scan_{_suffix(g)}")(gt.data_ptr(), gt.data_ptr(), *_dims(gt),
+                                               float(params.retain_voltage), 1)
+            return gt.movedim(1, -1), None, None
         g = surrogate(v, params)
         if ctx.delay:
             g[..., :-1].mul_(grad_spikes[..., 1:])
