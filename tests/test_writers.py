@@ -175,3 +175,19 @@ def test_writer_rejects_unsorted(tmp_path):
     with pytest.raises(ValueError, match="version must be 1 or 2"):
         write_rosbag(tmp_path / "x.bag", 3, ev, (128, 128))
     assert not Path(tmp_path / "x.bag").exists()
+
+
+def test_prophesee_event_buffer_fast_path_matches_rosbags():
+    from snnstudy.data.readers.rosbag import _event_buffer_raw_ros1
+
+    ts = typestore_with_event_msgs(False)
+    name = "prophesee_event_msgs/msg/PropheseeEventBuffer"
+    E, B = ts.types["prophesee_event_msgs/msg/PropheseeEvent"], ts.types[name]
+    hdr, tm = ts.types["std_msgs/msg/Header"], ts.types["builtin_interfaces/msg/Time"]
+    ev = _events(50, 304, 240)
+    msg = B(header=hdr(seq=3, stamp=tm(sec=12, nanosec=345), frame_id="cam"),
+            events=[E(x=int(e["x"]), y=int(e["y"]), p=bool(e["p"]), t=int(e["t"])) for e in ev])
+    got, ns, stamp = _event_buffer_raw_ros1(bytes(ts.serialize_ros1(msg, name)))
+    assert np.array_equal(got[["x", "y", "p"]], ev[["x", "y", "p"]]) and np.array_equal(ns, ev["t"] * 1000)
+    assert stamp == 12 * 10**9 + 345
+    assert _event_buffer_raw_ros1(b"\0" * 10) is None

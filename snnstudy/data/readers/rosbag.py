@@ -192,6 +192,28 @@ def _event_array_raw(raw, cdr: bool):
     return ev, ns, width, height
 
 
+_ROS1_OLD_EVENT = np.dtype([("x", "<u2"), ("y", "<u2"), ("p", "u1"), ("t", "<i8")])  # packed, 13 bytes
+
+
+def _event_buffer_raw_ros1(raw):
+    """Fast path: events, sensor ns and header stamp (ns) of a ROS1 PropheseeEventBuffer, or None."""
+    buf = memoryview(raw)
+    if len(buf) < 20:
+        return None
+    sec, nsec, flen = (int.from_bytes(buf[k : k + 4], "little") for k in (4, 8, 12))
+    off = 16 + flen
+    if off + 4 > len(buf):
+        return None
+    n = int.from_bytes(buf[off : off + 4], "little")
+    off += 4
+    if off + 13 * n != len(buf):
+        return None
+    a = np.frombuffer(raw, _ROS1_OLD_EVENT, n, off)
+    ev = np.empty(n, EVENT_DTYPE)
+    ev["x"], ev["y"], ev["p"] = a["x"], a["y"], a["p"]
+    return ev, a["t"].astype(np.int64) * 1000, sec * 1_000_000_000 + nsec
+
+
 def event_array_bytes(events: np.ndarray, ns: np.ndarray, stamp_ns: int, width: int, height: int,
                       cdr: bool, frame_id: str = "camera", seq: int = 0) -> bytes:
     """Serialise a (dvs|prophesee) EventArray in bulk; the layout the fast reader expects."""
@@ -286,9 +308,16 @@ def _read_streams(reader, path, out: BagData):
             evt3_words.append(len(data) // 2)
             evt3_stamps.append(_stamp_ns(msg, recv_ns))
             continue
-        fast = None if mt.endswith("PropheseeEventBuffer") else _event_array_raw(raw, reader.is2)
+        old_buffer = mt.endswith("PropheseeEventBuffer")
+        fast = None if old_buffer else _event_array_raw(raw, reader.is2)
+        fast_old = _event_buffer_raw_ros1(raw) if old_buffer and not reader.is2 else None
         if fast is not None:
             ev, ns, out.width, out.height = fast
+        elif fast_old is not None:  # PropheseeEvent t is sensor time: mapped to ROS time below
+            ev, ns, stamp = fast_old
+            sensor_clock = True
+            if len(ev):
+                stamps.append((stamp if stamp > 0 else recv_ns) - int(ns[-1]))
         else:
             msg = reader.deserialize(raw, mt)
             evs = msg.events
