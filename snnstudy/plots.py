@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import matplotlib
+import matplotlib.ticker
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
@@ -56,3 +57,85 @@ def accuracy_figure(history: list[dict], n_classes: int, title: str = ""):
         fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     return fig
+
+
+def curves_figure(curves: dict[str, list[list[float]]], n_classes: int, title: str = ""):
+    """Mean +- std over runs of accuracy per epoch, one line per arm, train and test side by side
+    (the paper's Fig. 5). ``curves["event/train"]`` is a list of per-run accuracy lists."""
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6), sharey=True)
+    colors = {"event": "C0", "depth": "C1", "fusion": "C2"}
+    for ax, split in zip(axes, ("train", "test"), strict=True):
+        for key, runs in sorted(curves.items()):
+            arm, s = key.split("/")
+            if s != split or not runs:
+                continue
+            n = min(len(r) for r in runs)
+            a = np.asarray([r[:n] for r in runs], float)
+            x = np.arange(1, n + 1)
+            mean, std = a.mean(0), a.std(0)
+            ax.plot(x, mean, color=colors.get(arm), label=f"{arm} (n={len(runs)})")
+            if len(runs) > 1:
+                ax.fill_between(x, mean - std, mean + std, color=colors.get(arm), alpha=0.2, lw=0)
+        ax.axhline(1 / n_classes, color="gray", ls="--", lw=1, label="chance")
+        ax.set_ylim(0, 1)
+        ax.set_xlabel("epoch")
+        ax.xaxis.set_major_locator(matplotlib.ticker.MaxNLocator(integer=True))
+        ax.set_title(f"{split} accuracy", fontsize=9)
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("accuracy (mean ± std over runs)")
+    axes[1].legend(fontsize=8, loc="lower right")
+    if title:
+        fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    return fig
+
+
+def latency_figure(times_ms: dict[str, list[float]], sample_ms: float, title: str = ""):
+    """Distribution of execution time per sample, per arm, against the real-time line (Fig. 6b)."""
+    fig, ax = plt.subplots(figsize=(7, 3.6))
+    arms = [a for a, t in times_ms.items() if len(t)]
+    data = [np.asarray(times_ms[a], float) for a in arms]
+    hi = max([sample_ms, *[d.max() for d in data]]) * 1.1
+    bins = np.linspace(0, hi, 50)
+    for a, d in zip(arms, data, strict=True):
+        ax.hist(d, bins=bins, alpha=0.6, label=f"{a}: mean {d.mean():.1f} ms (n={d.size})")
+    ax.axvline(sample_ms, color="red", ls="--", lw=1.2, label=f"real time ({sample_ms:.0f} ms of data)")
+    ax.set_xlabel("execution time per sample (ms, batch 1)")
+    ax.set_ylabel("samples")
+    ax.legend(fontsize=8)
+    if title:
+        ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    return fig
+
+
+def optuna_figures(study, names: list[str]) -> dict:
+    """The study's optimisation history, parameter importances and (two objectives) Pareto front.
+    A figure Optuna cannot draw for this study (too few trials, one parameter) is left out."""
+    import contextlib
+    import warnings
+
+    import optuna
+    from optuna.visualization import matplotlib as ovm
+
+    warnings.filterwarnings("ignore", category=optuna.exceptions.ExperimentalWarning)
+
+    figures = {}
+    first = None if len(names) == 1 else (lambda t: t.values[0])
+    with contextlib.suppress(Exception):
+        figures["optimization_history.png"] = ovm.plot_optimization_history(study, target=first,
+                                                                             target_name=names[0])
+    if len(names) > 1:
+        with contextlib.suppress(Exception):
+            figures["pareto_front.png"] = ovm.plot_pareto_front(study, target_names=names)
+    with contextlib.suppress(Exception):
+        evaluator = optuna.importance.PedAnovaImportanceEvaluator()
+        figures["param_importances.png"] = ovm.plot_param_importances(study, evaluator=evaluator, target=first,
+                                                                      target_name=names[0])
+    out = {}
+    for fname, ax in figures.items():
+        fig = ax.figure if hasattr(ax, "figure") else np.asarray(ax).flat[0].figure
+        fig.set_size_inches(8, 4.5)
+        fig.tight_layout()
+        out[fname] = fig
+    return out

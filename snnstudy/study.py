@@ -413,7 +413,8 @@ def _parent_run(study: optuna.Study, cfg, tracking_cfg) -> str:
             c.update_run(run_id, status="RUNNING")
             return run_id
     exp = tracking.experiment_id(c, tracking_cfg["experiment"], tracking_cfg.get("artifact_root"))
-    tags = {STUDY_TAG: study.study_name, tracking.ARM_TAG: str(cfg.arm.name), tracking.KIND_TAG: "study"}
+    tags = {STUDY_TAG: study.study_name, tracking.ARM_TAG: str(cfg.arm.name), tracking.KIND_TAG: "study",
+            **tracking.provenance()}
     run = c.create_run(exp, run_name=study.study_name, tags=tags)
     sweep = OmegaConf.to_container(cfg.sweep, resolve=True)
     tracking.log_params(c, run.info.run_id, tracking.flatten({"sweep": sweep}))
@@ -526,26 +527,9 @@ def report(study: optuna.Study, parent: str, tracking_cfg: Mapping, objs) -> Non
 
 def _log_figures(study, parent, c, objs) -> None:
     import matplotlib.pyplot as plt
-    from optuna.visualization import matplotlib as ovm
 
-    names = [m for m, _ in objs]
-    figures = {}
-    with contextlib.suppress(Exception):
-        if len(objs) == 1:
-            figures["optimization_history.png"] = ovm.plot_optimization_history(study, target_name=names[0])
-        else:
-            figures["pareto_front.png"] = ovm.plot_pareto_front(study, target_names=names)
-            figures["optimization_history.png"] = ovm.plot_optimization_history(
-                study, target=lambda t: t.values[0], target_name=names[0])
-    with contextlib.suppress(Exception):
-        evaluator = optuna.importance.PedAnovaImportanceEvaluator()
-        target = None if len(objs) == 1 else (lambda t: t.values[0])
-        figures["param_importances.png"] = ovm.plot_param_importances(study, evaluator=evaluator, target=target,
-                                                                      target_name=names[0])
-    for fname, ax in figures.items():
-        fig = ax.figure if hasattr(ax, "figure") else ax[0].figure
-        fig.set_size_inches(8, 4.5)
-        fig.tight_layout()
+    from snnstudy.plots import optuna_figures
+
+    for fname, fig in optuna_figures(study, [m for m, _ in objs]).items():
         c.log_figure(parent, fig, fname)
         plt.close(fig)
-

@@ -89,6 +89,19 @@ def test_pipeline_links_resumes_and_repeats_seeds(tmp_path):
             if r.data.tags["snnstudy.arm"] == "depth" and r.info.status == "FINISHED"]
     assert m["depth/test_accuracy_mean"] == pytest.approx(sum(accs) / 2)
 
+    # the report is redrawn from these records alone
+    from snnstudy.report import write_report
+
+    path = write_report("paper", f"sqlite:///{tmp_path}/mlflow.db", tmp_path / "sweeps")
+    text = path.read_text()
+    assert path == tmp_path / "sweeps" / "paper" / "REPORT.md"
+    for fig in ("accuracy_per_epoch.png", "confusion_best.png", "execution_time.png"):
+        assert (path.parent / fig).stat().st_size > 10_000 and f"]({fig})" in text
+    assert "| core | event |" not in text and "| fusion | 2 |" in text and "91.5%" in text  # beside the paper
+    mean = 100 * m["event/test_accuracy_mean"]
+    assert f"{mean:.1f} ± " in text.split("| event | 2 |")[1].split("\n")[0]
+    assert "+experiment=paper data=synthetic" in text and "- commit: " in text and "- machine: " in text
+
 
 
 def test_fingerprint_separates_recipes_not_seeds_or_places():

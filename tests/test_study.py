@@ -112,6 +112,14 @@ def test_two_workers_then_resume(tmp_path):
     assert "3/4 trials so far" in res.stdout + res.stderr  # resumed, not restarted
     runs = c.search_runs([exp.experiment_id])
     assert len([r for r in runs if r.data.tags.get("snnstudy.kind") == "study"]) == 1  # parent reused
+
+    from snnstudy.report import write_report
+
+    path = write_report("event_encoding", f"sqlite:///{tmp_path}/mlflow.db", tmp_path / "sweeps")
+    text = path.read_text()
+    assert "# Study `event_encoding`" in text and "trials: 4" in text and "## Best trial" in text
+    assert text.count("\n| ") >= 5 and "optimization_history.png" in text  # one row per trial
+    assert (path.parent / "optimization_history.png").exists() and (path.parent / "confusion_best.png").exists()
     assert len([r for r in runs if r.data.tags.get("snnstudy.kind") == "trial"]) == 4
 
 

@@ -1,0 +1,349 @@
+"""`python -m snnstudy.report NAME`: a study's or a pipeline's REPORT.md and figures, redrawn from
+the MLflow (and Optuna) records into ``sweeps/NAME/``.
+
+Everything in a report comes from the records, never from the process that trained, so a
+report can be regenerated at any time and on any machine that sees the same stores.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import json
+import logging
+import os
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from snnstudy import plots, tracking
+
+log = logging.getLogger(__name__)
+os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")  # one bar per figure is noise
+
+#: The paper's Fig. 5 figures (mean accuracies over runs) and its deployment result.
+PAPER = {
+    ("core", "event"): (0.88, 0.9148),
+    ("core", "fusion"): (0.8667, 0.80),
+    ("core", "depth"): (0.4679, 0.4568),
+    ("extended", "event"): (0.794, 0.7138),
+    ("extended", "fusion"): (0.5473, 0.589),
+    ("extended", "depth"): (0.2678, 0.2809),
+}
+PAPER_DEPLOYMENT = "39.55% accuracy and 2.02 s mean execution time per 2 s sample on a Jetson Xavier AGX"
+ARMS = ("event", "depth", "fusion")
+
+
+def _pct(x) -> str:
+    return "-" if x is None else f"{100 * x:.1f}%"
+
+
+def _mean_std(vals) -> str:
+    if not vals:
+        return "-"
+    a = np.asarray(vals, float)
+    return f"{100 * a.mean():.1f} ± {100 * a.std(ddof=1):.1f}%" if a.size > 1 else f"{100 * a[0]:.1f}%"
+
+
+class Records:
+    """Read access to one MLflow store, across its experiments."""
+
+    def __init__(self, uri: str):
+        self.uri = uri
+        self.c = tracking.client(uri)
+        self.experiments = [e.experiment_id for e in self.c.search_experiments()]
+
+    def find(self, flt: str, order: str = "DESC"):
+        if not self.experiments:
+            return []
+        return self.c.search_runs(self.experiments, flt, order_by=[f"attributes.start_time {order}"],
+                                  max_results=5000)
+
+    def curve(self, run_id: str, key: str) -> list[float]:
+        hist = sorted(self.c.get_metric_history(run_id, key), key=lambda m: m.step)
+        return [m.value for m in hist]
+
+    def text(self, run_id: str, name: str) -> str | None:
+        with tempfile.TemporaryDirectory() as tmp:
+            try:
+                return Path(self.c.download_artifacts(run_id, name, tmp)).read_text()
+            except Exception:  # an old run without that artifact
+                return None
+
+    def confusion(self, run_id: str):
+        cm, classes = self.text(run_id, "confusion_matrix.csv"), self.text(run_id, "classes.txt")
+        if cm is None:
+            return None, None
+        m = np.asarray([[int(v) for v in row.split(",")] for row in cm.strip().splitlines()])
+        names = classes.strip().splitlines() if classes else [str(i) for i in range(len(m))]
+        return m, names
+
+    def latencies(self, run_id: str) -> list[float]:
+        t = self.text(run_id, "latency_ms.txt")
+        return [float(v) for v in t.split()] if t else []
+
+
+# --------------------------------------------------------------------------------------------
+# Shared pieces
+# --------------------------------------------------------------------------------------------
+
+
+def _save(fig, path: Path) -> str:
+    import matplotlib.pyplot as plt
+
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path.name
+
+
+def _provenance(runs) -> list[str]:
+    def values(tag):
+        return sorted({r.data.tags.get(tag, "unknown") for r in runs})
+
+    return [
+        f"- data: {', '.join(values('snnstudy.data'))}",
+        f"- machine: {'; '.join(values('snnstudy.machine'))}",
+        f"- commit: {', '.join(values('snnstudy.commit'))}",
+    ]
+
+
+def _best_run_figures(rec: Records, run, out: Path, label: str) -> list[str]:
+    lines = []
+    cm, classes = rec.confusion(run.info.run_id)
+    if cm is not None:
+        name = _save(plots.confusion_figure(cm, classes, f"{label}, test"), out / "confusion_best.png")
+        lines += [f"![confusion matrix of the best run]({name})", "",
+                  f"*Confusion matrix on the test split of the best run ({label}, run "
+                  f"`{run.info.run_id}`); counts in the cells, colour = fraction of the true class.*", ""]
+    return lines
+
+
+def _sample_ms(run) -> float:
+    return float(run.data.params.get("encoding.sample_ms", "nan"))
+
+
+# --------------------------------------------------------------------------------------------
+# Pipelines
+# --------------------------------------------------------------------------------------------
+
+
+def pipeline_report(rec: Records, parent, out: Path, command: str) -> Path:
+    from snnstudy.pipeline import PIPELINE_TAG, SEED_TAG
+
+    name = parent.data.tags[PIPELINE_TAG]
+    children = rec.find(f"tags.`mlflow.parentRunId` = '{parent.info.run_id}' and attributes.status = 'FINISHED'",
+                        order="ASC")
+    runs: dict[str, dict[str, object]] = {a: {} for a in ARMS}
+    for r in children:  # the newest finished run per (arm, seed)
+        runs.setdefault(r.data.tags["snnstudy.arm"], {})[r.data.tags.get(SEED_TAG, "0")] = r
+    runs = {a: list(rs.values()) for a, rs in runs.items() if rs}
+    if not runs:
+        raise SystemExit(f"pipeline {name!r} (run {parent.info.run_id}) has no finished arm runs yet")
+    all_runs = [r for rs in runs.values() for r in rs]
+    n_classes = int(all_runs[0].data.tags.get("snnstudy.classes") or 0) or len(
+        (rec.text(all_runs[0].info.run_id, "classes.txt") or "x").split())
+    vocab = all_runs[0].data.params.get("data.vocabulary", "")
+    data_name = all_runs[0].data.params.get("data.name", "")
+    paper_set = vocab if vocab in ("core", "extended") else None
+
+    curves = {}
+    for arm, rs in runs.items():
+        for split in ("train", "test"):
+            curves[f"{arm}/{split}"] = [rec.curve(r.info.run_id, f"{split}/accuracy") for r in rs]
+    out.mkdir(parents=True, exist_ok=True)
+    f_curves = _save(plots.curves_figure(curves, n_classes, f"pipeline {name}: accuracy per epoch"),
+                     out / "accuracy_per_epoch.png")
+    best = max(all_runs, key=lambda r: r.data.metrics.get("test/accuracy", -1))
+    times = {arm: [t for r in rs for t in rec.latencies(r.info.run_id)] for arm, rs in runs.items()}
+    sample_ms = _sample_ms(best)
+    f_lat = _save(plots.latency_figure(times, sample_ms, "execution time per sample"), out / "execution_time.png")
+
+    lines = [f"# Pipeline `{name}`", "",
+             f"Written {dt.datetime.now(dt.UTC):%Y-%m-%d %H:%M} UTC by `{command}` from the MLflow "
+             f"records at `{tracking.redact(rec.uri)}` (pipeline run `{parent.info.run_id}`).", "",
+             "Produced by:", "", "```bash", parent.data.tags.get("snnstudy.command", "(command not recorded)"), "```",
+             "", *_provenance(all_runs), f"- seeds: {sorted({r.data.tags.get(SEED_TAG, '0') for r in all_runs})}",
+             f"- classes: {n_classes} ({data_name}{', ' + vocab if vocab else ''})", "",
+             "## Accuracy beside the paper's", "",
+             "Ours: the final epoch's accuracy of each arm, mean ± std over seeds. Paper: Steffen et al., "
+             "Fig. 5 (mean accuracies over runs on real data)."
+             + ("" if paper_set else " Our data is not the paper's, so the two columns answer the same question "
+                "on different data; both of the paper's gesture sets are shown."), "",
+             "| arm | runs | our train | our test | paper core train | paper core test "
+             "| paper extended train | paper extended test |", "|---|---|---|---|---|---|---|---|"]
+    for arm in ARMS:
+        if arm not in runs:
+            continue
+        rs = runs[arm]
+        tr = [r.data.metrics["train/accuracy"] for r in rs if "train/accuracy" in r.data.metrics]
+        te = [r.data.metrics["test/accuracy"] for r in rs if "test/accuracy" in r.data.metrics]
+        pc, pe = PAPER[("core", arm)], PAPER[("extended", arm)]
+        lines.append(f"| {arm} | {len(rs)} | {_mean_std(tr)} | {_mean_std(te)} | {_pct(pc[0])} | {_pct(pc[1])} "
+                     f"| {_pct(pe[0])} | {_pct(pe[1])} |")
+    lines += ["", f"Chance level: {_pct(1 / n_classes) if n_classes else '-'}. "
+              f"Paper deployment: {PAPER_DEPLOYMENT}.", "",
+              "## Accuracy per epoch (Fig. 5)", "", f"![accuracy per epoch]({f_curves})", "",
+              "*Train (left) and test (right) accuracy after each epoch, per arm: the line is the mean over "
+              "seeds, the band ± one std (no band with one seed); dashed: chance.*", "",
+              "## Best run (Fig. 6a)", "", *_best_run_figures(rec, best, out, f"{best.data.tags['snnstudy.arm']} arm"),
+              "## Execution time (Fig. 6b)", "", f"![execution time per sample]({f_lat})", "",
+              f"*Wall time to run one {sample_ms:.0f} ms test sample at batch 1 on the training machine, per arm "
+              f"(every timed sample of every run); red: real time. The paper's Jetson needed 2.02 s per "
+              f"2 s sample.*", "", "| arm | mean ms | p95 ms | × real time |", "|---|---|---|---|"]
+    for arm, t in times.items():
+        if t:
+            a = np.asarray(t)
+            lines.append(f"| {arm} | {a.mean():.1f} | {np.percentile(a, 95):.1f} | {sample_ms / a.mean():.1f} |")
+    lines += ["", "## Runs", "", "| arm | seed | run | epochs | train acc | test acc | ms/sample |",
+              "|---|---|---|---|---|---|---|"]
+    for arm, rs in runs.items():
+        for r in rs:
+            m = r.data.metrics
+            lines.append(f"| {arm} | {r.data.tags.get(SEED_TAG, '0')} | `{r.info.run_id}` | "
+                         f"{r.data.params.get('train.epochs', '-')} | {_pct(m.get('train/accuracy'))} | "
+                         f"{_pct(m.get('test/accuracy'))} | {m.get('latency/sample_ms', float('nan')):.1f} |")
+    path = out / "REPORT.md"
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+# --------------------------------------------------------------------------------------------
+# Studies
+# --------------------------------------------------------------------------------------------
+
+
+def _storage_url(parent, override: str | None) -> str:
+    if override:
+        return override
+    url = parent.data.params.get("sweep.storage")
+    if not url or "***" in url:
+        raise SystemExit("the study's storage URL is not recorded in full (it held a password); "
+                         "pass --storage URL")
+    return url
+
+
+def study_report(rec: Records, parent, out: Path, command: str, storage: str | None) -> Path:
+    import optuna
+    from optuna.trial import TrialState
+
+    from snnstudy.study import STUDY_TAG, TRIAL_TAG
+
+    name = parent.data.tags[STUDY_TAG]
+    url = _storage_url(parent, storage)
+    study = optuna.load_study(study_name=name, storage=url)
+    trials = study.get_trials(deepcopy=False)
+    n_obj = len(study.directions)
+    names = json.loads(parent.data.params.get("sweep.objectives", "null").replace("'", '"')) \
+        if parent.data.params.get("sweep.objectives", "").startswith("[") else None
+    metrics = [o["metric"] for o in names] if names else [f"objective {i}" for i in range(n_obj)]
+    children = {r.data.tags.get(TRIAL_TAG): r for r in rec.find(f"tags.`{STUDY_TAG}` = '{name}' and "
+                                                                   f"tags.`{tracking.KIND_TAG}` = 'trial'",
+                                                                   order="ASC")}
+    out.mkdir(parents=True, exist_ok=True)
+    figs = {fname: _save(fig, out / fname) for fname, fig in plots.optuna_figures(study, metrics).items()}
+    complete = [t for t in trials if t.state == TrialState.COMPLETE]
+    best = (study.best_trials if n_obj > 1 else [study.best_trial]) if complete else []
+    counts = {s.name.lower(): sum(t.state == s for t in trials) for s in TrialState}
+    wall = [t for t in trials if t.datetime_start and t.datetime_complete]
+    span = (max(t.datetime_complete for t in wall) - min(t.datetime_start for t in wall)) if wall else None
+    runs = [r for r in children.values()]
+
+    lines = [f"# Study `{name}`", "",
+             f"Written {dt.datetime.now(dt.UTC):%Y-%m-%d %H:%M} UTC by `{command}` from the Optuna study "
+             f"in `{tracking.redact(url)}` and the MLflow records at `{tracking.redact(rec.uri)}` "
+             f"(parent run `{parent.info.run_id}`).", "", "Produced by:", "", "```bash",
+             parent.data.tags.get("snnstudy.command", "(command not recorded)"), "```", "", *_provenance(runs or [parent]),
+             f"- arm: {parent.data.tags.get(tracking.ARM_TAG, '-')}; objective(s): "
+             + ", ".join(f"{m} ({d.name.lower()})" for m, d in zip(metrics, study.directions, strict=True)),
+             f"- sampler {parent.data.params.get('sweep.sampler', '-')}, pruner {parent.data.params.get('sweep.pruner', '-')}, "
+             f"epochs per trial {runs[0].data.params.get('train.epochs', '-') if runs else '-'}",
+             f"- trials: {len(trials)} ({', '.join(f'{v} {k}' for k, v in counts.items() if v)})"
+             + (f"; wall time {span.total_seconds() / 60:.1f} min" if span else ""), ""]
+    lines += ["## Best trial" + ("s (Pareto front)" if n_obj > 1 else ""), ""]
+    if not best:
+        lines += ["No trial completed.", ""]
+    for t in best:
+        vals = ", ".join(f"{m} = {v:.4g}" for m, v in zip(metrics, t.values, strict=True))
+        lines += [f"- trial {t.number}: {vals}; " + ", ".join(f"`{k}={v}`" for k, v in t.params.items())]
+    lines.append("")
+    captions = {
+        "optimization_history.png": f"Optimisation history: {metrics[0]} of each trial and the best so far.",
+        "param_importances.png": f"Parameter importances for {metrics[0]} (PED-ANOVA over the completed trials).",
+        "pareto_front.png": "Pareto front of the objectives; highlighted points are non-dominated.",
+    }
+    for fname in ("pareto_front.png", "optimization_history.png", "param_importances.png"):
+        if fname in figs:
+            lines += [f"![{fname[:-4]}]({fname})", "", f"*{captions[fname]}*", ""]
+    if best and str(best[0].number) in children:
+        run = children[str(best[0].number)]
+        n_classes = int(run.data.tags.get("snnstudy.classes") or 2)
+        curves = {f"{run.data.tags['snnstudy.arm']}/{s}": [rec.curve(run.info.run_id, f"{s}/accuracy")]
+                  for s in ("train", "test")}
+        f = _save(plots.curves_figure(curves, n_classes, f"best trial {best[0].number}"), out / "best_accuracy.png")
+        lines += ["## Best trial in detail", "", f"![best trial accuracy per epoch]({f})", "",
+                  f"*Train and test accuracy per epoch of trial {best[0].number}; dashed: chance.*", "",
+                  *_best_run_figures(rec, run, out, f"trial {best[0].number}")]
+        t = rec.latencies(run.info.run_id)
+        if t:
+            f = _save(plots.latency_figure({run.data.tags["snnstudy.arm"]: t}, _sample_ms(run)),
+                      out / "best_execution_time.png")
+            lines += [f"![execution time]({f})", "", f"*Execution time per {_sample_ms(run):.0f} ms test sample "
+                      f"of trial {best[0].number} at batch 1; red: real time.*", ""]
+    lines += ["## All trials", "", "| trial | state | " + " | ".join(metrics) + " | params |",
+              "|---|---|" + "---|" * n_obj + "---|"]
+    for t in trials:
+        vals = [f"{v:.4g}" for v in t.values] if t.values else ["-"] * n_obj
+        if t.state == TrialState.PRUNED and t.intermediate_values:
+            step = max(t.intermediate_values)
+            vals[0] = f"({t.intermediate_values[step]:.4g} @ epoch {step})"
+        params = ", ".join(f"{k}={v}" for k, v in t.params.items())
+        lines.append(f"| {t.number} | {t.state.name.lower()} | " + " | ".join(vals) + f" | {params} |")
+    path = out / "REPORT.md"
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+# --------------------------------------------------------------------------------------------
+# The command
+# --------------------------------------------------------------------------------------------
+
+
+def write_report(name: str, tracking_uri: str, out_root: Path, storage: str | None = None,
+                 command: str | None = None) -> Path:
+    from snnstudy.pipeline import PIPELINE_TAG
+    from snnstudy.study import STUDY_TAG
+
+    rec = Records(tracking_uri)
+    command = command or f"python -m snnstudy.report {name}"
+    kind = tracking.KIND_TAG
+    pipes = rec.find(f"tags.`{kind}` = 'pipeline' and tags.`{PIPELINE_TAG}` = '{name}'")
+    studies = rec.find(f"tags.`{kind}` = 'study' and tags.`{STUDY_TAG}` = '{name}'")
+    if not pipes and not studies:
+        raise SystemExit(f"no study or pipeline named {name!r} in {tracking.redact(tracking_uri)} "
+                         f"(run this where its mlflow.db is, or pass --tracking-uri)")
+    newest = max(pipes + studies, key=lambda r: r.info.start_time)
+    out = out_root / name
+    if newest in pipes:
+        return pipeline_report(rec, newest, out, command)
+    return study_report(rec, newest, out, command, storage)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m snnstudy.report", description=__doc__.split("\n\n")[0])
+    ap.add_argument("name", help="a study name (sweep.study_name) or a pipeline name (pipeline.name)")
+    ap.add_argument("--tracking-uri", default=f"sqlite:///{Path.cwd()}/mlflow.db",
+                    help="MLflow store (default: ./mlflow.db)")
+    ap.add_argument("--storage", default=None, help="Optuna storage (default: the URL the study recorded)")
+    ap.add_argument("--out", default="sweeps", type=Path, help="reports land in OUT/NAME/ (default: sweeps)")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING)
+    shown = ["python -m snnstudy.report", *(argv if argv is not None else sys.argv[1:])]
+    path = write_report(args.name, args.tracking_uri, args.out, args.storage, tracking.redact(" ".join(shown)))
+    print(path)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
