@@ -13,6 +13,9 @@ once (time folded into the batch), the CUBA neuron a per-step loop under autogra
 (ours / reference) are the figures to trust on a noisy shared machine; both sides are medians of
 ``--repeats`` runs after ``--warmup`` runs.
 
+Modes: ``float`` and ``exact`` are the dense paths; ``event`` (inference only, CPU) is the
+event-driven engine ``snnstudy.model.event.EventSCNN``, which runs exact-mode numerics.
+
 Inputs are Bernoulli spike trains of ``--density`` events per pixel and step (DVS gestures at 1 ms
 bins are ~1-2 %); the layer spike rates are printed so silent-network artefacts are visible.
 """

@@ -1,9 +1,12 @@
-"""Spiking CNN core: lava-dl SLAYER CUBA semantics in pure torch (float mode)."""
+"""Spiking CNN core: lava-dl SLAYER CUBA semantics (float and lava-exact modes), event-driven and
+streaming inference."""
 
 from .blocks import Conv, Dense, Flatten, Pool, SpikeDropout
+from .event import EventSCNN, as_exact
 from .loss import SpikeRate, predict
 from .network import SCNN, FusionSCNN
 from .neuron import CubaLIF, CubaParams
+from .stream import StreamingSCNN
 
 __all__ = [
     "CubaParams",
@@ -17,4 +20,7 @@ __all__ = [
     "Flatten",
     "Pool",
     "SpikeDropout",
+    "EventSCNN",
+    "StreamingSCNN",
+    "as_exact",
 ]
