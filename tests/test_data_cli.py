@@ -212,6 +212,15 @@ def test_real_utd_release(tmp_path):
     assert core.train == [] and core.test == []  # swipe_left, draw_x, catch are not core gestures
 
 
+def test_index_real_utd_and_bad_dataset(capsys):
+    rc, out, _ = _run(capsys, "index", DATA / "utd_mhad", "--dataset", "utd_mhad")
+    assert rc == 0 and out["samples"] == 3 and len(out["classes"]) == 27
+    assert out["subjects"] == [1, 4] and out["splits"] == {"train": 2, "test": 1}
+    assert out["per_class"]["swipe_left"] == 1 and out["skipped"] == []
+    rc, _, err = _run(capsys, "index", DATA, "--dataset", "multi_event")
+    assert rc == 2 and "index reads one release" in err
+
+
 def test_missing_root_is_clear(tmp_path, monkeypatch):
     monkeypatch.delenv("SNNSTUDY_DVS_GESTURE_ROOT", raising=False)
     cfg = OmegaConf.to_container(OmegaConf.load(src.CONF_DIR / "data" / "dvs_gesture.yaml"), resolve=True)

@@ -223,6 +223,9 @@ def _skip(cfg: Mapping, skipped: list[str], exc: Exception):
 def index(cfg: Mapping) -> dict:
     """Counts for ``python -m snnstudy.data index``: samples, classes, subjects, split sizes."""
     skipped: list[str] = []
+    if cfg.get("name") not in INDEXERS:
+        raise ValueError(f"index reads one release: --dataset {cfg.get('name')!r} is not one of {sorted(INDEXERS)} "
+                         f"(index each source of a combined dataset on its own)")
     cfg = with_defaults(cfg)
     samples, classes = INDEXERS[cfg["name"]](cfg, skipped)
     return {
