@@ -172,8 +172,8 @@ def _layer_rates(net, x) -> dict:
     """Mean spike rate of each block's output (eval mode) -- to show the network is not silent."""
     rates, hooks = {}, []
     for name, mod in [*net.features.named_children(), *net.head.named_children()]:
-        if hasattr(mod, "neuron"):
-            hooks.append(mod.register_forward_hook(
+        if hasattr(mod, "neuron"):  # hook the neuron: a leading pool's synapse bypasses its block's forward
+            hooks.append(mod.neuron.register_forward_hook(
                 lambda _m, _i, out, name=name: rates.__setitem__(name, round(out.float().mean().item(), 4))))
     with torch.no_grad():
         net.eval()
