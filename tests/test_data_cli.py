@@ -375,3 +375,13 @@ def test_rosbag_one_label_per_bag_and_inspect(tmp_path, capsys):
     r = next(r for r in recs if r.subject == 0 and r.label == 2)
     assert out["events"] == len(r.events) and out["frames"] == 12 and out["shape"] == [12, 12, 16]
     assert out["dtype"] == "uint16" and out["width"] == 128
+
+
+def test_source_defaults_follow_the_environment(monkeypatch, tmp_path):
+    monkeypatch.setenv("SNNSTUDY_UTD_MHAD_ROOT", str(tmp_path / "a"))
+    assert src.source_defaults("utd_mhad")["root"] == str(tmp_path / "a")
+    monkeypatch.setenv("SNNSTUDY_UTD_MHAD_ROOT", str(tmp_path / "b"))
+    d = src.source_defaults("utd_mhad")
+    assert d["root"] == str(tmp_path / "b")
+    d["actions"].append("mutated")  # callers get their own copy
+    assert "mutated" not in src.source_defaults("utd_mhad")["actions"]

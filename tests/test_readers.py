@@ -21,6 +21,16 @@ BAG = SHARED / "rosbag1_evt3" / "test_events_1.bag"
 needs_bag = pytest.mark.skipif(not BAG.exists(), reason=f"{BAG} not available")
 
 
+@pytest.fixture(params=[False, True], ids=["numpy", "native"])
+def native(request) -> bool:
+    """Both EVT3 decoders: the vectorised numpy one and the C state machine."""
+    from snnstudy.data.readers import _native
+
+    if request.param and _native.lib() is None:
+        pytest.skip("no C compiler here (or SNNSTUDY_NATIVE=0): the numpy decoder is tested")
+    return request.param
+
+
 @pytest.fixture(params=["copy", "shared"])
 def real(request) -> Path:
     """The real sample files: the copies in tests/data, and ../shared/data when it is there."""
@@ -320,10 +330,10 @@ def _random_evt3(n, seed):
 
 
 @pytest.mark.parametrize("seed", [0, 1])
-def test_evt3_matches_reference_and_is_stateful(seed):
+def test_evt3_matches_reference_and_is_stateful(seed, native):
     words = _random_evt3(30_000, seed)
     cd_ref, trig_ref = _ref_evt3(words.tolist())
-    dec = Evt3Decoder()
+    dec = Evt3Decoder(native=native)
     dec.CHUNK = 997  # force many internal chunks too
     parts = [dec.decode(words[a:b].tobytes()) for a, b in ((0, 1), (1, 5000), (5000, 5001), (5001, 30_000))]
     cd = np.concatenate([p[0] for p in parts])
@@ -333,17 +343,20 @@ def test_evt3_matches_reference_and_is_stateful(seed):
     assert len(cd_ref) > 10_000 and len(trig_ref) > 100
 
 
-def test_evt3_encode_roundtrip():
+def test_evt3_encode_roundtrip(native):
     ev = _events(5000, 640, 480, t_max=40_000_000)  # > 2**24 us: clock rollovers
     trig = np.zeros(3, [("t", "<i8"), ("p", "u1"), ("id", "u1")])
     trig["t"], trig["p"], trig["id"] = [5, 20_000_000, 39_000_000], [1, 0, 1], [0, 2, 0]
-    cd, tr = Evt3Decoder().decode(encode_evt3(ev, trig))
+    cd, tr = Evt3Decoder(native=native).decode(encode_evt3(ev, trig))
     assert np.array_equal(cd, ev)
     assert np.array_equal(tr["t"], trig["t"]) and np.array_equal(tr["id"], trig["id"])
 
 
 @needs_bag
-def test_evt3_real_bag_counts():
+def test_evt3_real_bag_counts(native, monkeypatch):
+    import snnstudy.data.readers.rosbag as rb
+
+    monkeypatch.setattr(rb, "Evt3Decoder", lambda: Evt3Decoder(native=native))
     """event_camera_py's own tests assert these numbers for this bag."""
     bag = read_bag(BAG)
     assert bag.format == "rosbag1" and bag.event_topic == "/event_camera/events"
@@ -356,7 +369,7 @@ def test_evt3_real_bag_counts():
     # sensor-time sum over CD + trigger events, message by message
     from rosbags.highlevel import AnyReader
 
-    dec, total = Evt3Decoder(), 0
+    dec, total = Evt3Decoder(native=native), 0
     with AnyReader([BAG]) as r:
         for c, _, raw in r.messages():
             cd, trig = dec.decode(r.deserialize(raw, c.msgtype).events)
@@ -417,7 +430,7 @@ def test_sniff(tmp_path):
         read_aedat(DATA / "aedat31_thirdparty" / "aedat2_led.aedat")  # no spurious warnings
 
 
-def test_evt3_compact_stream_with_vectors_roundtrip():
+def test_evt3_compact_stream_with_vectors_roundtrip(native):
     """A sensor-like stream (time / row words on change, VECT_BASE_X + VECT_12 runs) decodes
     to the same events, in one buffer or split anywhere (state carried across buffers)."""
     rng = np.random.default_rng(3)
@@ -431,11 +444,11 @@ def test_evt3_compact_stream_with_vectors_roundtrip():
     buf = encode_evt3(ev, compact=True)
     typ = np.frombuffer(buf, "<u2") >> 12
     assert np.count_nonzero(typ == 0x4) > 100 and len(buf) / 2 < 2 * len(ev)
-    cd, _, idx = Evt3Decoder().decode(buf, with_index=True)
+    cd, _, idx = Evt3Decoder(native=native).decode(buf, with_index=True)
     assert np.array_equal(cd, ev)
     assert np.all(np.diff(idx) >= 0) and idx[-1] < len(buf) // 2
     assert set(typ[idx].tolist()) <= {0x2, 0x4}  # each event points at its ADDR_X / VECT_12 word
-    dec = Evt3Decoder()
+    dec = Evt3Decoder(native=native)
     cuts = [0, 3, 1001, 1002, 7777, len(buf) // 2]
     parts = [dec.decode(buf[2 * a : 2 * b]) for a, b in zip(cuts, cuts[1:], strict=False)]
     assert np.array_equal(np.concatenate([p[0] for p in parts]), ev)

@@ -239,8 +239,12 @@ def bench(n_events: int = 5_000_000, repeats: int = 3, bag: str | None = None, f
     big["p"], big["t"] = rng.integers(0, 2, n_events), np.sort(rng.integers(0, n_events // 8, n_events))
     big = np.sort(big, order=["t", "y", "p", "x"])
     buf = encode_evt3(big, compact=True)
+    res["evt3_decoder"] = "native" if Evt3Decoder().lib is not None else "numpy"
     best = min(_timed(lambda: Evt3Decoder().decode(buf)) for _ in range(repeats))
     res["evt3_Mev_s"] = round(n_events / best / 1e6, 1)
+    if res["evt3_decoder"] == "native":
+        best = min(_timed(lambda: Evt3Decoder(native=False).decode(buf)) for _ in range(repeats))
+        res["evt3_numpy_Mev_s"] = round(n_events / best / 1e6, 1)
     res["evt3_words_per_event"] = round(len(buf) / 2 / n_events, 2)
     if bag:
         res.update(_bench_bag(Path(bag), repeats))
@@ -259,18 +263,20 @@ def _bench_bag(path: Path, repeats: int) -> dict:
         conns = [c for c in r.connections if c.msgtype in PACKET_TYPES]
         bufs = [np.asarray(r.deserialize(raw, c.msgtype).events, np.uint8) for c, _, raw in r.messages(conns)]
 
-    def stream():  # as read_bag decodes: the packets' bytes in order, one decoder
-        return len(Evt3Decoder().decode(np.concatenate(bufs))[0])
+    def stream(native=None):  # as read_bag decodes: the packets' bytes in order, one decoder
+        return len(Evt3Decoder(native).decode(np.concatenate(bufs))[0])
 
     def per_message():  # as a live subscriber would: one call per message, state carried
         dec = Evt3Decoder()
         return sum(len(dec.decode(b)[0]) for b in bufs)
 
     n = stream()
-    assert per_message() == n
+    assert per_message() == n == stream(False)
     best = min(_timed(stream) for _ in range(repeats))
+    best_np = min(_timed(lambda: stream(False)) for _ in range(repeats))
     best_msg = min(_timed(per_message) for _ in range(repeats))
     return {"bag_events": n, "bag_messages": len(bufs), "bag_evt3_Mev_s": round(n / best / 1e6, 1),
+            "bag_evt3_numpy_Mev_s": round(n / best_np / 1e6, 1),
             "bag_evt3_per_message_Mev_s": round(n / best_msg / 1e6, 1),
             "bag_words_per_event": round(sum(len(b) for b in bufs) / 2 / max(n, 1), 2)}
 

@@ -10,9 +10,11 @@ decodes a file again.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import logging
+import os
 import re
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
@@ -66,10 +68,26 @@ class Sample:
 
 
 def _yaml(path: Path) -> dict:
+    import copy
+
+    # keyed by the file's mtime and the SNNSTUDY_* variables its ${oc.env:...} roots read
+    env = tuple(sorted((k, v) for k, v in os.environ.items() if k.startswith("SNNSTUDY_")))
+    return copy.deepcopy(_yaml_cached(path, _mtime(path), env))
+
+
+def _mtime(path: Path) -> int | None:
+    try:
+        return path.stat().st_mtime_ns
+    except OSError:
+        return None
+
+
+@functools.lru_cache(maxsize=64)
+def _yaml_cached(path: Path, mtime: int | None, env: tuple) -> dict:
     from omegaconf import OmegaConf
 
-    if not path.exists():
-        raise FileNotFoundError(f"vocabulary file {path} not found")
+    if mtime is None:
+        raise FileNotFoundError(f"config file {path} not found")
     return OmegaConf.to_container(OmegaConf.load(path), resolve=True)
 
 
@@ -454,6 +472,7 @@ def _load(path: Path) -> tuple[list[tuple[Sample, Recording]], list[str]]:
         parts = f.get("depth_parts")
         depth_t = f["depth_t_us"][()] if "depth_t_us" in f else None
         ei = di = 0
+        paths: dict[str, Path] = {}
         for p, label, subj, trial, split, dur, size, fps, has_ev, has_dp in meta:
             ev = dt = dp = None
             if has_ev:
@@ -466,7 +485,8 @@ def _load(path: Path) -> tuple[list[tuple[Sample, Recording]], list[str]]:
                 di += 1
             rec = Recording(0, subj, trial, dur, events=ev, event_size=tuple(size) if size else None,
                             depth=dp, depth_t_us=dt, fps=fps)
-            out.append((Sample(Path(p), label, subj, trial, split), rec))
+            path = paths.get(p) or paths.setdefault(p, Path(p))
+            out.append((Sample(path, label, subj, trial, split), rec))
     return out, skipped
 
 

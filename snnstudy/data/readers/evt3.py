@@ -19,6 +19,8 @@ import numpy as np
 from ..types import EVENT_DTYPE
 
 TRIGGER_DTYPE = np.dtype([("t", "<i8"), ("p", "u1"), ("id", "u1")])
+# the native decoder writes events packed in this layout
+assert EVENT_DTYPE.itemsize == 13 and [EVENT_DTYPE.fields[k][1] for k in "xytp"] == [0, 2, 4, 12]
 
 ADDR_Y, ADDR_X, VECT_BASE_X, VECT_12, VECT_8, TIME_LOW, TIME_HIGH, EXT_TRIGGER = 0, 2, 3, 4, 5, 6, 8, 10
 _BITS = np.arange(12, dtype=np.uint16)
@@ -36,7 +38,13 @@ class Evt3Decoder:
     CHUNK = 1 << 15  # words per vectorised step (< 2**16, see ranks): temporaries stay in cache
     _UNKNOWN = -(1 << 50)  # time base before the first TIME_HIGH (any time built on it is < 0)
 
-    def __init__(self):
+    def __init__(self, native: bool | None = None):
+        """``native``: use the C state machine (None: when it builds; False: numpy only)."""
+        from . import _native
+
+        self.lib = _native.lib() if native is not False else None
+        if native and self.lib is None:
+            raise RuntimeError("the native EVT3 decoder is unavailable (no C compiler, or SNNSTUDY_NATIVE=0)")
         self.y = -1  # current row, -1 before the first ADDR_Y
         self.base_x = 0
         self.vpol = 0
@@ -53,12 +61,35 @@ class Evt3Decoder:
         """
         b = buf if isinstance(buf, bytes | bytearray | memoryview) else np.ascontiguousarray(buf, np.uint8)
         w = np.frombuffer(b, "<u2", len(b) // 2)
+        if self.lib is not None:
+            ev, trig, idx = self._decode_native(w)
+            return (ev, trig, idx) if with_index else (ev, trig)
         parts = [self._decode(w[i : i + self.CHUNK]) for i in range(0, len(w), self.CHUNK)] or [self._decode(w)]
         if len(parts) == 1:
             ev, trig, idx = parts[0]
         else:
             ev, trig, idx = (np.concatenate([p[k] for p in parts]) for k in range(3))
         return (ev, trig, idx) if with_index else (ev, trig)
+
+    def _decode_native(self, w: np.ndarray):
+        typ = w >> 12
+        cap = int(np.count_nonzero(typ == ADDR_X) + 12 * np.count_nonzero(typ == VECT_12)
+                  + 8 * np.count_nonzero(typ == VECT_8))
+        tcap = int(np.count_nonzero(typ == EXT_TRIGGER))
+        ev, idx = np.empty(cap, EVENT_DTYPE), np.empty(cap, np.int64)
+        tt, tp, tid = np.empty(tcap, np.int64), np.empty(tcap, np.uint8), np.empty(tcap, np.uint8)
+        st = np.array([self.y, self.base_x, self.vpol, self.high, self.epoch, self.hbase, self.t], np.int64)
+        k = np.zeros(1, np.int64)
+        w = np.ascontiguousarray(w)
+        m = self.lib.evt3_decode(w.ctypes.data, len(w), st.ctypes.data, self.words, ev.ctypes.data,
+                                 idx.ctypes.data, cap, tt.ctypes.data, tp.ctypes.data, tid.ctypes.data,
+                                 tcap, k.ctypes.data)
+        self.y, self.base_x, self.vpol, self.high, self.epoch, self.hbase, self.t = (int(v) for v in st)
+        self.words += len(w)
+        k = int(k[0])
+        trig = np.empty(k, TRIGGER_DTYPE)
+        trig["t"], trig["p"], trig["id"] = tt[:k], tp[:k], tid[:k]
+        return ev[:m], trig, idx[:m]
 
     def _decode(self, w: np.ndarray):
         n = len(w)
