@@ -55,7 +55,8 @@ def test_run_is_recorded_with_metrics_params_and_artifacts(store, event_and_dept
     assert lat["latency/sample_ms"] > 0 and lat["latency/p95_sample_ms"] >= lat["latency/sample_ms"] * 0.5
     assert math.isclose(lat["latency/realtime_factor"], 300.0 / lat["latency/sample_ms"], rel_tol=1e-6)
     names = {a.path for a in c.list_artifacts(r.info.run_id)}
-    assert {"config.yaml", "confusion_matrix.png", "accuracy.png", "model.pt"} <= names
+    assert {"config.yaml", "confusion_matrix.png", "accuracy.png", "model.pt", "model.net", "classes.txt",
+            "latency_ms.txt"} <= names
     assert c.get_experiment(r.info.experiment_id).artifact_location.startswith("file://")
 
 
