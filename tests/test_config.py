@@ -79,3 +79,14 @@ def test_cfg_job_works_from_any_directory(tmp_path):
     res = run_cli(["arm=depth", "train.epochs=3", "--cfg", "job"], cwd=tmp_path)
     assert res.returncode == 0, res.stderr
     assert "name: depth" in res.stdout and "epochs: 3" in res.stdout
+
+
+def test_every_subpackage_is_packaged():
+    """pyproject lists packages explicitly: a new subpackage left out breaks non-editable installs."""
+    import tomllib
+
+    from conftest import REPO
+
+    listed = set(tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
+    found = {".".join(p.parent.relative_to(REPO).parts) for p in (REPO / "snnstudy").rglob("__init__.py")}
+    assert found <= listed, f"add to pyproject.toml packages: {sorted(found - listed)}"
