@@ -75,18 +75,20 @@ def _ref_neuron(z, p, norm: bool, training: bool):
     theta, tau, scale = p.spike_threshold, p.surrogate_tau, p.surrogate_scale
     a_c, a_v = 1 - p.current_decay, 1 - p.voltage_decay
     steps = z.shape[1]
+    # unbind, not z[:, t]: each indexing op's backward would materialise a full-size zero
+    # tensor (O(T^2) memory traffic); unbind's backward stacks the step gradients once.
     if a_c != 0:
         cur, u = [], torch.zeros_like(z[:, 0])
-        for t in range(steps):
-            u = a_c * u + z[:, t]
+        for zt in z.unbind(1):
+            u = a_c * u + zt
             cur.append(u)
         z = torch.stack(cur, 1)
     if norm and training:
         z = z - z.mean(dim=[0, 1, *range(3, z.dim())], keepdim=True)
     v_state = torch.zeros_like(z[:, 0])
     spikes = [torch.zeros_like(v_state)]  # 1-step output delay
-    for t in range(steps - 1):
-        v = a_v * v_state + z[:, t]
+    for zt in z.unbind(1)[: steps - 1]:
+        v = a_v * v_state + zt
         s = _RefSpike.apply(v, theta, tau, scale)
         v_state = v - (v * s).detach()
         spikes.append(s)
