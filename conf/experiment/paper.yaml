@@ -41,7 +41,8 @@ topology:
 train:
   lr: 0.05                     # paper
   optimizer: adam              # chosen: lava-dl's examples train SLAYER nets with Adam
-  schedule: none               # chosen: the paper names no schedule
+  schedule: cosine             # chosen: the paper names no schedule; a constant 0.05 with Adam
+                               # swings between epochs on the embedded data, cosine settles it
   batch_size: 8                # chosen: fits a 2 s, 1 ms sample batch in any GPU's memory
   loss:                        # paper: SpikeRate loss
     true_rate: 0.2             # chosen: lava-dl's DVS-Gesture example values
