@@ -35,6 +35,8 @@ log = logging.getLogger(__name__)
 # Heartbeats, fail_stale_trials and the matplotlib plots are "experimental" in Optuna 5: we
 # rely on them knowingly, so their warnings are noise in every worker's log.
 warnings.filterwarnings("ignore", category=optuna.exceptions.ExperimentalWarning)
+# We beat the heartbeat ourselves around ask/tell (see _Heartbeat), which Optuna cannot see.
+warnings.filterwarnings("ignore", message="Heartbeat of storage is supposed to be used with Study.optimize")
 
 HEARTBEAT_S = 10
 GRACE_S = 30
