@@ -171,17 +171,23 @@ def _timed(fn, warmup: int, repeats: int, device: str) -> list[float]:
 
 
 def _layer_rates(net, x) -> dict:
-    """Mean spike rate of each block's output (eval mode) -- to show the network is not silent."""
-    rates, hooks = {}, []
-    for name, mod in [*net.features.named_children(), *net.head.named_children()]:
-        if hasattr(mod, "neuron"):  # hook the neuron: a leading pool's synapse bypasses its block's forward
-            hooks.append(mod.neuron.register_forward_hook(
-                lambda _m, _i, out, name=name: rates.__setitem__(name, round(out.float().mean().item(), 4))))
+    """Mean spike rate of each block's output (eval mode) -- to show the network is not silent.
+    The blocks run one by one (the forward fuses a block with the sum pool after it, which
+    would hide that block's own spikes)."""
+    from snnstudy.model.blocks import Pool
+
+    rates = {}
+    blocks = [*net.features.named_children(), *net.head.named_children()]
     with torch.no_grad():
         net.eval()
-        net(x)
-    for h in hooks:
-        h.remove()
+        out = x
+        for i, (name, mod) in enumerate(blocks):
+            if i == 0 and isinstance(mod, Pool):
+                out = mod.activate(mod.synapse_raw(x, torch.float32))
+            else:
+                out = mod(out)
+            if hasattr(mod, "neuron"):
+                rates[name] = round(out.float().mean().item(), 4)
     return rates
 
 

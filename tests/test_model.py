@@ -113,7 +113,8 @@ def test_leaky_integrator_gradcheck(a):
 def test_time_loops_are_custom_functions_not_per_step_graph():
     z = torch.randn(2, 3, 50, requires_grad=True)
     s = CubaLIF(CubaParams(current_decay=0.5))(z)
-    assert type(s.grad_fn).__name__ == "SpikingVoltageBackward"
+    # one node per recurrence: the fused C neuron (or SpikingVoltage without the C kernels)
+    assert type(s.grad_fn).__name__ in ("FusedNeuronBackward", "SpikingVoltageBackward")
     assert type(s.grad_fn.next_functions[0][0]).__name__ == "LeakyIntegratorBackward"
 
 
@@ -635,3 +636,96 @@ def test_exact_block_dropout_mask_and_sum_pool():
     torch.testing.assert_close(block(x, mask), ref)
     pool = Pool(2, p, weight_scale=0.51)  # exact mode quantizes the pool weight: 0.51 -> 16/32
     assert pool.pool_weight() == 0.5
+
+
+@pytest.mark.parametrize("mode", ["float", "exact"])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64], ids=["f32", "f64"])
+@pytest.mark.parametrize("shape", [(3, 5, 23), (2, 4, 3, 5, 19)])
+@pytest.mark.parametrize("training", [True, False])
+@pytest.mark.parametrize("current_decay", [1.0, 0.25])
+def test_fused_neuron_matches_unfused_ops(mode, dtype, shape, training, current_decay):
+    """The fused C neuron (norm, voltage, dropout, delay) equals dynamics -> delay -> dropout:
+    spikes exactly, input gradients to float rounding, running mean exactly."""
+    from snnstudy.model import native
+
+    if native.lib() is None:
+        pytest.skip("no C compiler: the fused path is not used")
+    torch.manual_seed(3)
+    p = CubaParams(mode=mode, current_decay=current_decay, voltage_decay=0.2, threshold=0.75)
+    fused, plain = (CubaLIF(p, num_channels=shape[1], norm=True).to(dtype) for _ in range(2))
+    fused.train(training), plain.train(training)
+    if not training:
+        for n in (fused, plain):
+            n.running_mean.copy_(torch.linspace(-0.3, 0.4, shape[1], dtype=dtype))
+    z = (torch.randn(shape, dtype=dtype) * 0.8 + 0.5).requires_grad_()
+    mask = (torch.rand(shape[:-1], dtype=dtype) < 0.7).to(dtype) / 0.7
+    g_out = torch.randn(shape, dtype=dtype)
+    s_fused = fused(z, delay=True, mask=mask)
+    (gz_fused,) = torch.autograd.grad(s_fused, z, g_out)
+    _, _, s = plain.dynamics(z, delay=True)
+    s_plain = s * mask.unsqueeze(-1)
+    (gz_plain,) = torch.autograd.grad(s_plain, z, g_out)
+    assert type(s_fused.grad_fn).__name__ == "FusedNeuronBackward"
+    assert torch.equal(s_fused, s_plain)
+    assert s_plain.abs().sum() > 0
+    tol = 1e-5 if dtype == torch.float32 else 1e-12
+    torch.testing.assert_close(gz_fused, gz_plain, rtol=tol, atol=tol * gz_plain.abs().max().item())
+    assert torch.equal(fused.running_mean, plain.running_mean)
+
+
+def test_sum_pool_saves_nothing_and_spreads_gradient():
+    from snnstudy.model.blocks import SumPool
+
+    x = torch.randn(3, 2, 7, 9, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda inp: SumPool.apply(inp, 2, 0.75), (x,))
+    ref = torch.nn.functional.avg_pool2d(x, 3, stride=3, divisor_override=1) * 1.5
+    torch.testing.assert_close(SumPool.apply(x, 3, 1.5), ref)
+
+
+@pytest.mark.parametrize("mode", ["float", "exact"])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64], ids=["f32", "f64"])
+def test_network_pool_fusion_and_input_pool_kernel_match_unfused(mode, dtype, monkeypatch):
+    """The network forward fuses conv -> sum pool (and runs the raw input pool in C); outputs,
+    running means and every parameter gradient equal the block-by-block path."""
+    from snnstudy.model import blocks, native
+
+    if native.lib() is None:
+        pytest.skip("no C compiler: nothing is fused")
+    topology = {"input_pool": 2, "conv1": {"channels": 4, "kernel": 3}, "pool1": 2,
+                "conv2": {"channels": 6, "kernel": 3}, "pool2": 2, "dense": 10, "weight_scale": 6.0}
+    torch.manual_seed(0)
+    net = SCNN((2, 18, 16), 3, topology, CubaParams(mode=mode, threshold=0.5), dropout=0.2).to(dtype)
+    x = (torch.rand(2, 2, 18, 16, 15) < 0.3).to(torch.uint8) * 2
+    twin = SCNN((2, 18, 16), 3, topology, CubaParams(mode=mode, threshold=0.5), dropout=0.2).to(dtype)
+    twin.load_state_dict(net.state_dict())
+
+    def run(model, fuse):
+        if not fuse:
+            monkeypatch.setattr(blocks.SpikingBlock, "can_fuse_pool", lambda *a: False)
+            monkeypatch.setattr(native, "lib", lambda: None)  # also the unfused input pool / neuron
+        torch.manual_seed(5)  # same dropout masks
+        out = model(x)
+        (out * torch.linspace(-1, 1, out.shape[-1], dtype=dtype)).sum().backward()
+        monkeypatch.undo()
+        return out
+
+    out_fused, out_plain = run(net, True), run(twin, False)
+    assert out_fused.abs().sum() > 0
+    assert torch.equal(out_fused, out_plain)
+    for (name, a), b in zip(net.named_parameters(), twin.parameters(), strict=True):
+        tol = 1e-4 if dtype == torch.float32 else 1e-10
+        torch.testing.assert_close(a.grad, b.grad, rtol=tol, atol=tol * b.grad.abs().max().item(), msg=name)
+    for a, b in zip(net.buffers(), twin.buffers(), strict=True):
+        assert torch.equal(a, b)
+
+
+def test_fused_neuron_refuses_a_second_backward():
+    from snnstudy.model import native
+
+    if native.lib() is None:
+        pytest.skip("no C compiler: the fused path is not used")
+    z = torch.randn(2, 3, 9, requires_grad=True)
+    s = CubaLIF(CubaParams())(z + 1.0)
+    s.sum().backward(retain_graph=True)
+    with pytest.raises(RuntimeError, match="backward ran twice"):
+        s.sum().backward()

@@ -16,6 +16,7 @@ import math
 import torch
 import torch.nn.functional as F
 from torch import nn
+from torch.autograd.function import once_differentiable
 
 from .neuron import MAX_DELAY, CubaLIF, CubaParams, quantize_8bit
 
@@ -72,6 +73,20 @@ class SpikeDropout(nn.Module):
 
     def extra_repr(self) -> str:
         return f"p={self.p}"
+
+    def scaled_mask(self, s: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor | None:
+        """The factor ``forward`` multiplies ``s`` (N, C, ..., T) by, shaped ``s.shape[:-1]``; None
+        where dropout is off. Draws the random mask exactly as ``forward`` does."""
+        if mask is None:
+            if not self.training or self.p == 0.0:
+                return None
+            mask = torch.empty(s.shape[:-1] + (1,), dtype=s.dtype, device=s.device)
+            mask.bernoulli_(1.0 - self.p)
+        else:
+            mask = mask.to(dtype=s.dtype, device=s.device)
+            if mask.dim() == s.dim() - 1:
+                mask = mask.unsqueeze(-1)
+        return (mask * (1.0 / (1.0 - self.p))).expand(s.shape[:-1] + (1,)).squeeze(-1)
 
     def forward(self, s: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
         if mask is None:
@@ -166,9 +181,20 @@ class SpikingBlock(nn.Module):
     def activate(self, z: torch.Tensor, drop_mask: torch.Tensor | None = None) -> torch.Tensor:
         """Everything after the synapse: neuron, dropout, delays, for synaptic input z."""
         # The dropout mask is constant in time, so dropout and the 1-step delay commute; the
-        # neuron emits already-delayed spikes (same result as delay_shift(dropout(s))).
-        out = self.dropout(self.neuron(z, delay=True), drop_mask)
+        # neuron emits already-delayed, already-dropped spikes (same result as
+        # delay_shift(dropout(s))) in one fused pass.
+        out = self.neuron(z, delay=True, mask=self.dropout.scaled_mask(z, drop_mask))
         return out if self.delay is None else self.delay(out)
+
+    def can_fuse_pool(self, z: torch.Tensor, pool: Pool) -> bool:
+        """Whether ``activate_pooled(z, pool)`` may run (no axonal delay, C kernels, sizes)."""
+        return self.delay is None and isinstance(pool, Pool) and self.neuron.fusable(z, pool.kernel)
+
+    def activate_pooled(self, z: torch.Tensor, pool: Pool, drop_mask: torch.Tensor | None = None) -> torch.Tensor:
+        """``pool.synapse(self.activate(z))`` in one fused pass: the spikes are summed into the
+        pool's windows as they are produced, so the full-size spike tensor is never stored."""
+        mask = self.dropout.scaled_mask(z, drop_mask)
+        return self.neuron(z, delay=True, mask=mask, pool=(pool.kernel, pool.pool_weight()))
 
 
 def _init_weight(weight: nn.Parameter, scale: float) -> None:
@@ -183,6 +209,30 @@ class _WeightedBlock(SpikingBlock):
     def effective_weight(self) -> torch.Tensor:
         """Weight the synapse uses. Float mode: raw. Exact mode: lava's 8-bit ``q8(w)``."""
         return quantize_8bit(self.weight) if self.exact else self.weight
+
+
+class SumPool(torch.autograd.Function):
+    """``scale * sum`` over k x k windows (stride k) of (N*T, C, H, W). Unlike ``avg_pool2d``
+    under autograd it saves nothing: the backward is the gradient spread back over each window."""
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, k: int, scale: float) -> torch.Tensor:
+        ctx.k, ctx.scale, ctx.in_hw = k, scale, x.shape[-2:]
+        # divisor_override=1 turns avg_pool into an exact sum (no 1/k^2 rounding).
+        y = F.avg_pool2d(x, k, stride=k, divisor_override=1)
+        return y.mul_(scale) if scale != 1.0 else y
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, g: torch.Tensor):
+        k, (h, w) = ctx.k, ctx.in_hw
+        if ctx.scale != 1.0:
+            g = g * ctx.scale
+        nt, c, ho, wo = g.shape
+        gx = g[:, :, :, None, :, None].expand(nt, c, ho, k, wo, k).reshape(nt, c, ho * k, wo * k)
+        if ho * k != h or wo * k != w:
+            gx = F.pad(gx, (0, w - wo * k, 0, h - ho * k))
+        return gx, None, None
 
 
 class Pool(SpikingBlock):
@@ -200,12 +250,7 @@ class Pool(SpikingBlock):
 
     def synapse(self, x: torch.Tensor) -> torch.Tensor:
         xf = _as_float(fold_time(x), torch.get_default_dtype())
-        # divisor_override=1 turns avg_pool into an exact sum (no 1/k^2 rounding).
-        y = F.avg_pool2d(xf, self.kernel, stride=self.kernel, divisor_override=1)
-        scale = self.pool_weight()
-        if scale != 1.0:
-            y = y * scale
-        return unfold_time(y, x.shape[0])
+        return unfold_time(SumPool.apply(xf, self.kernel, self.pool_weight()), x.shape[0])
 
     def synapse_raw(self, x: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
         """The sum pool straight on a raw (N, C, H, W, T) input in its own layout (e.g. uint8
@@ -214,6 +259,16 @@ class Pool(SpikingBlock):
         n, c, h, w, t = x.shape
         k = self.kernel
         ho, wo = h // k, w // k
+        if (x.device.type == "cpu" and x.dtype == torch.uint8 and x.is_contiguous()
+                and dtype in (torch.float32, torch.float64)):
+            from . import native
+
+            lib = native.lib()
+            if lib is not None:  # one C pass, written time-major for the neuron
+                out = torch.empty((n, t, c, ho, wo), dtype=dtype)
+                getattr(lib, "input_pool_" + ("f32" if dtype == torch.float32 else "f64"))(
+                    x.data_ptr(), out.data_ptr(), n, c, h, w, t, k, self.pool_weight(), torch.get_num_threads())
+                return out.permute(0, 2, 3, 4, 1)
         xs = x[:, :, : ho * k, : wo * k].reshape(n, c, ho, k, wo, k, t)
         y = xs.sum(dim=(3, 5), dtype=dtype)
         scale = self.pool_weight()

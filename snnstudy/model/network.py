@@ -47,10 +47,26 @@ def run_features(features: nn.Sequential, x: torch.Tensor, dtype: torch.dtype) -
     blocks = list(features.children())
     if blocks and isinstance(blocks[0], Pool) and not x.requires_grad:
         out = blocks[0].activate(blocks[0].synapse_raw(x, dtype))
-        for block in blocks[1:]:
-            out = block(out)
-        return out
-    return features(to_time_major(x, dtype))
+        blocks = blocks[1:]
+    else:
+        out = to_time_major(x, dtype)
+    i = 0
+    while i < len(blocks):
+        block = blocks[i]
+        nxt = blocks[i + 1] if i + 1 < len(blocks) else None
+        if isinstance(block, (Conv, Pool)) and isinstance(nxt, Pool):
+            z = block.synapse(out)
+            if block.can_fuse_pool(z, nxt):
+                # this block's spikes go straight into the pool's sums (same values, no full-size
+                # spike tensor); then the pool's own neuron
+                out = nxt.activate(block.activate_pooled(z, nxt))
+            else:
+                out = nxt(block.activate(z))
+            i += 2
+            continue
+        out = block(out)
+        i += 1
+    return out
 
 
 class SCNN(nn.Module):

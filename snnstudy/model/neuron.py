@@ -440,6 +440,76 @@ class QuantMeanCenter(torch.autograd.Function):
         return grad - mean * inside.to(grad.dtype).view(1, -1, *([1] * (grad.dim() - 2)))
 
 
+def _channel_dims(x: torch.Tensor) -> list[int]:
+    return [0, *range(2, x.dim())]
+
+
+class FusedNeuron(torch.autograd.Function):
+    """Norm offset, voltage, threshold, hard reset, dropout scale and the 1-step delay in one C
+    pass forward and one backward (surrogate, dropout, reverse scan and the batch mean's
+    gradient), on time-major memory. Same values as the unfused ops (float mode: up to the
+    order of float additions in the mean's gradient; exact mode: forward bit for bit).
+
+    ``offset``: per-channel tensor subtracted from u (None: no norm). ``norm_grad``: the offset is
+    the batch mean of u, so backward subtracts ``inside * mean_c(g)``. ``mask``: (N, M) scaled
+    dropout mask applied to the spikes (None: no dropout). ``pool``: None, or ``(k, scale)`` of a
+    following sum pool, whose output (N, C, H/k, W/k, T) is then returned instead of the
+    spikes, so the full-size spike tensor is never stored. Returns only the spikes: the saved
+    voltage is the one large saved tensor, and backward overwrites it with the gradient (so the
+    graph cannot be run backward twice).
+    """
+
+    @staticmethod
+    def forward(ctx, u, params: CubaParams, offset, inside, mask, norm_grad: bool, delay: bool, pool, lib):
+        ut = time_major(u)
+        n, steps, m = _dims(ut)
+        per_channel = m // ut.shape[2]  # neurons per channel
+        pk, ph, pw, pscale = 0, 0, 0, 1.0
+        if pool is not None:
+            pk, pscale = int(pool[0]), float(pool[1])
+            ph, pw = ut.shape[-2:]
+            st = ut.new_empty((n, steps, ut.shape[2], ph // pk, pw // pk))
+        else:
+            st = time_last_empty(ut)
+        vt = time_last_empty(ut)
+        off = None if offset is None else offset.to(ut.dtype).contiguous()
+        mk = None if mask is None else mask.to(ut.dtype).reshape(n, m).contiguous()
+        getattr(lib, f"neuron_fwd_{_suffix(ut)}")(
+            ut.data_ptr(), None if off is None else off.data_ptr(), None if mk is None else mk.data_ptr(),
+            vt.data_ptr(), st.data_ptr(), n, steps, m, per_channel, int(params.exact),
+            float(params.retain_voltage), float(params.spike_threshold),
+            STATE_SCALE - params.voltage_decay_int, params.threshold_int, int(delay), pk, ph, pw, pscale,
+            torch.get_num_threads())
+        ctx.params, ctx.delay, ctx.norm_grad, ctx.lib = params, bool(delay), bool(norm_grad), lib
+        ctx.per_channel, ctx.has_mask, ctx.has_inside = per_channel, mk is not None, inside is not None
+        ctx.pool, ctx.consumed = (pk, ph, pw, pscale), False
+        ins = None if inside is None else inside.to(ut.dtype).contiguous()
+        ctx.save_for_backward(vt, *([mk] if mk is not None else []), *([ins] if ins is not None else []))
+        return st.movedim(1, -1)
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad_out):
+        if ctx.consumed:
+            raise RuntimeError("FusedNeuron: backward ran twice through the same graph (its saved voltage "
+                               "holds the first backward's gradient); retain_graph is not supported here")
+        ctx.consumed = True
+        vt, *rest = ctx.saved_tensors
+        mk = rest.pop(0) if ctx.has_mask else None
+        ins = rest.pop(0) if ctx.has_inside else None
+        gs = time_major(grad_out.to(vt.dtype))
+        p: CubaParams = ctx.params
+        n, steps, m = _dims(vt)
+        pk, ph, pw, pscale = ctx.pool
+        g = vt  # in place: each voltage is read once, just before its gradient is written
+        getattr(ctx.lib, f"neuron_bwd_{_suffix(vt)}")(
+            vt.data_ptr(), gs.data_ptr(), None if mk is None else mk.data_ptr(), g.data_ptr(), n, steps, m,
+            ctx.per_channel, float(p.retain_voltage), float(p.spike_threshold), float(p.surrogate_tau),
+            float(p.surrogate_scale / (2 * p.surrogate_tau)), int(ctx.delay), int(ctx.norm_grad),
+            None if ins is None else ins.data_ptr(), pk, ph, pw, pscale, torch.get_num_threads())
+        return g.movedim(1, -1), None, None, None, None, None, None, None, None
+
+
 class CubaLIF(nn.Module):
     """CUBA LIF layer: current integrator -> optional mean-only batch norm -> spiking voltage.
 
@@ -527,6 +597,48 @@ class CubaLIF(nn.Module):
         spikes, voltage = voltage_fn.apply(u, self.params, bool(delay))
         return u, voltage, spikes
 
-    def forward(self, z: torch.Tensor, delay: bool = False) -> torch.Tensor:
-        """Spikes of z (same shape); ``delay=True`` shifts them one step later (``out[..., 0] = 0``)."""
-        return self.dynamics(z, delay)[2]
+    def fusable(self, z: torch.Tensor, pool_kernel: int = 0) -> bool:
+        """Whether ``forward`` runs the fused C kernels on z (with a following k x k sum pool)."""
+        if _native_for(z) is None or z.dim() < 3:
+            return False
+        return not pool_kernel or (z.dim() == 5 and z.shape[2] % pool_kernel == 0
+                                   and z.shape[3] % pool_kernel == 0)
+
+    def forward(self, z: torch.Tensor, delay: bool = False, mask: torch.Tensor | None = None,
+                pool: tuple[int, float] | None = None) -> torch.Tensor:
+        """Spikes of z (same shape); ``delay=True`` shifts them one step later (``out[..., 0] = 0``).
+
+        ``mask``: an already scaled dropout mask of shape ``z.shape[:-1]``, multiplied into the
+        spikes. ``pool=(k, scale)``: return ``scale`` times the k x k sums of the spikes instead
+        (N, C, H/k, W/k, T), what a following sum-pool synapse computes; needs ``fusable(z, k)``.
+        With the C kernels the norm, voltage, dropout, delay (and pool) run fused (one pass
+        forward, one backward, only the voltage saved); otherwise as ``dynamics``."""
+        if z.dim() < 3:
+            raise ValueError(f"expected (N, C, ..., T), got shape {tuple(z.shape)}")
+        lib = _native_for(z)
+        if pool is not None and not self.fusable(z, pool[0]):
+            raise ValueError("pool fusion needs the C kernels and H, W divisible by the pool kernel")
+        if lib is None:
+            spikes = self.dynamics(z, delay)[2]
+            return spikes if mask is None else spikes * mask.to(spikes.dtype).unsqueeze(-1)
+        u = self.current(z)
+        offset = inside = None
+        norm_grad = False
+        if self.norm:
+            if u.shape[1] != self.num_channels:
+                raise ValueError(f"expected {self.num_channels} channels, got shape {tuple(u.shape)}")
+            if self.training:
+                with torch.no_grad():
+                    mu = u.detach().mean(dim=_channel_dims(u))
+                    if self.params.exact:  # as QuantMeanCenter: u - clamp(q8(mu)), grad where not clamped
+                        q = torch.round(mu / Q8_STEP) * Q8_STEP
+                        inside = (q >= Q8_MIN) & (q <= Q8_MAX)
+                        offset = q.clamp(Q8_MIN, Q8_MAX)
+                    else:
+                        offset = mu
+                    self.running_mean.mul_(1.0 - self.momentum).add_(
+                        mu.to(self.running_mean.dtype), alpha=self.momentum)
+                norm_grad = True
+            else:
+                offset = self.norm_offset().detach().to(u.dtype)
+        return FusedNeuron.apply(u, self.params, offset, inside, mask, norm_grad, bool(delay), pool, lib)
