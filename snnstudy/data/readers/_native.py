@@ -1,7 +1,6 @@
 """The EVT3 state machine in C, compiled on first use with the system's C compiler (ctypes).
 
-The same approach as ``snnstudy.model.native``: no build step at install time and no new
-dependency. Where no compiler is found, the build fails, or ``SNNSTUDY_NATIVE=0``, ``lib()``
+Built by ``snnstudy.cbuild``: no build step at install time and no new dependency. Where no compiler is found, the build fails, or ``SNNSTUDY_NATIVE=0``, ``lib()``
 returns None and :class:`~snnstudy.data.readers.evt3.Evt3Decoder` uses its vectorised numpy
 path, which gives the same events (the tests check both against a plain-Python reference).
 """
@@ -9,11 +8,8 @@ path, which gives the same events (the tests check both against a plain-Python r
 from __future__ import annotations
 
 import ctypes
-import hashlib
-import os
-import subprocess
-import tempfile
-from pathlib import Path
+
+from snnstudy import cbuild
 
 _SOURCE = r"""
 #include <stdint.h>
@@ -83,37 +79,14 @@ _LIB = None
 _TRIED = False
 
 
-def _cache_dir() -> Path:
-    return Path(os.environ.get("SNNSTUDY_CACHE_DIR") or "~/.cache/snnstudy").expanduser()
-
-
-def _compile(target: Path) -> None:
-    cc = os.environ.get("CC", "cc")
-    target.parent.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory() as tmp:
-        src = Path(tmp) / "snnstudy_evt3.c"
-        src.write_text(_SOURCE)
-        out = Path(tmp) / target.name
-        subprocess.run([cc, "-O2", "-shared", "-fPIC", "-o", str(out), str(src)], check=True,
-                       capture_output=True, timeout=120)
-        os.replace(out, target)  # atomic: concurrent first uses never load a half-written file
-
-
 def lib():
     """The loaded decoder, or None (no compiler, a build error, or SNNSTUDY_NATIVE=0)."""
     global _LIB, _TRIED
     if _TRIED:
         return _LIB
     _TRIED = True
-    if os.environ.get("SNNSTUDY_NATIVE", "1") == "0":
-        return None
-    digest = hashlib.sha256(_SOURCE.encode()).hexdigest()[:16]
-    target = _cache_dir() / f"snnstudy_evt3_{digest}.so"
-    try:
-        if not target.exists():
-            _compile(target)
-        handle = ctypes.CDLL(str(target))
-    except (OSError, subprocess.SubprocessError):
+    handle = cbuild.load(_SOURCE, "snnstudy_evt3")
+    if handle is None:
         return None
     p, i64 = ctypes.c_void_p, ctypes.c_int64
     handle.evt3_decode.argtypes = [p, i64, p, i64, p, p, i64, p, p, p, i64, p]
