@@ -106,3 +106,21 @@ def test_event_rejects_bad_input():
         eng(torch.full((1, 2, 16, 16, 3), 0.5))
     with pytest.raises(ValueError, match="backend"):
         EventSCNN(net, backend="gpu")
+
+
+def test_event_engine_generic_update_path_matches(monkeypatch):
+    """SNNSTUDY_AVX512=0 forces the portable update loop; it gives the same spikes."""
+    import subprocess
+    import sys
+
+    code = ("import torch; from snnstudy.model import SCNN, CubaParams, EventSCNN, as_exact;"
+            "torch.manual_seed(1);"
+            "net = SCNN((2, 16, 16), 3, {'input_pool': 2, 'conv1': {'channels': 4, 'kernel': 3}, 'pool1': 2,"
+            " 'conv2': {'channels': 8, 'kernel': 3}, 'pool2': 2, 'dense': 12, 'weight_scale': 6.0},"
+            " CubaParams(threshold=0.5), dropout=0.0).eval();"
+            "x = (torch.rand(2, 2, 16, 16, 40) < 0.2).to(torch.uint8);"
+            "out = EventSCNN(net)(x); ref = as_exact(net)(x);"
+            "assert out.sum() > 0 and torch.equal(out, ref), 'mismatch'; print('ok')")
+    env = {**__import__("os").environ, "SNNSTUDY_AVX512": "0"}
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
+    assert proc.returncode == 0 and "ok" in proc.stdout, proc.stderr[-2000:]

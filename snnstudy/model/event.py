@@ -183,6 +183,7 @@ class EventSCNN:
         self.steps_done = 0
         self._tables = None
         self._maps = None
+        self._inv = None
         if lib is None:
             self._tables = [_fan_table(layer) for layer in self.layers]
         self._assign_owners()
@@ -243,6 +244,7 @@ class EventSCNN:
                                for layer in self.layers]
             if self._maps is None:
                 self._maps = [_input_map(layer) for layer in self.layers]
+                self._inv = _pool_inputs(self.layers[0])
             for i, (s, layer, st, stage, ring, bias) in enumerate(zip(
                     self._structs, self.layers, self.state, self._stage, self._ring, self._bias_full, strict=True)):
                 (s.in_c, s.in_h, s.in_w), (s.out_c, s.out_h, s.out_w) = layer.in_shape, layer.out_shape
@@ -251,6 +253,7 @@ class EventSCNN:
                 s.stage, s.in_cf, s.ring = stage, int(layer.in_cf), ring
                 s.w, s.bias = layer.weight.data_ptr(), bias.data_ptr()
                 s.map = None if self._maps[i] is None else self._maps[i].data_ptr()
+                s.inv = None if self._inv is None or i else self._inv.data_ptr()
                 for name in ("acc", "u", "v", "spk", "nspk", "count"):
                     setattr(s, name, st[name].data_ptr())
 
@@ -331,6 +334,19 @@ def _input_map(layer: _Layer) -> torch.Tensor | None:
         idx = _fan_table(layer)[0][:, 0]
         return torch.where(idx == layer.n_out, -1, idx).to(torch.int32).contiguous()
     return torch.stack(_decode(layer), 1).to(torch.int32).contiguous()
+
+
+def _pool_inputs(layer: _Layer) -> torch.Tensor | None:
+    """For a first-layer sum pool on the raw (channel-first) input: the input ids of each output
+    neuron, (n_out, k*k) int32, so the C engine can sum the input densely; else None."""
+    if layer.kind != "pool" or not layer.in_cf:
+        return None
+    target = _fan_table(layer)[0][:, 0]  # input id -> output id (n_out: none)
+    keep = target < layer.n_out
+    ids = torch.arange(layer.n_in)[keep]
+    order = torch.argsort(target[keep], stable=True)
+    inv = ids[order].view(layer.n_out, layer.k * layer.k)  # stride == kernel: k*k inputs each
+    return inv.to(torch.int32).contiguous()
 
 
 def _fan_table(layer: _Layer) -> tuple[torch.Tensor, torch.Tensor]:

@@ -416,7 +416,10 @@ typedef struct {
     int32_t* spk;                    /* [B][ring][n] spike lists by step */
     int64_t* nspk;                   /* [B][ring] */
     int64_t* count;                  /* [B] spikes emitted by this layer */
+    const int32_t* inv;              /* layer 0 pool: [n_out][k*k] input ids (-1: none), or NULL */
 } layer_t;
+
+static inline int64_t layer_n_(const layer_t* L) { return L->out_h * L->out_w * L->out_c; }
 
 static inline void add_row(int32_t* restrict a, const int32_t* restrict w, int64_t n, int32_t c) {
     /* fixed widths let the compiler emit straight vector code for the usual channel counts */
@@ -462,56 +465,142 @@ SNN_CLONES static void scatter(const layer_t* L, int32_t* restrict acc, const in
     }
 }
 
-/* rstz(x * keep) == trunc(x * (keep / 4096)) computed in double: the product is exact (< 2^53),
-   so this is bit-identical to the integer shift and vectorizes. */
-static inline void update_span(const int32_t* restrict bias, int32_t* restrict acc, int32_t* restrict u,
-                               int32_t* restrict v, uint8_t* restrict fire, int64_t m, double kc, double kv,
-                               int32_t th, int with_current) {
-    if (with_current) {
-        for (int64_t i = 0; i < m; ++i) {
-            const int32_t U = acc[i] * 128 + (int32_t)((double)u[i] * kc);
+/* rstz(x * keep) = sign(x) (|x| keep >> 12) in int32 without a 64-bit product: with
+   |x| = 4096 h + l, |x| keep >> 12 = h keep + (l keep >> 12) exactly, and neither term overflows
+   (h < 2^19, keep <= 4096). Pure 32-bit lanes, so it vectorizes at full width. */
+static inline int32_t rstz32(int32_t x, int32_t keep) {
+    const int32_t a = x < 0 ? -x : x;
+    const int32_t r = (a >> 12) * keep + (((a & 4095) * keep) >> 12);
+    return x < 0 ? -r : r;
+}
+
+#if defined(__GNUC__) && defined(__x86_64__)
+#include <immintrin.h>
+#define SNN_HAVE_AVX512 1
+/* AVX-512 update: 16 neurons per vector; the threshold compare yields the fire bits as a mask
+   that compress-stores the spiking ids straight into the list (no byte pass). Same integer
+   arithmetic as the generic path. */
+__attribute__((target("avx512f"))) static int64_t update_avx512(
+        const layer_t* L, int32_t* restrict acc, int32_t* restrict u, int32_t* restrict v, int32_t* restrict spk) {
+    const int64_t n = L->out_h * L->out_w * L->out_c;
+    const int32_t kc = (int32_t)L->keep_c, kv = (int32_t)L->keep_v;
+    const __m512i vkc = _mm512_set1_epi32(kc), vkv = _mm512_set1_epi32(kv), th = _mm512_set1_epi32((int32_t)L->theta);
+    const __m512i lo = _mm512_set1_epi32(4095), zero = _mm512_setzero_si512();
+    const __m512i step = _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
+    int64_t ns = 0, i = 0;
+#define RSTZ(x, k) ({ const __m512i a_ = _mm512_abs_epi32(x);                                            \
+        const __m512i r_ = _mm512_add_epi32(_mm512_mullo_epi32(_mm512_srai_epi32(a_, 12), k),             \
+                                            _mm512_srai_epi32(_mm512_mullo_epi32(_mm512_and_si512(a_, lo), k), 12)); \
+        _mm512_mask_sub_epi32(r_, _mm512_cmplt_epi32_mask(x, zero), zero, r_); })
+    for (; i + 16 <= n; i += 16) {
+        const __m512i A = _mm512_slli_epi32(_mm512_loadu_si512(acc + i), 7);
+        _mm512_storeu_si512(acc + i, zero);
+        __m512i Vin;
+        if (kc != 0) {
+            const __m512i U = _mm512_add_epi32(A, RSTZ(_mm512_loadu_si512(u + i), vkc));
+            _mm512_storeu_si512(u + i, U);
+            Vin = U;
+        } else Vin = A;
+        const __m512i V = _mm512_add_epi32(_mm512_sub_epi32(Vin, _mm512_loadu_si512(L->bias + i)),
+                                           RSTZ(_mm512_loadu_si512(v + i), vkv));
+        const __mmask16 fire = _mm512_cmpgt_epi32_mask(V, th);
+        _mm512_storeu_si512(v + i, _mm512_mask_mov_epi32(V, fire, zero));
+        if (fire) {
+            _mm512_mask_compressstoreu_epi32(spk + ns, fire, _mm512_add_epi32(step, _mm512_set1_epi32((int32_t)i)));
+            ns += __builtin_popcount((unsigned)fire);
+        }
+    }
+#undef RSTZ
+    for (; i < n; ++i) {  /* tail: the generic arithmetic */
+        const int32_t U = acc[i] * 128 + (kc != 0 ? rstz32(u[i], kc) : 0);
+        acc[i] = 0;
+        if (kc != 0) u[i] = U;
+        const int32_t V = U - L->bias[i] + rstz32(v[i], kv);
+        const int32_t s = V > (int32_t)L->theta;
+        v[i] = s ? 0 : V;
+        if (s) spk[ns++] = (int32_t)i;
+    }
+    return ns;
+}
+#endif
+
+/* One vector pass over the layer (current, bias, voltage, threshold, reset) writing 0/1 fire
+   bytes, then the spike list from the fire bytes, 8 at a time (zero words are skipped). */
+SNN_CLONES static int64_t update_generic(const layer_t* L, int32_t* restrict acc, int32_t* restrict u, int32_t* restrict v,
+                                 int32_t* restrict spk, uint8_t* restrict fire) {
+    const int64_t n = L->out_h * L->out_w * L->out_c;
+    const int32_t kc = (int32_t)L->keep_c, kv = (int32_t)L->keep_v, th = (int32_t)L->theta;
+    const int32_t* restrict bias = L->bias;
+    if (kc != 0) {
+        for (int64_t i = 0; i < n; ++i) {
+            const int32_t U = acc[i] * 128 + rstz32(u[i], kc);
             acc[i] = 0;
             u[i] = U;
-            const int32_t V = U - bias[i] + (int32_t)((double)v[i] * kv);
+            const int32_t V = U - bias[i] + rstz32(v[i], kv);
             const int32_t s = V > th;
             v[i] = s ? 0 : V;
             fire[i] = (uint8_t)s;
         }
     } else {  /* current_decay 1: no current memory */
-        for (int64_t i = 0; i < m; ++i) {
-            const int32_t V = acc[i] * 128 - bias[i] + (int32_t)((double)v[i] * kv);
+        for (int64_t i = 0; i < n; ++i) {
+            const int32_t V = acc[i] * 128 - bias[i] + rstz32(v[i], kv);
             acc[i] = 0;
             const int32_t s = V > th;
             v[i] = s ? 0 : V;
             fire[i] = (uint8_t)s;
         }
     }
-}
-
-/* rstz(x * keep) == trunc(x * (keep / 4096)) computed in double: the product is exact (< 2^53),
-   so this is bit-identical to the integer shift and vectorizes. Neurons go in blocks of 64: a
-   vector pass, then the block's 0/1 fire bytes packed into a 64-bit mask and listed by ctz. */
-SNN_CLONES static int64_t update(const layer_t* L, int32_t* restrict acc, int32_t* restrict u, int32_t* restrict v,
-                                 int32_t* restrict spk, uint8_t* restrict fire_unused) {
-    (void)fire_unused;
-    const int64_t n = L->out_h * L->out_w * L->out_c;
-    const double kc = (double)L->keep_c / 4096.0, kv = (double)L->keep_v / 4096.0;
-    const int32_t th = (int32_t)L->theta;
-    const int with_current = L->keep_c != 0;
-    uint8_t fire[64];
+    for (int64_t i = n; i < ((n + 7) & ~(int64_t)7); ++i) fire[i] = 0;
     int64_t ns = 0;
-    for (int64_t i0 = 0; i0 < n; i0 += 64) {
-        const int64_t m = n - i0 < 64 ? n - i0 : 64;
-        update_span(L->bias + i0, acc + i0, u + i0, v + i0, fire, m, kc, kv, th, with_current);
-        if (m < 64) memset(fire + m, 0, 64 - m);
-        uint64_t mask = 0;
-        for (int j = 0; j < 8; ++j) {
-            uint64_t word; memcpy(&word, fire + 8 * j, 8);
-            mask |= ((word * 0x0102040810204080ULL) >> 56) << (8 * j);
-        }
-        while (mask) { spk[ns++] = (int32_t)(i0 + __builtin_ctzll(mask)); mask &= mask - 1; }
+    for (int64_t i0 = 0; i0 < n; i0 += 8) {
+        uint64_t word; memcpy(&word, fire + i0, 8);
+        while (word) { spk[ns++] = (int32_t)(i0 + (__builtin_ctzll(word) >> 3)); word &= word - 1; }
     }
     return ns;
+}
+
+static int64_t update(const layer_t* L, int32_t* restrict acc, int32_t* restrict u, int32_t* restrict v,
+                      int32_t* restrict spk, uint8_t* restrict fire) {
+#ifdef SNN_HAVE_AVX512
+    static int have = -1;
+    if (have < 0) {  /* SNNSTUDY_AVX512=0 forces the generic path (tests compare both) */
+        const char* env = getenv("SNNSTUDY_AVX512");
+        have = __builtin_cpu_supports("avx512f") && !(env && env[0] == '0') ? 1 : 0;
+    }
+    if (have) return update_avx512(L, acc, u, v, spk);
+#endif
+    return update_generic(L, acc, u, v, spk, fire);
+}
+
+/* Layer 0 a sum pool on the raw input: its synaptic input for every step, [steps][n_out] in
+   1/32 units, from the input rows of each output (inv: [n_out][k*k] input ids). The input is
+   read once in its time-last layout; 16 outputs x 256 steps are summed in a tile and written
+   out transposed. Outputs [o_lo, o_hi) only (callers split the work). */
+#define TAB_TB 256
+SNN_CLONES static void pool_table(const layer_t* L, const uint8_t* x, int64_t steps, int32_t* tab, int64_t o_lo, int64_t o_hi) {
+    const int64_t n0 = layer_n_(L), kk = L->k * L->k;
+    const int32_t w0 = L->w[0];
+    int32_t tile[16][TAB_TB];
+    for (int64_t o0 = o_lo; o0 < o_hi; o0 += 16) {
+        const int64_t no = o_hi - o0 < 16 ? o_hi - o0 : 16;
+        for (int64_t tb = 0; tb < steps; tb += TAB_TB) {
+            const int64_t len = steps - tb < TAB_TB ? steps - tb : TAB_TB;
+            for (int64_t j = 0; j < no; ++j) {
+                int32_t* a = tile[j];
+                for (int64_t t = 0; t < len; ++t) a[t] = 0;
+                for (int64_t q = 0; q < kk; ++q) {
+                    const int32_t r = L->inv[(o0 + j) * kk + q];
+                    if (r < 0) continue;
+                    const uint8_t* row = x + (int64_t)r * steps + tb;
+                    for (int64_t t = 0; t < len; ++t) a[t] += row[t];
+                }
+            }
+            for (int64_t t = 0; t < len; ++t) {
+                int32_t* out = tab + (tb + t) * n0 + o0;
+                for (int64_t j = 0; j < no; ++j) out[j] = tile[j][t] * w0;
+            }
+        }
+    }
 }
 
 /* input events of one sample in CSR by local step: ids [off[t], off[t+1]) */
@@ -562,11 +651,14 @@ static void free_csr(csr_t* c) { free(c->off); free(c->id); free(c->cnt); }
 static inline int64_t layer_n(const layer_t* L) { return L->out_h * L->out_w * L->out_c; }
 
 static void layer_step(layer_t* layers, int64_t l, int64_t b, int64_t tg, const csr_t* in, int64_t nparts,
-                       int64_t tl, uint8_t* fire) {
+                       int64_t tl, uint8_t* fire, const int32_t* tab) {
     layer_t* L = &layers[l];
     const int64_t n = layer_n(L), cur = tg % L->ring;
     int32_t* acc = L->acc + b * n;
-    if (l == 0) {
+    if (l == 0 && tab) {
+        const int32_t* row = tab + tl * n;
+        for (int64_t i = 0; i < n; ++i) acc[i] += row[i];
+    } else if (l == 0) {
         for (int64_t p = 0; p < nparts; ++p) {
             const int64_t a = in[p].off[tl], e = in[p].off[tl + 1];
             scatter(L, acc, in[p].id + a, in[p].cnt + a, e - a);
@@ -608,18 +700,27 @@ void snn_event_run(layer_t* layers, int64_t n_layers, const uint8_t* x, int64_t 
         if (layers[l].stage + 1 > nstages) nstages = layers[l].stage + 1;
     }
     if (nthreads < 1) nthreads = 1;
+    /* a leading sum pool reads the raw input densely (a table per step) instead of event lists */
+    const int use_tab = layers[0].type == 0 && layers[0].inv != NULL;
+    const int64_t n0 = layer_n(&layers[0]);
     if (batch >= nthreads || nthreads == 1 || nstages == 1) {
         _Pragma("omp parallel for schedule(dynamic) num_threads(nthreads)")
         for (int64_t b = 0; b < batch; ++b) {
             uint8_t* fire = (uint8_t*)malloc(nmax + 8);
-            csr_t in; build_csr(x + b * n_in * steps, steps, 0, n_in, &in);
+            csr_t in = {NULL, NULL, NULL};
+            int32_t* tab = NULL;
+            if (use_tab) {
+                tab = (int32_t*)malloc(steps * n0 * sizeof(int32_t));
+                pool_table(&layers[0], x + b * n_in * steps, steps, tab, 0, n0);
+            } else build_csr(x + b * n_in * steps, steps, 0, n_in, &in);
             float* ob = out + b * K * steps;
             for (int64_t tl = 0; tl < steps; ++tl) {
                 const int64_t tg = t0 + tl;
                 emit(last, b, tg, tl, steps, ob);
-                for (int64_t l = 0; l < n_layers; ++l) layer_step(layers, l, b, tg, &in, 1, tl, fire);
+                for (int64_t l = 0; l < n_layers; ++l) layer_step(layers, l, b, tg, &in, 1, tl, fire, tab);
             }
-            free_csr(&in); free(fire);
+            if (!use_tab) free_csr(&in);
+            free(tab); free(fire);
         }
         return;
     }
@@ -635,13 +736,15 @@ void snn_event_run(layer_t* layers, int64_t n_layers, const uint8_t* x, int64_t 
         if (l < lo[s]) lo[s] = l;
         if (l > hi[s]) hi[s] = l;
     }
+    int32_t* tab = use_tab ? (int32_t*)malloc(steps * n0 * sizeof(int32_t)) : NULL;
     for (int64_t b = 0; b < batch; ++b) {
         for (int64_t s = 0; s < nstages; ++s) done[s * 8] = 0;
         _Pragma("omp parallel num_threads(nstages)")
         {
             const int64_t s = omp_get_thread_num(), nt = omp_get_num_threads();
             uint8_t* fire = (uint8_t*)malloc(nmax + 8);
-            build_csr(x + b * n_in * steps, steps, n_in * s / nt, n_in * (s + 1) / nt, &parts[s]);
+            if (use_tab) pool_table(&layers[0], x + b * n_in * steps, steps, tab, n0 * s / nt, n0 * (s + 1) / nt);
+            else build_csr(x + b * n_in * steps, steps, n_in * s / nt, n_in * (s + 1) / nt, &parts[s]);
             _Pragma("omp barrier")
             if (nt == nstages) {
                 float* ob = out + b * K * steps;
@@ -652,7 +755,7 @@ void snn_event_run(layer_t* layers, int64_t n_layers, const uint8_t* x, int64_t 
                     if (s + 1 < nstages) wait_until(&done[(s + 1) * 8], tl - out_ring + 2);
                     for (int64_t l = lo[s]; l <= hi[s]; ++l) {
                         if (l == n_layers - 1) emit(last, b, tg, tl, steps, ob);
-                        layer_step(layers, l, b, tg, parts, nt, tl, fire);
+                        layer_step(layers, l, b, tg, parts, nt, tl, fire, tab);
                     }
                     __atomic_store_n(&done[s * 8], tl + 1, __ATOMIC_RELEASE);
                 }
@@ -661,14 +764,15 @@ void snn_event_run(layer_t* layers, int64_t n_layers, const uint8_t* x, int64_t 
                 for (int64_t tl = 0; tl < steps; ++tl) {
                     const int64_t tg = t0 + tl;
                     emit(last, b, tg, tl, steps, ob);
-                    for (int64_t l = 0; l < n_layers; ++l) layer_step(layers, l, b, tg, parts, nt, tl, fire);
+                    for (int64_t l = 0; l < n_layers; ++l) layer_step(layers, l, b, tg, parts, nt, tl, fire, tab);
                 }
             }
             _Pragma("omp barrier")
             free(fire);
-            free_csr(&parts[s]);
+            if (!use_tab) free_csr(&parts[s]);
         }
     }
+    free(tab);
     free(parts); free(done); free(lo); free(hi);
 }
 """
@@ -738,4 +842,4 @@ class Layer(ctypes.Structure):
     _fields_ = [(name, ctypes.c_int64) for name in (
         "type", "in_c", "in_h", "in_w", "out_c", "out_h", "out_w", "k", "pad", "keep_c", "keep_v", "theta",
         "stage", "in_cf", "ring")] + [
-        (name, ctypes.c_void_p) for name in ("w", "map", "bias", "acc", "u", "v", "spk", "nspk", "count")]
+        (name, ctypes.c_void_p) for name in ("w", "map", "bias", "acc", "u", "v", "spk", "nspk", "count", "inv")]
