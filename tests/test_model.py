@@ -715,8 +715,8 @@ def test_network_pool_fusion_and_input_pool_kernel_match_unfused(mode, dtype, mo
     for (name, a), b in zip(net.named_parameters(), twin.parameters(), strict=True):
         tol = 1e-4 if dtype == torch.float32 else 1e-10
         torch.testing.assert_close(a.grad, b.grad, rtol=tol, atol=tol * b.grad.abs().max().item(), msg=name)
-    for a, b in zip(net.buffers(), twin.buffers(), strict=True):
-        assert torch.equal(a, b)
+    for a, b in zip(net.buffers(), twin.buffers(), strict=True):  # running means: the fused
+        torch.testing.assert_close(a, b)  # path sums a channels-last tensor (another order)
 
 
 def test_fused_neuron_refuses_a_second_backward():

@@ -264,11 +264,12 @@ class Pool(SpikingBlock):
             from . import native
 
             lib = native.lib()
-            if lib is not None:  # one C pass, written time-major for the neuron
-                out = torch.empty((n, t, c, ho, wo), dtype=dtype)
+            if lib is not None:  # one C pass, written time-major and channels-last (what the
+                # CPU convolutions run fastest on; the layout then carries through the blocks)
+                out = torch.empty((n, t, ho, wo, c), dtype=dtype)
                 getattr(lib, "input_pool_" + ("f32" if dtype == torch.float32 else "f64"))(
-                    x.data_ptr(), out.data_ptr(), n, c, h, w, t, k, self.pool_weight(), torch.get_num_threads())
-                return out.permute(0, 2, 3, 4, 1)
+                    x.data_ptr(), out.data_ptr(), n, c, h, w, t, k, self.pool_weight(), 1, torch.get_num_threads())
+                return out.permute(0, 4, 2, 3, 1)
         xs = x[:, :, : ho * k, : wo * k].reshape(n, c, ho, k, wo, k, t)
         y = xs.sum(dim=(3, 5), dtype=dtype)
         scale = self.pool_weight()

@@ -235,12 +235,15 @@ static int64_t fused_chunk(int64_t pk, int64_t W) {
     const int64_t base = pk * W;
     return base >= FUSED_CHUNK ? base : (FUSED_CHUNK / base) * base;
 }
-static void pool_map(int64_t i0, int64_t len, int64_t pk, int64_t H, int64_t W, int32_t* lpool, int64_t* p0) {
+static void pool_map(int64_t i0, int64_t len, int64_t pk, int64_t H, int64_t W, int64_t C, int cl,
+                     int32_t* lpool, int64_t* p0) {
     const int64_t Ho = H / pk, Wo = W / pk;
     int64_t first = -1;
     for (int64_t i = 0; i < len; ++i) {
-        const int64_t g = i0 + i, c = g / (H * W), y = (g / W) % H, x = g % W;
-        const int64_t p = c * Ho * Wo + (y / pk) * Wo + x / pk;
+        const int64_t g = i0 + i;
+        int64_t p;
+        if (cl) { const int64_t c = g % C, x = (g / C) % W, y = g / (C * W); p = ((y / pk) * Wo + x / pk) * C + c; }
+        else { const int64_t c = g / (H * W), y = (g / W) % H, x = g % W; p = c * Ho * Wo + (y / pk) * Wo + x / pk; }
         if (first < 0) first = p;
         lpool[i] = (int32_t)(p - first);
     }
@@ -249,13 +252,26 @@ static void pool_map(int64_t i0, int64_t len, int64_t pk, int64_t H, int64_t W, 
 
 #define DEFINE_FUSED_KERNELS(T_, SUF)                                                           \
 DEFINE_FUSED_STEPS(T_, SUF)                                                                    \
+/* channels-last chunk of whole k-row groups: pacc[(g Wo + x / k) C + c] += tmp[((g k + dy) W    \
+   + x) C + c], innermost over the contiguous channels so it vectorizes */                     \
+SNN_CLONES static void pool_sum_cl_##SUF(const T_* restrict tmp, double* restrict pacc, int64_t len, \
+        int64_t k, int64_t W, int64_t C) {                                                     \
+    const int64_t Wo = W / k, groups = len / (k * W * C);                                      \
+    for (int64_t g = 0; g < groups; ++g)                                                       \
+        for (int64_t dy = 0; dy < k; ++dy)                                                     \
+            for (int64_t x = 0; x < W; ++x) {                                                  \
+                const T_* src = tmp + ((g * k + dy) * W + x) * C;                              \
+                double* dst = pacc + (g * Wo + x / k) * C;                                     \
+                for (int64_t c = 0; c < C; ++c) dst[c] += (double)src[c];                      \
+            }                                                                                  \
+}                                                                                              \
 /* s: spikes (N, T, M), or with pk > 0 their k x k sums times pscale (N, T, M / k^2). Sums are   \
    accumulated in double, like avg_pool2d's, so they do not depend on the order. */            \
 void neuron_fwd_##SUF(const T_* u, const T_* off, const T_* mask, T_* v, T_* s,                \
-        int64_t n, int64_t steps, int64_t m, int64_t S, int exact, double a, double theta,      \
-        int64_t keep, int64_t ith, int delay, int64_t pk, int64_t H, int64_t W, double pscale,   \
-        int64_t nthreads) {                                                                     \
-    const int64_t chunk = fused_chunk(pk, W), nchunk = (m + chunk - 1) / chunk;                \
+        int64_t n, int64_t steps, int64_t m, int64_t S, int64_t C, int exact, double a,          \
+        double theta, int64_t keep, int64_t ith, int delay, int64_t pk, int64_t H, int64_t W,    \
+        double pscale, int cl, int64_t nthreads) {                                              \
+    const int64_t chunk = fused_chunk(pk, cl ? W * C : W), nchunk = (m + chunk - 1) / chunk;   \
     const int64_t mp = pk ? m / (pk * pk) : m;                                                 \
     _Pragma("omp parallel for schedule(static) num_threads(nthreads)")                        \
     for (int64_t job = 0; job < n * nchunk; ++job) {                                           \
@@ -267,10 +283,10 @@ void neuron_fwd_##SUF(const T_* u, const T_* off, const T_* mask, T_* v, T_* s, 
         int32_t* lpool = pk ? (int32_t*)malloc(chunk * sizeof(int32_t)) : NULL;                \
         double* pacc = pk ? (double*)malloc(lp * sizeof(double)) : NULL;                       \
         int64_t p0 = i0;                                                                       \
-        if (pk) pool_map(i0, len, pk, H, W, lpool, &p0);                                       \
+        if (pk) pool_map(i0, len, pk, H, W, C, cl, lpool, &p0);                                \
         for (int64_t i = 0; i < len; ++i) {                                                    \
             fst[i] = (T_)0; ist[i] = 0;                                                        \
-            of[i] = off ? off[(i0 + i) / S] : (T_)0;                                           \
+            of[i] = off ? off[((i0 + i) / S) % C] : (T_)0;                                     \
             mk[i] = mask ? mask[b * m + i0 + i] : (T_)1;                                       \
         }                                                                                      \
         const T_* ub = u + b * steps * m + i0; T_* vb = v + b * steps * m + i0;                \
@@ -283,7 +299,8 @@ void neuron_fwd_##SUF(const T_* u, const T_* off, const T_* mask, T_* v, T_* s, 
             else fwd_float_step_##SUF(ub + t * m, of, mk, vb + t * m, dst, fst, len, (T_)a, (T_)theta); \
             if (pk && st) {                                                                    \
                 for (int64_t j = 0; j < lp; ++j) pacc[j] = 0.0;                                \
-                for (int64_t i = 0; i < len; ++i) pacc[lpool[i]] += (double)tmp[i];            \
+                if (cl) pool_sum_cl_##SUF(tmp, pacc, len, pk, W, C);                           \
+                else for (int64_t i = 0; i < len; ++i) pacc[lpool[i]] += (double)tmp[i];       \
                 if (pscale != 1.0) for (int64_t j = 0; j < lp; ++j) st[j] = (T_)pacc[j] * (T_)pscale; \
                 else for (int64_t j = 0; j < lp; ++j) st[j] = (T_)pacc[j];                     \
             }                                                                                  \
@@ -295,10 +312,10 @@ void neuron_fwd_##SUF(const T_* u, const T_* off, const T_* mask, T_* v, T_* s, 
    gs is the gradient of the pooled sums (N, T, M / k^2), spread over each window (times        \
    pscale). With norm, then g -= inside[c] * mean_c(g) (the batch mean's gradient). g may be v. */ \
 void neuron_bwd_##SUF(const T_* v, const T_* gs, const T_* mask, T_* g, int64_t n,             \
-        int64_t steps, int64_t m, int64_t S, double a, double theta, double tau, double c,       \
-        int delay, int norm, const T_* inside, int64_t pk, int64_t H, int64_t W, double pscale,  \
-        int64_t nthreads) {                                                                     \
-    const int64_t chunk = fused_chunk(pk, W), nchunk = (m + chunk - 1) / chunk, C = m / S;     \
+        int64_t steps, int64_t m, int64_t S, int64_t C, double a, double theta, double tau,      \
+        double c, int delay, int norm, const T_* inside, int64_t pk, int64_t H, int64_t W,       \
+        double pscale, int cl, int64_t nthreads) {                                              \
+    const int64_t chunk = fused_chunk(pk, cl ? W * C : W), nchunk = (m + chunk - 1) / chunk;   \
     const int64_t mp = pk ? m / (pk * pk) : m;                                                 \
     double* sums = norm ? (double*)calloc(C * nthreads, sizeof(double)) : NULL;                \
     _Pragma("omp parallel num_threads(nthreads)")                                             \
@@ -313,7 +330,7 @@ void neuron_bwd_##SUF(const T_* v, const T_* gs, const T_* mask, T_* g, int64_t 
             double* ctot = (double*)malloc(chunk * sizeof(double));                            \
             int32_t* lpool = pk ? (int32_t*)malloc(chunk * sizeof(int32_t)) : NULL;            \
             int64_t p0 = i0;                                                                   \
-            if (pk) pool_map(i0, len, pk, H, W, lpool, &p0);                                   \
+            if (pk) pool_map(i0, len, pk, H, W, C, cl, lpool, &p0);                            \
             for (int64_t i = 0; i < len; ++i) {                                                \
                 acc[i] = (T_)0; cs[i] = (T_)0; ctot[i] = 0.0;                                  \
                 mk[i] = (mask ? mask[b * m + i0 + i] : (T_)1) * (T_)c;                         \
@@ -333,7 +350,7 @@ void neuron_bwd_##SUF(const T_* v, const T_* gs, const T_* mask, T_* g, int64_t 
                     for (int64_t i = 0; i < len; ++i) { ctot[i] += (double)cs[i]; cs[i] = (T_)0; } \
             }                                                                                  \
             for (int64_t i = 0; i < len; ++i) ctot[i] += (double)cs[i];                        \
-            if (norm) for (int64_t i = 0; i < len; ++i) my[(i0 + i) / S] += ctot[i];           \
+            if (norm) for (int64_t i = 0; i < len; ++i) my[((i0 + i) / S) % C] += ctot[i];     \
             free(acc); free(ctot); free(lpool);                                                \
         }                                                                                      \
     }                                                                                          \
@@ -342,19 +359,17 @@ void neuron_bwd_##SUF(const T_* v, const T_* gs, const T_* mask, T_* g, int64_t 
     for (int64_t ch = 0; ch < C; ++ch) {                                                       \
         double tot = 0.0;                                                                      \
         for (int64_t q = 0; q < nthreads; ++q) tot += sums[q * C + ch];                        \
-        sub[ch] = (T_)(tot / (double)(n * steps * S)) * (inside ? inside[ch] : (T_)1);         \
+        sub[ch] = (T_)(tot / (double)(n * steps * (m / C))) * (inside ? inside[ch] : (T_)1);   \
     }                                                                                          \
     free(sums);                                                                                \
+    T_* subv = (T_*)malloc(m * sizeof(T_));  /* per neuron */                                  \
+    for (int64_t i = 0; i < m; ++i) subv[i] = sub[(i / S) % C];                                \
     _Pragma("omp parallel for schedule(static) num_threads(nthreads)")                        \
     for (int64_t r = 0; r < n * steps; ++r) {                                                  \
         T_* row = g + r * m;                                                                   \
-        if (S == 1) { for (int64_t i = 0; i < m; ++i) row[i] -= sub[i]; continue; }            \
-        for (int64_t ch = 0; ch < C; ++ch) {                                                   \
-            const T_ q = sub[ch]; T_* p = row + ch * S;                                        \
-            for (int64_t i = 0; i < S; ++i) p[i] -= q;                                         \
-        }                                                                                      \
+        for (int64_t i = 0; i < m; ++i) row[i] -= subv[i];                                     \
     }                                                                                          \
-    free(sub);                                                                                 \
+    free(sub); free(subv);                                                                     \
 }
 
 DEFINE_FUSED_KERNELS(float, f32)
@@ -364,7 +379,7 @@ DEFINE_FUSED_KERNELS(double, f64)
    (N, T, C, H/k, W/k) output times scale: the big input is read once, in its own layout. */
 #define DEFINE_INPUT_POOL(T_, SUF)                                                             \
 void input_pool_##SUF(const uint8_t* x, T_* out, int64_t n, int64_t C, int64_t H, int64_t W,   \
-                      int64_t steps, int64_t k, double scale, int64_t nthreads) {                \
+                      int64_t steps, int64_t k, double scale, int cl, int64_t nthreads) {        \
     const int64_t Ho = H / k, Wo = W / k, M = C * Ho * Wo;                                     \
     _Pragma("omp parallel for schedule(static) num_threads(nthreads)")                        \
     for (int64_t job = 0; job < n * C * Ho; ++job) {                                           \
@@ -378,11 +393,13 @@ void input_pool_##SUF(const uint8_t* x, T_* out, int64_t n, int64_t C, int64_t H
                     for (int64_t t = 0; t < steps; ++t) a[t] += row[t];                        \
                 }                                                                              \
         }                                                                                      \
-        T_* ob = out + b * steps * M + (c * Ho + oy) * Wo;                                     \
+        /* channel-first (N, T, C, Ho, Wo) or channels-last (N, T, Ho, Wo, C) */               \
+        T_* ob = out + b * steps * M + (cl ? oy * Wo * C + c : (c * Ho + oy) * Wo);            \
+        const int64_t sx = cl ? C : 1;                                                         \
         for (int64_t t = 0; t < steps; ++t) {                                                  \
             T_* o = ob + t * M;                                                                \
-            if (scale != 1.0) for (int64_t ox = 0; ox < Wo; ++ox) o[ox] = (T_)acc[ox * steps + t] * (T_)scale; \
-            else for (int64_t ox = 0; ox < Wo; ++ox) o[ox] = (T_)acc[ox * steps + t];          \
+            if (scale != 1.0) for (int64_t ox = 0; ox < Wo; ++ox) o[ox * sx] = (T_)acc[ox * steps + t] * (T_)scale; \
+            else for (int64_t ox = 0; ox < Wo; ++ox) o[ox * sx] = (T_)acc[ox * steps + t];     \
         }                                                                                      \
         free(acc);                                                                             \
     }                                                                                          \
@@ -827,12 +844,12 @@ def _declare(h) -> None:
         getattr(h, f"scan_{suf}").argtypes = [p, p, i64, i64, i64, f64, i32]
         getattr(h, f"exact_current_fwd_{suf}").argtypes = [p, p, i64, i64, i64, i64]
         getattr(h, f"exact_voltage_fwd_{suf}").argtypes = [p, p, p, i64, i64, i64, i64, i64, i32]
-        getattr(h, f"neuron_fwd_{suf}").argtypes = [p, p, p, p, p, i64, i64, i64, i64, i32, f64, f64, i64, i64,
-                                                   i32, i64, i64, i64, f64, i64]
-        getattr(h, f"neuron_bwd_{suf}").argtypes = [p, p, p, p, i64, i64, i64, i64, f64, f64, f64, f64, i32, i32,
-                                                   p, i64, i64, i64, f64, i64]
+        getattr(h, f"neuron_fwd_{suf}").argtypes = [p, p, p, p, p, i64, i64, i64, i64, i64, i32, f64, f64, i64,
+                                                   i64, i32, i64, i64, i64, f64, i32, i64]
+        getattr(h, f"neuron_bwd_{suf}").argtypes = [p, p, p, p, i64, i64, i64, i64, i64, f64, f64, f64, f64, i32,
+                                                   i32, p, i64, i64, i64, f64, i32, i64]
     for suf in ("f32", "f64"):
-        getattr(h, f"input_pool_{suf}").argtypes = [p, p, i64, i64, i64, i64, i64, i64, f64, i64]
+        getattr(h, f"input_pool_{suf}").argtypes = [p, p, i64, i64, i64, i64, i64, i64, f64, i32, i64]
     h.snn_event_run.argtypes = [p, i64, p, i64, i64, i64, i64, p, i64]
 
 

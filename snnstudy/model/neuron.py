@@ -152,14 +152,39 @@ def _native_for(x: torch.Tensor):
     return native.lib()
 
 
+def _is_time_major(ut: torch.Tensor) -> bool:
+    """Memory is (N, T, M) with the M = prod(shape[2:]) neurons of a step dense in any order
+    (channel-first or channels-last), which is all the elementwise-in-neurons kernels need."""
+    n, steps = ut.shape[:2]
+    m = ut[0, 0].numel() if n and steps else 0
+    if (steps > 1 and ut.stride(1) != m) or (n > 1 and ut.stride(0) != steps * m):
+        return False
+    expected = 1
+    for size, stride in sorted(zip(ut.shape[2:], ut.stride()[2:], strict=True), key=lambda p: p[1]):
+        if size == 1:
+            continue
+        if stride != expected:
+            return False
+        expected *= size
+    return True
+
+
 def time_major(x: torch.Tensor) -> torch.Tensor:
-    """(N, ..., T) time-last -> contiguous (N, T, ...) memory; a free view for the blocks' tensors."""
-    return x.movedim(-1, 1).contiguous()
+    """(N, ..., T) time-last -> (N, T, ...) with time-major memory: a free view for the blocks'
+    tensors (channel-first or channels-last per step), a contiguous copy otherwise."""
+    ut = x.movedim(-1, 1)
+    return ut if _is_time_major(ut) else ut.contiguous()
 
 
 def time_last_empty(like_tm: torch.Tensor) -> torch.Tensor:
-    """An empty (N, T, ...) contiguous buffer shaped like ``like_tm``."""
-    return torch.empty_like(like_tm, memory_format=torch.contiguous_format)
+    """An empty (N, T, ...) buffer with the same (time-major) memory layout as ``like_tm``."""
+    return torch.empty_like(like_tm)
+
+
+def _channels_last_step(ut: torch.Tensor) -> bool:
+    """(N, T, C, H, W) whose per-step memory is (H, W, C)."""
+    return ut.dim() == 5 and ut.shape[2] > 1 and ut[0, 0].permute(1, 2, 0).is_contiguous() and \
+        not ut[0, 0].is_contiguous()
 
 
 def _dims(x_tm: torch.Tensor) -> tuple[int, int, int]:
@@ -462,27 +487,38 @@ class FusedNeuron(torch.autograd.Function):
     @staticmethod
     def forward(ctx, u, params: CubaParams, offset, inside, mask, norm_grad: bool, delay: bool, pool, lib):
         ut = time_major(u)
+        cl = _channels_last_step(ut)
+        if not cl and not ut[0, 0].is_contiguous():
+            ut = ut.contiguous()
         n, steps, m = _dims(ut)
-        per_channel = m // ut.shape[2]  # neurons per channel
+        channels = ut.shape[2]
+        per_channel = 1 if cl else m // channels  # channel of neuron i: (i // per_channel) % channels
         pk, ph, pw, pscale = 0, 0, 0, 1.0
         if pool is not None:
             pk, pscale = int(pool[0]), float(pool[1])
             ph, pw = ut.shape[-2:]
-            st = ut.new_empty((n, steps, ut.shape[2], ph // pk, pw // pk))
+            if cl:
+                st = ut.new_empty((n, steps, ph // pk, pw // pk, channels)).permute(0, 1, 4, 2, 3)
+            else:
+                st = ut.new_empty((n, steps, channels, ph // pk, pw // pk))
         else:
             st = time_last_empty(ut)
         vt = time_last_empty(ut)
         off = None if offset is None else offset.to(ut.dtype).contiguous()
-        mk = None if mask is None else mask.to(ut.dtype).reshape(n, m).contiguous()
+        mk = None
+        if mask is not None:  # in the neurons' memory order
+            mk = mask.to(ut.dtype).expand(ut[:, 0].shape)
+            mk = (mk.permute(0, 2, 3, 1) if cl else mk).contiguous().view(n, m)
         getattr(lib, f"neuron_fwd_{_suffix(ut)}")(
             ut.data_ptr(), None if off is None else off.data_ptr(), None if mk is None else mk.data_ptr(),
-            vt.data_ptr(), st.data_ptr(), n, steps, m, per_channel, int(params.exact),
+            vt.data_ptr(), st.data_ptr(), n, steps, m, per_channel, channels, int(params.exact),
             float(params.retain_voltage), float(params.spike_threshold),
             STATE_SCALE - params.voltage_decay_int, params.threshold_int, int(delay), pk, ph, pw, pscale,
-            torch.get_num_threads())
+            int(cl), torch.get_num_threads())
         ctx.params, ctx.delay, ctx.norm_grad, ctx.lib = params, bool(delay), bool(norm_grad), lib
         ctx.per_channel, ctx.has_mask, ctx.has_inside = per_channel, mk is not None, inside is not None
-        ctx.pool, ctx.consumed = (pk, ph, pw, pscale), False
+        ctx.pool, ctx.consumed, ctx.cl, ctx.channels = (pk, ph, pw, pscale), False, cl, channels
+        ctx.out_layout = (tuple(st.shape), tuple(st.stride()))
         ins = None if inside is None else inside.to(ut.dtype).contiguous()
         ctx.save_for_backward(vt, *([mk] if mk is not None else []), *([ins] if ins is not None else []))
         return st.movedim(1, -1)
@@ -497,16 +533,20 @@ class FusedNeuron(torch.autograd.Function):
         vt, *rest = ctx.saved_tensors
         mk = rest.pop(0) if ctx.has_mask else None
         ins = rest.pop(0) if ctx.has_inside else None
-        gs = time_major(grad_out.to(vt.dtype))
+        gs = grad_out.to(vt.dtype).movedim(-1, 1)
+        shape, stride = ctx.out_layout
+        if tuple(gs.stride()) != stride:  # the kernel reads it in the spikes' memory layout
+            gs = torch.empty_strided(shape, stride, dtype=vt.dtype, device=vt.device).copy_(gs)
         p: CubaParams = ctx.params
         n, steps, m = _dims(vt)
         pk, ph, pw, pscale = ctx.pool
         g = vt  # in place: each voltage is read once, just before its gradient is written
         getattr(ctx.lib, f"neuron_bwd_{_suffix(vt)}")(
             vt.data_ptr(), gs.data_ptr(), None if mk is None else mk.data_ptr(), g.data_ptr(), n, steps, m,
-            ctx.per_channel, float(p.retain_voltage), float(p.spike_threshold), float(p.surrogate_tau),
-            float(p.surrogate_scale / (2 * p.surrogate_tau)), int(ctx.delay), int(ctx.norm_grad),
-            None if ins is None else ins.data_ptr(), pk, ph, pw, pscale, torch.get_num_threads())
+            ctx.per_channel, ctx.channels, float(p.retain_voltage), float(p.spike_threshold),
+            float(p.surrogate_tau), float(p.surrogate_scale / (2 * p.surrogate_tau)), int(ctx.delay),
+            int(ctx.norm_grad), None if ins is None else ins.data_ptr(), pk, ph, pw, pscale, int(ctx.cl),
+            torch.get_num_threads())
         return g.movedim(1, -1), None, None, None, None, None, None, None, None
 
 
