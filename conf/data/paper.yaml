@@ -9,8 +9,8 @@ vocabulary: core             # core | extended (conf/_vocabulary/sets.yaml)
 on_error: skip               # skip unreadable files (listed in each run) | fail
 layout:                      # folder under root: what to download into it
   DvsGesture: "IBM DVS128 Gesture (https://research.ibm.com/interactive/dvsgesture/), DvsGesture.tar.gz unpacked: user*_*.aedat + _labels.csv"
-  UTD-MHAD: "UTD-MHAD depth (https://personal.utdallas.edu/~kehtar/UTD-MHAD.html), Depth.zip unpacked: a*_s*_t*_depth.mat"
-  UTD-Kinect2: "UTD Kinect-V2 action dataset (Chen et al. 2016, same site), the depth .mat files"
+  UTD-MHAD: "UTD-MHAD depth (https://www.utdallas.edu/~kehtar/UTD-MHAD.html), Depth.zip unpacked: a*_s*_t*_depth.mat"
+  UTD-Kinect2: "UTD Kinect-V2 action dataset (http://www.utdallas.edu/~kehtar/Kinect2Dataset.zip, readme Kinect2DatasetReadme.pdf beside it), the depth .mat files"
   bags: "the event (ATIS) + depth (RealSense) ROS bags, each with <bag>_labels.csv (the authors' own recordings, on request)"
 needs:                       # which folders each arm reads
   event: [DvsGesture, bags]
