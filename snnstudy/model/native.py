@@ -16,11 +16,8 @@ The kernels take raw pointers to contiguous tensors:
 from __future__ import annotations
 
 import ctypes
-import hashlib
-import os
-import subprocess
-import tempfile
-from pathlib import Path
+
+from snnstudy import cbuild
 
 _SOURCE = r"""
 #include <stdint.h>
@@ -798,21 +795,8 @@ _LIB = None
 _TRIED = False
 
 
-def _cache_dir() -> Path:
-    root = os.environ.get("SNNSTUDY_CACHE") or os.path.join(os.path.expanduser("~"), ".cache", "snnstudy")
-    return Path(root)
-
-
-def _compile(target: Path) -> None:
-    cc = os.environ.get("CC", "cc")
-    target.parent.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory() as tmp:
-        src = Path(tmp) / "snnstudy_native.c"
-        src.write_text(_SOURCE)
-        out = Path(tmp) / target.name
-        cmd = [cc, "-O3", "-ffp-contract=off", "-fno-trapping-math", "-fopenmp", "-shared", "-fPIC", "-o", str(out), str(src), "-lm"]
-        subprocess.run(cmd, check=True, capture_output=True, timeout=120)
-        os.replace(out, target)  # atomic: concurrent first uses never load a half-written file
+#: -ffp-contract=off keeps float results identical to the torch fallback (no fused multiply-add).
+_FLAGS = ("-O3", "-ffp-contract=off", "-fno-trapping-math", "-fopenmp")
 
 
 def lib():
@@ -821,15 +805,8 @@ def lib():
     if _TRIED:
         return _LIB
     _TRIED = True
-    if os.environ.get("SNNSTUDY_NATIVE", "1") == "0":
-        return None
-    digest = hashlib.sha256(_SOURCE.encode()).hexdigest()[:16]
-    target = _cache_dir() / f"snnstudy_native_{digest}.so"
-    try:
-        if not target.exists():
-            _compile(target)
-        handle = ctypes.CDLL(str(target))
-    except (OSError, subprocess.SubprocessError):
+    handle = cbuild.load(_SOURCE, "snnstudy_native", _FLAGS)
+    if handle is None:
         return None
     _declare(handle)
     _LIB = handle
