@@ -158,7 +158,8 @@ def test_killed_worker_loses_nothing(tmp_path):
     trials = _trials(tmp_path)
     killed = next(t for t in trials if t.number == victim.number)
     assert killed.state == TrialState.FAIL and "error" not in killed.user_attrs
-    retry = [t for t in trials if t.system_attrs.get("failed_trial") == victim.number]
+    retried = optuna.storages.RetryHeartbeatStaleTrialCallback.retried_trial_number
+    retry = [t for t in trials if retried(t) == victim.number]
     assert len(retry) == 1 and retry[0].state == TrialState.COMPLETE and retry[0].params == victim.params
     assert len([t for t in trials if t.state == TrialState.COMPLETE]) == 3
     run = MlflowClient(f"sqlite:///{tmp_path}/mlflow.db").get_run(victim.user_attrs["mlflow_run_id"])
