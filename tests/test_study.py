@@ -12,6 +12,7 @@ from conftest import TINY_DATA
 from mlflow.tracking import MlflowClient
 from optuna.trial import TrialState
 
+from snnstudy import CONF_DIR
 from snnstudy import study as st
 
 
@@ -180,3 +181,20 @@ def test_postgres_storage_with_two_workers(tmp_path):
     c = MlflowClient(f"sqlite:///{tmp_path}/mlflow.db")
     for r in c.search_runs([c.get_experiment_by_name("study-event_encoding").experiment_id]):
         assert all(password not in v for v in r.data.params.values())
+
+
+@pytest.mark.parametrize("name", sorted(p.stem for p in (CONF_DIR / "sweep").glob("*.yaml")))
+def test_every_shipped_sweep_composes(name):
+    """Each shipped search space resolves option by option, and its sampler/pruner exist."""
+    from omegaconf import OmegaConf
+
+    from snnstudy.compose import compose
+
+    cfg = compose([f"+sweep={name}"])
+    sweep = OmegaConf.to_container(cfg.sweep, resolve=False)
+    space = st.parse_space(sweep["params"])
+    assert space, name
+    st.validate_space(space, [f"+sweep={name}"])
+    st.make_sampler(sweep, space, 0)
+    st.make_pruner(sweep, int(cfg.train.epochs), len(st.objectives(sweep)))
+    assert sweep["timeout_s"] <= 2700 and cfg.tracking.experiment == f"study-{name}"
