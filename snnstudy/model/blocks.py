@@ -89,16 +89,8 @@ class SpikeDropout(nn.Module):
         return (mask * (1.0 / (1.0 - self.p))).expand(s.shape[:-1] + (1,)).squeeze(-1)
 
     def forward(self, s: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
-        if mask is None:
-            if not self.training or self.p == 0.0:
-                return s
-            mask = torch.empty(s.shape[:-1] + (1,), dtype=s.dtype, device=s.device)
-            mask.bernoulli_(1.0 - self.p)
-        else:
-            mask = mask.to(dtype=s.dtype, device=s.device)
-            if mask.dim() == s.dim() - 1:
-                mask = mask.unsqueeze(-1)
-        return s * (mask * (1.0 / (1.0 - self.p)))
+        scale = self.scaled_mask(s, mask)
+        return s if scale is None else s * scale.unsqueeze(-1)
 
 
 class AxonalDelay(nn.Module):
