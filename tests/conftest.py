@@ -39,3 +39,23 @@ def run_cli(args, cwd, env_extra=None, timeout=600):
     env = {**os.environ, **(env_extra or {})}
     return subprocess.run([sys.executable, "-m", "snnstudy", *args], cwd=cwd, env=env, capture_output=True,
                           text=True, timeout=timeout)
+
+
+# A small SCNN for the core's engines (event, streaming, netx): every layer kind, fast to run.
+SMALL_TOPO = {"input_pool": 2, "conv1": {"channels": 4, "kernel": 3}, "pool1": 2,
+              "conv2": {"channels": 6, "kernel": 3}, "pool2": 1, "dense": 16, "weight_scale": 8.0}
+
+
+def trained_scnn(params, topo=None, in_shape=(2, 16, 16), seed=0):
+    """A small SCNN whose norms hold nonzero running means (a few training-mode passes), in eval."""
+    import torch
+
+    from snnstudy.model import SCNN
+
+    torch.manual_seed(seed)
+    net = SCNN(in_shape, 5, SMALL_TOPO if topo is None else topo, params, dropout=0.1)
+    net.train()
+    with torch.no_grad():
+        for _ in range(3):
+            net((torch.rand(4, *in_shape, 30) < 0.15).to(torch.uint8))
+    return net.eval()

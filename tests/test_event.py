@@ -2,24 +2,17 @@
 
 import pytest
 import torch
+from conftest import SMALL_TOPO, trained_scnn
 
 from snnstudy.model import SCNN, CubaParams
 from snnstudy.model.event import EventSCNN, as_exact, native_available
 
-TOPO = {"input_pool": 2, "conv1": {"channels": 4, "kernel": 3}, "pool1": 2,
-        "conv2": {"channels": 6, "kernel": 3}, "pool2": 1, "dense": 16, "weight_scale": 8.0}
+TOPO = SMALL_TOPO
 BACKENDS = ["torch"] + (["native"] if native_available() else [])
 
 
 def trained_net(params: CubaParams, topo=TOPO, in_shape=(2, 16, 16), seed=0) -> SCNN:
-    """A small SCNN whose norms hold nonzero running means (a few training-mode passes)."""
-    torch.manual_seed(seed)
-    net = SCNN(in_shape, 5, topo, params, dropout=0.1)
-    net.train()
-    with torch.no_grad():
-        for _ in range(3):
-            net((torch.rand(4, *in_shape, 30) < 0.15).to(torch.uint8))
-    return net.eval()
+    return trained_scnn(params, topo, in_shape, seed)
 
 
 def spikes(n, t, shape=(2, 16, 16), density=0.12, counts=False, seed=1):

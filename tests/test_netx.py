@@ -6,15 +6,15 @@ import h5py
 import numpy as np
 import pytest
 import torch
+from conftest import SMALL_TOPO, trained_scnn
 
 from snnstudy import netx
-from snnstudy.model import SCNN, CubaParams, FusionSCNN
+from snnstudy.model import CubaParams, FusionSCNN
 from snnstudy.model.blocks import quantize_8bit
 from snnstudy.model.event import EventSCNN, as_exact
 
 TINY = Path(__file__).parent / "data" / "lava_netx_tiny.net"
-TOPO = {"input_pool": 2, "conv1": {"channels": 4, "kernel": 3}, "pool1": 2,
-        "conv2": {"channels": 6, "kernel": 3}, "pool2": 1, "dense": 16, "weight_scale": 8.0}
+TOPO = SMALL_TOPO
 
 
 def tree(path) -> dict:
@@ -36,13 +36,7 @@ PARAMS = CubaParams(current_decay=0.75, voltage_decay=0.2)
 
 
 def make_net(params=PARAMS, topo=TOPO, in_shape=(2, 16, 16)):
-    torch.manual_seed(0)
-    net = SCNN(in_shape, 5, topo, params, dropout=0.1)
-    net.train()
-    with torch.no_grad():
-        for _ in range(3):
-            net((torch.rand(4, *in_shape, 30) < 0.15).to(torch.uint8))
-    return net.eval()
+    return trained_scnn(params, topo, in_shape)
 
 
 def test_reference_file_round_trips_to_an_identical_tree(tmp_path):

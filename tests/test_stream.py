@@ -2,24 +2,18 @@
 
 import pytest
 import torch
+from conftest import SMALL_TOPO, trained_scnn
 
 from snnstudy.model import SCNN, CubaParams
 from snnstudy.model.event import as_exact
 from snnstudy.model.stream import StreamingSCNN
 
-TOPO = {"input_pool": 2, "conv1": {"channels": 4, "kernel": 3}, "pool1": 2,
-        "conv2": {"channels": 6, "kernel": 3}, "pool2": 1, "dense": 16, "weight_scale": 8.0}
+TOPO = SMALL_TOPO
 CHUNKINGS = [[1, 9, 30, 20], [25, 25, 10], [7] * 8 + [4]]
 
 
 def make_net(params: CubaParams) -> SCNN:
-    torch.manual_seed(0)
-    net = SCNN((2, 16, 16), 5, TOPO, params, dropout=0.1)
-    net.train()
-    with torch.no_grad():
-        for _ in range(3):
-            net((torch.rand(4, 2, 16, 16, 30) < 0.15).to(torch.uint8))
-    return net.eval()
+    return trained_scnn(params, TOPO)
 
 
 def sample(n=2, t=60, seed=3):
