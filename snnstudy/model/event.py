@@ -183,7 +183,8 @@ class EventSCNN:
         self.steps_done = 0
         self._tables = None
         self._maps = None
-        self._inv = None
+        self._w8 = None
+        self._tab = torch.empty(0, dtype=torch.int16)  # the C engine's layer-0 table, reused across calls
         if lib is None:
             self._tables = [_fan_table(layer) for layer in self.layers]
         self._assign_owners()
@@ -244,16 +245,16 @@ class EventSCNN:
                                for layer in self.layers]
             if self._maps is None:
                 self._maps = [_input_map(layer) for layer in self.layers]
-                self._inv = _pool_inputs(self.layers[0])
+                self._w8 = [_weights_i8(layer) for layer in self.layers]
             for i, (s, layer, st, stage, ring, bias) in enumerate(zip(
                     self._structs, self.layers, self.state, self._stage, self._ring, self._bias_full, strict=True)):
                 (s.in_c, s.in_h, s.in_w), (s.out_c, s.out_h, s.out_w) = layer.in_shape, layer.out_shape
                 s.type, s.k, s.pad = _TYPES[layer.kind], layer.k, layer.pad
                 s.keep_c, s.keep_v, s.theta = layer.keep_c, layer.keep_v, layer.theta
                 s.stage, s.in_cf, s.ring = stage, int(layer.in_cf), ring
-                s.w, s.bias = layer.weight.data_ptr(), bias.data_ptr()
+                s.pool_w = int(layer.weight[0]) if layer.kind == "pool" else 0
+                s.w, s.bias = self._w8[i].data_ptr(), bias.data_ptr()
                 s.map = None if self._maps[i] is None else self._maps[i].data_ptr()
-                s.inv = None if self._inv is None or i else self._inv.data_ptr()
                 for name in ("acc", "u", "v", "spk", "nspk", "count"):
                     setattr(s, name, st[name].data_ptr())
 
@@ -288,8 +289,15 @@ class EventSCNN:
         n, steps = x.shape[0], x.shape[-1]
         out = torch.zeros(n, self.n_classes, steps, dtype=torch.float32)
         n_in = x[0, ..., 0].numel()
-        self._lib.snn_event_run(ctypes.cast(self._structs, ctypes.c_void_p), len(self.layers), x.data_ptr(),
-                                n, steps, n_in, self.steps_done, out.data_ptr(), self.threads)
+        layers = ctypes.cast(self._structs, ctypes.c_void_p)
+        tab = None
+        if self._lib.snn_event_uses_table(layers):
+            need = max(1, min(n, self.threads)) * steps * self.layers[0].n_out
+            if self._tab.numel() < need:
+                self._tab = torch.empty(need, dtype=torch.int16)
+            tab = self._tab.data_ptr()
+        self._lib.snn_event_run(layers, len(self.layers), x.data_ptr(), n, steps, n_in, self.steps_done,
+                                out.data_ptr(), self.threads, tab)
         return out
 
     def _run_torch(self, x: torch.Tensor) -> torch.Tensor:
@@ -336,17 +344,16 @@ def _input_map(layer: _Layer) -> torch.Tensor | None:
     return torch.stack(_decode(layer), 1).to(torch.int32).contiguous()
 
 
-def _pool_inputs(layer: _Layer) -> torch.Tensor | None:
-    """For a first-layer sum pool on the raw (channel-first) input: the input ids of each output
-    neuron, (n_out, k*k) int32, so the C engine can sum the input densely; else None."""
-    if layer.kind != "pool" or not layer.in_cf:
-        return None
-    target = _fan_table(layer)[0][:, 0]  # input id -> output id (n_out: none)
-    keep = target < layer.n_out
-    ids = torch.arange(layer.n_in)[keep]
-    order = torch.argsort(target[keep], stable=True)
-    inv = ids[order].view(layer.n_out, layer.k * layer.k)  # stride == kernel: k*k inputs each
-    return inv.to(torch.int32).contiguous()
+def _weights_i8(layer: _Layer) -> torch.Tensor:
+    """The C kernel's int8 weights (lava's 8-bit weights are -128..127 in 1/32 units): conv
+    (in_c, ky, k-1-kx, out_c), columns reversed so one tap row is one contiguous run of outputs;
+    dense (in, out); pool: unused (its one weight travels as ``pool_w``)."""
+    if layer.kind == "pool":
+        return torch.zeros(1, dtype=torch.int8)
+    w = layer.weight.flip(2) if layer.kind == "conv" else layer.weight
+    if int(w.min()) < -128 or int(w.max()) > 127:
+        raise ValueError(f"{layer.kind} weights outside lava's 8-bit range")
+    return w.to(torch.int8).contiguous()
 
 
 def _fan_table(layer: _Layer) -> tuple[torch.Tensor, torch.Tensor]:

@@ -406,11 +406,11 @@ DEFINE_INPUT_POOL(double, f64)
 
 /* ---- event-driven exact-mode network ---------------------------------------------------- */
 /* Integer lava-exact CUBA numerics (int32 states in 1/4096, lava's own width). Only active
-   inputs touch their fan-out (scatter of weight rows); every neuron of a layer is updated each
-   step. All blocks emit with lava's 1-step delay, so within one step the layers are independent:
-   layer l at step t reads layer l-1's spike list of step t-1, kept in a ring of `ring` slots
-   indexed by the global step. States and rings persist across calls (streaming); the caller
-   zeroes them to reset.
+   inputs touch their fan-out (scatter of int8 weight rows); every neuron of a layer is updated
+   each step. All blocks emit with lava's 1-step delay, so within one step the layers are
+   independent: layer l at step t reads layer l-1's spike list of step t-1, kept in a ring of
+   `ring` slots indexed by the global step. States and rings persist across calls (streaming);
+   the caller zeroes them to reset.
    Batch >= threads: samples run in parallel. Fewer samples than threads: the layers are split
    into contiguous stages, one thread each, pipelined through the rings (a stage waits only when
    its input is not produced yet or its output ring is full: no per-step barrier). */
@@ -422,7 +422,9 @@ typedef struct {
     int64_t stage;                   /* pipeline stage (thread) when batch < threads */
     int64_t in_cf;                   /* input ids are channel-first (c*H*W + pix), else pix*C + c */
     int64_t ring;                    /* slots of the spike-list ring (>= 2) */
-    const int32_t* w;                /* pool: w[0]; conv: [in_c][k][k][out_c]; dense: [in][out] (1/32) */
+    int64_t pool_w;                  /* pool: the weight (1/32 units) */
+    const int8_t* w;                 /* 1/32 units; conv: [in_c][ky][k-1-kx][out_c] (kx reversed, so
+                                        one tap row is one contiguous run of outputs); dense: [in][out] */
     const int32_t* map;              /* input id -> pool: output neuron or -1; conv: (ci, y, x) */
     const int32_t* bias;             /* [n] subtracted from U (1/4096 units), per neuron */
     int32_t* acc;                    /* [B][n] synaptic input, 1/32 units, channel-last */
@@ -430,34 +432,34 @@ typedef struct {
     int32_t* spk;                    /* [B][ring][n] spike lists by step */
     int64_t* nspk;                   /* [B][ring] */
     int64_t* count;                  /* [B] spikes emitted by this layer */
-    const int32_t* inv;              /* layer 0 pool: [n_out][k*k] input ids (-1: none), or NULL */
 } layer_t;
 
-static inline int64_t layer_n_(const layer_t* L) { return L->out_h * L->out_w * L->out_c; }
-
-static inline void add_row(int32_t* restrict a, const int32_t* restrict w, int64_t n, int32_t c) {
-    /* fixed widths let the compiler emit straight vector code for the usual channel counts */
-    if (c == 1) {
-        switch (n) {
-        case 8: for (int o = 0; o < 8; ++o) a[o] += w[o]; return;
-        case 16: for (int o = 0; o < 16; ++o) a[o] += w[o]; return;
-        case 32: for (int o = 0; o < 32; ++o) a[o] += w[o]; return;
-        case 64: for (int o = 0; o < 64; ++o) a[o] += w[o]; return;
-        default: for (int64_t o = 0; o < n; ++o) a[o] += w[o]; return;
-        }
-    }
-    for (int64_t o = 0; o < n; ++o) a[o] += c * w[o];
+static inline int64_t layer_n(const layer_t* L) { return L->out_h * L->out_w * L->out_c; }
+static inline int32_t* spk_slot(const layer_t* L, int64_t b, int64_t slot) {
+    return L->spk + (b * L->ring + slot) * layer_n(L);
 }
 
-SNN_CLONES static void scatter(const layer_t* L, int32_t* restrict acc, const int32_t* idx, const uint8_t* cnt, int64_t ne) {
+static inline void add_i8(int32_t* restrict a, const int8_t* restrict w, int64_t n, int32_t c) {
+    if (c == 1) for (int64_t o = 0; o < n; ++o) a[o] += w[o];
+    else for (int64_t o = 0; o < n; ++o) a[o] += c * (int32_t)w[o];
+}
+
+/* the tap geometry of one conv input (ci, y, x): rows ky0..ky1, reversed columns q0..q1 */
+#define CONV_TAPS                                                                               \
+    const int64_t ky0 = y + pad - oh + 1 > 0 ? y + pad - oh + 1 : 0, ky1 = y + pad < k - 1 ? y + pad : k - 1; \
+    const int64_t xs = x + pad - (k - 1);              /* output column of q = 0 */            \
+    const int64_t q0 = xs < 0 ? -xs : 0, q1 = ow - 1 - xs < k - 1 ? ow - 1 - xs : k - 1;      \
+    const int64_t len = (q1 - q0 + 1) * oc;
+
+SNN_CLONES static void scatter_generic(const layer_t* L, int32_t* restrict acc, const int32_t* idx, const uint8_t* cnt, int64_t ne) {
     const int64_t oc = L->out_c, k = L->k, pad = L->pad, oh = L->out_h, ow = L->out_w;
     const int32_t* map = L->map;
     if (L->type == 2) {
-        for (int64_t j = 0; j < ne; ++j) add_row(acc, L->w + (int64_t)idx[j] * oc, oc, cnt ? (int32_t)cnt[j] : 1);
+        for (int64_t j = 0; j < ne; ++j) add_i8(acc, L->w + (int64_t)idx[j] * oc, oc, cnt ? (int32_t)cnt[j] : 1);
         return;
     }
     if (L->type == 0) {
-        const int32_t w0 = L->w[0];
+        const int32_t w0 = (int32_t)L->pool_w;
         for (int64_t j = 0; j < ne; ++j) {
             const int32_t o = map[idx[j]];
             if (o >= 0) acc[o] += (cnt ? (int32_t)cnt[j] : 1) * w0;
@@ -468,14 +470,10 @@ SNN_CLONES static void scatter(const layer_t* L, int32_t* restrict acc, const in
         const int32_t* m = map + 3 * (int64_t)idx[j];
         const int64_t ci = m[0], y = m[1], x = m[2];
         const int32_t c = cnt ? (int32_t)cnt[j] : 1;
-        /* taps with 0 <= y + pad - ky < oh, 0 <= x + pad - kx < ow */
-        const int64_t ky0 = y + pad - oh + 1 > 0 ? y + pad - oh + 1 : 0, ky1 = y + pad < k - 1 ? y + pad : k - 1;
-        const int64_t kx0 = x + pad - ow + 1 > 0 ? x + pad - ow + 1 : 0, kx1 = x + pad < k - 1 ? x + pad : k - 1;
-        for (int64_t ky = ky0; ky <= ky1; ++ky) {
-            int32_t* arow = acc + ((y + pad - ky) * ow + (x + pad)) * oc;
-            const int32_t* wrow = L->w + (ci * k + ky) * k * oc;
-            for (int64_t kx = kx0; kx <= kx1; ++kx) add_row(arow - kx * oc, wrow + kx * oc, oc, c);
-        }
+        CONV_TAPS
+        if (len <= 0) continue;
+        for (int64_t ky = ky0; ky <= ky1; ++ky)
+            add_i8(acc + ((y + pad - ky) * ow + xs + q0) * oc, L->w + ((ci * k + ky) * k + q0) * oc, len, c);
     }
 }
 
@@ -488,61 +486,11 @@ static inline int32_t rstz32(int32_t x, int32_t keep) {
     return x < 0 ? -r : r;
 }
 
-#if defined(__GNUC__) && defined(__x86_64__)
-#include <immintrin.h>
-#define SNN_HAVE_AVX512 1
-/* AVX-512 update: 16 neurons per vector; the threshold compare yields the fire bits as a mask
-   that compress-stores the spiking ids straight into the list (no byte pass). Same integer
-   arithmetic as the generic path. */
-__attribute__((target("avx512f"))) static int64_t update_avx512(
-        const layer_t* L, int32_t* restrict acc, int32_t* restrict u, int32_t* restrict v, int32_t* restrict spk) {
-    const int64_t n = L->out_h * L->out_w * L->out_c;
-    const int32_t kc = (int32_t)L->keep_c, kv = (int32_t)L->keep_v;
-    const __m512i vkc = _mm512_set1_epi32(kc), vkv = _mm512_set1_epi32(kv), th = _mm512_set1_epi32((int32_t)L->theta);
-    const __m512i lo = _mm512_set1_epi32(4095), zero = _mm512_setzero_si512();
-    const __m512i step = _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
-    int64_t ns = 0, i = 0;
-#define RSTZ(x, k) ({ const __m512i a_ = _mm512_abs_epi32(x);                                            \
-        const __m512i r_ = _mm512_add_epi32(_mm512_mullo_epi32(_mm512_srai_epi32(a_, 12), k),             \
-                                            _mm512_srai_epi32(_mm512_mullo_epi32(_mm512_and_si512(a_, lo), k), 12)); \
-        _mm512_mask_sub_epi32(r_, _mm512_cmplt_epi32_mask(x, zero), zero, r_); })
-    for (; i + 16 <= n; i += 16) {
-        const __m512i A = _mm512_slli_epi32(_mm512_loadu_si512(acc + i), 7);
-        _mm512_storeu_si512(acc + i, zero);
-        __m512i Vin;
-        if (kc != 0) {
-            const __m512i U = _mm512_add_epi32(A, RSTZ(_mm512_loadu_si512(u + i), vkc));
-            _mm512_storeu_si512(u + i, U);
-            Vin = U;
-        } else Vin = A;
-        const __m512i V = _mm512_add_epi32(_mm512_sub_epi32(Vin, _mm512_loadu_si512(L->bias + i)),
-                                           RSTZ(_mm512_loadu_si512(v + i), vkv));
-        const __mmask16 fire = _mm512_cmpgt_epi32_mask(V, th);
-        _mm512_storeu_si512(v + i, _mm512_mask_mov_epi32(V, fire, zero));
-        if (fire) {
-            _mm512_mask_compressstoreu_epi32(spk + ns, fire, _mm512_add_epi32(step, _mm512_set1_epi32((int32_t)i)));
-            ns += __builtin_popcount((unsigned)fire);
-        }
-    }
-#undef RSTZ
-    for (; i < n; ++i) {  /* tail: the generic arithmetic */
-        const int32_t U = acc[i] * 128 + (kc != 0 ? rstz32(u[i], kc) : 0);
-        acc[i] = 0;
-        if (kc != 0) u[i] = U;
-        const int32_t V = U - L->bias[i] + rstz32(v[i], kv);
-        const int32_t s = V > (int32_t)L->theta;
-        v[i] = s ? 0 : V;
-        if (s) spk[ns++] = (int32_t)i;
-    }
-    return ns;
-}
-#endif
-
-/* One vector pass over the layer (current, bias, voltage, threshold, reset) writing 0/1 fire
-   bytes, then the spike list from the fire bytes, 8 at a time (zero words are skipped). */
+/* One pass over the layer (current, bias, voltage, threshold, reset) writing 0/1 fire bytes,
+   then the spike list from the fire bytes, 8 at a time (zero words are skipped). */
 SNN_CLONES static int64_t update_generic(const layer_t* L, int32_t* restrict acc, int32_t* restrict u, int32_t* restrict v,
                                  int32_t* restrict spk, uint8_t* restrict fire) {
-    const int64_t n = L->out_h * L->out_w * L->out_c;
+    const int64_t n = layer_n(L);
     const int32_t kc = (int32_t)L->keep_c, kv = (int32_t)L->keep_v, th = (int32_t)L->theta;
     const int32_t* restrict bias = L->bias;
     if (kc != 0) {
@@ -573,48 +521,150 @@ SNN_CLONES static int64_t update_generic(const layer_t* L, int32_t* restrict acc
     return ns;
 }
 
-static int64_t update(const layer_t* L, int32_t* restrict acc, int32_t* restrict u, int32_t* restrict v,
-                      int32_t* restrict spk, uint8_t* restrict fire) {
+#if defined(__GNUC__) && defined(__x86_64__)
+#include <immintrin.h>
+#define SNN_HAVE_AVX512 1
+#define AVX512 __attribute__((target("avx512f")))
+
+/* a[0:n] += c * w[0:n], int8 weights widened to int32 lanes (scalar tail) */
+AVX512 static inline void add_i8_avx512(int32_t* restrict a, const int8_t* restrict w, int64_t n, int32_t c) {
+    int64_t o = 0;
+    if (c == 1) {
+        for (; o + 16 <= n; o += 16)
+            _mm512_storeu_si512(a + o, _mm512_add_epi32(_mm512_loadu_si512(a + o),
+                                _mm512_cvtepi8_epi32(_mm_loadu_si128((const __m128i*)(w + o)))));
+    } else {
+        const __m512i cv = _mm512_set1_epi32(c);
+        for (; o + 16 <= n; o += 16)
+            _mm512_storeu_si512(a + o, _mm512_add_epi32(_mm512_loadu_si512(a + o), _mm512_mullo_epi32(cv,
+                                _mm512_cvtepi8_epi32(_mm_loadu_si128((const __m128i*)(w + o))))));
+    }
+    for (; o < n; ++o) a[o] += c * (int32_t)w[o];
+}
+
+AVX512 static void scatter_avx512(const layer_t* L, int32_t* restrict acc, const int32_t* idx, const uint8_t* cnt, int64_t ne) {
+    const int64_t oc = L->out_c, k = L->k, pad = L->pad, oh = L->out_h, ow = L->out_w;
+    const int8_t* restrict wt = L->w;
+    const int32_t* map = L->map;
+    if (L->type == 0) { scatter_generic(L, acc, idx, cnt, ne); return; }
+    if (L->type == 2) {
+        for (int64_t j = 0; j < ne; ++j) add_i8_avx512(acc, wt + (int64_t)idx[j] * oc, oc, cnt ? (int32_t)cnt[j] : 1);
+        return;
+    }
+    for (int64_t j = 0; j < ne; ++j) {
+        const int32_t* m = map + 3 * (int64_t)idx[j];
+        const int64_t ci = m[0], y = m[1], x = m[2];
+        const int32_t c = cnt ? (int32_t)cnt[j] : 1;
+        CONV_TAPS
+        if (len <= 0) continue;
+        for (int64_t ky = ky0; ky <= ky1; ++ky)
+            add_i8_avx512(acc + ((y + pad - ky) * ow + xs + q0) * oc, wt + ((ci * k + ky) * k + q0) * oc, len, c);
+    }
+}
+
+/* AVX-512 update: 16 neurons per vector; the threshold compare yields the fire bits as a mask
+   that compresses the spiking ids in a register, stored whole and the list end moved by the
+   popcount: no branch on the data (the store stays inside the slot: ns <= i). Same arithmetic as the generic path. */
+AVX512 static int64_t update_avx512(const layer_t* L, int32_t* restrict acc, int32_t* restrict u,
+                                    int32_t* restrict v, int32_t* restrict spk) {
+    const int64_t n = layer_n(L);
+    const int32_t kc = (int32_t)L->keep_c, kv = (int32_t)L->keep_v;
+    const int32_t* restrict bias = L->bias;
+    const __m512i vkc = _mm512_set1_epi32(kc), vkv = _mm512_set1_epi32(kv), th = _mm512_set1_epi32((int32_t)L->theta);
+    const __m512i lo = _mm512_set1_epi32(4095), zero = _mm512_setzero_si512(), sixteen = _mm512_set1_epi32(16);
+    __m512i ids = _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
+    int64_t ns = 0, i = 0;
+#define RSTZ(x, k) ({ const __m512i a_ = _mm512_abs_epi32(x);                                            \
+        const __m512i r_ = _mm512_add_epi32(_mm512_mullo_epi32(_mm512_srai_epi32(a_, 12), k),             \
+                                            _mm512_srai_epi32(_mm512_mullo_epi32(_mm512_and_si512(a_, lo), k), 12)); \
+        _mm512_mask_sub_epi32(r_, _mm512_cmplt_epi32_mask(x, zero), zero, r_); })
+    for (; i + 16 <= n; i += 16) {
+        const __m512i A = _mm512_slli_epi32(_mm512_loadu_si512(acc + i), 7);
+        _mm512_storeu_si512(acc + i, zero);
+        __m512i Vin;
+        if (kc != 0) {
+            const __m512i U = _mm512_add_epi32(A, RSTZ(_mm512_loadu_si512(u + i), vkc));
+            _mm512_storeu_si512(u + i, U);
+            Vin = U;
+        } else Vin = A;
+        const __m512i V = _mm512_add_epi32(_mm512_sub_epi32(Vin, _mm512_loadu_si512(bias + i)),
+                                           RSTZ(_mm512_loadu_si512(v + i), vkv));
+        const __mmask16 fire = _mm512_cmpgt_epi32_mask(V, th);
+        _mm512_storeu_si512(v + i, _mm512_mask_mov_epi32(V, fire, zero));
+        _mm512_storeu_si512(spk + ns, _mm512_maskz_compress_epi32(fire, ids));
+        ns += __builtin_popcount((unsigned)fire);
+        ids = _mm512_add_epi32(ids, sixteen);
+    }
+#undef RSTZ
+    for (; i < n; ++i) {  /* tail: the generic arithmetic */
+        const int32_t U = acc[i] * 128 + (kc != 0 ? rstz32(u[i], kc) : 0);
+        acc[i] = 0;
+        if (kc != 0) u[i] = U;
+        const int32_t V = U - bias[i] + rstz32(v[i], kv);
+        const int32_t s = V > (int32_t)L->theta;
+        v[i] = s ? 0 : V;
+        if (s) spk[ns++] = (int32_t)i;
+    }
+    return ns;
+}
+#endif
+
+static int use_avx512(void) {
 #ifdef SNN_HAVE_AVX512
     static int have = -1;
-    if (have < 0) {  /* SNNSTUDY_AVX512=0 forces the generic path (tests compare both) */
+    if (have < 0) {  /* SNNSTUDY_AVX512=0 forces the generic paths (tests compare both) */
         const char* env = getenv("SNNSTUDY_AVX512");
         have = __builtin_cpu_supports("avx512f") && !(env && env[0] == '0') ? 1 : 0;
     }
-    if (have) return update_avx512(L, acc, u, v, spk);
+    return have;
+#else
+    return 0;
+#endif
+}
+
+static void scatter(const layer_t* L, int32_t* restrict acc, const int32_t* idx, const uint8_t* cnt, int64_t ne) {
+#ifdef SNN_HAVE_AVX512
+    if (use_avx512()) { scatter_avx512(L, acc, idx, cnt, ne); return; }
+#endif
+    scatter_generic(L, acc, idx, cnt, ne);
+}
+
+static int64_t update(const layer_t* L, int32_t* restrict acc, int32_t* restrict u, int32_t* restrict v,
+                      int32_t* restrict spk, uint8_t* restrict fire) {
+#ifdef SNN_HAVE_AVX512
+    if (use_avx512()) return update_avx512(L, acc, u, v, spk);
 #endif
     return update_generic(L, acc, u, v, spk, fire);
 }
 
-/* Layer 0 a sum pool on the raw input: its synaptic input for every step, [steps][n_out] in
-   1/32 units, from the input rows of each output (inv: [n_out][k*k] input ids). The input is
-   read once in its time-last layout; 16 outputs x 256 steps are summed in a tile and written
-   out transposed. Outputs [o_lo, o_hi) only (callers split the work). */
-#define TAB_TB 256
-SNN_CLONES static void pool_table(const layer_t* L, const uint8_t* x, int64_t steps, int32_t* tab, int64_t o_lo, int64_t o_hi) {
-    const int64_t n0 = layer_n_(L), kk = L->k * L->k;
-    const int32_t w0 = L->w[0];
-    int32_t tile[16][TAB_TB];
-    for (int64_t o0 = o_lo; o0 < o_hi; o0 += 16) {
-        const int64_t no = o_hi - o0 < 16 ? o_hi - o0 : 16;
-        for (int64_t tb = 0; tb < steps; tb += TAB_TB) {
-            const int64_t len = steps - tb < TAB_TB ? steps - tb : TAB_TB;
-            for (int64_t j = 0; j < no; ++j) {
-                int32_t* a = tile[j];
-                for (int64_t t = 0; t < len; ++t) a[t] = 0;
-                for (int64_t q = 0; q < kk; ++q) {
-                    const int32_t r = L->inv[(o0 + j) * kk + q];
-                    if (r < 0) continue;
-                    const uint8_t* row = x + (int64_t)r * steps + tb;
-                    for (int64_t t = 0; t < len; ++t) a[t] += row[t];
+/* Layer 0 a sum pool (stride = kernel) on the raw channel-first input: the input sum of every
+   output neuron and step, tab[steps][n_out] uint16 (times pool_w at use). The input is streamed
+   once in its time-last layout, one output row at a time: the k*k rows of each output are summed
+   into sums[c][xo][steps] (sequential reads and adds), then written out transposed.
+   Output rows [yo_lo, yo_hi) only (callers split the work). */
+SNN_CLONES static void pool_table(const layer_t* L, const uint8_t* x, int64_t steps, uint16_t* tab,
+                                  int64_t yo_lo, int64_t yo_hi) {
+    const int64_t C = L->out_c, ow = L->out_w, k = L->k, H = L->in_h, W = L->in_w, n0 = layer_n(L);
+    const int64_t row_n = ow * C;     /* outputs of one output row, contiguous in tab */
+    uint16_t* sums = (uint16_t*)malloc(row_n * steps * sizeof(uint16_t));
+    for (int64_t yo = yo_lo; yo < yo_hi; ++yo) {
+        memset(sums, 0, row_n * steps * sizeof(uint16_t));
+        for (int64_t c = 0; c < C; ++c)
+            for (int64_t dy = 0; dy < k; ++dy)
+                for (int64_t xi = 0; xi < ow * k; ++xi) {
+                    const uint8_t* restrict row = x + ((c * H + yo * k + dy) * W + xi) * steps;
+                    uint16_t* restrict s = sums + (xi / k * C + c) * steps;
+                    for (int64_t t = 0; t < steps; ++t) s[t] += row[t];
                 }
-            }
-            for (int64_t t = 0; t < len; ++t) {
-                int32_t* out = tab + (tb + t) * n0 + o0;
-                for (int64_t j = 0; j < no; ++j) out[j] = tile[j][t] * w0;
+        for (int64_t t0 = 0; t0 < steps; t0 += 32) {
+            const int64_t t1 = t0 + 32 < steps ? t0 + 32 : steps;
+            for (int64_t t = t0; t < t1; ++t) {
+                uint16_t* restrict out = tab + t * n0 + yo * row_n;
+                for (int64_t j = 0; j < row_n; ++j) out[j] = sums[j * steps + t];
             }
         }
     }
+    free(sums);
 }
 
 /* input events of one sample in CSR by local step: ids [off[t], off[t+1]) */
@@ -628,7 +678,6 @@ static void build_csr(const uint8_t* x, int64_t steps, int64_t r0, int64_t r1, c
     uint8_t* cn = (uint8_t*)malloc(cap);
     for (int64_t r = r0; r < r1; ++r) {
         const uint8_t* row = x + r * steps;
-        int64_t t = 0;
         for (int64_t t = 0; t < steps; t += 8) {
             uint64_t word = 0;
             if (t + 8 <= steps) memcpy(&word, row + t, 8);
@@ -662,16 +711,15 @@ static void build_csr(const uint8_t* x, int64_t steps, int64_t r0, int64_t r1, c
 
 static void free_csr(csr_t* c) { free(c->off); free(c->id); free(c->cnt); }
 
-static inline int64_t layer_n(const layer_t* L) { return L->out_h * L->out_w * L->out_c; }
-
 static void layer_step(layer_t* layers, int64_t l, int64_t b, int64_t tg, const csr_t* in, int64_t nparts,
-                       int64_t tl, uint8_t* fire, const int32_t* tab) {
+                       int64_t tl, uint8_t* fire, const uint16_t* tab) {
     layer_t* L = &layers[l];
     const int64_t n = layer_n(L), cur = tg % L->ring;
-    int32_t* acc = L->acc + b * n;
+    int32_t* restrict acc = L->acc + b * n;
     if (l == 0 && tab) {
-        const int32_t* row = tab + tl * n;
-        for (int64_t i = 0; i < n; ++i) acc[i] += row[i];
+        const uint16_t* restrict row = tab + tl * n;
+        const int32_t w0 = (int32_t)L->pool_w;
+        for (int64_t i = 0; i < n; ++i) acc[i] += w0 * (int32_t)row[i];
     } else if (l == 0) {
         for (int64_t p = 0; p < nparts; ++p) {
             const int64_t a = in[p].off[tl], e = in[p].off[tl + 1];
@@ -679,10 +727,10 @@ static void layer_step(layer_t* layers, int64_t l, int64_t b, int64_t tg, const 
         }
     } else if (tg > 0) {
         const layer_t* P = &layers[l - 1];
-        const int64_t np = layer_n(P), prev = (tg - 1) % P->ring;
-        scatter(L, acc, P->spk + (b * P->ring + prev) * np, NULL, P->nspk[b * P->ring + prev]);
+        const int64_t prev = (tg - 1) % P->ring;
+        scatter(L, acc, spk_slot(P, b, prev), NULL, P->nspk[b * P->ring + prev]);
     }
-    const int64_t ns = update(L, acc, L->u + b * n, L->v + b * n, L->spk + (b * L->ring + cur) * n, fire);
+    const int64_t ns = update(L, acc, L->u + b * n, L->v + b * n, spk_slot(L, b, cur), fire);
     L->nspk[b * L->ring + cur] = ns;
     L->count[b] += ns;
 }
@@ -690,8 +738,8 @@ static void layer_step(layer_t* layers, int64_t l, int64_t b, int64_t tg, const 
 static void emit(const layer_t* last, int64_t b, int64_t tg, int64_t tl, int64_t steps, float* ob) {
     /* the delayed output at step t is the last layer's spike list of step t - 1 */
     if (tg == 0) return;
-    const int64_t n = layer_n(last), prev = (tg - 1) % last->ring;
-    const int32_t* sp = last->spk + (b * last->ring + prev) * n;
+    const int64_t prev = (tg - 1) % last->ring;
+    const int32_t* sp = spk_slot(last, b, prev);
     for (int64_t j = 0; j < last->nspk[b * last->ring + prev]; ++j) ob[(int64_t)sp[j] * steps + tl] = 1.0f;
 }
 
@@ -702,10 +750,18 @@ static void wait_until(volatile int64_t* counter, int64_t at_least) {
     }
 }
 
+/* Whether layer 0 reads its input through pool_table: a sum pool with stride = kernel on the
+   raw channel-first input whose k*k inputs of 0..255 fit the uint16 sums. */
+int64_t snn_event_uses_table(const layer_t* layers) {
+    const layer_t* L = &layers[0];
+    return L->type == 0 && L->in_cf && L->k * L->k * 255 <= 65535;
+}
+
 /* x: [B][n_in][steps] uint8 counts, time-last (the model's (N, C, H, W, T) layout); t0: global
-   index of the first step; out: [B][K][steps] float, zeroed by the caller. */
+   index of the first step; out: [B][K][steps] float, zeroed by the caller; tab: scratch of
+   steps * n_out(layer 0) uint16 per thread that runs samples (see snn_event_uses_table), or NULL. */
 void snn_event_run(layer_t* layers, int64_t n_layers, const uint8_t* x, int64_t batch, int64_t steps,
-                   int64_t n_in, int64_t t0, float* out, int64_t nthreads) {
+                   int64_t n_in, int64_t t0, float* out, int64_t nthreads, uint16_t* tab_mem) {
     const layer_t* last = &layers[n_layers - 1];
     const int64_t K = layer_n(last);
     int64_t nmax = 0, nstages = 1;
@@ -714,19 +770,17 @@ void snn_event_run(layer_t* layers, int64_t n_layers, const uint8_t* x, int64_t 
         if (layers[l].stage + 1 > nstages) nstages = layers[l].stage + 1;
     }
     if (nthreads < 1) nthreads = 1;
-    /* a leading sum pool reads the raw input densely (a table per step) instead of event lists */
-    const int use_tab = layers[0].type == 0 && layers[0].inv != NULL;
-    const int64_t n0 = layer_n(&layers[0]);
+    const int use_tab = tab_mem != NULL && snn_event_uses_table(layers);
+    const int64_t n0 = layer_n(&layers[0]), oh0 = layers[0].out_h;
     if (batch >= nthreads || nthreads == 1 || nstages == 1) {
-        _Pragma("omp parallel for schedule(dynamic) num_threads(nthreads)")
+        const int64_t nt = batch < nthreads ? batch : nthreads;
+        _Pragma("omp parallel for schedule(dynamic) num_threads(nt)")
         for (int64_t b = 0; b < batch; ++b) {
             uint8_t* fire = (uint8_t*)malloc(nmax + 8);
             csr_t in = {NULL, NULL, NULL};
-            int32_t* tab = NULL;
-            if (use_tab) {
-                tab = (int32_t*)malloc(steps * n0 * sizeof(int32_t));
-                pool_table(&layers[0], x + b * n_in * steps, steps, tab, 0, n0);
-            } else build_csr(x + b * n_in * steps, steps, 0, n_in, &in);
+            uint16_t* tab = use_tab ? tab_mem + omp_get_thread_num() * steps * n0 : NULL;
+            if (use_tab) pool_table(&layers[0], x + b * n_in * steps, steps, tab, 0, oh0);
+            else build_csr(x + b * n_in * steps, steps, 0, n_in, &in);
             float* ob = out + b * K * steps;
             for (int64_t tl = 0; tl < steps; ++tl) {
                 const int64_t tg = t0 + tl;
@@ -734,7 +788,7 @@ void snn_event_run(layer_t* layers, int64_t n_layers, const uint8_t* x, int64_t 
                 for (int64_t l = 0; l < n_layers; ++l) layer_step(layers, l, b, tg, &in, 1, tl, fire, tab);
             }
             if (!use_tab) free_csr(&in);
-            free(tab); free(fire);
+            free(fire);
         }
         return;
     }
@@ -750,14 +804,14 @@ void snn_event_run(layer_t* layers, int64_t n_layers, const uint8_t* x, int64_t 
         if (l < lo[s]) lo[s] = l;
         if (l > hi[s]) hi[s] = l;
     }
-    int32_t* tab = use_tab ? (int32_t*)malloc(steps * n0 * sizeof(int32_t)) : NULL;
+    uint16_t* tab = use_tab ? tab_mem : NULL;
     for (int64_t b = 0; b < batch; ++b) {
         for (int64_t s = 0; s < nstages; ++s) done[s * 8] = 0;
         _Pragma("omp parallel num_threads(nstages)")
         {
             const int64_t s = omp_get_thread_num(), nt = omp_get_num_threads();
             uint8_t* fire = (uint8_t*)malloc(nmax + 8);
-            if (use_tab) pool_table(&layers[0], x + b * n_in * steps, steps, tab, n0 * s / nt, n0 * (s + 1) / nt);
+            if (use_tab) pool_table(&layers[0], x + b * n_in * steps, steps, tab, oh0 * s / nt, oh0 * (s + 1) / nt);
             else build_csr(x + b * n_in * steps, steps, n_in * s / nt, n_in * (s + 1) / nt, &parts[s]);
             _Pragma("omp barrier")
             if (nt == nstages) {
@@ -786,7 +840,6 @@ void snn_event_run(layer_t* layers, int64_t n_layers, const uint8_t* x, int64_t 
             if (!use_tab) free_csr(&parts[s]);
         }
     }
-    free(tab);
     free(parts); free(done); free(lo); free(hi);
 }
 """
@@ -827,7 +880,9 @@ def _declare(h) -> None:
                                                    i32, p, i64, i64, i64, f64, i32, i64]
     for suf in ("f32", "f64"):
         getattr(h, f"input_pool_{suf}").argtypes = [p, p, i64, i64, i64, i64, i64, i64, f64, i32, i64]
-    h.snn_event_run.argtypes = [p, i64, p, i64, i64, i64, i64, p, i64]
+    h.snn_event_run.argtypes = [p, i64, p, i64, i64, i64, i64, p, i64, p]
+    h.snn_event_uses_table.argtypes = [p]
+    h.snn_event_uses_table.restype = i64
 
 
 class Layer(ctypes.Structure):
@@ -835,5 +890,5 @@ class Layer(ctypes.Structure):
 
     _fields_ = [(name, ctypes.c_int64) for name in (
         "type", "in_c", "in_h", "in_w", "out_c", "out_h", "out_w", "k", "pad", "keep_c", "keep_v", "theta",
-        "stage", "in_cf", "ring")] + [
-        (name, ctypes.c_void_p) for name in ("w", "map", "bias", "acc", "u", "v", "spk", "nspk", "count", "inv")]
+        "stage", "in_cf", "ring", "pool_w")] + [
+        (name, ctypes.c_void_p) for name in ("w", "map", "bias", "acc", "u", "v", "spk", "nspk", "count")]
