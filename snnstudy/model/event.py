@@ -253,6 +253,7 @@ class EventSCNN:
                 s.keep_c, s.keep_v, s.theta = layer.keep_c, layer.keep_v, layer.theta
                 s.stage, s.in_cf, s.ring = stage, int(layer.in_cf), ring
                 s.pool_w = int(layer.weight[0]) if layer.kind == "pool" else 0
+                s.acc16 = int(i > 0 and _input_bound(layer) < 2**15)
                 s.w, s.bias = self._w8[i].data_ptr(), bias.data_ptr()
                 s.map = None if self._maps[i] is None else self._maps[i].data_ptr()
                 for name in ("acc", "u", "v", "spk", "nspk", "count"):
@@ -342,6 +343,14 @@ def _input_map(layer: _Layer) -> torch.Tensor | None:
         idx = _fan_table(layer)[0][:, 0]
         return torch.where(idx == layer.n_out, -1, idx).to(torch.int32).contiguous()
     return torch.stack(_decode(layer), 1).to(torch.int32).contiguous()
+
+
+def _input_bound(layer: _Layer) -> int:
+    """The largest |synaptic input| of one step (1/32 units) when every input spikes once: where
+    it fits int16 the C engine accumulates in int16 (half the memory traffic of the scatter)."""
+    fan_in = {"pool": layer.k * layer.k, "conv": layer.in_shape[0] * layer.k * layer.k,
+              "dense": layer.in_shape[0]}[layer.kind]
+    return fan_in * int(layer.weight.abs().max())
 
 
 def _weights_i8(layer: _Layer) -> torch.Tensor:

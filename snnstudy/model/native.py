@@ -423,11 +423,12 @@ typedef struct {
     int64_t in_cf;                   /* input ids are channel-first (c*H*W + pix), else pix*C + c */
     int64_t ring;                    /* slots of the spike-list ring (>= 2) */
     int64_t pool_w;                  /* pool: the weight (1/32 units) */
+    int64_t acc16;                   /* acc holds int16 (the caller proved |synaptic input| < 2^15) */
     const int8_t* w;                 /* 1/32 units; conv: [in_c][ky][k-1-kx][out_c] (kx reversed, so
                                         one tap row is one contiguous run of outputs); dense: [in][out] */
     const int32_t* map;              /* input id -> pool: output neuron or -1; conv: (ci, y, x) */
     const int32_t* bias;             /* [n] subtracted from U (1/4096 units), per neuron */
-    int32_t* acc;                    /* [B][n] synaptic input, 1/32 units, channel-last */
+    int32_t* acc;                    /* [B][n] synaptic input, 1/32 units, channel-last (int16 if acc16) */
     int32_t* u; int32_t* v;          /* [B][n] states (v post-reset) */
     int32_t* spk;                    /* [B][ring][n] spike lists by step */
     int64_t* nspk;                   /* [B][ring] */
@@ -444,6 +445,10 @@ static inline void add_i8(int32_t* restrict a, const int8_t* restrict w, int64_t
     else for (int64_t o = 0; o < n; ++o) a[o] += c * (int32_t)w[o];
 }
 
+static inline void add_i8_16(int16_t* restrict a, const int8_t* restrict w, int64_t n) {
+    for (int64_t o = 0; o < n; ++o) a[o] = (int16_t)(a[o] + w[o]);
+}
+
 /* the tap geometry of one conv input (ci, y, x): rows ky0..ky1, reversed columns q0..q1 */
 #define CONV_TAPS                                                                               \
     const int64_t ky0 = y + pad - oh + 1 > 0 ? y + pad - oh + 1 : 0, ky1 = y + pad < k - 1 ? y + pad : k - 1; \
@@ -451,18 +456,28 @@ static inline void add_i8(int32_t* restrict a, const int8_t* restrict w, int64_t
     const int64_t q0 = xs < 0 ? -xs : 0, q1 = ow - 1 - xs < k - 1 ? ow - 1 - xs : k - 1;      \
     const int64_t len = (q1 - q0 + 1) * oc;
 
-SNN_CLONES static void scatter_generic(const layer_t* L, int32_t* restrict acc, const int32_t* idx, const uint8_t* cnt, int64_t ne) {
+/* acc: int32_t*, or int16_t* when L->acc16 (then the inputs are spikes: cnt is NULL) */
+SNN_CLONES static void scatter_generic(const layer_t* L, void* restrict acc_, const int32_t* idx, const uint8_t* cnt, int64_t ne) {
     const int64_t oc = L->out_c, k = L->k, pad = L->pad, oh = L->out_h, ow = L->out_w;
     const int32_t* map = L->map;
+    int32_t* restrict acc = (int32_t*)acc_;
+    int16_t* restrict a16 = (int16_t*)acc_;
+    const int narrow = L->acc16 != 0;
     if (L->type == 2) {
-        for (int64_t j = 0; j < ne; ++j) add_i8(acc, L->w + (int64_t)idx[j] * oc, oc, cnt ? (int32_t)cnt[j] : 1);
+        for (int64_t j = 0; j < ne; ++j) {
+            const int8_t* w = L->w + (int64_t)idx[j] * oc;
+            if (narrow) add_i8_16(a16, w, oc);
+            else add_i8(acc, w, oc, cnt ? (int32_t)cnt[j] : 1);
+        }
         return;
     }
     if (L->type == 0) {
         const int32_t w0 = (int32_t)L->pool_w;
         for (int64_t j = 0; j < ne; ++j) {
             const int32_t o = map[idx[j]];
-            if (o >= 0) acc[o] += (cnt ? (int32_t)cnt[j] : 1) * w0;
+            if (o < 0) continue;
+            if (narrow) a16[o] = (int16_t)(a16[o] + w0);
+            else acc[o] += (cnt ? (int32_t)cnt[j] : 1) * w0;
         }
         return;
     }
@@ -472,8 +487,12 @@ SNN_CLONES static void scatter_generic(const layer_t* L, int32_t* restrict acc, 
         const int32_t c = cnt ? (int32_t)cnt[j] : 1;
         CONV_TAPS
         if (len <= 0) continue;
-        for (int64_t ky = ky0; ky <= ky1; ++ky)
-            add_i8(acc + ((y + pad - ky) * ow + xs + q0) * oc, L->w + ((ci * k + ky) * k + q0) * oc, len, c);
+        for (int64_t ky = ky0; ky <= ky1; ++ky) {
+            const int64_t at = ((y + pad - ky) * ow + xs + q0) * oc;
+            const int8_t* w = L->w + ((ci * k + ky) * k + q0) * oc;
+            if (narrow) add_i8_16(a16 + at, w, len);
+            else add_i8(acc + at, w, len, c);
+        }
     }
 }
 
@@ -488,12 +507,25 @@ static inline int32_t rstz32(int32_t x, int32_t keep) {
 
 /* One pass over the layer (current, bias, voltage, threshold, reset) writing 0/1 fire bytes,
    then the spike list from the fire bytes, 8 at a time (zero words are skipped). */
-SNN_CLONES static int64_t update_generic(const layer_t* L, int32_t* restrict acc, int32_t* restrict u, int32_t* restrict v,
+SNN_CLONES static int64_t update_generic(const layer_t* L, void* restrict acc_, int32_t* restrict u, int32_t* restrict v,
                                  int32_t* restrict spk, uint8_t* restrict fire) {
     const int64_t n = layer_n(L);
     const int32_t kc = (int32_t)L->keep_c, kv = (int32_t)L->keep_v, th = (int32_t)L->theta;
     const int32_t* restrict bias = L->bias;
-    if (kc != 0) {
+    int32_t* restrict acc = (int32_t*)acc_;
+    if (L->acc16) {
+        int16_t* restrict a16 = (int16_t*)acc_;
+        for (int64_t i = 0; i < n; ++i) {
+            const int32_t A = a16[i];
+            a16[i] = 0;
+            const int32_t U = A * 128 + (kc != 0 ? rstz32(u[i], kc) : 0);
+            if (kc != 0) u[i] = U;
+            const int32_t V = U - bias[i] + rstz32(v[i], kv);
+            const int32_t s = V > th;
+            v[i] = s ? 0 : V;
+            fire[i] = (uint8_t)s;
+        }
+    } else if (kc != 0) {
         for (int64_t i = 0; i < n; ++i) {
             const int32_t U = acc[i] * 128 + rstz32(u[i], kc);
             acc[i] = 0;
@@ -524,7 +556,7 @@ SNN_CLONES static int64_t update_generic(const layer_t* L, int32_t* restrict acc
 #if defined(__GNUC__) && defined(__x86_64__)
 #include <immintrin.h>
 #define SNN_HAVE_AVX512 1
-#define AVX512 __attribute__((target("avx512f")))
+#define AVX512 __attribute__((target("avx512f,avx512bw,avx512vl")))
 
 /* a[0:n] += c * w[0:n], int8 weights widened to int32 lanes (scalar tail) */
 AVX512 static inline void add_i8_avx512(int32_t* restrict a, const int8_t* restrict w, int64_t n, int32_t c) {
@@ -542,13 +574,32 @@ AVX512 static inline void add_i8_avx512(int32_t* restrict a, const int8_t* restr
     for (; o < n; ++o) a[o] += c * (int32_t)w[o];
 }
 
-AVX512 static void scatter_avx512(const layer_t* L, int32_t* restrict acc, const int32_t* idx, const uint8_t* cnt, int64_t ne) {
+/* the same into int16 lanes (spike inputs, c = 1): 32 per vector, a masked tail */
+AVX512 static inline void add_i8_16_avx512(int16_t* restrict a, const int8_t* restrict w, int64_t n) {
+    int64_t o = 0;
+    for (; o + 32 <= n; o += 32)
+        _mm512_storeu_si512(a + o, _mm512_add_epi16(_mm512_loadu_si512(a + o),
+                            _mm512_cvtepi8_epi16(_mm256_loadu_si256((const __m256i*)(w + o)))));
+    if (o < n) {
+        const __mmask32 m = (__mmask32)((1u << (n - o)) - 1);
+        const __m512i wv = _mm512_cvtepi8_epi16(_mm256_maskz_loadu_epi8(m, w + o));
+        _mm512_mask_storeu_epi16(a + o, m, _mm512_add_epi16(_mm512_maskz_loadu_epi16(m, a + o), wv));
+    }
+}
+
+AVX512 static void scatter_avx512(const layer_t* L, void* restrict acc_, const int32_t* idx, const uint8_t* cnt, int64_t ne) {
     const int64_t oc = L->out_c, k = L->k, pad = L->pad, oh = L->out_h, ow = L->out_w;
     const int8_t* restrict wt = L->w;
     const int32_t* map = L->map;
-    if (L->type == 0) { scatter_generic(L, acc, idx, cnt, ne); return; }
+    int32_t* restrict acc = (int32_t*)acc_;
+    int16_t* restrict a16 = (int16_t*)acc_;
+    if (L->type == 0) { scatter_generic(L, acc_, idx, cnt, ne); return; }
     if (L->type == 2) {
-        for (int64_t j = 0; j < ne; ++j) add_i8_avx512(acc, wt + (int64_t)idx[j] * oc, oc, cnt ? (int32_t)cnt[j] : 1);
+        for (int64_t j = 0; j < ne; ++j) {
+            const int8_t* w = wt + (int64_t)idx[j] * oc;
+            if (L->acc16) add_i8_16_avx512(a16, w, oc);
+            else add_i8_avx512(acc, w, oc, cnt ? (int32_t)cnt[j] : 1);
+        }
         return;
     }
     for (int64_t j = 0; j < ne; ++j) {
@@ -557,30 +608,47 @@ AVX512 static void scatter_avx512(const layer_t* L, int32_t* restrict acc, const
         const int32_t c = cnt ? (int32_t)cnt[j] : 1;
         CONV_TAPS
         if (len <= 0) continue;
-        for (int64_t ky = ky0; ky <= ky1; ++ky)
-            add_i8_avx512(acc + ((y + pad - ky) * ow + xs + q0) * oc, wt + ((ci * k + ky) * k + q0) * oc, len, c);
+        for (int64_t ky = ky0; ky <= ky1; ++ky) {
+            const int64_t at = ((y + pad - ky) * ow + xs + q0) * oc;
+            const int8_t* w = wt + ((ci * k + ky) * k + q0) * oc;
+            if (L->acc16) add_i8_16_avx512(a16 + at, w, len);
+            else add_i8_avx512(acc + at, w, len, c);
+        }
     }
 }
 
 /* AVX-512 update: 16 neurons per vector; the threshold compare yields the fire bits as a mask
    that compresses the spiking ids in a register, stored whole and the list end moved by the
    popcount: no branch on the data (the store stays inside the slot: ns <= i). Same arithmetic as the generic path. */
-AVX512 static int64_t update_avx512(const layer_t* L, int32_t* restrict acc, int32_t* restrict u,
+AVX512 static int64_t update_avx512(const layer_t* L, void* restrict acc_, int32_t* restrict u,
                                     int32_t* restrict v, int32_t* restrict spk) {
     const int64_t n = layer_n(L);
     const int32_t kc = (int32_t)L->keep_c, kv = (int32_t)L->keep_v;
     const int32_t* restrict bias = L->bias;
+    int32_t* restrict acc = (int32_t*)acc_;
+    int16_t* restrict a16 = (int16_t*)acc_;
+    const int narrow = L->acc16 != 0;
     const __m512i vkc = _mm512_set1_epi32(kc), vkv = _mm512_set1_epi32(kv), th = _mm512_set1_epi32((int32_t)L->theta);
     const __m512i lo = _mm512_set1_epi32(4095), zero = _mm512_setzero_si512(), sixteen = _mm512_set1_epi32(16);
+    const __m512i small = _mm512_set1_epi32((1 << 19) - 1);
     __m512i ids = _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
     int64_t ns = 0, i = 0;
-#define RSTZ(x, k) ({ const __m512i a_ = _mm512_abs_epi32(x);                                            \
-        const __m512i r_ = _mm512_add_epi32(_mm512_mullo_epi32(_mm512_srai_epi32(a_, 12), k),             \
-                                            _mm512_srai_epi32(_mm512_mullo_epi32(_mm512_and_si512(a_, lo), k), 12)); \
+    /* rstz32 on 16 lanes; |x| < 2^19 (the usual case) needs one product: |x| keep < 2^31 */
+#define RSTZ(x, k) ({ const __m512i a_ = _mm512_abs_epi32(x);                                              \
+        const __m512i r_ = _mm512_cmpgt_epi32_mask(a_, small)                                                \
+            ? _mm512_add_epi32(_mm512_mullo_epi32(_mm512_srai_epi32(a_, 12), k),                             \
+                               _mm512_srai_epi32(_mm512_mullo_epi32(_mm512_and_si512(a_, lo), k), 12))       \
+            : _mm512_srai_epi32(_mm512_mullo_epi32(a_, k), 12);                                              \
         _mm512_mask_sub_epi32(r_, _mm512_cmplt_epi32_mask(x, zero), zero, r_); })
     for (; i + 16 <= n; i += 16) {
-        const __m512i A = _mm512_slli_epi32(_mm512_loadu_si512(acc + i), 7);
-        _mm512_storeu_si512(acc + i, zero);
+        __m512i A;
+        if (narrow) {
+            A = _mm512_slli_epi32(_mm512_cvtepi16_epi32(_mm256_loadu_si256((const __m256i*)(a16 + i))), 7);
+            _mm256_storeu_si256((__m256i*)(a16 + i), _mm256_setzero_si256());
+        } else {
+            A = _mm512_slli_epi32(_mm512_loadu_si512(acc + i), 7);
+            _mm512_storeu_si512(acc + i, zero);
+        }
         __m512i Vin;
         if (kc != 0) {
             const __m512i U = _mm512_add_epi32(A, RSTZ(_mm512_loadu_si512(u + i), vkc));
@@ -597,8 +665,9 @@ AVX512 static int64_t update_avx512(const layer_t* L, int32_t* restrict acc, int
     }
 #undef RSTZ
     for (; i < n; ++i) {  /* tail: the generic arithmetic */
-        const int32_t U = acc[i] * 128 + (kc != 0 ? rstz32(u[i], kc) : 0);
-        acc[i] = 0;
+        int32_t A;
+        if (narrow) { A = a16[i]; a16[i] = 0; } else { A = acc[i]; acc[i] = 0; }
+        const int32_t U = A * 128 + (kc != 0 ? rstz32(u[i], kc) : 0);
         if (kc != 0) u[i] = U;
         const int32_t V = U - bias[i] + rstz32(v[i], kv);
         const int32_t s = V > (int32_t)L->theta;
@@ -614,7 +683,8 @@ static int use_avx512(void) {
     static int have = -1;
     if (have < 0) {  /* SNNSTUDY_AVX512=0 forces the generic paths (tests compare both) */
         const char* env = getenv("SNNSTUDY_AVX512");
-        have = __builtin_cpu_supports("avx512f") && !(env && env[0] == '0') ? 1 : 0;
+        have = __builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512bw")
+               && __builtin_cpu_supports("avx512vl") && !(env && env[0] == '0') ? 1 : 0;
     }
     return have;
 #else
@@ -622,14 +692,14 @@ static int use_avx512(void) {
 #endif
 }
 
-static void scatter(const layer_t* L, int32_t* restrict acc, const int32_t* idx, const uint8_t* cnt, int64_t ne) {
+static void scatter(const layer_t* L, void* restrict acc, const int32_t* idx, const uint8_t* cnt, int64_t ne) {
 #ifdef SNN_HAVE_AVX512
     if (use_avx512()) { scatter_avx512(L, acc, idx, cnt, ne); return; }
 #endif
     scatter_generic(L, acc, idx, cnt, ne);
 }
 
-static int64_t update(const layer_t* L, int32_t* restrict acc, int32_t* restrict u, int32_t* restrict v,
+static int64_t update(const layer_t* L, void* restrict acc, int32_t* restrict u, int32_t* restrict v,
                       int32_t* restrict spk, uint8_t* restrict fire) {
 #ifdef SNN_HAVE_AVX512
     if (use_avx512()) return update_avx512(L, acc, u, v, spk);
@@ -715,7 +785,8 @@ static void layer_step(layer_t* layers, int64_t l, int64_t b, int64_t tg, const 
                        int64_t tl, uint8_t* fire, const uint16_t* tab) {
     layer_t* L = &layers[l];
     const int64_t n = layer_n(L), cur = tg % L->ring;
-    int32_t* restrict acc = L->acc + b * n;
+    void* acc_ = L->acc16 ? (void*)((int16_t*)L->acc + b * n) : (void*)(L->acc + b * n);
+    int32_t* restrict acc = (int32_t*)acc_;  /* layer 0 is never narrow */
     if (l == 0 && tab) {
         const uint16_t* restrict row = tab + tl * n;
         const int32_t w0 = (int32_t)L->pool_w;
@@ -728,9 +799,9 @@ static void layer_step(layer_t* layers, int64_t l, int64_t b, int64_t tg, const 
     } else if (tg > 0) {
         const layer_t* P = &layers[l - 1];
         const int64_t prev = (tg - 1) % P->ring;
-        scatter(L, acc, spk_slot(P, b, prev), NULL, P->nspk[b * P->ring + prev]);
+        scatter(L, acc_, spk_slot(P, b, prev), NULL, P->nspk[b * P->ring + prev]);
     }
-    const int64_t ns = update(L, acc, L->u + b * n, L->v + b * n, spk_slot(L, b, cur), fire);
+    const int64_t ns = update(L, acc_, L->u + b * n, L->v + b * n, spk_slot(L, b, cur), fire);
     L->nspk[b * L->ring + cur] = ns;
     L->count[b] += ns;
 }
@@ -890,5 +961,5 @@ class Layer(ctypes.Structure):
 
     _fields_ = [(name, ctypes.c_int64) for name in (
         "type", "in_c", "in_h", "in_w", "out_c", "out_h", "out_w", "k", "pad", "keep_c", "keep_v", "theta",
-        "stage", "in_cf", "ring", "pool_w")] + [
+        "stage", "in_cf", "ring", "pool_w", "acc16")] + [
         (name, ctypes.c_void_p) for name in ("w", "map", "bias", "acc", "u", "v", "spk", "nspk", "count")]
