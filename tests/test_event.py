@@ -101,6 +101,28 @@ def test_event_rejects_bad_input():
         EventSCNN(net, backend="gpu")
 
 
+WIDE_TOPO = {"input_pool": 2, "conv1": {"channels": 16, "kernel": 5, "padding": 2}, "pool1": 2,
+             "conv2": {"channels": 32, "kernel": 3, "padding": 1}, "pool2": 2, "dense": 48, "weight_scale": 4.0}
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("narrow", [True, False])
+def test_event_full_vector_rows_and_both_accumulator_widths(backend, narrow, monkeypatch):
+    """Channel counts of 16 and 32 run the full-width vector rows (the small nets only reach the
+    tails); with the int16 accumulators refused, every layer accumulates in int32."""
+    import snnstudy.model.event as event
+
+    if not narrow:
+        monkeypatch.setattr(event, "_input_bound", lambda layer: 2**15)
+    net = trained_net(CubaParams(threshold=0.6), topo=WIDE_TOPO, in_shape=(2, 24, 20))
+    x = spikes(2, 30, shape=(2, 24, 20), density=0.2, counts=True)
+    ref = dense_exact(net, x)
+    eng = EventSCNN(net, threads=2, backend=backend)
+    out = eng(x)
+    assert ref.sum() > 10 and all(c > 0 for c in eng.spike_counts()[:-1])
+    assert torch.equal(out, ref)
+
+
 def test_event_engine_generic_update_path_matches(monkeypatch):
     """SNNSTUDY_AVX512=0 forces the portable update loop; it gives the same spikes."""
     import subprocess
@@ -113,7 +135,14 @@ def test_event_engine_generic_update_path_matches(monkeypatch):
             " CubaParams(threshold=0.5), dropout=0.0).eval();"
             "x = (torch.rand(2, 2, 16, 16, 40) < 0.2).to(torch.uint8);"
             "out = EventSCNN(net)(x); ref = as_exact(net)(x);"
-            "assert out.sum() > 0 and torch.equal(out, ref), 'mismatch'; print('ok')")
+            "assert out.sum() > 0 and torch.equal(out, ref), 'mismatch';"
+            "import snnstudy.model.event as ev; ev._input_bound = lambda layer: 2**15;"  # int32 accumulators
+            "assert torch.equal(EventSCNN(net)(x), ref), 'mismatch (int32)';"
+            "net = SCNN((2, 24, 20), 3, {'input_pool': 2, 'conv1': {'channels': 16, 'kernel': 5, 'padding': 2},"
+            " 'pool1': 2, 'conv2': {'channels': 32, 'kernel': 3, 'padding': 1}, 'pool2': 2, 'dense': 48,"
+            " 'weight_scale': 4.0}, CubaParams(threshold=0.6), dropout=0.0).eval();"
+            "x = (torch.rand(2, 2, 24, 20, 30) < 0.2).to(torch.uint8);"
+            "assert torch.equal(EventSCNN(net)(x), as_exact(net)(x)), 'mismatch (wide)'; print('ok')")
     env = {**__import__("os").environ, "SNNSTUDY_AVX512": "0"}
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
     assert proc.returncode == 0 and "ok" in proc.stdout, proc.stderr[-2000:]
