@@ -103,18 +103,22 @@ def test_event_rejects_bad_input():
 
 WIDE_TOPO = {"input_pool": 2, "conv1": {"channels": 16, "kernel": 5, "padding": 2}, "pool1": 2,
              "conv2": {"channels": 32, "kernel": 3, "padding": 1}, "pool2": 2, "dense": 48, "weight_scale": 4.0}
+# tap rows of 40 and 112 int16 lanes: the C engine's 2- and 4-vector conv rows (WIDE_TOPO: 3 and 3)
+WIDE_TOPO_2 = {"input_pool": 2, "conv1": {"channels": 8, "kernel": 5, "padding": 2}, "pool1": 1,
+               "conv2": {"channels": 16, "kernel": 7, "padding": 3}, "pool2": 2, "dense": 40, "weight_scale": 4.0}
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("narrow", [True, False])
-def test_event_full_vector_rows_and_both_accumulator_widths(backend, narrow, monkeypatch):
+@pytest.mark.parametrize("topo", [WIDE_TOPO, WIDE_TOPO_2], ids=["rows3", "rows2-4"])
+def test_event_full_vector_rows_and_both_accumulator_widths(backend, narrow, topo, monkeypatch):
     """Channel counts of 16 and 32 run the full-width vector rows (the small nets only reach the
     tails); with the int16 accumulators refused, every layer accumulates in int32."""
     import snnstudy.model.event as event
 
     if not narrow:
         monkeypatch.setattr(event, "_input_bound", lambda layer: 2**15)
-    net = trained_net(CubaParams(threshold=0.6), topo=WIDE_TOPO, in_shape=(2, 24, 20))
+    net = trained_net(CubaParams(threshold=0.6), topo=topo, in_shape=(2, 24, 20))
     x = spikes(2, 30, shape=(2, 24, 20), density=0.2, counts=True)
     ref = dense_exact(net, x)
     eng = EventSCNN(net, threads=2, backend=backend)

@@ -587,6 +587,44 @@ AVX512 static inline void add_i8_16_avx512(int16_t* restrict a, const int8_t* re
     }
 }
 
+/* Conv into int16 lanes, a full tap row being NV vectors (the last one masked) known at compile
+   time: the interior inputs (all k columns inside) run a fixed body per row; border inputs take
+   the general row. */
+#define DEFINE_CONV16(NV)                                                                       \
+AVX512 static void conv16_##NV(const layer_t* L, int16_t* restrict a16, const int32_t* idx, int64_t ne) { \
+    const int64_t oc = L->out_c, k = L->k, pad = L->pad, oh = L->out_h, ow = L->out_w;       \
+    const int8_t* restrict wt = L->w;                                                          \
+    const int32_t* map = L->map;                                                               \
+    const int64_t rem = (k * oc) % 32;                                                         \
+    const __mmask32 last = rem ? (__mmask32)((1u << rem) - 1) : (__mmask32)0xFFFFFFFFu;        \
+    for (int64_t j = 0; j < ne; ++j) {                                                         \
+        const int32_t* m = map + 3 * (int64_t)idx[j];                                          \
+        const int64_t ci = m[0], y = m[1], x = m[2];                                           \
+        CONV_TAPS                                                                              \
+        if (len <= 0) continue;                                                                \
+        if (q0 != 0 || q1 != k - 1) {                                                          \
+            for (int64_t ky = ky0; ky <= ky1; ++ky)                                            \
+                add_i8_16_avx512(a16 + ((y + pad - ky) * ow + xs + q0) * oc,                   \
+                                 wt + ((ci * k + ky) * k + q0) * oc, len);                     \
+            continue;                                                                          \
+        }                                                                                      \
+        int16_t* a = a16 + ((y + pad - ky0) * ow + xs) * oc;                                   \
+        const int8_t* w = wt + (ci * k + ky0) * k * oc;                                        \
+        for (int64_t ky = ky0; ky <= ky1; ++ky, a -= ow * oc, w += k * oc) {                   \
+            for (int v = 0; v < NV - 1; ++v)                                                   \
+                _mm512_storeu_si512(a + 32 * v, _mm512_add_epi16(_mm512_loadu_si512(a + 32 * v), \
+                                    _mm512_cvtepi8_epi16(_mm256_loadu_si256((const __m256i*)(w + 32 * v))))); \
+            const __m512i wv = _mm512_cvtepi8_epi16(_mm256_maskz_loadu_epi8(last, w + 32 * (NV - 1))); \
+            _mm512_mask_storeu_epi16(a + 32 * (NV - 1), last,                                  \
+                                     _mm512_add_epi16(_mm512_maskz_loadu_epi16(last, a + 32 * (NV - 1)), wv)); \
+        }                                                                                      \
+    }                                                                                          \
+}
+DEFINE_CONV16(1)
+DEFINE_CONV16(2)
+DEFINE_CONV16(3)
+DEFINE_CONV16(4)
+
 AVX512 static void scatter_avx512(const layer_t* L, void* restrict acc_, const int32_t* idx, const uint8_t* cnt, int64_t ne) {
     const int64_t oc = L->out_c, k = L->k, pad = L->pad, oh = L->out_h, ow = L->out_w;
     const int8_t* restrict wt = L->w;
@@ -594,6 +632,15 @@ AVX512 static void scatter_avx512(const layer_t* L, void* restrict acc_, const i
     int32_t* restrict acc = (int32_t*)acc_;
     int16_t* restrict a16 = (int16_t*)acc_;
     if (L->type == 0) { scatter_generic(L, acc_, idx, cnt, ne); return; }
+    if (L->type == 1 && L->acc16) {
+        switch ((L->k * oc + 31) / 32) {
+        case 1: conv16_1(L, a16, idx, ne); return;
+        case 2: conv16_2(L, a16, idx, ne); return;
+        case 3: conv16_3(L, a16, idx, ne); return;
+        case 4: conv16_4(L, a16, idx, ne); return;
+        default: break;
+        }
+    }
     if (L->type == 2) {
         for (int64_t j = 0; j < ne; ++j) {
             const int8_t* w = wt + (int64_t)idx[j] * oc;
