@@ -118,8 +118,8 @@ def test_event_full_vector_rows_and_both_accumulator_widths(backend, narrow, top
 
     if not narrow:
         monkeypatch.setattr(event, "_input_bound", lambda layer: 2**15)
-    net = trained_net(CubaParams(threshold=0.6), topo=topo, in_shape=(2, 24, 20))
-    x = spikes(2, 30, shape=(2, 24, 20), density=0.2, counts=True)
+    net = trained_net(CubaParams(threshold=0.6), topo=topo, in_shape=(2, 24, 32))  # 32 pool outputs a row
+    x = spikes(2, 70, shape=(2, 24, 32), density=0.2, counts=True)
     ref = dense_exact(net, x)
     eng = EventSCNN(net, threads=2, backend=backend)
     out = eng(x)

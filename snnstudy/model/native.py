@@ -759,7 +759,7 @@ static int64_t update(const layer_t* L, void* restrict acc, int32_t* restrict u,
    once in its time-last layout, one output row at a time: the k*k rows of each output are summed
    into sums[c][xo][steps] (sequential reads and adds), then written out transposed.
    Output rows [yo_lo, yo_hi) only (callers split the work). */
-SNN_CLONES static void pool_table(const layer_t* L, const uint8_t* x, int64_t steps, uint16_t* tab,
+SNN_CLONES static void pool_table_generic(const layer_t* L, const uint8_t* x, int64_t steps, uint16_t* tab,
                                   int64_t yo_lo, int64_t yo_hi) {
     const int64_t C = L->out_c, ow = L->out_w, k = L->k, H = L->in_h, W = L->in_w, n0 = layer_n(L);
     const int64_t row_n = ow * C;     /* outputs of one output row, contiguous in tab */
@@ -782,6 +782,74 @@ SNN_CLONES static void pool_table(const layer_t* L, const uint8_t* x, int64_t st
         }
     }
     free(sums);
+}
+
+#ifdef SNN_HAVE_AVX512
+/* The same with 32-step blocks: sums[block][j][32] (one vector per output and block), then each
+   32 x 32 tile transposed in registers, 5 rounds of pairwise block swaps (round b exchanges bit b
+   of the row and column indices; one two-source permute per row). */
+AVX512 static void pool_table_avx512(const layer_t* L, const uint8_t* x, int64_t steps, uint16_t* tab,
+                                     int64_t yo_lo, int64_t yo_hi) {
+    const int64_t C = L->out_c, ow = L->out_w, k = L->k, H = L->in_h, W = L->in_w, n0 = layer_n(L);
+    /* a block holds rows32 + 1 vectors: the spare one keeps consecutive blocks off a 4 KiB stride,
+       which would map them all to one L1 set */
+    const int64_t row_n = ow * C, nb = (steps + 31) / 32, rows32 = (row_n + 31) / 32 * 32, bstride = (rows32 + 1) * 32;
+    uint16_t* sums = (uint16_t*)aligned_alloc(64, nb * bstride * sizeof(uint16_t));
+    __m512i lo_idx[5], hi_idx[5];
+    for (int r = 0; r < 5; ++r) {
+        const int bit = 1 << r;
+        uint16_t lo[32], hi[32];
+        for (int p = 0; p < 32; ++p) {
+            lo[p] = (uint16_t)((p & bit) ? 32 + p - bit : p);
+            hi[p] = (uint16_t)((p & bit) ? 32 + p : p + bit);
+        }
+        lo_idx[r] = _mm512_loadu_si512(lo);
+        hi_idx[r] = _mm512_loadu_si512(hi);
+    }
+    const __mmask32 tail = steps % 32 ? (__mmask32)((1u << (steps % 32)) - 1) : (__mmask32)0xFFFFFFFFu;
+    for (int64_t yo = yo_lo; yo < yo_hi; ++yo) {
+        if (row_n < rows32) memset(sums, 0, nb * bstride * sizeof(uint16_t));  /* unused tile rows */
+        for (int64_t c = 0; c < C; ++c)
+            for (int64_t dy = 0; dy < k; ++dy)
+                for (int64_t xi = 0; xi < ow * k; ++xi) {
+                    const uint8_t* row = x + ((c * H + yo * k + dy) * W + xi) * steps;
+                    uint16_t* s = sums + (xi / k * C + c) * 32;
+                    const int first = dy == 0 && xi % k == 0;  /* the first of the output's k*k rows */
+                    for (int64_t blk = 0; blk < nb; ++blk) {
+                        const __mmask32 m = blk + 1 < nb ? (__mmask32)0xFFFFFFFFu : tail;
+                        const __m512i in = _mm512_cvtepu8_epi16(_mm256_maskz_loadu_epi8(m, row + 32 * blk));
+                        uint16_t* d = s + blk * bstride;
+                        _mm512_store_si512(d, first ? in : _mm512_add_epi16(_mm512_load_si512(d), in));
+                    }
+                }
+        for (int64_t blk = 0; blk < nb; ++blk) {
+            const int64_t nt = blk + 1 < nb ? 32 : steps - 32 * blk;
+            for (int64_t j0 = 0; j0 < row_n; j0 += 32) {
+                __m512i* r = (__m512i*)(sums + blk * bstride + j0 * 32);  /* the tile, transposed in place */
+                for (int lev = 0; lev < 5; ++lev) {
+                    const int bit = 1 << lev;
+                    for (int i = 0; i < 32; ++i) {
+                        if (i & bit) continue;
+                        const __m512i a = r[i], bb = r[i + bit];
+                        r[i] = _mm512_permutex2var_epi16(a, lo_idx[lev], bb);
+                        r[i + bit] = _mm512_permutex2var_epi16(a, hi_idx[lev], bb);
+                    }
+                }
+                const __mmask32 cols = row_n - j0 >= 32 ? (__mmask32)0xFFFFFFFFu : (__mmask32)((1u << (row_n - j0)) - 1);
+                for (int64_t t = 0; t < nt; ++t)
+                    _mm512_mask_storeu_epi16(tab + (32 * blk + t) * n0 + yo * row_n + j0, cols, r[t]);
+            }
+        }
+    }
+    free(sums);
+}
+#endif
+
+static void pool_table(const layer_t* L, const uint8_t* x, int64_t steps, uint16_t* tab, int64_t yo_lo, int64_t yo_hi) {
+#ifdef SNN_HAVE_AVX512
+    if (use_avx512()) { pool_table_avx512(L, x, steps, tab, yo_lo, yo_hi); return; }
+#endif
+    pool_table_generic(L, x, steps, tab, yo_lo, yo_hi);
 }
 
 /* input events of one sample in CSR by local step: ids [off[t], off[t+1]) */
