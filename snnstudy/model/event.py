@@ -183,7 +183,8 @@ class EventSCNN:
         self.steps_done = 0
         self._tables = None
         self._maps = None
-        self._w8 = None
+        self._weights = None
+        self._narrow = None
         self._tab = torch.empty(0, dtype=torch.int16)  # the C engine's layer-0 table, reused across calls
         if lib is None:
             self._tables = [_fan_table(layer) for layer in self.layers]
@@ -245,7 +246,8 @@ class EventSCNN:
                                for layer in self.layers]
             if self._maps is None:
                 self._maps = [_input_map(layer) for layer in self.layers]
-                self._w8 = [_weights_i8(layer) for layer in self.layers]
+                self._narrow = [i > 0 and _input_bound(layer) < 2**15 for i, layer in enumerate(self.layers)]
+                self._weights = [_weights_c(layer, narrow) for layer, narrow in zip(self.layers, self._narrow)]
             for i, (s, layer, st, stage, ring, bias) in enumerate(zip(
                     self._structs, self.layers, self.state, self._stage, self._ring, self._bias_full, strict=True)):
                 (s.in_c, s.in_h, s.in_w), (s.out_c, s.out_h, s.out_w) = layer.in_shape, layer.out_shape
@@ -253,8 +255,8 @@ class EventSCNN:
                 s.keep_c, s.keep_v, s.theta = layer.keep_c, layer.keep_v, layer.theta
                 s.stage, s.in_cf, s.ring = stage, int(layer.in_cf), ring
                 s.pool_w = int(layer.weight[0]) if layer.kind == "pool" else 0
-                s.acc16 = int(i > 0 and _input_bound(layer) < 2**15)
-                s.w, s.bias = self._w8[i].data_ptr(), bias.data_ptr()
+                s.acc16 = int(self._narrow[i])
+                s.w, s.bias = self._weights[i].data_ptr(), bias.data_ptr()
                 s.map = None if self._maps[i] is None else self._maps[i].data_ptr()
                 for name in ("acc", "u", "v", "spk", "nspk", "count"):
                     setattr(s, name, st[name].data_ptr())
@@ -336,13 +338,29 @@ def _decode(layer: _Layer) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
 
 
 def _input_map(layer: _Layer) -> torch.Tensor | None:
-    """The C kernel's input decoding table: pool: target neuron or -1; conv: (ci, y, x)."""
+    """The C kernel's input decoding table. Pool: the target neuron or -1. Conv: the taps of each
+    input as (acc offset, weight offset) of its first tap row, the number of rows, the row length
+    (the k*oc elements of a row are contiguous in both once the kernel columns are reversed)."""
     if layer.kind == "dense":
         return None
     if layer.kind == "pool":
         idx = _fan_table(layer)[0][:, 0]
         return torch.where(idx == layer.n_out, -1, idx).to(torch.int32).contiguous()
-    return torch.stack(_decode(layer), 1).to(torch.int32).contiguous()
+    ci, y, x = _decode(layer)
+    k, pad = layer.k, layer.pad
+    oc, oh, ow = layer.out_shape
+    ky0 = (y + pad - oh + 1).clamp(min=0)
+    ky1 = (y + pad).clamp(max=k - 1)
+    xs = x + pad - (k - 1)  # output column of the first (reversed) kernel column
+    q0 = (-xs).clamp(min=0)
+    q1 = (ow - 1 - xs).clamp(max=k - 1)
+    rows = (ky1 - ky0 + 1).clamp(min=0)
+    length = ((q1 - q0 + 1) * oc).clamp(min=0)
+    rows = torch.where(length > 0, rows, 0)
+    acc_at = ((y + pad - ky0) * ow + xs + q0) * oc
+    w_at = ((ci * k + ky0) * k + q0) * oc
+    table = torch.stack([acc_at, w_at, rows, length], 1)
+    return torch.where((rows > 0).unsqueeze(1), table, 0).to(torch.int32).contiguous()
 
 
 def _input_bound(layer: _Layer) -> int:
@@ -353,16 +371,17 @@ def _input_bound(layer: _Layer) -> int:
     return fan_in * int(layer.weight.abs().max())
 
 
-def _weights_i8(layer: _Layer) -> torch.Tensor:
-    """The C kernel's int8 weights (lava's 8-bit weights are -128..127 in 1/32 units): conv
-    (in_c, ky, k-1-kx, out_c), columns reversed so one tap row is one contiguous run of outputs;
-    dense (in, out); pool: unused (its one weight travels as ``pool_w``)."""
+def _weights_c(layer: _Layer, narrow: bool) -> torch.Tensor:
+    """The C kernel's weights (lava's 8-bit weights are -128..127 in 1/32 units): int8, or int16
+    for a conv accumulating in int16 (added without a widening step). Conv (in_c, ky, k-1-kx,
+    out_c), columns reversed so one tap row is one contiguous run of outputs; dense (in, out);
+    pool: unused (its one weight travels as ``pool_w``)."""
     if layer.kind == "pool":
         return torch.zeros(1, dtype=torch.int8)
     w = layer.weight.flip(2) if layer.kind == "conv" else layer.weight
     if int(w.min()) < -128 or int(w.max()) > 127:
         raise ValueError(f"{layer.kind} weights outside lava's 8-bit range")
-    return w.to(torch.int8).contiguous()
+    return w.to(torch.int16 if narrow and layer.kind == "conv" else torch.int8).contiguous()
 
 
 def _fan_table(layer: _Layer) -> tuple[torch.Tensor, torch.Tensor]:

@@ -424,9 +424,11 @@ typedef struct {
     int64_t ring;                    /* slots of the spike-list ring (>= 2) */
     int64_t pool_w;                  /* pool: the weight (1/32 units) */
     int64_t acc16;                   /* acc holds int16 (the caller proved |synaptic input| < 2^15) */
-    const int8_t* w;                 /* 1/32 units; conv: [in_c][ky][k-1-kx][out_c] (kx reversed, so
-                                        one tap row is one contiguous run of outputs); dense: [in][out] */
-    const int32_t* map;              /* input id -> pool: output neuron or -1; conv: (ci, y, x) */
+    const void* w;                   /* 1/32 units, int8 (int16 for a conv with acc16); conv:
+                                        [in_c][ky][k-1-kx][out_c] (kx reversed, so one tap row is one
+                                        contiguous run of outputs); dense: [in][out] */
+    const int32_t* map;              /* input id -> pool: output neuron or -1; conv: 4 int32 (acc
+                                        offset and weight offset of its first tap row, rows, row length) */
     const int32_t* bias;             /* [n] subtracted from U (1/4096 units), per neuron */
     int32_t* acc;                    /* [B][n] synaptic input, 1/32 units, channel-last (int16 if acc16) */
     int32_t* u; int32_t* v;          /* [B][n] states (v post-reset) */
@@ -449,12 +451,9 @@ static inline void add_i8_16(int16_t* restrict a, const int8_t* restrict w, int6
     for (int64_t o = 0; o < n; ++o) a[o] = (int16_t)(a[o] + w[o]);
 }
 
-/* the tap geometry of one conv input (ci, y, x): rows ky0..ky1, reversed columns q0..q1 */
-#define CONV_TAPS                                                                               \
-    const int64_t ky0 = y + pad - oh + 1 > 0 ? y + pad - oh + 1 : 0, ky1 = y + pad < k - 1 ? y + pad : k - 1; \
-    const int64_t xs = x + pad - (k - 1);              /* output column of q = 0 */            \
-    const int64_t q0 = xs < 0 ? -xs : 0, q1 = ow - 1 - xs < k - 1 ? ow - 1 - xs : k - 1;      \
-    const int64_t len = (q1 - q0 + 1) * oc;
+static inline void add_i16_16(int16_t* restrict a, const int16_t* restrict w, int64_t n) {
+    for (int64_t o = 0; o < n; ++o) a[o] = (int16_t)(a[o] + w[o]);
+}
 
 /* acc: int32_t*, or int16_t* when L->acc16 (then the inputs are spikes: cnt is NULL) */
 SNN_CLONES static void scatter_generic(const layer_t* L, void* restrict acc_, const int32_t* idx, const uint8_t* cnt, int64_t ne) {
@@ -465,7 +464,7 @@ SNN_CLONES static void scatter_generic(const layer_t* L, void* restrict acc_, co
     const int narrow = L->acc16 != 0;
     if (L->type == 2) {
         for (int64_t j = 0; j < ne; ++j) {
-            const int8_t* w = L->w + (int64_t)idx[j] * oc;
+            const int8_t* w = (const int8_t*)L->w + (int64_t)idx[j] * oc;
             if (narrow) add_i8_16(a16, w, oc);
             else add_i8(acc, w, oc, cnt ? (int32_t)cnt[j] : 1);
         }
@@ -481,19 +480,17 @@ SNN_CLONES static void scatter_generic(const layer_t* L, void* restrict acc_, co
         }
         return;
     }
+    const int64_t astep = ow * oc, wstep = k * oc;
     for (int64_t j = 0; j < ne; ++j) {
-        const int32_t* m = map + 3 * (int64_t)idx[j];
-        const int64_t ci = m[0], y = m[1], x = m[2];
+        const int32_t* m = map + 4 * (int64_t)idx[j];
+        const int64_t at = m[0], wo = m[1], rows = m[2], len = m[3];
         const int32_t c = cnt ? (int32_t)cnt[j] : 1;
-        CONV_TAPS
-        if (len <= 0) continue;
-        for (int64_t ky = ky0; ky <= ky1; ++ky) {
-            const int64_t at = ((y + pad - ky) * ow + xs + q0) * oc;
-            const int8_t* w = L->w + ((ci * k + ky) * k + q0) * oc;
-            if (narrow) add_i8_16(a16 + at, w, len);
-            else add_i8(acc + at, w, len, c);
+        for (int64_t r = 0; r < rows; ++r) {
+            if (narrow) add_i16_16(a16 + at - r * astep, (const int16_t*)L->w + wo + r * wstep, len);
+            else add_i8(acc + at - r * astep, (const int8_t*)L->w + wo + r * wstep, len, c);
         }
     }
+    (void)pad; (void)oh;
 }
 
 /* rstz(x * keep) = sign(x) (|x| keep >> 12) in int32 without a 64-bit product: with
@@ -587,36 +584,43 @@ AVX512 static inline void add_i8_16_avx512(int16_t* restrict a, const int8_t* re
     }
 }
 
+/* int16 weights into int16 lanes (a conv with acc16), a masked tail */
+AVX512 static inline void add_i16_16_avx512(int16_t* restrict a, const int16_t* restrict w, int64_t n) {
+    int64_t o = 0;
+    for (; o + 32 <= n; o += 32)
+        _mm512_storeu_si512(a + o, _mm512_add_epi16(_mm512_loadu_si512(a + o), _mm512_loadu_si512(w + o)));
+    if (o < n) {
+        const __mmask32 m = (__mmask32)((1u << (n - o)) - 1);
+        _mm512_mask_storeu_epi16(a + o, m, _mm512_add_epi16(_mm512_maskz_loadu_epi16(m, a + o),
+                                                            _mm512_maskz_loadu_epi16(m, w + o)));
+    }
+}
+
 /* Conv into int16 lanes, a full tap row being NV vectors (the last one masked) known at compile
    time: the interior inputs (all k columns inside) run a fixed body per row; border inputs take
    the general row. */
 #define DEFINE_CONV16(NV)                                                                       \
 AVX512 static void conv16_##NV(const layer_t* L, int16_t* restrict a16, const int32_t* idx, int64_t ne) { \
-    const int64_t oc = L->out_c, k = L->k, pad = L->pad, oh = L->out_h, ow = L->out_w;       \
-    const int8_t* restrict wt = L->w;                                                          \
+    const int64_t oc = L->out_c, k = L->k, astep = L->out_w * oc, wstep = k * oc;               \
+    const int16_t* restrict wt = (const int16_t*)L->w;                                         \
     const int32_t* map = L->map;                                                               \
     const int64_t rem = (k * oc) % 32;                                                         \
     const __mmask32 last = rem ? (__mmask32)((1u << rem) - 1) : (__mmask32)0xFFFFFFFFu;        \
     for (int64_t j = 0; j < ne; ++j) {                                                         \
-        const int32_t* m = map + 3 * (int64_t)idx[j];                                          \
-        const int64_t ci = m[0], y = m[1], x = m[2];                                           \
-        CONV_TAPS                                                                              \
-        if (len <= 0) continue;                                                                \
-        if (q0 != 0 || q1 != k - 1) {                                                          \
-            for (int64_t ky = ky0; ky <= ky1; ++ky)                                            \
-                add_i8_16_avx512(a16 + ((y + pad - ky) * ow + xs + q0) * oc,                   \
-                                 wt + ((ci * k + ky) * k + q0) * oc, len);                     \
+        const int32_t* m = map + 4 * (int64_t)idx[j];                                          \
+        const int64_t rows = m[2], len = m[3];                                                 \
+        int16_t* a = a16 + m[0];                                                               \
+        const int16_t* w = wt + m[1];                                                          \
+        if (len != wstep) {                                                                    \
+            for (int64_t r = 0; r < rows; ++r, a -= astep, w += wstep) add_i16_16_avx512(a, w, len); \
             continue;                                                                          \
         }                                                                                      \
-        int16_t* a = a16 + ((y + pad - ky0) * ow + xs) * oc;                                   \
-        const int8_t* w = wt + (ci * k + ky0) * k * oc;                                        \
-        for (int64_t ky = ky0; ky <= ky1; ++ky, a -= ow * oc, w += k * oc) {                   \
+        for (int64_t r = 0; r < rows; ++r, a -= astep, w += wstep) {                           \
             for (int v = 0; v < NV - 1; ++v)                                                   \
                 _mm512_storeu_si512(a + 32 * v, _mm512_add_epi16(_mm512_loadu_si512(a + 32 * v), \
-                                    _mm512_cvtepi8_epi16(_mm256_loadu_si256((const __m256i*)(w + 32 * v))))); \
-            const __m512i wv = _mm512_cvtepi8_epi16(_mm256_maskz_loadu_epi8(last, w + 32 * (NV - 1))); \
-            _mm512_mask_storeu_epi16(a + 32 * (NV - 1), last,                                  \
-                                     _mm512_add_epi16(_mm512_maskz_loadu_epi16(last, a + 32 * (NV - 1)), wv)); \
+                                                                 _mm512_loadu_si512(w + 32 * v))); \
+            _mm512_mask_storeu_epi16(a + 32 * (NV - 1), last, _mm512_add_epi16(                \
+                _mm512_maskz_loadu_epi16(last, a + 32 * (NV - 1)), _mm512_maskz_loadu_epi16(last, w + 32 * (NV - 1)))); \
         }                                                                                      \
     }                                                                                          \
 }
@@ -626,19 +630,19 @@ DEFINE_CONV16(3)
 DEFINE_CONV16(4)
 
 AVX512 static void scatter_avx512(const layer_t* L, void* restrict acc_, const int32_t* idx, const uint8_t* cnt, int64_t ne) {
-    const int64_t oc = L->out_c, k = L->k, pad = L->pad, oh = L->out_h, ow = L->out_w;
-    const int8_t* restrict wt = L->w;
+    const int64_t oc = L->out_c, k = L->k;
+    const int8_t* restrict wt = (const int8_t*)L->w;
     const int32_t* map = L->map;
     int32_t* restrict acc = (int32_t*)acc_;
     int16_t* restrict a16 = (int16_t*)acc_;
     if (L->type == 0) { scatter_generic(L, acc_, idx, cnt, ne); return; }
     if (L->type == 1 && L->acc16) {
-        switch ((L->k * oc + 31) / 32) {
+        switch ((k * oc + 31) / 32) {
         case 1: conv16_1(L, a16, idx, ne); return;
         case 2: conv16_2(L, a16, idx, ne); return;
         case 3: conv16_3(L, a16, idx, ne); return;
         case 4: conv16_4(L, a16, idx, ne); return;
-        default: break;
+        default: scatter_generic(L, acc_, idx, cnt, ne); return;
         }
     }
     if (L->type == 2) {
@@ -649,18 +653,11 @@ AVX512 static void scatter_avx512(const layer_t* L, void* restrict acc_, const i
         }
         return;
     }
-    for (int64_t j = 0; j < ne; ++j) {
-        const int32_t* m = map + 3 * (int64_t)idx[j];
-        const int64_t ci = m[0], y = m[1], x = m[2];
+    const int64_t astep = L->out_w * oc, wstep = k * oc;
+    for (int64_t j = 0; j < ne; ++j) {  /* conv into int32 lanes */
+        const int32_t* m = map + 4 * (int64_t)idx[j];
         const int32_t c = cnt ? (int32_t)cnt[j] : 1;
-        CONV_TAPS
-        if (len <= 0) continue;
-        for (int64_t ky = ky0; ky <= ky1; ++ky) {
-            const int64_t at = ((y + pad - ky) * ow + xs + q0) * oc;
-            const int8_t* w = wt + ((ci * k + ky) * k + q0) * oc;
-            if (L->acc16) add_i8_16_avx512(a16 + at, w, len);
-            else add_i8_avx512(acc + at, w, len, c);
-        }
+        for (int64_t r = 0; r < m[2]; ++r) add_i8_avx512(acc + m[0] - r * astep, wt + m[1] + r * wstep, m[3], c);
     }
 }
 
