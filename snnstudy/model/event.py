@@ -224,6 +224,12 @@ class EventSCNN:
     # -- state -------------------------------------------------------------------------------
     def reset(self, batch: int) -> None:
         """Zero all states for ``batch`` samples."""
+        if self._lib is not None and getattr(self, "state", None) and int(batch) == self.batch:
+            for st in self.state:  # same shapes: zero in place (fresh pages would fault in again)
+                for t in st.values():
+                    t.zero_()
+            self.steps_done = 0
+            return
         self.batch = int(batch)
         self.steps_done = 0
         b = self.batch
