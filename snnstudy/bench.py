@@ -144,8 +144,13 @@ class ReferenceSCNN(torch.nn.Module):
 
 
 def _spikes(batch: int, steps: int, density: float, seed: int = 0) -> torch.Tensor:
+    """One sample at a time: the float draws of a whole batch (0.5 GB at b8 T=500) would set the
+    peak RSS that the benchmark is meant to report for the network."""
     gen = torch.Generator().manual_seed(seed)
-    return (torch.rand(batch, *IN_SHAPE, steps, generator=gen) < density).to(torch.uint8)
+    x = torch.empty(batch, *IN_SHAPE, steps, dtype=torch.uint8)
+    for i in range(batch):
+        x[i] = torch.rand(*IN_SHAPE, steps, generator=gen) < density
+    return x
 
 
 def _build(mode: str, device: str):
