@@ -1,5 +1,6 @@
 """Lava netx (.net) export: the documented layout, and a round trip that gives the same spikes."""
 
+import os
 from pathlib import Path
 
 import h5py
@@ -113,3 +114,73 @@ def test_export_refuses_fusion():
     assert not netx.exportable(fusion) and netx.exportable(a)
     with pytest.raises(TypeError, match="no netx form"):
         netx.export(fusion, "unused.net")
+
+
+# Lava's own netx reader, run in a Python that has it (``bash .ci/lava.sh`` builds one; CI does).
+# lava-nc 0.10 cannot be imported on Python 3.11 as shipped: one class uses dataclass instances as
+# field defaults, which 3.11 rejects unless they are hashable. The script makes that one class
+# hashable before Lava is imported, and stubs cv2/torchvision, which lava-dl's slayer package
+# imports for object detection (netx never calls them). Lava's files are not touched.
+LAVA_PYTHON = os.environ.get("SNNSTUDY_LAVA_PYTHON", "")
+LAVA_READER = r"""
+import dataclasses, json, sys, types
+_dataclass = dataclasses.dataclass
+def _hashable_byte_encoder(cls=None, /, **kw):
+    def wrap(c):
+        return _dataclass(c, **({**kw, "unsafe_hash": True} if c.__name__ == "ByteEncoder" else kw))
+    return wrap if cls is None else wrap(cls)
+dataclasses.dataclass = _hashable_byte_encoder
+for name in ("cv2", "torchvision", "torchvision.ops", "torchvision.transforms"):
+    sys.modules[name] = types.ModuleType(name)
+import numpy as np
+from lava.lib.dl import netx
+net = netx.hdf5.Network(net_config=sys.argv[1])
+layers = []
+for layer in net.layers:
+    n = layer.neuron
+    rec = {"type": type(layer).__name__, "shape": [int(s) for s in layer.shape],
+           "du": int(n.du.init), "dv": int(n.dv.init), "vth": int(n.vth.init),
+           "bias": np.asarray(n.bias_mant.init).tolist(), "bias_exp": int(n.bias_exp.init)}
+    syn = getattr(layer, "synapse", None)
+    if syn is not None:
+        w = (syn.weight if hasattr(syn, "weight") else syn.weights).init
+        rec["weight"] = (np.asarray(w, dtype=np.float64) * 2.0 ** syn.proc_params._parameters["weight_exp"]).tolist()
+    layers.append(rec)
+print(json.dumps(layers))
+"""
+
+
+@pytest.mark.skipif(not LAVA_PYTHON, reason="SNNSTUDY_LAVA_PYTHON unset: no Python with Lava's netx reader "
+                                            "(bash .ci/lava.sh builds one and prints its path)")
+def test_lava_netx_reader_loads_pool_free_export(tmp_path):
+    import json
+    import subprocess
+
+    params = CubaParams(current_decay=0.5, voltage_decay=0.1, threshold=1.0)
+    topo = {"conv1": {"channels": 3, "kernel": 3}, "conv2": {"channels": 4, "kernel": 3}, "dense": 8,
+            "weight_scale": 6.0}
+    net = trained_scnn(params, topo, (2, 8, 6))
+    path = netx.export(net, tmp_path / "nopool.net")
+    proc = subprocess.run([LAVA_PYTHON, "-c", LAVA_READER, str(path)], capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    layers = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert [la["type"] for la in layers] == ["Input", "Conv", "Conv", "Dense", "Dense"]
+    assert [la["shape"] for la in layers] == [[6, 8, 2], [6, 8, 3], [6, 8, 4], [8], [5]]  # Lava's (W, H, C)
+    for la in layers:  # Lava's reader maps iDecay to du = iDecay - 1
+        assert (la["du"], la["dv"], la["vth"]) == (params.current_decay_int - 1, params.voltage_decay_int,
+                                                   params.threshold_int // 64)
+    q = [torch.round(quantize_8bit(b.weight.detach().double()) * 64) for b in
+         (net.features.conv1, net.features.conv2, net.head.dense1, net.head.dense2)]
+    # conv: Lava holds (out, kx, ky, in), flipped in x and y (its reader flips the file's kernels)
+    lava_conv = [torch.tensor(la["weight"], dtype=torch.float64) for la in layers[1:3]]
+    for ours, theirs in zip(q[:2], lava_conv, strict=True):
+        assert torch.equal(theirs, ours.flip(2, 3).permute(0, 3, 2, 1))
+    for la, ours in zip(layers[3:], q[2:], strict=True):  # dense: (out, in), as lava-dl writes them
+        assert torch.equal(torch.tensor(la["weight"], dtype=torch.float64), ours)
+    # the norm's running mean travels as the neurons' bias: bias_mant = -64 q8(mean), per channel
+    for la, block in zip(layers[1:], (net.features.conv1, net.features.conv2, net.head.dense1, net.head.dense2),
+                         strict=True):
+        mean = torch.round(quantize_8bit(block.neuron.running_mean.detach().double()) * 64)
+        bias = torch.tensor(la["bias"], dtype=torch.float64).reshape(-1, mean.numel())  # (x, y, c) for conv
+        assert la["bias_exp"] == 6 and bool(mean.abs().sum() > 0)
+        assert torch.equal(bias, (-mean).expand_as(bias))
