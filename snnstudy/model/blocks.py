@@ -168,25 +168,27 @@ class SpikingBlock(nn.Module):
         raise NotImplementedError
 
     def forward(self, x: torch.Tensor, drop_mask: torch.Tensor | None = None) -> torch.Tensor:
-        return self.activate(self.synapse(x), drop_mask)
+        return self.activate(self.synapse(x), drop_mask, consume=True)
 
-    def activate(self, z: torch.Tensor, drop_mask: torch.Tensor | None = None) -> torch.Tensor:
-        """Everything after the synapse: neuron, dropout, delays, for synaptic input z."""
+    def activate(self, z: torch.Tensor, drop_mask: torch.Tensor | None = None, consume: bool = False) -> torch.Tensor:
+        """Everything after the synapse: neuron, dropout, delays, for synaptic input z
+        (``consume=True``: z is a temporary nothing else uses, which the neuron may overwrite)."""
         # The dropout mask is constant in time, so dropout and the 1-step delay commute; the
         # neuron emits already-delayed, already-dropped spikes (same result as
         # delay_shift(dropout(s))) in one fused pass.
-        out = self.neuron(z, delay=True, mask=self.dropout.scaled_mask(z, drop_mask))
+        out = self.neuron(z, delay=True, mask=self.dropout.scaled_mask(z, drop_mask), consume=consume)
         return out if self.delay is None else self.delay(out)
 
     def can_fuse_pool(self, z: torch.Tensor, pool: Pool) -> bool:
         """Whether ``activate_pooled(z, pool)`` may run (no axonal delay, C kernels, sizes)."""
         return self.delay is None and isinstance(pool, Pool) and self.neuron.fusable(z, pool.kernel)
 
-    def activate_pooled(self, z: torch.Tensor, pool: Pool, drop_mask: torch.Tensor | None = None) -> torch.Tensor:
+    def activate_pooled(self, z: torch.Tensor, pool: Pool, drop_mask: torch.Tensor | None = None,
+                        consume: bool = False) -> torch.Tensor:
         """``pool.synapse(self.activate(z))`` in one fused pass: the spikes are summed into the
         pool's windows as they are produced, so the full-size spike tensor is never stored."""
         mask = self.dropout.scaled_mask(z, drop_mask)
-        return self.neuron(z, delay=True, mask=mask, pool=(pool.kernel, pool.pool_weight()))
+        return self.neuron(z, delay=True, mask=mask, pool=(pool.kernel, pool.pool_weight()), consume=consume)
 
 
 def _init_weight(weight: nn.Parameter, scale: float) -> None:

@@ -172,26 +172,30 @@ static inline double abs_f64(double x) { return fabs(x); }
 /* One step of a chunk of neurons; separate (cloned) functions so the vector ISA of the CPU is
    used: OpenMP's outlined loop bodies do not inherit target_clones. */
 #define DEFINE_FUSED_STEPS(T_, SUF)                                                            \
-SNN_CLONES static void fwd_float_step_##SUF(const T_* restrict ut, const T_* restrict of,      \
-        const T_* restrict mk, T_* restrict vt, T_* restrict st, T_* restrict fst, int64_t len, \
+SNN_CLONES static void fwd_float_step_##SUF(const T_* ut, const T_* restrict of,              \
+        const T_* restrict mk, T_* vt, T_* restrict st, T_* restrict fst, int64_t len,         \
         T_ aa, T_ th) {                                                                        \
+    /* vt may be ut (in place): element i is read before it is written, no loop-carried deps */ \
     if (st) {                                                                                  \
+        _Pragma("GCC ivdep")                                                                   \
         for (int64_t i = 0; i < len; ++i) {                                                    \
             const T_ x = aa * fst[i] + (ut[i] - of[i]);                                        \
             vt[i] = x; const int fire = x >= th;                                               \
             fst[i] = fire ? (T_)0 : x; st[i] = fire ? mk[i] : (T_)0;                           \
         }                                                                                      \
     } else {                                                                                   \
+        _Pragma("GCC ivdep")                                                                   \
         for (int64_t i = 0; i < len; ++i) {                                                    \
             const T_ x = aa * fst[i] + (ut[i] - of[i]);                                        \
             vt[i] = x; fst[i] = x >= th ? (T_)0 : x;                                           \
         }                                                                                      \
     }                                                                                          \
 }                                                                                              \
-SNN_CLONES static void fwd_exact_step_##SUF(const T_* restrict ut, const T_* restrict of,      \
-        const T_* restrict mk, T_* restrict vt, T_* restrict st, int64_t* restrict ist,        \
+SNN_CLONES static void fwd_exact_step_##SUF(const T_* ut, const T_* restrict of,              \
+        const T_* restrict mk, T_* vt, T_* restrict st, int64_t* restrict ist,                 \
         int64_t len, int64_t keep, int64_t ith) {                                              \
     if (st) {                                                                                  \
+        _Pragma("GCC ivdep")                                                                   \
         for (int64_t i = 0; i < len; ++i) {                                                    \
             const int64_t x = (ist[i] * keep) / 4096 + (int64_t)((ut[i] - of[i]) * (T_)4096);  \
             vt[i] = (T_)x / (T_)4096;                                                          \
@@ -199,6 +203,7 @@ SNN_CLONES static void fwd_exact_step_##SUF(const T_* restrict ut, const T_* res
             ist[i] = fire ? 0 : x; st[i] = fire ? mk[i] : (T_)0;                               \
         }                                                                                      \
     } else {                                                                                   \
+        _Pragma("GCC ivdep")                                                                   \
         for (int64_t i = 0; i < len; ++i) {                                                    \
             const int64_t x = (ist[i] * keep) / 4096 + (int64_t)((ut[i] - of[i]) * (T_)4096);  \
             vt[i] = (T_)x / (T_)4096; ist[i] = x > ith ? 0 : x;                                \

@@ -46,7 +46,7 @@ def run_features(features: nn.Sequential, x: torch.Tensor, dtype: torch.dtype) -
     (no float copy of the full-size input); otherwise the input is converted once, time-major."""
     blocks = list(features.children())
     if blocks and isinstance(blocks[0], Pool) and not x.requires_grad:
-        out = blocks[0].activate(blocks[0].synapse_raw(x, dtype))
+        out = blocks[0].activate(blocks[0].synapse_raw(x, dtype), consume=True)
         blocks = blocks[1:]
     else:
         out = to_time_major(x, dtype)
@@ -59,9 +59,9 @@ def run_features(features: nn.Sequential, x: torch.Tensor, dtype: torch.dtype) -
             if block.can_fuse_pool(z, nxt):
                 # this block's spikes go straight into the pool's sums (same values, no full-size
                 # spike tensor); then the pool's own neuron
-                out = nxt.activate(block.activate_pooled(z, nxt))
+                out = nxt.activate(block.activate_pooled(z, nxt, consume=True), consume=True)
             else:
-                out = nxt(block.activate(z))
+                out = nxt(block.activate(z, consume=True))
             i += 2
             continue
         out = block(out)

@@ -485,7 +485,8 @@ class FusedNeuron(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx, u, params: CubaParams, offset, inside, mask, norm_grad: bool, delay: bool, pool, lib):
+    def forward(ctx, u, params: CubaParams, offset, inside, mask, norm_grad: bool, delay: bool, pool, lib,
+                consume: bool = False):
         ut = time_major(u)
         cl = _channels_last_step(ut)
         if not cl and not ut[0, 0].is_contiguous():
@@ -503,7 +504,10 @@ class FusedNeuron(torch.autograd.Function):
                 st = ut.new_empty((n, steps, channels, ph // pk, pw // pk))
         else:
             st = time_last_empty(ut)
-        vt = time_last_empty(ut)
+        # a consumed u (the caller's own temporary, saved by no one) holds its voltage in place:
+        # the kernel reads each u[t] just before writing v[t] there (one large buffer fewer)
+        owns = ut.storage_offset() == 0 and ut.untyped_storage().nbytes() == ut.numel() * ut.element_size()
+        vt = ut if consume and owns else time_last_empty(ut)
         off = None if offset is None else offset.to(ut.dtype).contiguous()
         mk = None
         if mask is not None:  # in the neurons' memory order
@@ -547,7 +551,7 @@ class FusedNeuron(torch.autograd.Function):
             float(p.surrogate_tau), float(p.surrogate_scale / (2 * p.surrogate_tau)), int(ctx.delay),
             int(ctx.norm_grad), None if ins is None else ins.data_ptr(), pk, ph, pw, pscale, int(ctx.cl),
             torch.get_num_threads())
-        return g.movedim(1, -1), None, None, None, None, None, None, None, None
+        return g.movedim(1, -1), None, None, None, None, None, None, None, None, None
 
 
 class CubaLIF(nn.Module):
@@ -645,12 +649,14 @@ class CubaLIF(nn.Module):
                                    and z.shape[3] % pool_kernel == 0)
 
     def forward(self, z: torch.Tensor, delay: bool = False, mask: torch.Tensor | None = None,
-                pool: tuple[int, float] | None = None) -> torch.Tensor:
+                pool: tuple[int, float] | None = None, consume: bool = False) -> torch.Tensor:
         """Spikes of z (same shape); ``delay=True`` shifts them one step later (``out[..., 0] = 0``).
 
         ``mask``: an already scaled dropout mask of shape ``z.shape[:-1]``, multiplied into the
         spikes. ``pool=(k, scale)``: return ``scale`` times the k x k sums of the spikes instead
         (N, C, H/k, W/k, T), what a following sum-pool synapse computes; needs ``fusable(z, k)``.
+        ``consume=True``: z is the caller's temporary, used by nothing else; the fused kernel may
+        then overwrite it (it holds the voltage saved for backward).
         With the C kernels the norm, voltage, dropout, delay (and pool) run fused (one pass
         forward, one backward, only the voltage saved); otherwise as ``dynamics``."""
         if z.dim() < 3:
@@ -681,4 +687,5 @@ class CubaLIF(nn.Module):
                 norm_grad = True
             else:
                 offset = self.norm_offset().detach().to(u.dtype)
-        return FusedNeuron.apply(u, self.params, offset, inside, mask, norm_grad, bool(delay), pool, lib)
+        return FusedNeuron.apply(u, self.params, offset, inside, mask, norm_grad, bool(delay), pool, lib,
+                                 bool(consume))
