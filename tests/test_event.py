@@ -72,6 +72,10 @@ def test_event_state_persists_across_feeds_and_resets(backend):
     assert torch.equal(torch.cat(parts, -1), whole)
     assert eng.steps_done == 60
     assert torch.equal(eng(x), whole)  # __call__ resets
+    empty = eng(x[..., :0])  # zero steps: an empty output, the state untouched
+    assert empty.shape == (2, 5, 0) and eng.steps_done == 0
+    assert torch.equal(torch.cat([eng.feed(x[..., :13]), eng.feed(x[..., 13:13]), eng.feed(x[..., 13:])], -1), whole)
+    assert torch.equal(eng(x), whole)
     counts = eng.spike_counts()
     # the last layer also counts the spikes of the final step, which the 1-step delay holds back
     assert len(counts) == 6 and int(whole.sum()) <= counts[-1] <= int(whole.sum()) + 2 * 5

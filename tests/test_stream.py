@@ -9,7 +9,7 @@ from snnstudy.model.event import as_exact
 from snnstudy.model.stream import StreamingSCNN
 
 TOPO = SMALL_TOPO
-CHUNKINGS = [[1, 9, 30, 20], [25, 25, 10], [7] * 8 + [4]]
+CHUNKINGS = [[1, 9, 0, 30, 20], [0, 25, 25, 10], [7] * 8 + [4]]  # empty chunks included
 
 
 def make_net(params: CubaParams) -> SCNN:

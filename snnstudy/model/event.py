@@ -290,6 +290,8 @@ class EventSCNN:
                 raise ValueError("event input must be integer spike counts in 0..255")
             x = x.to(torch.uint8)
         x = x.contiguous()
+        if x.shape[0] == 0 or x.shape[-1] == 0:  # nothing to run; the state stays as it is
+            return torch.zeros(x.shape[0], self.n_classes, x.shape[-1], dtype=torch.float32)
         out = self._run_native(x) if self._lib is not None else self._run_torch(x)
         self.steps_done += x.shape[-1]
         return out

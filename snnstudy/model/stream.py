@@ -120,6 +120,10 @@ class StreamingSCNN:
             raise ValueError(f"batch changed from {self.batch} to {chunk.shape[0]} mid-stream; call reset")
         if not self.steps_done:
             self.reset(chunk.shape[0])
+        if chunk.shape[-1] == 0:  # an empty chunk: nothing to run or time
+            if tuple(chunk.shape[1:4]) != tuple(self.net.in_shape):
+                raise ValueError(f"expected input (N, {tuple(self.net.in_shape)}, t), got {tuple(chunk.shape)}")
+            return torch.zeros(chunk.shape[0], self.net.n_classes, 0)
         t0 = time.perf_counter()
         if self._event is not None:
             out = self._event.feed(chunk)
