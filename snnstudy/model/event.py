@@ -253,7 +253,7 @@ class EventSCNN:
             if self._maps is None:
                 self._maps = [_input_map(layer) for layer in self.layers]
                 self._narrow = [i > 0 and _input_bound(layer) < 2**15 for i, layer in enumerate(self.layers)]
-                self._weights = [_weights_c(layer, narrow) for layer, narrow in zip(self.layers, self._narrow)]
+                self._weights = [_weights_c(layer, narrow) for layer, narrow in zip(self.layers, self._narrow, strict=True)]
             for i, (s, layer, st, stage, ring, bias) in enumerate(zip(
                     self._structs, self.layers, self.state, self._stage, self._ring, self._bias_full, strict=True)):
                 (s.in_c, s.in_h, s.in_w), (s.out_c, s.out_h, s.out_w) = layer.in_shape, layer.out_shape
