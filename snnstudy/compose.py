@@ -9,6 +9,8 @@ worker process or a later job sees exactly what the command saw.
 from __future__ import annotations
 
 import contextlib
+import hashlib
+import json
 from collections.abc import Mapping, Sequence
 
 from snnstudy import CONF_DIR
@@ -58,3 +60,21 @@ def command_overrides(pinned: Mapping[str, object], drop: Sequence[str] = ()) ->
     skip = set(pinned) | set(drop)
     kept = [o for o in task if o.split("=", 1)[0].lstrip("+~") not in skip]
     return kept + [f"++{k}={quote(v)}" for k, v in pinned.items()]
+
+
+def fingerprint(cfg, exclude: Sequence[str] = ()) -> str:
+    """A short hash of what a config computes: every key but ``exclude`` (top-level or
+    ``group.key``), interpolations resolved. Excluded keys are dropped before resolving, so a
+    tracking URI that only resolves under @hydra.main does not get in the way."""
+    from omegaconf import OmegaConf
+
+    raw = OmegaConf.to_container(cfg, resolve=False)
+    for key in exclude:
+        node, *rest = key.split(".")
+        if rest:
+            raw.get(node, {}).pop(rest[0], None)
+        else:
+            raw.pop(node, None)
+    resolved = OmegaConf.to_container(OmegaConf.create(raw), resolve=True)
+    text = json.dumps(resolved, sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]

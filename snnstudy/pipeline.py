@@ -8,7 +8,6 @@ seeds only trains the new ones. Another config under the same name starts a new 
 
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
 import math
@@ -19,6 +18,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from snnstudy import tracking
 from snnstudy.compose import command_overrides, compose
+from snnstudy.compose import fingerprint as compose_fingerprint
 
 log = logging.getLogger(__name__)
 
@@ -32,16 +32,7 @@ _NOT_FINGERPRINTED = ("tracking", "cache_dir", "pipeline.seeds", "train.device",
 
 
 def fingerprint(cfg: DictConfig) -> str:
-    raw = OmegaConf.to_container(cfg, resolve=False)
-    for key in _NOT_FINGERPRINTED:  # dropped before resolving: tracking needs @hydra.main's cwd
-        node, *rest = key.split(".")
-        if rest:
-            raw.get(node, {}).pop(rest[0], None)
-        else:
-            raw.pop(node, None)
-    resolved = OmegaConf.to_container(OmegaConf.create(raw), resolve=True)
-    text = json.dumps(resolved, sort_keys=True, default=str)
-    return hashlib.sha256(text.encode()).hexdigest()[:16]
+    return compose_fingerprint(cfg, _NOT_FINGERPRINTED)
 
 
 def _check(p: Mapping) -> list[str]:

@@ -228,7 +228,7 @@ def study_report(rec: Records, parent, out: Path, command: str, storage: str | N
     import optuna
     from optuna.trial import TrialState
 
-    from snnstudy.study import STUDY_TAG, TRIAL_TAG
+    from snnstudy.study import DUPLICATE_ATTR, STUDY_TAG, TRIAL_TAG
 
     name = parent.data.tags[STUDY_TAG]
     url = _storage_url(parent, storage)
@@ -245,6 +245,10 @@ def study_report(rec: Records, parent, out: Path, command: str, storage: str | N
     figs = {fname: _save(fig, out / fname) for fname, fig in plots.optuna_figures(study, metrics).items()}
     complete = [t for t in trials if t.state == TrialState.COMPLETE]
     best = (study.best_trials if n_obj > 1 else [study.best_trial]) if complete else []
+    # a trial that reused an earlier trial's result has no run of its own: name the earlier one
+    best = [trials[t.user_attrs[DUPLICATE_ATTR]] if t.user_attrs.get(DUPLICATE_ATTR) is not None else t
+            for t in best]
+    best = list({t.number: t for t in best}.values())
     counts = {s.name.lower(): sum(t.state == s for t in trials) for s in TrialState}
     wall = [t for t in trials if t.datetime_start and t.datetime_complete]
     span = (max(t.datetime_complete for t in wall) - min(t.datetime_start for t in wall)) if wall else None
@@ -299,7 +303,10 @@ def study_report(rec: Records, parent, out: Path, command: str, storage: str | N
             step = max(t.intermediate_values)
             vals[0] = f"({t.intermediate_values[step]:.4g} @ epoch {step})"
         params = ", ".join(f"{k}={v}" for k, v in t.params.items())
-        lines.append(f"| {t.number} | {t.state.name.lower()} | " + " | ".join(vals) + f" | {params} |")
+        state = t.state.name.lower()
+        if t.user_attrs.get(DUPLICATE_ATTR) is not None:
+            state += f" (= trial {t.user_attrs[DUPLICATE_ATTR]}, not re-run)"
+        lines.append(f"| {t.number} | {state} | " + " | ".join(vals) + f" | {params} |")
     path = out / "REPORT.md"
     path.write_text("\n".join(lines) + "\n")
     return path

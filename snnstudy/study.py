@@ -28,7 +28,7 @@ import optuna
 from optuna.trial import TrialState
 
 from snnstudy import tracking
-from snnstudy.compose import command_overrides, compose
+from snnstudy.compose import command_overrides, compose, fingerprint
 
 log = logging.getLogger(__name__)
 
@@ -42,6 +42,12 @@ HEARTBEAT_S = 10
 GRACE_S = 30
 STUDY_TAG = "snnstudy.study"
 TRIAL_TAG = "snnstudy.trial"
+#: Trial user attributes: the fingerprint of the trial's config, and the earlier trial whose
+#: result a trial with the same config reuses (a seeded run gives the same numbers again).
+FINGERPRINT_ATTR = "config_fingerprint"
+DUPLICATE_ATTR = "duplicate_of"
+#: Keys that do not change what a trial computes: where it is recorded, the study's own settings.
+_NOT_FINGERPRINTED = ("tracking", "cache_dir", "sweep")
 
 
 class Pruned(optuna.TrialPruned, tracking.StoppedEarly):
@@ -328,6 +334,15 @@ def _run_trial(spec: WorkerSpec, space: dict[str, Param], study: optuna.Study, t
     cfg = compose([*spec.base_overrides, *sampled])
     primary = spec.objectives[0][0]
     prune = len(spec.objectives) == 1
+    fp = fingerprint(cfg, _NOT_FINGERPRINTED)
+    trial.set_user_attr(FINGERPRINT_ATTR, fp)
+    twin = _finished_twin(study, trial.number, fp)
+    if twin is not None:  # samplers repeat points of small discrete spaces: do not train again
+        trial.set_user_attr(DUPLICATE_ATTR, twin.number)
+        if twin.state == TrialState.PRUNED:
+            raise Pruned(f"same config as trial {twin.number}, which was pruned")
+        log.info("trial %d: same config as trial %d, its result reused (no training)", trial.number, twin.number)
+        return list(twin.values)
 
     def on_epoch(epoch, metrics):
         if prune and primary in metrics:
@@ -349,6 +364,14 @@ def _run_trial(spec: WorkerSpec, space: dict[str, Param], study: optuna.Study, t
             raise KeyError(f"sweep.objectives: the run has no metric {metric!r}")
         values.append(float(value))
     return values
+
+
+def _finished_twin(study: optuna.Study, number: int, fp: str):
+    """An earlier finished trial (complete first, else pruned) of the same config, or None."""
+    twins = [t for t in study.get_trials(deepcopy=False, states=(TrialState.COMPLETE, TrialState.PRUNED))
+             if t.number != number and t.user_attrs.get(FINGERPRINT_ATTR) == fp]
+    twins.sort(key=lambda t: (t.state != TrialState.COMPLETE, t.number))
+    return twins[0] if twins else None
 
 
 def worker_loop(spec: WorkerSpec) -> int:
@@ -505,6 +528,8 @@ def report(study: optuna.Study, parent: str, tracking_cfg: Mapping, objs) -> Non
     for t in trials:
         vals = "" if t.values is None else " ".join(f"{v:.4f}" for v in t.values)
         params = " ".join(f"{k}={v}" for k, v in t.params.items())
+        twin = t.user_attrs.get(DUPLICATE_ATTR)
+        params += "" if twin is None else f"  (= trial {twin}, not re-run)"
         rows.append(f"{t.number:>5} {t.state.name:<8} {vals:<18} {params}")
     metrics = ", ".join(m for m, _ in objs)
     print(f"\nstudy {study.study_name}: {len(trials)} trials ({metrics})")

@@ -99,10 +99,11 @@ def test_two_workers_then_resume(tmp_path):
     runs = c.search_runs([exp.experiment_id])
     parents = [r for r in runs if r.data.tags.get("snnstudy.kind") == "study"]
     children = [r for r in runs if r.data.tags.get("snnstudy.kind") == "trial"]
-    assert len(parents) == 1 and len(children) == 3
+    trained = [t.number for t in trials if st.DUPLICATE_ATTR not in t.user_attrs]  # the others reuse a result
+    assert len(parents) == 1 and len(children) == len(trained) >= 1
     parent = parents[0].info.run_id
     assert {r.data.tags["mlflow.parentRunId"] for r in children} == {parent}
-    assert sorted(int(r.data.tags["snnstudy.trial"]) for r in children) == [0, 1, 2]
+    assert sorted(int(r.data.tags["snnstudy.trial"]) for r in children) == trained
     assert {r.data.tags["snnstudy.state"] for r in children} <= {"complete", "pruned"}
     assert all(r.data.tags["snnstudy.study"] == "event_encoding" for r in children)
     assert "trials.csv" in {a.path for a in c.list_artifacts(parent)}
@@ -121,7 +122,31 @@ def test_two_workers_then_resume(tmp_path):
     assert "# Study `event_encoding`" in text and "trials: 4" in text and "## Best trial" in text
     assert text.count("\n| ") >= 5 and "optimization_history.png" in text  # one row per trial
     assert (path.parent / "optimization_history.png").exists() and (path.parent / "confusion_best.png").exists()
-    assert len([r for r in runs if r.data.tags.get("snnstudy.kind") == "trial"]) == 4
+    trained = [t for t in trials if st.DUPLICATE_ATTR not in t.user_attrs]
+    assert len([r for r in runs if r.data.tags.get("snnstudy.kind") == "trial"]) == len(trained)
+
+
+def test_a_repeated_config_reuses_the_earlier_result(tmp_path):
+    """A search space of one point: the first trial trains, the others reuse its result (same
+    config and seed give the same numbers) instead of training again."""
+    res = _run(_study_cmd(tmp_path, "sweep.n_trials=3", space="{encoding.dt_ms: 'choice(10)'}"), tmp_path)
+    trials = _trials(tmp_path)
+    assert [t.state for t in trials] == [TrialState.COMPLETE] * 3
+    assert st.DUPLICATE_ATTR not in trials[0].user_attrs
+    assert [t.user_attrs[st.DUPLICATE_ATTR] for t in trials[1:]] == [0, 0]
+    assert trials[1].values == trials[2].values == trials[0].values
+    assert len({t.user_attrs[st.FINGERPRINT_ATTR] for t in trials}) == 1
+    assert "(= trial 0, not re-run)" in res.stdout
+    c = MlflowClient(f"sqlite:///{tmp_path}/mlflow.db")
+    runs = c.search_runs([c.get_experiment_by_name("study-event_encoding").experiment_id],
+                         "tags.`snnstudy.kind` = 'trial'")
+    assert [r.data.tags["snnstudy.trial"] for r in runs] == ["0"]
+    # another config (here: more epochs) is another fingerprint: it trains
+    _run(_study_cmd(tmp_path, "sweep.n_trials=4", "train.epochs=3", space="{encoding.dt_ms: 'choice(10)'}"),
+         tmp_path)
+    last = _trials(tmp_path)[3]
+    assert st.DUPLICATE_ATTR not in last.user_attrs and last.user_attrs[st.FINGERPRINT_ATTR] != \
+        trials[0].user_attrs[st.FINGERPRINT_ATTR]
 
 
 def test_a_failing_trial_is_recorded_and_the_study_goes_on(tmp_path):
