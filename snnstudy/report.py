@@ -270,7 +270,7 @@ def study_report(rec: Records, parent, out: Path, command: str, storage: str | N
         lines += ["No trial completed.", ""]
     for t in best:
         vals = ", ".join(f"{m} = {v:.4g}" for m, v in zip(metrics, t.values, strict=True))
-        lines += [f"- trial {t.number}: {vals}; " + ", ".join(f"`{k}={v}`" for k, v in t.params.items())]
+        lines += [f"- trial {t.number}: {vals}; " + ", ".join(f"`{k}={_param(v)}`" for k, v in t.params.items())]
     lines.append("")
     captions = {
         "optimization_history.png": f"Optimisation history: {metrics[0]} of each trial and the best so far.",
@@ -302,7 +302,7 @@ def study_report(rec: Records, parent, out: Path, command: str, storage: str | N
         if t.state == TrialState.PRUNED and t.intermediate_values:
             step = max(t.intermediate_values)
             vals[0] = f"({t.intermediate_values[step]:.4g} @ epoch {step})"
-        params = ", ".join(f"{k}={v}" for k, v in t.params.items())
+        params = ", ".join(f"{k}={_param(v)}" for k, v in t.params.items())
         state = t.state.name.lower()
         if t.user_attrs.get(DUPLICATE_ATTR) is not None:
             state += f" (= trial {t.user_attrs[DUPLICATE_ATTR]}, not re-run)"
@@ -315,6 +315,11 @@ def study_report(rec: Records, parent, out: Path, command: str, storage: str | N
 # --------------------------------------------------------------------------------------------
 # The command
 # --------------------------------------------------------------------------------------------
+
+
+def _param(v) -> str:
+    """A sampled value as people read it: floats to 4 significant digits."""
+    return f"{v:.4g}" if isinstance(v, float) else str(v)
 
 
 def write_report(name: str, tracking_uri: str, out_root: Path, storage: str | None = None,
