@@ -228,7 +228,7 @@ def study_report(rec: Records, parent, out: Path, command: str, storage: str | N
     import optuna
     from optuna.trial import TrialState
 
-    from snnstudy.study import DUPLICATE_ATTR, STUDY_TAG, TRIAL_TAG
+    from snnstudy.study import DUPLICATE_ATTR, STUDY_TAG, TRIAL_TAG, duplicate_note
 
     name = parent.data.tags[STUDY_TAG]
     url = _storage_url(parent, storage)
@@ -303,9 +303,7 @@ def study_report(rec: Records, parent, out: Path, command: str, storage: str | N
             step = max(t.intermediate_values)
             vals[0] = f"({t.intermediate_values[step]:.4g} @ epoch {step})"
         params = ", ".join(f"{k}={_param(v)}" for k, v in t.params.items())
-        state = t.state.name.lower()
-        if t.user_attrs.get(DUPLICATE_ATTR) is not None:
-            state += f" (= trial {t.user_attrs[DUPLICATE_ATTR]}, not re-run)"
+        state = t.state.name.lower() + duplicate_note(t)
         lines.append(f"| {t.number} | {state} | " + " | ".join(vals) + f" | {params} |")
     path = out / "REPORT.md"
     path.write_text("\n".join(lines) + "\n")

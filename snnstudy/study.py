@@ -366,6 +366,12 @@ def _run_trial(spec: WorkerSpec, space: dict[str, Param], study: optuna.Study, t
     return values
 
 
+def duplicate_note(trial) -> str:
+    """" (= trial N, not re-run)" for a trial that reused an earlier result, else ""."""
+    twin = trial.user_attrs.get(DUPLICATE_ATTR)
+    return "" if twin is None else f" (= trial {twin}, not re-run)"
+
+
 def _finished_twin(study: optuna.Study, number: int, fp: str):
     """An earlier finished trial (complete first, else pruned) of the same config, or None."""
     twins = [t for t in study.get_trials(deepcopy=False, states=(TrialState.COMPLETE, TrialState.PRUNED))
@@ -528,8 +534,7 @@ def report(study: optuna.Study, parent: str, tracking_cfg: Mapping, objs) -> Non
     for t in trials:
         vals = "" if t.values is None else " ".join(f"{v:.4f}" for v in t.values)
         params = " ".join(f"{k}={v}" for k, v in t.params.items())
-        twin = t.user_attrs.get(DUPLICATE_ATTR)
-        params += "" if twin is None else f"  (= trial {twin}, not re-run)"
+        params += duplicate_note(t)
         rows.append(f"{t.number:>5} {t.state.name:<8} {vals:<18} {params}")
     metrics = ", ".join(m for m, _ in objs)
     print(f"\nstudy {study.study_name}: {len(trials)} trials ({metrics})")

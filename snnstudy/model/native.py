@@ -462,7 +462,7 @@ static inline void add_i16_16(int16_t* restrict a, const int16_t* restrict w, in
 
 /* acc: int32_t*, or int16_t* when L->acc16 (then the inputs are spikes: cnt is NULL) */
 SNN_CLONES static void scatter_generic(const layer_t* L, void* restrict acc_, const int32_t* idx, const uint8_t* cnt, int64_t ne) {
-    const int64_t oc = L->out_c, k = L->k, pad = L->pad, oh = L->out_h, ow = L->out_w;
+    const int64_t oc = L->out_c, k = L->k, ow = L->out_w;
     const int32_t* map = L->map;
     int32_t* restrict acc = (int32_t*)acc_;
     int16_t* restrict a16 = (int16_t*)acc_;
@@ -495,7 +495,6 @@ SNN_CLONES static void scatter_generic(const layer_t* L, void* restrict acc_, co
             else add_i8(acc + at - r * astep, (const int8_t*)L->w + wo + r * wstep, len, c);
         }
     }
-    (void)pad; (void)oh;
 }
 
 /* rstz(x * keep) = sign(x) (|x| keep >> 12) in int32 without a 64-bit product: with

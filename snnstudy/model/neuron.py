@@ -506,8 +506,9 @@ class FusedNeuron(torch.autograd.Function):
             st = time_last_empty(ut)
         # a consumed u (the caller's own temporary, saved by no one) holds its voltage in place:
         # the kernel reads each u[t] just before writing v[t] there (one large buffer fewer)
-        owns = ut.storage_offset() == 0 and ut.untyped_storage().nbytes() == ut.numel() * ut.element_size()
-        vt = ut if consume and owns else time_last_empty(ut)
+        owns = consume and ut.storage_offset() == 0 and \
+            ut.untyped_storage().nbytes() == ut.numel() * ut.element_size()
+        vt = ut if owns else time_last_empty(ut)
         off = None if offset is None else offset.to(ut.dtype).contiguous()
         mk = None
         if mask is not None:  # in the neurons' memory order
