@@ -11,7 +11,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from torch.utils.data import DataLoader
 
-from snnstudy import arms, plots, tracking
+from snnstudy import arms, plots, records, tracking
 from snnstudy.data import load_dataset
 from snnstudy.train import evaluate, fit, measure_latency, pick_device, seed_everything
 
@@ -107,7 +107,7 @@ def run(cfg: DictConfig, output_dir: str | Path | None = None, progress: bool = 
                                      f"(or set arm.init.source=scratch)")
                 path, source = tracking.resolve_checkpoint(init[m], m, where)
                 ckpts[m] = arms.load_checkpoint(path)
-                init_tags[f"snnstudy.init.{m}"] = source
+                init_tags[records.INIT_TAG_PREFIX + m] = source
             arms.init_fusion(model, ckpts["event"], ckpts["depth"], split.classes)
         model.freeze_extractors(bool(cfg.arm.freeze_extractors))
     model.to(device)
@@ -119,8 +119,8 @@ def run(cfg: DictConfig, output_dir: str | Path | None = None, progress: bool = 
 
     resolved = OmegaConf.to_container(cfg, resolve=True)
     (out / "config.yaml").write_text(tracking.redact(OmegaConf.to_yaml(resolved)))
-    tags = {tracking.ARM_TAG: arm, tracking.KIND_TAG: "run", "snnstudy.data": _data_label(data_cfg),
-            "snnstudy.classes": str(n_classes), **tracking.provenance(), **init_tags, **(extra_tags or {})}
+    tags = {records.ARM_TAG: arm, records.KIND_TAG: "run", records.DATA_TAG: _data_label(data_cfg),
+            records.CLASSES_TAG: str(n_classes), **tracking.provenance(), **init_tags, **(extra_tags or {})}
     with tracking.Run(cfg.tracking, tags, tracking.flatten(resolved),
                       run_name=run_name or cfg.tracking.run_name or arm, parent_run_id=parent_run_id) as rec:
         if on_start is not None:
@@ -129,7 +129,7 @@ def run(cfg: DictConfig, output_dir: str | Path | None = None, progress: bool = 
         rec.log_text("\n".join(split.classes), "classes.txt")
         if split.skipped:
             rec.log_text("\n".join(split.skipped), "skipped_files.txt")
-            rec.set_tags({"snnstudy.skipped_files": str(len(split.skipped))})
+            rec.set_tags({records.SKIPPED_TAG: str(len(split.skipped))})
 
         def epoch_done(epoch, metrics):
             rec.log_metrics(metrics, step=epoch)

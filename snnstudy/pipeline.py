@@ -19,12 +19,10 @@ from omegaconf import DictConfig, OmegaConf
 from snnstudy import tracking
 from snnstudy.compose import command_overrides, compose
 from snnstudy.compose import fingerprint as compose_fingerprint
+from snnstudy.records import ARM_TAG, ERROR_TAG, FINGERPRINT_TAG, KIND_TAG, PIPELINE_TAG, SEED_TAG
 
 log = logging.getLogger(__name__)
 
-PIPELINE_TAG = "snnstudy.pipeline"
-SEED_TAG = "snnstudy.seed"
-FINGERPRINT_TAG = "snnstudy.fingerprint"
 ARMS = ("event", "depth", "fusion")
 #: Keys that do not change what a pipeline computes (where it is recorded, how many seeds).
 _NOT_FINGERPRINTED = ("tracking", "cache_dir", "pipeline.seeds", "train.device", "train.num_threads", "arm",
@@ -53,7 +51,7 @@ def _check(p: Mapping) -> list[str]:
 
 def find_parent(c, experiment_id: str, name: str, fp: str | None = None):
     """The newest pipeline parent run of this name (and fingerprint), or None."""
-    flt = f"tags.`{tracking.KIND_TAG}` = 'pipeline' and tags.`{PIPELINE_TAG}` = '{name}'"
+    flt = f"tags.`{KIND_TAG}` = 'pipeline' and tags.`{PIPELINE_TAG}` = '{name}'"
     if fp:
         flt += f" and tags.`{FINGERPRINT_TAG}` = '{fp}'"
     runs = c.search_runs([experiment_id], flt, order_by=["attributes.start_time DESC"], max_results=1)
@@ -65,7 +63,7 @@ def arm_runs(c, experiment_id: str, parent_id: str) -> dict[tuple[int, str], obj
     flt = f"tags.`mlflow.parentRunId` = '{parent_id}' and attributes.status = 'FINISHED'"
     done = {}
     for r in c.search_runs([experiment_id], flt, order_by=["attributes.start_time ASC"], max_results=5000):
-        done[(int(r.data.tags[SEED_TAG]), r.data.tags[tracking.ARM_TAG])] = r
+        done[(int(r.data.tags[SEED_TAG]), r.data.tags[ARM_TAG])] = r
     return done
 
 
@@ -86,7 +84,7 @@ def run_pipeline(cfg: DictConfig) -> dict:
     exp = tracking.experiment_id(c, tr["experiment"], tr.get("artifact_root"))
     parent = find_parent(c, exp, name, fp)
     if parent is None:
-        tags = {tracking.KIND_TAG: "pipeline", PIPELINE_TAG: name, FINGERPRINT_TAG: fp, **tracking.provenance()}
+        tags = {KIND_TAG: "pipeline", PIPELINE_TAG: name, FINGERPRINT_TAG: fp, **tracking.provenance()}
         parent_id = c.create_run(exp, run_name=name, tags=tags).info.run_id
         tracking.log_params(c, parent_id, tracking.flatten(OmegaConf.to_container(cfg, resolve=True)))
         log.info("pipeline %s: new parent run %s", name, parent_id)
@@ -118,7 +116,7 @@ def run_pipeline(cfg: DictConfig) -> dict:
                 run(compose(overrides), output_dir=out_root / f"seed{seed}-{arm}", parent_run_id=parent_id,
                     extra_tags={PIPELINE_TAG: name, SEED_TAG: str(seed)}, run_name=f"{name}-{arm}-seed{seed}")
     except BaseException as exc:
-        c.set_tag(parent_id, "snnstudy.error", tracking.redact(f"{type(exc).__name__}: {exc}")[:5000])
+        c.set_tag(parent_id, ERROR_TAG, tracking.redact(f"{type(exc).__name__}: {exc}")[:5000])
         c.set_terminated(parent_id, "KILLED" if isinstance(exc, KeyboardInterrupt) else "FAILED")
         raise
     summary = summarise(c, exp, parent_id, arms, seeds)

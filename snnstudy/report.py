@@ -19,6 +19,21 @@ from pathlib import Path
 import numpy as np
 
 from snnstudy import plots, tracking
+from snnstudy.records import (
+    ARM_TAG,
+    CLASSES_TAG,
+    COMMAND_TAG,
+    COMMIT_TAG,
+    DATA_TAG,
+    DUPLICATE_ATTR,
+    KIND_TAG,
+    MACHINE_TAG,
+    PIPELINE_TAG,
+    SEED_TAG,
+    STUDY_TAG,
+    TRIAL_TAG,
+    duplicate_note,
+)
 
 log = logging.getLogger(__name__)
 os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")  # one bar per figure is noise
@@ -103,9 +118,9 @@ def _provenance(runs) -> list[str]:
         return sorted({r.data.tags.get(tag, "unknown") for r in runs})
 
     return [
-        f"- data: {', '.join(values('snnstudy.data'))}",
-        f"- machine: {'; '.join(values('snnstudy.machine'))}",
-        f"- commit: {', '.join(values('snnstudy.commit'))}",
+        f"- data: {', '.join(values(DATA_TAG))}",
+        f"- machine: {'; '.join(values(MACHINE_TAG))}",
+        f"- commit: {', '.join(values(COMMIT_TAG))}",
     ]
 
 
@@ -130,19 +145,17 @@ def _sample_ms(run) -> float:
 
 
 def pipeline_report(rec: Records, parent, out: Path, command: str) -> Path:
-    from snnstudy.pipeline import PIPELINE_TAG, SEED_TAG
-
     name = parent.data.tags[PIPELINE_TAG]
     children = rec.find(f"tags.`mlflow.parentRunId` = '{parent.info.run_id}' and attributes.status = 'FINISHED'",
                         order="ASC")
     runs: dict[str, dict[str, object]] = {a: {} for a in ARMS}
     for r in children:  # the newest finished run per (arm, seed)
-        runs.setdefault(r.data.tags["snnstudy.arm"], {})[r.data.tags.get(SEED_TAG, "0")] = r
+        runs.setdefault(r.data.tags[ARM_TAG], {})[r.data.tags.get(SEED_TAG, "0")] = r
     runs = {a: list(rs.values()) for a, rs in runs.items() if rs}
     if not runs:
         raise SystemExit(f"pipeline {name!r} (run {parent.info.run_id}) has no finished arm runs yet")
     all_runs = [r for rs in runs.values() for r in rs]
-    n_classes = int(all_runs[0].data.tags.get("snnstudy.classes") or 0) or len(
+    n_classes = int(all_runs[0].data.tags.get(CLASSES_TAG) or 0) or len(
         (rec.text(all_runs[0].info.run_id, "classes.txt") or "x").split())
     vocab = all_runs[0].data.params.get("data.vocabulary", "")
     data_name = all_runs[0].data.params.get("data.name", "")
@@ -163,7 +176,7 @@ def pipeline_report(rec: Records, parent, out: Path, command: str) -> Path:
     lines = [f"# Pipeline `{name}`", "",
              f"Written {dt.datetime.now(dt.UTC):%Y-%m-%d %H:%M} UTC by `{command}` from the MLflow "
              f"records at `{tracking.redact(rec.uri)}` (pipeline run `{parent.info.run_id}`).", "",
-             "Produced by:", "", "```bash", parent.data.tags.get("snnstudy.command", "(command not recorded)"), "```",
+             "Produced by:", "", "```bash", parent.data.tags.get(COMMAND_TAG, "(command not recorded)"), "```",
              "", *_provenance(all_runs), f"- seeds: {sorted({r.data.tags.get(SEED_TAG, '0') for r in all_runs})}",
              f"- classes: {n_classes} ({data_name}{', ' + vocab if vocab else ''})", "",
              "## Accuracy beside the paper's", "",
@@ -187,7 +200,7 @@ def pipeline_report(rec: Records, parent, out: Path, command: str) -> Path:
               "## Accuracy per epoch (Fig. 5)", "", f"![accuracy per epoch]({f_curves})", "",
               "*Train (left) and test (right) accuracy after each epoch, per arm: the line is the mean over "
               "seeds, the band ± one std (no band with one seed); dashed: chance.*", "",
-              "## Best run (Fig. 6a)", "", *_best_run_figures(rec, best, out, f"{best.data.tags['snnstudy.arm']} arm"),
+              "## Best run (Fig. 6a)", "", *_best_run_figures(rec, best, out, f"{best.data.tags[ARM_TAG]} arm"),
               "## Execution time (Fig. 6b)", "", f"![execution time per sample]({f_lat})", "",
               f"*Wall time to run one {sample_ms:.0f} ms test sample at batch 1 on the training machine, per arm "
               f"(every timed sample of every run); red: real time. The paper's Jetson needed 2.02 s per "
@@ -228,8 +241,6 @@ def study_report(rec: Records, parent, out: Path, command: str, storage: str | N
     import optuna
     from optuna.trial import TrialState
 
-    from snnstudy.study import DUPLICATE_ATTR, STUDY_TAG, TRIAL_TAG, duplicate_note
-
     name = parent.data.tags[STUDY_TAG]
     url = _storage_url(parent, storage)
     study = optuna.load_study(study_name=name, storage=url)
@@ -239,7 +250,7 @@ def study_report(rec: Records, parent, out: Path, command: str, storage: str | N
         if parent.data.params.get("sweep.objectives", "").startswith("[") else None
     metrics = [o["metric"] for o in names] if names else [f"objective {i}" for i in range(n_obj)]
     children = {r.data.tags.get(TRIAL_TAG): r for r in rec.find(f"tags.`{STUDY_TAG}` = '{name}' and "
-                                                                   f"tags.`{tracking.KIND_TAG}` = 'trial'",
+                                                                   f"tags.`{KIND_TAG}` = 'trial'",
                                                                    order="ASC")}
     out.mkdir(parents=True, exist_ok=True)
     figs = {fname: _save(fig, out / fname) for fname, fig in plots.optuna_figures(study, metrics).items()}
@@ -258,8 +269,8 @@ def study_report(rec: Records, parent, out: Path, command: str, storage: str | N
              f"Written {dt.datetime.now(dt.UTC):%Y-%m-%d %H:%M} UTC by `{command}` from the Optuna study "
              f"in `{tracking.redact(url)}` and the MLflow records at `{tracking.redact(rec.uri)}` "
              f"(parent run `{parent.info.run_id}`).", "", "Produced by:", "", "```bash",
-             parent.data.tags.get("snnstudy.command", "(command not recorded)"), "```", "", *_provenance(runs or [parent]),
-             f"- arm: {parent.data.tags.get(tracking.ARM_TAG, '-')}; objective(s): "
+             parent.data.tags.get(COMMAND_TAG, "(command not recorded)"), "```", "", *_provenance(runs or [parent]),
+             f"- arm: {parent.data.tags.get(ARM_TAG, '-')}; objective(s): "
              + ", ".join(f"{m} ({d.name.lower()})" for m, d in zip(metrics, study.directions, strict=True)),
              f"- sampler {parent.data.params.get('sweep.sampler', '-')}, pruner {parent.data.params.get('sweep.pruner', '-')}, "
              f"epochs per trial {runs[0].data.params.get('train.epochs', '-') if runs else '-'}",
@@ -282,8 +293,8 @@ def study_report(rec: Records, parent, out: Path, command: str, storage: str | N
             lines += [f"![{fname[:-4]}]({fname})", "", f"*{captions[fname]}*", ""]
     if best and str(best[0].number) in children:
         run = children[str(best[0].number)]
-        n_classes = int(run.data.tags.get("snnstudy.classes") or 2)
-        curves = {f"{run.data.tags['snnstudy.arm']}/{s}": [rec.curve(run.info.run_id, f"{s}/accuracy")]
+        n_classes = int(run.data.tags.get(CLASSES_TAG) or 2)
+        curves = {f"{run.data.tags[ARM_TAG]}/{s}": [rec.curve(run.info.run_id, f"{s}/accuracy")]
                   for s in ("train", "test")}
         f = _save(plots.curves_figure(curves, n_classes, f"best trial {best[0].number}"), out / "best_accuracy.png")
         lines += ["## Best trial in detail", "", f"![best trial accuracy per epoch]({f})", "",
@@ -291,7 +302,7 @@ def study_report(rec: Records, parent, out: Path, command: str, storage: str | N
                   *_best_run_figures(rec, run, out, f"trial {best[0].number}")]
         t = rec.latencies(run.info.run_id)
         if t:
-            f = _save(plots.latency_figure({run.data.tags["snnstudy.arm"]: t}, _sample_ms(run)),
+            f = _save(plots.latency_figure({run.data.tags[ARM_TAG]: t}, _sample_ms(run)),
                       out / "best_execution_time.png")
             lines += [f"![execution time]({f})", "", f"*Execution time per {_sample_ms(run):.0f} ms test sample "
                       f"of trial {best[0].number} at batch 1; red: real time.*", ""]
@@ -322,12 +333,10 @@ def _param(v) -> str:
 
 def write_report(name: str, tracking_uri: str, out_root: Path, storage: str | None = None,
                  command: str | None = None) -> Path:
-    from snnstudy.pipeline import PIPELINE_TAG
-    from snnstudy.study import STUDY_TAG
 
     rec = Records(tracking_uri)
     command = command or f"python -m snnstudy.report {name}"
-    kind = tracking.KIND_TAG
+    kind = KIND_TAG
     pipes = rec.find(f"tags.`{kind}` = 'pipeline' and tags.`{PIPELINE_TAG}` = '{name}'")
     studies = rec.find(f"tags.`{kind}` = 'study' and tags.`{STUDY_TAG}` = '{name}'")
     if not pipes and not studies:

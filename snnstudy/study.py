@@ -29,6 +29,22 @@ from optuna.trial import TrialState
 
 from snnstudy import tracking
 from snnstudy.compose import command_overrides, compose, fingerprint
+from snnstudy.records import (
+    ARM_TAG,
+    DUPLICATE_ATTR,
+    ERROR_ATTR,
+    ERROR_TAG,
+    FINGERPRINT_ATTR,
+    KIND_TAG,
+    PARENT_RUN_ATTR,
+    RUN_ID_ATTR,
+    STATE_TAG,
+    STUDY_TAG,
+    TRIAL_TAG,
+    TRIALS_CSV,
+    WORKER_ATTR,
+    duplicate_note,
+)
 
 log = logging.getLogger(__name__)
 
@@ -40,12 +56,6 @@ warnings.filterwarnings("ignore", message="Heartbeat of storage is supposed to b
 
 HEARTBEAT_S = 10
 GRACE_S = 30
-STUDY_TAG = "snnstudy.study"
-TRIAL_TAG = "snnstudy.trial"
-#: Trial user attributes: the fingerprint of the trial's config, and the earlier trial whose
-#: result a trial with the same config reuses (a seeded run gives the same numbers again).
-FINGERPRINT_ATTR = "config_fingerprint"
-DUPLICATE_ATTR = "duplicate_of"
 #: Keys that do not change what a trial computes: where it is recorded, the study's own settings.
 _NOT_FINGERPRINTED = ("tracking", "cache_dir", "sweep")
 
@@ -242,7 +252,7 @@ def counted(study: optuna.Study) -> tuple[int, int]:
             n += 1
         elif t.state in (TrialState.COMPLETE, TrialState.PRUNED):
             n += 1
-        elif t.state == TrialState.FAIL and "error" in t.user_attrs:
+        elif t.state == TrialState.FAIL and ERROR_ATTR in t.user_attrs:
             n += 1
     return n, running
 
@@ -316,14 +326,14 @@ def _close_orphans(study: optuna.Study, tracking_cfg: Mapping) -> None:
     """Mark the MLflow runs of trials whose worker died (failed by heartbeat) as KILLED."""
     c = None
     for t in study.get_trials(deepcopy=False, states=(TrialState.FAIL,)):
-        run_id = t.user_attrs.get("mlflow_run_id")
-        if not run_id or "error" in t.user_attrs:
+        run_id = t.user_attrs.get(RUN_ID_ATTR)
+        if not run_id or ERROR_ATTR in t.user_attrs:
             continue
         c = c or tracking.client(tracking_cfg["uri"])
         with contextlib.suppress(Exception):
             if c.get_run(run_id).info.status == "RUNNING":
-                c.set_tag(run_id, tracking.STATE_TAG, "failed")
-                c.set_tag(run_id, "snnstudy.error", "worker died (no heartbeat); the trial is re-run")
+                c.set_tag(run_id, STATE_TAG, "failed")
+                c.set_tag(run_id, ERROR_TAG, "worker died (no heartbeat); the trial is re-run")
                 c.set_terminated(run_id, "KILLED")
 
 
@@ -351,10 +361,10 @@ def _run_trial(spec: WorkerSpec, space: dict[str, Param], study: optuna.Study, t
                 raise Pruned(f"pruned at epoch {epoch} ({primary}={metrics[primary]:.4f})")
 
     def on_start(run_id):
-        trial.set_user_attr("mlflow_run_id", run_id)
+        trial.set_user_attr(RUN_ID_ATTR, run_id)
 
     out = Path(spec.output_dir) / f"trial-{trial.number:04d}"
-    tags = {STUDY_TAG: spec.study_name, TRIAL_TAG: str(trial.number), tracking.KIND_TAG: "trial"}
+    tags = {STUDY_TAG: spec.study_name, TRIAL_TAG: str(trial.number), KIND_TAG: "trial"}
     result = run(cfg, output_dir=out, progress=False, on_epoch=on_epoch, parent_run_id=spec.parent_run_id,
                  extra_tags=tags, on_start=on_start, run_name=f"{spec.study_name}-{trial.number}")
     values = []
@@ -364,12 +374,6 @@ def _run_trial(spec: WorkerSpec, space: dict[str, Param], study: optuna.Study, t
             raise KeyError(f"sweep.objectives: the run has no metric {metric!r}")
         values.append(float(value))
     return values
-
-
-def duplicate_note(trial) -> str:
-    """" (= trial N, not re-run)" for a trial that reused an earlier result, else ""."""
-    twin = trial.user_attrs.get(DUPLICATE_ATTR)
-    return "" if twin is None else f" (= trial {twin}, not re-run)"
 
 
 def _finished_twin(study: optuna.Study, number: int, fp: str):
@@ -403,7 +407,7 @@ def worker_loop(spec: WorkerSpec) -> int:
                 continue
             return done
         state, values = TrialState.COMPLETE, None
-        trial.set_user_attr("worker", f"{os.uname().nodename}:{os.getpid()}")
+        trial.set_user_attr(WORKER_ATTR, f"{os.uname().nodename}:{os.getpid()}")
         with _Heartbeat(storage, trial._trial_id, _beats(spec.sweep)[0]):
             try:
                 values = _run_trial(spec, space, study, trial)
@@ -411,7 +415,7 @@ def worker_loop(spec: WorkerSpec) -> int:
                 state = TrialState.PRUNED
             except Exception as exc:  # the study goes on; the error is kept with the trial
                 state = TrialState.FAIL
-                trial.set_user_attr("error", f"{type(exc).__name__}: {exc}"[:4000])
+                trial.set_user_attr(ERROR_ATTR, f"{type(exc).__name__}: {exc}"[:4000])
                 log.warning("trial %d failed: %s: %s", trial.number, type(exc).__name__, exc)
         study.tell(trial, values, state=state)
         log.info("trial %d %s %s", trial.number, state.name.lower(), values or "")
@@ -438,18 +442,18 @@ def _parent_run(study: optuna.Study, cfg, tracking_cfg) -> str:
     from omegaconf import OmegaConf
 
     c = tracking.client(tracking_cfg["uri"])
-    run_id = study.user_attrs.get("mlflow_parent_run_id")
+    run_id = study.user_attrs.get(PARENT_RUN_ATTR)
     if run_id:
         with contextlib.suppress(Exception):
             c.update_run(run_id, status="RUNNING")
             return run_id
     exp = tracking.experiment_id(c, tracking_cfg["experiment"], tracking_cfg.get("artifact_root"))
-    tags = {STUDY_TAG: study.study_name, tracking.ARM_TAG: str(cfg.arm.name), tracking.KIND_TAG: "study",
+    tags = {STUDY_TAG: study.study_name, ARM_TAG: str(cfg.arm.name), KIND_TAG: "study",
             **tracking.provenance()}
     run = c.create_run(exp, run_name=study.study_name, tags=tags)
     sweep = OmegaConf.to_container(cfg.sweep, resolve=True)
     tracking.log_params(c, run.info.run_id, tracking.flatten({"sweep": sweep}))
-    study.set_user_attr("mlflow_parent_run_id", run.info.run_id)
+    study.set_user_attr(PARENT_RUN_ATTR, run.info.run_id)
     return run.info.run_id
 
 
@@ -549,7 +553,7 @@ def report(study: optuna.Study, parent: str, tracking_cfg: Mapping, objs) -> Non
         print(f"best: trial {t.number} values {t.values} params {t.params}")
     c = tracking.client(tracking_cfg["uri"])
     with tempfile.TemporaryDirectory() as tmp:
-        csv = Path(tmp) / "trials.csv"
+        csv = Path(tmp) / TRIALS_CSV
         study.trials_dataframe().to_csv(csv, index=False)
         c.log_artifact(parent, str(csv))
     if len(objs) == 1:

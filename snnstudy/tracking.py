@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import contextlib
 import os
-import re
 import tempfile
 import traceback
 from collections.abc import Mapping
@@ -14,20 +13,24 @@ import mlflow
 from mlflow.entities import Metric, Param, RunStatus, RunTag
 from mlflow.tracking import MlflowClient
 
-ARM_TAG = "snnstudy.arm"
-STATE_TAG = "snnstudy.state"  # complete | pruned | failed
-KIND_TAG = "snnstudy.kind"  # run | trial | study
+from snnstudy.records import (
+    ARM_TAG,
+    COMMAND_TAG,
+    COMMIT_TAG,
+    ERROR_TAG,
+    KIND_TAG,
+    MACHINE_TAG,
+    PARENT_TAG,
+    PRUNED_TAG,
+    STATE_TAG,
+)
+from snnstudy.redact import redact
 
-_URL_PASSWORD = re.compile(r"(?P<head>[a-zA-Z][a-zA-Z0-9+.-]*://[^:/@\s]+):(?P<pw>[^@\s]+)@")
+__all__ = ["ARM_TAG", "KIND_TAG", "STATE_TAG", "redact"]
 
 
 class StoppedEarly(Exception):  # noqa: N818 - a state, not an error
     """Raised to stop a run on purpose (a pruner did): recorded as pruned, not failed."""
-
-
-def redact(text: str) -> str:
-    """Mask the password of any ``scheme://user:password@host`` URL in ``text``."""
-    return _URL_PASSWORD.sub(lambda m: f"{m['head']}:***@", str(text))
 
 
 def provenance() -> dict[str, str]:
@@ -58,10 +61,10 @@ def provenance() -> dict[str, str]:
                 break
     gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else "none"
     return {
-        "snnstudy.commit": commit,
-        "snnstudy.machine": f"{platform.node()}: {os.cpu_count()} x {cpu}, GPU {gpu}, "
+        COMMIT_TAG: commit,
+        MACHINE_TAG: f"{platform.node()}: {os.cpu_count()} x {cpu}, GPU {gpu}, "
                             f"Python {platform.python_version()}, torch {torch.__version__}",
-        "snnstudy.command": redact(" ".join(["python -m snnstudy", *sys.argv[1:]]))[:5000],
+        COMMAND_TAG: redact(" ".join(["python -m snnstudy", *sys.argv[1:]]))[:5000],
     }
 
 
@@ -110,7 +113,7 @@ class Run:
         self.experiment_id = experiment_id(self.client, tracking["experiment"], tracking.get("artifact_root"))
         all_tags = dict(tags)
         if parent_run_id:
-            all_tags["mlflow.parentRunId"] = parent_run_id
+            all_tags[PARENT_TAG] = parent_run_id
         run = self.client.create_run(self.experiment_id, run_name=run_name, tags=all_tags)
         self.run_id = run.info.run_id
         log_params(self.client, self.run_id, params)
@@ -125,12 +128,12 @@ class Run:
             return False
         if isinstance(exc, StoppedEarly):
             self.client.set_tag(self.run_id, STATE_TAG, "pruned")
-            self.client.set_tag(self.run_id, "snnstudy.pruned", redact(str(exc))[:5000])
+            self.client.set_tag(self.run_id, PRUNED_TAG, redact(str(exc))[:5000])
             self.client.set_terminated(self.run_id, "KILLED")
             return False
         text = "".join(traceback.format_exception_only(exc_type, exc)).strip()
         self.client.set_tag(self.run_id, STATE_TAG, "failed")
-        self.client.set_tag(self.run_id, "snnstudy.error", redact(text)[:5000])
+        self.client.set_tag(self.run_id, ERROR_TAG, redact(text)[:5000])
         self.client.set_terminated(self.run_id, "KILLED" if isinstance(exc, KeyboardInterrupt) else "FAILED")
         return False
 

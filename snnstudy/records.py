@@ -1,0 +1,75 @@
+"""Every name a record carries: MLflow tags, metric names and prefixes, artifacts, Optuna attributes.
+
+Jobs, studies, pipelines and reports write and read records through these names only, so a
+report never needs the code that wrote a record, and renaming a record is one edit here.
+"""
+
+from __future__ import annotations
+
+# --- MLflow tags -------------------------------------------------------------------------------
+ARM_TAG = "snnstudy.arm"
+STATE_TAG = "snnstudy.state"  # complete | pruned | failed
+KIND_TAG = "snnstudy.kind"  # run | trial | study | pipeline
+DATA_TAG = "snnstudy.data"
+CLASSES_TAG = "snnstudy.classes"
+SKIPPED_TAG = "snnstudy.skipped_files"
+ERROR_TAG = "snnstudy.error"
+PRUNED_TAG = "snnstudy.pruned"
+INIT_TAG_PREFIX = "snnstudy.init."  # + event | depth: the fusion run's extractor sources
+COMMIT_TAG = "snnstudy.commit"
+MACHINE_TAG = "snnstudy.machine"
+COMMAND_TAG = "snnstudy.command"
+STUDY_TAG = "snnstudy.study"
+TRIAL_TAG = "snnstudy.trial"
+BASELINE_TAG = "snnstudy.baseline"
+CONFIRM_TAG = "snnstudy.confirm"  # a study's confirmation run: the seed it was trained with
+PIPELINE_TAG = "snnstudy.pipeline"
+SEED_TAG = "snnstudy.seed"
+FINGERPRINT_TAG = "snnstudy.fingerprint"
+PARENT_TAG = "mlflow.parentRunId"
+
+# --- Metrics -----------------------------------------------------------------------------------
+TRAIN_LOSS, TRAIN_ACCURACY = "train/loss", "train/accuracy"
+VAL_LOSS, VAL_ACCURACY = "val/loss", "val/accuracy"
+TEST_LOSS, TEST_ACCURACY = "test/loss", "test/accuracy"
+TEST_PREFIX = "test/"  # never read by a study's sampler or pruner
+LATENCY_SAMPLE_MS = "latency/sample_ms"
+LATENCY_P95_MS = "latency/p95_sample_ms"
+LATENCY_REALTIME = "latency/realtime_factor"
+BEST_PREFIX = "best/"
+CONFIRM_PREFIX = "confirm/"  # + val/accuracy_mean, ..._std, test/accuracy_mean, ..._std
+
+# --- Artifacts ---------------------------------------------------------------------------------
+CONFIG_ARTIFACT = "config.yaml"
+CLASSES_ARTIFACT = "classes.txt"
+SKIPPED_ARTIFACT = "skipped_files.txt"
+CHECKPOINT_ARTIFACT = "model.pt"
+NETX_ARTIFACT = "model.net"
+NIR_ARTIFACT = "model.nir"
+CONFUSION_PNG, CONFUSION_CSV = "confusion_matrix.png", "confusion_matrix.csv"
+ACCURACY_PNG = "accuracy.png"
+LATENCY_ARTIFACT = "latency_ms.txt"
+TRIALS_CSV = "trials.csv"
+BEST_CONFIG_ARTIFACT = "best_config.yaml"
+
+# --- Optuna user attributes --------------------------------------------------------------------
+RUN_ID_ATTR = "mlflow_run_id"  # a trial's child run
+PARENT_RUN_ATTR = "mlflow_parent_run_id"  # a study's parent run
+ERROR_ATTR = "error"
+WORKER_ATTR = "worker"
+FINGERPRINT_ATTR = "config_fingerprint"
+DUPLICATE_ATTR = "duplicate_of"  # the earlier trial whose result a repeated config reuses
+BASELINE_ATTR = "baseline"
+SPACE_ATTR = "search_space"  # the study's stored search space, checked on resume
+OBJECTIVES_ATTR = "objectives"
+
+
+def duplicate_note(trial) -> str:
+    """" (= trial N, not re-run)" for a trial that reused an earlier result, else ""."""
+    twin = trial.user_attrs.get(DUPLICATE_ATTR)
+    return "" if twin is None else f" (= trial {twin}, not re-run)"
+
+
+def confirm_metric(split: str, stat: str, metric: str = "accuracy") -> str:
+    """``confirm/val/accuracy_mean`` and its siblings."""
+    return f"{CONFIRM_PREFIX}{split}/{metric}_{stat}"
