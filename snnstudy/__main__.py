@@ -9,6 +9,9 @@ from snnstudy import CONF_DIR
 
 @hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name="config")
 def _app(cfg: DictConfig) -> None:
+    from snnstudy.redact import install_log_filter
+
+    install_log_filter()  # no password in the console or outputs/.../__main__.log
     # Heavy imports only once a job really runs (keeps --help fast).
     if "sweep" in cfg and "pipeline" in cfg:
         raise SystemExit("choose a sweep (+sweep=...) or a pipeline (+experiment=...), not both")

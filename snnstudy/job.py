@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import os
 import time
 from pathlib import Path
 
@@ -60,13 +61,64 @@ def _data_label(data: DictConfig) -> str:
     return str(data.name) + (f" ({data.vocabulary})" if data.get("vocabulary") else "")
 
 
+def _task_overrides() -> list[str]:
+    """The command line's overrides, when under ``@hydra.main`` (none for the compose API)."""
+    try:
+        from hydra.core.hydra_config import HydraConfig
+
+        return list(HydraConfig.get().overrides.task)
+    except ValueError:
+        return []
+
+
+def _latency(model, dataset, cfg: DictConfig, device: torch.device) -> tuple[dict, dict, dict]:
+    """Batch-1 latency per sample (median and p95 of ``train.latency_samples`` samples, after a
+    warm-up): the dense float network on its device, and for an event or depth network the
+    event-driven exact engine a deployment runs (``EventSCNN``, CPU); with the thread count and
+    load average they ran under. Returns (metrics, tags, {artifact name: times in ms})."""
+    from snnstudy.model import SCNN, EventSCNN, as_exact
+
+    n = int(cfg.train.latency_samples)
+    tags = {records.LATENCY_THREADS_TAG: str(torch.get_num_threads()),
+            records.LATENCY_LOAD_TAG: " ".join(f"{x:.2f}" for x in os.getloadavg())}
+    dense = measure_latency(model, dataset, n, device)
+    median = float(np.median(dense))
+    metrics = {records.LATENCY_SAMPLE_MS: median, records.LATENCY_P95_MS: float(np.percentile(dense, 95)),
+               records.LATENCY_REALTIME: float(cfg.encoding.sample_ms) / median}
+    times = {records.LATENCY_ARTIFACT: dense}
+    if isinstance(model, SCNN):
+        engine = EventSCNN(as_exact(model).cpu().eval())
+        event = measure_latency(engine, dataset, n, torch.device("cpu"))
+        metrics[records.LATENCY_EVENT_MS] = float(np.median(event))
+        metrics[records.LATENCY_EVENT_P95_MS] = float(np.percentile(event, 95))
+        tags[records.LATENCY_EVENT_BACKEND_TAG] = engine.backend
+        times[records.LATENCY_EVENT_ARTIFACT] = event
+    return metrics, tags, times
+
+
+def _figures(summary: dict, n_classes: int, sample_ms: float, tags: dict) -> list[str]:
+    """The summary's figure lines: accuracy, then latency by engine and its conditions."""
+    lines = [f"test accuracy {100 * summary[records.TEST_ACCURACY]:.1f}% (chance {100 / n_classes:.1f}%), "
+             f"test loss {summary[records.TEST_LOSS]:.4f}"]
+    lat = f"latency per {sample_ms:.0f} ms sample, batch 1:"
+    if records.LATENCY_EVENT_MS in summary:
+        lat += (f" event engine ({tags.get(records.LATENCY_EVENT_BACKEND_TAG)}) "
+                f"{summary[records.LATENCY_EVENT_MS]:.1f} ms (p95 {summary[records.LATENCY_EVENT_P95_MS]:.1f}),")
+    lat += (f" dense float {summary[records.LATENCY_SAMPLE_MS]:.1f} ms (p95 {summary[records.LATENCY_P95_MS]:.1f}, "
+            f"x{summary[records.LATENCY_REALTIME]:.1f} real time)")
+    lines.append(lat)
+    lines.append(f"  on {tags[records.LATENCY_THREADS_TAG]} threads, load average {tags[records.LATENCY_LOAD_TAG]}")
+    return lines
+
+
 def run(cfg: DictConfig, output_dir: str | Path | None = None, progress: bool = True,
         on_epoch=None, parent_run_id: str | None = None, extra_tags: dict | None = None,
         on_start=None, run_name: str | None = None) -> dict:
     """Train and record one arm; returns the final metrics (and the MLflow run id).
 
     ``on_epoch(epoch, metrics)`` may raise ``tracking.StoppedEarly`` to prune the run;
-    ``on_start(run_id)`` learns the MLflow run id as soon as it exists.
+    ``on_start(run_id)`` learns the MLflow run id as soon as it exists. A run of its own (no
+    ``parent_run_id``: not a study trial or a pipeline step) ends by printing its summary.
     """
     out = Path(output_dir) if output_dir else _output_dir(cfg)
     out.mkdir(parents=True, exist_ok=True)
@@ -121,8 +173,9 @@ def run(cfg: DictConfig, output_dir: str | Path | None = None, progress: bool = 
     (out / "config.yaml").write_text(tracking.redact(OmegaConf.to_yaml(resolved)))
     tags = {records.ARM_TAG: arm, records.KIND_TAG: "run", records.DATA_TAG: _data_label(data_cfg),
             records.CLASSES_TAG: str(n_classes), **tracking.provenance(), **init_tags, **(extra_tags or {})}
-    with tracking.Run(cfg.tracking, tags, tracking.flatten(resolved),
-                      run_name=run_name or cfg.tracking.run_name or arm, parent_run_id=parent_run_id) as rec:
+    name = run_name or cfg.tracking.run_name or tracking.run_name(arm, _data_label(data_cfg), _task_overrides())
+    with tracking.Run(cfg.tracking, tags, tracking.flatten(resolved), run_name=name,
+                      parent_run_id=parent_run_id) as rec:
         if on_start is not None:
             on_start(rec.run_id)
         rec.log_artifact(out / "config.yaml")
@@ -141,6 +194,7 @@ def run(cfg: DictConfig, output_dir: str | Path | None = None, progress: bool = 
         ckpt = arms.save_checkpoint(out / "model.pt", model, arm, shapes, split.classes)
         if cfg.tracking.log_model:
             rec.log_artifact(ckpt)
+            rec.log_model(model, train_ds[0][:-1])
             from snnstudy import netx
 
             if netx.exportable(model):  # Lava netx HDF5 (fusion has no netx form)
@@ -155,18 +209,18 @@ def run(cfg: DictConfig, output_dir: str | Path | None = None, progress: bool = 
         rec.log_figure(plots.accuracy_figure(history, n_classes, f"{arm} arm"), "accuracy.png")
         rec.log_text("\n".join(",".join(map(str, row)) for row in cm), "confusion_matrix.csv")
 
-        times = measure_latency(model, test_ds, int(cfg.train.latency_samples), device)
-        rec.log_text("\n".join(f"{t:.4f}" for t in times), "latency_ms.txt")
+        latency, conditions, times = _latency(model, test_ds, cfg, device)
+        for artifact, values in times.items():
+            rec.log_text("\n".join(f"{t:.4f}" for t in values), artifact)
         sample_ms = float(cfg.encoding.sample_ms)
-        summary = {
-            "test/accuracy": final["accuracy"],
-            "test/loss": final["loss"],
-            "latency/sample_ms": float(times.mean()),
-            "latency/p95_sample_ms": float(np.percentile(times, 95)),
-            "latency/realtime_factor": sample_ms / float(times.mean()),
-        }
-        rec.log_metrics({k: v for k, v in summary.items() if k.startswith("latency/")}, step=len(history))
+        summary = {records.TEST_ACCURACY: final["accuracy"], records.TEST_LOSS: final["loss"], **latency}
+        rec.log_metrics(latency)  # measured once: no epoch step
+        rec.set_tags(conditions)
         log.info("arm=%s done: test accuracy %.1f%% (chance %.1f%%), %.1f ms per %.0f ms sample (x%.1f real time); run %s",
-                 arm, 100 * final["accuracy"], 100 / n_classes, summary["latency/sample_ms"], sample_ms,
-                 summary["latency/realtime_factor"], rec.run_id)
+                 arm, 100 * final["accuracy"], 100 / n_classes, summary[records.LATENCY_SAMPLE_MS], sample_ms,
+                 summary[records.LATENCY_REALTIME], rec.run_id)
+    if parent_run_id is None:
+        title = f"{arm} run {rec.run_name!r} finished"
+        print("\n".join(tracking.summary_lines(title, _figures(summary, n_classes, sample_ms, conditions), out,
+                                               rec.run_id, cfg.tracking.uri, rec.experiment_id)), flush=True)
     return {**summary, "run_id": rec.run_id, "history": history, "checkpoint": str(ckpt)}

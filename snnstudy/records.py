@@ -27,6 +27,17 @@ PIPELINE_TAG = "snnstudy.pipeline"
 SEED_TAG = "snnstudy.seed"
 FINGERPRINT_TAG = "snnstudy.fingerprint"
 PARENT_TAG = "mlflow.parentRunId"
+RUN_NAME_TAG = "mlflow.runName"
+# The latency figures' conditions: torch's thread count, the 1/5/15-minute load average just
+# before timing, and the event engine's back end (native C kernel or the torch fallback).
+LATENCY_THREADS_TAG = "snnstudy.latency.threads"
+LATENCY_LOAD_TAG = "snnstudy.latency.loadavg"
+LATENCY_EVENT_BACKEND_TAG = "snnstudy.latency.event_backend"
+
+# --- MLflow experiment tags --------------------------------------------------------------------
+# MLflow 3's UI shows an experiment as model training (not GenAI evaluations) with this tag.
+EXPERIMENT_KIND_TAG = "mlflow.experimentKind"
+EXPERIMENT_KIND_TRAINING = "custom_model_development"
 
 # --- Metrics -----------------------------------------------------------------------------------
 TRAIN_LOSS, TRAIN_ACCURACY = "train/loss", "train/accuracy"
@@ -36,6 +47,9 @@ TEST_PREFIX = "test/"  # never read by a study's sampler or pruner
 LATENCY_SAMPLE_MS = "latency/sample_ms"
 LATENCY_P95_MS = "latency/p95_sample_ms"
 LATENCY_REALTIME = "latency/realtime_factor"
+# The event-driven exact engine (snnstudy.model.event.EventSCNN) at batch 1: what a deployment runs.
+LATENCY_EVENT_MS = "latency/event_sample_ms"
+LATENCY_EVENT_P95_MS = "latency/event_p95_sample_ms"
 BEST_PREFIX = "best/"
 CONFIRM_PREFIX = "confirm/"  # + val/accuracy_mean, ..._std, test/accuracy_mean, ..._std
 
@@ -49,6 +63,8 @@ NIR_ARTIFACT = "model.nir"
 CONFUSION_PNG, CONFUSION_CSV = "confusion_matrix.png", "confusion_matrix.csv"
 ACCURACY_PNG = "accuracy.png"
 LATENCY_ARTIFACT = "latency_ms.txt"
+LATENCY_EVENT_ARTIFACT = "latency_event_ms.txt"
+MODEL_ARTIFACT = "model"  # the MLflow model: mlflow.pytorch.load_model("runs:/<run id>/model")
 TRIALS_CSV = "trials.csv"
 BEST_CONFIG_ARTIFACT = "best_config.yaml"
 

@@ -1,12 +1,17 @@
-"""MLflow records: one run per training run, params from the resolved config, metrics per epoch."""
+"""MLflow records: one run per training run, params from the resolved config, metrics per epoch,
+the trained network as an MLflow model, and the summary that tells where to find it all."""
 
 from __future__ import annotations
 
 import contextlib
+import hashlib
+import logging
 import os
+import shlex
 import tempfile
+import time
 import traceback
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import mlflow
@@ -18,8 +23,11 @@ from snnstudy.records import (
     COMMAND_TAG,
     COMMIT_TAG,
     ERROR_TAG,
+    EXPERIMENT_KIND_TAG,
+    EXPERIMENT_KIND_TRAINING,
     KIND_TAG,
     MACHINE_TAG,
+    MODEL_ARTIFACT,
     PARENT_TAG,
     PRUNED_TAG,
     STATE_TAG,
@@ -27,6 +35,12 @@ from snnstudy.records import (
 from snnstudy.redact import redact
 
 __all__ = ["ARM_TAG", "KIND_TAG", "STATE_TAG", "redact"]
+
+log = logging.getLogger(__name__)
+
+
+class TrackingError(RuntimeError):
+    """The tracking store cannot be reached or created; the message names the (redacted) URI."""
 
 
 class StoppedEarly(Exception):  # noqa: N818 - a state, not an error
@@ -81,41 +95,117 @@ def flatten(d: Mapping, prefix: str = "") -> dict[str, str]:
 
 
 def log_params(c: MlflowClient, run_id: str, params: Mapping[str, str]) -> None:
-    items = [Param(k, v[:6000]) for k, v in params.items()]
+    items = [Param(k, redact(v)[:6000]) for k, v in params.items()]
     for i in range(0, len(items), 100):  # MLflow takes at most 100 params per batch
         c.log_batch(run_id, params=items[i : i + 100])
 
 
+# --- first use of a store, safe when several processes start at once ---------------------------
+@contextlib.contextmanager
+def file_lock(path: str | Path):
+    """Hold an exclusive advisory lock (``fcntl.flock``) on ``path`` (created if missing).
+
+    Serialises processes of one machine around a one-time step, such as creating a database
+    schema; it is released when the block ends or the process dies.
+    """
+    import fcntl
+
+    with open(path, "a+") as f:
+        fcntl.flock(f.fileno(), fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f.fileno(), fcntl.LOCK_UN)
+
+
+def lock_path(uri: str) -> Path:
+    """The lock file of a store: beside a sqlite database file, else one per URI in the temp dir."""
+    if uri.startswith("sqlite:///"):
+        db = Path(uri[len("sqlite:///"):].split("?", 1)[0])
+        if str(db) and db.parent.is_dir():
+            return db.with_name(db.name + ".lock")
+    digest = hashlib.sha256(uri.encode()).hexdigest()[:16]
+    return Path(tempfile.gettempdir()) / f"snnstudy-mlflow-{digest}.lock"
+
+
+# Errors of two processes creating one fresh schema at once (tables, alembic's version row).
+_RACE_TEXTS = ("already exists", "duplicate column", "online migration", "database is locked", "unique constraint")
+_READY: set[str] = set()  # stores this process has opened under the lock
+
+
+def _with_retry(what, attempts: int = 4):
+    for attempt in range(attempts):
+        try:
+            return what()
+        except Exception as exc:
+            if attempt == attempts - 1 or not any(t in str(exc).lower() for t in _RACE_TEXTS):
+                raise
+            time.sleep(0.2 * (attempt + 1))
+    raise AssertionError("unreachable")
+
+
+def locked_first_use(uri: str) -> None:
+    """Open the store at ``uri`` (creating its schema if it is new) under ``file_lock``, retrying
+    the errors of a concurrent creation; once per process and store."""
+    if uri in _READY:
+        return
+    with file_lock(lock_path(uri)):
+        try:
+            _with_retry(lambda: MlflowClient(tracking_uri=uri).search_experiments(max_results=1))
+        except Exception as exc:
+            raise TrackingError(f"tracking.uri={redact(uri)}: cannot open the MLflow store: "
+                                f"{redact(exc)}"[:2000]) from None
+    _READY.add(uri)
+
+
 def client(uri: str) -> MlflowClient:
+    """A client of the store at ``uri``, opened safely on first use (see ``locked_first_use``)."""
+    from snnstudy.progress import interactive
+
+    if not interactive():  # MLflow's own artifact download bars, in a log file
+        os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
     mlflow.set_tracking_uri(uri)
+    locked_first_use(uri)
     return MlflowClient(tracking_uri=uri)
 
 
 def experiment_id(c: MlflowClient, name: str, artifact_root: str | None) -> str:
-    exp = c.get_experiment_by_name(name)
-    if exp is not None:
+    """The id of experiment ``name``, created (under the store's lock) if missing; both new and
+    older experiments are marked as model training, which MLflow 3's UI opens on the runs."""
+    with file_lock(lock_path(c.tracking_uri)):
+        exp = c.get_experiment_by_name(name)
+        if exp is None:
+            location = None
+            if artifact_root:
+                location = Path(artifact_root).expanduser().resolve().as_uri()
+            try:
+                return c.create_experiment(name, artifact_location=location,
+                                           tags={EXPERIMENT_KIND_TAG: EXPERIMENT_KIND_TRAINING})
+            except mlflow.exceptions.MlflowException:  # created by a process not using the lock
+                exp = c.get_experiment_by_name(name)
+        if EXPERIMENT_KIND_TAG not in exp.tags:
+            c.set_experiment_tag(exp.experiment_id, EXPERIMENT_KIND_TAG, EXPERIMENT_KIND_TRAINING)
         return exp.experiment_id
-    location = None
-    if artifact_root:
-        location = Path(artifact_root).expanduser().resolve().as_uri()
-    try:
-        return c.create_experiment(name, artifact_location=location)
-    except mlflow.exceptions.MlflowException:  # created concurrently by another process
-        return c.get_experiment_by_name(name).experiment_id
 
 
 class Run:
-    """A context manager around one MLflow run, ended FAILED with the error text on exceptions."""
+    """A context manager around one MLflow run, ended FAILED with the error text on exceptions.
+
+    Every text it writes (params, tags, texts, the error) is redacted first.
+    """
 
     def __init__(self, tracking: Mapping, tags: Mapping[str, str], params: Mapping[str, str],
                  run_name: str | None = None, parent_run_id: str | None = None):
-        self.client = client(tracking["uri"])
+        self.uri = tracking["uri"]
+        self.client = client(self.uri)
         self.experiment_id = experiment_id(self.client, tracking["experiment"], tracking.get("artifact_root"))
-        all_tags = dict(tags)
+        all_tags = {k: redact(v) for k, v in tags.items()}
         if parent_run_id:
             all_tags[PARENT_TAG] = parent_run_id
-        run = self.client.create_run(self.experiment_id, run_name=run_name, tags=all_tags)
+        run = self.client.create_run(self.experiment_id, run_name=redact(run_name) if run_name else None,
+                                     tags=all_tags)
         self.run_id = run.info.run_id
+        self.run_name = run.info.run_name
         log_params(self.client, self.run_id, params)
 
     def __enter__(self) -> Run:
@@ -138,15 +228,15 @@ class Run:
         return False
 
     def log_metrics(self, metrics: Mapping[str, float], step: int = 0) -> None:
-        import time
-
+        """Log ``metrics`` at ``step``: the epoch for curves, MLflow's default 0 for a figure
+        measured once (the UI shows those as values, not as one point of a curve)."""
         now = int(time.time() * 1000)
         self.client.log_batch(
             self.run_id, metrics=[Metric(k, float(v), now, step) for k, v in metrics.items()]
         )
 
     def set_tags(self, tags: Mapping[str, str]) -> None:
-        self.client.log_batch(self.run_id, tags=[RunTag(k, str(v)) for k, v in tags.items()])
+        self.client.log_batch(self.run_id, tags=[RunTag(k, redact(v)) for k, v in tags.items()])
 
     def log_figure(self, fig, name: str) -> None:
         import matplotlib.pyplot as plt
@@ -158,7 +248,170 @@ class Run:
         self.client.log_artifact(self.run_id, str(path))
 
     def log_text(self, text: str, name: str) -> None:
-        self.client.log_text(self.run_id, text, name)
+        self.client.log_text(self.run_id, redact(text), name)
+
+    def log_model(self, model, inputs: Sequence) -> str:
+        """Log ``model`` as this run's MLflow model (see ``log_model``); returns its model id."""
+        return log_model(self.client, self.experiment_id, self.run_id, model, inputs)
+
+
+# --- the MLflow model --------------------------------------------------------------------------
+EXAMPLE_STEPS = 8  # time steps kept in a model's input example (the time axis is free in its signature)
+
+
+def example_window(inputs: Sequence, steps: int = EXAMPLE_STEPS) -> list:
+    """``inputs`` (one sample each, (C, H, W, T) or batched) cut to ``steps`` time steps from the
+    first step where any input spikes, so the example is small but shows activity."""
+    import torch
+
+    xs = [torch.as_tensor(x) for x in inputs]
+    active = torch.zeros(xs[0].shape[-1], dtype=torch.bool)
+    for x in xs:
+        active |= (x.reshape(-1, x.shape[-1]) != 0).any(dim=0)
+    start = int(active.nonzero()[0]) if bool(active.any()) else 0
+    start = max(0, min(start, xs[0].shape[-1] - steps))
+    return [x[..., start : start + steps].contiguous() for x in xs]
+
+
+class _DropPickleWarning(logging.Filter):
+    """MLflow warns that a pickled model can run code on load; ``snnstudy.model_pickle`` loads
+    nothing but network classes and tensors, so the warning would only mislead."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return "Pickle" not in record.getMessage()
+
+
+def log_model(c: MlflowClient, experiment: str, run_id: str, model, inputs: Sequence) -> str:
+    """Log ``model`` as run ``run_id``'s MLflow model ``model``, loadable in a fresh process with
+    ``mlflow.pytorch.load_model("runs:/<run id>/model")`` wherever snnstudy imports.
+
+    ``inputs``: one sample per network input, (C, H, W, T) spike counts; their ``example_window``
+    (batch 1) is the input example, and the signature takes uint8 (N, C, H, W, T) with N and T
+    free and gives float spikes (N, classes, T). A network of several inputs (fusion) takes them
+    by name: the example is a dict of its ``forward`` argument names, ``model(**example)``.
+    """
+    import copy
+    import inspect
+
+    import numpy as np
+    import torch
+    from mlflow.models.signature import ModelSignature
+    from mlflow.types.schema import Schema, TensorSpec
+
+    from snnstudy import model_pickle
+
+    net = model
+    if any(p.device.type != "cpu" for p in model.parameters()):
+        net = copy.deepcopy(model).cpu()
+    net.eval()
+    xs = [x[None].to(torch.uint8) for x in example_window(inputs)]
+    with torch.inference_mode():
+        out = net(*xs)
+    names = list(inspect.signature(net.forward).parameters)[: len(xs)]
+    specs = [TensorSpec(np.dtype(np.uint8), (-1, *x.shape[1:-1], -1), name=name if len(xs) > 1 else None)
+             for x, name in zip(xs, names, strict=True)]
+    signature = ModelSignature(inputs=Schema(specs),
+                               outputs=Schema([TensorSpec(np.dtype(np.float32), (-1, out.shape[1], -1))]))
+    example = xs[0].numpy() if len(xs) == 1 else {n: x.numpy() for n, x in zip(names, xs, strict=True)}
+    logged = c.create_logged_model(experiment, name=MODEL_ARTIFACT, source_run_id=run_id)
+    quiet = _DropPickleWarning()
+    pt_log = logging.getLogger("mlflow.pytorch")
+    pt_log.addFilter(quiet)
+    try:
+        mlflow.pytorch.log_model(
+            net, name=MODEL_ARTIFACT, run_id=run_id, model_id=logged.model_id, signature=signature,
+            input_example=example, serialization_format="pickle", pickle_module=model_pickle,
+            pip_requirements=[f"torch=={torch.__version__.split('+')[0]}", f"numpy=={np.__version__}",
+                              f"mlflow=={mlflow.__version__}"])
+    finally:
+        pt_log.removeFilter(quiet)
+    return logged.model_id
+
+
+def register_model(uri: str, run_id: str, name: str) -> str:
+    """Register run ``run_id``'s MLflow model as a new version of registered model ``name``
+    (created if new); returns the version. For ``sweep.register_model=NAME``."""
+    c = client(uri)
+    try:
+        run = c.get_run(run_id)
+    except mlflow.exceptions.MlflowException as exc:
+        raise ValueError(f"register_model: no run {run_id!r} at {redact(uri)}") from exc
+    models = c.search_logged_models([run.info.experiment_id],
+                                    filter_string=f"source_run_id = '{run_id}' AND name = '{MODEL_ARTIFACT}'")
+    if not models:
+        raise ValueError(f"register_model: run {run_id} has no MLflow model (it was trained with "
+                         f"tracking.log_model=false, or before runs logged one)")
+    if not _registered(c, name):
+        c.create_registered_model(name)
+    version = c.create_model_version(name, source=models[0].model_uri, run_id=run_id, model_id=models[0].model_id)
+    return str(version.version)
+
+
+def _registered(c: MlflowClient, name: str) -> bool:
+    try:
+        c.get_registered_model(name)
+    except mlflow.exceptions.MlflowException:
+        return False
+    return True
+
+
+# --- run names and the closing summary ---------------------------------------------------------
+NAME_SEP = " · "
+# Overrides a run name leaves out: the arm and data it names anyway, and where records go.
+_UNNAMED = ("arm", "data", "cache_dir")
+_UNNAMED_PREFIXES = ("tracking.", "hydra.")
+
+
+def run_name(arm: str, data: str, overrides: Sequence[str] = (), limit: int = 120) -> str:
+    """What sets this run apart, e.g. ``event · synthetic · train.lr=0.02 debug=smoke``: the arm,
+    the data, and the command-line overrides (passwords masked, at most ``limit`` characters)."""
+    shown = []
+    for o in overrides:
+        key = o.split("=", 1)[0].lstrip("+")
+        if key.lstrip("~") in _UNNAMED or key.lstrip("~").startswith(_UNNAMED_PREFIXES):
+            continue
+        text = redact(o.lstrip("+"))
+        shown.append(text if len(text) <= 40 else text[:39] + "…")
+    name = NAME_SEP.join([arm, data])
+    for i, text in enumerate(shown):
+        more = f" (+{len(shown) - i - 1} more)" if i < len(shown) - 1 else ""
+        sep = NAME_SEP if i == 0 else " "
+        if len(name) + len(sep) + len(text) + len(more) > limit:
+            return name + f"{' ' if i else NAME_SEP}(+{len(shown) - i} more)"
+        name += sep + text
+    return name
+
+
+def trial_run_name(study: str, number: int) -> str:
+    """A study trial's run name, e.g. ``depth_encoding #7``."""
+    return f"{study} #{number}"
+
+
+def ui_command(uri: str) -> str:
+    """The command that shows the records at ``uri`` (passwords masked)."""
+    if uri.startswith(("http://", "https://")):
+        return f"open {redact(uri)} in a browser (a tracking server)"
+    return "mlflow ui --backend-store-uri " + shlex.quote(redact(uri))
+
+
+def run_url(uri: str, experiment: str, run_id: str) -> str:
+    """The run's page, on the tracking server or on ``mlflow ui``'s default address."""
+    base = redact(uri) if uri.startswith(("http://", "https://")) else "http://127.0.0.1:5000"
+    return f"{base.rstrip('/')}/#/experiments/{experiment}/runs/{run_id}"
+
+
+def summary_lines(title: str, figures: Sequence[str], output_dir: str | Path | None, run_id: str,
+                  uri: str, experiment: str | None = None) -> list[str]:
+    """The lines a command ends with: ``title``, its ``figures``, the output folder, the MLflow
+    run, and how to see it. Reusable for studies and pipelines (the parent run)."""
+    lines = [title, *(f"  {f}" for f in figures)]
+    if output_dir is not None:
+        lines.append(f"  outputs:    {Path(output_dir).resolve()}")
+    lines.append(f"  MLflow run: {run_id}" + (f" (experiment {experiment})" if experiment else ""))
+    lines.append(f"  view:       {ui_command(uri)}")
+    if experiment:
+        lines.append(f"              then {run_url(uri, experiment, run_id)}")
+    return [redact(line) for line in lines]
 
 
 def resolve_checkpoint(spec: str, arm: str, tracking: Mapping) -> tuple[Path, str]:

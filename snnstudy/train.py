@@ -89,7 +89,7 @@ def fit(
 
     ``on_epoch`` may raise to stop early (a pruner does); the history so far is kept by the caller.
     """
-    from tqdm.auto import tqdm
+    from snnstudy.progress import bar as progress_bar
 
     loss_fn = SpikeRate(float(cfg["loss"]["true_rate"]), float(cfg["loss"]["false_rate"]))
     opt = make_optimizer([p for p in model.parameters() if p.requires_grad], cfg)
@@ -97,12 +97,12 @@ def fit(
     epochs = int(cfg["epochs"])
     sched = make_schedule(opt, cfg.get("schedule", "none"), epochs)
     clip = cfg.get("grad_clip")
-    bar = tqdm(range(1, epochs + 1), desc="epochs", unit="epoch", disable=not progress)
+    bar = progress_bar(range(1, epochs + 1), desc="epochs", unit="epoch", disable=not progress)
     for epoch in bar:
         model.train()
         total, correct, n = 0.0, 0, 0
-        inner = tqdm(train_loader, desc=f"epoch {epoch}/{epochs}", unit="batch", leave=False,
-                     disable=not progress)
+        inner = progress_bar(train_loader, desc=f"epoch {epoch}/{epochs}", unit="batch", leave=False,
+                             disable=not progress)
         for b, batch in enumerate(inner):
             inputs, label = _to(batch, device)
             out = model(*inputs)
@@ -139,13 +139,18 @@ def fit(
 
 
 @torch.inference_mode()
-def measure_latency(model, dataset, n_samples: int, device: torch.device) -> np.ndarray:
-    """Wall time (ms) to run the network on single test samples, batch 1, after one warm-up."""
-    model.eval()
+def measure_latency(model, dataset, n_samples: int, device: torch.device, warmup: int = 2) -> np.ndarray:
+    """Wall time (ms) to run ``model`` on each of the first ``n_samples`` test samples at batch 1,
+    after ``warmup`` untimed runs (first-call allocations, caches, lazy kernel loads).
+
+    ``model`` is a torch module or any callable on the batched inputs (the event engine).
+    """
+    if hasattr(model, "eval"):
+        model.eval()
     n = min(n_samples, len(dataset))
     times = []
-    for i in range(-1, n):
-        *inputs, _ = dataset[max(i, 0)]
+    for i in [0] * warmup + list(range(n)):
+        *inputs, _ = dataset[i]
         inputs = [torch.as_tensor(x)[None].to(device) for x in inputs]
         if device.type == "cuda":
             torch.cuda.synchronize(device)
@@ -153,6 +158,5 @@ def measure_latency(model, dataset, n_samples: int, device: torch.device) -> np.
         model(*inputs)
         if device.type == "cuda":
             torch.cuda.synchronize(device)
-        if i >= 0:
-            times.append((time.perf_counter() - t0) * 1000.0)
-    return np.asarray(times)
+        times.append((time.perf_counter() - t0) * 1000.0)
+    return np.asarray(times[warmup:])
