@@ -370,7 +370,10 @@ def run_name(arm: str, data: str, overrides: Sequence[str] = (), limit: int = 12
         key = o.split("=", 1)[0].lstrip("+")
         if key.lstrip("~") in _UNNAMED or key.lstrip("~").startswith(_UNNAMED_PREFIXES):
             continue
-        text = redact(o.lstrip("+"))
+        key, eq, value = o.lstrip("+").partition("=")
+        if len(value) >= 2 and value[0] == value[-1] and value[0] in "'\"":
+            value = value[1:-1]  # the shell-safe quotes of the command line
+        text = redact(key + eq + value)
         shown.append(text if len(text) <= 40 else text[:39] + "…")
     name = NAME_SEP.join([arm, data])
     for i, text in enumerate(shown):

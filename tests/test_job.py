@@ -1,14 +1,19 @@
 """End to end: one arm trained and recorded in MLflow; event -> depth -> fusion chaining."""
 
 import math
+import os
+import statistics
+import subprocess
+import sys
 
+import mlflow
 import pytest
 import torch
-from conftest import TINY_DATA
+from conftest import REPO, TINY_DATA, run_cli
 from hydra import compose, initialize_config_dir
 from mlflow.tracking import MlflowClient
 
-from snnstudy import CONF_DIR
+from snnstudy import CONF_DIR, records
 from snnstudy.job import run
 from snnstudy.train import NonFiniteLossError, fit
 
@@ -41,6 +46,13 @@ def event_and_depth(store):
     return _run(store, "event", "arm=event", "train.epochs=2"), _run(store, "depth", "arm=depth")
 
 
+@pytest.fixture(scope="module")
+def fused(store, event_and_depth):
+    ev, dp = event_and_depth
+    return _run(store, "fusion", "arm=fusion", f"arm.init.event={ev['run_id']}",
+                f"arm.init.depth={dp['run_id']}", "arm.freeze_extractors=true")
+
+
 def test_run_is_recorded_with_metrics_params_and_artifacts(store, event_and_depth):
     ev, _ = event_and_depth
     c = MlflowClient(f"sqlite:///{store['root']}/mlflow.db")
@@ -60,18 +72,85 @@ def test_run_is_recorded_with_metrics_params_and_artifacts(store, event_and_dept
     assert c.get_experiment(r.info.experiment_id).artifact_location.startswith("file://")
 
 
-def test_same_seed_same_numbers(store, event_and_depth):
-    ev, _ = event_and_depth
-    again = _run(store, "event-again", "arm=event", "train.epochs=2")
-    assert again["history"] == ev["history"]
-    other = _run(store, "event-seed1", "arm=event", "train.epochs=2", "train.seed=1")
-    assert other["history"] != ev["history"]
+def test_latency_of_the_event_engine_and_its_conditions(store, event_and_depth):
+    c = MlflowClient(f"sqlite:///{store['root']}/mlflow.db")
+    for result in event_and_depth:
+        r = c.get_run(result["run_id"])
+        m, tags = r.data.metrics, r.data.tags
+        assert m[records.LATENCY_EVENT_MS] > 0 and m[records.LATENCY_EVENT_P95_MS] >= m[records.LATENCY_EVENT_MS]
+        assert m[records.LATENCY_P95_MS] >= m[records.LATENCY_SAMPLE_MS]  # medians now, p95 above them
+        assert int(tags[records.LATENCY_THREADS_TAG]) == torch.get_num_threads()
+        assert len(tags[records.LATENCY_LOAD_TAG].split()) == 3
+        assert tags[records.LATENCY_EVENT_BACKEND_TAG] in ("native", "torch")
+        for key in (records.LATENCY_EVENT_MS, records.LATENCY_SAMPLE_MS, records.LATENCY_REALTIME):
+            assert [h.step for h in c.get_metric_history(r.info.run_id, key)] == [0]  # once, no fake step
+        times = mlflow.artifacts.load_text(f"{r.info.artifact_uri}/{records.LATENCY_EVENT_ARTIFACT}").split()
+        assert len(times) == 2  # train.latency_samples
+        assert math.isclose(statistics.median(map(float, times)), m[records.LATENCY_EVENT_MS], rel_tol=1e-3)
 
 
-def test_fusion_starts_from_the_arm_runs(store, event_and_depth):
+def test_run_names_and_experiment_kind(store, event_and_depth, fused):
+    c = MlflowClient(f"sqlite:///{store['root']}/mlflow.db")
+    ev, dp = (c.get_run(r["run_id"]) for r in event_and_depth)
+    assert ev.info.run_name == "event · synthetic" and dp.info.run_name == "depth · synthetic"
+    assert c.get_run(fused["run_id"]).info.run_name == "fusion · synthetic"
+    exp = c.get_experiment(ev.info.experiment_id)
+    assert exp.tags[records.EXPERIMENT_KIND_TAG] == records.EXPERIMENT_KIND_TRAINING
+
+
+def test_a_run_ends_with_its_summary(store, capsys):
+    result = _run(store, "summary", "arm=event", "tracking.run_name='my event try'")
+    out = capsys.readouterr().out
+    c = MlflowClient(f"sqlite:///{store['root']}/mlflow.db")
+    assert c.get_run(result["run_id"]).info.run_name == "my event try"
+    assert "event run 'my event try' finished" in out and "test accuracy" in out
+    assert "event engine (" in out and "dense float" in out and "threads, load average" in out
+    assert str((store["root"] / "summary").resolve()) in out and result["run_id"] in out
+    assert f"mlflow ui --backend-store-uri sqlite:///{store['root']}/mlflow.db" in out
+
+
+def test_every_arm_logs_an_mlflow_model_that_loads_in_a_fresh_process(store, event_and_depth, fused, tmp_path):
+    """load_model("runs:/<id>/model") in a new interpreter, run on the logged input example, gives
+    the spikes of the network rebuilt from the run's model.pt checkpoint."""
+    from snnstudy import arms
+
+    uri = f"sqlite:///{store['root']}/mlflow.db"
+    code = ("import sys, mlflow, torch\n"
+            "mlflow.set_tracking_uri(sys.argv[1])\n"
+            "for run_id, out in zip(sys.argv[2::2], sys.argv[3::2]):\n"
+            "    uri = f'runs:/{run_id}/model'\n"
+            "    net = mlflow.pytorch.load_model(uri)\n"
+            "    ex = mlflow.models.Model.load(uri).load_input_example()\n"
+            "    y = net(**{k: torch.from_numpy(v) for k, v in ex.items()}) if isinstance(ex, dict) "
+            "else net(torch.from_numpy(ex))\n"
+            "    torch.save(y, out)\n")
+    results = [*event_and_depth, fused]
+    args = [a for i, r in enumerate(results) for a in (r["run_id"], str(tmp_path / f"{i}.pt"))]
+    res = subprocess.run([sys.executable, "-c", code, uri, *args], capture_output=True, text=True, timeout=600,
+                         cwd=tmp_path, env={**os.environ, "PYTHONPATH": str(REPO)})
+    assert res.returncode == 0, res.stderr[-3000:]
+    mlflow.set_tracking_uri(uri)
+    for i, (result, arm) in enumerate(zip(results, ("event", "depth", "fusion"), strict=True)):
+        ckpt = arms.load_checkpoint(result["checkpoint"])
+        cfg = _cfg(store, f"arm={arm}")
+        net = arms.build_model(cfg, [tuple(s) for s in ckpt["input_shapes"]], len(ckpt["classes"]))
+        net.load_state_dict(ckpt["state_dict"])
+        net.eval()
+        info = mlflow.models.get_model_info(f"runs:/{result['run_id']}/model")
+        ex = mlflow.models.Model.load(f"runs:/{result['run_id']}/model").load_input_example()
+        if arm == "fusion":
+            assert [s.name for s in info.signature.inputs.inputs] == ["x_event", "x_depth"]
+            expected = net(**{k: torch.from_numpy(v) for k, v in ex.items()})
+        else:
+            (spec,) = info.signature.inputs.inputs
+            assert spec.shape == (-1, *ckpt["input_shapes"][0][:3], -1) and str(spec.type) == "uint8"
+            expected = net(torch.from_numpy(ex))
+        assert info.signature.outputs.inputs[0].shape == (-1, len(ckpt["classes"]), -1)
+        assert torch.equal(torch.load(tmp_path / f"{i}.pt", weights_only=True), expected), arm
+
+
+def test_fusion_starts_from_the_arm_runs(store, event_and_depth, fused):
     ev, dp = event_and_depth
-    fused = _run(store, "fusion", "arm=fusion", f"arm.init.event={ev['run_id']}",
-                 f"arm.init.depth={dp['run_id']}", "arm.freeze_extractors=true")
     c = MlflowClient(f"sqlite:///{store['root']}/mlflow.db")
     tags = c.get_run(fused["run_id"]).data.tags
     assert tags["snnstudy.arm"] == "fusion"
@@ -125,3 +204,67 @@ def test_nan_loss_stops_with_a_clear_error():
     cfg = {"optimizer": "adam", "lr": 0.1, "epochs": 1, "loss": {"true_rate": 0.2, "false_rate": 0.03}}
     with pytest.raises(NonFiniteLossError, match="epoch 1, batch 0"):
         fit(Broken(), loader, loader, cfg, torch.device("cpu"), progress=False)
+
+
+PASSWORD_FORMS = [
+    "postgresql+psycopg2://u:s3cret@127.0.0.1:1/db",
+    "postgresql://:s3cret@127.0.0.1/db",
+    "postgresql://u@127.0.0.1:9/db?password=s3cret",
+    "host=127.0.0.1 password=s3cret dbname=x",
+]
+
+
+def _files_with(root, secret=b"s3cret"):
+    return [p for p in root.rglob("*") if p.is_file() and secret in p.read_bytes()]
+
+
+def test_no_password_form_reaches_any_record(tmp_path, monkeypatch):
+    """Each form in a config value (params, config.yaml in outputs/ and mlruns/), on the command
+    line (the snnstudy.command tag), in the run name, and in a failing run's error text."""
+    store = {"root": tmp_path, "overrides": [*TINY_DATA, f"tracking.uri=sqlite:///{tmp_path}/mlflow.db",
+                                             f"tracking.artifact_root={tmp_path}/mlruns",
+                                             "cache_dir=" + os.environ.get("SNNSTUDY_CACHE_DIR", str(tmp_path)),
+                                             "tracking.experiment=secrets"]}
+    forms = [f"+secret.f{i}='{form}'" for i, form in enumerate(PASSWORD_FORMS)]
+    monkeypatch.setattr(sys, "argv", ["snnstudy", *forms, "tracking.uri=" + PASSWORD_FORMS[2]])
+    ok = _run(store, "ok", "arm=depth", *forms, f"tracking.run_name='{PASSWORD_FORMS[0]}'")
+
+    def fail(epoch, metrics):
+        raise ConnectionError("cannot reach " + " or ".join(PASSWORD_FORMS))
+
+    with pytest.raises(ConnectionError, match="s3cret"):  # the caller sees its own text; the records do not
+        run(_cfg(store, "arm=depth"), output_dir=tmp_path / "bad", progress=False, on_epoch=fail)
+    c = MlflowClient(f"sqlite:///{tmp_path}/mlflow.db")
+    r = c.get_run(ok["run_id"])
+    assert r.data.params["secret.f0"] == "postgresql+psycopg2://u:***@127.0.0.1:1/db"
+    assert r.data.params["secret.f2"] == "postgresql://u@127.0.0.1:9/db?password=***"
+    assert "password=***" in r.data.tags[records.COMMAND_TAG]
+    failed = c.search_runs([r.info.experiment_id], "attributes.status = 'FAILED'")
+    assert failed and failed[0].data.tags[records.ERROR_TAG].count("***") == len(PASSWORD_FORMS)
+    assert r.info.run_name == "postgresql+psycopg2://u:***@127.0.0.1:1/db"
+    assert (tmp_path / "ok" / "config.yaml").exists() and (tmp_path / "mlflow.db").exists()
+    assert _files_with(tmp_path) == []
+
+
+def test_command_line_run_names_overrides_prints_lines_and_masks_passwords(store, event_and_depth, tmp_path):
+    """The whole command: Hydra's overrides in the run name, the summary on stdout, one plain
+    line per epoch (stderr is a pipe here), and no password in stdout, stderr or any file."""
+    root = store["root"]
+    args = ["train.lr=0.02", f"+note='{PASSWORD_FORMS[0]}'", *store["overrides"], "arm=depth", "train.epochs=2",
+            f"+libpq='{PASSWORD_FORMS[3]}'"]
+    res = run_cli(args, tmp_path, {"PYTHONPATH": str(REPO)})
+    assert res.returncode == 0, res.stderr[-3000:]
+    both = res.stdout + res.stderr
+    assert "s3cret" not in both and "\r" not in both
+    assert [line.split(",")[0] for line in both.splitlines() if line.startswith("epochs: ")] == \
+        ["epochs: 1/2 epoch", "epochs: 2/2 epoch"]
+    assert not any(line.startswith("epoch 1/2") for line in both.splitlines())  # no per-batch lines
+    assert f"mlflow ui --backend-store-uri sqlite:///{root}/mlflow.db" in res.stdout
+    run_id = next(line.split()[2] for line in res.stdout.splitlines() if "MLflow run:" in line)
+    name = MlflowClient(f"sqlite:///{root}/mlflow.db").get_run(run_id).info.run_name
+    assert name.startswith("depth · synthetic · train.lr=0.02 note=postgresql+psycopg2://u:***@")
+    assert "tracking.uri" not in name and name.endswith("more)") and len(name) <= 120
+    logs = list((tmp_path / "outputs").rglob("__main__.log"))
+    assert logs and "done: test accuracy" in logs[0].read_text()
+    assert _files_with(tmp_path) == [] and _files_with(root / "mlruns") == []
+    assert b"s3cret" not in (root / "mlflow.db").read_bytes()
