@@ -29,11 +29,11 @@ def hydra_context():
         yield
 
 
-def compose(overrides: Sequence[str]):
+def compose(overrides: Sequence[str], return_hydra_config: bool = False):
     from hydra import compose as _compose
 
     with hydra_context():
-        return _compose("config", overrides=list(overrides))
+        return _compose("config", overrides=list(overrides), return_hydra_config=return_hydra_config)
 
 
 def quote(v) -> str:

@@ -87,10 +87,11 @@ def run(cfg: DictConfig, output_dir: str | Path | None = None, progress: bool = 
         raise ValueError(f"arm={arm} needs {sorted(missing)} data, which data={data_cfg.name} does not have")
     encs = arms.encoders(cfg.encoding, arm)
     train_ds, test_ds = arms.ArmDataset(split.train, encs), arms.ArmDataset(split.test, encs)
+    val_ds = arms.ArmDataset(split.val, encs) if split.val else None
     shapes = train_ds.input_shapes()
     n_classes = len(split.classes)
-    log.info("arm=%s: %d train / %d test recordings, %d classes, inputs %s on %s",
-             arm, len(train_ds), len(test_ds), n_classes, shapes, device)
+    log.info("arm=%s: %d train / %d val / %d test recordings, %d classes, inputs %s on %s",
+             arm, len(train_ds), len(split.val), len(test_ds), n_classes, shapes, device)
 
     model = arms.build_model(cfg, shapes, n_classes)
     init_tags = {}
@@ -116,6 +117,7 @@ def run(cfg: DictConfig, output_dir: str | Path | None = None, progress: bool = 
     bs = int(cfg.train.batch_size)
     train_loader = DataLoader(train_ds, batch_size=bs, shuffle=True, generator=gen)
     test_loader = DataLoader(test_ds, batch_size=bs, shuffle=False)
+    val_loader = DataLoader(val_ds, batch_size=bs, shuffle=False) if val_ds is not None else None
 
     resolved = OmegaConf.to_container(cfg, resolve=True)
     (out / "config.yaml").write_text(tracking.redact(OmegaConf.to_yaml(resolved)))
@@ -137,7 +139,7 @@ def run(cfg: DictConfig, output_dir: str | Path | None = None, progress: bool = 
                 on_epoch(epoch, metrics)
 
         history = fit(model, train_loader, test_loader, cfg.train, device, on_epoch=epoch_done,
-                      progress=progress)
+                      progress=progress, val_loader=val_loader)
         ckpt = arms.save_checkpoint(out / "model.pt", model, arm, shapes, split.classes)
         if cfg.tracking.log_model:
             rec.log_artifact(ckpt)
@@ -159,6 +161,7 @@ def run(cfg: DictConfig, output_dir: str | Path | None = None, progress: bool = 
         rec.log_text("\n".join(f"{t:.4f}" for t in times), "latency_ms.txt")
         sample_ms = float(cfg.encoding.sample_ms)
         summary = {
+            **{k: history[-1][k] for k in (records.VAL_ACCURACY, records.VAL_LOSS) if k in history[-1]},
             "test/accuracy": final["accuracy"],
             "test/loss": final["loss"],
             "latency/sample_ms": float(times.mean()),

@@ -2,11 +2,20 @@
 
 Why our own loop (and not hydra-optuna-sweeper): it pins optuna < 3, waits for the slowest trial
 of each batch, cannot prune and loses its counts on resume. Here each worker asks for one trial
-at a time, composes its config with Hydra's compose API, trains it (reporting every epoch to the
-pruner) and tells the result. The study lives in an Optuna RDB storage (sqlite by default,
-PostgreSQL to scale out), so running the same command again resumes it, and several workers or
-machines cooperate on it. Heartbeats let a killed worker's trial be failed and re-run with the
-same parameters.
+at a time, composes its config with Hydra's compose API, trains it (reporting the validation
+objective every epoch to the pruner) and tells the result. The study lives in an Optuna RDB
+storage (sqlite by default, PostgreSQL to scale out), so running the same command again resumes
+it, and several workers, invocations or machines cooperate on it. Heartbeats let a killed
+worker's trial be failed and re-run with the same parameters.
+
+What a study answers, and how it stays honest:
+- trials are chosen and pruned on ``val/*`` only (the validation subjects of the training part);
+  a ``test/*`` objective is refused;
+- trial 0 is the composed default configuration (the baseline), so the best is never below it;
+- epochs are the budget of a successive-halving (Hyperband) pruner between ``sweep.min_epochs``
+  and ``sweep.max_epochs``;
+- the best trial is re-trained with ``sweep.confirm_seeds`` new seeds; their validation and test
+  figures (test read once per run, for the record) lead the summary, and the best config is saved.
 """
 
 from __future__ import annotations
@@ -17,6 +26,7 @@ import logging
 import math
 import multiprocessing as mp
 import os
+import signal
 import threading
 import time
 import warnings
@@ -24,27 +34,42 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
 import optuna
 from optuna.trial import TrialState
 
 from snnstudy import tracking
 from snnstudy.compose import command_overrides, compose, fingerprint
+from snnstudy.errors import ConfigError
 from snnstudy.records import (
     ARM_TAG,
+    BASELINE_ATTR,
+    BASELINE_TAG,
+    BEST_CONFIG_ARTIFACT,
+    BEST_PREFIX,
+    CONFIRM_TAG,
     DUPLICATE_ATTR,
     ERROR_ATTR,
     ERROR_TAG,
     FINGERPRINT_ATTR,
     KIND_TAG,
+    OBJECTIVES_ATTR,
     PARENT_RUN_ATTR,
     RUN_ID_ATTR,
+    SPACE_ATTR,
     STATE_TAG,
     STUDY_TAG,
+    TEST_ACCURACY,
+    TEST_PREFIX,
     TRIAL_TAG,
     TRIALS_CSV,
+    VAL_ACCURACY,
     WORKER_ATTR,
+    confirm_metric,
     duplicate_note,
 )
+from snnstudy.registry import Registry
+from snnstudy.space import Param, default_point, describe, differences, flat_params, format_value, parse_space
 
 log = logging.getLogger(__name__)
 
@@ -58,109 +83,133 @@ HEARTBEAT_S = 10
 GRACE_S = 30
 #: Keys that do not change what a trial computes: where it is recorded, the study's own settings.
 _NOT_FINGERPRINTED = ("tracking", "cache_dir", "sweep")
+#: Trial attributes of an interrupted trial (Ctrl-C, SIGTERM) and of its queued re-run.
+INTERRUPTED_ATTR = "interrupted"
+RETRY_OF_ATTR = "retry_of"
+#: How many invocations of the study command have started: it seeds each one's samplers.
+INVOCATIONS_ATTR = "invocations"
+
+SAMPLERS: Registry = Registry("sampler", "sweep.sampler")
+PRUNERS: Registry = Registry("pruner", "sweep.pruner")
 
 
 class Pruned(optuna.TrialPruned, tracking.StoppedEarly):
     """Raised inside a trial's training loop when the pruner stops it."""
 
 
+class Interrupted(KeyboardInterrupt):
+    """SIGTERM (or Ctrl-C) asked this process to stop: the running trial is failed and re-queued."""
+
+
 # --------------------------------------------------------------------------------------------
-# The search space: Hydra's sweep grammar -> Optuna distributions
+# Samplers and pruners: one factory each, registered by name
 # --------------------------------------------------------------------------------------------
 
 
-def format_value(v) -> str:
-    """A Python value back in Hydra's override syntax."""
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if v is None:
-        return "null"
-    if isinstance(v, list | tuple):
-        return "[" + ",".join(format_value(x) for x in v) + "]"
-    if isinstance(v, dict):
-        return "{" + ",".join(f"{k}:{format_value(x)}" for k, x in v.items()) + "}"
-    return str(v)
+@SAMPLERS.register("tpe")
+def _tpe(space, seed):
+    return optuna.samplers.TPESampler(seed=seed)
 
 
-@dataclass(frozen=True)
-class Param:
-    """One searched key: categorical over override strings, or an int/float range."""
-
-    key: str
-    kind: str  # categorical | int | float
-    choices: tuple = ()  # Optuna-storable values: str/int/float/bool, or a list's override string
-    low: float = 0
-    high: float = 0
-    step: float | None = None
-    log: bool = False
-
-    def suggest(self, trial: optuna.Trial) -> str:
-        if self.kind == "categorical":
-            return format_value(trial.suggest_categorical(self.key, list(self.choices)))
-        if self.kind == "int":
-            return str(trial.suggest_int(self.key, int(self.low), int(self.high), step=int(self.step or 1),
-                                         log=self.log))
-        return format_value(trial.suggest_float(self.key, self.low, self.high, step=self.step, log=self.log))
-
-    def grid(self) -> list:
-        if self.kind == "categorical":
-            return list(self.choices)
-        if self.kind == "int":
-            return list(range(int(self.low), int(self.high) + 1, int(self.step or 1)))
-        if self.step is None:
-            raise ValueError(f"sweep.params.{self.key}: the grid sampler needs choice() or range(), "
-                             f"not a continuous interval")
-        n = int(round((self.high - self.low) / self.step))
-        return [self.low + i * self.step for i in range(n + 1)]
+@SAMPLERS.register("random")
+def _random(space, seed):
+    return optuna.samplers.RandomSampler(seed=seed)
 
 
-def parse_space(params: Mapping[str, str]) -> dict[str, Param]:
-    """``sweep.params`` written in Hydra's sweep grammar, as Optuna-ready parameters."""
-    from hydra.core.override_parser.overrides_parser import OverridesParser
-    from hydra.core.override_parser.types import ChoiceSweep, IntervalSweep, RangeSweep
-
-    parser = OverridesParser.create()
-    space: dict[str, Param] = {}
-    for key, expr in _flat(params or {}).items():
-        try:
-            (ov,) = parser.parse_overrides([f"{key}={expr}"])
-        except Exception as exc:
-            raise ValueError(f"sweep.params.{key}: cannot parse {expr!r}: {exc}") from exc
-        v = ov.value()
-        log_scale = "log" in getattr(v, "tags", set())
-        if isinstance(v, ChoiceSweep):
-            native = (str, int, float, bool)
-            space[key] = Param(key, "categorical",
-                               tuple(x if isinstance(x, native) else format_value(x) for x in v.list))
-        elif isinstance(v, RangeSweep):
-            # Hydra's range excludes stop (Python's semantics); Optuna's high is inclusive.
-            start, stop, step = v.start, v.stop, v.step
-            if step == 0 or (stop - start) / step <= 0:
-                raise ValueError(f"sweep.params.{key}: {expr} is empty")
-            n = math.ceil((stop - start) / step - 1e-9)
-            last = start + (n - 1) * step
-            lo, hi = min(start, last), max(start, last)
-            if all(isinstance(x, int) for x in (start, stop, step)):
-                space[key] = Param(key, "int", low=lo, high=hi, step=abs(step), log=log_scale)
-            else:
-                space[key] = Param(key, "float", low=float(lo), high=float(hi), step=abs(float(step)))
-        elif isinstance(v, IntervalSweep):
-            kind = "int" if isinstance(v.start, int) and isinstance(v.end, int) else "float"
-            space[key] = Param(key, kind, low=v.start, high=v.end, log=log_scale)
-        else:
-            raise ValueError(f"sweep.params.{key}: {expr!r} is not a sweep (use choice, range or interval)")
-    return space
+@SAMPLERS.register("grid")
+def _grid(space, seed):
+    return optuna.samplers.GridSampler({k: p.grid() for k, p in space.items()}, seed=seed)
 
 
-def _flat(params: Mapping, prefix: str = "") -> dict[str, str]:
-    """YAML writes ``encoding.polarity: ...``; the command line nests it: accept both."""
-    out = {}
-    for k, v in params.items():
-        if isinstance(v, Mapping):
-            out.update(_flat(v, f"{prefix}{k}."))
-        else:
-            out[f"{prefix}{k}"] = str(v)
+@SAMPLERS.register("cmaes")
+def _cmaes(space, seed):
+    return optuna.samplers.CmaEsSampler(seed=seed, warn_independent_sampling=False)
+
+
+@SAMPLERS.register("nsga2")
+def _nsga2(space, seed):
+    return optuna.samplers.NSGAIISampler(seed=seed)
+
+
+def sampler_seed(seed: int | None, invocation: int, worker: int) -> int | None:
+    """Each worker of each invocation draws its own points: the same command from scratch gives
+    the same trials, while a resumed or concurrently started invocation explores new ones."""
+    if seed is None:
+        return None
+    return int(np.random.SeedSequence([int(seed), int(invocation), int(worker)]).generate_state(1)[0])
+
+
+def make_sampler(sweep: Mapping, space: Mapping[str, Param], worker: int, invocation: int = 0):
+    return SAMPLERS.get(sweep["sampler"])(space, sampler_seed(sweep.get("seed"), invocation, worker))
+
+
+@PRUNERS.register("none")
+def _no_pruner(sweep, epochs):
+    return optuna.pruners.NopPruner()
+
+
+@PRUNERS.register("median")
+def _median(sweep, epochs):
+    return optuna.pruners.MedianPruner(n_startup_trials=int(sweep.get("pruner_startup_trials", 3)),
+                                       n_warmup_steps=int(sweep.get("min_epochs") or 1))
+
+
+@PRUNERS.register("hyperband")
+def _hyperband(sweep, epochs):
+    """Successive halving over epochs: every trial gets min_epochs, a third of them 3x that, ..."""
+    return optuna.pruners.HyperbandPruner(min_resource=int(sweep.get("min_epochs") or 1), max_resource=epochs,
+                                          reduction_factor=int(sweep.get("reduction_factor") or 3))
+
+
+def make_pruner(sweep: Mapping, epochs: int, n_objectives: int):
+    pruner = PRUNERS.get(sweep["pruner"])
+    if n_objectives > 1:  # Optuna cannot prune multi-objective studies
+        return optuna.pruners.NopPruner()
+    return pruner(sweep, epochs)
+
+
+def objectives(sweep: Mapping) -> list[tuple[str, str]]:
+    out = []
+    for o in sweep["objectives"]:
+        metric, d = str(o["metric"]), o.get("direction", "maximize")
+        if d not in ("maximize", "minimize"):
+            raise ConfigError("sweep.objectives", d, "a direction must be maximize or minimize")
+        if metric.startswith(TEST_PREFIX):
+            raise ConfigError("sweep.objectives", metric,
+                              "a study selects on the validation split, never on test data (test/* "
+                              "metrics are recorded once per run, for the report); use val/"
+                              + metric[len(TEST_PREFIX):])
+        out.append((metric, d))
+    if not out:
+        raise ConfigError("sweep.objectives", [], "name at least one metric, e.g. val/accuracy")
     return out
+
+
+def check_sweep(sweep: Mapping, epochs: int) -> None:
+    """Every study setting checked before any study, run or data exists."""
+
+    def integer(key, low, allow_none=False):
+        v = sweep.get(key)
+        if v is None and allow_none:
+            return
+        if isinstance(v, bool) or not isinstance(v, int) or v < low:
+            raise ConfigError(f"sweep.{key}", v, f"an integer >= {low}" + (" or null" if allow_none else ""))
+
+    integer("n_trials", 1)
+    integer("n_workers", 1)
+    integer("confirm_seeds", 0, allow_none=True)
+    integer("min_epochs", 1, allow_none=True)
+    integer("max_epochs", 1, allow_none=True)
+    t = sweep.get("timeout_s")
+    if t is not None and (isinstance(t, bool) or not isinstance(t, int | float) or t <= 0):
+        raise ConfigError("sweep.timeout_s", t, "seconds > 0, or null")
+    if sweep.get("max_epochs") is not None and int(sweep["max_epochs"]) != epochs:
+        raise ConfigError("sweep.max_epochs", sweep["max_epochs"], f"must equal train.epochs ({epochs}), the "
+                          "epochs a trial trains at most (leave sweep.max_epochs at its default ${train.epochs})")
+    if int(sweep.get("min_epochs") or 1) > epochs:
+        raise ConfigError("sweep.min_epochs", sweep["min_epochs"], f"at most train.epochs ({epochs})")
+    SAMPLERS.get(sweep["sampler"]), PRUNERS.get(sweep["pruner"])
+    objectives(sweep)
 
 
 def validate_space(space: Mapping[str, Param], base_overrides: Sequence[str]) -> None:
@@ -184,6 +233,22 @@ def _exists(cfg, key: str) -> bool:
     return OmegaConf.select(cfg, key, default="__missing__", throw_on_missing=False) != "__missing__"
 
 
+def baseline_point(space: Mapping[str, Param], base_overrides: Sequence[str]) -> tuple[dict | None, str]:
+    """The composed default configuration as a point of the space (group keys by their choice)."""
+    from omegaconf import OmegaConf
+
+    cfg = compose(base_overrides, return_hydra_config=True)
+    choices = dict(cfg.hydra.runtime.choices)
+
+    def lookup(key):
+        if key in choices or key.replace(".", "/") in choices:
+            return choices.get(key, choices.get(key.replace(".", "/")))
+        v = OmegaConf.select(cfg, key, default=None)
+        return OmegaConf.to_container(v, resolve=True) if OmegaConf.is_config(v) else v
+
+    return default_point(space, lookup)
+
+
 # --------------------------------------------------------------------------------------------
 # Optuna plumbing
 # --------------------------------------------------------------------------------------------
@@ -198,52 +263,12 @@ def make_storage(url: str, heartbeat_s: int = HEARTBEAT_S, grace_s: int = GRACE_
     )
 
 
-def make_sampler(sweep: Mapping, space: Mapping[str, Param], worker: int):
-    name, seed = sweep["sampler"], sweep.get("seed")
-    seed = None if seed is None else int(seed) + worker  # workers must not draw the same points
-    if name == "tpe":
-        return optuna.samplers.TPESampler(seed=seed)
-    if name == "random":
-        return optuna.samplers.RandomSampler(seed=seed)
-    if name == "grid":
-        return optuna.samplers.GridSampler({k: p.grid() for k, p in space.items()}, seed=seed)
-    if name == "cmaes":
-        return optuna.samplers.CmaEsSampler(seed=seed, warn_independent_sampling=False)
-    if name == "nsga2":
-        return optuna.samplers.NSGAIISampler(seed=seed)
-    raise ValueError(f"sweep.sampler={name!r}: choose tpe, random, grid, cmaes or nsga2")
-
-
-def make_pruner(sweep: Mapping, epochs: int, n_objectives: int):
-    name = sweep["pruner"]
-    if name not in ("median", "hyperband", "none"):
-        raise ValueError(f"sweep.pruner={name!r}: choose median, hyperband or none")
-    if name == "none" or n_objectives > 1:  # Optuna cannot prune multi-objective studies
-        return optuna.pruners.NopPruner()
-    warmup = int(sweep.get("pruner_warmup_epochs", 1))
-    if name == "median":
-        return optuna.pruners.MedianPruner(n_startup_trials=int(sweep.get("pruner_startup_trials", 3)),
-                                           n_warmup_steps=warmup)
-    return optuna.pruners.HyperbandPruner(min_resource=max(warmup, 1), max_resource=max(epochs, 1))
-
-
-def objectives(sweep: Mapping) -> list[tuple[str, str]]:
-    out = []
-    for o in sweep["objectives"]:
-        d = o.get("direction", "maximize")
-        if d not in ("maximize", "minimize"):
-            raise ValueError(f"sweep.objectives: direction {d!r} must be maximize or minimize")
-        out.append((o["metric"], d))
-    if not out:
-        raise ValueError("sweep.objectives: name at least one metric")
-    return out
-
-
 def counted(study: optuna.Study) -> tuple[int, int]:
     """(trials that count towards n_trials, trials still running).
 
     A trial counts once it completed, was pruned, failed with an error of its own, or is running.
-    A trial failed because its worker died (no error attribute) does not count: its retry does.
+    A trial failed because its worker died or was interrupted (no error attribute) does not
+    count: its re-run does.
     """
     n = running = 0
     for t in study.get_trials(deepcopy=False):
@@ -258,8 +283,8 @@ def counted(study: optuna.Study) -> tuple[int, int]:
 
 
 @contextlib.contextmanager
-def _lock(path: Path):
-    """Serialise 'count, then ask' among this machine's workers, so n_trials is exact."""
+def file_lock(path: Path):
+    """An exclusive lock among this machine's processes (workers, concurrent invocations)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     with open(path, "a") as fh:
         fcntl.flock(fh, fcntl.LOCK_EX)
@@ -296,6 +321,22 @@ class _Heartbeat:
         self.thread.join()
 
 
+def _raise_interrupted(signum, frame):
+    _quiet_signals()
+    raise Interrupted(signal.Signals(signum).name)
+
+
+def _quiet_signals():
+    """After the first stop request, further ones must not cut the clean-up short."""
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, signal.SIG_IGN)
+
+
+def _stop_on_signals():
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, _raise_interrupted)
+
+
 # --------------------------------------------------------------------------------------------
 # Workers
 # --------------------------------------------------------------------------------------------
@@ -319,6 +360,8 @@ class WorkerSpec:
     output_dir: str
     lock_path: str
     worker: int = 0
+    invocation: int = 0
+    threads: int | None = None
     extra: dict = field(default_factory=dict)
 
 
@@ -333,8 +376,17 @@ def _close_orphans(study: optuna.Study, tracking_cfg: Mapping) -> None:
         with contextlib.suppress(Exception):
             if c.get_run(run_id).info.status == "RUNNING":
                 c.set_tag(run_id, STATE_TAG, "failed")
-                c.set_tag(run_id, ERROR_TAG, "worker died (no heartbeat); the trial is re-run")
+                c.set_tag(run_id, ERROR_TAG, "worker died or was interrupted; the trial is re-run")
                 c.set_terminated(run_id, "KILLED")
+
+
+def _trial_value(result: dict, metric: str) -> float:
+    """The objective of a finished run: its last epoch's value (val/*), or a final figure."""
+    history = result.get("history") or []
+    value = history[-1].get(metric) if history and metric in history[-1] else result.get(metric)
+    if value is None:
+        raise KeyError(f"sweep.objectives: the run has no metric {metric!r}")
+    return float(value)
 
 
 def _run_trial(spec: WorkerSpec, space: dict[str, Param], study: optuna.Study, trial: optuna.Trial):
@@ -365,15 +417,11 @@ def _run_trial(spec: WorkerSpec, space: dict[str, Param], study: optuna.Study, t
 
     out = Path(spec.output_dir) / f"trial-{trial.number:04d}"
     tags = {STUDY_TAG: spec.study_name, TRIAL_TAG: str(trial.number), KIND_TAG: "trial"}
+    if trial.user_attrs.get(BASELINE_ATTR):
+        tags[BASELINE_TAG] = "true"
     result = run(cfg, output_dir=out, progress=False, on_epoch=on_epoch, parent_run_id=spec.parent_run_id,
-                 extra_tags=tags, on_start=on_start, run_name=f"{spec.study_name}-{trial.number}")
-    values = []
-    for metric, _ in spec.objectives:
-        value = result.get(metric, result["history"][-1].get(metric) if result["history"] else None)
-        if value is None:
-            raise KeyError(f"sweep.objectives: the run has no metric {metric!r}")
-        values.append(float(value))
-    return values
+                 extra_tags=tags, on_start=on_start, run_name=f"{spec.study_name} #{trial.number}")
+    return [_trial_value(result, metric) for metric, _ in spec.objectives]
 
 
 def _finished_twin(study: optuna.Study, number: int, fp: str):
@@ -384,18 +432,33 @@ def _finished_twin(study: optuna.Study, number: int, fp: str):
     return twins[0] if twins else None
 
 
+def _requeue(study: optuna.Study, trial: optuna.Trial) -> None:
+    """Fail an interrupted trial now and queue a re-run with its params (and baseline mark)."""
+    trial.set_user_attr(INTERRUPTED_ATTR, True)
+    study.tell(trial, state=TrialState.FAIL)
+    if trial.params:
+        attrs = {RETRY_OF_ATTR: trial.number}
+        if trial.user_attrs.get(BASELINE_ATTR):
+            attrs[BASELINE_ATTR] = True
+        study.enqueue_trial(trial.params, user_attrs=attrs)
+
+
 def worker_loop(spec: WorkerSpec) -> int:
     """Ask, run and tell trials until the study has n_trials (or the timeout passes)."""
     logging.basicConfig(level=logging.INFO, format="[%(asctime)s][worker %(process)d] %(message)s")
     optuna.logging.set_verbosity(optuna.logging.WARNING)
+    if spec.threads:
+        import torch
+
+        torch.set_num_threads(spec.threads)
     space = parse_space(spec.params)
     storage = make_storage(spec.storage, *_beats(spec.sweep))
     study = optuna.load_study(study_name=spec.study_name, storage=storage,
-                              sampler=make_sampler(spec.sweep, space, spec.worker),
+                              sampler=make_sampler(spec.sweep, space, spec.worker, spec.invocation),
                               pruner=make_pruner(spec.sweep, spec.epochs, len(spec.objectives)))
     start, done = time.monotonic(), 0
     while True:
-        with _lock(Path(spec.lock_path)):
+        with file_lock(Path(spec.lock_path)):
             optuna.storages.fail_stale_trials(study)
             n, running = counted(study)
             timed_out = spec.timeout_s is not None and time.monotonic() - start > spec.timeout_s
@@ -413,13 +476,28 @@ def worker_loop(spec: WorkerSpec) -> int:
                 values = _run_trial(spec, space, study, trial)
             except optuna.TrialPruned:
                 state = TrialState.PRUNED
+            except KeyboardInterrupt:
+                _quiet_signals()
+                _requeue(study, trial)
+                log.info("trial %d interrupted: failed now, queued to re-run with its params", trial.number)
+                raise
             except Exception as exc:  # the study goes on; the error is kept with the trial
                 state = TrialState.FAIL
-                trial.set_user_attr(ERROR_ATTR, f"{type(exc).__name__}: {exc}"[:4000])
-                log.warning("trial %d failed: %s: %s", trial.number, type(exc).__name__, exc)
+                text = tracking.redact(f"{type(exc).__name__}: {exc}")
+                trial.set_user_attr(ERROR_ATTR, text[:4000])
+                log.warning("trial %d failed: %s", trial.number, text)
         study.tell(trial, values, state=state)
         log.info("trial %d %s %s", trial.number, state.name.lower(), values or "")
         done += 1
+
+
+def _worker_main(spec: WorkerSpec) -> None:
+    """A spawned worker: a stop request ends it quietly with status 130 (no traceback)."""
+    _stop_on_signals()
+    try:
+        worker_loop(spec)
+    except KeyboardInterrupt:
+        raise SystemExit(130) from None
 
 
 # --------------------------------------------------------------------------------------------
@@ -438,6 +516,17 @@ def _base_overrides(cfg) -> list[str]:
     })
 
 
+def study_name(cfg, sweep: Mapping) -> str:
+    """The sweep's study name; a smoke study (+debug=smoke) is its own study unless named."""
+    from hydra.core.hydra_config import HydraConfig
+
+    name = str(sweep.get("study_name") or sweep["name"])
+    named = False
+    with contextlib.suppress(ValueError):
+        named = any(o.split("=", 1)[0].lstrip("+~") == "sweep.study_name" for o in HydraConfig.get().overrides.task)
+    return name if named or "debug" not in cfg else f"{name}-smoke"
+
+
 def _parent_run(study: optuna.Study, cfg, tracking_cfg) -> str:
     from omegaconf import OmegaConf
 
@@ -448,8 +537,7 @@ def _parent_run(study: optuna.Study, cfg, tracking_cfg) -> str:
             c.update_run(run_id, status="RUNNING")
             return run_id
     exp = tracking.experiment_id(c, tracking_cfg["experiment"], tracking_cfg.get("artifact_root"))
-    tags = {STUDY_TAG: study.study_name, ARM_TAG: str(cfg.arm.name), KIND_TAG: "study",
-            **tracking.provenance()}
+    tags = {STUDY_TAG: study.study_name, ARM_TAG: str(cfg.arm.name), KIND_TAG: "study", **tracking.provenance()}
     run = c.create_run(exp, run_name=study.study_name, tags=tags)
     sweep = OmegaConf.to_container(cfg.sweep, resolve=True)
     tracking.log_params(c, run.info.run_id, tracking.flatten({"sweep": sweep}))
@@ -457,107 +545,321 @@ def _parent_run(study: optuna.Study, cfg, tracking_cfg) -> str:
     return run.info.run_id
 
 
-def optimize(cfg) -> optuna.Study:
-    """`python -m snnstudy +sweep=NAME`: create or resume the study, run its workers, report."""
-    from hydra.core.hydra_config import HydraConfig
-    from omegaconf import OmegaConf
+def _lock_path(cfg, sweep: Mapping, name: str) -> Path:
+    return Path(str(cfg.cache_dir)).expanduser() / "locks" / f"study-{name}.lock"
 
-    sweep = OmegaConf.to_container(cfg.sweep, resolve=True)
-    name = sweep.get("study_name") or sweep["name"]
-    objs = objectives(sweep)
-    space = parse_space(sweep.get("params") or {})
-    if not space:
-        raise ValueError(f"sweep {name}: sweep.params is empty; nothing to search")
-    base = _base_overrides(cfg)
-    validate_space(space, base)
-    make_sampler(sweep, space, 0), make_pruner(sweep, int(cfg.train.epochs), len(objs))  # fail fast
 
-    # Storage, study and MLflow DB are created here, once, before any worker starts.
+def _open_study(name: str, sweep: Mapping, space: Mapping[str, Param], objs, base: Sequence[str], cfg,
+                tracking_cfg) -> tuple[optuna.Study, str, int]:
+    """Create or resume the study, its parent run and its baseline, once, under a lock, so that
+    invocations started together neither crash on a fresh store nor duplicate anything."""
     storage = make_storage(sweep["storage"], *_beats(sweep))
     study = optuna.create_study(study_name=name, storage=storage, load_if_exists=True,
                                 directions=[d for _, d in objs])
     if list(study.directions) != [optuna.study.StudyDirection[d.upper()] for _, d in objs]:
-        raise ValueError(f"study {name!r} exists with other directions; pick another sweep.study_name")
-    tracking_cfg = OmegaConf.to_container(cfg.tracking, resolve=True)
+        raise ConfigError("sweep.study_name", name, "the study exists with other objective directions; "
+                          "set sweep.study_name=<new name> to start another")
+    stored_space, stored_objs = study.user_attrs.get(SPACE_ATTR), study.user_attrs.get(OBJECTIVES_ATTR)
+    current_space, current_objs = describe(space), [m for m, _ in objs]
+    if stored_space is not None and stored_space != current_space:
+        raise ConfigError("sweep.study_name", name, "the stored study searched another space ("
+                          + "; ".join(differences(stored_space, current_space))
+                          + "); set sweep.study_name=<new name> to start another")
+    if stored_objs is not None and stored_objs != current_objs:
+        raise ConfigError("sweep.study_name", name, f"the stored study optimised {stored_objs}, this sweep "
+                          f"{current_objs}; set sweep.study_name=<new name> to start another")
+    if stored_space is None:
+        study.set_user_attr(SPACE_ATTR, current_space)
+        study.set_user_attr(OBJECTIVES_ATTR, current_objs)
+    study.set_metric_names(current_objs)  # optuna-dashboard labels the objectives by their metric
+    invocation = int(study.user_attrs.get(INVOCATIONS_ATTR, 0))
+    study.set_user_attr(INVOCATIONS_ATTR, invocation + 1)
     parent = _parent_run(study, cfg, tracking_cfg)
+    if not any(t.user_attrs.get(BASELINE_ATTR) for t in study.get_trials(deepcopy=False)):
+        point, why = baseline_point(space, base)
+        if point is None:
+            log.warning("study %s: no baseline trial, the default config is not in the space (%s)", name, why)
+        else:
+            study.enqueue_trial(point, user_attrs={BASELINE_ATTR: True})
+            log.info("study %s: trial 0 is the baseline (the default config): %s", name,
+                     " ".join(f"{k}={format_value(v)}" for k, v in point.items()))
+    return study, parent, invocation
+
+
+def optimize(cfg) -> optuna.Study:
+    """`python -m snnstudy +sweep=NAME`: create or resume the study, run its workers, confirm the
+    best, save it as a config and report."""
+    from hydra.core.hydra_config import HydraConfig
+    from omegaconf import OmegaConf
+
+    sweep = OmegaConf.to_container(cfg.sweep, resolve=True)
+    epochs = int(cfg.train.epochs)
+    check_sweep(sweep, epochs)
+    name = study_name(cfg, sweep)
+    objs = objectives(sweep)
+    space = parse_space(sweep.get("params") or {})
+    if not space:
+        raise ConfigError("sweep.params", {}, f"sweep {name} searches nothing; name at least one key")
+    if any(m.startswith("val/") for m, _ in objs) and not (cfg.data.get("val_subjects") or
+                                                           cfg.data.get("name") == "multi"):
+        raise ConfigError("data.val_subjects", list(cfg.data.get("val_subjects") or []),
+                          f"the objective {objs[0][0]} needs a validation split: name training subjects to hold out")
+    base = _base_overrides(cfg)
+    validate_space(space, base)
+    tracking_cfg = OmegaConf.to_container(cfg.tracking, resolve=True)
+    lock = _lock_path(cfg, sweep, name)
+    with file_lock(lock):
+        study, parent, invocation = _open_study(name, sweep, space, objs, base, cfg, tracking_cfg)
     out = Path(HydraConfig.get().runtime.output_dir)
     before, _ = counted(study)
-    log.info("study %s: %d/%d trials so far, storage %s, %d worker(s); MLflow parent run %s",
-             name, before, sweep["n_trials"], tracking.redact(sweep["storage"]), sweep["n_workers"], parent)
-    spec = WorkerSpec(
-        study_name=name, storage=sweep["storage"], params=_flat(sweep["params"]),
-        base_overrides=base, objectives=objs, n_trials=int(sweep["n_trials"]),
-        timeout_s=sweep.get("timeout_s"), sweep=sweep, epochs=int(cfg.train.epochs), parent_run_id=parent,
-        tracking=tracking_cfg, output_dir=str(out), lock_path=str(Path(cfg.cache_dir).expanduser()
-                                                                  / "locks" / f"{name}.lock"),
-    )
     n_workers = int(sweep["n_workers"])
+    log.info("study %s: %d/%d trials so far, storage %s, %d worker(s); MLflow parent run %s",
+             name, before, sweep["n_trials"], tracking.redact(sweep["storage"]), n_workers, parent)
+    threads = None if cfg.train.get("num_threads") else max(1, (os.cpu_count() or 1) // n_workers)
+    spec = WorkerSpec(
+        study_name=name, storage=sweep["storage"], params=flat_params(sweep["params"]),
+        base_overrides=base, objectives=objs, n_trials=int(sweep["n_trials"]),
+        timeout_s=sweep.get("timeout_s"), sweep=sweep, epochs=epochs, parent_run_id=parent,
+        tracking=tracking_cfg, output_dir=str(out), lock_path=str(lock), invocation=invocation, threads=threads,
+    )
+    c = tracking.client(tracking_cfg["uri"])
+    _stop_on_signals()
     try:
         if n_workers <= 1:
             worker_loop(spec)
         else:
             _run_workers(spec, n_workers)
-    finally:
-        c = tracking.client(tracking_cfg["uri"])
-        c.set_terminated(parent, "FINISHED")
-    report(study, parent, tracking_cfg, objs)
+        best = confirm(study, spec, int(sweep.get("confirm_seeds") or 0), cfg) if _completed(study) else None
+    except KeyboardInterrupt:
+        _quiet_signals()
+        _interrupted(study, spec, c)
+        raise SystemExit(130) from None
+    c.set_terminated(parent, "FINISHED")
+    report(study, parent, tracking_cfg, objs, best)
     return study
 
 
+def _completed(study) -> bool:
+    return any(t.state == TrialState.COMPLETE for t in study.get_trials(deepcopy=False))
+
+
+def _interrupted(study: optuna.Study, spec: WorkerSpec, c) -> None:
+    """After a stop request: no trial left RUNNING, no run left RUNNING, one line on resuming."""
+    mine = {f"{os.uname().nodename}:{p}" for p in spec.extra.get("pids", [])} | {
+        f"{os.uname().nodename}:{os.getpid()}"}
+    for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
+        if t.user_attrs.get(WORKER_ATTR) in mine or WORKER_ATTR not in t.user_attrs:
+            with contextlib.suppress(Exception):
+                trial = optuna.Trial(study, t._trial_id)
+                _requeue(study, trial)
+    _close_orphans(study, spec.tracking)
+    with contextlib.suppress(Exception):
+        c.set_terminated(spec.parent_run_id, "KILLED")
+    queued = sum(1 for t in study.get_trials(deepcopy=False, states=(TrialState.WAITING,)))
+    print(f"study {spec.study_name} interrupted; {queued} trial(s) queued to re-run with their params. "
+          f"Run the same command again to resume.", flush=True)
+
+
 def _run_workers(spec: WorkerSpec, n_workers: int) -> None:
-    """K spawned workers; one that dies is replaced (its trial is retried via heartbeats)."""
+    """K spawned workers; one that dies is replaced (its trial is retried via heartbeats). A stop
+    request is passed on to the workers, which fail and re-queue their trials themselves."""
     ctx = mp.get_context("spawn")
+    pids: list[int] = spec.extra.setdefault("pids", [])
 
     def start(i):
         s = WorkerSpec(**{**spec.__dict__, "worker": i})
-        p = ctx.Process(target=worker_loop, args=(s,), name=f"snnstudy-worker-{i}")
+        p = ctx.Process(target=_worker_main, args=(s,), name=f"snnstudy-worker-{i}")
         p.start()
+        pids.append(p.pid)
         return p
 
     procs = {i: start(i) for i in range(n_workers)}
     restarts = 0
-    while procs:
-        time.sleep(1)
-        for i, p in list(procs.items()):
+    try:
+        while procs:
+            time.sleep(0.5)
+            for i, p in list(procs.items()):
+                if p.is_alive():
+                    continue
+                p.join()
+                del procs[i]
+                if p.exitcode != 0 and restarts < 2 * n_workers:
+                    log.warning("worker %d died (exit code %s); starting a replacement", i, p.exitcode)
+                    restarts += 1
+                    procs[n_workers + restarts] = start(n_workers + restarts)
+    except KeyboardInterrupt:
+        _quiet_signals()
+        for p in procs.values():
+            with contextlib.suppress(OSError):
+                os.kill(p.pid, signal.SIGTERM)
+        deadline = time.monotonic() + 10
+        for p in procs.values():
+            p.join(max(0.1, deadline - time.monotonic()))
             if p.is_alive():
-                continue
-            p.join()
-            del procs[i]
-            if p.exitcode != 0 and restarts < 2 * n_workers:
-                log.warning("worker %d died (exit code %s); starting a replacement", i, p.exitcode)
-                restarts += 1
-                procs[i] = start(n_workers + restarts)
+                p.kill()
+                p.join()
+        raise
 
 
-def report(study: optuna.Study, parent: str, tracking_cfg: Mapping, objs) -> None:
-    """Print the best trial(s) and all trials; log figures and a CSV to the parent run."""
+# --------------------------------------------------------------------------------------------
+# The best, confirmed over seeds, and saved as a config
+# --------------------------------------------------------------------------------------------
+
+
+def _best_trials(study: optuna.Study) -> list:
+    """The best trial (each Pareto-front trial for several objectives), resolved to the trial
+    that trained when the best reused an earlier result."""
+    trials = study.get_trials(deepcopy=False)
+    best = study.best_trials if len(study.directions) > 1 else [study.best_trial]
+    by_number = {t.number: t for t in trials}
+    out = [by_number.get(t.user_attrs.get(DUPLICATE_ATTR), t) for t in best]
+    return list({t.number: t for t in out}.values())
+
+
+def _confirm_one(args) -> dict:
+    overrides, out, parent, tags, run_name, threads = args
+    if threads:
+        import torch
+
+        torch.set_num_threads(threads)
+    from snnstudy.job import run
+
+    result = run(compose(overrides), output_dir=out, progress=False, parent_run_id=parent, extra_tags=tags,
+                 run_name=run_name)
+    return {k: v for k, v in result.items() if isinstance(v, int | float | str)} | {
+        "history": result.get("history", [])}
+
+
+def confirm(study: optuna.Study, spec: WorkerSpec, k: int, cfg) -> dict | None:
+    """Re-train the best trial (for several objectives: the Pareto trial best on the first one)
+    at max_epochs with ``k`` new seeds, as child runs tagged ``snnstudy.confirm=<seed>``; log the
+    mean and std of their validation and test accuracy to the parent. Confirmation runs that
+    already finished (a resumed study) are reused, not re-trained."""
+    best = _best_trials(study)
+    sign = 1 if study.directions[0] == optuna.study.StudyDirection.MAXIMIZE else -1
+    trial = max(best, key=lambda t: sign * t.values[0])
+    params = [f"{key}={format_value(trial.params[key])}" for key in spec.params if key in trial.params]
+    seed0 = int(cfg.train.seed)
+    seeds = [seed0 + 1 + i for i in range(k)]
+    c = tracking.client(spec.tracking["uri"])
+    done = {}
+    if k:
+        exp = tracking.experiment_id(c, spec.tracking["experiment"], spec.tracking.get("artifact_root"))
+        for r in c.search_runs([exp], filter_string=f"tags.`mlflow.parentRunId` = '{spec.parent_run_id}' and "
+                                                    f"tags.`{TRIAL_TAG}` = '{trial.number}' and "
+                                                    "attributes.status = 'FINISHED'"):
+            if CONFIRM_TAG in r.data.tags:
+                done[int(r.data.tags[CONFIRM_TAG])] = r.data.metrics
+    todo = [s for s in seeds if s not in done]
+    jobs = [([*spec.base_overrides, *params, f"train.seed={s}"], str(Path(spec.output_dir) / f"confirm-seed{s}"),
+             spec.parent_run_id, {STUDY_TAG: spec.study_name, TRIAL_TAG: str(trial.number), KIND_TAG: "confirm",
+                                  CONFIRM_TAG: str(s)},
+             f"{spec.study_name} #{trial.number} seed {s}", spec.threads if len(todo) > 1 else None) for s in todo]
+    if jobs:
+        log.info("study %s: confirming trial %d with seeds %s", spec.study_name, trial.number, todo)
+    if len(jobs) > 1 and int(spec.sweep.get("n_workers", 1)) > 1:
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(min(len(jobs), int(spec.sweep["n_workers"])),
+                                 mp_context=mp.get_context("spawn")) as pool:
+            results = list(pool.map(_confirm_one, jobs))
+    else:
+        results = [_confirm_one(j) for j in jobs]
+    for s, res in zip(todo, results, strict=True):
+        done[s] = {**{m: v for m, v in res["history"][-1].items() if "/" in m}, **{
+            m: v for m, v in res.items() if "/" in m}}
+    summary = {"trial": trial.number, "seeds": seeds, "runs": done}
+    metrics = {}
+    for split, metric in (("val", VAL_ACCURACY), ("test", TEST_ACCURACY)):
+        vals = [done[s][metric] for s in seeds if metric in done[s]]
+        if vals:
+            metrics[confirm_metric(split, "mean")] = float(np.mean(vals))
+            metrics[confirm_metric(split, "std")] = float(np.std(vals, ddof=1)) if len(vals) > 1 else 0.0
+    summary["metrics"] = metrics
+    for key, v in metrics.items():
+        c.log_metric(spec.parent_run_id, key, v)
+    if seeds:
+        c.set_tag(spec.parent_run_id, CONFIRM_TAG, f"trial {trial.number}, seeds {seeds}")
+    _log_best_config(c, spec, params, trial.number)
+    return summary
+
+
+def best_config_yaml(base_overrides: Sequence[str], params: Sequence[str]) -> str:
+    """The best trial's full composed config as a primary Hydra config (secrets masked, no
+    sweep, where-to-record keys back at their defaults), trainable with --config-dir/--config-name."""
+    from omegaconf import OmegaConf
+
+    cfg = OmegaConf.to_container(compose([*base_overrides, *params]), resolve=False)
+    defaults = OmegaConf.to_container(compose([]), resolve=False)
+    cfg.pop("sweep", None)
+    cfg["cache_dir"] = defaults["cache_dir"]
+    for key in ("uri", "artifact_root"):
+        cfg["tracking"][key] = defaults["tracking"][key]
+    cfg["hydra"] = {"run": {"dir": "outputs/${now:%Y-%m-%d}/${now:%H-%M-%S}"}, "job": {"chdir": False},
+                    "output_subdir": None}
+    head = ("# The best trial of a snnstudy study, as a config. Train it with\n"
+            "#   python -m snnstudy --config-dir <this folder> --config-name best_config\n")
+    return head + tracking.redact(OmegaConf.to_yaml(OmegaConf.create(cfg)))
+
+
+def _log_best_config(c, spec: WorkerSpec, params: Sequence[str], number: int) -> None:
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / BEST_CONFIG_ARTIFACT
+        path.write_text(best_config_yaml(spec.base_overrides, params).replace(
+            "# The best trial", f"# Trial {number}, the best trial"))
+        c.log_artifact(spec.parent_run_id, str(path))
+
+
+# --------------------------------------------------------------------------------------------
+# The printed summary
+# --------------------------------------------------------------------------------------------
+
+
+def trial_label(t) -> str:
+    """A trial's state as the table and the report show it: baseline, pruned, repeats."""
+    state = t.state.name.lower()
+    if t.user_attrs.get(BASELINE_ATTR):
+        state += " (baseline)"
+    if t.user_attrs.get(INTERRUPTED_ATTR):
+        state += " (interrupted, re-run)"
+    return state + duplicate_note(t)
+
+
+def report(study: optuna.Study, parent: str, tracking_cfg: Mapping, objs, best: dict | None = None) -> None:
+    """Print the confirmed best and all trials; log figures and a CSV to the parent run."""
     import tempfile
 
     trials = study.get_trials(deepcopy=False)
-    rows = []
+    metrics = ", ".join(m for m, _ in objs)
+    print(f"\nstudy {study.study_name}: {len(trials)} trials ({metrics}; selected on validation, test reported once)")
+    print(f"{'trial':>5} {'values':<18} {'state':<24} params")
     for t in trials:
         vals = "" if t.values is None else " ".join(f"{v:.4f}" for v in t.values)
-        params = " ".join(f"{k}={v}" for k, v in t.params.items())
-        params += duplicate_note(t)
-        rows.append(f"{t.number:>5} {t.state.name:<8} {vals:<18} {params}")
-    metrics = ", ".join(m for m, _ in objs)
-    print(f"\nstudy {study.study_name}: {len(trials)} trials ({metrics})")
-    print(f"{'trial':>5} {'state':<8} {'values':<18} params")
-    print("\n".join(rows))
-    complete = [t for t in trials if t.state == TrialState.COMPLETE]
-    if not complete:
+        params = " ".join(f"{k}={format_value(v)}" for k, v in t.params.items())
+        print(f"{t.number:>5} {vals:<18} {trial_label(t):<24} {params}")
+    if not _completed(study):
         print("no trial completed")
         return
-    best = study.best_trials if len(objs) > 1 else [study.best_trial]
-    for t in best:
+    if best and best["metrics"]:
+        m = best["metrics"]
+
+        def fig(split):
+            mean, std = m.get(confirm_metric(split, "mean")), m.get(confirm_metric(split, "std"))
+            return "-" if mean is None else f"{100 * mean:.1f} ± {100 * std:.1f}%"
+
+        print(f"confirmed best: trial {best['trial']} re-trained with seeds {best['seeds']}: "
+              f"val accuracy {fig('val')}, test accuracy {fig('test')} (selected on validation; test reported once)")
+    for t in _best_trials(study):
         print(f"best: trial {t.number} values {t.values} params {t.params}")
     c = tracking.client(tracking_cfg["uri"])
     with tempfile.TemporaryDirectory() as tmp:
         csv = Path(tmp) / TRIALS_CSV
         study.trials_dataframe().to_csv(csv, index=False)
         c.log_artifact(parent, str(csv))
-    if len(objs) == 1:
-        c.log_metric(parent, f"best/{objs[0][0]}", float(study.best_value))
+    if len(objs) == 1 and math.isfinite(study.best_value):
+        c.log_metric(parent, f"{BEST_PREFIX}{objs[0][0]}", float(study.best_value))
     _log_figures(study, parent, c, objs)
 
 
@@ -569,3 +871,4 @@ def _log_figures(study, parent, c, objs) -> None:
     for fname, fig in optuna_figures(study, [m for m, _ in objs]).items():
         c.log_figure(parent, fig, fname)
         plt.close(fig)
+

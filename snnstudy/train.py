@@ -12,6 +12,14 @@ import torch
 from torch.utils.data import DataLoader
 
 from snnstudy.model import SpikeRate, predict
+from snnstudy.records import (
+    TEST_ACCURACY,
+    TEST_LOSS,
+    TRAIN_ACCURACY,
+    TRAIN_LOSS,
+    VAL_ACCURACY,
+    VAL_LOSS,
+)
 
 
 class NonFiniteLossError(RuntimeError):
@@ -84,9 +92,12 @@ def fit(
     device: torch.device,
     on_epoch: Callable[[int, dict], None] | None = None,
     progress: bool = True,
+    val_loader: DataLoader | None = None,
 ) -> list[dict]:
     """Train for cfg.epochs; after each epoch call ``on_epoch(epoch, metrics)``.
 
+    Every epoch is scored on the validation split (``val/*``, what studies select and prune on)
+    and on the test split (``test/*``, kept for the record and its curve, never for choices).
     ``on_epoch`` may raise to stop early (a pruner does); the history so far is kept by the caller.
     """
     from tqdm.auto import tqdm
@@ -124,15 +135,15 @@ def fit(
             inner.set_postfix(loss=f"{total / n:.4f}")
         if sched is not None:
             sched.step()
+        metrics = {TRAIN_LOSS: total / max(n, 1), TRAIN_ACCURACY: correct / max(n, 1)}
+        if val_loader is not None:
+            val = evaluate(model, val_loader, loss_fn, device)
+            metrics.update({VAL_LOSS: val["loss"], VAL_ACCURACY: val["accuracy"]})
         test = evaluate(model, test_loader, loss_fn, device)
-        metrics = {
-            "train/loss": total / max(n, 1),
-            "train/accuracy": correct / max(n, 1),
-            "test/loss": test["loss"],
-            "test/accuracy": test["accuracy"],
-        }
+        metrics.update({TEST_LOSS: test["loss"], TEST_ACCURACY: test["accuracy"]})
         history.append({"epoch": epoch, **metrics})
-        bar.set_postfix(loss=f"{metrics['train/loss']:.4f}", test_acc=f"{metrics['test/accuracy']:.3f}")
+        shown = VAL_ACCURACY if val_loader is not None else TEST_ACCURACY
+        bar.set_postfix(loss=f"{metrics[TRAIN_LOSS]:.4f}", **{shown.replace("/accuracy", "_acc"): f"{metrics[shown]:.3f}"})
         if on_epoch is not None:
             on_epoch(epoch, metrics)
     return history

@@ -13,6 +13,7 @@ SHARED = REPO.parent / "shared"
 TINY_DATA = [
     "data.n_subjects=3",
     "data.test_subjects=[2]",
+    "data.val_subjects=[1]",
     "data.trials=2",
     "data.classes=[right_hand_wave,hand_clapping,push]",
     "data.duration_ms=300",

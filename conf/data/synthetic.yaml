@@ -3,6 +3,7 @@ name: synthetic
 seed: 0
 n_subjects: 6
 test_subjects: [4, 5]        # cross-subject split, as in the real datasets
+val_subjects: [3]            # a training subject held out for validation (studies select on it); [] = none
 trials: 5                    # per subject and class
 classes:
   - right_hand_wave

@@ -11,15 +11,17 @@ tracking:
 
 sweep:
   name: depth_encoding
-  objectives:
-    - {metric: test/accuracy, direction: maximize}
+  objectives:                  # selected on validation; a test/* objective is refused
+    - {metric: val/accuracy, direction: maximize}
   study_name: ${.name}         # the Optuna study (and MLflow parent run) name
   n_trials: 12                 # total over every run of this command (resume continues)
   timeout_s: 2700              # no new trial starts after this many seconds
   sampler: tpe                 # tpe | random | grid | cmaes | nsga2
-  pruner: median               # median | hyperband | none
-  pruner_warmup_epochs: 2      # epochs before the pruner may stop a trial
-  pruner_startup_trials: 3     # trials that always run to the end first (median)
+  pruner: hyperband            # hyperband (successive halving over epochs) | median | none
+  min_epochs: 1                # the smallest budget a trial gets before the pruner may stop it
+  max_epochs: ${train.epochs}  # the largest: every trial trains at most train.epochs
+  reduction_factor: 3          # hyperband: a third of the trials go on to each next rung
+  confirm_seeds: 2             # re-train the best with this many new seeds (val and test mean ± std)
   seed: 0
   storage: sqlite:///${hydra:runtime.cwd}/optuna.db
   n_workers: 1                 # worker processes on this machine

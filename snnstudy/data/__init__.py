@@ -19,13 +19,14 @@ class Split:
     classes: list[str]
     modalities: tuple[str, ...]  # which sensors the recordings carry: "event", "depth"
     skipped: list[str] = field(default_factory=list)  # "path: reason" of files left out
+    val: list[Recording] = field(default_factory=list)  # held out of train, by subject (data.val_subjects)
 
 
 def _synthetic(cfg: Mapping, cache_dir: Path, progress: bool) -> Split:
     from . import synthetic
 
     fields = {f.name for f in dataclasses.fields(synthetic.SyntheticConfig)}
-    own = {"name", "test_subjects", "workers"}
+    own = {"name", "test_subjects", "val_subjects", "workers"}
     unknown = sorted(set(cfg) - fields - own)
     if unknown:
         raise ValueError(f"data: unknown key(s) {unknown} for the synthetic dataset")
@@ -40,8 +41,12 @@ def _synthetic(cfg: Mapping, cache_dir: Path, progress: bool) -> Split:
         )
     path = synthetic.generate(sc, cache_dir, workers=cfg.get("workers"), progress=progress)
     recs, classes = synthetic.load(path)
+    val_subjects = set(cfg.get("val_subjects") or [])
+    if val_subjects & test_subjects or not val_subjects <= set(range(sc.n_subjects)):
+        raise ValueError(f"data.val_subjects={sorted(val_subjects)}: must be training subjects, not test")
     return Split(
-        train=[r for r in recs if r.subject not in test_subjects],
+        train=[r for r in recs if r.subject not in test_subjects | val_subjects],
+        val=[r for r in recs if r.subject in val_subjects],
         test=[r for r in recs if r.subject in test_subjects],
         classes=classes,
         modalities=("event", "depth"),
