@@ -98,7 +98,9 @@ def _latency(model, dataset, cfg: DictConfig, device: torch.device) -> tuple[dic
 
 def _figures(summary: dict, n_classes: int, sample_ms: float, tags: dict) -> list[str]:
     """The summary's figure lines: accuracy, then latency by engine and its conditions."""
-    lines = [f"test accuracy {100 * summary[records.TEST_ACCURACY]:.1f}% (chance {100 / n_classes:.1f}%), "
+    val = (f"val accuracy {100 * summary[records.VAL_ACCURACY]:.1f}%, " if records.VAL_ACCURACY in summary
+           else "")
+    lines = [f"{val}test accuracy {100 * summary[records.TEST_ACCURACY]:.1f}% (chance {100 / n_classes:.1f}%), "
              f"test loss {summary[records.TEST_LOSS]:.4f}"]
     lat = f"latency per {sample_ms:.0f} ms sample, batch 1:"
     if records.LATENCY_EVENT_MS in summary:
@@ -139,10 +141,11 @@ def run(cfg: DictConfig, output_dir: str | Path | None = None, progress: bool = 
         raise ValueError(f"arm={arm} needs {sorted(missing)} data, which data={data_cfg.name} does not have")
     encs = arms.encoders(cfg.encoding, arm)
     train_ds, test_ds = arms.ArmDataset(split.train, encs), arms.ArmDataset(split.test, encs)
+    val_ds = arms.ArmDataset(split.val, encs) if split.val else None
     shapes = train_ds.input_shapes()
     n_classes = len(split.classes)
-    log.info("arm=%s: %d train / %d test recordings, %d classes, inputs %s on %s",
-             arm, len(train_ds), len(test_ds), n_classes, shapes, device)
+    log.info("arm=%s: %d train / %d val / %d test recordings, %d classes, inputs %s on %s",
+             arm, len(train_ds), len(split.val), len(test_ds), n_classes, shapes, device)
 
     model = arms.build_model(cfg, shapes, n_classes)
     init_tags = {}
@@ -168,6 +171,7 @@ def run(cfg: DictConfig, output_dir: str | Path | None = None, progress: bool = 
     bs = int(cfg.train.batch_size)
     train_loader = DataLoader(train_ds, batch_size=bs, shuffle=True, generator=gen)
     test_loader = DataLoader(test_ds, batch_size=bs, shuffle=False)
+    val_loader = DataLoader(val_ds, batch_size=bs, shuffle=False) if val_ds is not None else None
 
     resolved = OmegaConf.to_container(cfg, resolve=True)
     (out / "config.yaml").write_text(tracking.redact(OmegaConf.to_yaml(resolved)))
@@ -190,7 +194,7 @@ def run(cfg: DictConfig, output_dir: str | Path | None = None, progress: bool = 
                 on_epoch(epoch, metrics)
 
         history = fit(model, train_loader, test_loader, cfg.train, device, on_epoch=epoch_done,
-                      progress=progress)
+                      progress=progress, val_loader=val_loader)
         ckpt = arms.save_checkpoint(out / "model.pt", model, arm, shapes, split.classes)
         if cfg.tracking.log_model:
             rec.log_artifact(ckpt)
@@ -213,7 +217,12 @@ def run(cfg: DictConfig, output_dir: str | Path | None = None, progress: bool = 
         for artifact, values in times.items():
             rec.log_text("\n".join(f"{t:.4f}" for t in values), artifact)
         sample_ms = float(cfg.encoding.sample_ms)
-        summary = {records.TEST_ACCURACY: final["accuracy"], records.TEST_LOSS: final["loss"], **latency}
+        summary = {
+            **{k: history[-1][k] for k in (records.VAL_ACCURACY, records.VAL_LOSS) if k in history[-1]},
+            records.TEST_ACCURACY: final["accuracy"],
+            records.TEST_LOSS: final["loss"],
+            **latency,
+        }
         rec.log_metrics(latency)  # measured once: no epoch step
         rec.set_tags(conditions)
         log.info("arm=%s done: test accuracy %.1f%% (chance %.1f%%), %.1f ms per %.0f ms sample (x%.1f real time); run %s",
