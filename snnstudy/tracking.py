@@ -256,7 +256,9 @@ class Run:
 
 
 # --- the MLflow model --------------------------------------------------------------------------
-EXAMPLE_STEPS = 8  # time steps kept in a model's input example (the time axis is free in its signature)
+# Time steps kept in a model's input example: its JSON (and MLflow's indented serving copy) is
+# ~0.7 MB per step at 2x128x128; the signature leaves the time axis free.
+EXAMPLE_STEPS = 4
 
 
 def example_window(inputs: Sequence, steps: int = EXAMPLE_STEPS) -> list:

@@ -13,7 +13,7 @@ from conftest import REPO, TINY_DATA, run_cli
 from hydra import compose, initialize_config_dir
 from mlflow.tracking import MlflowClient
 
-from snnstudy import CONF_DIR, records
+from snnstudy import CONF_DIR, records, tracking
 from snnstudy.job import run
 from snnstudy.train import NonFiniteLossError, fit
 
@@ -110,43 +110,55 @@ def test_a_run_ends_with_its_summary(store, capsys):
 
 
 def test_every_arm_logs_an_mlflow_model_that_loads_in_a_fresh_process(store, event_and_depth, fused, tmp_path):
-    """load_model("runs:/<id>/model") in a new interpreter, run on the logged input example, gives
-    the spikes of the network rebuilt from the run's model.pt checkpoint."""
+    """load_model("runs:/<id>/model") in a new interpreter, run on the logged input example and
+    on whole samples, gives the spikes of the network rebuilt from the run's model.pt."""
     from snnstudy import arms
 
     uri = f"sqlite:///{store['root']}/mlflow.db"
     code = ("import sys, mlflow, torch\n"
             "mlflow.set_tracking_uri(sys.argv[1])\n"
-            "for run_id, out in zip(sys.argv[2::2], sys.argv[3::2]):\n"
+            "def call(net, x):\n"
+            "    return net(**x) if isinstance(x, dict) else net(x)\n"
+            "for run_id, inp, out in zip(sys.argv[2::3], sys.argv[3::3], sys.argv[4::3]):\n"
             "    uri = f'runs:/{run_id}/model'\n"
             "    net = mlflow.pytorch.load_model(uri)\n"
             "    ex = mlflow.models.Model.load(uri).load_input_example()\n"
-            "    y = net(**{k: torch.from_numpy(v) for k, v in ex.items()}) if isinstance(ex, dict) "
-            "else net(torch.from_numpy(ex))\n"
-            "    torch.save(y, out)\n")
+            "    ex = {k: torch.from_numpy(v) for k, v in ex.items()} if isinstance(ex, dict) else torch.from_numpy(ex)\n"
+            "    whole = torch.load(inp, weights_only=True)\n"
+            "    torch.save([call(net, ex), call(net, whole)], out)\n")
     results = [*event_and_depth, fused]
-    args = [a for i, r in enumerate(results) for a in (r["run_id"], str(tmp_path / f"{i}.pt"))]
+    nets, args = [], []
+    for i, (result, arm) in enumerate(zip(results, ("event", "depth", "fusion"), strict=True)):
+        ckpt = arms.load_checkpoint(result["checkpoint"])
+        shapes = [tuple(s) for s in ckpt["input_shapes"]]
+        net = arms.build_model(_cfg(store, f"arm={arm}"), shapes, len(ckpt["classes"]))
+        net.load_state_dict(ckpt["state_dict"])
+        nets.append(net.eval())
+        torch.manual_seed(i)
+        whole = [(torch.rand(2, *s) < 0.3).to(torch.uint8) for s in shapes]  # two samples, all T steps
+        whole = {"x_event": whole[0], "x_depth": whole[1]} if arm == "fusion" else whole[0]
+        torch.save(whole, tmp_path / f"in{i}.pt")
+        args += [result["run_id"], str(tmp_path / f"in{i}.pt"), str(tmp_path / f"out{i}.pt")]
     res = subprocess.run([sys.executable, "-c", code, uri, *args], capture_output=True, text=True, timeout=600,
                          cwd=tmp_path, env={**os.environ, "PYTHONPATH": str(REPO)})
     assert res.returncode == 0, res.stderr[-3000:]
     mlflow.set_tracking_uri(uri)
-    for i, (result, arm) in enumerate(zip(results, ("event", "depth", "fusion"), strict=True)):
-        ckpt = arms.load_checkpoint(result["checkpoint"])
-        cfg = _cfg(store, f"arm={arm}")
-        net = arms.build_model(cfg, [tuple(s) for s in ckpt["input_shapes"]], len(ckpt["classes"]))
-        net.load_state_dict(ckpt["state_dict"])
-        net.eval()
+    for i, (result, net) in enumerate(zip(results, nets, strict=True)):
+        n_classes = len(arms.load_checkpoint(result["checkpoint"])["classes"])
         info = mlflow.models.get_model_info(f"runs:/{result['run_id']}/model")
         ex = mlflow.models.Model.load(f"runs:/{result['run_id']}/model").load_input_example()
-        if arm == "fusion":
+        whole = torch.load(tmp_path / f"in{i}.pt", weights_only=True)
+        if isinstance(whole, dict):
             assert [s.name for s in info.signature.inputs.inputs] == ["x_event", "x_depth"]
-            expected = net(**{k: torch.from_numpy(v) for k, v in ex.items()})
+            expected = [net(**{k: torch.from_numpy(v) for k, v in ex.items()}), net(**whole)]
         else:
             (spec,) = info.signature.inputs.inputs
-            assert spec.shape == (-1, *ckpt["input_shapes"][0][:3], -1) and str(spec.type) == "uint8"
-            expected = net(torch.from_numpy(ex))
-        assert info.signature.outputs.inputs[0].shape == (-1, len(ckpt["classes"]), -1)
-        assert torch.equal(torch.load(tmp_path / f"{i}.pt", weights_only=True), expected), arm
+            assert spec.shape == (-1, *whole.shape[1:4], -1) and str(spec.type) == "uint8"
+            expected = [net(torch.from_numpy(ex)), net(whole)]
+        assert info.signature.outputs.inputs[0].shape == (-1, n_classes, -1)
+        got = torch.load(tmp_path / f"out{i}.pt", weights_only=True)
+        assert got[0].shape[-1] == tracking.EXAMPLE_STEPS and bool(expected[1].any())  # the check can fail
+        assert torch.equal(got[0], expected[0]) and torch.equal(got[1], expected[1]), result["run_id"]
 
 
 def test_fusion_starts_from_the_arm_runs(store, event_and_depth, fused):

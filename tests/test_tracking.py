@@ -301,10 +301,16 @@ def test_the_logged_model_loads_in_a_fresh_process(tmp_path):
             "mlflow.set_tracking_uri(sys.argv[1]); uri = f'runs:/{sys.argv[2]}/model'\n"
             "m = mlflow.pytorch.load_model(uri)\n"
             "x = torch.from_numpy(mlflow.models.Model.load(uri).load_input_example())\n"
-            "torch.save(m(x), sys.argv[3])\n")
+            "torch.save([m(x), m(torch.load(sys.argv[3], weights_only=True))], sys.argv[4])\n")
+    whole = (torch.rand(3, 2, 16, 16, 40) < 0.3).to(torch.uint8)
+    torch.save(whole, tmp_path / "in.pt")
     out = tmp_path / "out.pt"
-    res = subprocess.run([sys.executable, "-c", code, uri, run.info.run_id, str(out)], capture_output=True,
-                         text=True, timeout=300, cwd=tmp_path, env={**os.environ, "PYTHONPATH": str(REPO)})
+    res = subprocess.run([sys.executable, "-c", code, uri, run.info.run_id, str(tmp_path / "in.pt"), str(out)],
+                         capture_output=True, text=True, timeout=300, cwd=tmp_path,
+                         env={**os.environ, "PYTHONPATH": str(REPO)})
     assert res.returncode == 0, res.stderr[-3000:]
     example = torch.from_numpy(mlflow.models.Model.load(f"runs:/{run.info.run_id}/model").load_input_example())
-    assert torch.equal(torch.load(out, weights_only=True), net(example))
+    on_example, on_whole = torch.load(out, weights_only=True)
+    assert torch.equal(on_example, net(example))
+    expected = net(whole)
+    assert bool(expected.any()) and torch.equal(on_whole, expected)
