@@ -321,18 +321,51 @@ class _Heartbeat:
         self.thread.join()
 
 
+class _Stop:
+    """A stop request's state. The first request raises in the main thread; should that raise be
+    swallowed (a signal landing inside a ``__del__`` or a library's callback is only printed),
+    a watchdog raises it again every second until the clean-up has begun."""
+
+    requested = False
+    cleaning = False
+
+
 def _raise_interrupted(signum, frame):
-    _quiet_signals()
+    if _Stop.cleaning:
+        return
+    if not _Stop.requested:
+        _Stop.requested = True
+        threading.Thread(target=_insist, args=(signum,), daemon=True).start()
     raise Interrupted(signal.Signals(signum).name)
 
 
+def _insist(signum):
+    import _thread
+
+    while True:
+        time.sleep(1.0)
+        if _Stop.cleaning:
+            return
+        _thread.interrupt_main(signum)
+
+
 def _quiet_signals():
-    """After the first stop request, further ones must not cut the clean-up short."""
+    """Once the clean-up has begun, further stop requests must not cut it short."""
+    _Stop.cleaning = True
     for s in (signal.SIGINT, signal.SIGTERM):
         signal.signal(s, signal.SIG_IGN)
 
 
 def _stop_on_signals():
+    import sys
+
+    default = sys.unraisablehook
+
+    def hook(unraisable):  # a stop request swallowed by a __del__ or callback: the watchdog re-raises it
+        if unraisable.exc_type is None or not issubclass(unraisable.exc_type, KeyboardInterrupt):
+            default(unraisable)
+
+    sys.unraisablehook = hook
     for s in (signal.SIGINT, signal.SIGTERM):
         signal.signal(s, _raise_interrupted)
 
@@ -645,6 +678,7 @@ def _completed(study) -> bool:
 
 def _interrupted(study: optuna.Study, spec: WorkerSpec, c) -> None:
     """After a stop request: no trial left RUNNING, no run left RUNNING, one line on resuming."""
+    log.info("workers stopped; closing the records")
     mine = {f"{os.uname().nodename}:{p}" for p in spec.extra.get("pids", [])} | {
         f"{os.uname().nodename}:{os.getpid()}"}
     for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
@@ -689,6 +723,7 @@ def _run_workers(spec: WorkerSpec, n_workers: int) -> None:
                     procs[n_workers + restarts] = start(n_workers + restarts)
     except KeyboardInterrupt:
         _quiet_signals()
+        log.info("stopping %d worker(s)", len(procs))
         for p in procs.values():
             with contextlib.suppress(OSError):
                 os.kill(p.pid, signal.SIGTERM)

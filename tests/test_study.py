@@ -5,6 +5,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import optuna
 import pytest
@@ -14,6 +15,8 @@ from optuna.trial import TrialState
 
 from snnstudy import CONF_DIR
 from snnstudy import study as st
+from snnstudy.errors import ConfigError
+from snnstudy.records import BASELINE_ATTR, PARENT_RUN_ATTR
 
 
 def _sample(param, n=60):
@@ -223,3 +226,139 @@ def test_every_shipped_sweep_composes(name):
     st.make_sampler(sweep, space, 0)
     st.make_pruner(sweep, int(cfg.train.epochs), len(st.objectives(sweep)))
     assert sweep["timeout_s"] <= 2700 and cfg.tracking.experiment == f"study-{name}"
+    resolved = OmegaConf.to_container(compose([f"+sweep={name}", "sweep.storage=sqlite:///x.db"]).sweep, resolve=True)
+    st.check_sweep(resolved, int(cfg.train.epochs))
+    metrics = [m for m, _ in st.objectives(resolved)]
+    assert metrics[0].startswith("val/") and not any(m.startswith("test/") for m in metrics)  # selected on val
+    assert resolved["confirm_seeds"] >= 2 and resolved["max_epochs"] == cfg.train.epochs
+    # multi-fidelity by default; Optuna cannot prune several objectives
+    assert resolved["pruner"] == ("hyperband" if len(resolved["objectives"]) == 1 else "none")
+    # the default config is trial 0: it lies in every shipped space
+    point, why = st.baseline_point(space, [f"+sweep={name}"])
+    assert point is not None, why
+
+
+def test_a_test_objective_is_refused_with_the_reason():
+    with pytest.raises(ConfigError, match="validation split, never on test"):
+        st.objectives({"objectives": [{"metric": "test/accuracy"}]})
+    with pytest.raises(ConfigError, match="sweep.n_workers"):
+        st.check_sweep({"n_trials": 2, "n_workers": "abc", "sampler": "tpe", "pruner": "none",
+                        "objectives": [{"metric": "val/accuracy"}]}, 2)
+    with pytest.raises(ConfigError, match="choose one of"):
+        st.check_sweep({"n_trials": 2, "n_workers": 1, "sampler": "annealing", "pruner": "none",
+                        "objectives": [{"metric": "val/accuracy"}]}, 2)
+
+
+def test_baseline_point_is_the_default_config_and_none_outside_the_space():
+    space = st.parse_space({"encoding.dt_ms": "choice(5, 10, 20)", "encoding.min_change_mm": "int(interval(10, 80))",
+                            "encoding": "choice(ttfs_linear, ttfs_log)", "neuron.threshold": "interval(0.5, 2.0)"})
+    point, _ = st.baseline_point(space, ["arm=depth"])
+    assert point == {"encoding.dt_ms": 10, "encoding.min_change_mm": 30, "encoding": "ttfs_linear",
+                     "neuron.threshold": 1.25}
+    point, why = st.baseline_point(st.parse_space({"encoding.dt_ms": "choice(5, 20)"}), [])
+    assert point is None and "encoding.dt_ms=10" in why
+
+
+def test_an_extended_study_draws_new_points_while_a_fresh_one_repeats():
+    """Invocation k of the same study seeds its samplers apart from invocation 0: a resumed study
+    explores, and the same command from scratch draws the same trials."""
+    space = st.parse_space({"x": "interval(0.0, 1.0)", "n": "int(interval(10, 80))"})
+    sweep = {"sampler": "random", "seed": 0}
+
+    def draws(study, invocation, n):
+        study.sampler = st.make_sampler(sweep, space, worker=0, invocation=invocation)
+        out = []
+        for _ in range(n):
+            t = study.ask()
+            out.append(tuple(p.suggest(t) for p in space.values()))
+            study.tell(t, 0.0)
+        return out
+
+    first = draws(optuna.create_study(), 0, 4)
+    assert draws(optuna.create_study(), 0, 4) == first  # from scratch: the same trials
+    study = optuna.create_study()
+    draws(study, 0, 4)
+    extended = draws(study, 1, 2)
+    assert not set(extended) & set(first)  # the extension explores
+    assert st.sampler_seed(0, 0, 1) != st.sampler_seed(0, 1, 0)  # workers of invocations differ
+
+
+def test_smoke_studies_are_their_own_studies():
+    from snnstudy.compose import compose
+
+    cfg = compose(["+sweep=depth_encoding", "+debug=smoke"])
+    assert st.study_name(cfg, {"name": "depth_encoding", "study_name": "depth_encoding"}) == "depth_encoding-smoke"
+    cfg = compose(["+sweep=depth_encoding"])
+    assert st.study_name(cfg, {"name": "depth_encoding", "study_name": "depth_encoding"}) == "depth_encoding"
+
+
+def test_baseline_confirmation_best_config_and_a_changed_space_is_refused(tmp_path):
+    """Trial 0 is the baseline; the best is re-trained with new seeds (confirm/* on the parent,
+    child runs tagged with their seed); best_config.yaml trains through --config-dir; a resume
+    with another search space stops, naming the difference."""
+    from omegaconf import OmegaConf
+
+    res = _run(_study_cmd(tmp_path, "sweep.n_trials=2", "sweep.confirm_seeds=2",
+                          space="{encoding.dt_ms: 'choice(10, 20)', encoding.event_accumulate: 'choice(binary, count)'}"),
+               tmp_path)
+    trials = _trials(tmp_path)
+    assert trials[0].user_attrs[BASELINE_ATTR] is True
+    assert trials[0].params == {"encoding.dt_ms": 10, "encoding.event_accumulate": "binary"}
+    assert "selected on validation; test reported once" in res.stdout and "(baseline)" in res.stdout
+    study = optuna.load_study(study_name="event_encoding", storage=f"sqlite:///{tmp_path}/optuna.db")
+    c = MlflowClient(f"sqlite:///{tmp_path}/mlflow.db")
+    parent = c.get_run(study.user_attrs[PARENT_RUN_ATTR])
+    for key in ("confirm/val/accuracy_mean", "confirm/val/accuracy_std", "confirm/test/accuracy_mean",
+                "confirm/test/accuracy_std"):
+        assert key in parent.data.metrics
+    runs = c.search_runs([parent.info.experiment_id], "tags.`snnstudy.kind` = 'confirm'")
+    assert sorted(r.data.tags["snnstudy.confirm"] for r in runs) == ["1", "2"]
+    mean = sum(r.data.metrics["val/accuracy"] for r in runs) / 2
+    assert abs(parent.data.metrics["confirm/val/accuracy_mean"] - mean) < 1e-9
+    for t in trials:  # each trial's value is the last val/accuracy of its child run
+        if "mlflow_run_id" in t.user_attrs and "duplicate_of" not in t.user_attrs:
+            hist = c.get_metric_history(t.user_attrs["mlflow_run_id"], "val/accuracy")
+            assert t.values[0] == hist[-1].value
+            assert "test/accuracy" in c.get_run(t.user_attrs["mlflow_run_id"]).data.metrics
+    best = Path(c.download_artifacts(parent.info.run_id, "best_config.yaml", str(tmp_path)))
+    loaded = OmegaConf.load(best)
+    best_trial = study.best_trial
+    assert loaded.encoding.dt_ms == best_trial.params["encoding.dt_ms"] and "sweep" not in loaded
+    shown = subprocess.run([sys.executable, "-m", "snnstudy", "--config-dir", str(best.parent), "--config-name",
+                            "best_config", "--cfg", "job"], cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert shown.returncode == 0, shown.stderr[-2000:]
+    assert f"dt_ms: {best_trial.params['encoding.dt_ms']}" in shown.stdout
+
+    changed = subprocess.run(_study_cmd(tmp_path, "sweep.n_trials=3", space="{encoding.dt_ms: 'choice(10, 30)'}"),
+                             cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert changed.returncode != 0
+    assert "encoding.dt_ms: choice(10, 20) -> choice(10, 30)" in changed.stdout + changed.stderr
+    assert len(_trials(tmp_path)) == 2
+
+
+def test_sigint_to_the_main_process_stops_everything_cleanly(tmp_path):
+    cmd = _study_cmd(tmp_path, "sweep.n_trials=4", "sweep.n_workers=2", "train.epochs=4")
+    proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline, running = time.time() + 240, []
+    while not running and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.5)
+        try:
+            running = [t for t in _trials(tmp_path) if t.state == TrialState.RUNNING and "mlflow_run_id" in t.user_attrs]
+        except Exception:  # the study does not exist yet
+            continue
+    assert running, "no running trial seen"
+    proc.send_signal(signal.SIGINT)
+    t0 = time.time()
+    out, err = proc.communicate(timeout=60)
+    assert time.time() - t0 < 15 and proc.returncode == 130
+    assert "Traceback" not in out + err and "Run the same command again to resume" in out
+    trials = _trials(tmp_path)
+    assert not [t for t in trials if t.state == TrialState.RUNNING]
+    interrupted = [t for t in trials if t.user_attrs.get("interrupted")]
+    queued = [t for t in trials if t.state == TrialState.WAITING]
+    # each interrupted trial is queued to re-run with its params
+    assert interrupted and sorted(str(t.system_attrs["fixed_params"]) for t in queued) == \
+        sorted(str(t.params) for t in interrupted if t.params)
+    c = MlflowClient(f"sqlite:///{tmp_path}/mlflow.db")
+    for e in c.search_experiments():
+        assert all(r.info.status != "RUNNING" for r in c.search_runs([e.experiment_id]))
