@@ -196,12 +196,18 @@ def _suffix(x: torch.Tensor) -> str:
     return "f32" if x.dtype == torch.float32 else "f64"
 
 
+def _native_call(lib, kernel: str, x: torch.Tensor, *args, outputs: int = 1, in_place: bool = False):
+    """Runs the C ``<kernel>_f32|f64(x, out_1, .., out_k, n, steps, m, *args)`` on x's time-major
+    memory and returns the k outputs time-last. ``in_place``: the one output is x's own memory."""
+    xt = time_major(x)
+    outs = [xt] if in_place else [time_last_empty(xt) for _ in range(outputs)]
+    getattr(lib, f"{kernel}_{_suffix(x)}")(xt.data_ptr(), *(o.data_ptr() for o in outs), *_dims(xt), *args)
+    return [o.movedim(1, -1) for o in outs]
+
+
 def native_scan(lib, x: torch.Tensor, a: float, reverse: bool) -> torch.Tensor:
     """``y[t] = a y[t -/+ 1] + x[t]`` over the last axis in one C call; returns time-last."""
-    xt = time_major(x)
-    y = time_last_empty(xt)
-    getattr(lib, f"scan_{_suffix(x)}")(xt.data_ptr(), y.data_ptr(), *_dims(xt), float(a), int(reverse))
-    return y.movedim(1, -1)
+    return _native_call(lib, "scan", x, float(a), int(reverse))[0]
 
 
 class LeakyIntegrator(torch.autograd.Function):
@@ -240,11 +246,7 @@ class SpikingVoltage(torch.autograd.Function):
         ctx.params, ctx.delay = params, delay
         lib = _native_for(u)
         if lib is not None:
-            ut = time_major(u)
-            vt, st = time_last_empty(ut), time_last_empty(ut)
-            getattr(lib, f"float_voltage_fwd_{_suffix(u)}")(
-                ut.data_ptr(), vt.data_ptr(), st.data_ptr(), *_dims(ut), a, theta, int(delay))
-            v, spikes = vt.movedim(1, -1), st.movedim(1, -1)
+            v, spikes = _native_call(lib, "float_voltage_fwd", u, a, theta, int(delay), outputs=2)
             ctx.save_for_backward(v)
             ctx.mark_non_differentiable(v)
             return spikes, v
@@ -282,10 +284,8 @@ class SpikingVoltage(torch.autograd.Function):
                 g[..., -1] = 0
             else:
                 g.mul_(grad_spikes)
-            gt = time_major(g)  # a view: g has v's time-major memory
-            getattr(lib, f"scan_{_suffix(g)}")(gt.data_ptr(), gt.data_ptr(), *_dims(gt),
-                                               float(params.retain_voltage), 1)
-            return gt.movedim(1, -1), None, None
+            # g has v's time-major memory, so the scan runs on g itself
+            return _native_call(lib, "scan", g, float(params.retain_voltage), 1, in_place=True)[0], None, None
         g = surrogate(v, params)
         if ctx.delay:
             g[..., :-1].mul_(grad_spikes[..., 1:])
@@ -315,10 +315,7 @@ def exact_current_forward(
     keep = STATE_SCALE - params.current_decay_int
     lib = _native_for(z) if state is None else None
     if lib is not None:
-        zt = time_major(z)
-        out = time_last_empty(zt)
-        getattr(lib, f"exact_current_fwd_{_suffix(z)}")(zt.data_ptr(), out.data_ptr(), *_dims(zt), keep)
-        out = out.movedim(1, -1)
+        out = _native_call(lib, "exact_current_fwd", z, keep)[0]
         return out, (out[..., -1] * STATE_SCALE).to(torch.int64)
     dtype = z.dtype if z.is_floating_point() else torch.get_default_dtype()
     out = torch.empty(z.shape, dtype=dtype, device=z.device)
@@ -390,12 +387,8 @@ class ExactSpikingVoltage(torch.autograd.Function):
         ctx.params, ctx.delay = params, delay
         lib = _native_for(u)
         if lib is not None:
-            ut = time_major(u)
-            vt, st = time_last_empty(ut), time_last_empty(ut)
-            getattr(lib, f"exact_voltage_fwd_{_suffix(u)}")(
-                ut.data_ptr(), vt.data_ptr(), st.data_ptr(), *_dims(ut),
-                STATE_SCALE - params.voltage_decay_int, params.threshold_int, int(delay))
-            v, spikes = vt.movedim(1, -1), st.movedim(1, -1)
+            v, spikes = _native_call(lib, "exact_voltage_fwd", u, STATE_SCALE - params.voltage_decay_int,
+                                     params.threshold_int, int(delay), outputs=2)
             ctx.save_for_backward(v)
             ctx.mark_non_differentiable(v)
             return spikes, v

@@ -1,0 +1,605 @@
+/* The event-driven exact-mode network of snnstudy.model.event.
+
+   Integer lava-exact CUBA numerics (int32 states in 1/4096, lava's own width). Only active
+   inputs touch their fan-out (scatter of int8 weight rows); every neuron of a layer is updated
+   each step. All blocks emit with lava's 1-step delay, so within one step the layers are
+   independent: layer l at step t reads layer l-1's spike list of step t-1, kept in a ring of
+   `ring` slots indexed by the global step. States and rings persist across calls (streaming);
+   the caller zeroes them to reset.
+   Batch >= threads: samples run in parallel. Fewer samples than threads: the layers are split
+   into contiguous stages, one thread each, pipelined through the rings (a stage waits only when
+   its input is not produced yet or its output ring is full: no per-step barrier). */
+#include <stdlib.h>
+#include <string.h>
+#include <omp.h>
+#include <sched.h>
+
+#include "kernels.h"
+
+static inline int64_t layer_n(const layer_t* L) { return L->out_h * L->out_w * L->out_c; }
+static inline int32_t* spk_slot(const layer_t* L, int64_t b, int64_t slot) {
+    return L->spk + (b * L->ring + slot) * layer_n(L);
+}
+
+static inline void add_i8(int32_t* restrict a, const int8_t* restrict w, int64_t n, int32_t c) {
+    if (c == 1) for (int64_t o = 0; o < n; ++o) a[o] += w[o];
+    else for (int64_t o = 0; o < n; ++o) a[o] += c * (int32_t)w[o];
+}
+
+static inline void add_i8_16(int16_t* restrict a, const int8_t* restrict w, int64_t n) {
+    for (int64_t o = 0; o < n; ++o) a[o] = (int16_t)(a[o] + w[o]);
+}
+
+static inline void add_i16_16(int16_t* restrict a, const int16_t* restrict w, int64_t n) {
+    for (int64_t o = 0; o < n; ++o) a[o] = (int16_t)(a[o] + w[o]);
+}
+
+/* acc: int32_t*, or int16_t* when L->acc16 (then the inputs are spikes: cnt is NULL) */
+SNN_CLONES static void scatter_generic(const layer_t* L, void* restrict acc_, const int32_t* idx, const uint8_t* cnt, int64_t ne) {
+    const int64_t oc = L->out_c, k = L->k, ow = L->out_w;
+    const int32_t* map = L->map;
+    int32_t* restrict acc = (int32_t*)acc_;
+    int16_t* restrict a16 = (int16_t*)acc_;
+    const int narrow = L->acc16 != 0;
+    if (L->type == 2) {
+        for (int64_t j = 0; j < ne; ++j) {
+            const int8_t* w = (const int8_t*)L->w + (int64_t)idx[j] * oc;
+            if (narrow) add_i8_16(a16, w, oc);
+            else add_i8(acc, w, oc, cnt ? (int32_t)cnt[j] : 1);
+        }
+        return;
+    }
+    if (L->type == 0) {
+        const int32_t w0 = (int32_t)L->pool_w;
+        for (int64_t j = 0; j < ne; ++j) {
+            const int32_t o = map[idx[j]];
+            if (o < 0) continue;
+            if (narrow) a16[o] = (int16_t)(a16[o] + w0);
+            else acc[o] += (cnt ? (int32_t)cnt[j] : 1) * w0;
+        }
+        return;
+    }
+    const int64_t astep = ow * oc, wstep = k * oc;
+    for (int64_t j = 0; j < ne; ++j) {
+        const int32_t* m = map + 4 * (int64_t)idx[j];
+        const int64_t at = m[0], wo = m[1], rows = m[2], len = m[3];
+        const int32_t c = cnt ? (int32_t)cnt[j] : 1;
+        for (int64_t r = 0; r < rows; ++r) {
+            if (narrow) add_i16_16(a16 + at - r * astep, (const int16_t*)L->w + wo + r * wstep, len);
+            else add_i8(acc + at - r * astep, (const int8_t*)L->w + wo + r * wstep, len, c);
+        }
+    }
+}
+
+/* rstz(x * keep) = sign(x) (|x| keep >> 12) in int32 without a 64-bit product: with
+   |x| = 4096 h + l, |x| keep >> 12 = h keep + (l keep >> 12) exactly, and neither term overflows
+   (h < 2^19, keep <= 4096). Pure 32-bit lanes, so it vectorizes at full width. */
+static inline int32_t rstz32(int32_t x, int32_t keep) {
+    const int32_t a = x < 0 ? -x : x;
+    const int32_t r = (a >> 12) * keep + (((a & 4095) * keep) >> 12);
+    return x < 0 ? -r : r;
+}
+
+/* One pass over the layer (current, bias, voltage, threshold, reset) writing 0/1 fire bytes,
+   then the spike list from the fire bytes, 8 at a time (zero words are skipped). */
+SNN_CLONES static int64_t update_generic(const layer_t* L, void* restrict acc_, int32_t* restrict u, int32_t* restrict v,
+                                 int32_t* restrict spk, uint8_t* restrict fire) {
+    const int64_t n = layer_n(L);
+    const int32_t kc = (int32_t)L->keep_c, kv = (int32_t)L->keep_v, th = (int32_t)L->theta;
+    const int32_t* restrict bias = L->bias;
+    int32_t* restrict acc = (int32_t*)acc_;
+    if (L->acc16) {
+        int16_t* restrict a16 = (int16_t*)acc_;
+        for (int64_t i = 0; i < n; ++i) {
+            const int32_t A = a16[i];
+            a16[i] = 0;
+            const int32_t U = A * 128 + (kc != 0 ? rstz32(u[i], kc) : 0);
+            if (kc != 0) u[i] = U;
+            const int32_t V = U - bias[i] + rstz32(v[i], kv);
+            const int32_t s = V > th;
+            v[i] = s ? 0 : V;
+            fire[i] = (uint8_t)s;
+        }
+    } else if (kc != 0) {
+        for (int64_t i = 0; i < n; ++i) {
+            const int32_t U = acc[i] * 128 + rstz32(u[i], kc);
+            acc[i] = 0;
+            u[i] = U;
+            const int32_t V = U - bias[i] + rstz32(v[i], kv);
+            const int32_t s = V > th;
+            v[i] = s ? 0 : V;
+            fire[i] = (uint8_t)s;
+        }
+    } else {  /* current_decay 1: no current memory */
+        for (int64_t i = 0; i < n; ++i) {
+            const int32_t V = acc[i] * 128 - bias[i] + rstz32(v[i], kv);
+            acc[i] = 0;
+            const int32_t s = V > th;
+            v[i] = s ? 0 : V;
+            fire[i] = (uint8_t)s;
+        }
+    }
+    for (int64_t i = n; i < ((n + 7) & ~(int64_t)7); ++i) fire[i] = 0;
+    int64_t ns = 0;
+    for (int64_t i0 = 0; i0 < n; i0 += 8) {
+        uint64_t word; memcpy(&word, fire + i0, 8);
+        while (word) { spk[ns++] = (int32_t)(i0 + (__builtin_ctzll(word) >> 3)); word &= word - 1; }
+    }
+    return ns;
+}
+
+#if defined(__GNUC__) && defined(__x86_64__)
+#include <immintrin.h>
+#define SNN_HAVE_AVX512 1
+#define AVX512 __attribute__((target("avx512f,avx512bw,avx512vl")))
+
+/* a[0:n] += c * w[0:n], int8 weights widened to int32 lanes (scalar tail) */
+AVX512 static inline void add_i8_avx512(int32_t* restrict a, const int8_t* restrict w, int64_t n, int32_t c) {
+    int64_t o = 0;
+    if (c == 1) {
+        for (; o + 16 <= n; o += 16)
+            _mm512_storeu_si512(a + o, _mm512_add_epi32(_mm512_loadu_si512(a + o),
+                                _mm512_cvtepi8_epi32(_mm_loadu_si128((const __m128i*)(w + o)))));
+    } else {
+        const __m512i cv = _mm512_set1_epi32(c);
+        for (; o + 16 <= n; o += 16)
+            _mm512_storeu_si512(a + o, _mm512_add_epi32(_mm512_loadu_si512(a + o), _mm512_mullo_epi32(cv,
+                                _mm512_cvtepi8_epi32(_mm_loadu_si128((const __m128i*)(w + o))))));
+    }
+    for (; o < n; ++o) a[o] += c * (int32_t)w[o];
+}
+
+/* the same into int16 lanes (spike inputs, c = 1): 32 per vector, a masked tail */
+AVX512 static inline void add_i8_16_avx512(int16_t* restrict a, const int8_t* restrict w, int64_t n) {
+    int64_t o = 0;
+    for (; o + 32 <= n; o += 32)
+        _mm512_storeu_si512(a + o, _mm512_add_epi16(_mm512_loadu_si512(a + o),
+                            _mm512_cvtepi8_epi16(_mm256_loadu_si256((const __m256i*)(w + o)))));
+    if (o < n) {
+        const __mmask32 m = (__mmask32)((1u << (n - o)) - 1);
+        const __m512i wv = _mm512_cvtepi8_epi16(_mm256_maskz_loadu_epi8(m, w + o));
+        _mm512_mask_storeu_epi16(a + o, m, _mm512_add_epi16(_mm512_maskz_loadu_epi16(m, a + o), wv));
+    }
+}
+
+/* int16 weights into int16 lanes (a conv with acc16), a masked tail */
+AVX512 static inline void add_i16_16_avx512(int16_t* restrict a, const int16_t* restrict w, int64_t n) {
+    int64_t o = 0;
+    for (; o + 32 <= n; o += 32)
+        _mm512_storeu_si512(a + o, _mm512_add_epi16(_mm512_loadu_si512(a + o), _mm512_loadu_si512(w + o)));
+    if (o < n) {
+        const __mmask32 m = (__mmask32)((1u << (n - o)) - 1);
+        _mm512_mask_storeu_epi16(a + o, m, _mm512_add_epi16(_mm512_maskz_loadu_epi16(m, a + o),
+                                                            _mm512_maskz_loadu_epi16(m, w + o)));
+    }
+}
+
+/* Conv into int16 lanes, a full tap row being NV vectors (the last one masked) known at compile
+   time: the interior inputs (all k columns inside) run a fixed body per row; border inputs take
+   the general row. */
+#define DEFINE_CONV16(NV)                                                                       \
+AVX512 static void conv16_##NV(const layer_t* L, int16_t* restrict a16, const int32_t* idx, int64_t ne) { \
+    const int64_t oc = L->out_c, k = L->k, astep = L->out_w * oc, wstep = k * oc;               \
+    const int16_t* restrict wt = (const int16_t*)L->w;                                         \
+    const int32_t* map = L->map;                                                               \
+    const int64_t rem = (k * oc) % 32;                                                         \
+    const __mmask32 last = rem ? (__mmask32)((1u << rem) - 1) : (__mmask32)0xFFFFFFFFu;        \
+    for (int64_t j = 0; j < ne; ++j) {                                                         \
+        const int32_t* m = map + 4 * (int64_t)idx[j];                                          \
+        const int64_t rows = m[2], len = m[3];                                                 \
+        int16_t* a = a16 + m[0];                                                               \
+        const int16_t* w = wt + m[1];                                                          \
+        if (len != wstep) {                                                                    \
+            for (int64_t r = 0; r < rows; ++r, a -= astep, w += wstep) add_i16_16_avx512(a, w, len); \
+            continue;                                                                          \
+        }                                                                                      \
+        for (int64_t r = 0; r < rows; ++r, a -= astep, w += wstep) {                           \
+            for (int v = 0; v < NV - 1; ++v)                                                   \
+                _mm512_storeu_si512(a + 32 * v, _mm512_add_epi16(_mm512_loadu_si512(a + 32 * v), \
+                                                                 _mm512_loadu_si512(w + 32 * v))); \
+            _mm512_mask_storeu_epi16(a + 32 * (NV - 1), last, _mm512_add_epi16(                \
+                _mm512_maskz_loadu_epi16(last, a + 32 * (NV - 1)), _mm512_maskz_loadu_epi16(last, w + 32 * (NV - 1)))); \
+        }                                                                                      \
+    }                                                                                          \
+}
+DEFINE_CONV16(1)
+DEFINE_CONV16(2)
+DEFINE_CONV16(3)
+DEFINE_CONV16(4)
+
+AVX512 static void scatter_avx512(const layer_t* L, void* restrict acc_, const int32_t* idx, const uint8_t* cnt, int64_t ne) {
+    const int64_t oc = L->out_c, k = L->k;
+    const int8_t* restrict wt = (const int8_t*)L->w;
+    const int32_t* map = L->map;
+    int32_t* restrict acc = (int32_t*)acc_;
+    int16_t* restrict a16 = (int16_t*)acc_;
+    if (L->type == 0) { scatter_generic(L, acc_, idx, cnt, ne); return; }
+    if (L->type == 1 && L->acc16) {
+        switch ((k * oc + 31) / 32) {
+        case 1: conv16_1(L, a16, idx, ne); return;
+        case 2: conv16_2(L, a16, idx, ne); return;
+        case 3: conv16_3(L, a16, idx, ne); return;
+        case 4: conv16_4(L, a16, idx, ne); return;
+        default: scatter_generic(L, acc_, idx, cnt, ne); return;
+        }
+    }
+    if (L->type == 2) {
+        for (int64_t j = 0; j < ne; ++j) {
+            const int8_t* w = wt + (int64_t)idx[j] * oc;
+            if (L->acc16) add_i8_16_avx512(a16, w, oc);
+            else add_i8_avx512(acc, w, oc, cnt ? (int32_t)cnt[j] : 1);
+        }
+        return;
+    }
+    const int64_t astep = L->out_w * oc, wstep = k * oc;
+    for (int64_t j = 0; j < ne; ++j) {  /* conv into int32 lanes */
+        const int32_t* m = map + 4 * (int64_t)idx[j];
+        const int32_t c = cnt ? (int32_t)cnt[j] : 1;
+        for (int64_t r = 0; r < m[2]; ++r) add_i8_avx512(acc + m[0] - r * astep, wt + m[1] + r * wstep, m[3], c);
+    }
+}
+
+/* AVX-512 update: 16 neurons per vector; the threshold compare yields the fire bits as a mask
+   that compresses the spiking ids in a register, stored whole and the list end moved by the
+   popcount: no branch on the data (the store stays inside the slot: ns <= i). Same arithmetic as the generic path. */
+AVX512 static int64_t update_avx512(const layer_t* L, void* restrict acc_, int32_t* restrict u,
+                                    int32_t* restrict v, int32_t* restrict spk) {
+    const int64_t n = layer_n(L);
+    const int32_t kc = (int32_t)L->keep_c, kv = (int32_t)L->keep_v;
+    const int32_t* restrict bias = L->bias;
+    int32_t* restrict acc = (int32_t*)acc_;
+    int16_t* restrict a16 = (int16_t*)acc_;
+    const int narrow = L->acc16 != 0;
+    const __m512i vkc = _mm512_set1_epi32(kc), vkv = _mm512_set1_epi32(kv), th = _mm512_set1_epi32((int32_t)L->theta);
+    const __m512i lo = _mm512_set1_epi32(4095), zero = _mm512_setzero_si512(), sixteen = _mm512_set1_epi32(16);
+    const __m512i small = _mm512_set1_epi32((1 << 19) - 1);
+    __m512i ids = _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
+    int64_t ns = 0, i = 0;
+    /* rstz32 on 16 lanes; |x| < 2^19 (the usual case) needs one product: |x| keep < 2^31 */
+#define RSTZ(x, k) ({ const __m512i a_ = _mm512_abs_epi32(x);                                              \
+        const __m512i r_ = _mm512_cmpgt_epi32_mask(a_, small)                                                \
+            ? _mm512_add_epi32(_mm512_mullo_epi32(_mm512_srai_epi32(a_, 12), k),                             \
+                               _mm512_srai_epi32(_mm512_mullo_epi32(_mm512_and_si512(a_, lo), k), 12))       \
+            : _mm512_srai_epi32(_mm512_mullo_epi32(a_, k), 12);                                              \
+        _mm512_mask_sub_epi32(r_, _mm512_cmplt_epi32_mask(x, zero), zero, r_); })
+    for (; i + 16 <= n; i += 16) {
+        __m512i A;
+        if (narrow) {
+            A = _mm512_slli_epi32(_mm512_cvtepi16_epi32(_mm256_loadu_si256((const __m256i*)(a16 + i))), 7);
+            _mm256_storeu_si256((__m256i*)(a16 + i), _mm256_setzero_si256());
+        } else {
+            A = _mm512_slli_epi32(_mm512_loadu_si512(acc + i), 7);
+            _mm512_storeu_si512(acc + i, zero);
+        }
+        __m512i Vin;
+        if (kc != 0) {
+            const __m512i U = _mm512_add_epi32(A, RSTZ(_mm512_loadu_si512(u + i), vkc));
+            _mm512_storeu_si512(u + i, U);
+            Vin = U;
+        } else Vin = A;
+        const __m512i V = _mm512_add_epi32(_mm512_sub_epi32(Vin, _mm512_loadu_si512(bias + i)),
+                                           RSTZ(_mm512_loadu_si512(v + i), vkv));
+        const __mmask16 fire = _mm512_cmpgt_epi32_mask(V, th);
+        _mm512_storeu_si512(v + i, _mm512_mask_mov_epi32(V, fire, zero));
+        _mm512_storeu_si512(spk + ns, _mm512_maskz_compress_epi32(fire, ids));
+        ns += __builtin_popcount((unsigned)fire);
+        ids = _mm512_add_epi32(ids, sixteen);
+    }
+#undef RSTZ
+    for (; i < n; ++i) {  /* tail: the generic arithmetic */
+        int32_t A;
+        if (narrow) { A = a16[i]; a16[i] = 0; } else { A = acc[i]; acc[i] = 0; }
+        const int32_t U = A * 128 + (kc != 0 ? rstz32(u[i], kc) : 0);
+        if (kc != 0) u[i] = U;
+        const int32_t V = U - bias[i] + rstz32(v[i], kv);
+        const int32_t s = V > (int32_t)L->theta;
+        v[i] = s ? 0 : V;
+        if (s) spk[ns++] = (int32_t)i;
+    }
+    return ns;
+}
+#endif
+
+static int use_avx512(void) {
+#ifdef SNN_HAVE_AVX512
+    static int have = -1;
+    if (have < 0) {  /* SNNSTUDY_AVX512=0 forces the generic paths (tests compare both) */
+        const char* env = getenv("SNNSTUDY_AVX512");
+        have = __builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512bw")
+               && __builtin_cpu_supports("avx512vl") && !(env && env[0] == '0') ? 1 : 0;
+    }
+    return have;
+#else
+    return 0;
+#endif
+}
+
+static void scatter(const layer_t* L, void* restrict acc, const int32_t* idx, const uint8_t* cnt, int64_t ne) {
+#ifdef SNN_HAVE_AVX512
+    if (use_avx512()) { scatter_avx512(L, acc, idx, cnt, ne); return; }
+#endif
+    scatter_generic(L, acc, idx, cnt, ne);
+}
+
+static int64_t update(const layer_t* L, void* restrict acc, int32_t* restrict u, int32_t* restrict v,
+                      int32_t* restrict spk, uint8_t* restrict fire) {
+#ifdef SNN_HAVE_AVX512
+    if (use_avx512()) return update_avx512(L, acc, u, v, spk);
+#endif
+    return update_generic(L, acc, u, v, spk, fire);
+}
+
+/* Layer 0 a sum pool (stride = kernel) on the raw channel-first input: the input sum of every
+   output neuron and step, tab[steps][n_out] uint16 (times pool_w at use). The input is streamed
+   once in its time-last layout, one output row at a time: the k*k rows of each output are summed
+   into sums[c][xo][steps] (sequential reads and adds), then written out transposed.
+   Output rows [yo_lo, yo_hi) only (callers split the work). */
+SNN_CLONES static void pool_table_generic(const layer_t* L, const uint8_t* x, int64_t steps, uint16_t* tab,
+                                  int64_t yo_lo, int64_t yo_hi) {
+    const int64_t C = L->out_c, ow = L->out_w, k = L->k, H = L->in_h, W = L->in_w, n0 = layer_n(L);
+    const int64_t row_n = ow * C;     /* outputs of one output row, contiguous in tab */
+    uint16_t* sums = (uint16_t*)malloc(row_n * steps * sizeof(uint16_t));
+    for (int64_t yo = yo_lo; yo < yo_hi; ++yo) {
+        memset(sums, 0, row_n * steps * sizeof(uint16_t));
+        for (int64_t c = 0; c < C; ++c)
+            for (int64_t dy = 0; dy < k; ++dy)
+                for (int64_t xi = 0; xi < ow * k; ++xi) {
+                    const uint8_t* restrict row = x + ((c * H + yo * k + dy) * W + xi) * steps;
+                    uint16_t* restrict s = sums + (xi / k * C + c) * steps;
+                    for (int64_t t = 0; t < steps; ++t) s[t] += row[t];
+                }
+        for (int64_t t0 = 0; t0 < steps; t0 += 32) {
+            const int64_t t1 = t0 + 32 < steps ? t0 + 32 : steps;
+            for (int64_t t = t0; t < t1; ++t) {
+                uint16_t* restrict out = tab + t * n0 + yo * row_n;
+                for (int64_t j = 0; j < row_n; ++j) out[j] = sums[j * steps + t];
+            }
+        }
+    }
+    free(sums);
+}
+
+#ifdef SNN_HAVE_AVX512
+/* The same with 32-step blocks: sums[block][j][32] (one vector per output and block), then each
+   32 x 32 tile transposed in registers, 5 rounds of pairwise block swaps (round b exchanges bit b
+   of the row and column indices; one two-source permute per row). */
+AVX512 static void pool_table_avx512(const layer_t* L, const uint8_t* x, int64_t steps, uint16_t* tab,
+                                     int64_t yo_lo, int64_t yo_hi) {
+    const int64_t C = L->out_c, ow = L->out_w, k = L->k, H = L->in_h, W = L->in_w, n0 = layer_n(L);
+    /* a block holds rows32 + 1 vectors: the spare one keeps consecutive blocks off a 4 KiB stride,
+       which would map them all to one L1 set */
+    const int64_t row_n = ow * C, nb = (steps + 31) / 32, rows32 = (row_n + 31) / 32 * 32, bstride = (rows32 + 1) * 32;
+    uint16_t* sums = (uint16_t*)aligned_alloc(64, nb * bstride * sizeof(uint16_t));
+    __m512i lo_idx[5], hi_idx[5];
+    for (int r = 0; r < 5; ++r) {
+        const int bit = 1 << r;
+        uint16_t lo[32], hi[32];
+        for (int p = 0; p < 32; ++p) {
+            lo[p] = (uint16_t)((p & bit) ? 32 + p - bit : p);
+            hi[p] = (uint16_t)((p & bit) ? 32 + p : p + bit);
+        }
+        lo_idx[r] = _mm512_loadu_si512(lo);
+        hi_idx[r] = _mm512_loadu_si512(hi);
+    }
+    const __mmask32 tail = steps % 32 ? (__mmask32)((1u << (steps % 32)) - 1) : (__mmask32)0xFFFFFFFFu;
+    for (int64_t yo = yo_lo; yo < yo_hi; ++yo) {
+        if (row_n < rows32) memset(sums, 0, nb * bstride * sizeof(uint16_t));  /* unused tile rows */
+        for (int64_t c = 0; c < C; ++c)
+            for (int64_t dy = 0; dy < k; ++dy)
+                for (int64_t xi = 0; xi < ow * k; ++xi) {
+                    const uint8_t* row = x + ((c * H + yo * k + dy) * W + xi) * steps;
+                    uint16_t* s = sums + (xi / k * C + c) * 32;
+                    const int first = dy == 0 && xi % k == 0;  /* the first of the output's k*k rows */
+                    for (int64_t blk = 0; blk < nb; ++blk) {
+                        const __mmask32 m = blk + 1 < nb ? (__mmask32)0xFFFFFFFFu : tail;
+                        const __m512i in = _mm512_cvtepu8_epi16(_mm256_maskz_loadu_epi8(m, row + 32 * blk));
+                        uint16_t* d = s + blk * bstride;
+                        _mm512_store_si512(d, first ? in : _mm512_add_epi16(_mm512_load_si512(d), in));
+                    }
+                }
+        for (int64_t blk = 0; blk < nb; ++blk) {
+            const int64_t nt = blk + 1 < nb ? 32 : steps - 32 * blk;
+            for (int64_t j0 = 0; j0 < row_n; j0 += 32) {
+                __m512i* r = (__m512i*)(sums + blk * bstride + j0 * 32);  /* the tile, transposed in place */
+                for (int lev = 0; lev < 5; ++lev) {
+                    const int bit = 1 << lev;
+                    for (int i = 0; i < 32; ++i) {
+                        if (i & bit) continue;
+                        const __m512i a = r[i], bb = r[i + bit];
+                        r[i] = _mm512_permutex2var_epi16(a, lo_idx[lev], bb);
+                        r[i + bit] = _mm512_permutex2var_epi16(a, hi_idx[lev], bb);
+                    }
+                }
+                const __mmask32 cols = row_n - j0 >= 32 ? (__mmask32)0xFFFFFFFFu : (__mmask32)((1u << (row_n - j0)) - 1);
+                for (int64_t t = 0; t < nt; ++t)
+                    _mm512_mask_storeu_epi16(tab + (32 * blk + t) * n0 + yo * row_n + j0, cols, r[t]);
+            }
+        }
+    }
+    free(sums);
+}
+#endif
+
+static void pool_table(const layer_t* L, const uint8_t* x, int64_t steps, uint16_t* tab, int64_t yo_lo, int64_t yo_hi) {
+#ifdef SNN_HAVE_AVX512
+    if (use_avx512()) { pool_table_avx512(L, x, steps, tab, yo_lo, yo_hi); return; }
+#endif
+    pool_table_generic(L, x, steps, tab, yo_lo, yo_hi);
+}
+
+/* input events of one sample in CSR by local step: ids [off[t], off[t+1]) */
+typedef struct { int64_t* off; int32_t* id; uint8_t* cnt; } csr_t;
+
+/* rows [r0, r1) of a time-last uint8 sample x[n_in][steps] -> CSR by step (ids ascending) */
+static void build_csr(const uint8_t* x, int64_t steps, int64_t r0, int64_t r1, csr_t* out) {
+    int64_t cap = 1024, ne = 0;
+    int32_t* id = (int32_t*)malloc(cap * sizeof(int32_t));
+    int32_t* tt = (int32_t*)malloc(cap * sizeof(int32_t));
+    uint8_t* cn = (uint8_t*)malloc(cap);
+    for (int64_t r = r0; r < r1; ++r) {
+        const uint8_t* row = x + r * steps;
+        for (int64_t t = 0; t < steps; t += 8) {
+            uint64_t word = 0;
+            if (t + 8 <= steps) memcpy(&word, row + t, 8);
+            else for (int64_t q = t; q < steps; ++q) word |= (uint64_t)row[q] << (8 * (q - t));
+            if (!word) continue;
+            /* high bit of every nonzero byte */
+            uint64_t mask = (((word & 0x7f7f7f7f7f7f7f7fULL) + 0x7f7f7f7f7f7f7f7fULL) | word) & 0x8080808080808080ULL;
+            if (ne + 8 > cap) {
+                cap *= 2;
+                id = (int32_t*)realloc(id, cap * sizeof(int32_t));
+                tt = (int32_t*)realloc(tt, cap * sizeof(int32_t));
+                cn = (uint8_t*)realloc(cn, cap);
+            }
+            while (mask) {
+                const int64_t q = t + (__builtin_ctzll(mask) >> 3);
+                id[ne] = (int32_t)r; tt[ne] = (int32_t)q; cn[ne++] = row[q];
+                mask &= mask - 1;
+            }
+        }
+    }
+    out->off = (int64_t*)calloc(steps + 1, sizeof(int64_t));
+    for (int64_t j = 0; j < ne; ++j) out->off[tt[j] + 1]++;
+    for (int64_t t = 0; t < steps; ++t) out->off[t + 1] += out->off[t];
+    int64_t* pos = (int64_t*)malloc((steps + 1) * sizeof(int64_t));
+    memcpy(pos, out->off, (steps + 1) * sizeof(int64_t));
+    out->id = (int32_t*)malloc((ne ? ne : 1) * sizeof(int32_t));
+    out->cnt = (uint8_t*)malloc(ne ? ne : 1);
+    for (int64_t j = 0; j < ne; ++j) { const int64_t q = pos[tt[j]]++; out->id[q] = id[j]; out->cnt[q] = cn[j]; }
+    free(pos); free(id); free(tt); free(cn);
+}
+
+static void free_csr(csr_t* c) { free(c->off); free(c->id); free(c->cnt); }
+
+static void layer_step(layer_t* layers, int64_t l, int64_t b, int64_t tg, const csr_t* in, int64_t nparts,
+                       int64_t tl, uint8_t* fire, const uint16_t* tab) {
+    layer_t* L = &layers[l];
+    const int64_t n = layer_n(L), cur = tg % L->ring;
+    void* acc_ = L->acc16 ? (void*)((int16_t*)L->acc + b * n) : (void*)(L->acc + b * n);
+    int32_t* restrict acc = (int32_t*)acc_;  /* layer 0 is never narrow */
+    if (l == 0 && tab) {
+        const uint16_t* restrict row = tab + tl * n;
+        const int32_t w0 = (int32_t)L->pool_w;
+        for (int64_t i = 0; i < n; ++i) acc[i] += w0 * (int32_t)row[i];
+    } else if (l == 0) {
+        for (int64_t p = 0; p < nparts; ++p) {
+            const int64_t a = in[p].off[tl], e = in[p].off[tl + 1];
+            scatter(L, acc, in[p].id + a, in[p].cnt + a, e - a);
+        }
+    } else if (tg > 0) {
+        const layer_t* P = &layers[l - 1];
+        const int64_t prev = (tg - 1) % P->ring;
+        scatter(L, acc_, spk_slot(P, b, prev), NULL, P->nspk[b * P->ring + prev]);
+    }
+    const int64_t ns = update(L, acc_, L->u + b * n, L->v + b * n, spk_slot(L, b, cur), fire);
+    L->nspk[b * L->ring + cur] = ns;
+    L->count[b] += ns;
+}
+
+static void emit(const layer_t* last, int64_t b, int64_t tg, int64_t tl, int64_t steps, float* ob) {
+    /* the delayed output at step t is the last layer's spike list of step t - 1 */
+    if (tg == 0) return;
+    const int64_t prev = (tg - 1) % last->ring;
+    const int32_t* sp = spk_slot(last, b, prev);
+    for (int64_t j = 0; j < last->nspk[b * last->ring + prev]; ++j) ob[(int64_t)sp[j] * steps + tl] = 1.0f;
+}
+
+static void wait_until(volatile int64_t* counter, int64_t at_least) {
+    int spins = 0;
+    while (__atomic_load_n(counter, __ATOMIC_ACQUIRE) < at_least) {
+        if (++spins > 64) { sched_yield(); spins = 0; }
+    }
+}
+
+/* Whether layer 0 reads its input through pool_table: a sum pool with stride = kernel on the
+   raw channel-first input whose k*k inputs of 0..255 fit the uint16 sums. */
+int64_t snn_event_uses_table(const layer_t* layers) {
+    const layer_t* L = &layers[0];
+    return L->type == 0 && L->in_cf && L->k * L->k * 255 <= 65535;
+}
+
+/* x: [B][n_in][steps] uint8 counts, time-last (the model's (N, C, H, W, T) layout); t0: global
+   index of the first step; out: [B][K][steps] float, zeroed by the caller; tab: scratch of
+   steps * n_out(layer 0) uint16 per thread that runs samples (see snn_event_uses_table), or NULL. */
+void snn_event_run(layer_t* layers, int64_t n_layers, const uint8_t* x, int64_t batch, int64_t steps,
+                   int64_t n_in, int64_t t0, float* out, int64_t nthreads, uint16_t* tab_mem) {
+    const layer_t* last = &layers[n_layers - 1];
+    const int64_t K = layer_n(last);
+    int64_t nmax = 0, nstages = 1;
+    for (int64_t l = 0; l < n_layers; ++l) {
+        if (layer_n(&layers[l]) > nmax) nmax = layer_n(&layers[l]);
+        if (layers[l].stage + 1 > nstages) nstages = layers[l].stage + 1;
+    }
+    if (nthreads < 1) nthreads = 1;
+    const int use_tab = tab_mem != NULL && snn_event_uses_table(layers);
+    const int64_t n0 = layer_n(&layers[0]), oh0 = layers[0].out_h;
+    if (batch >= nthreads || nthreads == 1 || nstages == 1) {
+        const int64_t nt = batch < nthreads ? batch : nthreads;
+        _Pragma("omp parallel for schedule(dynamic) num_threads(nt)")
+        for (int64_t b = 0; b < batch; ++b) {
+            uint8_t* fire = (uint8_t*)malloc(nmax + 8);
+            csr_t in = {NULL, NULL, NULL};
+            uint16_t* tab = use_tab ? tab_mem + omp_get_thread_num() * steps * n0 : NULL;
+            if (use_tab) pool_table(&layers[0], x + b * n_in * steps, steps, tab, 0, oh0);
+            else build_csr(x + b * n_in * steps, steps, 0, n_in, &in);
+            float* ob = out + b * K * steps;
+            for (int64_t tl = 0; tl < steps; ++tl) {
+                const int64_t tg = t0 + tl;
+                emit(last, b, tg, tl, steps, ob);
+                for (int64_t l = 0; l < n_layers; ++l) layer_step(layers, l, b, tg, &in, 1, tl, fire, tab);
+            }
+            if (!use_tab) free_csr(&in);
+            free(fire);
+        }
+        return;
+    }
+    /* pipelined stages: stage s may run step t once stage s-1 finished step t-1, and must not
+       overwrite a ring slot stage s+1 has still to read (ring of its last layer) */
+    csr_t* parts = (csr_t*)malloc(nstages * sizeof(csr_t));
+    int64_t* done = (int64_t*)calloc(nstages * 8, sizeof(int64_t));  /* one cache line each */
+    int64_t* lo = (int64_t*)malloc(nstages * sizeof(int64_t));
+    int64_t* hi = (int64_t*)malloc(nstages * sizeof(int64_t));
+    for (int64_t s = 0; s < nstages; ++s) { lo[s] = n_layers; hi[s] = -1; }
+    for (int64_t l = 0; l < n_layers; ++l) {
+        const int64_t s = layers[l].stage;
+        if (l < lo[s]) lo[s] = l;
+        if (l > hi[s]) hi[s] = l;
+    }
+    uint16_t* tab = use_tab ? tab_mem : NULL;
+    for (int64_t b = 0; b < batch; ++b) {
+        for (int64_t s = 0; s < nstages; ++s) done[s * 8] = 0;
+        _Pragma("omp parallel num_threads(nstages)")
+        {
+            const int64_t s = omp_get_thread_num(), nt = omp_get_num_threads();
+            uint8_t* fire = (uint8_t*)malloc(nmax + 8);
+            if (use_tab) pool_table(&layers[0], x + b * n_in * steps, steps, tab, oh0 * s / nt, oh0 * (s + 1) / nt);
+            else build_csr(x + b * n_in * steps, steps, n_in * s / nt, n_in * (s + 1) / nt, &parts[s]);
+            _Pragma("omp barrier")
+            if (nt == nstages) {
+                float* ob = out + b * K * steps;
+                const int64_t out_ring = hi[s] >= 0 ? layers[hi[s]].ring : 2;
+                for (int64_t tl = 0; tl < steps; ++tl) {
+                    const int64_t tg = t0 + tl;
+                    if (s > 0) wait_until(&done[(s - 1) * 8], tl);
+                    if (s + 1 < nstages) wait_until(&done[(s + 1) * 8], tl - out_ring + 2);
+                    for (int64_t l = lo[s]; l <= hi[s]; ++l) {
+                        if (l == n_layers - 1) emit(last, b, tg, tl, steps, ob);
+                        layer_step(layers, l, b, tg, parts, nt, tl, fire, tab);
+                    }
+                    __atomic_store_n(&done[s * 8], tl + 1, __ATOMIC_RELEASE);
+                }
+            } else if (s == 0) {  /* got fewer threads than stages: run the sample serially */
+                float* ob = out + b * K * steps;
+                for (int64_t tl = 0; tl < steps; ++tl) {
+                    const int64_t tg = t0 + tl;
+                    emit(last, b, tg, tl, steps, ob);
+                    for (int64_t l = 0; l < n_layers; ++l) layer_step(layers, l, b, tg, parts, nt, tl, fire, tab);
+                }
+            }
+            _Pragma("omp barrier")
+            free(fire);
+            if (!use_tab) free_csr(&parts[s]);
+        }
+    }
+    free(parts); free(done); free(lo); free(hi);
+}

@@ -1,0 +1,69 @@
+/* The C interface of snnstudy.model's kernels (dense.c, event.c), loaded with ctypes by
+   snnstudy/model/native.py: its argtypes and its Layer structure mirror this header. */
+#ifndef SNNSTUDY_KERNELS_H
+#define SNNSTUDY_KERNELS_H
+
+#include <stdint.h>
+
+/* Hot loops are compiled for several vector ISAs and picked at load time (GCC on x86-64 Linux). */
+#if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__) && defined(__linux__)
+#define SNN_CLONES __attribute__((target_clones("avx512f", "avx2", "default")))
+#else
+#define SNN_CLONES
+#endif
+
+/* ---- dense path (dense.c); SUF f32 for float, f64 for double ---------------------------- */
+#define SNN_DECLARE_DENSE(T_, SUF)                                                              \
+void float_voltage_fwd_##SUF(const T_* u, T_* v, T_* s, int64_t n, int64_t steps, int64_t m,    \
+                             double a, double theta, int delay);                                 \
+void float_voltage_bwd_##SUF(const T_* v, const T_* gs, T_* gu, int64_t n, int64_t steps,        \
+                             int64_t m, double a, double theta, double tau, double c, int delay); \
+void scan_##SUF(const T_* x, T_* y, int64_t n, int64_t steps, int64_t m, double a, int reverse); \
+void exact_current_fwd_##SUF(const T_* z, T_* out, int64_t n, int64_t steps, int64_t m, int64_t keep); \
+void exact_voltage_fwd_##SUF(const T_* u, T_* v, T_* s, int64_t n, int64_t steps, int64_t m,    \
+                             int64_t keep, int64_t theta, int delay);                            \
+void neuron_fwd_##SUF(const T_* u, const T_* off, const T_* mask, T_* v, T_* s,                  \
+        int64_t n, int64_t steps, int64_t m, int64_t S, int64_t C, int exact, double a,          \
+        double theta, int64_t keep, int64_t ith, int delay, int64_t pk, int64_t H, int64_t W,    \
+        double pscale, int cl, int64_t nthreads);                                               \
+void neuron_bwd_##SUF(const T_* v, const T_* gs, const T_* mask, T_* g, int64_t n,               \
+        int64_t steps, int64_t m, int64_t S, int64_t C, double a, double theta, double tau,      \
+        double c, int delay, int norm, const T_* inside, int64_t pk, int64_t H, int64_t W,       \
+        double pscale, int cl, int64_t nthreads);                                               \
+void input_pool_##SUF(const uint8_t* x, T_* out, int64_t n, int64_t C, int64_t H, int64_t W,     \
+                      int64_t steps, int64_t k, double scale, int cl, int64_t nthreads);
+
+SNN_DECLARE_DENSE(float, f32)
+SNN_DECLARE_DENSE(double, f64)
+
+/* ---- event-driven exact-mode network (event.c) ------------------------------------------- */
+/* One layer: its shape, lava-exact parameters, weights and the states that persist between
+   calls (the caller allocates them and zeroes them to reset). */
+typedef struct {
+    int64_t type;                    /* 0 pool, 1 conv, 2 dense */
+    int64_t in_c, in_h, in_w, out_c, out_h, out_w, k, pad;
+    int64_t keep_c, keep_v, theta;   /* integer decays kept (4096 - D), threshold in 1/4096 */
+    int64_t stage;                   /* pipeline stage (thread) when batch < threads */
+    int64_t in_cf;                   /* input ids are channel-first (c*H*W + pix), else pix*C + c */
+    int64_t ring;                    /* slots of the spike-list ring (>= 2) */
+    int64_t pool_w;                  /* pool: the weight (1/32 units) */
+    int64_t acc16;                   /* acc holds int16 (the caller proved |synaptic input| < 2^15) */
+    const void* w;                   /* 1/32 units, int8 (int16 for a conv with acc16); conv:
+                                        [in_c][ky][k-1-kx][out_c] (kx reversed, so one tap row is one
+                                        contiguous run of outputs); dense: [in][out] */
+    const int32_t* map;              /* input id -> pool: output neuron or -1; conv: 4 int32 (acc
+                                        offset and weight offset of its first tap row, rows, row length) */
+    const int32_t* bias;             /* [n] subtracted from U (1/4096 units), per neuron */
+    int32_t* acc;                    /* [B][n] synaptic input, 1/32 units, channel-last (int16 if acc16) */
+    int32_t* u; int32_t* v;          /* [B][n] states (v post-reset) */
+    int32_t* spk;                    /* [B][ring][n] spike lists by step */
+    int64_t* nspk;                   /* [B][ring] */
+    int64_t* count;                  /* [B] spikes emitted by this layer */
+} layer_t;
+
+
+int64_t snn_event_uses_table(const layer_t* layers);
+void snn_event_run(layer_t* layers, int64_t n_layers, const uint8_t* x, int64_t batch, int64_t steps,
+                   int64_t n_in, int64_t t0, float* out, int64_t nthreads, uint16_t* tab_mem);
+
+#endif
