@@ -141,7 +141,7 @@ def run(cfg: DictConfig, output_dir: str | Path | None = None, progress: bool = 
         ckpt = arms.save_checkpoint(out / "model.pt", model, arm, shapes, split.classes)
         if cfg.tracking.log_model:
             rec.log_artifact(ckpt)
-            from snnstudy import netx
+            from snnstudy.model import netx
 
             if netx.exportable(model):  # Lava netx HDF5 (fusion has no netx form)
                 rec.log_artifact(netx.export(model, out / "model.net"))

@@ -9,8 +9,7 @@ import pytest
 import torch
 from conftest import SMALL_TOPO, trained_scnn
 
-from snnstudy import netx
-from snnstudy.model import CubaParams, FusionSCNN
+from snnstudy.model import CubaParams, FusionSCNN, netx
 from snnstudy.model.blocks import quantize_8bit
 from snnstudy.model.event import EventSCNN, as_exact
 

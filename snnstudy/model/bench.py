@@ -250,7 +250,7 @@ def worker(spec: dict) -> dict:
 
 
 def _run_sub(spec: dict) -> dict:
-    cmd = [sys.executable, "-m", "snnstudy.bench", "--worker", json.dumps(spec)]
+    cmd = [sys.executable, "-m", "snnstudy.model.bench", "--worker", json.dumps(spec)]
     proc = subprocess.run(cmd, capture_output=True, text=True, env=os.environ.copy())
     if proc.returncode != 0:
         raise RuntimeError(f"bench worker {spec} failed:\n{proc.stderr[-4000:]}")

@@ -20,7 +20,7 @@ float-mode model is exported as its exact-mode twin. ``load`` rebuilds an exact-
 (``NetxNetwork``) whose spikes equal those of ``as_exact(model)`` -- the round trip is checked
 by the tests. Lava's own netx reader (lava-nc 0.10) loads input/conv/flatten/dense but not pool.
 
-For a trained run: ``snnstudy.netx.export(model, run_dir / "model.net")`` and log that file as
+For a trained run: ``snnstudy.model.netx.export(model, run_dir / "model.net")`` and log that file as
 an artifact; ``exportable(model)`` says whether the model has a netx form (the fusion network,
 with its two input streams, has none).
 """
@@ -36,8 +36,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from .model.blocks import Conv, Dense, Flatten, Pool, quantize_8bit, to_time_major
-from .model.neuron import MAX_DELAY, STATE_SCALE, WEIGHT_SCALE, CubaParams
+from .blocks import Conv, Dense, Flatten, Pool, quantize_8bit, to_time_major
+from .neuron import MAX_DELAY, STATE_SCALE, WEIGHT_SCALE, CubaParams
 
 NEURON_TYPE = "CUBA"
 
@@ -199,7 +199,7 @@ def _setup(block, g: h5py.Group, channels: int) -> None:
         d = torch.as_tensor(g["delay"][()], dtype=torch.float32)
         if d.numel() != channels or bool((d < 0).any() | (d > MAX_DELAY).any()):
             raise ValueError(f"bad delay in {g.name}")
-        from .model.blocks import AxonalDelay
+        from .blocks import AxonalDelay
 
         block.delay = AxonalDelay(channels)
         block.delay.delay.data.copy_(d)

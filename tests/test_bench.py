@@ -1,0 +1,27 @@
+"""``python -m snnstudy.bench`` (the command issue reports measure with) runs its cases in workers
+of ``snnstudy.model.bench``."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_bench_command_prints_one_json_line_per_case():
+    cmd = [sys.executable, "-m", "snnstudy.bench", "--cases", "infer:1:20,infer:2:10", "--modes", "event",
+           "--no-ref", "--repeats", "1", "--warmup", "0", "--threads", "1"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO, env=os.environ.copy(), timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    lines = [json.loads(line) for line in proc.stdout.splitlines()]
+    assert [(r["case"], r["mode"], r["batch"], r["T"]) for r in lines] == [("infer", "event", 1, 20),
+                                                                           ("infer", "event", 2, 10)]
+    assert all(r["ms_per_sample"] > 0 and r["ratio"] is None for r in lines)
+
+
+def test_bench_rejects_an_unknown_mode():
+    proc = subprocess.run([sys.executable, "-m", "snnstudy.bench", "--modes", "cubic"], capture_output=True,
+                          text=True, cwd=REPO, timeout=300)
+    assert proc.returncode != 0 and "unknown mode 'cubic'" in proc.stderr
