@@ -60,11 +60,13 @@ def accuracy_figure(history: list[dict], n_classes: int, title: str = ""):
 
 
 def curves_figure(curves: dict[str, list[list[float]]], n_classes: int, title: str = ""):
-    """Mean +- std over runs of accuracy per epoch, one line per arm, train and test side by side
-    (the paper's Fig. 5). ``curves["event/train"]`` is a list of per-run accuracy lists."""
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6), sharey=True)
+    """Mean +- std over runs of accuracy per epoch, one line per arm, train (val) and test side by
+    side (the paper's Fig. 5). ``curves["event/train"]`` is a list of per-run accuracy lists."""
+    splits = [s for s in ("train", "val", "test") if any(k.endswith(f"/{s}") and r and r[0] for k, r in curves.items())]
+    fig, axes = plt.subplots(1, len(splits), figsize=(5 * len(splits), 3.6), sharey=True, squeeze=False)
+    axes = axes[0]
     colors = {"event": "C0", "depth": "C1", "fusion": "C2"}
-    for ax, split in zip(axes, ("train", "test"), strict=True):
+    for ax, split in zip(axes, splits, strict=True):
         for key, runs in sorted(curves.items()):
             arm, s = key.split("/")
             if s != split or not runs:
@@ -139,3 +141,38 @@ def optuna_figures(study, names: list[str]) -> dict:
         fig.tight_layout()
         out[fname] = fig
     return out
+
+
+def study_history_figure(rows: list[dict], metric: str, maximize: bool = True, title: str = ""):
+    """Every trial's objective by trial number: completed trials as dots, pruned ones as crosses at
+    their last reported value, the baseline ringed, the best completed so far as a step line.
+    ``rows``: dicts with number, value, state (complete | pruned | fail), baseline."""
+    fig, ax = plt.subplots(figsize=(8, 4))
+    done = [r for r in rows if r["value"] is not None and r["state"] in ("complete", "pruned")]
+    for state, marker, label in (("complete", "o", "complete"), ("pruned", "x", "pruned (last value)")):
+        pts = [r for r in done if r["state"] == state]
+        if pts:
+            ax.scatter([r["number"] for r in pts], [r["value"] for r in pts], marker=marker, s=28,
+                       color="C0" if state == "complete" else "C3", label=f"{label} (n={len(pts)})")
+    base = [r for r in done if r.get("baseline")]
+    if base:
+        ax.scatter([r["number"] for r in base], [r["value"] for r in base], s=160, facecolors="none",
+                   edgecolors="k", label="baseline (default config)")
+    best, xs, ys = None, [], []
+    for r in sorted(done, key=lambda r: r["number"]):
+        if r["state"] == "complete" and (best is None or (r["value"] > best if maximize else r["value"] < best)):
+            best = r["value"]
+        if best is not None:
+            xs.append(r["number"])
+            ys.append(best)
+    if xs:
+        ax.step(xs, ys, where="post", color="C2", label="best completed so far")
+    ax.set_xlabel("trial")
+    ax.set_ylabel(metric)
+    ax.xaxis.set_major_locator(matplotlib.ticker.MaxNLocator(integer=True))
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    if title:
+        ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    return fig

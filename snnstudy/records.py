@@ -60,6 +60,9 @@ WORKER_ATTR = "worker"
 FINGERPRINT_ATTR = "config_fingerprint"
 DUPLICATE_ATTR = "duplicate_of"  # the earlier trial whose result a repeated config reuses
 BASELINE_ATTR = "baseline"
+INTERRUPTED_ATTR = "interrupted"  # a trial stopped by Ctrl-C / SIGTERM (re-queued, not counted)
+RETRY_OF_ATTR = "retry_of"  # the interrupted trial a queued trial re-runs
+INVOCATIONS_ATTR = "invocations"  # study: how many study commands have started (seeds each one)
 SPACE_ATTR = "search_space"  # the study's stored search space, checked on resume
 OBJECTIVES_ATTR = "objectives"
 
@@ -68,6 +71,16 @@ def duplicate_note(trial) -> str:
     """" (= trial N, not re-run)" for a trial that reused an earlier result, else ""."""
     twin = trial.user_attrs.get(DUPLICATE_ATTR)
     return "" if twin is None else f" (= trial {twin}, not re-run)"
+
+
+def trial_label(trial) -> str:
+    """A trial's state as tables show it: baseline, interrupted, repeats."""
+    state = trial.state.name.lower()
+    if trial.user_attrs.get(BASELINE_ATTR):
+        state += " (baseline)"
+    if trial.user_attrs.get(INTERRUPTED_ATTR):
+        state += " (interrupted, re-run)"
+    return state + duplicate_note(trial)
 
 
 def confirm_metric(split: str, stat: str, metric: str = "accuracy") -> str:

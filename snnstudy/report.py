@@ -21,9 +21,12 @@ import numpy as np
 from snnstudy import plots, tracking
 from snnstudy.records import (
     ARM_TAG,
+    BASELINE_ATTR,
+    BEST_CONFIG_ARTIFACT,
     CLASSES_TAG,
     COMMAND_TAG,
     COMMIT_TAG,
+    CONFIRM_TAG,
     DATA_TAG,
     DUPLICATE_ATTR,
     KIND_TAG,
@@ -31,8 +34,11 @@ from snnstudy.records import (
     PIPELINE_TAG,
     SEED_TAG,
     STUDY_TAG,
+    TEST_ACCURACY,
     TRIAL_TAG,
-    duplicate_note,
+    VAL_ACCURACY,
+    confirm_metric,
+    trial_label,
 )
 
 log = logging.getLogger(__name__)
@@ -245,25 +251,41 @@ def study_report(rec: Records, parent, out: Path, command: str, storage: str | N
     url = _storage_url(parent, storage)
     study = optuna.load_study(study_name=name, storage=url)
     trials = study.get_trials(deepcopy=False)
+    by_number = {t.number: t for t in trials}
     n_obj = len(study.directions)
-    names = json.loads(parent.data.params.get("sweep.objectives", "null").replace("'", '"')) \
-        if parent.data.params.get("sweep.objectives", "").startswith("[") else None
-    metrics = [o["metric"] for o in names] if names else [f"objective {i}" for i in range(n_obj)]
+    metrics = study.metric_names or _recorded_objectives(parent) or [f"objective {i}" for i in range(n_obj)]
     children = {r.data.tags.get(TRIAL_TAG): r for r in rec.find(f"tags.`{STUDY_TAG}` = '{name}' and "
                                                                    f"tags.`{KIND_TAG}` = 'trial'",
                                                                    order="ASC")}
+    confirms = sorted(rec.find(f"tags.`{STUDY_TAG}` = '{name}' and tags.`{KIND_TAG}` = 'confirm' and "
+                               "attributes.status = 'FINISHED'", order="ASC"),
+                      key=lambda r: int(r.data.tags.get(CONFIRM_TAG, 0)))
+
+    def trained(t):  # a trial that reused an earlier trial's result has no run of its own
+        return by_number.get(t.user_attrs.get(DUPLICATE_ATTR), t)
+
+    def test_of(t):
+        run = children.get(str(trained(t).number))
+        return run.data.metrics.get(TEST_ACCURACY) if run else None
+
     out.mkdir(parents=True, exist_ok=True)
-    figs = {fname: _save(fig, out / fname) for fname, fig in plots.optuna_figures(study, metrics).items()}
+    figs = {fname: _save(fig, out / fname) for fname, fig in plots.optuna_figures(study, metrics).items()
+            if fname != "optimization_history.png"}
+    rows = [{"number": t.number, "state": t.state.name.lower(), "baseline": bool(t.user_attrs.get(BASELINE_ATTR)),
+             "value": (t.values[0] if t.values else (t.intermediate_values[max(t.intermediate_values)]
+                                                     if t.intermediate_values else None))} for t in trials]
+    maximize = study.directions[0] == optuna.study.StudyDirection.MAXIMIZE
+    figs["optimization_history.png"] = _save(plots.study_history_figure(rows, metrics[0], maximize,
+                                                                        f"study {name}"),
+                                             out / "optimization_history.png")
     complete = [t for t in trials if t.state == TrialState.COMPLETE]
     best = (study.best_trials if n_obj > 1 else [study.best_trial]) if complete else []
-    # a trial that reused an earlier trial's result has no run of its own: name the earlier one
-    best = [trials[t.user_attrs[DUPLICATE_ATTR]] if t.user_attrs.get(DUPLICATE_ATTR) is not None else t
-            for t in best]
-    best = list({t.number: t for t in best}.values())
+    best = list({trained(t).number: trained(t) for t in best}.values())
     counts = {s.name.lower(): sum(t.state == s for t in trials) for s in TrialState}
     wall = [t for t in trials if t.datetime_start and t.datetime_complete]
     span = (max(t.datetime_complete for t in wall) - min(t.datetime_start for t in wall)) if wall else None
-    runs = [r for r in children.values()]
+    runs = list(children.values())
+    p = parent.data.params
 
     lines = [f"# Study `{name}`", "",
              f"Written {dt.datetime.now(dt.UTC):%Y-%m-%d %H:%M} UTC by `{command}` from the Optuna study "
@@ -272,20 +294,48 @@ def study_report(rec: Records, parent, out: Path, command: str, storage: str | N
              parent.data.tags.get(COMMAND_TAG, "(command not recorded)"), "```", "", *_provenance(runs or [parent]),
              f"- arm: {parent.data.tags.get(ARM_TAG, '-')}; objective(s): "
              + ", ".join(f"{m} ({d.name.lower()})" for m, d in zip(metrics, study.directions, strict=True)),
-             f"- sampler {parent.data.params.get('sweep.sampler', '-')}, pruner {parent.data.params.get('sweep.pruner', '-')}, "
-             f"epochs per trial {runs[0].data.params.get('train.epochs', '-') if runs else '-'}",
+             f"- sampler {p.get('sweep.sampler', '-')}, pruner {p.get('sweep.pruner', '-')} "
+             f"(epochs {p.get('sweep.min_epochs', '-')} to {p.get('sweep.max_epochs', '-')} per trial)",
              f"- trials: {len(trials)} ({', '.join(f'{v} {k}' for k, v in counts.items() if v)})"
              + (f"; wall time {span.total_seconds() / 60:.1f} min" if span else ""), ""]
-    lines += ["## Best trial" + ("s (Pareto front)" if n_obj > 1 else ""), ""]
-    if not best:
-        lines += ["No trial completed.", ""]
+
+    lines += ["## The answer", "",
+              f"Selected on validation ({metrics[0]} of the validation subjects, drawn from the training "
+              "part); test reported once per run, never used for a choice.", ""]
+    pm = parent.data.metrics
+    if confirm_metric("val", "mean") in pm:
+        lines += [f"- **confirmed best**: {parent.data.tags.get(CONFIRM_TAG, '')}, re-trained at "
+                  f"{p.get('sweep.max_epochs', '-')} epochs: val accuracy "
+                  f"{_pm(pm, 'val')}, test accuracy {_pm(pm, 'test')} (mean ± std over the seeds)", "",
+                  "| seed | run | val/accuracy | test/accuracy |", "|---|---|---|---|"]
+        for r in confirms:
+            lines.append(f"| {r.data.tags.get(CONFIRM_TAG)} | `{r.info.run_id}` | "
+                         f"{_pct(r.data.metrics.get(VAL_ACCURACY))} | {_pct(r.data.metrics.get(TEST_ACCURACY))} |")
+        lines.append("")
+    base = [t for t in trials if t.user_attrs.get(BASELINE_ATTR) and t.values]
+    for t in base:
+        lines += [f"- baseline (the default config, trial {t.number}): {metrics[0]} {_pct(t.values[0])}, "
+                  f"test/accuracy {_pct(test_of(t))}"]
     for t in best:
-        vals = ", ".join(f"{m} = {v:.4g}" for m, v in zip(metrics, t.values, strict=True))
-        lines += [f"- trial {t.number}: {vals}; " + ", ".join(f"`{k}={_param(v)}`" for k, v in t.params.items())]
+        vals = ", ".join(f"{m} {v:.4g}" for m, v in zip(metrics, t.values, strict=True))
+        lines += [f"- best trial {t.number}: {vals}, test/accuracy {_pct(test_of(t))}; "
+                  + ", ".join(f"`{k}={_param(v)}`" for k, v in t.params.items())]
+    if not best:
+        lines += ["No trial completed."]
     lines.append("")
+    best_yaml = rec.text(parent.info.run_id, BEST_CONFIG_ARTIFACT)
+    if best_yaml:
+        (out / BEST_CONFIG_ARTIFACT).write_text(best_yaml)
+        lines += [f"The best trial's full config is [`{BEST_CONFIG_ARTIFACT}`]({BEST_CONFIG_ARTIFACT}); train it "
+                  "(on all training subjects with `data.val_subjects=[]`) with", "", "```bash",
+                  f"python -m snnstudy --config-dir {out.as_posix()} --config-name best_config", "```", ""]
+
+    n_imp = len(complete)
     captions = {
-        "optimization_history.png": f"Optimisation history: {metrics[0]} of each trial and the best so far.",
-        "param_importances.png": f"Parameter importances for {metrics[0]} (PED-ANOVA over the completed trials).",
+        "optimization_history.png": f"{metrics[0]} of every trial: dots completed, crosses pruned (at their "
+                                    "last reported epoch), the ring the baseline; the line is the best so far.",
+        "param_importances.png": f"Parameter importances for {metrics[0]} (PED-ANOVA over the {n_imp} completed "
+                                 "trials; pruned and failed trials are not counted).",
         "pareto_front.png": "Pareto front of the objectives; highlighted points are non-dominated.",
     }
     for fname in ("pareto_front.png", "optimization_history.png", "param_importances.png"):
@@ -295,30 +345,43 @@ def study_report(rec: Records, parent, out: Path, command: str, storage: str | N
         run = children[str(best[0].number)]
         n_classes = int(run.data.tags.get(CLASSES_TAG) or 2)
         curves = {f"{run.data.tags[ARM_TAG]}/{s}": [rec.curve(run.info.run_id, f"{s}/accuracy")]
-                  for s in ("train", "test")}
+                  for s in ("train", "val", "test")}
         f = _save(plots.curves_figure(curves, n_classes, f"best trial {best[0].number}"), out / "best_accuracy.png")
         lines += ["## Best trial in detail", "", f"![best trial accuracy per epoch]({f})", "",
-                  f"*Train and test accuracy per epoch of trial {best[0].number}; dashed: chance.*", "",
+                  f"*Train, validation and test accuracy per epoch of trial {best[0].number}; dashed: chance.*", "",
                   *_best_run_figures(rec, run, out, f"trial {best[0].number}")]
         t = rec.latencies(run.info.run_id)
         if t:
             f = _save(plots.latency_figure({run.data.tags[ARM_TAG]: t}, _sample_ms(run)),
                       out / "best_execution_time.png")
             lines += [f"![execution time]({f})", "", f"*Execution time per {_sample_ms(run):.0f} ms test sample "
-                      f"of trial {best[0].number} at batch 1; red: real time.*", ""]
-    lines += ["## All trials", "", "| trial | state | " + " | ".join(metrics) + " | params |",
-              "|---|---|" + "---|" * n_obj + "---|"]
+                      f"of trial {best[0].number} at batch 1 (dense float model); red: real time.*", ""]
+    lines += ["## All trials", "", "Values are the validation objective(s); pruned trials show their last reported "
+              "value and epoch. Test accuracy is recorded for every trained run but never read by the study.", "",
+              "| trial | state | " + " | ".join(metrics) + " | test/accuracy | params |",
+              "|---|---|" + "---|" * n_obj + "---|---|"]
     for t in trials:
         vals = [f"{v:.4g}" for v in t.values] if t.values else ["-"] * n_obj
         if t.state == TrialState.PRUNED and t.intermediate_values:
             step = max(t.intermediate_values)
             vals[0] = f"({t.intermediate_values[step]:.4g} @ epoch {step})"
         params = ", ".join(f"{k}={_param(v)}" for k, v in t.params.items())
-        state = t.state.name.lower() + duplicate_note(t)
-        lines.append(f"| {t.number} | {state} | " + " | ".join(vals) + f" | {params} |")
+        lines.append(f"| {t.number} | {trial_label(t)} | " + " | ".join(vals) + f" | {_pct(test_of(t))} | {params} |")
     path = out / "REPORT.md"
     path.write_text("\n".join(lines) + "\n")
     return path
+
+
+def _pm(metrics, split: str) -> str:
+    mean, std = metrics.get(confirm_metric(split, "mean")), metrics.get(confirm_metric(split, "std"))
+    return "-" if mean is None else f"{100 * mean:.1f} ± {100 * (std or 0):.1f}%"
+
+
+def _recorded_objectives(parent) -> list[str] | None:
+    raw = parent.data.params.get("sweep.objectives", "")
+    if not raw.startswith("["):
+        return None
+    return [o["metric"] for o in json.loads(raw.replace("'", '"'))]
 
 
 # --------------------------------------------------------------------------------------------

@@ -52,9 +52,12 @@ from snnstudy.records import (
     ERROR_ATTR,
     ERROR_TAG,
     FINGERPRINT_ATTR,
+    INTERRUPTED_ATTR,
+    INVOCATIONS_ATTR,
     KIND_TAG,
     OBJECTIVES_ATTR,
     PARENT_RUN_ATTR,
+    RETRY_OF_ATTR,
     RUN_ID_ATTR,
     SPACE_ATTR,
     STATE_TAG,
@@ -66,7 +69,7 @@ from snnstudy.records import (
     VAL_ACCURACY,
     WORKER_ATTR,
     confirm_metric,
-    duplicate_note,
+    trial_label,
 )
 from snnstudy.registry import Registry
 from snnstudy.space import Param, default_point, describe, differences, flat_params, format_value, parse_space
@@ -83,11 +86,6 @@ HEARTBEAT_S = 10
 GRACE_S = 30
 #: Keys that do not change what a trial computes: where it is recorded, the study's own settings.
 _NOT_FINGERPRINTED = ("tracking", "cache_dir", "sweep")
-#: Trial attributes of an interrupted trial (Ctrl-C, SIGTERM) and of its queued re-run.
-INTERRUPTED_ATTR = "interrupted"
-RETRY_OF_ATTR = "retry_of"
-#: How many invocations of the study command have started: it seeds each one's samplers.
-INVOCATIONS_ATTR = "invocations"
 
 SAMPLERS: Registry = Registry("sampler", "sweep.sampler")
 PRUNERS: Registry = Registry("pruner", "sweep.pruner")
@@ -850,16 +848,6 @@ def _log_best_config(c, spec: WorkerSpec, params: Sequence[str], number: int) ->
 # --------------------------------------------------------------------------------------------
 # The printed summary
 # --------------------------------------------------------------------------------------------
-
-
-def trial_label(t) -> str:
-    """A trial's state as the table and the report show it: baseline, pruned, repeats."""
-    state = t.state.name.lower()
-    if t.user_attrs.get(BASELINE_ATTR):
-        state += " (baseline)"
-    if t.user_attrs.get(INTERRUPTED_ATTR):
-        state += " (interrupted, re-run)"
-    return state + duplicate_note(t)
 
 
 def report(study: optuna.Study, parent: str, tracking_cfg: Mapping, objs, best: dict | None = None) -> None:
