@@ -143,8 +143,15 @@ def run(cfg: DictConfig, output_dir: str | Path | None = None, progress: bool = 
             rec.log_artifact(ckpt)
             from snnstudy import netx
 
-            if netx.exportable(model):  # Lava netx HDF5 (fusion has no netx form)
+            if netx.exportable(model):  # Lava netx HDF5 and NIR (fusion has neither form)
                 rec.log_artifact(netx.export(model, out / "model.net"))
+                from snnstudy import nir as nir_export
+
+                why = nir_export.unsupported(model)  # e.g. a decay of 0: an infinite time constant
+                if why is None:
+                    rec.log_artifact(nir_export.export(model, out / "model.nir"))
+                else:
+                    log.warning("no model.nir: %s", why)
 
         from snnstudy.model import SpikeRate
 

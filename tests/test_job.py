@@ -60,6 +60,26 @@ def test_run_is_recorded_with_metrics_params_and_artifacts(store, event_and_dept
     assert c.get_experiment(r.info.experiment_id).artifact_location.startswith("file://")
 
 
+def test_event_and_depth_runs_log_a_nir_graph(store, event_and_depth, tmp_path):
+    import nir
+
+    import snnstudy.nir as snir
+    from snnstudy.arms import load_checkpoint
+
+    c = MlflowClient(f"sqlite:///{store['root']}/mlflow.db")
+    for res in event_and_depth:
+        path = c.download_artifacts(res["run_id"], "model.nir", str(tmp_path / res["run_id"]))
+        graph = nir.read(path)
+        kinds = {type(n).__name__ for n in graph.nodes.values()}
+        assert {"CubaLIF", "Conv2d", "Affine", "Flatten", "Delay"} <= kinds
+        ckpt = load_checkpoint(res["checkpoint"])
+        assert list(graph.nodes["output"].output_type["output"]) == [len(ckpt["classes"])]
+        back = snir.load(path).state_dict()  # the trained weights and norm means (float mode)
+        assert back.keys() <= ckpt["state_dict"].keys()
+        for key, value in back.items():
+            assert torch.equal(value, ckpt["state_dict"][key]), key
+
+
 def test_same_seed_same_numbers(store, event_and_depth):
     ev, _ = event_and_depth
     again = _run(store, "event-again", "arm=event", "train.epochs=2")

@@ -1,0 +1,278 @@
+"""NIR export/import: the documented parameter mapping, a bit-exact round trip, and the same
+network run by a second simulator that reads NIR (snnTorch)."""
+
+import contextlib
+import io
+
+import nir
+import nirtorch
+import numpy as np
+import pytest
+import snntorch
+import torch
+from conftest import SMALL_TOPO, trained_scnn
+from snntorch import import_nir
+from torch import nn
+
+import snnstudy.nir as snir
+from snnstudy.model import SCNN, CubaParams, FusionSCNN, SpikeRate, predict
+from snnstudy.model.blocks import AxonalDelay, quantize_8bit
+from snnstudy.model.event import as_exact
+from snnstudy.model.neuron import SPIKE_EPS
+
+DECAYS = CubaParams(current_decay=0.75, voltage_decay=0.2)  # current memory: the offset goes to v_leak
+
+
+def spikes_in(n=4, t=40, seed=0, shape=(2, 16, 16)):
+    gen = torch.Generator().manual_seed(seed)
+    rate = torch.rand(n, 1, 1, 1, 1, generator=gen) * 0.3
+    return (torch.rand(n, *shape, t, generator=gen) < rate).to(torch.uint8)
+
+
+def test_graph_nodes_and_the_float_parameter_mapping(tmp_path):
+    net = trained_scnn(CubaParams())
+    g = nir.read(snir.export(net, tmp_path / "m.nir"))
+    assert [type(g.nodes[k]).__name__ for k in ("input", "input_pool", "input_pool_lif", "input_pool_delay",
+                                                 "conv1", "flatten", "dense1", "dense2_lif", "output")] == \
+        ["Input", "Conv2d", "CubaLIF", "Delay", "Conv2d", "Flatten", "Affine", "CubaLIF", "Output"]
+    assert ("conv2_delay", "flatten") in g.edges and ("dense2_delay", "output") in g.edges
+    dt = snir.DEFAULT_DT
+    assert float(g.metadata["dt"]) == dt and g.metadata["mode"] in ("float", b"float")
+    # sum pool as a channel-diagonal conv of ones, stride = kernel
+    pool = g.nodes["input_pool"]
+    assert pool.weight.shape == (2, 2, 2, 2) and list(pool.stride) == [2, 2]
+    assert np.array_equal(pool.weight[0, 0], np.ones((2, 2))) and not pool.weight[0, 1].any()
+    conv = g.nodes["conv1"]
+    assert np.array_equal(conv.weight, net.features.conv1.weight.detach().numpy())
+    assert np.array_equal(conv.bias, -net.features.conv1.neuron.running_mean.numpy()) and conv.bias.any()
+    lif = g.nodes["conv1_lif"]
+    assert lif.tau_syn.shape == (4, 8, 8)
+    # dc = 1, dv = 0.3: tau_syn = dt, tau_mem = dt / 0.3, unit gains, threshold + eps, no leak
+    assert np.allclose(lif.tau_syn, dt) and np.allclose(lif.tau_mem, dt / 0.3)
+    assert np.allclose(lif.w_in, 1.0) and np.allclose(lif.r, 1 / 0.3)
+    assert np.allclose(lif.v_threshold, 1.25 + SPIKE_EPS, rtol=0, atol=1e-12)
+    assert not lif.v_leak.any() and not lif.v_reset.any()
+    assert np.allclose(g.nodes["dense1_delay"].delay, dt)
+    assert g.nodes["dense2"].weight.shape == (5, 16) and list(g.nodes["output"].output_type["output"]) == [5]
+
+
+def test_exact_mode_writes_lavas_fixed_point_values(tmp_path):
+    net = as_exact(trained_scnn(CubaParams(threshold=1.3, voltage_decay=0.3)))
+    g = nir.read(snir.export(net, tmp_path / "m.nir"))
+    conv = g.nodes["conv1"]
+    w = quantize_8bit(net.features.conv1.weight.detach())
+    assert np.array_equal(conv.weight, w.numpy()) and np.all((conv.weight * 32) % 1 == 0)
+    assert np.array_equal(conv.bias, -quantize_8bit(net.features.conv1.neuron.running_mean).numpy())
+    lif, dt = g.nodes["conv1_lif"], snir.DEFAULT_DT
+    dv = 1229 / 4096  # round(4096 * 0.3)
+    assert np.allclose(dt / lif.tau_mem, dv, rtol=1e-12) and np.allclose(lif.r, 1 / dv, rtol=1e-12)
+    assert np.all(lif.v_threshold == int(1.3 * 64) / 64)  # 83/64
+    assert g.metadata["mode"] in ("exact", b"exact")
+
+
+def test_current_memory_puts_the_norm_offset_into_v_leak(tmp_path):
+    net = trained_scnn(DECAYS)
+    g = snir.to_graph(net)
+    conv, lif = g.nodes["conv1"], g.nodes["conv1_lif"]
+    assert not conv.bias.any()
+    mean = net.features.conv1.neuron.running_mean.numpy().astype(np.float64)
+    assert np.allclose(lif.v_leak[:, 3, 5], -mean / 0.2) and np.allclose(lif.tau_syn, snir.DEFAULT_DT / 0.75)
+    assert np.allclose(lif.w_in, 1 / 0.75)
+
+
+@pytest.mark.parametrize("params", [CubaParams(), DECAYS], ids=["dc1", "dc075"])
+@pytest.mark.parametrize("exact", [False, True], ids=["float", "exact"])
+def test_round_trip_gives_the_same_spikes(tmp_path, params, exact):
+    net = trained_scnn(params)
+    if exact:
+        net = as_exact(net)
+    back = snir.load(snir.export(net, tmp_path / "m.nir"))
+    assert isinstance(back, SCNN) and not back.training
+    assert back.params == net.params and back.in_shape == net.in_shape
+    x = spikes_in()
+    with torch.no_grad():
+        ref, out = net(x), back(x)
+    assert ref.sum() > 20 and torch.equal(out, ref)
+
+
+def test_round_trip_keeps_an_axonal_delay_and_a_pool_weight(tmp_path):
+    net = trained_scnn(CubaParams())
+    net.features.input_pool.weight_scale = 1.5
+    block = net.head.dense1
+    block.delay = AxonalDelay(16)
+    with torch.no_grad():
+        block.delay.delay.copy_(torch.arange(16.0) % 4)
+    g = snir.to_graph(net)
+    assert np.allclose(g.nodes["dense1_delay"].delay / snir.DEFAULT_DT, 1 + np.arange(16) % 4)
+    back = snir.load(snir.export(net, tmp_path / "m.nir"))
+    x = spikes_in()
+    with torch.no_grad():
+        assert torch.equal(back(x), net(x))
+    assert back.features.input_pool.weight_scale == 1.5
+    assert torch.equal(back.head.dense1.delay.integer_delay(), block.delay.integer_delay())
+
+
+def test_a_zero_norm_mean_round_trips_with_its_norm(tmp_path):
+    net = trained_scnn(CubaParams())
+    net.head.dense2.neuron.running_mean.zero_()  # a silent layer's mean: no bias is written
+    assert not snir.to_graph(net).nodes["dense2"].bias.any()
+    back = snir.load(snir.export(net, tmp_path / "m.nir"))
+    assert back.state_dict().keys() == net.state_dict().keys()
+    for key, value in net.state_dict().items():
+        assert torch.equal(back.state_dict()[key], value), key
+
+
+def test_a_graph_without_snnstudy_metadata_loads_from_the_nir_fields(tmp_path):
+    net = as_exact(trained_scnn(DECAYS))
+    g = snir.to_graph(net)
+    g.metadata = {"mode": "exact"}  # the dt default is the one export used
+    for node in g.nodes.values():
+        node.metadata = {}
+    back = snir.from_graph(g)
+    assert back.params.current_decay_int == net.params.current_decay_int
+    assert back.params.threshold_int == net.params.threshold_int
+    x = spikes_in()
+    with torch.no_grad():
+        assert torch.equal(back(x), net(x))
+
+
+def test_edited_parameters_and_bad_graphs_fail_clearly(tmp_path):
+    net = trained_scnn(CubaParams())
+    g = snir.to_graph(net)
+    g.nodes["conv1_lif"].v_threshold = g.nodes["conv1_lif"].v_threshold * 2
+    with pytest.raises(ValueError, match="'conv1_lif'.*disagree"):
+        snir.from_graph(g)
+    g = snir.to_graph(net)
+    del g.nodes["conv1_delay"]
+    g.edges = [(a, "pool1" if b == "conv1_delay" else b) for a, b in g.edges if a != "conv1_delay"]
+    with pytest.raises(ValueError, match="'conv1'.*CubaLIF and Delay"):
+        snir.from_graph(g)
+    with pytest.raises(FileNotFoundError, match="nope.nir"):
+        snir.load(tmp_path / "nope.nir")
+    bad = tmp_path / "bad.nir"
+    bad.write_bytes(b"not hdf5")
+    with pytest.raises(ValueError, match="bad.nir.*not a readable NIR file"):
+        snir.load(bad)
+
+
+def test_what_has_no_nir_form_is_refused():
+    ev = SCNN((2, 16, 16), 3, SMALL_TOPO)
+    dp = SCNN((1, 16, 16), 3, SMALL_TOPO)
+    with pytest.raises(TypeError, match="fusion network.*no NIR export"):
+        snir.to_graph(FusionSCNN(ev, dp, 3, hidden=8))
+    with pytest.raises(ValueError, match="infinite NIR time constant"):
+        snir.to_graph(SCNN((2, 16, 16), 3, SMALL_TOPO, CubaParams(voltage_decay=0.0)))
+
+
+# --- a second simulator: snnTorch ----------------------------------------------------------------
+
+
+class OneStepDelay(nn.Module):
+    """NIR Delay of one step (what every exported block ends with) for snnTorch's graph."""
+
+    def __init__(self, node: nir.Delay):
+        super().__init__()
+        assert np.allclose(node.delay, snir.DEFAULT_DT)
+        self.prev = None
+
+    def forward(self, x):
+        out = torch.zeros_like(x) if self.prev is None else self.prev
+        self.prev = x
+        return out
+
+
+def snntorch_with_delays(graph):
+    """snnTorch's own per-node conversion (what ``import_from_nir`` applies to every node) and
+    nirtorch's executor, plus the Delay node that ``import_from_nir``'s node map lacks."""
+    def convert(node):
+        return import_nir._nir_to_snntorch_module(node, init_hidden=True)
+
+    node_map = {t: convert for t in (nir.Affine, nir.Conv2d, nir.Flatten, nir.CubaLIF)}
+    node_map[nir.Delay] = OneStepDelay
+    return nirtorch.nir_to_torch(graph, node_map)
+
+
+def run_snntorch(module, x):
+    """Output spikes (N, K, T): one call per time step from zero state. NIR shapes are unbatched
+    and snnTorch maps Flatten(0, -1) to torch's, so for a batch it is swapped for Flatten(1, -1)."""
+    module.flatten = nn.Flatten(1, -1)
+    for sub in module.modules():
+        if isinstance(sub, snntorch.Synaptic):
+            sub.reset_mem()
+        if isinstance(sub, OneStepDelay):
+            sub.prev = None
+    with torch.no_grad(), contextlib.redirect_stdout(io.StringIO()):  # snnTorch prints per node
+        return torch.stack([module(x[..., t].float())[0] for t in range(x.shape[-1])], -1)
+
+
+def class_patterns(n, gen, t=40):
+    """Random spike trains with class-dependent rate maps (class c: a bright band at columns 5c)."""
+    y = torch.randint(0, 3, (n,), generator=gen)
+    rate = torch.full((n, 2, 16, 16), 0.02)
+    for i, c in enumerate(y.tolist()):
+        rate[i, c % 2, :, 5 * c:5 * c + 6] = 0.25
+    return (torch.rand(n, 2, 16, 16, t, generator=gen) < rate[..., None]).to(torch.uint8), y
+
+
+@pytest.fixture(scope="module")
+def trained():
+    """A small SCNN trained (60 Adam steps) on class_patterns; 80 held-out samples."""
+    torch.manual_seed(0)
+    gen = torch.Generator().manual_seed(0)
+    net = SCNN((2, 16, 16), 3, SMALL_TOPO, CubaParams(), dropout=0.0)
+    opt = torch.optim.Adam(net.parameters(), lr=0.01)
+    loss_fn = SpikeRate(0.2, 0.03)
+    net.train()
+    for _ in range(60):
+        x, y = class_patterns(16, gen)
+        opt.zero_grad()
+        loss_fn(net(x), y).backward()
+        opt.step()
+    x, y = class_patterns(80, torch.Generator().manual_seed(123))
+    net.eval()
+    with torch.no_grad():
+        assert (predict(net(x)) == y).float().mean() >= 0.8  # it learned the task
+    return net, x
+
+
+def test_snntorch_runs_the_float_graph_to_the_same_spikes(trained):
+    net, x = trained
+    with torch.no_grad():
+        ref = net(x)
+    out = run_snntorch(snntorch_with_delays(snir.to_graph(net)), x)
+    assert ref.sum() > 100 and torch.equal(out, ref)
+
+
+def test_snntorch_with_current_memory_gives_the_same_spikes():
+    torch.manual_seed(2)  # no norm, so no v_leak (which snnTorch's reader rejects)
+    no_norm = SCNN((2, 16, 16), 5, SMALL_TOPO, CubaParams(current_decay=0.5, voltage_decay=0.2), norm=False).eval()
+    x = spikes_in(n=6, t=40)
+    with torch.no_grad():
+        ref = no_norm(x)
+    out = run_snntorch(snntorch_with_delays(snir.to_graph(no_norm)), x)
+    assert ref.sum() > 20 and torch.equal(out, ref)
+
+
+def test_snntorch_on_the_exact_graph_agrees_up_to_lavas_fixed_point_rounding(trained):
+    """snnTorch computes in float32 without lava's truncations: >= 99% of the output spikes and
+    >= 90% of the class decisions agree (measured: 99.7%, 100%)."""
+    net, x = trained
+    exact = as_exact(net)
+    with torch.no_grad():
+        ref = exact(x)
+    out = run_snntorch(snntorch_with_delays(snir.to_graph(exact)), x)
+    assert (out == ref).float().mean() >= 0.99
+    assert (predict(out) == predict(ref)).float().mean() >= 0.9
+
+
+def test_snntorch_import_from_nir_without_delays_keeps_the_class_decision(trained):
+    """snnTorch's public reader has no Delay node: on the delay-free graph each layer sees its input
+    a step earlier, so spikes differ; >= 90% of the class decisions agree (measured 95.0%)."""
+    net, x = trained
+    with torch.no_grad():
+        ref = predict(net(x))
+    with contextlib.redirect_stdout(io.StringIO()):
+        module = import_nir.import_from_nir(snir.without_delays(snir.to_graph(net)))
+    out = run_snntorch(module, x)
+    assert out.sum() > 100
+    assert (predict(out) == ref).float().mean() >= 0.9
