@@ -153,6 +153,7 @@ def to_graph(net: nn.Module, dt: float = DEFAULT_DT) -> nir.NIRGraph:
         raise ValueError(f"dt must be > 0 seconds, got {dt!r}")
     blocks = _single_stream_blocks(net)
     c, h, w = (int(v) for v in net.in_shape)
+    dtype = np.dtype(str(next(net.parameters()).dtype).removeprefix("torch."))  # the weights' float type
     nodes: dict[str, nir.NIRNode] = {"input": nir.Input(input_type={"input": np.array([c, h, w])})}
     chain = ["input"]
     params = None
@@ -170,8 +171,8 @@ def to_graph(net: nn.Module, dt: float = DEFAULT_DT) -> nir.NIRGraph:
             shape = (c, h, w)
             lif, bias = _neuron_node(block.neuron.params, shape, None, dt, name)
             weight = np.einsum("oi,hw->oihw", np.eye(c), np.full((k, k), block.pool_weight()))
-            synapse = nir.Conv2d(input_shape=in_hw, weight=weight.astype(np.float32), stride=k, padding=0,
-                                 dilation=1, groups=1, bias=np.zeros(c, dtype=np.float32))
+            synapse = nir.Conv2d(input_shape=in_hw, weight=weight.astype(dtype), stride=k, padding=0,
+                                 dilation=1, groups=1, bias=np.zeros(c, dtype=dtype))
         elif isinstance(block, Conv):
             k, pad = block.kernel, block.padding
             c, h, w = block.out_channels, h + 2 * pad - k + 1, w + 2 * pad - k + 1
@@ -483,6 +484,8 @@ def from_graph(graph: nir.NIRGraph, where: str = "NIR graph") -> SCNN:
             block.neuron.params = b.params
             at = f"{where}: node {b.name!r}"
             if b.kind == "pool":
+                if b.offset is not None and np.any(b.offset != 0):
+                    raise ValueError(f"{at}: a sum pool's neuron has no norm offset (v_leak must be 0)")
                 block.weight_scale = b.pool_weight
                 continue
             if tuple(block.weight.shape) != b.weight.shape:
