@@ -11,7 +11,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from torch.utils.data import DataLoader
 
-from snnstudy import arms, plots, tracking
+from snnstudy import arms, plots, records, tracking
 from snnstudy.data import load_dataset
 from snnstudy.train import evaluate, fit, measure_latency, pick_device, seed_everything
 
@@ -87,10 +87,11 @@ def run(cfg: DictConfig, output_dir: str | Path | None = None, progress: bool = 
         raise ValueError(f"arm={arm} needs {sorted(missing)} data, which data={data_cfg.name} does not have")
     encs = arms.encoders(cfg.encoding, arm)
     train_ds, test_ds = arms.ArmDataset(split.train, encs), arms.ArmDataset(split.test, encs)
+    val_ds = arms.ArmDataset(split.val, encs) if split.val else None
     shapes = train_ds.input_shapes()
     n_classes = len(split.classes)
-    log.info("arm=%s: %d train / %d test recordings, %d classes, inputs %s on %s",
-             arm, len(train_ds), len(test_ds), n_classes, shapes, device)
+    log.info("arm=%s: %d train / %d val / %d test recordings, %d classes, inputs %s on %s",
+             arm, len(train_ds), len(split.val), len(test_ds), n_classes, shapes, device)
 
     model = arms.build_model(cfg, shapes, n_classes)
     init_tags = {}
@@ -107,7 +108,7 @@ def run(cfg: DictConfig, output_dir: str | Path | None = None, progress: bool = 
                                      f"(or set arm.init.source=scratch)")
                 path, source = tracking.resolve_checkpoint(init[m], m, where)
                 ckpts[m] = arms.load_checkpoint(path)
-                init_tags[f"snnstudy.init.{m}"] = source
+                init_tags[records.INIT_TAG_PREFIX + m] = source
             arms.init_fusion(model, ckpts["event"], ckpts["depth"], split.classes)
         model.freeze_extractors(bool(cfg.arm.freeze_extractors))
     model.to(device)
@@ -116,11 +117,12 @@ def run(cfg: DictConfig, output_dir: str | Path | None = None, progress: bool = 
     bs = int(cfg.train.batch_size)
     train_loader = DataLoader(train_ds, batch_size=bs, shuffle=True, generator=gen)
     test_loader = DataLoader(test_ds, batch_size=bs, shuffle=False)
+    val_loader = DataLoader(val_ds, batch_size=bs, shuffle=False) if val_ds is not None else None
 
     resolved = OmegaConf.to_container(cfg, resolve=True)
     (out / "config.yaml").write_text(tracking.redact(OmegaConf.to_yaml(resolved)))
-    tags = {tracking.ARM_TAG: arm, tracking.KIND_TAG: "run", "snnstudy.data": _data_label(data_cfg),
-            "snnstudy.classes": str(n_classes), **tracking.provenance(), **init_tags, **(extra_tags or {})}
+    tags = {records.ARM_TAG: arm, records.KIND_TAG: "run", records.DATA_TAG: _data_label(data_cfg),
+            records.CLASSES_TAG: str(n_classes), **tracking.provenance(), **init_tags, **(extra_tags or {})}
     with tracking.Run(cfg.tracking, tags, tracking.flatten(resolved),
                       run_name=run_name or cfg.tracking.run_name or arm, parent_run_id=parent_run_id) as rec:
         if on_start is not None:
@@ -129,7 +131,7 @@ def run(cfg: DictConfig, output_dir: str | Path | None = None, progress: bool = 
         rec.log_text("\n".join(split.classes), "classes.txt")
         if split.skipped:
             rec.log_text("\n".join(split.skipped), "skipped_files.txt")
-            rec.set_tags({"snnstudy.skipped_files": str(len(split.skipped))})
+            rec.set_tags({records.SKIPPED_TAG: str(len(split.skipped))})
 
         def epoch_done(epoch, metrics):
             rec.log_metrics(metrics, step=epoch)
@@ -137,7 +139,7 @@ def run(cfg: DictConfig, output_dir: str | Path | None = None, progress: bool = 
                 on_epoch(epoch, metrics)
 
         history = fit(model, train_loader, test_loader, cfg.train, device, on_epoch=epoch_done,
-                      progress=progress)
+                      progress=progress, val_loader=val_loader)
         ckpt = arms.save_checkpoint(out / "model.pt", model, arm, shapes, split.classes)
         if cfg.tracking.log_model:
             rec.log_artifact(ckpt)
@@ -166,6 +168,7 @@ def run(cfg: DictConfig, output_dir: str | Path | None = None, progress: bool = 
         rec.log_text("\n".join(f"{t:.4f}" for t in times), "latency_ms.txt")
         sample_ms = float(cfg.encoding.sample_ms)
         summary = {
+            **{k: history[-1][k] for k in (records.VAL_ACCURACY, records.VAL_LOSS) if k in history[-1]},
             "test/accuracy": final["accuracy"],
             "test/loss": final["loss"],
             "latency/sample_ms": float(times.mean()),
