@@ -151,7 +151,7 @@ def run(cfg: DictConfig, output_dir: str | Path | None = None, progress: bool = 
 
                 why = nir_export.unsupported(model)  # e.g. a decay of 0: an infinite time constant
                 if why is None:
-                    rec.log_artifact(nir_export.export(model, out / "model.nir"))
+                    rec.log_artifact(nir_export.export(model, out / records.NIR_ARTIFACT))
                 else:
                     log.warning("no model.nir: %s", why)
 
