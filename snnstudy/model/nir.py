@@ -326,14 +326,15 @@ def _neuron_from_node(node: nir.CubaLIF, synapse_bias: np.ndarray | None, dt: fl
     params = CubaParams(threshold=threshold, current_decay=dc, voltage_decay=dv, mode=mode, **surrogate)
     meta = node.metadata or {}
     if all(k in meta for k in ("current_decay", "voltage_decay", "threshold")):
-        exact = CubaParams(threshold=float(_meta_value(meta, "threshold")),
-                           current_decay=float(_meta_value(meta, "current_decay")),
-                           voltage_decay=float(_meta_value(meta, "voltage_decay")), mode=mode, **surrogate)
-        edc, edv = _decays(exact)
-        eth = exact.threshold_q if exact.exact else exact.threshold + SPIKE_EPS
+        stored_params = CubaParams(threshold=float(_meta_value(meta, "threshold")),
+                                   current_decay=float(_meta_value(meta, "current_decay")),
+                                   voltage_decay=float(_meta_value(meta, "voltage_decay")), mode=mode,
+                                   **surrogate)
+        edc, edv = _decays(stored_params)
+        eth = stored_params.threshold_q if stored_params.exact else stored_params.threshold + SPIKE_EPS
         if not (_close(edc, dc) and _close(edv, dv) and _close(eth, v_th)):
             raise ValueError(f"{where}: the NIR parameters disagree with the node's snnstudy metadata (edited?)")
-        params = exact
+        params = stored_params
         if "norm_offset" in meta:
             stored = np.asarray(meta["norm_offset"], dtype=np.float64).ravel()
             derived = np.zeros_like(stored) if offset is None else offset  # a zero mean writes no bias
