@@ -1,6 +1,7 @@
 """The data CLI (inspect / index / export / bench) and the real sources behind load_dataset."""
 
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -13,7 +14,8 @@ from snnstudy.data.__main__ import export_recordings, main
 from snnstudy.data.types import EVENT_DTYPE, Recording
 
 DATA = Path(__file__).parent / "data"
-BAG = Path(__file__).resolve().parents[2] / "shared" / "data" / "rosbag1_evt3" / "test_events_1.bag"
+SHARED = Path(os.environ.get("SNNSTUDY_SHARED_DIR", Path(__file__).resolve().parents[2] / "shared")) / "data"
+BAG = SHARED / "rosbag1_evt3" / "test_events_1.bag"
 CLASSES = ["right_hand_wave", "hand_clapping", "push"]
 
 

@@ -1,5 +1,6 @@
 """Readers on the real sample files (exact counts) and on hand-made bad input."""
 
+import os
 import warnings
 from pathlib import Path
 
@@ -16,7 +17,8 @@ from snnstudy.data.types import EVENT_DTYPE
 from snnstudy.data.writers import write_aedat31, write_utd_mat
 
 DATA = Path(__file__).parent / "data"
-SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"  # ../shared/data beside the repo
+# ../shared/data beside the repo (SNNSTUDY_SHARED_DIR names another shared/ folder)
+SHARED = Path(os.environ.get("SNNSTUDY_SHARED_DIR", Path(__file__).resolve().parents[2] / "shared")) / "data"
 BAG = SHARED / "rosbag1_evt3" / "test_events_1.bag"
 needs_bag = pytest.mark.skipif(not BAG.exists(), reason=f"{BAG} not available")
 

@@ -1,6 +1,8 @@
 """The data CLI: inspect a file, index a release, export the synthetic dataset, benchmark decoders.
 
     python -m snnstudy.data inspect PATH [--event-topic T] [--depth-topic T]
+        PATH: AEDAT 2.0 / 3.1 / 4.0, Prophesee RAW (EVT 2.0 / 3.0), UTD .mat, labels CSV, a ROS1
+        .bag, a ROS2 bag folder (also with an empty storage_identifier) or a bare .mcap / .db3
     python -m snnstudy.data index ROOT --dataset NAME [--set key=value ...]
     python -m snnstudy.data export --format dvs_gesture|utd_mhad|rosbag1|rosbag2 OUT [--set key=value ...]
     python -m snnstudy.data bench [--events N] [--bag BAG] [--files N]
@@ -17,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .readers import DataFormatError, sniff
+from .readers import EVENT_FORMATS, DataFormatError, read_event_file, sniff
 
 LIGHTS = ("fluorescent", "fluorescent_led", "lab", "led", "natural")
 
@@ -50,13 +52,21 @@ def inspect(path: str | Path, event_topic: str | None = None, depth_topic: str |
     path = Path(path)
     fmt = sniff(path)
     out: dict = {"path": str(path), "format": fmt}
-    if fmt.startswith("aedat"):
-        from .readers.aedat import read_aedat
-
-        ev, info = read_aedat(path)
-        out.update(_event_stats(ev, info.width, info.height))
-        out.update(packets=info.packets, skipped_packets={str(k): v for k, v in info.skipped_packets.items()},
-                   truncated=info.truncated)
+    if fmt in EVENT_FORMATS:
+        ev, meta = read_event_file(path)
+        info = meta.info
+        out.update(_event_stats(ev, meta.width, meta.height, len(meta.triggers)))
+        if fmt.startswith("aedat"):
+            out.update(packets=info.packets, skipped_packets={str(k): v for k, v in info.skipped_packets.items()})
+        if fmt == "aedat4.0":
+            kinds = np.unique(meta.triggers["type"], return_counts=True)
+            out.update(camera=info.camera, compression=info.compression, event_stream=info.event_stream,
+                       streams={s.name: s.type for s in info.streams}, frames=info.frame_count,
+                       triggers_by_type={str(int(k)): int(c) for k, c in zip(*kinds, strict=True)})
+        elif fmt.startswith("raw_"):
+            out.update(encoding=info.encoding, geometry_from=info.geometry_from, words=info.words,
+                       triggers_by_value={str(v): int(np.count_nonzero(meta.triggers["p"] == v)) for v in (0, 1)})
+        out["truncated"] = meta.truncated
     elif fmt.startswith("mat_"):
         from .readers.utd import read_depth_mat
 
@@ -355,8 +365,12 @@ def main(argv: list[str] | None = None) -> int:
                 _quote(o) for o in res["overrides"])
         else:
             res = bench(a.events, bag=a.bag, files=a.files)
-    except (DataFormatError, FileNotFoundError, ValueError) as exc:
+    except (DataFormatError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # unreadable (permission, missing, I/O): one line naming the file
+        name = exc.filename or getattr(a, "path", None) or getattr(a, "root", "")
+        print(f"error: {name}: {exc.strerror or exc}", file=sys.stderr)
         return 2
     print(json.dumps(res, indent=1))
     return 0

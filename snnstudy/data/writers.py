@@ -1,5 +1,6 @@
 """Writers for the real datasets' layouts, so every reader can be tested on files we generate
-and the synthetic dataset can be exported as DVS-Gesture, UTD-MHAD or a ROS bag release."""
+and the synthetic dataset can be exported as DVS-Gesture, UTD-MHAD or a ROS bag release.
+Prophesee RAW is written byte-exactly here; AEDAT 4 by iniVation's dv-processing (``write_aedat4``)."""
 
 from __future__ import annotations
 
@@ -9,6 +10,8 @@ from pathlib import Path
 import numpy as np
 
 from .readers.aedat import PACKET_HEADER, POLARITY_EVENT
+from .readers.evt3 import encode_evt3
+from .readers.prophesee import encode_evt2
 from .readers.rosbag import IMAGE_TYPE, event_array_bytes, typestore_with_event_msgs
 
 EVENT_ARRAY = "prophesee_event_msgs/msg/EventArray"
@@ -59,6 +62,29 @@ def write_aedat31(
                 rec[:, 0] = data[a:b]
                 rec[:, 1] = (t[a:b] & 0x7FFFFFFF).astype(np.uint32)
                 f.write(rec.tobytes())
+    return path
+
+
+def write_aedat2(path: str | Path, events: np.ndarray, special_t: np.ndarray | None = None,
+                 line_end: str = "\r\n") -> Path:
+    """A jAER AEDAT 2.0 DVS128 file: big-endian (address, timestamp) pairs in jAER's orientation
+    (x mirrored, y from the bottom, address bit 0 = 1 for OFF), the inverse of ``read_aedat2``.
+    ``special_t`` adds special (bit 15) events at those times. Times wrap at 2**32 as jAER's do."""
+    path = Path(path)
+    addr = ((127 - events["y"].astype(np.uint32)) << 8) | ((127 - events["x"].astype(np.uint32)) << 1) | \
+        (1 - (events["p"] > 0).astype(np.uint32))
+    t = events["t"].astype(np.int64)
+    if special_t is not None and len(special_t):
+        addr = np.concatenate([addr, np.full(len(special_t), 0x8000, np.uint32)])
+        t = np.concatenate([t, np.asarray(special_t, np.int64)])
+        order = np.argsort(t, kind="stable")
+        addr, t = addr[order], t[order]
+    rec = np.empty((len(t), 2), ">u4")
+    rec[:, 0], rec[:, 1] = addr, (t & 0xFFFFFFFF).astype(np.uint32)
+    lines = ["#!AER-DAT2.0", "# This is a raw AE data file - do not edit",
+             "# Data format is int32 address, int32 timestamp (8 bytes total), repeated for each event",
+             "# Timestamps tick is 1 us", "# AEChip: ch.unizh.ini.jaer.chip.retina.DVS128"]
+    path.write_bytes("".join(ln + line_end for ln in lines).encode() + rec.tobytes())
     return path
 
 
@@ -172,4 +198,78 @@ def write_rosbag(
             conns["depth"] = writer.add_connection(depth_topic, IMAGE_TYPE, typestore=ts)
         for stamp, kind, raw in msgs:
             writer.write(conns[kind], stamp, raw)
+    return path
+
+
+def write_raw(
+    path: str | Path,
+    events: np.ndarray,
+    size: tuple[int, int],
+    encoding: str = "evt3",
+    triggers: np.ndarray | None = None,
+    header: str = "format",
+    compact: bool = False,
+) -> Path:
+    """A Prophesee Metavision RAW file: the ASCII header an EVK writes, then EVT 2.0 or 3.0 words.
+
+    ``header`` picks how the encoding and geometry are stated: ``format`` (current Metavision:
+    ``% format EVT3;height=H;width=W`` and ``% geometry WxH``), ``evt`` (older: ``% evt 3.0`` and
+    ``% geometry WxH``) or ``bare`` (``% evt 3.0`` only, no geometry). ``compact`` writes EVT3
+    as a sensor does (vectors; no triggers).
+    """
+    path = Path(path)
+    w, h = (int(v) for v in size)
+    ver = {"evt2": "2.0", "evt3": "3.0"}[encoding]
+    lines = ["% camera_integrator_name Prophesee", "% date 2024-01-01 00:00:00", f"% evt {ver}"]
+    if header == "format":
+        lines.append(f"% format {encoding.upper()};height={h};width={w}")
+    if header in ("format", "evt"):
+        lines.append(f"% geometry {w}x{h}")
+    lines += ["% integrator_name Prophesee", "% plugin_name hal_plugin_imx636_evk4", "% end"]
+    if encoding == "evt2":
+        body = encode_evt2(events, triggers)
+    else:
+        body = encode_evt3(events, triggers, compact=compact)
+    path.write_bytes("".join(ln + "\n" for ln in lines).encode() + body)
+    return path
+
+
+def write_aedat4(
+    path: str | Path,
+    events: np.ndarray,
+    size: tuple[int, int],
+    triggers: np.ndarray | None = None,
+    frames: np.ndarray | None = None,
+    frame_t_us: np.ndarray | None = None,
+    camera: str = "DVXplorer_snnstudy",
+    compression: str = "LZ4",
+    packet_events: int = 10_000,
+) -> Path:
+    """An AEDAT 4 file written by iniVation's dv-processing (``pip install dv-processing``):
+    events (t in microseconds), DV triggers (``aedat4.DV_TRIGGER_DTYPE``: t, type) and 8-bit
+    frames. ``compression``: NONE, LZ4, LZ4_HIGH, ZSTD or ZSTD_HIGH."""
+    import dv_processing as dv
+
+    path = Path(path)
+    comp = getattr(dv.CompressionType, compression)
+    wh = (int(size[0]), int(size[1]))
+    if frames is not None:
+        cfg = dv.io.MonoCameraWriter.DAVISConfig(camera, wh, comp)
+    else:
+        cfg = dv.io.MonoCameraWriter.EventOnlyConfig(camera, wh, comp)
+        if triggers is not None:
+            cfg.addTriggerStream()
+    writer = dv.io.MonoCameraWriter(str(path), cfg)
+    for a in range(0, len(events), packet_events):  # one store per packet (DV's default is 10000)
+        store = dv.EventStore()
+        part = events[a : a + packet_events]
+        for t, x, y, p in zip(*(part[k].tolist() for k in "txyp"), strict=True):
+            store.push_back(t, x, y, bool(p))
+        writer.writeEvents(store)
+    if frames is not None:
+        for img, t in zip(frames, frame_t_us, strict=True):
+            writer.writeFrame(dv.Frame(int(t), np.ascontiguousarray(img, np.uint8)))
+    for t, typ in ([] if triggers is None else triggers.tolist()):
+        writer.writeTrigger(dv.Trigger(int(t), dv.TriggerType(int(typ))))
+    del writer  # closing writes the packet table
     return path

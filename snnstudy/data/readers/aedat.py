@@ -1,7 +1,10 @@
-"""AEDAT 2.0 (jAER) and 3.1 (cAER/DV) event files, decoded in bulk with numpy.
+"""AEDAT 2.0 (jAER) and 3.1 (cAER/DV) event files, decoded in bulk with numpy; AEDAT 4 (DV)
+through :mod:`.aedat4`.
 
-The version is always sniffed from the first header line; the two layouts share nothing but
-the ``#`` header convention.
+The version is always sniffed from the first header line; the layouts share nothing but
+the ``#`` header convention. Decoded events are checked for plausibility (coordinates on the
+sensor, time steps back within :data:`.integrity.MAX_BACKSTEP_US`): a file that fails is
+corrupt, and the error gives the byte offset of the first bad event.
 """
 
 from __future__ import annotations
@@ -14,6 +17,8 @@ import numpy as np
 
 from ..types import EVENT_DTYPE
 from .errors import DataFormatError
+from .evt3 import TRIGGER_DTYPE
+from .integrity import MAX_BACKSTEP_US, first_violation
 
 PACKET_HEADER = np.dtype(
     [
@@ -43,6 +48,8 @@ class AedatInfo:
     packets: int = 0
     skipped_packets: dict[int, int] = field(default_factory=dict)  # event type -> count
     truncated: bool = False
+    # external / special events on the events' clock (AEDAT 2.0 DVS128 special events: p=1, id=0)
+    triggers: np.ndarray = field(default_factory=lambda: np.zeros(0, TRIGGER_DTYPE))
 
 
 def _read_header(path: Path, buf: bytes) -> tuple[list[str], int]:
@@ -72,27 +79,33 @@ def sniff_version(path: str | Path) -> str:
 def read_aedat(path: str | Path, **kw) -> tuple[np.ndarray, AedatInfo]:
     """Events of an AEDAT 2.0 or 3.x file, whichever the magic says."""
     version = sniff_version(path)
+    if version.startswith("4."):
+        from .aedat4 import read_aedat4
+
+        kw.pop("honour_valid", None)
+        return read_aedat4(path, **kw)
     if version.startswith("3."):
         return read_aedat31(path, **kw)
     if version.startswith("2."):
         kw.pop("honour_valid", None)
         return read_aedat2(path, **kw)
-    raise DataFormatError(path, f"AEDAT version {version!r} is not supported (2.0 and 3.1 are)")
+    raise DataFormatError(path, f"AEDAT version {version!r} is not supported (2.0, 3.1 and 4.0 are)")
 
 
 def read_aedat31(
-    path: str | Path, sensor_size: tuple[int, int] | None = None, honour_valid: bool = False
+    path: str | Path, sensor_size: tuple[int, int] | None = None, honour_valid: bool = False,
+    max_backstep_us: int = MAX_BACKSTEP_US,
 ) -> tuple[np.ndarray, AedatInfo]:
     """Polarity events of an AEDAT 3.1 file.
 
     Other packet types (special, frame, IMU) are skipped by their declared size. The valid bit
     is ignored by default because common writers leave it 0; ``honour_valid`` drops invalid
     events. Coordinates are checked against ``sensor_size`` (width, height), or the size of the
-    camera named in the ``#Source`` line.
+    camera named in the ``#Source`` line; times may step back by ``max_backstep_us`` at most.
     """
     path = Path(path)
     with open(path, "rb") as f, _mapped(f) as buf:
-        return _read_aedat31(path, buf, sensor_size, honour_valid)
+        return _read_aedat31(path, buf, sensor_size, honour_valid, max_backstep_us)
 
 
 class _mapped:
@@ -116,7 +129,7 @@ class _mapped:
                 pass
 
 
-def _read_aedat31(path: Path, buf, sensor_size, honour_valid) -> tuple[np.ndarray, AedatInfo]:
+def _read_aedat31(path: Path, buf, sensor_size, honour_valid, max_backstep_us) -> tuple[np.ndarray, AedatInfo]:
     if not buf[:10].startswith(b"#!AER-DAT3"):
         raise DataFormatError(path, f"not an AEDAT 3.x file (magic {buf[:12]!r})")
     header, pos = _read_header(path, buf)
@@ -128,7 +141,7 @@ def _read_aedat31(path: Path, buf, sensor_size, honour_valid) -> tuple[np.ndarra
                 name = line.split(":", 1)[-1].strip().upper()
                 sensor_size = next((s for k, s in KNOWN_SENSORS.items() if name.startswith(k)), None)
     info = AedatInfo(version="3.1", header=header, width=0, height=0)
-    chunks, overflows = [], []
+    chunks, overflows, starts = [], [], []  # starts: byte offset of each chunk's first event
     n = len(buf)
     while pos < n:
         if n - pos < PACKET_HEADER.itemsize:
@@ -160,6 +173,7 @@ def _read_aedat31(path: Path, buf, sensor_size, honour_valid) -> tuple[np.ndarra
                 )
             chunks.append(np.frombuffer(buf, "<u4", 2 * num, start))
             overflows.append((int(h["ts_overflow"]), num))
+            starts.append(start)
         else:
             info.skipped_packets[etype] = info.skipped_packets.get(etype, 0) + 1
         pos = stop
@@ -177,10 +191,34 @@ def _read_aedat31(path: Path, buf, sensor_size, honour_valid) -> tuple[np.ndarra
         if valid is not None:
             valid[at : at + num] = data & 1
         at += num
+    kept = None
     if valid is not None:
+        kept = np.flatnonzero(valid)
         ev = ev[valid]
+    counts = np.array([num for _, num in overflows], np.int64)
+    first = np.cumsum(counts) - counts  # index of each chunk's first event
+
+    def offset(i: int) -> int:
+        j = int(kept[i]) if kept is not None else i
+        c = int(np.searchsorted(first, j, side="right")) - 1
+        return starts[c] + 8 * (j - int(first[c]))
+
+    _check(path, ev, sensor_size, max_backstep_us, offset)
     _set_size(path, ev, info, sensor_size)
     return ev, info
+
+
+def _check(path, ev, sensor_size, max_backstep_us, offset) -> None:
+    """Raise at the first implausible event; ``offset(i)`` is event i's byte offset."""
+    w, h = (int(s) for s in sensor_size) if sensor_size is not None else (None, None)
+    bad = first_violation(ev, w, h, max_backstep_us)
+    if bad is None:
+        return
+    i, why = bad
+    if "outside" in why:
+        why = (f"event coordinates x={int(ev['x'][i])}, y={int(ev['y'][i])} exceed the sensor size {w}x{h} "
+               f"(corrupt data, or the wrong sensor size)")
+    raise DataFormatError(path, f"corrupt data at byte {offset(i)}: {why}")
 
 
 def _set_size(path, ev, info, sensor_size):
@@ -199,19 +237,28 @@ def _set_size(path, ev, info, sensor_size):
     info.width, info.height = w, h
 
 
-def read_aedat2(path: str | Path, sensor_size: tuple[int, int] | None = (128, 128)) -> tuple[np.ndarray, AedatInfo]:
+def read_aedat2(path: str | Path, sensor_size: tuple[int, int] | None = (128, 128),
+                max_backstep_us: int = MAX_BACKSTEP_US) -> tuple[np.ndarray, AedatInfo]:
     """Events of a jAER AEDAT 2.0 DVS128 file, in 3.1's orientation.
 
     jAER stores big-endian ``(address, timestamp)`` pairs; its DVS128 extractor mirrors x and
     puts the y origin at the bottom, and marks ON events with address bit 0 = 0. We undo both so
     a scene looks the same as from a 3.1 (DVS-Gesture) file: top-left origin, p = 1 for ON.
+
+    A DVS128 address uses bits 0-14 (polarity, x, y) and bit 15 (a special / sync event, put in
+    ``info.triggers``); a set bit above 15 means the bytes are not DVS128 events (corrupt, or
+    another chip's layout) and is an error, as is a step back in time of more than
+    ``max_backstep_us`` that is not a 32-bit wrap.
     """
     path = Path(path)
     with open(path, "rb") as f, _mapped(f) as buf:
-        return _read_aedat2(path, buf, sensor_size)
+        return _read_aedat2(path, buf, sensor_size, max_backstep_us)
 
 
-def _read_aedat2(path: Path, buf, sensor_size) -> tuple[np.ndarray, AedatInfo]:
+DVS128_SPECIAL = 0x8000  # address bit 15: a special (external sync) event
+
+
+def _read_aedat2(path: Path, buf, sensor_size, max_backstep_us) -> tuple[np.ndarray, AedatInfo]:
     if not buf[:10].startswith(b"#!AER-DAT2"):
         raise DataFormatError(path, f"not an AEDAT 2.0 file (magic {buf[:12]!r})")
     header, pos = _read_header(path, buf)
@@ -222,15 +269,29 @@ def _read_aedat2(path: Path, buf, sensor_size) -> tuple[np.ndarray, AedatInfo]:
         info.truncated = True
     raw = np.frombuffer(buf, ">u4", (len(buf) - pos) // 8 * 2, pos)
     addr, ts = raw[0::2], raw[1::2]
+    wide = np.flatnonzero(addr >> 16)
+    if len(wide):
+        i = int(wide[0])
+        chip = next((ln.split(":", 1)[1].strip() for ln in header if ln.startswith("# AEChip:")), "unknown")
+        raise DataFormatError(path, f"corrupt data at byte {pos + 8 * i}: address 0x{int(addr[i]):08x} has bits "
+                                    f"above the DVS128 layout (bits 0-15; the header names chip {chip})")
+    t = ts.astype(np.int64)
+    if len(t) and np.any(np.diff(t) < 0):
+        # jAER timestamps are 32-bit and wrap after ~71 min; unwrap the wraps we can see.
+        wraps = np.concatenate([[0], np.cumsum(np.diff(t) < -(1 << 31))])
+        t += wraps.astype(np.int64) << 32
+    special = (addr & DVS128_SPECIAL) != 0
+    kept = np.flatnonzero(~special) if special.any() else None
+    if kept is not None:
+        info.triggers = np.zeros(int(special.sum()), TRIGGER_DTYPE)
+        info.triggers["t"], info.triggers["p"] = t[special], 1
+        addr, t = addr[kept], t[kept]
     ev = np.empty(len(addr), EVENT_DTYPE)
     w, h = sensor_size or (128, 128)
     ev["x"] = (w - 1) - ((addr >> 1) & 0x7F)
     ev["y"] = (h - 1) - ((addr >> 8) & 0x7F)
     ev["p"] = 1 - (addr & 1)
-    ev["t"] = ts.astype(np.int64)
-    if len(ev) and np.any(np.diff(ev["t"]) < 0):
-        # jAER timestamps are 32-bit and wrap after ~71 min; unwrap the wraps we can see.
-        wraps = np.concatenate([[0], np.cumsum(np.diff(ev["t"]) < -(1 << 31))])
-        ev["t"] += wraps.astype(np.int64) << 32
+    ev["t"] = t
+    _check(path, ev, (w, h), max_backstep_us, lambda i: pos + 8 * (int(kept[i]) if kept is not None else i))
     _set_size(path, ev, info, (w, h))
     return ev, info

@@ -4,10 +4,22 @@ Message types are registered from the bag's own connection definitions (rosbags'
 the event-camera types we know are added as a fallback for ROS2 bags that store none. Events
 and depth frames are put on one clock: the ROS time of the recording, in microseconds from the
 first message of either stream.
+
+ROS2 storage: a ``metadata.yaml`` with an empty ``storage_identifier`` (as some recorders
+write) gets the storage of its files from their magic (``\x89MCAP``, ``SQLite format 3\0``)
+or suffix; a bare ``.mcap`` / ``.db3`` file, or one with another name but that magic, opens
+without any metadata.yaml.
+
+Integrity: each message's header stamp must agree with its bag (index) time, and its events
+with the stamps of its neighbours, within :data:`MESSAGE_TIME_TOLERANCE_US`; events must lie
+on the sensor the messages declare. Overwritten bytes inside a message fail these checks
+instead of decoding to events minutes away.
 """
 
 from __future__ import annotations
 
+import tempfile
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -83,35 +95,97 @@ class BagData:
         return max(ends) + 1 if ends else 0
 
 
+MCAP_MAGIC, SQLITE_MAGIC = b"\x89MCAP", b"SQLite format 3\0"
+STORAGE_SUFFIX = {"mcap": ".mcap", "sqlite3": ".db3"}
+# Clocks of a bag may disagree by transport delay and jitter, never by seconds: a message whose
+# header stamp is this far from its bag time (after the usual offset), or whose events are this
+# far outside its neighbours' stamps, is corrupt.
+MESSAGE_TIME_TOLERANCE_US = 1_000_000
+
+
+def storage_of(path: Path) -> str | None:
+    """'mcap' or 'sqlite3' for a ROS2 storage file, by its magic, else its suffix; None if neither."""
+    with open(path, "rb") as f:
+        head = f.read(16)
+    if head.startswith(MCAP_MAGIC):
+        return "mcap"
+    if head.startswith(SQLITE_MAGIC):
+        return "sqlite3"
+    return {v: k for k, v in STORAGE_SUFFIX.items()}.get(path.suffix)
+
+
 def bag_format(path: Path) -> str:
-    """'rosbag1' or 'rosbag2' by layout; rosbag2 is a directory (metadata.yaml) or a lone .db3/.mcap."""
+    """'rosbag1' or 'rosbag2' by layout; rosbag2 is a directory (metadata.yaml) or a lone .db3/.mcap
+    (or a file with MCAP / SQLite magic)."""
     if path.is_dir() or path.suffix in (".db3", ".mcap"):
         return "rosbag2"
     with open(path, "rb") as f:
-        magic = f.read(13)
-    if magic != b"#ROSBAG V2.0\n":
-        raise DataFormatError(path, f"not a ROS1 bag (magic {magic!r}, expected b'#ROSBAG V2.0\\n')")
+        magic = f.read(16)
+    if magic.startswith(MCAP_MAGIC) or magic.startswith(SQLITE_MAGIC):
+        return "rosbag2"
+    if magic[:13] != b"#ROSBAG V2.0\n":
+        raise DataFormatError(path, f"not a ROS1 bag (magic {magic[:13]!r}, expected b'#ROSBAG V2.0\\n')")
     return "rosbag1"
 
 
+def _storage_by_content(path):
+    """rosbags' storage reader for one file of a bag whose metadata names no storage."""
+    from rosbags.rosbag2.errors import ReaderError
+    from rosbags.rosbag2.storage_mcap import McapReader
+    from rosbags.rosbag2.storage_sqlite3 import Sqlite3Reader
+
+    kind = storage_of(Path(path))
+    if kind is None:
+        raise ReaderError(f"{path}: the metadata names no storage, and the file is neither MCAP nor SQLite")
+    return McapReader(path) if kind == "mcap" else Sqlite3Reader(path)
+
+
+def _directory_reader():
+    """rosbags' rosbag2 directory reader that also accepts an empty storage identifier."""
+    from rosbags.rosbag2.reader import DirectoryReader
+
+    class InferredStorageReader(DirectoryReader):
+        STORAGE_PLUGINS = {**DirectoryReader.STORAGE_PLUGINS, "": _storage_by_content, None: _storage_by_content}
+
+    return InferredStorageReader
+
+
+def transient(exc: BaseException) -> bool:
+    """An OS-level fault (permission, missing mount, I/O) rather than bad bag content; a
+    decompressor's OSError without an errno (bz2 "Invalid data stream") is content."""
+    return isinstance(exc, OSError) and exc.errno is not None
+
+
+@contextmanager
 def _open(path: Path):
+    """An open AnyReader on the bag, and its format."""
     from rosbags.highlevel import AnyReader
 
     fmt = bag_format(path)
-    try:
-        reader = AnyReader([path], default_typestore=typestore_with_event_msgs(fmt == "rosbag2"))
-        reader.open()
-    except Exception as exc:  # rosbags raises its own error types for corrupt bags
-        raise DataFormatError(path, f"cannot open bag: {exc}") from exc
-    return reader, fmt
+    with tempfile.TemporaryDirectory(prefix="snnstudy-bag-") as tmp:
+        target = path
+        if fmt == "rosbag2" and path.is_file() and path.suffix not in (".db3", ".mcap"):
+            # rosbags picks a lone file's storage by its suffix: give it one through a link
+            target = Path(tmp) / (path.stem + STORAGE_SUFFIX[storage_of(path)])
+            target.symlink_to(path.resolve())
+        try:
+            reader = AnyReader([target], default_typestore=typestore_with_event_msgs(fmt == "rosbag2"))
+            if fmt == "rosbag2" and path.is_dir():
+                reader.readers[0].storage = _directory_reader()(target)
+            reader.open()
+        except Exception as exc:  # rosbags raises its own error types for corrupt bags
+            if transient(exc):
+                raise
+            raise DataFormatError(path, f"cannot open bag: {exc}") from exc
+        try:
+            yield reader, fmt
+        finally:
+            reader.close()
 
 
 def list_topics(path: str | Path) -> dict[str, str]:
-    reader, _ = _open(Path(path))
-    try:
+    with _open(Path(path)) as (reader, _):
         return {c.topic: c.msgtype for c in reader.connections}
-    finally:
-        reader.close()
 
 
 def _pick(path, topics, wanted, kinds, what, prefer):
@@ -252,8 +326,7 @@ def read_bag(
     ``need`` lists the modalities ("event", "depth") whose absence is an error.
     """
     path = Path(path)
-    reader, fmt = _open(path)
-    try:
+    with _open(path) as (reader, fmt):
         topics = {c.topic: c.msgtype for c in reader.connections}
         out = BagData(path=str(path), format=fmt, topics=topics)
         out.event_topic = _pick(path, topics, event_topic, EVENT_TYPES, "event", ("cd_events", "events"))
@@ -268,9 +341,9 @@ def read_bag(
         except DataFormatError:
             raise
         except Exception as exc:  # a damaged chunk or message deep inside the bag
+            if transient(exc):
+                raise
             raise DataFormatError(path, f"cannot read messages: {type(exc).__name__}: {exc}") from exc
-    finally:
-        reader.close()
     firsts = [a[0] for a in (ev_ns, trig_ns, depth_ns) if a is not None and len(a)]
     out.t0_ns = int(min(firsts)) if firsts else 0
     if out.events is not None:
@@ -285,17 +358,20 @@ def _read_streams(reader, path, out: BagData):
     ev_conns = [c for c in reader.connections if c.topic == out.event_topic]
     dp_conns = [c for c in reader.connections if c.topic == out.depth_topic]
     chunks, sensor_chunks, stamps = [], [], []
-    frames, frame_ns = [], []
+    frames, frame_ns, frame_recv = [], [], []
     decoder = Evt3Decoder()
     sensor_clock = False
-    evt3_bufs, evt3_stamps, evt3_words = [], [], []
+    evt3_bufs, evt3_words = [], []
+    msg_stamp, msg_recv = [], []  # per event message: header stamp (bag time if none), bag time
     for conn, recv_ns, raw in reader.messages(connections=ev_conns + dp_conns):
         if conn.topic == out.depth_topic:
             msg = reader.deserialize(raw, conn.msgtype)
             frames.append(_image_mm(path, msg))
             frame_ns.append(_stamp_ns(msg, recv_ns))
+            frame_recv.append(recv_ns)
             continue
         mt = conn.msgtype
+        msg_recv.append(recv_ns)
         if mt in PACKET_TYPES:
             msg = reader.deserialize(raw, mt)
             if msg.encoding != "evt3":
@@ -306,21 +382,24 @@ def _read_streams(reader, path, out: BagData):
                 raise DataFormatError(path, f"{conn.topic}: EVT3 packet of odd length {len(data)}")
             evt3_bufs.append(data)
             evt3_words.append(len(data) // 2)
-            evt3_stamps.append(_stamp_ns(msg, recv_ns))
+            msg_stamp.append(_stamp_ns(msg, recv_ns))
             continue
         old_buffer = mt.endswith("PropheseeEventBuffer")
         fast = None if old_buffer else _event_array_raw(raw, reader.is2)
         fast_old = _event_buffer_raw_ros1(raw) if old_buffer and not reader.is2 else None
         if fast is not None:
             ev, ns, out.width, out.height = fast
+            msg_stamp.append(_raw_stamp_ns(raw) or recv_ns)
         elif fast_old is not None:  # PropheseeEvent t is sensor time: mapped to ROS time below
             ev, ns, stamp = fast_old
             sensor_clock = True
+            msg_stamp.append(stamp if stamp > 0 else recv_ns)
             if len(ev):
-                stamps.append((stamp if stamp > 0 else recv_ns) - int(ns[-1]))
+                stamps.append(msg_stamp[-1] - int(ns[-1]))
         else:
             msg = reader.deserialize(raw, mt)
             evs = msg.events
+            msg_stamp.append(_stamp_ns(msg, recv_ns))
             if hasattr(msg, "width"):
                 out.width, out.height = int(msg.width), int(msg.height)
             n = len(evs)
@@ -335,7 +414,7 @@ def _read_streams(reader, path, out: BagData):
                 ns = np.array([e.t for e in evs], np.int64) * 1000
                 ev["p"] = [e.p for e in evs]
                 if n:
-                    stamps.append(_stamp_ns(msg, recv_ns) - int(ns[-1]))
+                    stamps.append(msg_stamp[-1] - int(ns[-1]))
         chunks.append(ev)
         sensor_chunks.append(ns)
     ev_ns = trig_ns = None
@@ -344,15 +423,19 @@ def _read_streams(reader, path, out: BagData):
         # State carries across messages, so one pass over the concatenated stream equals
         # message-by-message decoding.
         cd, trig, idx = decoder.decode(words, with_index=True)
-        offset = _sensor_offset_evt3(cd, idx, evt3_words, evt3_stamps)
+        offset = _sensor_offset_evt3(cd, idx, evt3_words, msg_stamp)
         out.events, out.triggers = cd, trig
         ev_ns = cd["t"] * 1000 + offset
         trig_ns = trig["t"] * 1000 + offset
+        msg_of = np.searchsorted(np.cumsum(evt3_words), idx, side="right")
+        _check_messages(path, out, cd, ev_ns, msg_of, msg_stamp, msg_recv)
     elif out.event_topic is not None:
         out.events = np.concatenate(chunks) if chunks else np.zeros(0, EVENT_DTYPE)
         ev_ns = np.concatenate(sensor_chunks) if sensor_chunks else np.zeros(0, np.int64)
         if sensor_clock and stamps:
             ev_ns = ev_ns + int(np.median(stamps))
+        msg_of = np.repeat(np.arange(len(chunks)), [len(c) for c in chunks])
+        _check_messages(path, out, out.events, ev_ns, msg_of, msg_stamp, msg_recv)
         order = np.argsort(ev_ns, kind="stable")
         if np.any(np.diff(order) != 1):
             out.events, ev_ns = out.events[order], ev_ns[order]
@@ -363,6 +446,7 @@ def _read_streams(reader, path, out: BagData):
         shapes = {f.shape for f in frames}
         if len(shapes) > 1:
             raise DataFormatError(path, f"{out.depth_topic}: depth frames change size {sorted(shapes)}")
+        _check_stamps(path, out.depth_topic, frame_ns, frame_recv)
         order = np.argsort(frame_ns, kind="stable")
         out.depth = np.stack([frames[i] for i in order])
         depth_ns = np.asarray(frame_ns, np.int64)[order]
@@ -372,6 +456,70 @@ def _read_streams(reader, path, out: BagData):
     if out.event_topic and out.events is not None and out.width == 0 and len(out.events):
         out.width, out.height = int(out.events["x"].max()) + 1, int(out.events["y"].max()) + 1
     return ev_ns, trig_ns, depth_ns
+
+
+def _raw_stamp_ns(raw) -> int:
+    """The header stamp of a serialised message, read in place: ROS1 (seq, sec, nsec) and CDR
+    (4-byte encapsulation, sec, nanosec) both put it at bytes 4..12."""
+    b = memoryview(raw)
+    if len(b) < 12:
+        return 0
+    return int.from_bytes(b[4:8], "little") * 1_000_000_000 + int.from_bytes(b[8:12], "little")
+
+
+def _corrupt(path, topic, k, recv, why):
+    return DataFormatError(path, f"corrupt data in message {k} of {topic} (bag time {recv} ns): {why}")
+
+
+def _check_stamps(path, topic, stamp_ns, recv_ns):
+    """Header stamps must follow the bag's own (index) times, up to one offset for the whole
+    topic (transport delay, or a bag re-recorded later) and the tolerance."""
+    if not len(stamp_ns):
+        return
+    d = np.asarray(stamp_ns, np.int64) - np.asarray(recv_ns, np.int64)
+    off = int(np.median(d))
+    bad = np.flatnonzero(np.abs(d - off) > MESSAGE_TIME_TOLERANCE_US * 1000)
+    if len(bad):
+        k = int(bad[0])
+        raise _corrupt(path, topic, k, int(recv_ns[k]),
+                       f"its header stamp {int(stamp_ns[k])} ns is {(d[k] - off) / 1e9:+.3f} s away from its bag "
+                       f"time (other messages: {off / 1e9:+.3f} s)")
+
+
+def _check_messages(path, out: BagData, ev, ev_ns, msg_of, stamp_ns, recv_ns):
+    """Each event message: stamp consistent with the index, events on the declared sensor and
+    between its neighbours' stamps (within the tolerance)."""
+    topic = out.event_topic
+    _check_stamps(path, topic, stamp_ns, recv_ns)
+    if not len(ev):
+        return
+    if out.width and out.height:
+        off_sensor = np.flatnonzero((ev["x"] >= out.width) | (ev["y"] >= out.height))
+        if len(off_sensor):
+            i = int(off_sensor[0])
+            k = int(msg_of[i])
+            raise _corrupt(path, topic, k, int(recv_ns[k]), f"event at x={int(ev['x'][i])}, y={int(ev['y'][i])} "
+                                                            f"is outside the {out.width}x{out.height} sensor")
+    ref = np.asarray(stamp_ns, np.int64)
+    gap0 = ref[1] - ref[0] if len(ref) > 1 else 0
+    lo = np.concatenate(([ref[0] - abs(gap0)], ref[:-1]))
+    hi = np.concatenate((ref[1:], [ref[-1] + abs(ref[-1] - ref[-2]) if len(ref) > 1 else ref[-1]]))
+    # events are on the stamps' clock up to one offset (stamped at the packet's end, or start)
+    ends = np.flatnonzero(np.diff(np.r_[msg_of, -1]))
+    shift = int(np.median(ev_ns[ends] - ref[msg_of[ends]]))
+    t = ev_ns - shift
+    tol = MESSAGE_TIME_TOLERANCE_US * 1000
+    outside = np.flatnonzero((t < lo[msg_of] - tol) | (t > hi[msg_of] + tol))
+    if len(outside):
+        i = int(outside[0])
+        k = int(msg_of[i])
+        raise _corrupt(path, topic, k, int(recv_ns[k]),
+                       f"event time {int(ev_ns[i])} ns lies {_away(t[i], lo[k], hi[k])} the stamps of the messages "
+                       f"around it")
+
+
+def _away(t, lo, hi) -> str:
+    return f"{(lo - t) / 1e9:.3f} s before" if t < lo else f"{(t - hi) / 1e9:.3f} s after"
 
 
 def _sensor_offset_evt3(cd: np.ndarray, idx: np.ndarray, counts: list[int], stamps: list[int]) -> int:
