@@ -85,6 +85,115 @@ def test_inspect_bag_real(capsys):
     assert (out["width"], out["height"]) == (640, 480)
 
 
+def _ev(n, w, h, t_max, t0=0, seed=0):
+    rng = np.random.default_rng(seed)
+    ev = np.zeros(n, EVENT_DTYPE)
+    ev["x"], ev["y"], ev["p"] = rng.integers(0, w, n), rng.integers(0, h, n), rng.integers(0, 2, n)
+    ev["t"] = t0 + np.sort(rng.integers(0, t_max, n))
+    return ev
+
+
+def test_inspect_aedat4_counts_agree_with_aedat(capsys, tmp_path):
+    pytest.importorskip("dv_processing")
+    from snnstudy.data.readers.aedat4 import DV_TRIGGER_DTYPE
+    from snnstudy.data.writers import write_aedat4
+
+    ev = _ev(12_345, 346, 260, 3_000_000, t0=1_700_000_000_000_000)
+    trig = np.array([(ev["t"][10], 1), (ev["t"][20], 2), (ev["t"][30], 2)], DV_TRIGGER_DTYPE)
+    frames = np.zeros((4, 260, 346), np.uint8)
+    p = write_aedat4(tmp_path / "dv.aedat4", ev, (346, 260), trig, frames, ev["t"][[0, 100, 200, 300]])
+    rc, out, _ = _run(capsys, "inspect", p)
+    assert rc == 0 and out["format"] == "aedat4.0" and out["streams"]["events"] == "EVTS"
+    on = int(ev["p"].sum())
+    assert (out["events"], out["on"], out["off"], out["triggers"]) == (12_345, on, 12_345 - on, 3)
+    assert (out["t_first_us"], out["t_last_us"]) == (int(ev["t"][0]), int(ev["t"][-1]))
+    assert (out["width"], out["height"], out["frames"]) == (346, 260, 4)
+    assert out["triggers_by_type"] == {"1": 1, "2": 2}
+    aedat = pytest.importorskip("aedat")  # the reference decoder's own counts
+    d = aedat.Decoder(p)
+    pk = list(d)
+    evs = np.concatenate([x["events"] for x in pk if "events" in x])
+    assert (len(evs), int(evs["on"].sum()), int(evs["t"][0]), int(evs["t"][-1])) == \
+        (out["events"], out["on"], out["t_first_us"], out["t_last_us"])
+    assert sum(len(x["triggers"]) for x in pk if "triggers" in x) == out["triggers"]
+    assert sum("frame" in x for x in pk) == out["frames"]
+    assert d.id_to_stream()[0]["width"] == out["width"]
+
+
+@pytest.mark.parametrize("encoding", ["evt2", "evt3"])
+def test_inspect_raw_counts(capsys, tmp_path, encoding):
+    from snnstudy.data.readers.evt3 import TRIGGER_DTYPE
+    from snnstudy.data.writers import write_raw
+
+    ev = _ev(30_000, 1280, 720, 20_000_000)
+    trig = np.zeros(7, TRIGGER_DTYPE)
+    trig["t"], trig["p"] = np.sort(np.random.default_rng(1).integers(0, 20_000_000, 7)), [1, 0, 1, 0, 1, 0, 1]
+    p = write_raw(tmp_path / "rec.raw", ev, (1280, 720), encoding, trig)
+    rc, out, _ = _run(capsys, "inspect", p)
+    on = int(ev["p"].sum())
+    assert rc == 0 and out["format"] == f"raw_{encoding}" and out["geometry_from"] == "header"
+    assert (out["events"], out["on"], out["off"], out["triggers"]) == (30_000, on, 30_000 - on, 7)
+    assert (out["t_first_us"], out["t_last_us"], out["width"], out["height"]) == \
+        (int(ev["t"][0]), int(ev["t"][-1]), 1280, 720)
+    assert out["triggers_by_value"] == {"0": 3, "1": 4}
+    if encoding == "evt3":
+        ref = pytest.importorskip("evt3")
+        e, t = ref.decode_file_with_triggers(str(p))
+        assert (len(e), int(e.p.sum()), int(e.t[0]), int(e.t[-1]), len(t), e.sensor_width, e.sensor_height) == \
+            (out["events"], out["on"], out["t_first_us"], out["t_last_us"], out["triggers"], out["width"],
+             out["height"])
+
+
+@pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
+def test_inspect_ros2_empty_storage_id_and_bare_file(capsys, tmp_path, storage):
+    import shutil
+
+    from snnstudy.data.writers import write_rosbag
+
+    ev = _ev(3000, 64, 48, 300_000)
+    bag = write_rosbag(tmp_path / "bag", 2, ev, (64, 48), storage=storage)
+    meta = bag / "metadata.yaml"
+    meta.write_text(meta.read_text().replace(f"storage_identifier: {storage}", "storage_identifier: ''"))
+    (f,) = [p for p in bag.iterdir() if p.name != "metadata.yaml"]
+    bare = shutil.copy(f, tmp_path / f.name)
+    on = int(ev["p"].sum())
+    for p in (bag, bare):
+        rc, out, err = _run(capsys, "inspect", p)
+        assert rc == 0, err
+        assert out["format"] == "rosbag2" and (out["events"], out["on"], out["off"]) == (3000, on, 3000 - on)
+        assert (out["width"], out["height"], out["t_first_us"]) == (64, 48, 0)
+        assert out["t_last_us"] == int(ev["t"][-1] - ev["t"][0])
+
+
+def test_inspect_aedat2_header_and_random_bytes(capsys, tmp_path):
+    p = tmp_path / "noise.aedat"
+    p.write_bytes(b"#!AER-DAT2.0\r\n" + np.random.default_rng(5).integers(0, 256, 4096, dtype=np.uint8).tobytes())
+    rc, _, err = _run(capsys, "inspect", p)
+    assert rc == 2 and err.count("\n") == 1 and "noise.aedat" in err and "corrupt data at byte" in err
+
+
+def test_inspect_unreadable_file_is_one_line(capsys, tmp_path, monkeypatch):
+    """A file we may not read: one line naming it, exit 2, no traceback. Root reads any file
+    whatever its mode, so the denial is simulated at open() when running as root."""
+    import builtins
+    import os
+
+    p = tmp_path / "locked.aedat"
+    p.write_bytes((DATA / "aedat2_dvs128" / "alex_walking_again.aedat").read_bytes())
+    p.chmod(0)
+    if os.geteuid() == 0:
+        real_open = builtins.open
+
+        def denied(f, *a, **k):
+            if str(f) == str(p):
+                raise PermissionError(13, "Permission denied", str(f))
+            return real_open(f, *a, **k)
+
+        monkeypatch.setattr(builtins, "open", denied)
+    rc, _, err = _run(capsys, "inspect", p)
+    assert rc == 2 and err == f"error: {p}: Permission denied\n"
+
+
 def test_inspect_bad_input_names_file(capsys, tmp_path):
     p = tmp_path / "broken.aedat"
     p.write_bytes(b"#!AER-DAT3.1\r\n#!END-HEADER\r\n" + b"\x01\x00\x01\x00" + b"\xff" * 24)

@@ -477,3 +477,143 @@ def test_copies_equal_shared():
     for sub in ("aedat2_dvs128", "aedat31_thirdparty", "dvsgesture_labels", "utd_mhad"):
         for p in (SHARED / sub).iterdir():
             assert (DATA / sub / p.name).read_bytes() == p.read_bytes(), p
+
+
+# ---------------------------------------------------------------- integrity (corrupt data is caught)
+
+
+def test_aedat2_header_then_random_bytes_fails_naming_the_file(tmp_path):
+    p = tmp_path / "noise.aedat"
+    p.write_bytes(b"#!AER-DAT2.0\r\n# This is a raw AE data file\r\n"
+                  + np.random.default_rng(1).integers(0, 256, 4096, dtype=np.uint8).tobytes())
+    with pytest.raises(DataFormatError, match=r"noise\.aedat: corrupt data at byte 44: address 0x[0-9a-f]{8} has "
+                                              r"bits above the DVS128 layout"):
+        read_aedat(p)
+
+
+def test_aedat2_roundtrip_special_events_and_wrap(tmp_path):
+    from snnstudy.data.writers import write_aedat2
+
+    ev = _events(2000, t_max=3 * 2**32)  # jAER's 32-bit clock wraps twice
+    p = write_aedat2(tmp_path / "w.aedat", ev, special_t=ev["t"][[5, 1500]])
+    got, info = read_aedat2(p)
+    assert np.array_equal(got, ev)
+    assert np.array_equal(info.triggers["t"], ev["t"][[5, 1500]]) and set(info.triggers["p"]) == {1}
+
+
+def test_aedat2_time_steps_back(tmp_path):
+    from snnstudy.data.writers import write_aedat2
+
+    ev = _events(100, t_max=10_000_000)
+    ev["t"][50:] += 20_000
+    ev["t"][50] = ev["t"][49] - 5_000  # 5 ms back: within the tolerance
+    assert len(read_aedat2(write_aedat2(tmp_path / "ok.aedat", ev))[0]) == 100
+    ev["t"][50] = ev["t"][49] - 50_000  # 50 ms back: corrupt
+    p = write_aedat2(tmp_path / "back.aedat", ev)
+    hdr = len(p.read_bytes()) - 8 * 100
+    with pytest.raises(DataFormatError, match=rf"back\.aedat: corrupt data at byte {hdr + 8 * 50}: time steps back"):
+        read_aedat2(p)
+    assert len(read_aedat2(p, max_backstep_us=100_000)[0]) == 100
+
+
+def test_aedat31_overwritten_events_are_caught_at_their_offset(tmp_path):
+    ev = _events(20_000)
+    p = write_aedat31(tmp_path / "o.aedat", ev, packet_events=4096)  # #Source DVS128: 128x128
+    buf = bytearray(p.read_bytes())
+    where = len(buf) // 2
+    buf[where : where + 2000] = np.random.default_rng(2).integers(0, 256, 2000, dtype=np.uint8).tobytes()
+    p.write_bytes(bytes(buf))
+    with pytest.raises(DataFormatError, match=r"o\.aedat: (corrupt data at byte \d+|garbled packet header)") as exc:
+        read_aedat31(p)
+    if "corrupt data" in str(exc.value):
+        at = int(str(exc.value).split("at byte ")[1].split(":")[0])
+        assert where - 8 < at < where + 2000
+
+
+def test_aedat31_time_steps_back_and_negative_times(tmp_path):
+    ev = _events(5000, t_max=5_000_000)
+    buf = bytearray(write_aedat31(tmp_path / "t.aedat", ev).read_bytes())
+    first = buf.index(b"#!END-HEADER") + len(b"#!END-HEADER\r\n") + 28  # first event of the first packet
+    at = first + 8 * 3000 + 4
+    struct_ts = int.from_bytes(buf[at - 8 : at - 4], "little") - 200_000  # 0.2 s before the event before
+    buf[at : at + 4] = max(struct_ts, 0).to_bytes(4, "little")
+    (tmp_path / "b.aedat").write_bytes(bytes(buf))
+    with pytest.raises(DataFormatError, match=rf"b\.aedat: corrupt data at byte {at - 4}: time steps back"):
+        read_aedat31(tmp_path / "b.aedat")
+    buf[at : at + 4] = (-5).to_bytes(4, "little", signed=True)
+    (tmp_path / "n.aedat").write_bytes(bytes(buf))
+    with pytest.raises(DataFormatError, match=r"n\.aedat: corrupt data at byte \d+: negative timestamp"):
+        read_aedat31(tmp_path / "n.aedat")
+
+
+def _overwrite(src, dst, where, n, seed):
+    buf = bytearray(Path(src).read_bytes())
+    buf[where : where + n] = np.random.default_rng(seed).integers(0, 256, n, dtype=np.uint8).tobytes()
+    Path(dst).write_bytes(bytes(buf))
+    return Path(dst)
+
+
+@needs_bag
+@pytest.mark.parametrize("frac, seed", [(0.5, 0), (0.33, 1), (0.66, 2), (0.8, 3)])
+def test_real_bag_with_bytes_overwritten_in_the_middle_fails(tmp_path, frac, seed):
+    """2000 bytes overwritten in the real EVT3 bag: once 343,820 events over 572 s were read."""
+    size = BAG.stat().st_size
+    p = _overwrite(BAG, tmp_path / "hit.bag", int(size * frac), 2000, seed)
+    with pytest.raises(DataFormatError, match=r"hit\.bag: (corrupt data in message \d+ of /event_camera/events"
+                                              r"|cannot read messages)"):
+        read_bag(p)
+
+
+@needs_bag
+def test_real_bag_message_times_check_alone(tmp_path, monkeypatch):
+    """Without the sensor-size check, the message-time check still catches the overwrite."""
+    import snnstudy.data.readers.rosbag as rb
+
+    check = rb._check_messages
+
+    def times_only(path, out, *a):
+        w, h = out.width, out.height
+        out.width = out.height = 0
+        try:
+            check(path, out, *a)
+        finally:
+            out.width, out.height = w, h
+
+    monkeypatch.setattr(rb, "_check_messages", times_only)
+    p = _overwrite(BAG, tmp_path / "hit.bag", BAG.stat().st_size // 2, 2000, 0)
+    with pytest.raises(DataFormatError, match=r"hit\.bag: corrupt data in message \d+ of /event_camera/events "
+                                              r"\(bag time \d+ ns\): event time \d+ ns lies [\d.]+ s after"):
+        read_bag(p)
+    assert len(read_bag(BAG).events) == 343_474  # the intact bag passes both checks
+
+
+@pytest.mark.parametrize("version", [1, 2])
+def test_bag_overwritten_event_array_is_caught(tmp_path, version):
+    from snnstudy.data.writers import write_rosbag
+
+    ev = _events(60_000, t_max=3_000_000)
+    p = write_rosbag(tmp_path / ("a.bag" if version == 1 else "a"), version, ev, (128, 128))
+    store = p if version == 1 else next(p.glob("*.db3"))
+    _overwrite(store, store, store.stat().st_size // 2, 200, 4)  # inside one message's events
+    with pytest.raises(DataFormatError, match=r"a(\.bag)?: corrupt data in message \d+ of /prophesee/camera/"
+                                              r"cd_events_buffer \(bag time \d+ ns\): event at x=\d+, y=\d+ is outside"):
+        read_bag(p)
+
+
+def test_bag_header_stamp_far_from_its_bag_time(tmp_path):
+    from rosbags.rosbag1 import Writer
+
+    from snnstudy.data.readers.rosbag import event_array_bytes, typestore_with_event_msgs
+
+    ts, t0 = typestore_with_event_msgs(False), 1_700_000_000_000_000_000
+    ev = _events(200, t_max=100_000)
+    with Writer(tmp_path / "s.bag") as w:
+        c = w.add_connection("/cam/events", "dvs_msgs/msg/EventArray", typestore=ts)
+        for k in range(10):
+            part = ev[20 * k : 20 * (k + 1)]
+            ns = t0 + part["t"] * 1000
+            stamp = int(ns[-1]) + (5_000_000_000 if k == 6 else 0)  # message 6 claims 5 s later
+            w.write(c, int(ns[-1]) + 1000, event_array_bytes(part, ns, stamp, 128, 128, cdr=False, seq=k))
+    with pytest.raises(DataFormatError, match=r"s\.bag: corrupt data in message 6 of /cam/events .*header stamp "
+                                              r"\d+ ns is \+5\.000 s away from its bag time"):
+        read_bag(tmp_path / "s.bag")
