@@ -177,20 +177,30 @@ def _read_aedat31(path: Path, buf, sensor_size, honour_valid, max_backstep_us) -
         else:
             info.skipped_packets[etype] = info.skipped_packets.get(etype, 0) + 1
         pos = stop
-    # Decode packet by packet straight into the output: each packet's words stay in cache.
+    # Decode packet by packet straight into the output: each packet's words stay in cache, and
+    # so does the plausibility check (maxima, steps back); only a suspect file is searched again.
     ev = np.empty(sum(len(c) for c in chunks) // 2, EVENT_DTYPE)
     valid = np.empty(len(ev), bool) if honour_valid else None
-    at = 0
+    at, xmax, ymax, suspect, last = 0, 0, 0, False, None
     for raw, (over, num) in zip(chunks, overflows, strict=True):
+        if not num:
+            continue
         data, ts = raw[0::2], raw[1::2].view("<i4")
         out = ev[at : at + num]
-        out["x"] = data >> 17
-        out["y"] = (data >> 2) & 0x7FFF
-        out["p"] = (data >> 1) & 1
-        out["t"] = ts if not over else ts + (np.int64(over) << 31)
+        x, y = data >> 17, (data >> 2) & 0x7FFF
+        t = ts.astype(np.int64)
+        if over:
+            t += np.int64(over) << 31
+        out["x"], out["y"], out["p"], out["t"] = x, y, (data >> 1) & 1, t
         if valid is not None:
             valid[at : at + num] = data & 1
+        xmax, ymax = max(xmax, int(x.max())), max(ymax, int(y.max()))
+        step = int(np.diff(t).min()) if num > 1 else 0
+        suspect |= int(ts.min()) < 0 or step < -max_backstep_us or (last is not None and t[0] < last - max_backstep_us)
+        last = int(t[-1])
         at += num
+    if sensor_size is not None:
+        suspect |= xmax >= int(sensor_size[0]) or ymax >= int(sensor_size[1])
     kept = None
     if valid is not None:
         kept = np.flatnonzero(valid)
@@ -203,8 +213,12 @@ def _read_aedat31(path: Path, buf, sensor_size, honour_valid, max_backstep_us) -
         c = int(np.searchsorted(first, j, side="right")) - 1
         return starts[c] + 8 * (j - int(first[c]))
 
-    _check(path, ev, sensor_size, max_backstep_us, offset)
-    _set_size(path, ev, info, sensor_size)
+    if suspect:
+        _check(path, ev, sensor_size, max_backstep_us, offset)
+    if sensor_size is not None:
+        info.width, info.height = (int(v) for v in sensor_size)
+    else:
+        _set_size(path, ev, info, None)
     return ev, info
 
 
