@@ -342,6 +342,21 @@ def test_ros2_bare_storage_file(tmp_path, storage, suffix):
         assert got.format == "rosbag2" and len(got.events) == len(ev) and np.array_equal(got.depth, depth)
 
 
+@pytest.mark.parametrize("storage", ["sqlite3", "mcap"])
+def test_ros2_folder_without_metadata(tmp_path, storage):
+    bag, ev, depth = _bag2(tmp_path, storage)
+    (bag / "metadata.yaml").unlink()
+    assert sniff(bag) == "rosbag2"
+    got = read_bag(bag)
+    assert len(got.events) == len(ev) and np.array_equal(got.depth, depth)
+    for p in bag.iterdir():
+        p.unlink()
+    with pytest.raises(DataFormatError, match="not a rosbag2 folder"):
+        sniff(bag)
+    with pytest.raises(DataFormatError, match="neither metadata.yaml nor .mcap / .db3 files"):
+        read_bag(bag)
+
+
 def test_ros2_empty_identifier_with_an_unknown_file(tmp_path):
     bag, _, _ = _bag2(tmp_path, "sqlite3")
     (db,) = bag.glob("*.db3")

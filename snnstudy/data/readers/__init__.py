@@ -30,9 +30,9 @@ def sniff(path: str | Path) -> str:
     if not path.exists():
         raise DataFormatError(path, "no such file or directory")
     if path.is_dir():
-        if (path / "metadata.yaml").exists():
+        if (path / "metadata.yaml").exists() or any(p.suffix in (".mcap", ".db3") for p in path.iterdir()):
             return "rosbag2"
-        raise DataFormatError(path, "a directory that is not a rosbag2 folder (no metadata.yaml)")
+        raise DataFormatError(path, "a directory that is not a rosbag2 folder (no metadata.yaml, .mcap or .db3)")
     with open(path, "rb") as f:
         head = f.read(600)
         if head.startswith(b"% "):

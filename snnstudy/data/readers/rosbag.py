@@ -7,8 +7,8 @@ first message of either stream.
 
 ROS2 storage: a ``metadata.yaml`` with an empty ``storage_identifier`` (as some recorders
 write) gets the storage of its files from their magic (``\x89MCAP``, ``SQLite format 3\0``)
-or suffix; a bare ``.mcap`` / ``.db3`` file, or one with another name but that magic, opens
-without any metadata.yaml.
+or suffix; a bare ``.mcap`` / ``.db3`` file, or one with another name but that magic, and a bag
+folder that lost its metadata.yaml, open without one (rosbags reads the storage files alone).
 
 Integrity: each message's header stamp must agree with its bag (index) time, and its events
 with the stamps of its neighbours, within :data:`MESSAGE_TIME_TOLERANCE_US`; events must lie
@@ -156,6 +156,11 @@ def transient(exc: BaseException) -> bool:
     return isinstance(exc, OSError) and exc.errno is not None
 
 
+def storage_files(folder: Path) -> list[Path]:
+    """The ``.mcap`` / ``.db3`` files of a ROS2 bag folder, in name order."""
+    return sorted(p for p in folder.iterdir() if p.suffix in (".mcap", ".db3") and p.is_file())
+
+
 @contextmanager
 def _open(path: Path):
     """An open AnyReader on the bag, and its format."""
@@ -163,15 +168,20 @@ def _open(path: Path):
 
     fmt = bag_format(path)
     with tempfile.TemporaryDirectory(prefix="snnstudy-bag-") as tmp:
-        target = path
-        if fmt == "rosbag2" and path.is_file() and path.suffix not in (".db3", ".mcap"):
+        targets = [path]
+        with_metadata = path.is_dir() and (path / "metadata.yaml").exists()
+        if path.is_dir() and not with_metadata:  # a bag folder whose metadata.yaml is lost
+            targets = storage_files(path)
+            if not targets:
+                raise DataFormatError(path, "a folder with neither metadata.yaml nor .mcap / .db3 files")
+        elif fmt == "rosbag2" and path.is_file() and path.suffix not in (".db3", ".mcap"):
             # rosbags picks a lone file's storage by its suffix: give it one through a link
-            target = Path(tmp) / (path.stem + STORAGE_SUFFIX[storage_of(path)])
-            target.symlink_to(path.resolve())
+            targets = [Path(tmp) / (path.stem + STORAGE_SUFFIX[storage_of(path)])]
+            targets[0].symlink_to(path.resolve())
         try:
-            reader = AnyReader([target], default_typestore=typestore_with_event_msgs(fmt == "rosbag2"))
-            if fmt == "rosbag2" and path.is_dir():
-                reader.readers[0].storage = _directory_reader()(target)
+            reader = AnyReader(targets, default_typestore=typestore_with_event_msgs(fmt == "rosbag2"))
+            if with_metadata:
+                reader.readers[0].storage = _directory_reader()(path)
             reader.open()
         except Exception as exc:  # rosbags raises its own error types for corrupt bags
             if transient(exc):
