@@ -617,3 +617,5 @@ def test_bag_header_stamp_far_from_its_bag_time(tmp_path):
     with pytest.raises(DataFormatError, match=r"s\.bag: corrupt data in message 6 of /cam/events .*header stamp "
                                               r"\d+ ns is \+5\.000 s away from its bag time"):
         read_bag(tmp_path / "s.bag")
+    assert len(read_bag(tmp_path / "s.bag", time_tolerance_us=None).events) == 200  # checks off
+    assert len(read_bag(tmp_path / "s.bag", time_tolerance_us=6_000_000).events) == 200

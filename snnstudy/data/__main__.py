@@ -365,7 +365,7 @@ def main(argv: list[str] | None = None) -> int:
                 _quote(o) for o in res["overrides"])
         else:
             res = bench(a.events, bag=a.bag, files=a.files)
-    except (DataFormatError, ValueError) as exc:
+    except (DataFormatError, ValueError, ImportError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except OSError as exc:  # unreadable (permission, missing, I/O): one line naming the file

@@ -104,11 +104,11 @@ def read_aedat31(
     camera named in the ``#Source`` line; times may step back by ``max_backstep_us`` at most.
     """
     path = Path(path)
-    with open(path, "rb") as f, _mapped(f) as buf:
+    with open(path, "rb") as f, MappedFile(f) as buf:
         return _read_aedat31(path, buf, sensor_size, honour_valid, max_backstep_us)
 
 
-class _mapped:
+class MappedFile:
     """The file's bytes memory-mapped (no copy of a large file); ``b""`` for an empty file."""
 
     def __init__(self, f):
@@ -265,7 +265,7 @@ def read_aedat2(path: str | Path, sensor_size: tuple[int, int] | None = (128, 12
     ``max_backstep_us`` that is not a 32-bit wrap.
     """
     path = Path(path)
-    with open(path, "rb") as f, _mapped(f) as buf:
+    with open(path, "rb") as f, MappedFile(f) as buf:
         return _read_aedat2(path, buf, sensor_size, max_backstep_us)
 
 

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from ..types import EVENT_DTYPE
-from .aedat import AedatInfo, _mapped
+from .aedat import AedatInfo, MappedFile
 from .errors import DataFormatError
 from .integrity import MAX_BACKSTEP_US, first_violation
 
@@ -162,7 +162,7 @@ def read_aedat4(
     whose last packet is cut short (an interrupted recording) is read up to it, with a warning.
     """
     path = Path(path)
-    with open(path, "rb") as f, _mapped(f) as buf:
+    with open(path, "rb") as f, MappedFile(f) as buf:
         hdr, pos = _io_header(path, buf)
         streams = _streams(path, hdr["info"])
         table = hdr["data_table"]
@@ -185,8 +185,11 @@ def read_aedat4(
             info.skipped_packets[s.id] = len(s.offsets)
     info.frame_count = len(frame_stream.offsets) if frame_stream else 0
 
-    import dv_processing as dv
-
+    try:
+        import dv_processing as dv
+    except ImportError as exc:
+        raise ImportError(f"{path}: reading AEDAT 4 needs iniVation's dv-processing "
+                          f"(pip install dv-processing): {exc}") from None
     try:
         rec = dv.io.MonoCameraRecording(str(path))
         info.camera = rec.getCameraName()

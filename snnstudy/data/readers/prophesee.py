@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from ..types import EVENT_DTYPE
-from .aedat import _mapped
+from .aedat import MappedFile
 from .errors import DataFormatError
 from .evt3 import TRIGGER_DTYPE, Evt3Decoder
 from .integrity import MAX_BACKSTEP_US, first_violation
@@ -184,7 +184,7 @@ def read_raw(
     ``native`` picks the EVT3 decoder as :class:`~.evt3.Evt3Decoder` does.
     """
     path = Path(path)
-    with open(path, "rb") as f, _mapped(f) as buf:
+    with open(path, "rb") as f, MappedFile(f) as buf:
         head, pos = parse_header(path, buf)
         if not head:
             raise DataFormatError(path, f"not a Prophesee RAW file (no '% ' header; starts with {bytes(buf[:12])!r})")

@@ -330,10 +330,14 @@ def read_bag(
     event_topic: str | None = None,
     depth_topic: str | None = None,
     need: tuple[str, ...] = (),
+    time_tolerance_us: int | None = MESSAGE_TIME_TOLERANCE_US,
 ) -> BagData:
     """Decode the event and depth topics of a bag (auto-detected unless named).
 
     ``need`` lists the modalities ("event", "depth") whose absence is an error.
+    ``time_tolerance_us`` bounds how far message times may disagree (see the module's doc);
+    None skips the time checks (for a bag whose clocks drift apart, e.g. re-recorded at
+    another playback rate); coordinates are checked regardless.
     """
     path = Path(path)
     with _open(path) as (reader, fmt):
@@ -347,7 +351,7 @@ def read_bag(
             if mod in need and topic is None:
                 raise DataFormatError(path, f"no {mod} topic found (topics: {topics})")
         try:
-            ev_ns, trig_ns, depth_ns = _read_streams(reader, path, out)
+            ev_ns, trig_ns, depth_ns = _read_streams(reader, path, out, time_tolerance_us)
         except DataFormatError:
             raise
         except Exception as exc:  # a damaged chunk or message deep inside the bag
@@ -364,7 +368,7 @@ def read_bag(
     return out
 
 
-def _read_streams(reader, path, out: BagData):
+def _read_streams(reader, path, out: BagData, tol_us: int | None = MESSAGE_TIME_TOLERANCE_US):
     ev_conns = [c for c in reader.connections if c.topic == out.event_topic]
     dp_conns = [c for c in reader.connections if c.topic == out.depth_topic]
     chunks, sensor_chunks, stamps = [], [], []
@@ -438,14 +442,14 @@ def _read_streams(reader, path, out: BagData):
         ev_ns = cd["t"] * 1000 + offset
         trig_ns = trig["t"] * 1000 + offset
         msg_of = np.searchsorted(np.cumsum(evt3_words), idx, side="right")
-        _check_messages(path, out, cd, ev_ns, msg_of, msg_stamp, msg_recv)
+        _check_messages(path, out, cd, ev_ns, msg_of, msg_stamp, msg_recv, tol_us)
     elif out.event_topic is not None:
         out.events = np.concatenate(chunks) if chunks else np.zeros(0, EVENT_DTYPE)
         ev_ns = np.concatenate(sensor_chunks) if sensor_chunks else np.zeros(0, np.int64)
         if sensor_clock and stamps:
             ev_ns = ev_ns + int(np.median(stamps))
         msg_of = np.repeat(np.arange(len(chunks)), [len(c) for c in chunks])
-        _check_messages(path, out, out.events, ev_ns, msg_of, msg_stamp, msg_recv)
+        _check_messages(path, out, out.events, ev_ns, msg_of, msg_stamp, msg_recv, tol_us)
         order = np.argsort(ev_ns, kind="stable")
         if np.any(np.diff(order) != 1):
             out.events, ev_ns = out.events[order], ev_ns[order]
@@ -456,7 +460,7 @@ def _read_streams(reader, path, out: BagData):
         shapes = {f.shape for f in frames}
         if len(shapes) > 1:
             raise DataFormatError(path, f"{out.depth_topic}: depth frames change size {sorted(shapes)}")
-        _check_stamps(path, out.depth_topic, frame_ns, frame_recv)
+        _check_stamps(path, out.depth_topic, frame_ns, frame_recv, tol_us)
         order = np.argsort(frame_ns, kind="stable")
         out.depth = np.stack([frames[i] for i in order])
         depth_ns = np.asarray(frame_ns, np.int64)[order]
@@ -481,14 +485,14 @@ def _corrupt(path, topic, k, recv, why):
     return DataFormatError(path, f"corrupt data in message {k} of {topic} (bag time {recv} ns): {why}")
 
 
-def _check_stamps(path, topic, stamp_ns, recv_ns):
+def _check_stamps(path, topic, stamp_ns, recv_ns, tol_us):
     """Header stamps must follow the bag's own (index) times, up to one offset for the whole
     topic (transport delay, or a bag re-recorded later) and the tolerance."""
-    if not len(stamp_ns):
+    if not len(stamp_ns) or tol_us is None:
         return
     d = np.asarray(stamp_ns, np.int64) - np.asarray(recv_ns, np.int64)
     off = int(np.median(d))
-    bad = np.flatnonzero(np.abs(d - off) > MESSAGE_TIME_TOLERANCE_US * 1000)
+    bad = np.flatnonzero(np.abs(d - off) > tol_us * 1000)
     if len(bad):
         k = int(bad[0])
         raise _corrupt(path, topic, k, int(recv_ns[k]),
@@ -496,11 +500,11 @@ def _check_stamps(path, topic, stamp_ns, recv_ns):
                        f"time (other messages: {off / 1e9:+.3f} s)")
 
 
-def _check_messages(path, out: BagData, ev, ev_ns, msg_of, stamp_ns, recv_ns):
+def _check_messages(path, out: BagData, ev, ev_ns, msg_of, stamp_ns, recv_ns, tol_us):
     """Each event message: stamp consistent with the index, events on the declared sensor and
     between its neighbours' stamps (within the tolerance)."""
     topic = out.event_topic
-    _check_stamps(path, topic, stamp_ns, recv_ns)
+    _check_stamps(path, topic, stamp_ns, recv_ns, tol_us)
     if not len(ev):
         return
     if out.width and out.height:
@@ -510,6 +514,8 @@ def _check_messages(path, out: BagData, ev, ev_ns, msg_of, stamp_ns, recv_ns):
             k = int(msg_of[i])
             raise _corrupt(path, topic, k, int(recv_ns[k]), f"event at x={int(ev['x'][i])}, y={int(ev['y'][i])} "
                                                             f"is outside the {out.width}x{out.height} sensor")
+    if tol_us is None:
+        return
     ref = np.asarray(stamp_ns, np.int64)
     gap0 = ref[1] - ref[0] if len(ref) > 1 else 0
     lo = np.concatenate(([ref[0] - abs(gap0)], ref[:-1]))
@@ -518,7 +524,7 @@ def _check_messages(path, out: BagData, ev, ev_ns, msg_of, stamp_ns, recv_ns):
     ends = np.flatnonzero(np.diff(np.r_[msg_of, -1]))
     shift = int(np.median(ev_ns[ends] - ref[msg_of[ends]]))
     t = ev_ns - shift
-    tol = MESSAGE_TIME_TOLERANCE_US * 1000
+    tol = tol_us * 1000
     outside = np.flatnonzero((t < lo[msg_of] - tol) | (t > hi[msg_of] + tol))
     if len(outside):
         i = int(outside[0])
