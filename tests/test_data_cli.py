@@ -242,6 +242,32 @@ def test_export_then_load_gives_the_same_recordings(tmp_path, capsys, fmt):
     assert out["classes"] == CLASSES and out["subjects"] == [1, 2, 3]
 
 
+def test_dvs_gesture_layout_recorded_as_aedat4(tmp_path, capsys):
+    """userNN_<light>.aedat4 (DV's format) in the DVS-Gesture layout indexes and loads like the
+    release's AEDAT 3.1 files, to the same recordings."""
+    pytest.importorskip("dv_processing")
+    from snnstudy.data.readers.aedat import read_aedat31
+    from snnstudy.data.writers import write_aedat4
+
+    recs = _recs(depth=False)
+    res = export_recordings("dvs_gesture", tmp_path / "out", recs, CLASSES, test_subjects=[3])
+    cfg = _cfg(res["overrides"])
+    want = load_dataset(cfg, tmp_path / "cache31", progress=False)
+    root = Path(cfg["root"])
+    for p in root.glob("*.aedat"):
+        write_aedat4(p.with_suffix(".aedat4"), read_aedat31(p)[0], (128, 128), camera="DVS128")
+        p.unlink()
+    for lst in root.glob("trials_to_*.txt"):
+        lst.write_text(lst.read_text().replace(".aedat\n", ".aedat4\n"))
+    got = load_dataset(cfg, tmp_path / "cache4", progress=False)
+    assert got.skipped == [] and len(got.train) == len(want.train) == 12 and len(got.test) == 6
+    for a, b in zip(got.train + got.test, want.train + want.test, strict=True):
+        assert _key(a) == _key(b) and np.array_equal(a.events, b.events)
+    sets = [f"{o[5:]}" for o in res["overrides"] if o.startswith("data.") and not o.startswith("data.root")]
+    rc, out, _ = _run(capsys, "index", root, "--dataset", "dvs_gesture", *[a for s in sets for a in ("--set", s)])
+    assert rc == 0 and out["samples"] == 18
+
+
 def test_skip_and_report_or_fail(tmp_path):
     recs = _recs(depth=False)
     res = export_recordings("dvs_gesture", tmp_path / "out", recs, CLASSES, test_subjects=[3])

@@ -28,7 +28,8 @@ CLASSES = (
     "other_gestures",
 )
 SENSOR_SIZE = (128, 128)
-TRIAL = re.compile(r"^user(\d+)_([a-z_]+?)\.aedat$", re.IGNORECASE)
+# the release's AEDAT 3.1 files; the same layout recorded with DV as AEDAT 4 is read too
+TRIAL = re.compile(r"^user(\d+)_([a-z_]+?)\.aedat4?$", re.IGNORECASE)
 LABEL_HEADER = ("class", "startTime_usec", "endTime_usec")
 TRAIN_USERS = range(1, 24)  # official split: users 01-23 train, 24-29 test
 
@@ -105,7 +106,7 @@ def find_trials(root: str | Path) -> list[Trial]:
     if not root.is_dir():
         raise DataFormatError(root, "DVS-Gesture root is not a directory")
     found = []
-    for p in sorted(root.rglob("*.aedat")):
+    for p in sorted([*root.rglob("*.aedat"), *root.rglob("*.aedat4")]):
         m = TRIAL.match(p.name)
         if not m:
             continue
