@@ -369,8 +369,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except OSError as exc:  # unreadable (permission, missing, I/O): one line naming the file
-        name = exc.filename or getattr(a, "path", None) or getattr(a, "root", "")
-        print(f"error: {name}: {exc.strerror or exc}", file=sys.stderr)
+        msg = f"{exc.filename}: {exc.strerror or exc}" if exc.filename is not None else str(exc)
+        print(f"error: {msg}", file=sys.stderr)
         return 2
     print(json.dumps(res, indent=1))
     return 0
