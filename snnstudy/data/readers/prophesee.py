@@ -14,6 +14,7 @@ events here.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -201,8 +202,6 @@ def read_raw(
         n = len(buf) - pos
         info.words = n // size
         if n % size:
-            import warnings
-
             warnings.warn(f"{path}: {n % size} trailing bytes (a cut-off last word) ignored", stacklevel=2)
             info.truncated = True
         step = CHUNK_BYTES - CHUNK_BYTES % size
