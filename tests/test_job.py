@@ -89,6 +89,34 @@ def test_latency_of_the_event_engine_and_its_conditions(store, event_and_depth):
         assert math.isclose(statistics.median(map(float, times)), m[records.LATENCY_EVENT_MS], rel_tol=1e-3)
 
 
+def test_event_and_depth_runs_log_a_nir_graph(store, event_and_depth, tmp_path):
+    import nir
+
+    import snnstudy.nir as snir
+    from snnstudy.arms import load_checkpoint
+
+    c = MlflowClient(f"sqlite:///{store['root']}/mlflow.db")
+    for res in event_and_depth:
+        path = c.download_artifacts(res["run_id"], "model.nir", str(tmp_path / res["run_id"]))
+        graph = nir.read(path)
+        kinds = {type(n).__name__ for n in graph.nodes.values()}
+        assert {"CubaLIF", "Conv2d", "Affine", "Flatten", "Delay"} <= kinds
+        ckpt = load_checkpoint(res["checkpoint"])
+        assert list(graph.nodes["output"].output_type["output"]) == [len(ckpt["classes"])]
+        back = snir.load(path).state_dict()  # the trained weights and norm means (float mode)
+        assert back.keys() <= ckpt["state_dict"].keys()
+        for key, value in back.items():
+            assert torch.equal(value, ckpt["state_dict"][key]), key
+
+
+def test_same_seed_same_numbers(store, event_and_depth):
+    ev, _ = event_and_depth
+    again = _run(store, "event-again", "arm=event", "train.epochs=2")
+    assert again["history"] == ev["history"]
+    other = _run(store, "event-seed1", "arm=event", "train.epochs=2", "train.seed=1")
+    assert other["history"] != ev["history"]
+
+
 def test_run_names_and_experiment_kind(store, event_and_depth, fused):
     c = MlflowClient(f"sqlite:///{store['root']}/mlflow.db")
     ev, dp = (c.get_run(r["run_id"]) for r in event_and_depth)
