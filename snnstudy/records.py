@@ -102,3 +102,9 @@ def trial_label(trial) -> str:
 def confirm_metric(split: str, stat: str, metric: str = "accuracy") -> str:
     """``confirm/val/accuracy_mean`` and its siblings."""
     return f"{CONFIRM_PREFIX}{split}/{metric}_{stat}"
+
+
+def confirm_text(metrics, split: str) -> str:
+    """``confirm/<split>/accuracy`` as "mean ± std%" (or "-" when not recorded)."""
+    mean, std = metrics.get(confirm_metric(split, "mean")), metrics.get(confirm_metric(split, "std"))
+    return "-" if mean is None else f"{100 * mean:.1f} ± {100 * (std or 0):.1f}%"

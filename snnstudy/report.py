@@ -38,6 +38,7 @@ from snnstudy.records import (
     TRIAL_TAG,
     VAL_ACCURACY,
     confirm_metric,
+    confirm_text,
     trial_label,
 )
 
@@ -306,7 +307,7 @@ def study_report(rec: Records, parent, out: Path, command: str, storage: str | N
     if confirm_metric("val", "mean") in pm:
         lines += [f"- **confirmed best**: {parent.data.tags.get(CONFIRM_TAG, '')}, re-trained at "
                   f"{p.get('sweep.max_epochs', '-')} epochs: val accuracy "
-                  f"{_pm(pm, 'val')}, test accuracy {_pm(pm, 'test')} (mean ± std over the seeds)", "",
+                  f"{confirm_text(pm, 'val')}, test accuracy {confirm_text(pm, 'test')} (mean ± std over the seeds)", "",
                   "| seed | run | val/accuracy | test/accuracy |", "|---|---|---|---|"]
         for r in confirms:
             lines.append(f"| {r.data.tags.get(CONFIRM_TAG)} | `{r.info.run_id}` | "
@@ -370,11 +371,6 @@ def study_report(rec: Records, parent, out: Path, command: str, storage: str | N
     path = out / "REPORT.md"
     path.write_text("\n".join(lines) + "\n")
     return path
-
-
-def _pm(metrics, split: str) -> str:
-    mean, std = metrics.get(confirm_metric(split, "mean")), metrics.get(confirm_metric(split, "std"))
-    return "-" if mean is None else f"{100 * mean:.1f} ± {100 * (std or 0):.1f}%"
 
 
 def _recorded_objectives(parent) -> list[str] | None:

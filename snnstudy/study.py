@@ -21,7 +21,6 @@ What a study answers, and how it stays honest:
 from __future__ import annotations
 
 import contextlib
-import fcntl
 import logging
 import math
 import multiprocessing as mp
@@ -69,6 +68,7 @@ from snnstudy.records import (
     VAL_ACCURACY,
     WORKER_ATTR,
     confirm_metric,
+    confirm_text,
     trial_label,
 )
 from snnstudy.registry import Registry
@@ -280,18 +280,6 @@ def counted(study: optuna.Study) -> tuple[int, int]:
     return n, running
 
 
-@contextlib.contextmanager
-def file_lock(path: Path):
-    """An exclusive lock among this machine's processes (workers, concurrent invocations)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "a") as fh:
-        fcntl.flock(fh, fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(fh, fcntl.LOCK_UN)
-
-
 def _beats(sweep: Mapping) -> tuple[int, int]:
     return int(sweep.get("heartbeat_s") or HEARTBEAT_S), int(sweep.get("grace_s") or GRACE_S)
 
@@ -451,7 +439,7 @@ def _run_trial(spec: WorkerSpec, space: dict[str, Param], study: optuna.Study, t
     if trial.user_attrs.get(BASELINE_ATTR):
         tags[BASELINE_TAG] = "true"
     result = run(cfg, output_dir=out, progress=False, on_epoch=on_epoch, parent_run_id=spec.parent_run_id,
-                 extra_tags=tags, on_start=on_start, run_name=f"{spec.study_name} #{trial.number}")
+                 extra_tags=tags, on_start=on_start, run_name=tracking.trial_run_name(spec.study_name, trial.number))
     return [_trial_value(result, metric) for metric, _ in spec.objectives]
 
 
@@ -489,7 +477,7 @@ def worker_loop(spec: WorkerSpec) -> int:
                               pruner=make_pruner(spec.sweep, spec.epochs, len(spec.objectives)))
     start, done = time.monotonic(), 0
     while True:
-        with file_lock(Path(spec.lock_path)):
+        with tracking.file_lock(spec.lock_path):
             optuna.storages.fail_stale_trials(study)
             n, running = counted(study)
             timed_out = spec.timeout_s is not None and time.monotonic() - start > spec.timeout_s
@@ -639,7 +627,7 @@ def optimize(cfg) -> optuna.Study:
     validate_space(space, base)
     tracking_cfg = OmegaConf.to_container(cfg.tracking, resolve=True)
     lock = _lock_path(cfg, sweep, name)
-    with file_lock(lock):
+    with tracking.file_lock(lock):
         study, parent, invocation = _open_study(name, sweep, space, objs, base, cfg, tracking_cfg)
     out = Path(HydraConfig.get().runtime.output_dir)
     before, _ = counted(study)
@@ -665,8 +653,18 @@ def optimize(cfg) -> optuna.Study:
         _quiet_signals()
         _interrupted(study, spec, c)
         raise SystemExit(130) from None
+    if sweep.get("register_model") and best and best.get("run_ids"):
+        version = tracking.register_model(tracking_cfg["uri"], best["run_ids"][0], str(sweep["register_model"]))
+        log.info("study %s: the confirmed best (run %s) is model %s version %s", name, best["run_ids"][0],
+                 sweep["register_model"], version)
     c.set_terminated(parent, "FINISHED")
     report(study, parent, tracking_cfg, objs, best)
+    figures = [f"trials: {len(study.trials)}"]
+    if best and best["metrics"]:
+        figures.append(f"confirmed best trial {best['trial']}: val accuracy {confirm_text(best['metrics'], 'val')}, "
+                       f"test accuracy {confirm_text(best['metrics'], 'test')} over seeds {best['seeds']}")
+    print("\n".join(tracking.summary_lines(f"study {name} done (selected on validation; test reported once)",
+                                           figures, out, parent, tracking_cfg["uri"], tracking_cfg["experiment"])))
     return study
 
 
@@ -782,7 +780,7 @@ def confirm(study: optuna.Study, spec: WorkerSpec, k: int, cfg) -> dict | None:
                                                     f"tags.`{TRIAL_TAG}` = '{trial.number}' and "
                                                     "attributes.status = 'FINISHED'"):
             if CONFIRM_TAG in r.data.tags:
-                done[int(r.data.tags[CONFIRM_TAG])] = r.data.metrics
+                done[int(r.data.tags[CONFIRM_TAG])] = {**r.data.metrics, "run_id": r.info.run_id}
     todo = [s for s in seeds if s not in done]
     jobs = [([*spec.base_overrides, *params, f"train.seed={s}"], str(Path(spec.output_dir) / f"confirm-seed{s}"),
              spec.parent_run_id, {STUDY_TAG: spec.study_name, TRIAL_TAG: str(trial.number), KIND_TAG: "confirm",
@@ -800,8 +798,9 @@ def confirm(study: optuna.Study, spec: WorkerSpec, k: int, cfg) -> dict | None:
         results = [_confirm_one(j) for j in jobs]
     for s, res in zip(todo, results, strict=True):
         done[s] = {**{m: v for m, v in res["history"][-1].items() if "/" in m}, **{
-            m: v for m, v in res.items() if "/" in m}}
-    summary = {"trial": trial.number, "seeds": seeds, "runs": done}
+            m: v for m, v in res.items() if "/" in m}, "run_id": res["run_id"]}
+    summary = {"trial": trial.number, "seeds": seeds, "runs": done,
+               "run_ids": [done[s]["run_id"] for s in seeds if "run_id" in done[s]]}
     metrics = {}
     for split, metric in (("val", VAL_ACCURACY), ("test", TEST_ACCURACY)):
         vals = [done[s][metric] for s in seeds if metric in done[s]]
@@ -868,12 +867,9 @@ def report(study: optuna.Study, parent: str, tracking_cfg: Mapping, objs, best: 
     if best and best["metrics"]:
         m = best["metrics"]
 
-        def fig(split):
-            mean, std = m.get(confirm_metric(split, "mean")), m.get(confirm_metric(split, "std"))
-            return "-" if mean is None else f"{100 * mean:.1f} ± {100 * std:.1f}%"
-
         print(f"confirmed best: trial {best['trial']} re-trained with seeds {best['seeds']}: "
-              f"val accuracy {fig('val')}, test accuracy {fig('test')} (selected on validation; test reported once)")
+              f"val accuracy {confirm_text(m, 'val')}, test accuracy {confirm_text(m, 'test')} (selected on validation; "
+              "test reported once)")
     for t in _best_trials(study):
         print(f"best: trial {t.number} values {t.values} params {t.params}")
     c = tracking.client(tracking_cfg["uri"])

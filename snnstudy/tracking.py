@@ -110,6 +110,7 @@ def file_lock(path: str | Path):
     """
     import fcntl
 
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
     with open(path, "a+") as f:
         fcntl.flock(f.fileno(), fcntl.LOCK_EX)
         try:

@@ -298,7 +298,7 @@ def test_baseline_confirmation_best_config_and_a_changed_space_is_refused(tmp_pa
     with another search space stops, naming the difference."""
     from omegaconf import OmegaConf
 
-    res = _run(_study_cmd(tmp_path, "sweep.n_trials=2", "sweep.confirm_seeds=2",
+    res = _run(_study_cmd(tmp_path, "sweep.n_trials=2", "sweep.confirm_seeds=2", "sweep.register_model=best-event",
                           space="{encoding.dt_ms: 'choice(10, 20)', encoding.event_accumulate: 'choice(binary, count)'}"),
                tmp_path)
     trials = _trials(tmp_path)
@@ -320,6 +320,9 @@ def test_baseline_confirmation_best_config_and_a_changed_space_is_refused(tmp_pa
             hist = c.get_metric_history(t.user_attrs["mlflow_run_id"], "val/accuracy")
             assert t.values[0] == hist[-1].value
             assert "test/accuracy" in c.get_run(t.user_attrs["mlflow_run_id"]).data.metrics
+    (version,) = c.search_model_versions("name='best-event'")  # the confirmed best, registered
+    assert version.run_id in {r.info.run_id for r in runs}
+    assert "MLflow run: " + parent.info.run_id in res.stdout and "mlflow ui" in res.stdout
     best = Path(c.download_artifacts(parent.info.run_id, "best_config.yaml", str(tmp_path)))
     loaded = OmegaConf.load(best)
     best_trial = study.best_trial
@@ -362,3 +365,19 @@ def test_sigint_to_the_main_process_stops_everything_cleanly(tmp_path):
     c = MlflowClient(f"sqlite:///{tmp_path}/mlflow.db")
     for e in c.search_experiments():
         assert all(r.info.status != "RUNNING" for r in c.search_runs([e.experiment_id]))
+
+
+def test_two_invocations_started_together_share_one_study(tmp_path):
+    """A fresh folder, two commands at once: neither crashes on store creation, and they work as
+    extra workers drawing different points."""
+    space = "{encoding.dt_ms: 'choice(10, 20, 30)', encoding.sample_ms: 'choice(200, 250, 300)'}"
+    cmd = _study_cmd(tmp_path, "sweep.n_trials=4", "sweep.sampler=random", "sweep.pruner=none", space=space)
+    procs = [subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for _ in range(2)]
+    for p in procs:
+        out, err = p.communicate(timeout=600)
+        assert p.returncode == 0, err[-3000:]
+    trials = _trials(tmp_path)
+    assert len(trials) == 4 and len({t.number for t in trials}) == 4
+    assert len({tuple(sorted(t.params.items())) for t in trials}) >= 3
+    assert sum(bool(t.user_attrs.get(BASELINE_ATTR)) for t in trials) == 1

@@ -26,6 +26,7 @@ sweep:
   seed: 0
   storage: sqlite:///${hydra:runtime.cwd}/optuna.db
   n_workers: 1                 # worker processes on this machine
+  register_model: null         # a name: register the confirmed best's MLflow model under it
   params:
     topology.conv1.channels: choice(4, 8, 16)
     topology.conv2.channels: choice(8, 16, 32)

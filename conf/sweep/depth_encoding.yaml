@@ -25,6 +25,7 @@ sweep:
   seed: 0
   storage: sqlite:///${hydra:runtime.cwd}/optuna.db
   n_workers: 1                 # worker processes on this machine
+  register_model: null         # a name: register the confirmed best's MLflow model under it
   params:
     encoding: choice(ttfs_linear, ttfs_log)
     encoding.polarity: choice(none, frame_difference)

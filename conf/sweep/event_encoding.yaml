@@ -24,6 +24,7 @@ sweep:
   seed: 0
   storage: sqlite:///${hydra:runtime.cwd}/optuna.db
   n_workers: 1                 # worker processes on this machine
+  register_model: null         # a name: register the confirmed best's MLflow model under it
   params:
     encoding.dt_ms: choice(5, 10, 20)
     encoding.event_size: choice([128,128], [64,64])

@@ -29,6 +29,7 @@ sweep:
   seed: 0
   storage: sqlite:///${hydra:runtime.cwd}/optuna.db
   n_workers: 1                 # worker processes on this machine
+  register_model: null         # a name: register the confirmed best's MLflow model under it
   params:
     arm.init.source: choice(arms, scratch)
     arm.freeze_extractors: choice(true, false)

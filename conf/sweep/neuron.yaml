@@ -25,6 +25,7 @@ sweep:
   seed: 0
   storage: sqlite:///${hydra:runtime.cwd}/optuna.db
   n_workers: 1                 # worker processes on this machine
+  register_model: null         # a name: register the confirmed best's MLflow model under it
   params:
     neuron.threshold: interval(0.5, 2.0)
     neuron.voltage_decay: interval(0.05, 0.6)

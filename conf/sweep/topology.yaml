@@ -24,6 +24,7 @@ sweep:
   seed: 0
   storage: sqlite:///${hydra:runtime.cwd}/optuna.db
   n_workers: 1                 # worker processes on this machine
+  register_model: null         # a name: register the confirmed best's MLflow model under it
   params:
     topology.conv1.channels: choice(8, 16, 32)
     topology.conv1.kernel: choice(3, 5, 7)
