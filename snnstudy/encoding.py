@@ -9,10 +9,9 @@ event and depth inputs line up channel for channel in the fusion network.
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
+from snnstudy.data.resize import downsample_depth
 from snnstudy.data.types import EVENT_DTYPE
 
 __all__ = [
@@ -135,62 +134,6 @@ def events_to_spikes(
 # --------------------------------------------------------------------------------------------
 # Depth
 # --------------------------------------------------------------------------------------------
-
-
-def _block_sum(a: np.ndarray, axis: int, n_out: int, dtype=np.float32) -> np.ndarray:
-    """Sum input cells that map to the same output cell, ``o = floor(i * n_out / n_in)``.
-
-    The mapping repeats every ``n_in / gcd`` inputs, so for usual ratios (2, 2.5, ...) the sum
-    is a handful of strided-slice additions, far faster than ``reduceat`` on small blocks, and
-    it accumulates straight from the input dtype (no full-size float copy). Awkward ratios with
-    long periods fall back to ``reduceat``; upsampling replicates (nearest neighbour).
-    """
-    n_in = a.shape[axis]
-    if n_out == n_in:
-        return a.astype(dtype, copy=False)
-    if n_out > n_in:
-        return np.take(a, np.arange(n_out) * n_in // n_out, axis=axis).astype(dtype, copy=False)
-    owner = np.arange(n_in) * n_out // n_in
-    g = math.gcd(n_in, n_out)
-    p_in, p_out = n_in // g, n_out // g
-    if p_in > 8:
-        starts = np.flatnonzero(np.r_[True, owner[1:] != owner[:-1]])
-        return np.add.reduceat(a, starts, axis=axis, dtype=dtype)
-    shape = list(a.shape)
-    shape[axis] = n_out
-    out = np.zeros(shape, dtype=dtype)
-    lead = (slice(None),) * axis
-    for j in range(p_in):  # loop over the offsets within one period, not over pixels
-        dst = out[lead + (slice(int(owner[j]), None, p_out),)]
-        np.add(dst, a[lead + (slice(j, None, p_in),)], out=dst, casting="unsafe")
-    return out
-
-
-def downsample_depth(frames: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    """Area-resize (F, H, W) depth to (F, H', W') averaging only valid (non-zero) pixels.
-
-    Plain averaging would mix "no return" zeros into real depths and invent near objects at
-    edges; a block without any valid pixel stays 0 (no return). Returns float32 (ample for
-    millimetres, and half the memory traffic of float64 in the encoder).
-    """
-    frames = np.asarray(frames)
-    if frames.ndim != 3:
-        raise ValueError(f"frames must have shape (F, H, W), got shape {frames.shape}")
-    out_w, out_h = _check_size("size", size)
-    if frames.shape[1:] == (out_h, out_w):
-        return frames.astype(np.float32)
-    valid = frames > 0
-    if not np.issubdtype(frames.dtype, np.unsignedinteger):
-        frames = np.where(valid, frames, 0)  # keeps negative / NaN junk out of the block sums
-    # Integer accumulators are exact and faster than casting into float adds; uint32 holds
-    # sums of up to 65536 uint16 pixels per block. Width first: it shrinks the array early.
-    small_int = np.issubdtype(frames.dtype, np.integer) and frames.dtype.itemsize <= 2
-    acc = np.uint32 if small_int else np.float64
-    total = _block_sum(_block_sum(frames, 2, out_w, acc), 1, out_h, acc)
-    valid = valid.view(np.uint8)
-    count = _block_sum(_block_sum(valid, 2, out_w, np.uint32), 1, out_h, np.uint32)
-    mean = total.astype(np.float32)
-    return np.divide(mean, count, out=np.zeros_like(mean), where=count > 0)
 
 
 def depth_ttfs_times(

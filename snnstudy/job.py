@@ -12,7 +12,7 @@ from omegaconf import DictConfig, OmegaConf
 from torch.utils.data import DataLoader
 
 from snnstudy import arms, plots, records, tracking
-from snnstudy.data import load_dataset
+from snnstudy.data import arm_data, load_dataset
 from snnstudy.train import evaluate, fit, measure_latency, pick_device, seed_everything
 
 log = logging.getLogger(__name__)
@@ -27,30 +27,6 @@ def _output_dir(cfg: DictConfig) -> Path:
         out = Path(cfg.get("output_dir") or Path.cwd() / "outputs" / time.strftime("%Y-%m-%d/%H-%M-%S"))
         out.mkdir(parents=True, exist_ok=True)
         return out
-
-
-def arm_data(data: DictConfig, arm: str) -> DictConfig:
-    """The data config of one arm. ``name: per_arm`` (data=paper) holds one per arm, under one
-    ``root``; it is checked here so a missing download is named before anything is decoded."""
-    if data.name != "per_arm":
-        return data
-    if arm not in data:
-        raise ValueError(f"data={data.get('label', 'per_arm')} has no data for arm={arm} (has "
-                         f"{[k for k in ('event', 'depth', 'fusion') if k in data]})")
-    layout = dict(data.layout)
-    where = "\n".join(f"  <root>/{folder}/  {what}" for folder, what in layout.items())
-    if not data.root:
-        raise ValueError(f"data.root is not set. data={data.get('label', 'per_arm')} reads the paper's datasets; "
-                         f"download them and put them in one folder as\n{where}\nthen pass data.root=<that "
-                         f"folder> (or set SNNSTUDY_DATA_ROOT). To run the recipe on the embedded dataset "
-                         f"instead: data=synthetic")
-    root = Path(str(data.root)).expanduser()
-    needed = [str(f) for f in data.get("needs", {}).get(arm, layout)]
-    missing = [f for f in needed if not (root / f).exists()]
-    if missing:
-        raise FileNotFoundError(f"data.root={root}: missing {', '.join(f'{root / f}/' for f in missing)} for "
-                                f"arm={arm}. Download:\n" + "\n".join(f"  <root>/{f}/  {layout[f]}" for f in missing))
-    return data[arm]
 
 
 def _data_label(data: DictConfig) -> str:

@@ -9,10 +9,11 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"
 
-# Tiny but complete: 3 subjects (one held out), 3 classes, short recordings.
+# Tiny but complete: 3 subjects (one for validation, one held out), 3 classes, short recordings.
 TINY_DATA = [
     "data.n_subjects=3",
     "data.test_subjects=[2]",
+    "data.val_subjects=[1]",
     "data.trials=2",
     "data.classes=[right_hand_wave,hand_clapping,push]",
     "data.duration_ms=300",

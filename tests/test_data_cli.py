@@ -7,9 +7,10 @@ import numpy as np
 import pytest
 from omegaconf import OmegaConf
 
-from snnstudy.data import load_dataset
+from snnstudy.data import EmptySplitError, load_dataset
 from snnstudy.data import sources as src
 from snnstudy.data.__main__ import export_recordings, main
+from snnstudy.data.sources import dvs_gesture as dvs_source
 from snnstudy.data.types import EVENT_DTYPE, Recording
 
 DATA = Path(__file__).parent / "data"
@@ -127,7 +128,7 @@ def test_export_then_load_gives_the_same_recordings(tmp_path, capsys, fmt):
     sets = [f"{o[5:]}" for o in res["overrides"] if o.startswith("data.") and not o.startswith("data.root")]
     args = ["index", root, "--dataset", cfg["name"]] + [a for s in sets for a in ("--set", s)]
     rc, out, _ = _run(capsys, *args)
-    assert rc == 0 and out["samples"] == 18 and out["splits"] == {"train": 12, "test": 6}
+    assert rc == 0 and out["samples"] == 18 and out["splits"] == {"train": 12, "val": 0, "test": 6}
     assert out["classes"] == CLASSES and out["subjects"] == [1, 2, 3]
 
 
@@ -157,11 +158,11 @@ def test_cache_skips_decoding(tmp_path, monkeypatch):
     def boom(*a, **k):
         raise AssertionError("decoded again")
 
-    monkeypatch.setattr(src, "read_aedat", boom)
+    monkeypatch.setattr(dvs_source, "read_aedat", boom)
     again = load_dataset({**cfg, "on_error": "fail"}, tmp_path / "cache", progress=False)  # not a preprocessing key
     assert [len(r.events) for r in again.train] == [len(r.events) for r in first.train]
     with pytest.raises(AssertionError, match="decoded again"):
-        load_dataset({**cfg, "on_error": "fail", "window_ms": 100}, tmp_path / "cache", progress=False)
+        load_dataset({**cfg, "on_error": "fail", "clip_ms": 100}, tmp_path / "cache", progress=False)
     # touching a source file invalidates its cache entry
     monkeypatch.undo()
     import os
@@ -171,7 +172,7 @@ def test_cache_skips_decoding(tmp_path, monkeypatch):
     os.utime(p, ns=(p.stat().st_atime_ns, p.stat().st_mtime_ns + 10**9))
     assert src.cache_key(cfg, [p]) != before
     assert src.cache_key({**cfg, "on_error": "fail"}, [p]) == src.cache_key(cfg, [p])
-    windowed = load_dataset({**cfg, "window_ms": 100}, tmp_path / "cache", progress=False)
+    windowed = load_dataset({**cfg, "clip_ms": 100}, tmp_path / "cache", progress=False)
     assert all(r.events["t"].max() < 100_000 for r in windowed.train if len(r.events))
 
 
@@ -188,6 +189,7 @@ def test_vocabulary_and_multi_source(tmp_path):
     multi = {
         "name": "multi",
         "vocabulary": "core",
+        "val_subjects": [],  # the toy releases have users 1-3, not the datasets' default validation users
         "sources": [
             {"name": "dvs_gesture", "root": dcfg["root"], "classes": CLASSES},
             {"name": "rosbag", "root": bcfg["root"], "classes": CLASSES, "test_subjects": [3],
@@ -204,18 +206,20 @@ def test_vocabulary_and_multi_source(tmp_path):
 
 def test_real_utd_release(tmp_path):
     cfg = OmegaConf.to_container(OmegaConf.load(src.CONF_DIR / "data" / "utd_mhad.yaml"))
-    split = load_dataset({**cfg, "root": str(DATA / "utd_mhad"), "cache": False}, tmp_path, progress=False)
+    cfg = {**cfg, "root": str(DATA / "utd_mhad"), "cache": False, "val_subjects": []}  # s1 is the one training subject
+    split = load_dataset(cfg, tmp_path, progress=False)
     assert len(split.train) == 2 and len(split.test) == 1  # s1 train, s4 test
     assert sorted(r.depth.shape[0] for r in split.train + split.test) == [41, 48, 67]
     assert split.classes[split.test[0].label] == "catch"  # a20
-    core = load_dataset({**cfg, "root": str(DATA / "utd_mhad"), "cache": False, "vocabulary": "core"}, tmp_path)
-    assert core.train == [] and core.test == []  # swipe_left, draw_x, catch are not core gestures
+    # swipe_left, draw_x, catch are not core gestures: nothing is left to train on
+    with pytest.raises(EmptySplitError, match="no training recordings.*3 utd_mhad recording.*vocabulary=core"):
+        load_dataset({**cfg, "vocabulary": "core"}, tmp_path)
 
 
 def test_index_real_utd_and_bad_dataset(capsys):
-    rc, out, _ = _run(capsys, "index", DATA / "utd_mhad", "--dataset", "utd_mhad")
+    rc, out, _ = _run(capsys, "index", DATA / "utd_mhad", "--dataset", "utd_mhad", "--set", "val_subjects=[1]")
     assert rc == 0 and out["samples"] == 3 and len(out["classes"]) == 27
-    assert out["subjects"] == [1, 4] and out["splits"] == {"train": 2, "test": 1}
+    assert out["subjects"] == [1, 4] and out["splits"] == {"train": 0, "val": 2, "test": 1}
     assert out["per_class"]["swipe_left"] == 1 and out["skipped"] == []
     rc, _, err = _run(capsys, "index", DATA, "--dataset", "multi_event")
     assert rc == 2 and "index reads one release" in err
@@ -231,7 +235,7 @@ def test_missing_root_is_clear(tmp_path, monkeypatch):
 
 
 def test_cli_export_synthetic_tiny(tmp_path, capsys):
-    sets = ["n_subjects=2", "test_subjects=[1]", "trials=1", "classes=[right_hand_wave,push]",
+    sets = ["n_subjects=2", "test_subjects=[1]", "val_subjects=[]", "trials=1", "classes=[right_hand_wave,push]",
             "duration_ms=200", "render_hz=100", "workers=1"]
     args = ["export", tmp_path / "out", "--format", "rosbag2", "--cache-dir", tmp_path / "cache"]
     rc, out, err = _run(capsys, *args, *[a for s in sets for a in ("--set", s)])
@@ -313,7 +317,7 @@ def test_utd_kinect2_v73_release_with_crop_and_resize(tmp_path):
         vols[(a, s, t)] = vol
         write_utd_mat(tmp_path / f"a{a}_s{s}_t{t}_depth_K2.mat", vol, "depth_K2", version="v7.3")
     cfg = {"name": "utd_kinect2", "root": str(tmp_path), "cache": False, "crop": [0, 0, 512, 400],
-           "resize": [128, 100]}
+           "resize": [128, 100], "val_subjects": []}
     split = load_dataset(cfg, tmp_path / "c", progress=False)
     assert [r.subject for r in split.train] == [1, 3] and [r.subject for r in split.test] == [2, 4]
     names = src.source_defaults("utd_kinect2")["actions"]

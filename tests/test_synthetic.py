@@ -139,7 +139,7 @@ def test_unknown_gesture_is_rejected():
 
 
 def test_split_is_by_subject(tmp_path):
-    data = {"name": "synthetic", "test_subjects": [1], "workers": 1,
+    data = {"name": "synthetic", "test_subjects": [1], "val_subjects": [], "workers": 1,
             **dataclasses.asdict(dataclasses.replace(TINY, classes=("push",)))}
     split = load_dataset(data, tmp_path)
     assert {r.subject for r in split.train} == {0} and {r.subject for r in split.test} == {1}

@@ -3,6 +3,7 @@
 name: multi
 vocabulary: core
 on_error: skip
+val_subjects: null          # null: each source its own (conf/data/<name>.yaml); []: no validation
 sources:
   - {name: utd_mhad}
   - {name: utd_kinect2}

@@ -3,6 +3,7 @@
 name: multi
 vocabulary: core            # core | extended (conf/_vocabulary/sets.yaml)
 on_error: skip
+val_subjects: null          # null: each source its own (conf/data/<name>.yaml); []: no validation
 sources:
   - {name: dvs_gesture}
   - {name: rosbag, modalities: [event]}

@@ -11,10 +11,12 @@ classes: [right_hand_wave, left_hand_wave, hand_clapping, right_arm_clockwise,
           right_arm_counter_clockwise, swipe_left, swipe_right, push, arm_cross, throw]
 subject_pattern: '(?:user|subject|s)(\d+)'   # subject number from the bag name
 test_subjects: []
+val_subjects: []            # subjects of your bags held out for validation (none by default: no fixed protocol)
 fps: null                   # null = from the depth stamps
-window_ms: null
+clip_ms: null               # keep only the first clip_ms of each sample (null = all)
+window_ms: null             # deprecated name of clip_ms (accepted with a warning for one release)
 crop: null
-resize: null                # [w, h] for both, or {event: [w, h], depth: [w, h]}: scale before caching
+resize: null                # [w, h] for both, or {event: [w, h], depth: [w, h]}: scale down to it before caching
 vocabulary: null
 on_error: skip
 cache: true

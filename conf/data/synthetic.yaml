@@ -3,6 +3,7 @@ name: synthetic
 seed: 0
 n_subjects: 6
 test_subjects: [4, 5]        # cross-subject split, as in the real datasets
+val_subjects: [3]            # validation: one of the training subjects 0-3 ([] = no validation)
 trials: 5                    # per subject and class
 classes:
   - right_hand_wave
@@ -16,8 +17,10 @@ classes:
   - arm_cross
   - throw
 duration_ms: 1500
-event_size: [128, 128]       # event camera (width, height)
-depth_size: [160, 120]       # depth camera (width, height)
+event_sensor_size: [128, 128]  # event camera (width, height)
+depth_sensor_size: [160, 120]  # depth camera (width, height)
+event_size: null             # deprecated names of the two above (accepted with a warning for one release)
+depth_size: null
 fps: 30                      # depth frame rate
 render_hz: 500               # how finely the event camera's scene is rendered
 contrast: 0.2                # log-intensity contrast threshold

@@ -3,6 +3,7 @@
 data:
   n_subjects: 3
   test_subjects: [2]
+  val_subjects: [1]
   trials: 2
   duration_ms: 600
   render_hz: 250

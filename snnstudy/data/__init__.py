@@ -1,76 +1,72 @@
-"""Data sources: each turns a ``data`` config into labelled recordings split by subject."""
+"""Data: each source turns a ``data`` config into labelled recordings split by subject.
+
+``load_dataset(cfg, cache_dir)`` is the way in; sources are plugins (``data/sources/``), every
+one cached through the one sample store (``data/store.py``).
+"""
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Mapping
-from dataclasses import dataclass, field
 from pathlib import Path
 
-from .types import EVENT_DTYPE, Recording
+from .faults import EmptySplitError, summary
+from .types import EVENT_DTYPE, Recording, Split
 
-__all__ = ["EVENT_DTYPE", "Recording", "Split", "load_dataset"]
-
-
-@dataclass
-class Split:
-    train: list[Recording]
-    test: list[Recording]
-    classes: list[str]
-    modalities: tuple[str, ...]  # which sensors the recordings carry: "event", "depth"
-    skipped: list[str] = field(default_factory=list)  # "path: reason" of files left out
-
-
-def _synthetic(cfg: Mapping, cache_dir: Path, progress: bool) -> Split:
-    from . import synthetic
-
-    fields = {f.name for f in dataclasses.fields(synthetic.SyntheticConfig)}
-    own = {"name", "test_subjects", "workers"}
-    unknown = sorted(set(cfg) - fields - own)
-    if unknown:
-        raise ValueError(f"data: unknown key(s) {unknown} for the synthetic dataset")
-    gen = {k: (tuple(v) if isinstance(v, list | tuple) else v) for k, v in cfg.items() if k in fields}
-    sc = synthetic.SyntheticConfig(**gen)
-    test_subjects = set(cfg.get("test_subjects", []))
-    bad = sorted(s for s in test_subjects if not 0 <= s < sc.n_subjects)
-    if bad or not test_subjects or len(test_subjects) >= sc.n_subjects:
-        raise ValueError(
-            f"data.test_subjects={sorted(test_subjects)}: need a non-empty proper subset of "
-            f"subjects 0..{sc.n_subjects - 1}"
-        )
-    path = synthetic.generate(sc, cache_dir, workers=cfg.get("workers"), progress=progress)
-    recs, classes = synthetic.load(path)
-    return Split(
-        train=[r for r in recs if r.subject not in test_subjects],
-        test=[r for r in recs if r.subject in test_subjects],
-        classes=classes,
-        modalities=("event", "depth"),
-    )
-
-
-def _real(cfg: Mapping, cache_dir: Path, progress: bool) -> Split:
-    from .sources import load_split
-
-    return load_split(cfg, cache_dir, progress)
-
-
-SOURCES = {
-    "synthetic": _synthetic,
-    "dvs_gesture": _real,
-    "utd_mhad": _real,
-    "utd_kinect2": _real,
-    "rosbag": _real,
-    "multi": _real,
-}
+__all__ = ["EVENT_DTYPE", "EmptySplitError", "Recording", "Split", "arm_data", "load_dataset"]
 
 
 def load_dataset(cfg: Mapping, cache_dir: str | Path, progress: bool = True) -> Split:
-    """Recordings of the configured source, split into train and test subjects."""
+    """Recordings of the configured source: train, validation (from training subjects) and test.
+
+    Raises ConfigError (a ValueError naming ``data.<key>``) for a bad key before anything is
+    read, and EmptySplitError when no training recording is left.
+    """
+    from .sources import configure, with_defaults
+
     if not isinstance(cfg, dict):  # an omegaconf DictConfig
         from omegaconf import OmegaConf
 
         cfg = OmegaConf.to_container(cfg, resolve=True)
-    name = cfg.get("name")
-    if name not in SOURCES:
-        raise ValueError(f"data.name={name!r} is not a known source; choose one of {sorted(SOURCES)}")
-    return SOURCES[name](cfg, Path(cache_dir).expanduser(), progress)
+    cache_dir = Path(cache_dir).expanduser()
+    source = configure(cfg if cfg.get("name") in ("multi", "synthetic") else with_defaults(cfg))
+    split = source.load(cache_dir, progress)
+    if not split.train:
+        raise _empty(source, split, cache_dir)
+    return split
+
+
+def _empty(source, split: Split, cache_dir: Path) -> EmptySplitError:
+    what = f"data.name={source.name}: no training recordings"
+    if split.skipped:
+        listing = cache_dir / "skipped" / f"{source.name}.txt"
+        listing.parent.mkdir(parents=True, exist_ok=True)
+        listing.write_text("".join(s + "\n" for s in split.skipped))
+        return EmptySplitError(f"{what}; {summary(split.skipped)}; the list is in {listing}")
+    why = "; ".join(source.notes)
+    if not why and split.val:
+        why = f"data.val_subjects={list(source.cfg.val_subjects)} takes every training subject"
+    return EmptySplitError(f"{what} ({len(split.val)} validation, {len(split.test)} test)" + (f": {why}" if why else ""))
+
+
+def arm_data(data, arm: str):
+    """The data config of one arm. ``name: per_arm`` (data=paper) holds one per arm, under one
+    ``root``; it is checked here so a missing download is named before anything is decoded."""
+    if data.name != "per_arm":
+        return data
+    if arm not in data:
+        raise ValueError(f"data={data.get('label', 'per_arm')} has no data for arm={arm} (has "
+                         f"{[k for k in ('event', 'depth', 'fusion') if k in data]})")
+    layout = dict(data.layout)
+    where = "\n".join(f"  <root>/{folder}/  {what}" for folder, what in layout.items())
+    if not data.root:
+        raise ValueError(f"data.root is not set. data={data.get('label', 'per_arm')} reads the paper's datasets; "
+                         f"download them and put them in one folder as\n{where}\nthen pass data.root=<that "
+                         f"folder> (or set SNNSTUDY_DATA_ROOT). To run the recipe on the embedded dataset "
+                         f"instead: data=synthetic")
+    root = Path(str(data.root)).expanduser()
+    needed = [str(f) for f in data.get("needs", {}).get(arm, layout)]
+    missing = [f for f in needed if not (root / f).exists()]
+    if missing:
+        raise FileNotFoundError(f"data.root={root}: missing {', '.join(f'{root / f}/' for f in missing)} for "
+                                f"arm={arm}. Download:\n" + "\n".join(f"  <root>/{f}/  {layout[f]}" for f in missing))
+    return data[arm]

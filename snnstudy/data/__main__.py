@@ -128,23 +128,25 @@ def export(fmt: str, out: Path, sets: list[str], cache_dir: Path, progress: bool
     path = synthetic.generate(sc, cache_dir, workers=cfg.get("workers"), progress=progress)
     recs, classes = synthetic.load(path)
     test_subjects = sorted(int(s) + 1 for s in cfg.get("test_subjects", []))
-    return export_recordings(fmt, out, recs, classes, test_subjects)
+    val_subjects = sorted(int(s) + 1 for s in cfg.get("val_subjects", []))
+    return export_recordings(fmt, out, recs, classes, test_subjects, val_subjects=val_subjects)
 
 
-def export_recordings(fmt: str, out: Path, recs, classes: list[str], test_subjects: list[int],
+def export_recordings(fmt: str, out: Path, recs, classes: list[str], test_subjects: list[int], val_subjects=(),
                       gap_us: int = 200_000) -> dict:
     """Recordings (0-based subject/trial) in a real layout; subjects are written 1-based."""
     from . import writers
 
     out.mkdir(parents=True, exist_ok=True)
     files = []
-    overrides = [f"data.classes=[{','.join(classes)}]", f"data.test_subjects=[{','.join(map(str, test_subjects))}]"]
+    overrides = [f"data.classes=[{','.join(classes)}]", f"data.test_subjects=[{','.join(map(str, test_subjects))}]",
+                 f"data.val_subjects=[{','.join(map(str, val_subjects))}]"]
     if fmt == "utd_mhad":
         for r in recs:
             p = out / f"a{r.label + 1}_s{r.subject + 1}_t{r.trial + 1}_depth.mat"
             files.append(str(writers.write_utd_mat(p, r.depth)))
         overrides = ["data=utd_mhad", f"data.root={out}", f"data.actions=[{','.join(classes)}]",
-                     overrides[1], f"data.fps={recs[0].fps:g}"]
+                     *overrides[1:], f"data.fps={recs[0].fps:g}"]
         return {"format": fmt, "files": len(files), "overrides": overrides}
     groups: dict[tuple[int, int], list] = {}
     for r in recs:
@@ -165,7 +167,7 @@ def export_recordings(fmt: str, out: Path, recs, classes: list[str], test_subjec
         (root / "trials_to_train.txt").write_text("".join(f + "\n" for f in train))
         (root / "trials_to_test.txt").write_text("".join(f + "\n" for f in test))
         w, h = recs[0].event_size
-        overrides = ["data=dvs_gesture", f"data.root={root}", overrides[0], f"data.sensor_size=[{w},{h}]"]
+        overrides = ["data=dvs_gesture", f"data.root={root}", overrides[0], overrides[2], f"data.sensor_size=[{w},{h}]"]
         return {"format": fmt, "files": len(files), "overrides": overrides}
     if fmt in ("rosbag1", "rosbag2"):
         for (s, t), rs in sorted(groups.items()):
@@ -304,7 +306,7 @@ def _bench_release(files: int, events_per_file: int = 100_000, rows: int = 10) -
             step = span // rows
             write_labels_csv(root / f"{name}_labels.csv",
                              [(1 + i % 11, i * step, (i + 1) * step - 1000) for i in range(rows)])
-        cfg = _data_cfg("dvs_gesture", str(root), [])
+        cfg = _data_cfg("dvs_gesture", str(root), ["val_subjects=[]"])  # users 01-.. only: no validation users
         t_index = _timed(lambda: index(cfg))
         cache = Path(d) / "cache"
         first = _timed(lambda: load_dataset(cfg, cache, progress=False))

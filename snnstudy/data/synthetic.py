@@ -10,7 +10,9 @@ UTD-MHAD vocabulary. Two cameras render it:
 * the depth camera renders metric depth at 30 fps (uint16 mm, 0 = no return) with range-dependent
   noise, edge and dropout holes and a maximum range.
 
-Everything is a pure function of the config and its seed; results are cached in HDF5.
+Everything is a pure function of the config and its seed, recording by recording; results are
+cached in the sample store (data/store.py), one entry per recording, so a damaged entry is
+regenerated alone and an interrupted generation resumes.
 """
 
 from __future__ import annotations
@@ -22,12 +24,12 @@ import logging
 import math
 import multiprocessing as mp
 import os
-import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from .store import STORE_VERSION, SampleStore
 from .types import EVENT_DTYPE, Recording
 
 log = logging.getLogger(__name__)
@@ -57,8 +59,8 @@ class SyntheticConfig:
     trials: int = 5
     classes: tuple[str, ...] = GESTURES
     duration_ms: float = 1500.0
-    event_size: tuple[int, int] = (128, 128)  # (width, height)
-    depth_size: tuple[int, int] = (160, 120)  # (width, height)
+    event_sensor_size: tuple[int, int] = (128, 128)  # (width, height)
+    depth_sensor_size: tuple[int, int] = (160, 120)  # (width, height)
     fps: float = 30.0
     render_hz: float = 500.0
     contrast: float = 0.2
@@ -80,7 +82,8 @@ class SyntheticConfig:
             raise ValueError("data.n_subjects must be >= 2 and data.trials >= 1")
 
     def key(self) -> str:
-        blob = json.dumps({"v": GENERATOR_VERSION, **dataclasses.asdict(self)}, sort_keys=True)
+        blob = json.dumps({"v": GENERATOR_VERSION, "store": STORE_VERSION, **dataclasses.asdict(self)},
+                          sort_keys=True)
         return hashlib.sha1(blob.encode()).hexdigest()[:12]
 
 
@@ -424,8 +427,8 @@ def _generate_one(args):
     duration_us = int(round(cfg.duration_ms * 1000))
     length = duration_s * rng.uniform(0.7, 0.95) / max(subj.speed, 1.0) ** 0.5
     start = rng.uniform(0, max(duration_s - length, 1e-6))
-    ev_cam = _Camera(*cfg.event_size, fov_deg=62.0)
-    dp_cam = _Camera(*cfg.depth_size, fov_deg=70.0, offset=np.array([cfg.baseline_m, 0.0, 0.0]))
+    ev_cam = _Camera(*cfg.event_sensor_size, fov_deg=62.0)
+    dp_cam = _Camera(*cfg.depth_sensor_size, fov_deg=70.0, offset=np.array([cfg.baseline_m, 0.0, 0.0]))
     scene_rng = np.random.default_rng([cfg.seed, subject, 17])  # the room is fixed per subject
     wall_ev = _wall_texture(ev_cam, scene_rng)
     gain = rng.uniform(0.8, 1.2)  # trial lighting
@@ -439,7 +442,7 @@ def _generate_one(args):
     t_all = np.concatenate([t_render, depth_t_us / 1e6])
     ends, radii, albedo = _body_capsules(name, t_all, start, length, subj, rng)
 
-    logi = np.empty((n_render, cfg.event_size[1], cfg.event_size[0]), np.float32)
+    logi = np.empty((n_render, cfg.event_sensor_size[1], cfg.event_sensor_size[0]), np.float32)
     for k in range(n_render):
         _, inten = _render(ev_cam, ends[k], radii, albedo, subj.wall_distance, wall_ev)
         logi[k] = np.log(gain * inten + 0.02)
@@ -448,7 +451,7 @@ def _generate_one(args):
     events = _simulate_events(
         logi, times_us, c_on, c_off, cfg.refractory_us, cfg.noise_rate_hz, duration_us, rng
     )
-    frames = np.empty((len(depth_t_us), cfg.depth_size[1], cfg.depth_size[0]), np.uint16)
+    frames = np.empty((len(depth_t_us), cfg.depth_sensor_size[1], cfg.depth_sensor_size[0]), np.uint16)
     for j in range(len(depth_t_us)):
         dm, _ = _render(dp_cam, ends[n_render + j], radii, albedo, subj.wall_distance, None, shade=False)
         frames[j] = _depth_sensor(dm, cfg, rng)
@@ -458,7 +461,7 @@ def _generate_one(args):
 def _jobs(cfg: SyntheticConfig):
     root = np.random.default_rng(cfg.seed)
     subjects = [_sample_subject(root) for _ in range(cfg.n_subjects)]
-    w, h = cfg.event_size
+    w, h = cfg.event_sensor_size
     sensor_rng = np.random.default_rng([cfg.seed, 99])  # one event sensor: fixed mismatch
     c_on = (cfg.contrast * (1 + cfg.contrast_mismatch * sensor_rng.standard_normal((h, w)))).astype(np.float32)
     c_off = (cfg.contrast * (1 + cfg.contrast_mismatch * sensor_rng.standard_normal((h, w)))).astype(np.float32)
@@ -473,102 +476,79 @@ def _jobs(cfg: SyntheticConfig):
     return jobs
 
 
-def _write(path: Path, cfg: SyntheticConfig, jobs, results):
-    tmp = path.with_suffix(f".tmp{os.getpid()}")
-    try:
-        _write_file(tmp, cfg, jobs, results)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    os.replace(tmp, path)
+def _store(cfg: SyntheticConfig, cache_dir: Path) -> SampleStore:
+    identity = {"synthetic": dataclasses.asdict(cfg), "generator": GENERATOR_VERSION}
+    return SampleStore(Path(cache_dir).expanduser() / f"synthetic-{cfg.key()}.h5", identity)
 
 
-def _write_file(tmp: Path, cfg: SyntheticConfig, jobs, results):
-    import h5py
+def _entry_name(i: int) -> str:
+    return f"{i:05d}"
 
-    with h5py.File(tmp, "w") as f:
-        f.attrs["config"] = json.dumps(dataclasses.asdict(cfg))
-        f.attrs["version"] = GENERATOR_VERSION
-        f.attrs["complete"] = False
-        n = len(jobs)
-        counts = np.array([len(r[0]) for r in results], np.int64)
-        f["event_index"] = np.concatenate([[0], np.cumsum(counts)])
-        f.create_dataset("events", data=np.concatenate([r[0] for r in results]), compression="lzf")
-        f.create_dataset("depth", data=np.stack([r[1] for r in results]), compression="lzf",
-                         chunks=(1,) + results[0][1].shape)
-        f["depth_t_us"] = np.stack([r[2] for r in results])
-        f["label"] = np.array([j[2] for j in jobs], np.int64)
-        f["subject"] = np.array([j[3] for j in jobs], np.int64)
-        f["trial"] = np.array([j[4] for j in jobs], np.int64)
-        f.attrs["n"] = n
-        f.attrs["complete"] = True
+
+def _stored(cfg: SyntheticConfig, job, result):
+    events, frames, depth_t_us = result
+    _, _, label, subject, trial, _, _ = job
+    attrs = {"label": int(label), "subject": int(subject), "trial": int(trial),
+             "duration_us": int(round(cfg.duration_ms * 1000)), "event_size": list(cfg.event_sensor_size),
+             "fps": float(cfg.fps)}
+    return [(attrs, {"events": events, "depth": frames, "depth_t_us": depth_t_us})]
+
+
+def _producer(cfg: SyntheticConfig, workers: int | None, progress: bool):
+    """Generates the recordings the store lacks, in order, handing each over as it is done."""
+
+    def produce(todo: list[str]):
+        jobs = _jobs(cfg)
+        want = [(name, jobs[int(name)]) for name in todo]
+        n_workers = max(1, min(workers or os.cpu_count() or 1, len(want)))
+        from tqdm.auto import tqdm
+
+        log.info("generating %d synthetic recordings with %d process(es)", len(want), n_workers)
+        with tqdm(total=len(want), desc="generating synthetic gestures", unit="rec", disable=not progress) as bar:
+            if n_workers > 1:
+                with mp.get_context("spawn").Pool(n_workers) as pool:
+                    results = pool.imap(_generate_one, [job for _, job in want], chunksize=1)
+                    for (name, job), result in zip(want, results, strict=True):
+                        yield name, _stored(cfg, job, result)
+                        bar.update()
+            else:
+                for name, job in want:
+                    yield name, _stored(cfg, job, _generate_one(job))
+                    bar.update()
+
+    return produce
+
+
+def recordings(cfg: SyntheticConfig, cache_dir: str | Path, workers: int | None = None,
+               progress: bool = True) -> list[Recording]:
+    """Every recording of ``cfg``, memory-mapped from its store (generated where missing or damaged)."""
+    store = _store(cfg, Path(cache_dir))
+    names = [_entry_name(i) for i in range(cfg.n_subjects * len(cfg.classes) * cfg.trials)]
+    entries = store.fill(names, _producer(cfg, workers, progress))
+    recs = []
+    for name in names:
+        ((a, arr),) = store.arrays(entries[name])
+        recs.append(Recording(label=a["label"], subject=a["subject"], trial=a["trial"], duration_us=a["duration_us"],
+                              events=arr["events"], event_size=tuple(a["event_size"]), depth=arr["depth"],
+                              depth_t_us=arr["depth_t_us"], fps=a["fps"]))
+    return recs
 
 
 def generate(cfg: SyntheticConfig, cache_dir: str | Path, workers: int | None = None, progress=True) -> Path:
-    """Generate (or reuse) the cached HDF5 file for ``cfg`` and return its path."""
-    cache_dir = Path(cache_dir).expanduser()
-    cache_dir.mkdir(parents=True, exist_ok=True)
-    path = cache_dir / f"synthetic-{cfg.key()}.h5"
-    if path.exists():
-        try:
-            import h5py
-
-            with h5py.File(path, "r") as f:
-                if bool(f.attrs.get("complete", False)):
-                    return path
-            reason = "it is incomplete"
-        except OSError as exc:  # truncated or corrupt
-            reason = f"it is unreadable ({exc})"
-        warnings.warn(f"synthetic cache {path}: {reason}; regenerating it", stacklevel=2)
-        path.unlink()
-    jobs = _jobs(cfg)
-    workers = workers or os.cpu_count() or 1
-    from tqdm.auto import tqdm
-
-    bar = tqdm(total=len(jobs), desc="generating synthetic gestures", unit="rec", disable=not progress)
-    results = []
-    if workers > 1:
-        with mp.get_context("spawn").Pool(workers) as pool:
-            for r in pool.imap(_generate_one, jobs, chunksize=1):
-                results.append(r)
-                bar.update()
-    else:
-        for job in jobs:
-            results.append(_generate_one(job))
-            bar.update()
-    bar.close()
-    _write(path, cfg, jobs, results)
-    return path
+    """Generate (or reuse, after checking it) the store for ``cfg`` and return its path."""
+    recordings(cfg, cache_dir, workers, progress)
+    return _store(cfg, Path(cache_dir)).path
 
 
 def load(path: str | Path) -> tuple[list[Recording], list[str]]:
-    """All recordings of a generated file, and the class names."""
+    """All recordings of a generated store, and the class names."""
     import h5py
 
     path = Path(path)
     try:
         with h5py.File(path, "r") as f:
-            cfg = json.loads(f.attrs["config"])
-            index = f["event_index"][:]
-            events = f["events"][:]
-            depth = f["depth"][:]
-            depth_t = f["depth_t_us"][:]
-            labels, subjects, trials = f["label"][:], f["subject"][:], f["trial"][:]
-    except (OSError, KeyError) as exc:
+            fields = json.loads(f.attrs["identity"])["synthetic"]
+    except (OSError, KeyError, ValueError) as exc:
         raise RuntimeError(f"cannot read synthetic dataset {path}: {exc}; delete it to regenerate") from exc
-    duration_us = int(round(cfg["duration_ms"] * 1000))
-    recs = [
-        Recording(
-            label=int(labels[i]),
-            subject=int(subjects[i]),
-            trial=int(trials[i]),
-            duration_us=duration_us,
-            events=events[index[i] : index[i + 1]],
-            event_size=tuple(cfg["event_size"]),
-            depth=depth[i],
-            depth_t_us=depth_t[i],
-            fps=float(cfg["fps"]),
-        )
-        for i in range(len(labels))
-    ]
-    return recs, list(cfg["classes"])
+    cfg = SyntheticConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in fields.items()})
+    return recordings(cfg, path.parent, workers=1, progress=False), list(cfg.classes)

@@ -1,0 +1,67 @@
+"""UTD-MHAD depth (Kinect v1): ``aA_sS_tT_depth.mat``, cross-subject (odd subjects train)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..readers import utd
+from ..readers.errors import DataFormatError
+from ..resize import clip, crop_depth, resize_depth, resize_for
+from ..types import Recording, Sample
+from . import ReleaseConfig, Source, require_root
+
+ACTIONS = ["swipe_left", "swipe_right", "wave", "clap", "throw", "arm_cross", "basketball_shoot", "draw_x",
+           "draw_circle_cw", "draw_circle_ccw", "draw_triangle", "bowling", "boxing", "baseball_swing",
+           "tennis_swing", "arm_curl", "tennis_serve", "push", "knock", "catch", "pickup_throw", "jog", "walk",
+           "sit2stand", "stand2sit", "lunge", "squat"]
+
+
+@dataclass
+class UtdConfig(ReleaseConfig):
+    variable: str | None = "d_depth"  # the MAT variable (null: whichever depth variable the file has)
+    test_subjects: list[int] = field(default_factory=lambda: [2, 4, 6, 8])
+    val_subjects: list[int] = field(default_factory=lambda: [7])
+    fps: float = 30.0
+    actions: list[str] = field(default_factory=lambda: list(ACTIONS))  # 1-based file order
+    resize: Any = field(default_factory=lambda: [160, 120])  # the network's depth input
+
+
+class UtdMhad(Source):
+    name = "utd_mhad"
+    modalities = ("depth",)
+    Config = UtdConfig
+    suffix = "_depth.mat"
+
+    def index(self, skips):
+        root = require_root(self.cfg, self.name)
+        actions = list(self.cfg.actions)
+        if not actions:
+            raise ValueError("data.actions: the action names of the release (1-based order) are required")
+        test = set(self.cfg.test_subjects)
+        samples = []
+        for p in sorted(root.rglob(f"*{self.suffix}")):
+            try:
+                a, s, t = utd.parse_name(p)
+                if not 1 <= a <= len(actions):
+                    raise DataFormatError(p, f"action a{a} outside 1..{len(actions)} (data.actions)")
+            except DataFormatError as exc:
+                skips.add(p, exc)
+                continue
+            samples.append(Sample(p, actions[a - 1], s, t, "test" if s in test else "train"))
+        if not samples:
+            raise FileNotFoundError(f"{root}: no aA_sS_tT{self.suffix} files found")
+        return samples, actions
+
+    def decode(self, path: Path, samples: list[Sample]) -> list[Recording]:
+        depth = crop_depth(utd.read_depth_mat(path, self.cfg.variable), self.cfg.crop)
+        depth = resize_depth(depth, resize_for(self.cfg.resize, "depth"))
+        fps = float(self.cfg.fps)
+        t = np.round(np.arange(len(depth)) * 1e6 / fps).astype(np.int64)
+        _, depth, t = clip(None, depth, t, self.cfg.clip_ms)
+        smp = samples[0]
+        return [Recording(0, smp.subject, smp.trial, int(round(len(depth) * 1e6 / fps)), depth=depth,
+                          depth_t_us=t, fps=fps)]
