@@ -149,7 +149,7 @@ class SampleStore:
                         self._warn(f"cache {self.path}: entry {name} is damaged ({exc}); rebuilding it")
                         bad.append(name)
                 return have, bad, False
-        except OSError as exc:  # HDF5 cannot open it: truncated, or its metadata is damaged
+        except (OSError, KeyError, ValueError, RuntimeError) as exc:  # truncated, or its metadata is damaged
             self._warn(f"cache {self.path} is unreadable ({exc}); rebuilding it")
             return {}, [], True
 

@@ -72,7 +72,6 @@ class ReleaseConfig(SourceConfig):
     crop: list[int] | None = None  # [x0, y0, width, height]
     resize: Any = None  # [w, h] or {event: [w, h], depth: [w, h]}: scale down to it before caching
     vocabulary: str | None = None  # null = own classes | core | extended (conf/_vocabulary)
-    vocabulary_file: str | None = None  # conf/_vocabulary/<file>.yaml (default: the source's name)
     on_error: str = "skip"
     cache: bool = True
 
@@ -95,9 +94,8 @@ def choice(key: str, value, allowed: tuple):
 
 # Keys that never change what is decoded: they pick files, labels or the split (the index reads
 # them again every time), so changing them reuses the cache.
-NOT_DECODING = frozenset({"name", "module", "root", "test_subjects", "val_subjects", "vocabulary", "vocabulary_file",
-                          "on_error", "cache", "classes", "actions", "subject_pattern", "labels", "bag_labels",
-                          "workers"})
+NOT_DECODING = frozenset({"name", "module", "root", "test_subjects", "val_subjects", "vocabulary", "on_error",
+                          "cache", "classes", "actions", "subject_pattern", "labels", "bag_labels", "workers"})
 
 
 # ------------------------------------------------------------------------------------------
@@ -130,7 +128,7 @@ class Source:
 
     def index(self, skips: Skips) -> tuple[list[Sample], list[str]]:
         """Samples (nothing decoded) and the native class names; bad label files go to ``skips``."""
-        raise NotImplementedError(f"index reads one release: data.name={self.name} has no files to index")
+        raise NotImplementedError
 
     def decode(self, path: Path, samples: list[Sample]) -> list[Recording]:
         """The recordings of one file's samples, in order (labels are set later); a bad file
@@ -230,7 +228,7 @@ class Source:
         vocab = getattr(self.cfg, "vocabulary", None)
         if vocab:
             names = vocabulary(vocab)
-            to_shared = vocab_mapping(getattr(self.cfg, "vocabulary_file", None) or self.name)
+            to_shared = vocab_mapping(self.name)
         val_subjects = set(self.cfg.val_subjects)
         parts: dict[str, list[Recording]] = {"train": [], "val": [], "test": []}
         dropped = 0
@@ -373,20 +371,20 @@ def _yaml_cached(path: Path, mtime: int | None, env: tuple) -> dict:
     return OmegaConf.to_container(OmegaConf.load(path), resolve=True)
 
 
-def source_defaults(name: str | None, key: str = "data.sources") -> dict:
+def source_defaults(name: str | None, key: str = "data.sources", module: str | None = None) -> dict:
     """conf/data/<name>.yaml, the base a partial source config is merged over (a source
     defined outside the package has its schema's defaults instead)."""
     path = CONF_DIR / "data" / f"{name}.yaml"
     if isinstance(name, str) and path.exists():
         return _yaml(path)
-    find(name, key=key)
+    find(name, module, key=key)
     return {}
 
 
 def with_defaults(cfg: Mapping) -> dict:
     """``cfg`` over conf/data/<name>.yaml, so a partial source config (e.g. only name and root,
     as in data=paper's per-arm entries) gets the classes, split and topics of its dataset."""
-    return {**source_defaults(cfg.get("name"), key="data.name"), **cfg}
+    return {**source_defaults(cfg.get("name"), key="data.name", module=cfg.get("module")), **cfg}
 
 
 def vocabulary(set_name: str) -> list[str]:
@@ -401,7 +399,7 @@ def vocab_mapping(dataset: str) -> dict[str, str]:
     """Native class name -> shared gesture name for one dataset (unmapped classes are absent)."""
     path = VOCAB_DIR / f"{dataset}.yaml"
     if not path.exists():
-        raise ConfigError("data.vocabulary_file", dataset, f"no {path}: map the dataset's classes there first")
+        raise ConfigError("data.vocabulary", dataset, f"no {path}: map the dataset's classes there first")
     m = _yaml(path)
     return {str(native): str(shared) for shared, native in m.items() if native is not None}
 
@@ -436,6 +434,8 @@ def index(cfg: Mapping) -> dict:
     if name in ("multi", "per_arm"):
         raise ValueError(f"index reads one release: --dataset {name!r} combines several (index each source on its own)")
     source = configure(with_defaults(cfg))
+    if type(source).index is Source.index:
+        raise ValueError(f"index reads one release: data.name={source.name} has no files to index")
     skips = Skips(getattr(source.cfg, "on_error", "skip"))
     samples, classes = source.index(skips)
     check_val_subjects(source.cfg.val_subjects, samples)

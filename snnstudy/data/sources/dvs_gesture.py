@@ -18,6 +18,8 @@ from . import ReleaseConfig, Source, require_root
 
 @dataclass
 class DvsGestureConfig(ReleaseConfig):
+    name: str = "dvs_gesture"
+    val_subjects: list[int] = field(default_factory=lambda: [21, 22, 23])  # users from the training list
     classes: list[str] | None = None  # null = the 11 release classes (1-based CSV order)
     sensor_size: list[int] = field(default_factory=lambda: list(dvs_gesture.SENSOR_SIZE))
     honour_valid: bool = False

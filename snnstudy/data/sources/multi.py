@@ -43,7 +43,8 @@ class Multi(Source):
         parts = []
         for i, sub in enumerate(self.cfg.sources):
             sub = dict(sub)
-            sub = {**source_defaults(sub.get("name"), key=f"data.sources.{i}.name"), "on_error": self.cfg.on_error,
+            sub = {**source_defaults(sub.get("name"), f"data.sources.{i}.name", sub.get("module")),
+                   "on_error": self.cfg.on_error,
                    **sub, "vocabulary": self.cfg.vocabulary}
             if self.cfg.val_subjects == []:
                 sub["val_subjects"] = []

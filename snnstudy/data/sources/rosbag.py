@@ -27,6 +27,7 @@ GESTURES = ["right_hand_wave", "left_hand_wave", "hand_clapping", "right_arm_clo
 
 @dataclass
 class RosbagConfig(ReleaseConfig):
+    name: str = "rosbag"
     event_topic: str | None = None  # null = auto
     depth_topic: str | None = None
     modalities: list[str] = field(default_factory=lambda: ["event", "depth"])  # topics that must be present

@@ -13,6 +13,7 @@ ACTIONS = ["right_hand_high_wave", "action_2", "action_3", "action_4", "action_5
 
 @dataclass
 class Kinect2Config(UtdConfig):
+    name: str = "utd_kinect2"
     variable: str | None = "depth_K2"
     test_subjects: list[int] = field(default_factory=lambda: [2, 4, 6])
     val_subjects: list[int] = field(default_factory=lambda: [5])

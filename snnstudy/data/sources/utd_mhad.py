@@ -22,6 +22,7 @@ ACTIONS = ["swipe_left", "swipe_right", "wave", "clap", "throw", "arm_cross", "b
 
 @dataclass
 class UtdConfig(ReleaseConfig):
+    name: str = "utd_mhad"
     variable: str | None = "d_depth"  # the MAT variable (null: whichever depth variable the file has)
     test_subjects: list[int] = field(default_factory=lambda: [2, 4, 6, 8])
     val_subjects: list[int] = field(default_factory=lambda: [7])
