@@ -77,8 +77,7 @@ def test_each_yaml_validates_and_matches_its_schema_defaults(name):
     for key, value in got.items():
         if key != "root":
             assert value == defaults[key], key
-    deprecated = set(cls.renamed)
-    assert set(raw) - deprecated == set(got) - {"module"} - ({"root"} - set(raw)), "yaml and schema keys differ"
+    assert set(raw) - set(cls.renamed) == set(got) - {"module"}, "yaml and schema keys differ"
 
 
 @pytest.mark.parametrize("key, value, match", [
@@ -174,6 +173,12 @@ def test_release_validation_users_come_from_the_training_list(tmp_path, capsys):
     assert rc == 0 and '"val": 6' in out and '"train": 6' in out and '"test": 6' in out
 
 
+def test_a_configured_test_subject_is_refused_even_when_absent(tmp_path):
+    data = Path(__file__).parent / "data" / "utd_mhad"  # subjects 1 (train) and 4 (test)
+    with pytest.raises(ConfigError, match=r"data\.val_subjects=\[2\]: subject 2 is a test subject"):
+        load_dataset({**_yaml("utd_mhad"), "root": str(data), "val_subjects": [2]}, tmp_path)
+
+
 def test_combined_sources_keep_their_own_validation(tmp_path):
     cfg = _events_release(tmp_path)
     sub = {"name": "dvs_gesture", "root": cfg["root"], "classes": CLASSES}
@@ -224,6 +229,8 @@ def test_a_content_fault_is_cached_with_its_reason(tmp_path, monkeypatch):
     assert "garbled" in first.skipped[0] and "transient" not in first.skipped[0]
     monkeypatch.setattr(dvs_source, "read_aedat", lambda *a, **k: pytest.fail("decoded again"))
     assert load_dataset(cfg, tmp_path / "c", progress=False).skipped == first.skipped
+    with pytest.raises(DataFormatError, match="user02_fluorescent_led.aedat: garbled"):
+        load_dataset({**cfg, "on_error": "fail"}, tmp_path / "c", progress=False)
 
 
 @pytest.mark.parametrize("value", ["1e30", "inf"])

@@ -69,8 +69,11 @@ class Skips:
         log.warning("skipping %s", line)
         return line
 
-    def cached(self, line: str):
+    def cached(self, path: str | Path, line: str):
         """A content skip remembered by the cache (the file has not changed since)."""
+        if self.on_error == "fail":
+            raise DataFormatError(path, line.removeprefix(f"{path}: "))
+        log.warning("skipping %s (as when it was cached)", line)
         self.content.append(line)
 
     @property

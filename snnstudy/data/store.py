@@ -102,9 +102,13 @@ class SampleStore:
                 with self._writer(bad, reset) as (f, fresh):
                     if fresh:
                         have, todo = {}, list(names)
+                    written = 0
                     for name, item in produce(todo):
                         have[name] = self._put(f, name, item)
                         f.flush()
+                        written += 1
+                log.info("%s: %d of %d entries written, %.0f MB", self.path, written, len(todo),
+                         self.path.stat().st_size / 1e6)
         finally:
             lock.release()
         self._mm = None  # map the file as it is now

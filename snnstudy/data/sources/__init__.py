@@ -168,7 +168,7 @@ class Source:
     def load(self, cache_dir: Path | None, progress: bool = False) -> Split:
         skips = Skips(getattr(self.cfg, "on_error", "skip"))
         samples, classes = self.index(skips)
-        check_val_subjects(self.cfg.val_subjects, samples, f"{self.key}.val_subjects")
+        check_val_subjects(self.cfg, samples, f"{self.key}.val_subjects")
         pairs = self._decoded(samples, cache_dir, skips, progress)
         return self._split(pairs, classes, skips)
 
@@ -214,7 +214,7 @@ class Source:
                 continue
             if entry.skip is not None:
                 if entry.name not in produced:
-                    skips.cached(entry.skip)
+                    skips.cached(path, entry.skip)
                 continue
             for smp, (attrs, arrays) in zip(by_file[path], store.arrays(entry), strict=True):
                 pairs.append((smp, _from_store(smp, attrs, arrays)))
@@ -260,13 +260,14 @@ def require_root(cfg, name: str) -> Path:
     return root
 
 
-def check_val_subjects(val_subjects, samples: list[Sample], key: str = "data.val_subjects"):
-    """Validation comes from the training subjects only: never a test subject, never one that is not there."""
+def check_val_subjects(cfg, samples: list[Sample], key: str = "data.val_subjects"):
+    """Validation comes from the training subjects only: never a test subject (configured or
+    found), never one that is not there."""
     if not samples:
         return  # nothing indexed: the empty split's message says why
     train = sorted({s.subject for s in samples if s.split == "train"})
-    test = {s.subject for s in samples if s.split == "test"}
-    check_val_against(val_subjects, train, test, key)
+    test = {s.subject for s in samples if s.split == "test"} | set(getattr(cfg, "test_subjects", ()))
+    check_val_against(cfg.val_subjects, train, test, key)
 
 
 def check_val_against(val_subjects, train_subjects, test_subjects, key: str = "data.val_subjects"):
@@ -438,7 +439,7 @@ def index(cfg: Mapping) -> dict:
         raise ValueError(f"index reads one release: data.name={source.name} has no files to index")
     skips = Skips(getattr(source.cfg, "on_error", "skip"))
     samples, classes = source.index(skips)
-    check_val_subjects(source.cfg.val_subjects, samples)
+    check_val_subjects(source.cfg, samples)
     val = set(source.cfg.val_subjects)
 
     def part(s: Sample) -> str:
