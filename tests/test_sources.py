@@ -179,6 +179,20 @@ def test_a_configured_test_subject_is_refused_even_when_absent(tmp_path):
         load_dataset({**_yaml("utd_mhad"), "root": str(data), "val_subjects": [2]}, tmp_path)
 
 
+def test_the_smoke_preset_works_with_a_real_source(tmp_path):
+    """+debug=smoke sets the embedded dataset's keys (data.n_subjects, ...) whatever data= is: a
+    real source leaves out those it does not have, and takes the ones it shares."""
+    cfg = _events_release(tmp_path)
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        data = compose("config", overrides=["+debug=smoke", "data=dvs_gesture", f"data.root={cfg['root']}",
+                                            f"data.classes=[{','.join(CLASSES)}]"]).data
+    assert data.n_subjects == 3 and data.val_subjects == [1]
+    split = load_dataset(data, tmp_path / "c", progress=False)
+    assert {r.subject for r in split.val} == {1} and {r.subject for r in split.test} == {3}
+    with pytest.raises(ConfigError, match="unknown key 'colour'"):
+        load_dataset({**OmegaConf.to_container(data), "colour": 1}, tmp_path / "c")
+
+
 def test_combined_sources_keep_their_own_validation(tmp_path):
     cfg = _events_release(tmp_path)
     sub = {"name": "dvs_gesture", "root": cfg["root"], "classes": CLASSES}

@@ -6,6 +6,7 @@ one cached through the one sample store (``data/store.py``).
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -13,6 +14,8 @@ from .faults import EmptySplitError, summary
 from .types import EVENT_DTYPE, Recording, Split
 
 __all__ = ["EVENT_DTYPE", "EmptySplitError", "Recording", "Split", "arm_data", "load_dataset"]
+
+log = logging.getLogger(__name__)
 
 
 def load_dataset(cfg: Mapping, cache_dir: str | Path, progress: bool = True) -> Split:
@@ -28,11 +31,31 @@ def load_dataset(cfg: Mapping, cache_dir: str | Path, progress: bool = True) -> 
 
         cfg = OmegaConf.to_container(cfg, resolve=True)
     cache_dir = Path(cache_dir).expanduser()
+    cfg = _without_embedded_keys(cfg)
     source = configure(cfg if cfg.get("name") in ("multi", "synthetic") else with_defaults(cfg))
     split = source.load(cache_dir, progress)
     if not split.train:
         raise _empty(source, split, cache_dir)
     return split
+
+
+def _without_embedded_keys(cfg: dict) -> dict:
+    """``+debug=smoke`` shrinks the embedded dataset (data.n_subjects, data.trials, ...), and
+    Hydra merges those keys whatever ``data=`` is chosen: a source without such a key drops it
+    (the keys it shares, e.g. data.val_subjects, apply). Any other unknown key stays an error."""
+    import dataclasses
+
+    from .sources import find
+
+    if cfg.get("name") in (None, "synthetic", "multi"):
+        return cfg
+    embedded = {f.name for f in dataclasses.fields(find("synthetic").Config)}
+    own = {f.name for f in dataclasses.fields(find(cfg.get("name"), cfg.get("module")).Config)}
+    drop = sorted((embedded - own) & set(cfg))
+    if drop:
+        log.info("data.name=%s has no key %s (set for the embedded dataset, e.g. by +debug=smoke): left out",
+                 cfg["name"], ", ".join(drop))
+    return {k: v for k, v in cfg.items() if k not in drop}
 
 
 def _empty(source, split: Split, cache_dir: Path) -> EmptySplitError:
