@@ -52,9 +52,12 @@ from snnstudy.records import (
     ERROR_ATTR,
     ERROR_TAG,
     FINGERPRINT_ATTR,
+    INTERRUPTED_ATTR,
+    INVOCATIONS_ATTR,
     KIND_TAG,
     OBJECTIVES_ATTR,
     PARENT_RUN_ATTR,
+    RETRY_OF_ATTR,
     RUN_ID_ATTR,
     SPACE_ATTR,
     STATE_TAG,
@@ -66,7 +69,7 @@ from snnstudy.records import (
     VAL_ACCURACY,
     WORKER_ATTR,
     confirm_metric,
-    duplicate_note,
+    trial_label,
 )
 from snnstudy.registry import Registry
 from snnstudy.space import Param, default_point, describe, differences, flat_params, format_value, parse_space
@@ -83,11 +86,6 @@ HEARTBEAT_S = 10
 GRACE_S = 30
 #: Keys that do not change what a trial computes: where it is recorded, the study's own settings.
 _NOT_FINGERPRINTED = ("tracking", "cache_dir", "sweep")
-#: Trial attributes of an interrupted trial (Ctrl-C, SIGTERM) and of its queued re-run.
-INTERRUPTED_ATTR = "interrupted"
-RETRY_OF_ATTR = "retry_of"
-#: How many invocations of the study command have started: it seeds each one's samplers.
-INVOCATIONS_ATTR = "invocations"
 
 SAMPLERS: Registry = Registry("sampler", "sweep.sampler")
 PRUNERS: Registry = Registry("pruner", "sweep.pruner")
@@ -321,18 +319,51 @@ class _Heartbeat:
         self.thread.join()
 
 
+class _Stop:
+    """A stop request's state. The first request raises in the main thread; should that raise be
+    swallowed (a signal landing inside a ``__del__`` or a library's callback is only printed),
+    a watchdog raises it again every second until the clean-up has begun."""
+
+    requested = False
+    cleaning = False
+
+
 def _raise_interrupted(signum, frame):
-    _quiet_signals()
+    if _Stop.cleaning:
+        return
+    if not _Stop.requested:
+        _Stop.requested = True
+        threading.Thread(target=_insist, args=(signum,), daemon=True).start()
     raise Interrupted(signal.Signals(signum).name)
 
 
+def _insist(signum):
+    import _thread
+
+    while True:
+        time.sleep(1.0)
+        if _Stop.cleaning:
+            return
+        _thread.interrupt_main(signum)
+
+
 def _quiet_signals():
-    """After the first stop request, further ones must not cut the clean-up short."""
+    """Once the clean-up has begun, further stop requests must not cut it short."""
+    _Stop.cleaning = True
     for s in (signal.SIGINT, signal.SIGTERM):
         signal.signal(s, signal.SIG_IGN)
 
 
 def _stop_on_signals():
+    import sys
+
+    default = sys.unraisablehook
+
+    def hook(unraisable):  # a stop request swallowed by a __del__ or callback: the watchdog re-raises it
+        if unraisable.exc_type is None or not issubclass(unraisable.exc_type, KeyboardInterrupt):
+            default(unraisable)
+
+    sys.unraisablehook = hook
     for s in (signal.SIGINT, signal.SIGTERM):
         signal.signal(s, _raise_interrupted)
 
@@ -645,6 +676,7 @@ def _completed(study) -> bool:
 
 def _interrupted(study: optuna.Study, spec: WorkerSpec, c) -> None:
     """After a stop request: no trial left RUNNING, no run left RUNNING, one line on resuming."""
+    log.info("workers stopped; closing the records")
     mine = {f"{os.uname().nodename}:{p}" for p in spec.extra.get("pids", [])} | {
         f"{os.uname().nodename}:{os.getpid()}"}
     for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
@@ -689,6 +721,7 @@ def _run_workers(spec: WorkerSpec, n_workers: int) -> None:
                     procs[n_workers + restarts] = start(n_workers + restarts)
     except KeyboardInterrupt:
         _quiet_signals()
+        log.info("stopping %d worker(s)", len(procs))
         for p in procs.values():
             with contextlib.suppress(OSError):
                 os.kill(p.pid, signal.SIGTERM)
@@ -815,16 +848,6 @@ def _log_best_config(c, spec: WorkerSpec, params: Sequence[str], number: int) ->
 # --------------------------------------------------------------------------------------------
 # The printed summary
 # --------------------------------------------------------------------------------------------
-
-
-def trial_label(t) -> str:
-    """A trial's state as the table and the report show it: baseline, pruned, repeats."""
-    state = t.state.name.lower()
-    if t.user_attrs.get(BASELINE_ATTR):
-        state += " (baseline)"
-    if t.user_attrs.get(INTERRUPTED_ATTR):
-        state += " (interrupted, re-run)"
-    return state + duplicate_note(t)
 
 
 def report(study: optuna.Study, parent: str, tracking_cfg: Mapping, objs, best: dict | None = None) -> None:
