@@ -306,8 +306,8 @@ def test_partial_source_config_gets_its_dataset_defaults(tmp_path, capsys):
 def test_utd_kinect2_v73_release_with_crop_and_resize(tmp_path):
     """Kinect-V2 files as MAT v7.3 (HDF5): indexed by name, read transposed, cropped and resized
     per source (valid pixels averaged, as the encoder does) before caching."""
-    from snnstudy.data.writers import write_utd_mat
     from snnstudy.data.resize import downsample_depth
+    from snnstudy.data.writers import write_utd_mat
 
     rng = np.random.default_rng(5)
     vols = {}
