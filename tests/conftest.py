@@ -9,7 +9,7 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"
 
-# Tiny but complete: 3 subjects (one held out), 3 classes, short recordings.
+# Tiny but complete: 3 subjects (one for validation, one held out), 3 classes, short recordings.
 TINY_DATA = [
     "data.n_subjects=3",
     "data.test_subjects=[2]",
