@@ -15,3 +15,9 @@ def _find_conf() -> Path:
 
 
 CONF_DIR = _find_conf()
+
+# The group schemas that conf/'s yaml files name in their defaults lists (/_schema/...): in
+# Hydra's ConfigStore before anything composes, whichever way it does (CLI, compose API, tests).
+from snnstudy import schema as _schema  # noqa: E402
+
+_schema.register()

@@ -1,10 +1,110 @@
 """`python -m snnstudy`: compose conf/config.yaml with the command line; train one arm, run a
-study when a sweep is selected (`+sweep=NAME`), or a pipeline of arms (`+experiment=paper`)."""
+study when a sweep is selected (`+sweep=NAME`), or a pipeline of arms (`+experiment=paper`).
+
+A bad config stops here, before any data is loaded or any record made: as one line naming the
+key, the value and what is allowed, with exit status 2 and no traceback. Everything this
+process prints passes through ``snnstudy.redact`` (Hydra echoes the overrides, which may hold a
+database password). ``HYDRA_FULL_ERROR=1`` still shows Hydra's full traceback.
+"""
+
+import dataclasses
+import os
+import sys
 
 import hydra
 from omegaconf import DictConfig
 
 from snnstudy import CONF_DIR
+from snnstudy.errors import ConfigError
+from snnstudy.redact import redact
+
+#: Exit status of a config that is not allowed (argparse's "usage error").
+CONFIG_ERROR_STATUS = 2
+
+
+class RedactedStream:
+    """A text stream whose every write is redacted first; everything else is the stream's."""
+
+    def __init__(self, stream):
+        self._stream = stream
+
+    def write(self, text: str) -> int:
+        self._stream.write(redact(text))
+        return len(text)
+
+    def writelines(self, lines) -> None:
+        for line in lines:
+            self.write(line)
+
+    def __getattr__(self, name):
+        return getattr(self._stream, name)
+
+
+def error_line(exc: BaseException) -> str:
+    """One line for a config error: ours, or Hydra's / OmegaConf's while composing."""
+    from hydra.errors import MissingConfigException, OverrideParseException
+    from omegaconf.errors import ConfigAttributeError, ConfigKeyError, OmegaConfBaseException
+
+    from snnstudy.schema import RENAMED
+
+    if isinstance(exc, ConfigError):
+        return str(exc)
+    if isinstance(exc, OverrideParseException):
+        return f"{exc.override}: {_first_line(exc.message)}"
+    if isinstance(exc, MissingConfigException) and exc.missing_cfg_file:
+        group, _, option = exc.missing_cfg_file.rpartition("/")
+        if exc.options:
+            return f"{group}={option}: no option {exc.missing_cfg_file!r}; choose one of {sorted(exc.options)}"
+        return f"{exc.missing_cfg_file}: {_first_line(str(exc))}"
+    cause = exc if isinstance(exc, OmegaConfBaseException) else (exc.__cause__ or exc.__context__)
+    if not isinstance(cause, OmegaConfBaseException):
+        return _first_line(str(exc))
+    key = cause.full_key or ""
+    if getattr(cause.object_type, "__name__", "").endswith("Sweep"):
+        # a sweep (choice(...), ...) inside a {...} value is parsed as an object, not as text
+        override = str(exc).split("override ", 1)[-1].splitlines()[0]
+        return (f"{override}: a sweep inside {{...}} must be quoted, e.g. "
+                "'+sweep.params={topology.dense: \"choice(128, 256)\"}'")
+    if isinstance(cause, ConfigKeyError | ConfigAttributeError):
+        if key in RENAMED:
+            return f"{key}: renamed to {RENAMED[key]}"
+        if dataclasses.is_dataclass(cause.object_type):
+            return f"{key}: no such key; the keys here are {[f.name for f in dataclasses.fields(cause.object_type)]}"
+        return f"{key}: no such key ({_first_line(cause.msg or str(cause))})"
+    return f"{key}: {_first_line(cause.msg or str(cause))}" if key else _first_line(str(exc))
+
+
+def _first_line(text: str) -> str:
+    return next((line.strip() for line in str(text).splitlines() if line.strip()), "")
+
+
+def _stop(exc: BaseException) -> None:
+    print(f"error: {redact(error_line(exc))}", file=sys.stderr)
+    raise SystemExit(CONFIG_ERROR_STATUS)
+
+
+def _check(cfg) -> None:
+    from snnstudy.schema import validate
+
+    try:
+        validate(cfg)
+    except ConfigError as exc:
+        _stop(exc)
+
+
+def _check_before_hydra(argv: list[str]) -> None:
+    """Compose and validate the command line's config before Hydra does anything with it, so a
+    bad value fails ``--cfg job`` too and leaves no output folder behind. Multirun sweeps and
+    other config roots are left to Hydra (each job is checked in ``_app``)."""
+    from hydra._internal.utils import get_args_parser
+
+    args = get_args_parser().parse_args(argv)
+    if (args.help or args.hydra_help or args.info or args.shell_completion or args.multirun
+            or args.config_name or args.config_path or args.config_dir or args.experimental_rerun):
+        return
+    from snnstudy.compose import compose
+
+    _check(compose(args.overrides))
 
 
 @hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name="config")
@@ -12,6 +112,7 @@ def _app(cfg: DictConfig) -> None:
     # Heavy imports only once a job really runs (keeps --help fast).
     if "sweep" in cfg and "pipeline" in cfg:
         raise SystemExit("choose a sweep (+sweep=...) or a pipeline (+experiment=...), not both")
+    _check(cfg)
     if "pipeline" in cfg:
         from snnstudy.pipeline import run_pipeline
 
@@ -27,7 +128,19 @@ def _app(cfg: DictConfig) -> None:
 
 
 def main() -> None:
-    _app()
+    from hydra.errors import HydraException
+    from omegaconf.errors import OmegaConfBaseException
+
+    sys.stdout, sys.stderr = RedactedStream(sys.stdout), RedactedStream(sys.stderr)
+    full_error = os.environ.get("HYDRA_FULL_ERROR", "") not in ("", "0")
+    os.environ["HYDRA_FULL_ERROR"] = "1"  # Hydra raises its errors to us instead of printing them
+    try:
+        _check_before_hydra(sys.argv[1:])
+        _app()
+    except (ConfigError, HydraException, OmegaConfBaseException) as exc:
+        if full_error:
+            raise
+        _stop(exc)
 
 
 if __name__ == "__main__":

@@ -10,23 +10,27 @@ import torch
 from torch.utils.data import Dataset
 
 from snnstudy.data import Recording
-from snnstudy.encoding import DepthEncoder, EventEncoder
-from snnstudy.model import SCNN, CubaParams, FusionSCNN
+from snnstudy.encoding import make_encoder
+from snnstudy.errors import ConfigError
+from snnstudy.model import SCNN, FusionSCNN
+from snnstudy.model.neuron_models import neuron_params
+from snnstudy.schema import ArmName
 
-ARMS = ("event", "depth", "fusion")
+#: The arms, as the config schema types ``arm.name``.
+ARMS = tuple(str(a) for a in ArmName)
 MODALITIES = {"event": ("event",), "depth": ("depth",), "fusion": ("event", "depth")}
 
 
 def modalities(arm: str) -> tuple[str, ...]:
     if arm not in MODALITIES:
-        raise ValueError(f"arm.name={arm!r}: choose one of {list(ARMS)}")
-    return MODALITIES[arm]
+        raise ConfigError("arm.name", str(arm), f"choose one of {list(ARMS)}")
+    return MODALITIES[str(arm)]
 
 
 def encoders(encoding: Mapping, arm: str) -> list:
-    """One encoder per input of the arm, in the order the network takes them."""
-    make = {"event": EventEncoder.from_config, "depth": DepthEncoder.from_config}
-    return [make[m](encoding) for m in modalities(arm)]
+    """One encoder per input of the arm, in the order the network takes them, each the one its
+    ``encoding.<modality>.name`` names."""
+    return [make_encoder(encoding, m) for m in modalities(arm)]
 
 
 class ArmDataset(Dataset):
@@ -50,26 +54,15 @@ class ArmDataset(Dataset):
         return [tuple(x.shape) for x in self[0][:-1]]
 
 
-def neuron_params(neuron: Mapping) -> CubaParams:
-    return CubaParams(
-        threshold=float(neuron["threshold"]),
-        current_decay=float(neuron["current_decay"]),
-        voltage_decay=float(neuron["voltage_decay"]),
-        tau_grad=float(neuron["tau_grad"]),
-        scale_grad=float(neuron["scale_grad"]),
-        mode=str(neuron.get("mode", "float")),
-    )
-
-
 def _norm(neuron: Mapping) -> bool:
     if neuron["norm"] not in ("mean_only", "none"):
-        raise ValueError(f"neuron.norm={neuron['norm']!r}: choose mean_only or none")
+        raise ConfigError("neuron.norm", str(neuron["norm"]), "choose mean_only or none")
     return neuron["norm"] == "mean_only"
 
 
 def build_model(cfg: Mapping, input_shapes: Sequence[tuple[int, ...]], n_classes: int) -> torch.nn.Module:
     """The arm's network, sized from its input shapes (C, H, W, T)."""
-    arm, neuron, topo = cfg["arm"]["name"], cfg["neuron"], cfg["topology"]
+    arm, neuron, topo = str(cfg["arm"]["name"]), cfg["neuron"], cfg["topology"]
     params, dropout, norm = neuron_params(neuron), float(neuron["dropout"]), _norm(neuron)
 
     def scnn(shape):
@@ -86,7 +79,7 @@ def build_model(cfg: Mapping, input_shapes: Sequence[tuple[int, ...]], n_classes
 def save_checkpoint(path: Path, model: torch.nn.Module, arm: str, input_shapes, classes) -> Path:
     torch.save(
         {
-            "arm": arm,
+            "arm": str(arm),  # a plain str: weights_only loading refuses the schema's enum
             "input_shapes": [list(s) for s in input_shapes],
             "classes": list(classes),
             "state_dict": model.state_dict(),

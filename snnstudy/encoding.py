@@ -10,10 +10,14 @@ event and depth inputs line up channel for channel in the fusion network.
 from __future__ import annotations
 
 import math
+from typing import Protocol
 
 import numpy as np
 
 from snnstudy.data.types import EVENT_DTYPE
+from snnstudy.errors import ConfigError
+from snnstudy.registry import Registry
+from snnstudy.schema import Accumulate, DMax, Ordering, Polarity, Transform
 
 __all__ = [
     "EVENT_DTYPE",
@@ -21,6 +25,9 @@ __all__ = [
     "depth_to_spikes",
     "depth_ttfs_times",
     "downsample_depth",
+    "ENCODERS",
+    "Encoder",
+    "make_encoder",
     "EventEncoder",
     "DepthEncoder",
 ]
@@ -30,31 +37,35 @@ __all__ = [
 # into the previous bin by rounding error.
 _EPS_BINS = 1e-9
 
-_ACCUMULATE = ("binary", "count")
-_TRANSFORMS = ("linear", "log")
-_ORDERINGS = ("paper", "near_first")
-_D_MAX_MODES = ("frame", "fixed")
-_POLARITIES = ("none", "frame_difference")
+# The choices are the config schema's (snnstudy.schema), so both always agree.
+_ACCUMULATE = tuple(Accumulate)
+_TRANSFORMS = tuple(Transform)
+_ORDERINGS = tuple(Ordering)
+_D_MAX_MODES = tuple(DMax)
+_POLARITIES = tuple(Polarity)
+
+# Errors name the argument, or the config key when an encoder is built from the config; they
+# are ConfigErrors (ValueErrors) so the command line prints them as one line.
 
 
 def _check_choice(name: str, value, allowed: tuple[str, ...]) -> None:
     if value not in allowed:
-        raise ValueError(f"{name} must be one of {allowed}, got {value!r}")
+        raise ConfigError(name, str(value), f"must be one of {[str(a) for a in allowed]}")
 
 
 def _check_positive(name: str, value) -> float:
     value = float(value)
     if not np.isfinite(value) or value <= 0:
-        raise ValueError(f"{name} must be a positive finite number, got {value!r}")
+        raise ConfigError(name, value, "must be a positive finite number")
     return value
 
 
-def _check_grid(dt_ms, sample_ms) -> int:
+def _check_grid(dt_ms, sample_ms, prefix: str = "") -> int:
     """Validate the time grid once for both encoders; returns the number of bins T."""
-    dt_ms = _check_positive("dt_ms", dt_ms)
+    dt_ms = _check_positive(prefix + "dt_ms", dt_ms)
     sample_ms = float(sample_ms)
     if not np.isfinite(sample_ms) or sample_ms < dt_ms:
-        raise ValueError(f"sample_ms ({sample_ms!r}) must be finite and at least dt_ms ({dt_ms!r})")
+        raise ConfigError(prefix + "sample_ms", sample_ms, f"must be finite and at least dt_ms ({dt_ms!r})")
     return int(round(sample_ms / dt_ms))
 
 
@@ -62,9 +73,9 @@ def _check_size(name: str, size) -> tuple[int, int]:
     try:
         width, height = (int(v) for v in size)
     except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a (width, height) pair, got {size!r}") from None
+        raise ConfigError(name, size, "must be a (width, height) pair") from None
     if width <= 0 or height <= 0:
-        raise ValueError(f"{name} must be positive (width, height), got {size!r}")
+        raise ConfigError(name, list(size), "must be positive (width, height)")
     return width, height
 
 
@@ -360,22 +371,46 @@ def depth_to_spikes(
 
 
 # --------------------------------------------------------------------------------------------
-# Thin transforms: an ``encoding`` config bound to the pure functions, applied to a Recording.
+# Encoders: an ``encoding`` config bound to the pure functions, applied to a Recording. Each
+# modality's encoders are registered by name (encoding.<modality>.name); an encoder is built by
+# ``from_config(encoding)`` from the shared time base and its own part of the config.
 # --------------------------------------------------------------------------------------------
 
+class Encoder(Protocol):
+    """What an arm asks of an encoder: ``size``, the (width, height) it gives the network (the
+    topology is checked against it before any data loads), and spikes (C, H, W, T) for a
+    recording. Registered classes are built by ``from_config(encoding)``."""
 
+    size: tuple[int, int]
+
+    def __call__(self, rec) -> np.ndarray: ...
+
+
+ENCODERS: dict[str, Registry] = {
+    "event": Registry("event encoder", "encoding.event.name"),
+    "depth": Registry("depth encoder", "encoding.depth.name"),
+}
+
+
+def make_encoder(encoding, modality: str) -> Encoder:
+    """The encoder that ``encoding.<modality>.name`` names, built (and so checked) from the config."""
+    return ENCODERS[modality].get(str(encoding[modality]["name"])).from_config(encoding)
+
+
+@ENCODERS["event"].register("binned")
 class EventEncoder:
-    """Recording -> event spike tensor (2, H, W, T), from the ``encoding`` config."""
+    """Recording -> event spike tensor (2, H, W, T): events binned onto the time grid."""
 
     def __init__(self, size, dt_ms, sample_ms, accumulate="binary"):
-        self.size = _check_size("encoding.event_size", size)
-        self.dt_ms, self.sample_ms, self.accumulate = float(dt_ms), float(sample_ms), accumulate
-        _check_grid(self.dt_ms, self.sample_ms)
-        _check_choice("encoding.event_accumulate", accumulate, _ACCUMULATE)
+        self.size = _check_size("encoding.event.size", size)
+        self.dt_ms, self.sample_ms, self.accumulate = float(dt_ms), float(sample_ms), str(accumulate)
+        _check_grid(self.dt_ms, self.sample_ms, "encoding.")
+        _check_choice("encoding.event.accumulate", self.accumulate, _ACCUMULATE)
 
     @classmethod
     def from_config(cls, enc) -> EventEncoder:
-        return cls(enc["event_size"], enc["dt_ms"], enc["sample_ms"], enc.get("event_accumulate", "binary"))
+        ev = enc["event"]
+        return cls(ev["size"], enc["dt_ms"], enc["sample_ms"], ev.get("accumulate", "binary"))
 
     def __call__(self, rec) -> np.ndarray:
         if rec.events is None:
@@ -384,24 +419,39 @@ class EventEncoder:
                                 accumulate=self.accumulate)
 
 
+@ENCODERS["depth"].register("ttfs")
 class DepthEncoder:
     """Recording -> depth TTFS spike tensor (C, H, W, T), from the ``encoding`` config."""
 
     KEYS = ("transform", "ordering", "d_max", "d_max_mm", "polarity", "min_change_mm", "window_ms")
+    CHOICES = {"transform": _TRANSFORMS, "ordering": _ORDERINGS, "d_max": _D_MAX_MODES, "polarity": _POLARITIES}
 
     def __init__(self, size, dt_ms, sample_ms, **options):
-        self.size = _check_size("encoding.depth_size", size)
+        self.size = _check_size("encoding.depth.size", size)
         self.dt_ms, self.sample_ms = float(dt_ms), float(sample_ms)
-        _check_grid(self.dt_ms, self.sample_ms)
-        _check_choice("encoding.transform", options.get("transform", "linear"), _TRANSFORMS)
-        _check_choice("encoding.ordering", options.get("ordering", "paper"), _ORDERINGS)
-        _check_choice("encoding.d_max", options.get("d_max", "frame"), _D_MAX_MODES)
-        _check_choice("encoding.polarity", options.get("polarity", "frame_difference"), _POLARITIES)
+        _check_grid(self.dt_ms, self.sample_ms, "encoding.")
+        unknown = sorted(set(options) - set(self.KEYS))
+        if unknown:
+            raise ConfigError(f"encoding.depth.{unknown[0]}", options[unknown[0]], f"not a TTFS option; have {list(self.KEYS)}")
+        for key, allowed in self.CHOICES.items():
+            if key in options:
+                options[key] = str(options[key])
+                _check_choice(f"encoding.depth.{key}", options[key], allowed)
+        if "d_max_mm" in options:
+            options["d_max_mm"] = _check_positive("encoding.depth.d_max_mm", options["d_max_mm"])
+        if "min_change_mm" in options:
+            change = float(options["min_change_mm"])
+            if not np.isfinite(change) or change < 0:
+                raise ConfigError("encoding.depth.min_change_mm", change, "must be a finite number >= 0")
+            options["min_change_mm"] = change
+        if options.get("window_ms") is not None:
+            options["window_ms"] = _check_positive("encoding.depth.window_ms", options["window_ms"])
         self.options = options
 
     @classmethod
     def from_config(cls, enc) -> DepthEncoder:
-        return cls(enc["depth_size"], enc["dt_ms"], enc["sample_ms"], **{k: enc[k] for k in cls.KEYS if k in enc})
+        dp = enc["depth"]
+        return cls(dp["size"], enc["dt_ms"], enc["sample_ms"], **{k: dp[k] for k in cls.KEYS if k in dp})
 
     def __call__(self, rec) -> np.ndarray:
         if rec.depth is None:

@@ -13,7 +13,8 @@ from torch.utils.data import DataLoader
 
 from snnstudy import arms, plots, records, tracking
 from snnstudy.data import load_dataset
-from snnstudy.train import evaluate, fit, measure_latency, pick_device, seed_everything
+from snnstudy.schema import validate
+from snnstudy.train import evaluate, fit, make_loss, measure_latency, pick_device, seed_everything
 
 log = logging.getLogger(__name__)
 
@@ -68,6 +69,7 @@ def run(cfg: DictConfig, output_dir: str | Path | None = None, progress: bool = 
     ``on_epoch(epoch, metrics)`` may raise ``tracking.StoppedEarly`` to prune the run;
     ``on_start(run_id)`` learns the MLflow run id as soon as it exists.
     """
+    validate(cfg)  # every value, before any data is loaded or record made
     out = Path(output_dir) if output_dir else _output_dir(cfg)
     out.mkdir(parents=True, exist_ok=True)
     arm = cfg.arm.name
@@ -146,10 +148,7 @@ def run(cfg: DictConfig, output_dir: str | Path | None = None, progress: bool = 
             if netx.exportable(model):  # Lava netx HDF5 (fusion has no netx form)
                 rec.log_artifact(netx.export(model, out / "model.net"))
 
-        from snnstudy.model import SpikeRate
-
-        loss_fn = SpikeRate(float(cfg.train.loss.true_rate), float(cfg.train.loss.false_rate))
-        final = evaluate(model, test_loader, loss_fn, device)
+        final = evaluate(model, test_loader, make_loss(cfg.train), device)
         cm = plots.confusion_matrix(final["y_true"], final["y_pred"], n_classes)
         rec.log_figure(plots.confusion_figure(cm, split.classes, f"{arm} arm, test"), "confusion_matrix.png")
         rec.log_figure(plots.accuracy_figure(history, n_classes, f"{arm} arm"), "accuracy.png")

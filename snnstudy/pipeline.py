@@ -17,13 +17,13 @@ from pathlib import Path
 from omegaconf import DictConfig, OmegaConf
 
 from snnstudy import tracking
+from snnstudy.arms import ARMS
 from snnstudy.compose import command_overrides, compose
 from snnstudy.compose import fingerprint as compose_fingerprint
 from snnstudy.records import ARM_TAG, ERROR_TAG, FINGERPRINT_TAG, KIND_TAG, PIPELINE_TAG, SEED_TAG
 
 log = logging.getLogger(__name__)
 
-ARMS = ("event", "depth", "fusion")
 #: Keys that do not change what a pipeline computes (where it is recorded, how many seeds).
 _NOT_FINGERPRINTED = ("tracking", "cache_dir", "pipeline.seeds", "train.device", "train.num_threads", "arm",
                       "train.epochs", "train.seed")

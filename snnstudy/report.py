@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from snnstudy import plots, tracking
+from snnstudy.arms import ARMS
 from snnstudy.records import (
     ARM_TAG,
     CLASSES_TAG,
@@ -48,7 +49,6 @@ PAPER = {
     ("extended", "depth"): (0.2678, 0.2809),
 }
 PAPER_DEPLOYMENT = "39.55% accuracy and 2.02 s mean execution time per 2 s sample on a Jetson Xavier AGX"
-ARMS = ("event", "depth", "fusion")
 
 
 def _pct(x) -> str:

@@ -11,7 +11,9 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
+from snnstudy.errors import ConfigError
 from snnstudy.model import SpikeRate, predict
+from snnstudy.registry import Registry
 
 
 class NonFiniteLossError(RuntimeError):
@@ -29,29 +31,56 @@ def pick_device(name: str) -> torch.device:
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     dev = torch.device(name)
     if dev.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError(f"train.device={name!r} but CUDA is not available; use auto or cpu")
+        raise ConfigError("train.device", name, "CUDA is not available here; use auto or cpu")
     return dev
 
 
+#: ``train.optimizer`` -> factory(params, train config) -> optimizer.
+OPTIMIZERS: Registry[Callable] = Registry("optimizer", "train.optimizer")
+#: ``train.schedule`` -> factory(optimizer, epochs) -> per-epoch lr scheduler, or None.
+SCHEDULES: Registry[Callable] = Registry("schedule", "train.schedule")
+
+
+@OPTIMIZERS.register("adam")
+def _adam(params, cfg: Mapping) -> torch.optim.Optimizer:
+    return torch.optim.Adam(params, lr=float(cfg["lr"]), weight_decay=float(cfg.get("weight_decay", 0.0)))
+
+
+@OPTIMIZERS.register("adamw")
+def _adamw(params, cfg: Mapping) -> torch.optim.Optimizer:
+    return torch.optim.AdamW(params, lr=float(cfg["lr"]), weight_decay=float(cfg.get("weight_decay", 0.0)))
+
+
+@OPTIMIZERS.register("sgd")
+def _sgd(params, cfg: Mapping) -> torch.optim.Optimizer:
+    return torch.optim.SGD(params, lr=float(cfg["lr"]), momentum=0.9, weight_decay=float(cfg.get("weight_decay", 0.0)))
+
+
+@SCHEDULES.register("none")
+def _constant(opt, epochs: int) -> None:
+    return None
+
+
+@SCHEDULES.register("cosine")
+def _cosine(opt, epochs: int):
+    """Cosine decay to 0 over the epochs: keeps late epochs from blowing up the spike activity
+    that a constant, high lr tends to cause."""
+    return torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(epochs, 1))
+
+
 def make_optimizer(params, cfg: Mapping) -> torch.optim.Optimizer:
-    name, lr, wd = cfg["optimizer"], float(cfg["lr"]), float(cfg.get("weight_decay", 0.0))
-    if name == "adam":
-        return torch.optim.Adam(params, lr=lr, weight_decay=wd)
-    if name == "adamw":
-        return torch.optim.AdamW(params, lr=lr, weight_decay=wd)
-    if name == "sgd":
-        return torch.optim.SGD(params, lr=lr, momentum=0.9, weight_decay=wd)
-    raise ValueError(f"train.optimizer={name!r}: choose adam, adamw or sgd")
+    """The optimizer ``train.optimizer`` names, over ``params``."""
+    return OPTIMIZERS.get(str(cfg["optimizer"]))(params, cfg)
 
 
-def make_schedule(opt, name: str, epochs: int):
-    """Per-epoch learning-rate schedule; cosine decay keeps late epochs from blowing up the
-    spike activity that a constant, high lr tends to cause."""
-    if name in (None, "none"):
-        return None
-    if name == "cosine":
-        return torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(epochs, 1))
-    raise ValueError(f"train.schedule={name!r}: choose cosine or none")
+def make_schedule(opt, name: str | None, epochs: int):
+    """The per-epoch learning-rate schedule ``train.schedule`` names (None for ``none``)."""
+    return SCHEDULES.get("none" if name is None else str(name))(opt, epochs)
+
+
+def make_loss(cfg: Mapping) -> SpikeRate:
+    """The training loss from the ``train`` config (the one place its rates are read)."""
+    return SpikeRate(float(cfg["loss"]["true_rate"]), float(cfg["loss"]["false_rate"]))
 
 
 def _to(batch, device):
@@ -91,7 +120,7 @@ def fit(
     """
     from tqdm.auto import tqdm
 
-    loss_fn = SpikeRate(float(cfg["loss"]["true_rate"]), float(cfg["loss"]["false_rate"]))
+    loss_fn = make_loss(cfg)
     opt = make_optimizer([p for p in model.parameters() if p.requires_grad], cfg)
     history: list[dict] = []
     epochs = int(cfg["epochs"])

@@ -1,15 +1,41 @@
-"""The Hydra config tree composes for every option, and bad overrides fail clearly."""
+"""The Hydra config tree composes for every option, its schemas type every value, and bad values
+fail clearly, before any data is loaded or any record made."""
+
+import re
+import shlex
 
 import pytest
-from conftest import run_cli
+import torch
+from conftest import REPO
+from conftest import run_cli as _run_cli
 from hydra import compose, initialize_config_dir
+from hydra.errors import HydraException
 from omegaconf import OmegaConf, open_dict
+from omegaconf.errors import OmegaConfBaseException
 
 from snnstudy import CONF_DIR
+from snnstudy.__main__ import error_line
+from snnstudy.errors import ConfigError
+from snnstudy.schema import RENAMED, validate
 
-GROUPS = sorted(p.name for p in CONF_DIR.iterdir() if p.is_dir() and not p.name.startswith("_"))
+#: Every config group: a folder of yaml options under conf/ (subgroups such as encoding/depth
+#: included), but not the _underscored internals.
+GROUPS = sorted(
+    str(p.relative_to(CONF_DIR)) for p in CONF_DIR.rglob("*")
+    if p.is_dir() and not any(part.startswith("_") for part in p.relative_to(CONF_DIR).parts)
+    and any(p.glob("*.yaml"))
+)
 OPTIONS = [(g, p.stem) for g in GROUPS for p in sorted((CONF_DIR / g).glob("*.yaml"))]
-IN_DEFAULTS = {"data", "encoding", "neuron", "topology", "arm", "train", "tracking"}
+IN_DEFAULTS = {"data", "encoding", "encoding/event", "encoding/depth", "neuron", "topology", "arm", "train",
+               "tracking"}
+#: Groups whose options are typed by a schema (data, sweep and experiment stay open).
+TYPED = {"train", "encoding", "encoding/event", "encoding/depth", "neuron", "topology", "arm", "tracking", "debug"}
+COMPOSE_ERRORS = (ConfigError, HydraException, OmegaConfBaseException)
+
+
+def run_cli(args, cwd, env_extra=None):
+    """The command line of this checkout (not whichever snnstudy is installed), from ``cwd``."""
+    return _run_cli(args, cwd, env_extra={"PYTHONPATH": str(REPO), **(env_extra or {})}, timeout=300)
 
 
 def _compose(overrides=()):
@@ -17,35 +43,74 @@ def _compose(overrides=()):
         return compose("config", overrides=list(overrides), return_hydra_config=True)
 
 
-def test_groups_present():
-    assert IN_DEFAULTS | {"debug"} <= set(GROUPS)
-
-
-@pytest.mark.parametrize("group,option", OPTIONS)
-def test_every_option_composes_and_resolves(group, option):
-    prefix = "" if group in IN_DEFAULTS else "+"
-    cfg = _compose([f"{prefix}{group}={option}"])
+def _resolved(overrides=()) -> dict:
     from hydra.core.hydra_config import HydraConfig
 
+    cfg = _compose(overrides)
     HydraConfig.instance().set_config(cfg)  # so ${hydra:...} resolves
     with open_dict(cfg):
         del cfg["hydra"]
-    resolved = OmegaConf.to_container(cfg, resolve=True, throw_on_missing=True)
+    validate(cfg)
+    return OmegaConf.to_container(cfg, resolve=True, throw_on_missing=True)
+
+
+def test_groups_present():
+    assert IN_DEFAULTS | {"debug", "sweep", "experiment"} <= set(GROUPS)
+
+
+@pytest.mark.parametrize("group,option", OPTIONS)
+def test_every_option_composes_validates_and_resolves(group, option):
+    prefix = "" if group in IN_DEFAULTS else "+"
+    resolved = _resolved([f"{prefix}{group}={option}"])
     assert resolved["tracking"]["uri"].startswith("sqlite:////")  # absolute path
+
+
+@pytest.mark.parametrize("group", sorted(TYPED))
+def test_typed_groups_name_their_schema(group):
+    """Every option of a typed group starts from its schema, so no option escapes the types."""
+    for path in sorted((CONF_DIR / group).glob("*.yaml")):
+        cfg = _compose([f"{'' if group in IN_DEFAULTS else '+'}{group}={path.stem}"])
+        node = OmegaConf.select(cfg, group.replace("/", "."))
+        assert OmegaConf.get_type(node).__module__ == "snnstudy.schema", path
+
+
+def _sweep_points(name: str) -> list[list[str]]:
+    """Every categorical option and both ends of every range of a shipped sweep, as overrides."""
+    from snnstudy import study as st
+    from snnstudy.compose import compose as compose_api
+
+    sweep = OmegaConf.to_container(compose_api([f"+sweep={name}"]).sweep, resolve=False)
+    points = []
+    for p in st.parse_space(sweep["params"]).values():
+        values = p.choices if p.kind == "categorical" else (p.low, p.high)
+        points += [[f"+sweep={name}", f"{p.key}={st.format_value(v)}"] for v in values]
+    return points
+
+
+@pytest.mark.parametrize("name", sorted(p.stem for p in (CONF_DIR / "sweep").glob("*.yaml")))
+def test_every_point_of_every_sweep_validates(name):
+    """A search space whose choices the schemas or validate() reject would fail trial by trial."""
+    points = _sweep_points(name)
+    assert points
+    for overrides in points:
+        _resolved(overrides)
 
 
 def test_defaults_are_the_papers_neuron():
     cfg = _compose()
+    assert cfg.neuron.name == "cuba"
     assert (cfg.neuron.threshold, cfg.neuron.voltage_decay, cfg.neuron.current_decay) == (1.25, 0.3, 1.0)
     assert cfg.neuron.dropout == 0.1 and cfg.neuron.norm == "mean_only"
-    assert cfg.encoding.transform == "linear" and cfg.encoding.polarity == "frame_difference"
+    assert cfg.encoding.depth.transform == "linear" and cfg.encoding.depth.polarity == "frame_difference"
+    assert cfg.encoding.event.name == "binned" and cfg.encoding.depth.name == "ttfs"
     assert cfg.arm.name == "event"
 
 
-def test_log_encoding_only_changes_the_transform():
-    lin, log = _compose(), _compose(["encoding=ttfs_log"])
+@pytest.mark.parametrize("override", ["encoding=ttfs_log", "encoding/depth=ttfs_log"])
+def test_log_encoding_only_changes_the_transform(override):
+    lin, log = _compose(), _compose([override])
     a, b = OmegaConf.to_container(lin.encoding), OmegaConf.to_container(log.encoding)
-    assert b.pop("transform") == "log" and a.pop("transform") == "linear"
+    assert b["depth"].pop("transform") == "log" and a["depth"].pop("transform") == "linear"
     assert a == b
 
 
@@ -54,6 +119,111 @@ def test_smoke_shrinks_the_run():
     assert cfg.train.epochs <= 2
     assert cfg.data.duration_ms <= 1000 and cfg.encoding.sample_ms <= cfg.data.duration_ms
     assert cfg.data.n_subjects * cfg.data.trials * len(cfg.data.classes) <= 100
+
+
+def test_choices_print_as_plain_strings():
+    """The schemas' choices are StrEnums: configs, records and fingerprints see plain strings."""
+    import json
+
+    cfg = _compose(["arm=depth", "encoding.depth.polarity=none"])
+    resolved = OmegaConf.to_container(cfg.encoding, resolve=True)
+    assert json.loads(json.dumps(resolved))["depth"]["polarity"] == "none"
+    assert str(cfg.arm.name) == "depth" and f"{cfg.encoding.depth.polarity}" == "none"
+    assert "polarity: none" in OmegaConf.to_yaml(cfg.encoding)
+
+
+# --- bad values: one line naming the key -----------------------------------------------------
+
+BAD = [
+    ("train.epochs=three", "train.epochs"),
+    ("train.epochs=abc", "train.epochs"),
+    ("train.epochs=0", "train.epochs"),
+    ("train.epochs=-1", "train.epochs"),
+    ("train.batch_size=0", "train.batch_size"),
+    ("train.lr=0", "train.lr"),
+    ("train.lr=nan", "train.lr"),
+    ("train.seed=-1", "train.seed"),
+    ("train.latency_samples=0", "train.latency_samples"),
+    ("train.loss.true_rate=2", "train.loss.true_rate"),
+    ("train.grad_clip=0", "train.grad_clip"),
+    ("train.optimizer=rmsprop", "train.optimizer"),
+    ("train.schedule=step", "train.schedule"),
+    ("train.device=gpu", "train.device"),
+    ("+train.epochz=3", "train.epochz"),
+    ("train.epochz=3", "train.epochz"),
+    ("encoding.transform=cubic", "encoding.transform"),  # renamed: the message names the new key
+    ("encoding.depth.transform=cubic", "encoding.depth.transform"),
+    ("encoding.dt_ms=0", "encoding.dt_ms"),
+    ("encoding.sample_ms=-5", "encoding.sample_ms"),
+    ("encoding.sample_ms=5", "encoding.sample_ms"),  # shorter than one 10 ms step
+    ("encoding.event.size=[0,64]", "encoding.event.size"),
+    ("encoding.event.size=[64]", "encoding.event.size"),
+    ("encoding.event.accumulate=sum", "encoding.event.accumulate"),
+    ("encoding.event.name=voxel", "encoding.event.name"),
+    ("encoding.depth.d_max_mm=0", "encoding.depth.d_max_mm"),
+    ("encoding.depth.window_ms=0", "encoding.depth.window_ms"),
+    ("encoding.depth.min_change_mm=-1", "encoding.depth.min_change_mm"),
+    ("topology.input_pool=256", "topology.input_pool"),
+    ("topology.input_pool=0", "topology.input_pool"),
+    ("topology.conv2.kernel=0", "topology.conv2.kernel"),
+    ("topology.pool1=8 topology.conv2.kernel=5 topology.conv2.padding=0", "topology.conv2.kernel"),
+    ("arm=depth topology.input_pool=200", "topology.input_pool"),
+    ("topology.dense=0", "topology.dense"),
+    ("neuron.threshold=0", "neuron.threshold"),
+    ("neuron.threshold=0.01 neuron.mode=exact", "neuron.threshold"),
+    ("neuron.current_decay=1.5", "neuron.current_decay"),
+    ("neuron.tau_grad=0", "neuron.tau_grad"),
+    ("neuron.dropout=1", "neuron.dropout"),
+    ("neuron.mode=fixed", "neuron.mode"),
+    ("neuron.norm=batch", "neuron.norm"),
+    ("neuron.name=izhikevich", "neuron.name"),
+    ("arm.name=sonar", "arm.name"),
+    ("arm=sonar", "arm"),
+    ("arm=fusion arm.init.source=cloud", "arm.init.source"),
+    ("tracking.log_model=maybe", "tracking.log_model"),
+    ("+debug=smoke debug.epochs=0", "debug.epochs"),
+    ("+experiment=paper train.batch_size=0", "train.batch_size"),
+]
+
+
+@pytest.mark.parametrize("overrides,key", BAD)
+def test_bad_value_fails_as_one_line_naming_the_key(overrides, key):
+    with pytest.raises(COMPOSE_ERRORS) as info:
+        validate(_compose(overrides.split()))
+    line = error_line(info.value)
+    assert key in line and "\n" not in line, line
+    if isinstance(info.value, ConfigError):
+        assert info.value.key == key
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA")
+def test_cuda_without_cuda_is_a_config_error():
+    with pytest.raises(ConfigError, match="train.device"):
+        validate(_compose(["train.device=cuda"]))
+
+
+def test_renamed_keys_name_their_new_place():
+    for old, new in RENAMED.items():
+        with pytest.raises(COMPOSE_ERRORS) as info:
+            _compose([f"{old}=1"])
+        assert error_line(info.value) == f"{old}: renamed to {new}"
+        assert OmegaConf.select(_compose(), new, default="missing") != "missing", new
+
+
+def test_unquoted_sweep_in_a_dict_value_is_explained():
+    """An unquoted sweep inside {...} cannot be a config value: the line says to quote it."""
+    with pytest.raises(COMPOSE_ERRORS) as info:
+        _compose(["+sweep=topology", "~sweep.params", "+sweep.params={topology.dense: choice(128, 256)}"])
+    assert "must be quoted" in error_line(info.value)
+
+
+# --- the command line ------------------------------------------------------------------------
+
+
+def _one_error_line(res) -> str:
+    lines = [line for line in res.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and "Traceback" not in res.stderr, res.stderr
+    return lines[0]
 
 
 def test_help_lists_the_groups(tmp_path):
@@ -65,14 +235,35 @@ def test_help_lists_the_groups(tmp_path):
 
 def test_unknown_key_fails_clearly(tmp_path):
     res = run_cli(["train.epochz=3"], cwd=tmp_path)
-    assert res.returncode != 0
-    assert "train.epochz" in res.stderr and "Traceback" not in res.stderr
+    assert res.returncode == 2
+    assert "train.epochz" in _one_error_line(res)
 
 
 def test_unknown_option_fails_clearly(tmp_path):
     res = run_cli(["arm=sonar"], cwd=tmp_path)
-    assert res.returncode != 0
-    assert "arm/sonar" in res.stderr and "Traceback" not in res.stderr
+    assert res.returncode == 2
+    assert "arm/sonar" in _one_error_line(res)
+
+
+def test_wrong_type_fails_cfg_job(tmp_path):
+    res = run_cli(["train.epochs=three", "--cfg", "job"], cwd=tmp_path)
+    assert res.returncode == 2 and res.stdout == ""
+    assert "train.epochs" in _one_error_line(res)
+
+
+@pytest.mark.parametrize("overrides,key", [
+    (["train.epochs=0"], "train.epochs"),
+    (["encoding.dt_ms=0"], "encoding.dt_ms"),
+    (["+sweep=depth_encoding", "train.batch_size=0"], "train.batch_size"),
+    (["+experiment=paper", "data=synthetic", "neuron.threshold=0"], "neuron.threshold"),
+])
+def test_bad_value_stops_before_any_work(tmp_path, overrides, key):
+    """Exit 2 with one line; no dataset generated, no MLflow store, no study, no output folder."""
+    res = run_cli(overrides, cwd=tmp_path, env_extra={"SNNSTUDY_CACHE_DIR": str(tmp_path / "cache")})
+    assert res.returncode == 2
+    line = _one_error_line(res)
+    assert line.startswith(f"error: {key}=") and "must be" in line, line
+    assert sorted(p.name for p in tmp_path.iterdir()) == [], "left files behind"
 
 
 def test_cfg_job_works_from_any_directory(tmp_path):
@@ -81,11 +272,62 @@ def test_cfg_job_works_from_any_directory(tmp_path):
     assert "name: depth" in res.stdout and "epochs: 3" in res.stdout
 
 
+# --- passwords never reach the terminal --------------------------------------------------------
+
+SECRET = "s3cret"
+
+
+def test_hydras_error_line_is_redacted(tmp_path):
+    """Hydra echoes the overrides when a job fails; the storage URL's password must not show."""
+    url = f"postgresql+psycopg2://u:{SECRET}@127.0.0.1:1/db"
+    res = run_cli(["+sweep=depth_encoding", "+debug=smoke", f"sweep.storage={url}"], cwd=tmp_path,
+                  env_extra={"SNNSTUDY_CACHE_DIR": str(tmp_path / "cache")})
+    assert res.returncode != 0
+    assert "u:***@127.0.0.1" in res.stderr  # the line is there, masked
+    assert SECRET not in res.stdout + res.stderr
+    for f in tmp_path.rglob("*"):
+        assert not f.is_file() or SECRET.encode() not in f.read_bytes(), f
+
+
+@pytest.mark.parametrize("args", [
+    ["tracking.log_model=postgresql://u:s3cret@h/db"],  # a config error line that echoes the value
+    ["+sweep=depth_encoding", "sweep.storage=postgresql://u:s3cret@h/db", "--cfg", "job"],
+    ["tracking.uri=postgresql://u@h/db?password=s3cret", "--cfg", "job"],
+])
+def test_printed_config_and_errors_are_redacted(tmp_path, args):
+    res = run_cli(args, cwd=tmp_path)
+    assert SECRET not in res.stdout + res.stderr
+    assert "***" in res.stdout + res.stderr
+
+
+# --- the README's commands compose -------------------------------------------------------------
+
+
+def _readme_commands() -> list[list[str]]:
+    """Every ``python -m snnstudy ...`` in the README's code blocks, as its overrides (flags
+    such as ``--cfg job`` dropped; placeholders ``<...>`` and ``[...]`` given a value)."""
+    text = (REPO / "README.md").read_text()
+    commands = []
+    for block in re.findall(r"```bash\n(.*?)```", text, re.S):
+        for line in block.replace("\\\n", " ").splitlines():
+            words = shlex.split(re.sub(r"<[^>]*>", "latest", line).replace("[...]", "[push]"), comments=True)
+            if words[:3] == ["python", "-m", "snnstudy"]:
+                commands.append([w for w in words[3:] if not w.startswith("-") and w != "job"])
+    return commands
+
+
+def test_readme_has_the_sweep_params_example():
+    assert any("+sweep.params={topology.dense: \"choice(128, 256)\"}" in c for c in _readme_commands())
+
+
+@pytest.mark.parametrize("overrides", _readme_commands(), ids=" ".join)
+def test_every_readme_command_composes_and_validates(overrides):
+    _resolved(overrides)
+
+
 def test_every_subpackage_is_packaged():
     """pyproject lists packages explicitly: a new subpackage left out breaks non-editable installs."""
     import tomllib
-
-    from conftest import REPO
 
     listed = set(tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
     found = {".".join(p.parent.relative_to(REPO).parts) for p in (REPO / "snnstudy").rglob("__init__.py")}

@@ -19,6 +19,7 @@ import torch
 
 from snnstudy.model import SCNN, CubaParams, SpikeRate
 from snnstudy.model.blocks import Conv, Dense, Pool, to_time_major
+from snnstudy.model.neuron_models import neuron_params
 
 DEFAULT_ORACLE = Path(__file__).parent / "data" / "lava_cuba_paper.npz"
 GRAD_RTOL = 1e-5
@@ -53,16 +54,9 @@ def _need(case: str, key: str) -> np.ndarray:
 
 
 def _params() -> CubaParams:
+    """The oracle's neuron, through the one builder a ``neuron`` config goes through."""
     try:
-        n = META["neuron"]
-        return CubaParams(
-            threshold=float(n["threshold"]),
-            current_decay=float(n["current_decay"]),
-            voltage_decay=float(n["voltage_decay"]),
-            tau_grad=float(n["tau_grad"]),
-            scale_grad=float(n["scale_grad"]),
-            mode="exact",
-        )
+        return neuron_params({"name": "cuba", **META["neuron"], "mode": "exact"})
     except KeyError as exc:
         raise KeyError(f"{PATH}: README['neuron'] lacks {exc}") from exc
 

@@ -11,13 +11,14 @@ defaults:
   - override /topology: paper
 
 encoding:
-  transform: linear            # paper: t_s = (1 - d/d_max) / fps
-  polarity: frame_difference   # paper: ON where depth grows, OFF where it shrinks
-  window_ms: null              # paper: T_s = 1 / fps
-  d_max: frame                 # chosen: d_max per frame, as the paper's formula reads
-  ordering: paper
   dt_ms: 1                     # paper: SLAYER's 1 ms step
   sample_ms: 2000              # paper: 2000 ms sequences
+  depth:
+    transform: linear          # paper: t_s = (1 - d/d_max) / fps
+    polarity: frame_difference # paper: ON where depth grows, OFF where it shrinks
+    window_ms: null            # paper: T_s = 1 / fps
+    d_max: frame               # chosen: d_max per frame, as the paper's formula reads
+    ordering: paper
 
 neuron:
   threshold: 1.25              # paper

@@ -29,4 +29,4 @@ sweep:
     topology.conv2.channels: choice(8, 16, 32)
     topology.dense: choice(64, 128, 256, 512)
     encoding.dt_ms: choice(10, 20)
-    encoding.event_size: choice([128,128], [64,64])
+    encoding.event.size: choice([128,128], [64,64])

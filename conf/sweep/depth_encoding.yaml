@@ -25,8 +25,8 @@ sweep:
   n_workers: 1                 # worker processes on this machine
   params:
     encoding: choice(ttfs_linear, ttfs_log)
-    encoding.polarity: choice(none, frame_difference)
-    encoding.ordering: choice(paper, near_first)
-    encoding.d_max: choice(frame, fixed)
+    encoding.depth.polarity: choice(none, frame_difference)
+    encoding.depth.ordering: choice(paper, near_first)
+    encoding.depth.d_max: choice(frame, fixed)
     encoding.dt_ms: choice(5, 10, 20)
-    encoding.min_change_mm: int(interval(10, 80))
+    encoding.depth.min_change_mm: int(interval(10, 80))

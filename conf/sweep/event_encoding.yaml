@@ -24,6 +24,6 @@ sweep:
   n_workers: 1                 # worker processes on this machine
   params:
     encoding.dt_ms: choice(5, 10, 20)
-    encoding.event_size: choice([128,128], [64,64])
+    encoding.event.size: choice([128,128], [64,64])
     encoding.sample_ms: choice(750, 1000, 1500)
-    encoding.event_accumulate: choice(binary, count)
+    encoding.event.accumulate: choice(binary, count)

@@ -1,9 +1,13 @@
-optimizer: adam              # adam | adamw | sgd
+defaults:
+  - /_schema/train/train@_here_   # types and fixed choices (snnstudy/schema.py)
+  - _self_
+
+optimizer: adam              # adam | adamw | sgd (snnstudy.train.OPTIMIZERS)
 lr: 0.01                     # paper: 0.05
 weight_decay: 0.0
-schedule: cosine             # cosine (decay to 0 over the epochs) | none
+schedule: cosine             # cosine (decay to 0 over the epochs) | none (snnstudy.train.SCHEDULES)
 grad_clip: null              # max gradient norm; null = no clipping
-epochs: 10
+epochs: 10                   # >= 1
 batch_size: 8
 seed: 0
 device: auto                 # auto (CUDA when present) | cpu | cuda | cuda:N

@@ -12,13 +12,45 @@ quantizes them in ``effective_weight`` in training and eval (``clamp(round(32 w)
 from __future__ import annotations
 
 import math
+from typing import Protocol, runtime_checkable
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 from torch.autograd.function import once_differentiable
 
-from .neuron import MAX_DELAY, CubaLIF, CubaParams, quantize_8bit
+from .neuron import MAX_DELAY, quantize_8bit
+
+
+@runtime_checkable
+class Neuron(Protocol):
+    """What a block asks of its layer of neurons (a CubaLIF, or any registered model's layer).
+
+    ``mode``: ``float``, or ``exact`` (lava-dl's fixed point: the block then quantizes its
+    synapse weights as lava does). ``forward`` runs a whole sample, time last: ``delay=True``
+    shifts the spikes one step later, ``mask`` (shape ``z.shape[:-1]``) multiplies them, and
+    ``pool=(k, scale)`` returns ``scale`` times their k x k sums instead; ``pool`` is only
+    passed where ``fusable(z, k)`` said yes. ``consume=True``: z may be overwritten.
+    """
+
+    @property
+    def mode(self) -> str: ...
+
+    def __call__(self, z: torch.Tensor, delay: bool = False, mask: torch.Tensor | None = None,
+                 pool: tuple[int, float] | None = None, consume: bool = False) -> torch.Tensor: ...
+
+    def fusable(self, z: torch.Tensor, pool_kernel: int = 0) -> bool: ...
+
+
+class NeuronParams(Protocol):
+    """A neuron model's parameters, as the blocks get them (``CubaParams``, or what a registered
+    model's ``from_config`` returns, see snnstudy.model.neuron_models): each block makes its own
+    layer of neurons from them."""
+
+    @property
+    def mode(self) -> str: ...
+
+    def layer(self, num_channels: int | None = None, norm: bool = False) -> Neuron: ...
 
 
 def to_time_major(x: torch.Tensor, dtype: torch.dtype | None = None) -> torch.Tensor:
@@ -148,13 +180,14 @@ class _Shift(torch.autograd.Function):
 
 class SpikingBlock(nn.Module):
     """synapse -> neuron -> dropout -> 1-step delay -> optional axonal delay; subclasses define
-    ``synapse``. The neuron's numerics (float or lava-exact) follow ``params.mode``."""
+    ``synapse``. The neurons are whatever model ``params`` describe (``params.layer``); their
+    numerics (float or lava-exact) follow ``params.mode``."""
 
     def __init__(
-        self, params: CubaParams, channels: int, norm: bool, dropout: float, delay: bool = False
+        self, params: NeuronParams, channels: int, norm: bool, dropout: float, delay: bool = False
     ) -> None:
         super().__init__()
-        self.neuron = CubaLIF(params, num_channels=channels, norm=norm)
+        self.neuron = params.layer(channels, norm)
         self.dropout = SpikeDropout(dropout)
         if delay and channels is None:
             raise ValueError("an axonal delay needs a channel count")
@@ -162,7 +195,7 @@ class SpikingBlock(nn.Module):
 
     @property
     def exact(self) -> bool:
-        return self.neuron.params.exact
+        return self.neuron.mode == "exact"
 
     def synapse(self, x: torch.Tensor) -> torch.Tensor:  # pragma: no cover - abstract
         raise NotImplementedError
@@ -233,7 +266,7 @@ class Pool(SpikingBlock):
     """SUM pool (fixed weight ``weight_scale``), stride = kernel, neuron without norm."""
 
     def __init__(
-        self, kernel: int, params: CubaParams, weight_scale: float = 1.0, dropout: float = 0.0
+        self, kernel: int, params: NeuronParams, weight_scale: float = 1.0, dropout: float = 0.0
     ) -> None:
         super().__init__(params, channels=None, norm=False, dropout=dropout)
         self.kernel = int(kernel)
@@ -284,7 +317,7 @@ class Conv(_WeightedBlock):
         in_ch: int,
         out_ch: int,
         kernel: int,
-        params: CubaParams,
+        params: NeuronParams,
         padding: int | None = None,
         norm: bool = True,
         dropout: float = 0.1,
@@ -314,7 +347,7 @@ class Dense(_WeightedBlock):
         self,
         in_features: int,
         out_features: int,
-        params: CubaParams,
+        params: NeuronParams,
         norm: bool = True,
         dropout: float = 0.1,
         weight_scale: float = 1.0,

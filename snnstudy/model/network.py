@@ -8,15 +8,20 @@ from collections.abc import Mapping
 import torch
 from torch import nn
 
-from .blocks import Conv, Dense, Flatten, Pool, to_time_major
+from snnstudy.errors import ConfigError
+
+from .blocks import Conv, Dense, Flatten, NeuronParams, Pool, to_time_major
 from .neuron import CubaParams
+
+#: The feature extractor's layers in order; a pool of 1 is left out.
+FEATURE_LAYERS = ("input_pool", "conv1", "pool1", "conv2", "pool2")
 
 
 def _pool_size(topology: Mapping, key: str) -> int:
     value = topology[key] if key in topology else 1
     k = int(value)
     if k < 1 or k != value:
-        raise ValueError(f"topology[{key!r}] must be a positive integer, got {value!r}")
+        raise ConfigError(f"topology.{key}", value, "must be a positive integer")
     return k
 
 
@@ -28,10 +33,36 @@ def _conv_spec(topology: Mapping, key: str) -> tuple[int, int, int]:
         channels, kernel = int(spec["channels"]), int(spec["kernel"])
     except (KeyError, TypeError) as exc:
         raise ValueError(f"topology[{key!r}] needs 'channels' and 'kernel', got {spec!r}") from exc
-    padding = int(spec["padding"]) if "padding" in spec else kernel // 2
+    padding = spec.get("padding") if hasattr(spec, "get") else None
+    padding = kernel // 2 if padding is None else int(padding)  # null: same size
     if channels < 1 or kernel < 1 or padding < 0:
         raise ValueError(f"topology[{key!r}] has invalid values {spec!r}")
     return channels, kernel, padding
+
+
+def layer_sizes(in_hw: tuple[int, int], topology: Mapping) -> list[tuple[str, int, int]]:
+    """(layer, height, width) after each layer of the feature extractor for an ``in_hw`` input.
+
+    Pure arithmetic, so a config can be checked before any network (or data) exists; a layer
+    that leaves no map is a ConfigError naming its topology key."""
+    h, w = (int(v) for v in in_hw)
+    sizes = []
+    for key in FEATURE_LAYERS:
+        if key.startswith("conv"):
+            _, kernel, padding = _conv_spec(topology, key)
+            nh, nw = h + 2 * padding - kernel + 1, w + 2 * padding - kernel + 1
+            if nh <= 0 or nw <= 0:
+                raise ConfigError(f"topology.{key}.kernel", kernel,
+                                  f"leaves a zero-size map ({h}x{w} -> {nh}x{nw}); at most {min(h, w) + 2 * padding}")
+        else:
+            k = _pool_size(topology, key)
+            nh, nw = h // k, w // k
+            if nh == 0 or nw == 0:
+                raise ConfigError(f"topology.{key}", k, f"leaves a zero-size map ({h}x{w} -> {nh}x{nw}); "
+                                                        f"at most {min(h, w)}")
+        h, w = nh, nw
+        sizes.append((key, h, w))
+    return sizes
 
 
 def _check_time(a: torch.Tensor, b: torch.Tensor, what: str) -> None:
@@ -81,7 +112,7 @@ class SCNN(nn.Module):
         in_shape: tuple[int, int, int],
         n_classes: int,
         topology: Mapping,
-        params: CubaParams | None = None,
+        params: NeuronParams | None = None,
         dropout: float = 0.1,
         norm: bool = True,
     ) -> None:
@@ -94,34 +125,16 @@ class SCNN(nn.Module):
         layers: OrderedDict[str, nn.Module] = OrderedDict()
         scale = float(topology.get("weight_scale", 1.0))
 
-        def pool(key: str) -> None:
-            nonlocal h, w
-            k = _pool_size(topology, key)
-            if k == 1:
-                return
-            if h // k == 0 or w // k == 0:
-                raise ValueError(
-                    f"topology[{key!r}]={k} leaves a zero-size map: {h}x{w} -> {h // k}x{w // k} "
-                    f"(in_shape={self.in_shape})"
-                )
-            h, w = h // k, w // k
-            layers[key] = Pool(k, params)
-
-        def conv(key: str) -> None:
-            nonlocal c, h, w
-            channels, kernel, padding = _conv_spec(topology, key)
-            h, w = h + 2 * padding - kernel + 1, w + 2 * padding - kernel + 1
-            if h <= 0 or w <= 0:
-                raise ValueError(f"topology[{key!r}] leaves a zero-size map ({h}x{w})")
-            layers[key] = Conv(c, channels, kernel, params, padding=padding, norm=norm, dropout=dropout,
-                                weight_scale=scale)
-            c = channels
-
-        pool("input_pool")
-        conv("conv1")
-        pool("pool1")
-        conv("conv2")
-        pool("pool2")
+        sizes = layer_sizes((h, w), topology)
+        for key, _, _ in sizes:
+            if key.startswith("conv"):
+                channels, kernel, padding = _conv_spec(topology, key)
+                layers[key] = Conv(c, channels, kernel, params, padding=padding, norm=norm, dropout=dropout,
+                                   weight_scale=scale)
+                c = channels
+            elif _pool_size(topology, key) > 1:
+                layers[key] = Pool(_pool_size(topology, key), params)
+        _, h, w = sizes[-1]
         layers["flatten"] = Flatten()
         self.features = nn.Sequential(layers)
         self.feature_shape = (c, h, w)
@@ -163,7 +176,7 @@ class FusionSCNN(nn.Module):
         depth: SCNN,
         n_classes: int,
         hidden: int = 512,
-        params: CubaParams | None = None,
+        params: NeuronParams | None = None,
         dropout: float = 0.1,
         norm: bool = True,
         weight_scale: float = 1.0,

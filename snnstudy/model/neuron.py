@@ -70,6 +70,10 @@ class CubaParams:
     def exact(self) -> bool:
         return self.mode == "exact"
 
+    def layer(self, num_channels: int | None = None, norm: bool = False) -> CubaLIF:
+        """One block's neurons (the NeuronParams protocol of snnstudy.model.neuron_models)."""
+        return CubaLIF(self, num_channels=num_channels, norm=norm)
+
     # -- fixed-point constants (exact mode) ---------------------------------------------------
     @property
     def current_decay_int(self) -> int:
