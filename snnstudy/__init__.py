@@ -16,7 +16,7 @@ def _find_conf() -> Path:
 
 CONF_DIR = _find_conf()
 
-# The group schemas that conf/'s yaml files name in their defaults lists (/_schema/...): in
+# The group schemas that conf/'s yaml files name in their defaults lists (/TrainSchema@_here_, ...): in
 # Hydra's ConfigStore before anything composes, whichever way it does (CLI, compose API, tests).
 from snnstudy import schema as _schema  # noqa: E402
 

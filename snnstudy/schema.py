@@ -1,6 +1,6 @@
 """The config's types and allowed values: checked when Hydra composes, and by ``validate``.
 
-Each group option in conf/ starts its defaults list with its schema (``/_schema/<group>``), so a
+Each group option in conf/ starts its defaults list with its schema (``/TrainSchema@_here_``), so a
 wrong type (``train.epochs=three``), an unknown key or a value outside a fixed set of choices
 (``encoding.depth.transform=cubic``) fails while composing, ``--cfg job`` included. Values
 types cannot bound (``train.epochs=0``, an input pool larger than the input) are checked by
@@ -206,20 +206,11 @@ RENAMED = {
        for k in ("transform", "ordering", "d_max", "d_max_mm", "polarity", "min_change_mm", "window_ms")},
 }
 
-#: ConfigStore entries: (group under _schema/, name, node). A yaml option names its schema as
-#: ``/_schema/<group>/<name>@_here_`` in its defaults list.
-SCHEMAS = (
-    ("train", "train", TrainSchema),
-    ("encoding", "encoding", EncodingSchema),
-    ("encoding/event", "binned", EventBinnedSchema),
-    ("encoding/depth", "ttfs", DepthTTFSSchema),
-    ("neuron", "cuba", CubaSchema),
-    ("topology", "topology", TopologySchema),
-    ("arm", "arm", ArmSchema),
-    ("arm", "fusion", FusionArmSchema),
-    ("tracking", "tracking", TrackingSchema),
-    ("debug", "debug", DebugSchema),
-)
+#: The schemas, stored in Hydra's ConfigStore under their class names (at the root, so
+#: ``--help`` lists them with no group). A yaml option names its own in its defaults list,
+#: e.g. ``- /TrainSchema@_here_``.
+SCHEMAS = (TrainSchema, EncodingSchema, EventBinnedSchema, DepthTTFSSchema, CubaSchema, TopologySchema, ArmSchema,
+           FusionArmSchema, TrackingSchema, DebugSchema)
 
 
 def register() -> None:
@@ -227,8 +218,8 @@ def register() -> None:
     from hydra.core.config_store import ConfigStore
 
     cs = ConfigStore.instance()
-    for group, name, node in SCHEMAS:
-        cs.store(group=f"_schema/{group}", name=name, node=node)
+    for node in SCHEMAS:
+        cs.store(name=node.__name__, node=node)
 
 
 # --- range checks ----------------------------------------------------------------------------

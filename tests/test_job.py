@@ -6,11 +6,14 @@ import pytest
 import torch
 from conftest import TINY_DATA
 from hydra import compose, initialize_config_dir
+from hydra.errors import ConfigCompositionException
 from mlflow.tracking import MlflowClient
 
 from snnstudy import CONF_DIR
+from snnstudy.__main__ import error_line
+from snnstudy.errors import ConfigError
 from snnstudy.job import run
-from snnstudy.train import NonFiniteLossError, fit
+from snnstudy.train import OPTIMIZERS, NonFiniteLossError, fit
 
 
 @pytest.fixture(scope="module")
@@ -96,19 +99,38 @@ def test_fusion_latest_and_bad_sources(store, event_and_depth):
     scratch = _run(store, "fusion-scratch", "arm=fusion", "arm.init.source=scratch", "arm.init.depth=null")
     tags = MlflowClient(f"sqlite:///{store['root']}/mlflow.db").get_run(scratch["run_id"]).data.tags
     assert not any(k.startswith("snnstudy.init.") for k in tags)
-    with pytest.raises(ValueError, match="arm.init.source='both'"):
+    with pytest.raises(ConfigCompositionException) as info:  # the schema's choices, at compose time
         _run(store, "fusion-typo", "arm=fusion", "arm.init.source=both")
+    assert error_line(info.value).startswith("arm.init.source: Invalid value 'both'")
     with pytest.raises(ValueError, match="depth.*not 'event'|not 'depth'"):
         _run(store, "fusion-swap", "arm=fusion", f"arm.init.event={dp['run_id']}", f"arm.init.depth={ev['run_id']}")
 
 
-def test_a_failing_run_is_recorded_as_failed(store):
+def test_a_failing_run_is_recorded_as_failed(store, monkeypatch):
+    def rmsprop(params, cfg):  # a registered optimizer (the config is valid) that fails in training
+        raise ValueError("rmsprop: the optimizer failed")
+
+    monkeypatch.setitem(OPTIMIZERS._items, "rmsprop", rmsprop)
     with pytest.raises(ValueError):
         _run(store, "bad-lr", "arm=event", "train.optimizer=rmsprop")
     c = MlflowClient(f"sqlite:///{store['root']}/mlflow.db")
     exp = c.get_experiment_by_name("test")
     failed = c.search_runs([exp.experiment_id], "attributes.status = 'FAILED'")
     assert any("rmsprop" in r.data.tags.get("snnstudy.error", "") for r in failed)
+
+
+def test_a_bad_value_stops_before_any_run(store):
+    c = MlflowClient(f"sqlite:///{store['root']}/mlflow.db")
+
+    def n_runs():
+        return len(c.search_runs([e.experiment_id for e in c.search_experiments()]))
+
+    before = n_runs()
+    for bad in ("train.optimizer=rmsprop", "train.epochs=0", "encoding.dt_ms=0", "neuron.threshold=0"):
+        with pytest.raises(ConfigError, match=bad.split("=")[0]):
+            _run(store, "bad-value", "arm=event", bad)
+    assert n_runs() == before
+    assert not (store["root"] / "bad-value").exists()
 
 
 def test_nan_loss_stops_with_a_clear_error():

@@ -22,7 +22,8 @@ def _paper(*extra):
 def test_paper_config_states_the_papers_values():
     cfg = _paper()
     e, n, t = cfg.encoding, cfg.neuron, cfg.train
-    assert (e.transform, e.polarity, e.window_ms, e.dt_ms, e.sample_ms) == ("linear", "frame_difference", None, 1, 2000)
+    assert (e.depth.transform, e.depth.polarity, e.depth.window_ms) == ("linear", "frame_difference", None)
+    assert (e.dt_ms, e.sample_ms) == (1, 2000)
     assert (n.threshold, n.voltage_decay, n.current_decay, n.dropout, n.norm) == (1.25, 0.3, 1.0, 0.1, "mean_only")
     assert t.lr == 0.05 and dict(cfg.pipeline.epochs) == {"event": 100, "depth": 100, "fusion": 200}
     assert cfg.data.name == "per_arm" and cfg.data.event.sources[0].name == "dvs_gesture"

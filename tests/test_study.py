@@ -48,8 +48,8 @@ def test_grammar_maps_to_optuna_distributions():
 
 
 def test_nested_params_from_the_command_line():
-    assert set(st.parse_space({"encoding": {"polarity": "choice(none, frame_difference)"}})) == {
-        "encoding.polarity"}
+    assert set(st.parse_space({"encoding": {"depth": {"polarity": "choice(none, frame_difference)"}}})) == {
+        "encoding.depth.polarity"}
 
 
 def test_not_a_sweep_is_rejected():
@@ -59,8 +59,8 @@ def test_not_a_sweep_is_rejected():
 
 def test_unknown_key_or_option_fails_before_any_trial():
     base = ["+sweep=depth_encoding"]
-    with pytest.raises(ValueError, match="encoding.polarty"):
-        st.validate_space(st.parse_space({"encoding.polarty": "choice(none, frame_difference)"}), base)
+    with pytest.raises(ValueError, match="encoding.depth.polarty"):
+        st.validate_space(st.parse_space({"encoding.depth.polarty": "choice(none, frame_difference)"}), base)
     with pytest.raises(ValueError, match="ttfs_cubic"):
         st.validate_space(st.parse_space({"encoding": "choice(ttfs_linear, ttfs_cubic)"}), base)
     with pytest.raises(ValueError, match="neuron.treshold"):
@@ -157,10 +157,10 @@ def test_a_failing_trial_is_recorded_and_the_study_goes_on(tmp_path):
     failed = [t for t in trials if t.state == TrialState.FAIL]
     assert failed and all("rmsprop" in t.user_attrs["error"] for t in failed)
     assert any(t.state == TrialState.COMPLETE for t in trials) and len(trials) == 3
-    c = MlflowClient(f"sqlite:///{tmp_path}/mlflow.db")
-    runs = c.search_runs([c.get_experiment_by_name("study-event_encoding").experiment_id],
-                         "tags.`snnstudy.state` = 'failed'")
-    assert runs and "rmsprop" in runs[0].data.tags["snnstudy.error"]
+    # an unknown optimizer is a bad value: the trial stops before its MLflow run exists (a
+    # failure inside a run is recorded there: tests/test_job.py::test_a_failing_run_is_recorded_as_failed)
+    assert all("train.optimizer='rmsprop'" in t.user_attrs["error"] and st.RUN_ID_ATTR not in t.user_attrs
+               for t in failed)
 
 
 def test_killed_worker_loses_nothing(tmp_path):

@@ -1,7 +1,7 @@
 # Two feature extractors (event, depth) of the same topology, concatenated before the
 # final two dense layers.
 defaults:
-  - /_schema/arm/fusion@_here_   # types and fixed choices (snnstudy/schema.py)
+  - /FusionArmSchema@_here_   # types and fixed choices (snnstudy/schema.py)
   - _self_
 
 name: fusion

@@ -1,7 +1,7 @@
 # @package _global_
 # A run of under 3 minutes on 2 CPU cores: tiny dataset, short samples, 2 epochs.
 defaults:
-  - /_schema/debug/debug@debug   # types of the debug.* keys (snnstudy/schema.py)
+  - /DebugSchema@debug   # types of the debug.* keys (snnstudy/schema.py)
   - _self_
 
 data:

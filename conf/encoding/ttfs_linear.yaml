@@ -2,7 +2,7 @@
 # each picked from its subgroup (encoding/event=..., encoding/depth=...) and by name from
 # snnstudy.encoding.ENCODERS (encoding.event.name, encoding.depth.name).
 defaults:
-  - /_schema/encoding/encoding@_here_
+  - /EncodingSchema@_here_
   - event: binned              # events -> (2 [OFF, ON], H, W, T), spikes used directly
   - depth: ttfs_linear         # depth -> time-to-first-spike, the paper's t_s = (1 - d/d_max) / fps
   - _self_

@@ -1,6 +1,6 @@
 # CUBA LIF neuron (SLAYER semantics), the paper's values.
 defaults:
-  - /_schema/neuron/cuba@_here_   # types and fixed choices (snnstudy/schema.py)
+  - /CubaSchema@_here_   # types and fixed choices (snnstudy/schema.py)
   - _self_
 
 name: cuba                   # snnstudy.model.neuron_models.NEURONS

@@ -1,7 +1,7 @@
 # The paper's SCNN: input pool, conv, pool, conv, pool, dense, dense (n_classes).
 # Sized from the input resolution; a pool of 1 means no pooling layer.
 defaults:
-  - /_schema/topology/topology@_here_   # types and fixed choices (snnstudy/schema.py)
+  - /TopologySchema@_here_   # types and fixed choices (snnstudy/schema.py)
   - _self_
 
 input_pool: 4                # not stated in the paper; 4 maps DVS 128x128 to 32x32

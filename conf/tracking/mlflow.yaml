@@ -1,6 +1,6 @@
 # MLflow records. The URI is absolute so runs land beside where the command was started.
 defaults:
-  - /_schema/tracking/tracking@_here_   # types and fixed choices (snnstudy/schema.py)
+  - /TrackingSchema@_here_   # types and fixed choices (snnstudy/schema.py)
   - _self_
 
 uri: sqlite:///${hydra:runtime.cwd}/mlflow.db

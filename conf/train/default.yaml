@@ -1,5 +1,5 @@
 defaults:
-  - /_schema/train/train@_here_   # types and fixed choices (snnstudy/schema.py)
+  - /TrainSchema@_here_   # types and fixed choices (snnstudy/schema.py)
   - _self_
 
 optimizer: adam              # adam | adamw | sgd (snnstudy.train.OPTIMIZERS)

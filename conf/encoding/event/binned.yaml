@@ -1,6 +1,6 @@
 # Events binned onto the simulation grid: (2 [OFF, ON], H, W, T).
 defaults:
-  - /_schema/encoding/event/binned@_here_
+  - /EventBinnedSchema@_here_
   - _self_
 
 name: binned                 # snnstudy.encoding.ENCODERS["event"]
