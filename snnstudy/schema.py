@@ -28,6 +28,10 @@ from omegaconf import MISSING
 
 from snnstudy.errors import ConfigError
 
+#: A number as written: ``10`` stays an int and ``0.5`` a float (a float type would turn the
+#: yaml's ``dt_ms: 10`` into 10.0, and records, fingerprints and sweep points would differ).
+Number = int | float
+
 # --- fixed choices (StrEnum: the values compare and print as plain strings) -------------------
 
 
@@ -82,17 +86,17 @@ class NeuronMode(StrEnum):
 
 @dataclass
 class LossSchema:
-    true_rate: float = MISSING
-    false_rate: float = MISSING
+    true_rate: Number = MISSING
+    false_rate: Number = MISSING
 
 
 @dataclass
 class TrainSchema:
     optimizer: str = MISSING  # a name in snnstudy.train.OPTIMIZERS
-    lr: float = MISSING
-    weight_decay: float = MISSING
+    lr: Number = MISSING
+    weight_decay: Number = MISSING
     schedule: str = MISSING  # a name in snnstudy.train.SCHEDULES
-    grad_clip: float | None = MISSING
+    grad_clip: Number | None = MISSING
     epochs: int = MISSING
     batch_size: int = MISSING
     seed: int = MISSING
@@ -116,10 +120,10 @@ class DepthTTFSSchema:
     transform: Transform = MISSING
     ordering: Ordering = MISSING
     d_max: DMax = MISSING
-    d_max_mm: float = MISSING
+    d_max_mm: Number = MISSING
     polarity: Polarity = MISSING
-    min_change_mm: float = MISSING
-    window_ms: float | None = MISSING
+    min_change_mm: Number = MISSING
+    window_ms: Number | None = MISSING
 
 
 @dataclass
@@ -127,8 +131,8 @@ class EncodingSchema:
     """The time base both modalities share; ``event`` and ``depth`` come from the
     ``encoding/event`` and ``encoding/depth`` subgroups, each typed by its own encoder's schema."""
 
-    dt_ms: float = MISSING
-    sample_ms: float = MISSING
+    dt_ms: Number = MISSING
+    sample_ms: Number = MISSING
     event: Any = MISSING
     depth: Any = MISSING
 
@@ -136,12 +140,12 @@ class EncodingSchema:
 @dataclass
 class CubaSchema:
     name: str = MISSING  # a name in snnstudy.model.neuron_models.NEURONS
-    threshold: float = MISSING
-    current_decay: float = MISSING
-    voltage_decay: float = MISSING
-    tau_grad: float = MISSING
-    scale_grad: float = MISSING
-    dropout: float = MISSING
+    threshold: Number = MISSING
+    current_decay: Number = MISSING
+    voltage_decay: Number = MISSING
+    tau_grad: Number = MISSING
+    scale_grad: Number = MISSING
+    dropout: Number = MISSING
     mode: NeuronMode = MISSING
     norm: Norm = MISSING
 
@@ -161,7 +165,7 @@ class TopologySchema:
     conv2: ConvSchema = field(default_factory=ConvSchema)
     pool2: int = MISSING
     dense: int = MISSING
-    weight_scale: float = MISSING
+    weight_scale: Number = MISSING
 
 
 @dataclass

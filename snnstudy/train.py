@@ -13,6 +13,14 @@ from torch.utils.data import DataLoader
 
 from snnstudy.errors import ConfigError
 from snnstudy.model import SpikeRate, predict
+from snnstudy.records import (
+    TEST_ACCURACY,
+    TEST_LOSS,
+    TRAIN_ACCURACY,
+    TRAIN_LOSS,
+    VAL_ACCURACY,
+    VAL_LOSS,
+)
 from snnstudy.registry import Registry
 
 
@@ -113,12 +121,15 @@ def fit(
     device: torch.device,
     on_epoch: Callable[[int, dict], None] | None = None,
     progress: bool = True,
+    val_loader: DataLoader | None = None,
 ) -> list[dict]:
     """Train for cfg.epochs; after each epoch call ``on_epoch(epoch, metrics)``.
 
+    Every epoch is scored on the validation split (``val/*``, what studies select and prune on)
+    and on the test split (``test/*``, kept for the record and its curve, never for choices).
     ``on_epoch`` may raise to stop early (a pruner does); the history so far is kept by the caller.
     """
-    from tqdm.auto import tqdm
+    from snnstudy.progress import bar as progress_bar
 
     loss_fn = make_loss(cfg)
     opt = make_optimizer([p for p in model.parameters() if p.requires_grad], cfg)
@@ -126,12 +137,12 @@ def fit(
     epochs = int(cfg["epochs"])
     sched = make_schedule(opt, cfg.get("schedule", "none"), epochs)
     clip = cfg.get("grad_clip")
-    bar = tqdm(range(1, epochs + 1), desc="epochs", unit="epoch", disable=not progress)
+    bar = progress_bar(range(1, epochs + 1), desc="epochs", unit="epoch", disable=not progress)
     for epoch in bar:
         model.train()
         total, correct, n = 0.0, 0, 0
-        inner = tqdm(train_loader, desc=f"epoch {epoch}/{epochs}", unit="batch", leave=False,
-                     disable=not progress)
+        inner = progress_bar(train_loader, desc=f"epoch {epoch}/{epochs}", unit="batch", leave=False,
+                             disable=not progress)
         for b, batch in enumerate(inner):
             inputs, label = _to(batch, device)
             out = model(*inputs)
@@ -153,28 +164,33 @@ def fit(
             inner.set_postfix(loss=f"{total / n:.4f}")
         if sched is not None:
             sched.step()
+        metrics = {TRAIN_LOSS: total / max(n, 1), TRAIN_ACCURACY: correct / max(n, 1)}
+        if val_loader is not None:
+            val = evaluate(model, val_loader, loss_fn, device)
+            metrics.update({VAL_LOSS: val["loss"], VAL_ACCURACY: val["accuracy"]})
         test = evaluate(model, test_loader, loss_fn, device)
-        metrics = {
-            "train/loss": total / max(n, 1),
-            "train/accuracy": correct / max(n, 1),
-            "test/loss": test["loss"],
-            "test/accuracy": test["accuracy"],
-        }
+        metrics.update({TEST_LOSS: test["loss"], TEST_ACCURACY: test["accuracy"]})
         history.append({"epoch": epoch, **metrics})
-        bar.set_postfix(loss=f"{metrics['train/loss']:.4f}", test_acc=f"{metrics['test/accuracy']:.3f}")
+        shown = VAL_ACCURACY if val_loader is not None else TEST_ACCURACY
+        bar.set_postfix(loss=f"{metrics[TRAIN_LOSS]:.4f}", **{shown.replace("/accuracy", "_acc"): f"{metrics[shown]:.3f}"})
         if on_epoch is not None:
             on_epoch(epoch, metrics)
     return history
 
 
 @torch.inference_mode()
-def measure_latency(model, dataset, n_samples: int, device: torch.device) -> np.ndarray:
-    """Wall time (ms) to run the network on single test samples, batch 1, after one warm-up."""
-    model.eval()
+def measure_latency(model, dataset, n_samples: int, device: torch.device, warmup: int = 2) -> np.ndarray:
+    """Wall time (ms) to run ``model`` on each of the first ``n_samples`` test samples at batch 1,
+    after ``warmup`` untimed runs (first-call allocations, caches, lazy kernel loads).
+
+    ``model`` is a torch module or any callable on the batched inputs (the event engine).
+    """
+    if hasattr(model, "eval"):
+        model.eval()
     n = min(n_samples, len(dataset))
     times = []
-    for i in range(-1, n):
-        *inputs, _ = dataset[max(i, 0)]
+    for i in [0] * warmup + list(range(n)):
+        *inputs, _ = dataset[i]
         inputs = [torch.as_tensor(x)[None].to(device) for x in inputs]
         if device.type == "cuda":
             torch.cuda.synchronize(device)
@@ -182,6 +198,5 @@ def measure_latency(model, dataset, n_samples: int, device: torch.device) -> np.
         model(*inputs)
         if device.type == "cuda":
             torch.cuda.synchronize(device)
-        if i >= 0:
-            times.append((time.perf_counter() - t0) * 1000.0)
-    return np.asarray(times)
+        times.append((time.perf_counter() - t0) * 1000.0)
+    return np.asarray(times[warmup:])

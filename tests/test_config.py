@@ -305,14 +305,16 @@ def test_printed_config_and_errors_are_redacted(tmp_path, args):
 
 def _readme_commands() -> list[list[str]]:
     """Every ``python -m snnstudy ...`` in the README's code blocks, as its overrides (flags
-    such as ``--cfg job`` dropped; placeholders ``<...>`` and ``[...]`` given a value)."""
+    such as ``--cfg job`` dropped; placeholders ``<...>`` and ``[...]`` given a value), but for
+    those that train a config a report writes."""
     text = (REPO / "README.md").read_text()
     commands = []
     for block in re.findall(r"```bash\n(.*?)```", text, re.S):
         for line in block.replace("\\\n", " ").splitlines():
             words = shlex.split(re.sub(r"<[^>]*>", "latest", line).replace("[...]", "[push]"), comments=True)
-            if words[:3] == ["python", "-m", "snnstudy"]:
-                commands.append([w for w in words[3:] if not w.startswith("-") and w != "job"])
+            if words[:3] != ["python", "-m", "snnstudy"] or {"--config-dir", "--config-name"} & set(words):
+                continue  # another module, or a config a report writes (sweeps/NAME/best_config.yaml)
+            commands.append([w for w in words[3:] if not w.startswith("-") and w != "job"])
     return commands
 
 
