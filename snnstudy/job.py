@@ -78,6 +78,7 @@ def _latency(model, dataset, cfg: DictConfig, device: torch.device) -> tuple[dic
     event-driven exact engine a deployment runs (``EventSCNN``, CPU); with the thread count and
     load average they ran under. Returns (metrics, tags, {artifact name: times in ms})."""
     from snnstudy.model import SCNN, EventSCNN, as_exact
+    from snnstudy.model.neuron_models import cuba_only
 
     n = int(cfg.train.latency_samples)
     tags = {records.LATENCY_THREADS_TAG: str(torch.get_num_threads()),
@@ -87,7 +88,7 @@ def _latency(model, dataset, cfg: DictConfig, device: torch.device) -> tuple[dic
     metrics = {records.LATENCY_SAMPLE_MS: median, records.LATENCY_P95_MS: float(np.percentile(dense, 95)),
                records.LATENCY_REALTIME: float(cfg.encoding.sample_ms) / median}
     times = {records.LATENCY_ARTIFACT: dense}
-    if isinstance(model, SCNN):
+    if isinstance(model, SCNN) and cuba_only(model):
         engine = EventSCNN(as_exact(model).cpu().eval())
         event = measure_latency(engine, dataset, n, torch.device("cpu"))
         metrics[records.LATENCY_EVENT_MS] = float(np.median(event))

@@ -181,3 +181,21 @@ def test_schedules_and_loss_come_from_config():
         make_optimizer([], {"optimizer": "rmsprop", "lr": 1.0})
     loss = make_loss(_compose("train.loss.true_rate=0.5", "train.loss.false_rate=0.1").train)
     assert (loss.true_rate, loss.false_rate) == (0.5, 0.1)
+
+
+def test_a_job_runs_with_the_second_neuron_model(tmp_path):
+    """The whole job (data, training, records, model logging) with neuron=toy_if; the Lava and
+    NIR exports, which are CUBA's, are left out for it."""
+    from conftest import TINY_DATA
+    from mlflow.tracking import MlflowClient
+
+    from snnstudy.job import run
+
+    cfg = _compose(*TINY_DATA, "neuron=toy_if", f"tracking.uri=sqlite:///{tmp_path}/mlflow.db",
+                   f"tracking.artifact_root={tmp_path}/mlruns", "tracking.experiment=toy",
+                   f"cache_dir={tmp_path.parent}/toy-cache")
+    result = run(cfg, output_dir=tmp_path / "out", progress=False)
+    assert 0.0 <= result["test/accuracy"] <= 1.0
+    run_ = MlflowClient(f"sqlite:///{tmp_path}/mlflow.db").get_run(result["run_id"])
+    assert run_.info.status == "FINISHED" and run_.data.params["neuron.name"] == "toy_if"
+    assert not (tmp_path / "out" / "model.net").exists()

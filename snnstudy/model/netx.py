@@ -38,13 +38,14 @@ from torch import nn
 
 from .blocks import Conv, Dense, Flatten, Pool, quantize_8bit, to_time_major
 from .neuron import MAX_DELAY, STATE_SCALE, WEIGHT_SCALE, CubaParams
+from .neuron_models import cuba_only
 
 NEURON_TYPE = "CUBA"
 
 
 def exportable(model: nn.Module) -> bool:
-    """True for single-stream networks (an ``SCNN`` or a loaded ``NetxNetwork``)."""
-    return all(hasattr(model, a) for a in ("features", "head", "in_shape"))
+    """True for single-stream networks of CUBA neurons (an ``SCNN`` or a loaded ``NetxNetwork``)."""
+    return all(hasattr(model, a) for a in ("features", "head", "in_shape")) and cuba_only(model)
 
 
 def _blocks(model: nn.Module) -> list[nn.Module]:

@@ -38,7 +38,7 @@ from snnstudy.registry import Registry
 from snnstudy.schema import check_range
 
 from .blocks import Neuron, NeuronParams, delay_shift
-from .neuron import MODES, WEIGHT_SCALE, CubaParams
+from .neuron import MODES, WEIGHT_SCALE, CubaLIF, CubaParams
 
 
 class NeuronModel(Protocol):
@@ -54,6 +54,12 @@ def neuron_params(cfg: Mapping) -> NeuronParams:
     """The params of the model ``neuron.name`` names (``cuba`` when unnamed), from the config:
     the one place a ``neuron`` config becomes params."""
     return NEURONS.get(str(cfg.get("name") or "cuba")).from_config(cfg)
+
+
+def cuba_only(net: nn.Module) -> bool:
+    """Whether every neuron of ``net`` is CUBA LIF: what the exact engines and exporters (the
+    event-driven engine, Lava netx, NIR) can run or write; other models train and infer densely."""
+    return all(isinstance(m.neuron, CubaLIF) for m in net.modules() if isinstance(getattr(m, "neuron", None), nn.Module))
 
 
 @NEURONS.register("cuba")
