@@ -47,11 +47,16 @@ def _resolved(overrides=()) -> dict:
     from hydra.core.hydra_config import HydraConfig
 
     cfg = _compose(overrides)
-    HydraConfig.instance().set_config(cfg)  # so ${hydra:...} resolves
-    with open_dict(cfg):
-        del cfg["hydra"]
-    validate(cfg)
-    return OmegaConf.to_container(cfg, resolve=True, throw_on_missing=True)
+    hydra_config = HydraConfig.instance()
+    before = hydra_config.cfg
+    hydra_config.set_config(cfg)  # so ${hydra:...} resolves; put back after, other tests read it
+    try:
+        with open_dict(cfg):
+            del cfg["hydra"]
+        validate(cfg)
+        return OmegaConf.to_container(cfg, resolve=True, throw_on_missing=True)
+    finally:
+        hydra_config.cfg = before
 
 
 def test_groups_present():
