@@ -14,7 +14,8 @@ from torch.utils.data import DataLoader
 
 from snnstudy import arms, plots, records, tracking
 from snnstudy.data import arm_data, load_dataset
-from snnstudy.train import evaluate, fit, measure_latency, pick_device, seed_everything
+from snnstudy.schema import validate
+from snnstudy.train import evaluate, fit, make_loss, measure_latency, pick_device, seed_everything
 
 log = logging.getLogger(__name__)
 
@@ -53,6 +54,7 @@ def _latency(model, dataset, cfg: DictConfig, device: torch.device) -> tuple[dic
     event-driven exact engine a deployment runs (``EventSCNN``, CPU); with the thread count and
     load average they ran under. Returns (metrics, tags, {artifact name: times in ms})."""
     from snnstudy.model import SCNN, EventSCNN, as_exact
+    from snnstudy.model.neuron_models import cuba_only
 
     n = int(cfg.train.latency_samples)
     tags = {records.LATENCY_THREADS_TAG: str(torch.get_num_threads()),
@@ -62,7 +64,7 @@ def _latency(model, dataset, cfg: DictConfig, device: torch.device) -> tuple[dic
     metrics = {records.LATENCY_SAMPLE_MS: median, records.LATENCY_P95_MS: float(np.percentile(dense, 95)),
                records.LATENCY_REALTIME: float(cfg.encoding.sample_ms) / median}
     times = {records.LATENCY_ARTIFACT: dense}
-    if isinstance(model, SCNN):
+    if isinstance(model, SCNN) and cuba_only(model):
         engine = EventSCNN(as_exact(model).cpu().eval())
         event = measure_latency(engine, dataset, n, torch.device("cpu"))
         metrics[records.LATENCY_EVENT_MS] = float(np.median(event))
@@ -98,6 +100,7 @@ def run(cfg: DictConfig, output_dir: str | Path | None = None, progress: bool = 
     ``on_start(run_id)`` learns the MLflow run id as soon as it exists. A run of its own (no
     ``parent_run_id``: not a study trial or a pipeline step) ends by printing its summary.
     """
+    validate(cfg)  # every value, before any data is loaded or record made
     out = Path(output_dir) if output_dir else _output_dir(cfg)
     out.mkdir(parents=True, exist_ok=True)
     arm = cfg.arm.name
@@ -187,10 +190,7 @@ def run(cfg: DictConfig, output_dir: str | Path | None = None, progress: bool = 
                 else:
                     log.warning("no model.nir: %s", why)
 
-        from snnstudy.model import SpikeRate
-
-        loss_fn = SpikeRate(float(cfg.train.loss.true_rate), float(cfg.train.loss.false_rate))
-        final = evaluate(model, test_loader, loss_fn, device)
+        final = evaluate(model, test_loader, make_loss(cfg.train), device)
         cm = plots.confusion_matrix(final["y_true"], final["y_pred"], n_classes)
         rec.log_figure(plots.confusion_figure(cm, split.classes, f"{arm} arm, test"), "confusion_matrix.png")
         rec.log_figure(plots.accuracy_figure(history, n_classes, f"{arm} arm"), "accuracy.png")

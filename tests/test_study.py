@@ -51,8 +51,8 @@ def test_grammar_maps_to_optuna_distributions():
 
 
 def test_nested_params_from_the_command_line():
-    assert set(st.parse_space({"encoding": {"polarity": "choice(none, frame_difference)"}})) == {
-        "encoding.polarity"}
+    assert set(st.parse_space({"encoding": {"depth": {"polarity": "choice(none, frame_difference)"}}})) == {
+        "encoding.depth.polarity"}
 
 
 def test_not_a_sweep_is_rejected():
@@ -62,8 +62,8 @@ def test_not_a_sweep_is_rejected():
 
 def test_unknown_key_or_option_fails_before_any_trial():
     base = ["+sweep=depth_encoding"]
-    with pytest.raises(ValueError, match="encoding.polarty"):
-        st.validate_space(st.parse_space({"encoding.polarty": "choice(none, frame_difference)"}), base)
+    with pytest.raises(ValueError, match="encoding.depth.polarty"):
+        st.validate_space(st.parse_space({"encoding.depth.polarty": "choice(none, frame_difference)"}), base)
     with pytest.raises(ValueError, match="ttfs_cubic"):
         st.validate_space(st.parse_space({"encoding": "choice(ttfs_linear, ttfs_cubic)"}), base)
     with pytest.raises(ValueError, match="neuron.treshold"):
@@ -160,10 +160,10 @@ def test_a_failing_trial_is_recorded_and_the_study_goes_on(tmp_path):
     failed = [t for t in trials if t.state == TrialState.FAIL]
     assert failed and all("rmsprop" in t.user_attrs["error"] for t in failed)
     assert any(t.state == TrialState.COMPLETE for t in trials) and len(trials) == 3
-    c = MlflowClient(f"sqlite:///{tmp_path}/mlflow.db")
-    runs = c.search_runs([c.get_experiment_by_name("study-event_encoding").experiment_id],
-                         "tags.`snnstudy.state` = 'failed'")
-    assert runs and "rmsprop" in runs[0].data.tags["snnstudy.error"]
+    # an unknown optimizer is a bad value: the trial stops before its MLflow run exists (a
+    # failure inside a run is recorded there: tests/test_job.py::test_a_failing_run_is_recorded_as_failed)
+    assert all("train.optimizer='rmsprop'" in t.user_attrs["error"] and st.RUN_ID_ATTR not in t.user_attrs
+               for t in failed)
 
 
 def test_killed_worker_loses_nothing(tmp_path):
@@ -250,10 +250,10 @@ def test_a_test_objective_is_refused_with_the_reason():
 
 
 def test_baseline_point_is_the_default_config_and_none_outside_the_space():
-    space = st.parse_space({"encoding.dt_ms": "choice(5, 10, 20)", "encoding.min_change_mm": "int(interval(10, 80))",
+    space = st.parse_space({"encoding.dt_ms": "choice(5, 10, 20)", "encoding.depth.min_change_mm": "int(interval(10, 80))",
                             "encoding": "choice(ttfs_linear, ttfs_log)", "neuron.threshold": "interval(0.5, 2.0)"})
     point, _ = st.baseline_point(space, ["arm=depth"])
-    assert point == {"encoding.dt_ms": 10, "encoding.min_change_mm": 30, "encoding": "ttfs_linear",
+    assert point == {"encoding.dt_ms": 10, "encoding.depth.min_change_mm": 30, "encoding": "ttfs_linear",
                      "neuron.threshold": 1.25}
     point, why = st.baseline_point(st.parse_space({"encoding.dt_ms": "choice(5, 20)"}), [])
     assert point is None and "encoding.dt_ms=10" in why
@@ -299,11 +299,11 @@ def test_baseline_confirmation_best_config_and_a_changed_space_is_refused(tmp_pa
     from omegaconf import OmegaConf
 
     res = _run(_study_cmd(tmp_path, "sweep.n_trials=2", "sweep.confirm_seeds=2", "sweep.register_model=best-event",
-                          space="{encoding.dt_ms: 'choice(10, 20)', encoding.event_accumulate: 'choice(binary, count)'}"),
+                          space="{encoding.dt_ms: 'choice(10, 20)', encoding.event.accumulate: 'choice(binary, count)'}"),
                tmp_path)
     trials = _trials(tmp_path)
     assert trials[0].user_attrs[BASELINE_ATTR] is True
-    assert trials[0].params == {"encoding.dt_ms": 10, "encoding.event_accumulate": "binary"}
+    assert trials[0].params == {"encoding.dt_ms": 10, "encoding.event.accumulate": "binary"}
     assert "selected on validation; test reported once" in res.stdout and "(baseline)" in res.stdout
     study = optuna.load_study(study_name="event_encoding", storage=f"sqlite:///{tmp_path}/optuna.db")
     c = MlflowClient(f"sqlite:///{tmp_path}/mlflow.db")

@@ -28,8 +28,8 @@ sweep:
   register_model: null         # a name: register the confirmed best's MLflow model under it
   params:
     encoding: choice(ttfs_linear, ttfs_log)
-    encoding.polarity: choice(none, frame_difference)
-    encoding.ordering: choice(paper, near_first)
-    encoding.d_max: choice(frame, fixed)
+    encoding.depth.polarity: choice(none, frame_difference)
+    encoding.depth.ordering: choice(paper, near_first)
+    encoding.depth.d_max: choice(frame, fixed)
     encoding.dt_ms: choice(5, 10, 20)
-    encoding.min_change_mm: int(interval(10, 80))
+    encoding.depth.min_change_mm: int(interval(10, 80))

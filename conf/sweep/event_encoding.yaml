@@ -27,6 +27,6 @@ sweep:
   register_model: null         # a name: register the confirmed best's MLflow model under it
   params:
     encoding.dt_ms: choice(5, 10, 20)
-    encoding.event_size: choice([128,128], [64,64])
+    encoding.event.size: choice([128,128], [64,64])
     encoding.sample_ms: choice(750, 1000, 1500)
-    encoding.event_accumulate: choice(binary, count)
+    encoding.event.accumulate: choice(binary, count)
