@@ -663,8 +663,9 @@ def optimize(cfg) -> optuna.Study:
     if best and best["metrics"]:
         figures.append(f"confirmed best trial {best['trial']}: val accuracy {confirm_text(best['metrics'], 'val')}, "
                        f"test accuracy {confirm_text(best['metrics'], 'test')} over seeds {best['seeds']}")
+    exp = tracking.experiment_id(c, tracking_cfg["experiment"], tracking_cfg.get("artifact_root"))
     print("\n".join(tracking.summary_lines(f"study {name} done (selected on validation; test reported once)",
-                                           figures, out, parent, tracking_cfg["uri"], tracking_cfg["experiment"])))
+                                           figures, out, parent, tracking_cfg["uri"], exp)))
     return study
 
 

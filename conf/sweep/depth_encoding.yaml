@@ -5,7 +5,7 @@ defaults:
   - override /arm: depth
 
 train:
-  epochs: 6
+  epochs: 9                    # = sweep.max_epochs; hyperband rungs at 1, 3 and 9 epochs
 tracking:
   experiment: study-depth_encoding
 
@@ -14,8 +14,8 @@ sweep:
   objectives:                  # selected on validation; a test/* objective is refused
     - {metric: val/accuracy, direction: maximize}
   study_name: ${.name}         # the Optuna study (and MLflow parent run) name
-  n_trials: 12                 # total over every run of this command (resume continues)
-  timeout_s: 2700              # no new trial starts after this many seconds
+  n_trials: 24                 # total over every run of this command (resume continues)
+  timeout_s: 1380              # no new trial starts after this many seconds (then: confirmation)
   sampler: tpe                 # tpe | random | grid | cmaes | nsga2
   pruner: hyperband            # hyperband (successive halving over epochs) | median | none
   min_epochs: 1                # the smallest budget a trial gets before the pruner may stop it
@@ -24,7 +24,7 @@ sweep:
   confirm_seeds: 2             # re-train the best with this many new seeds (val and test mean ± std)
   seed: 0
   storage: sqlite:///${hydra:runtime.cwd}/optuna.db
-  n_workers: 1                 # worker processes on this machine
+  n_workers: 2                 # worker processes on this machine (1 torch thread each on 2 cores)
   register_model: null         # a name: register the confirmed best's MLflow model under it
   params:
     encoding: choice(ttfs_linear, ttfs_log)
