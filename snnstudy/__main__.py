@@ -84,7 +84,7 @@ def _stop(exc: BaseException) -> None:
 
 
 def _check(cfg) -> None:
-    from snnstudy.schema import validate
+    from snnstudy.validate import validate
 
     try:
         validate(cfg)

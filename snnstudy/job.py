@@ -14,8 +14,8 @@ from torch.utils.data import DataLoader
 
 from snnstudy import arms, plots, records, tracking
 from snnstudy.data import arm_data, load_dataset
-from snnstudy.schema import validate
 from snnstudy.train import evaluate, fit, make_loss, measure_latency, pick_device, seed_everything
+from snnstudy.validate import validate
 
 log = logging.getLogger(__name__)
 

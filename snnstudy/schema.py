@@ -298,20 +298,6 @@ def _topology(topology: Mapping) -> None:
     check_range(topology, "weight_scale", "topology", 0, low_open=True)
 
 
-def _arm_inputs(cfg: Mapping, encoders: Mapping) -> None:
-    """The topology must leave every layer of the arm's networks a map of at least 1 x 1."""
-    from snnstudy.arms import modalities
-    from snnstudy.model.network import layer_sizes
-
-    for m in modalities(str(cfg["arm"]["name"])):
-        width, height = encoders[m].size
-        try:
-            layer_sizes((height, width), cfg["topology"])
-        except ConfigError as exc:
-            raise ConfigError(exc.key, exc.value, f"{exc.allowed} for the {m} input {width}x{height} "
-                                                  f"(encoding.{m}.size)") from None
-
-
 def _no_unknown_keys(node, prefix: str) -> None:
     """A typed node holds only its schema's keys (``+train.epochz=3`` adds one past the types)."""
     from omegaconf import DictConfig, OmegaConf
@@ -327,31 +313,3 @@ def _no_unknown_keys(node, prefix: str) -> None:
                 raise ConfigError(f"{prefix}.{key}", value, f"no such key; the keys here are {names}")
     for key in node:
         _no_unknown_keys(node._get_node(key), f"{prefix}.{key}")
-
-
-def validate(cfg: Mapping) -> None:
-    """Check every value of a composed config that its types cannot; raise ``ConfigError`` naming
-    the first bad key, its value and what is allowed. Cheap checks first; those that need a
-    registry (encoders, neuron models, optimizers, schedules) or torch come last."""
-    for group in ("train", "encoding", "neuron", "topology", "arm", "tracking", "debug"):
-        if group in cfg:
-            _no_unknown_keys(cfg[group], group)
-    if "debug" in cfg and cfg["debug"] is not None and "epochs" in cfg["debug"]:
-        check_range(cfg["debug"], "epochs", "debug", 1)
-    _train(cfg["train"])
-    _encoding(cfg["encoding"])
-    _topology(cfg["topology"])
-    check_range(cfg["neuron"], "dropout", "neuron", 0, 1, high_open=True)
-
-    from snnstudy.encoding import make_encoder
-
-    encoders = {m: make_encoder(cfg["encoding"], m) for m in ("event", "depth")}
-    _arm_inputs(cfg, encoders)
-
-    from snnstudy.model.neuron_models import neuron_params
-    from snnstudy.train import OPTIMIZERS, SCHEDULES
-
-    neuron_params(cfg["neuron"])
-    OPTIMIZERS.get(str(cfg["train"]["optimizer"]))
-    SCHEDULES.get(str(cfg["train"]["schedule"]))
-    _device(str(cfg["train"]["device"]))

@@ -16,7 +16,8 @@ from omegaconf.errors import OmegaConfBaseException
 from snnstudy import CONF_DIR
 from snnstudy.__main__ import error_line
 from snnstudy.errors import ConfigError
-from snnstudy.schema import RENAMED, validate
+from snnstudy.schema import RENAMED
+from snnstudy.validate import validate
 
 #: Every config group: a folder of yaml options under conf/ (subgroups such as encoding/depth
 #: included), but not the _underscored internals.

@@ -16,8 +16,8 @@ from snnstudy.errors import ConfigError
 from snnstudy.model import CubaLIF, CubaParams
 from snnstudy.model.blocks import Neuron
 from snnstudy.model.neuron_models import NEURONS, SteppedNeuron, neuron_params
-from snnstudy.schema import validate
 from snnstudy.train import OPTIMIZERS, SCHEDULES, fit, make_loss, make_optimizer, make_schedule
+from snnstudy.validate import validate
 
 TEST_CONF = Path(__file__).parent / "conf"
 

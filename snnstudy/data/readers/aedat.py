@@ -10,12 +10,12 @@ corrupt, and the error gives the byte offset of the first bad event.
 from __future__ import annotations
 
 import warnings
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from ..types import EVENT_DTYPE
+from .common import AedatInfo, MappedFile
 from .errors import DataFormatError
 from .evt3 import TRIGGER_DTYPE
 from .integrity import MAX_BACKSTEP_US, first_violation
@@ -35,21 +35,6 @@ PACKET_HEADER = np.dtype(
 POLARITY_EVENT = 1
 # Sensor sizes of the cameras a 3.1 ``#Source`` line may name, as (width, height).
 KNOWN_SENSORS = {"DVS128": (128, 128), "DAVIS240": (240, 180), "DAVIS346": (346, 260), "DVXPLORER": (640, 480)}
-
-
-@dataclass
-class AedatInfo:
-    """What was found besides the events: enough for ``inspect`` and for error reports."""
-
-    version: str
-    header: list[str]
-    width: int
-    height: int
-    packets: int = 0
-    skipped_packets: dict[int, int] = field(default_factory=dict)  # event type -> count
-    truncated: bool = False
-    # external / special events on the events' clock (AEDAT 2.0 DVS128 special events: p=1, id=0)
-    triggers: np.ndarray = field(default_factory=lambda: np.zeros(0, TRIGGER_DTYPE))
 
 
 def _read_header(path: Path, buf: bytes) -> tuple[list[str], int]:
@@ -106,27 +91,6 @@ def read_aedat31(
     path = Path(path)
     with open(path, "rb") as f, MappedFile(f) as buf:
         return _read_aedat31(path, buf, sensor_size, honour_valid, max_backstep_us)
-
-
-class MappedFile:
-    """The file's bytes memory-mapped (no copy of a large file); ``b""`` for an empty file."""
-
-    def __init__(self, f):
-        import mmap
-        import os
-
-        size = os.fstat(f.fileno()).st_size
-        self.map = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) if size else None
-
-    def __enter__(self):
-        return self.map if self.map is not None else b""
-
-    def __exit__(self, *exc):
-        if self.map is not None:
-            try:
-                self.map.close()
-            except BufferError:  # views still held by an error's traceback: GC closes it
-                pass
 
 
 def _read_aedat31(path: Path, buf, sensor_size, honour_valid, max_backstep_us) -> tuple[np.ndarray, AedatInfo]:

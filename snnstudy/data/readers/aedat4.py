@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from ..types import EVENT_DTYPE
-from .aedat import AedatInfo, MappedFile
+from .common import AedatInfo, MappedFile
 from .errors import DataFormatError
 from .integrity import MAX_BACKSTEP_US, first_violation
 

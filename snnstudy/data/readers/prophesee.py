@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from ..types import EVENT_DTYPE
-from .aedat import MappedFile
+from .common import MappedFile
 from .errors import DataFormatError
 from .evt3 import TRIGGER_DTYPE, Evt3Decoder
 from .integrity import MAX_BACKSTEP_US, first_violation
