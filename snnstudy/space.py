@@ -122,7 +122,7 @@ def parse_space(params: Mapping[str, str]) -> dict[str, Param]:
 
 
 def flat_params(params: Mapping, prefix: str = "") -> dict[str, str]:
-    """YAML writes ``encoding.polarity: ...``; the command line nests it: accept both."""
+    """YAML writes ``encoding.depth.polarity: ...``; the command line nests it: accept both."""
     out = {}
     for k, v in params.items():
         if isinstance(v, Mapping):

@@ -70,7 +70,7 @@ def test_a_dataset_from_a_test_module_trains_a_smoke_run(tmp_path):
     _write_release(tmp_path / "toy")
     overrides = [
         f"hydra.searchpath=[file://{TEST_CONF}]", "data=toy_npz", f"data.root={tmp_path / 'toy'}",
-        "arm=event", "encoding.event_size=[32,32]", "encoding.sample_ms=200", "encoding.dt_ms=10",
+        "arm=event", "encoding.event.size=[32,32]", "encoding.sample_ms=200", "encoding.dt_ms=10",
         "topology.input_pool=1", "topology.dense=32", "train.epochs=1", "train.latency_samples=2",
         f"tracking.uri=sqlite:///{tmp_path}/mlflow.db", f"tracking.artifact_root={tmp_path}/mlruns",
         f"cache_dir={tmp_path}/cache", "tracking.experiment=toy",

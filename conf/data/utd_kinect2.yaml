@@ -12,7 +12,7 @@ clip_ms: null               # keep only the first clip_ms of each sample (null =
 window_ms: null             # deprecated name of clip_ms (accepted with a warning for one release)
 crop: null
 resize: [160, 120]          # [width, height]: scale down to this before caching (the network's depth
-                            # input, encoding.depth_size; null keeps the full frames)
+                            # input, encoding.depth.size; null keeps the full frames)
 vocabulary: null
 on_error: skip
 cache: true
