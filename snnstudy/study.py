@@ -152,6 +152,14 @@ def _median(sweep, epochs):
                                        n_warmup_steps=int(sweep.get("min_epochs") or 1))
 
 
+@PRUNERS.register("successive_halving")
+def _successive_halving(sweep, epochs):
+    """One bracket of successive halving over epochs: every trial gets min_epochs, the best third
+    of those that reached a rung go on to reduction_factor times as many, up to train.epochs."""
+    return optuna.pruners.SuccessiveHalvingPruner(min_resource=int(sweep.get("min_epochs") or 1),
+                                                  reduction_factor=int(sweep.get("reduction_factor") or 3))
+
+
 @PRUNERS.register("hyperband")
 def _hyperband(sweep, epochs):
     """Successive halving over epochs: every trial gets min_epochs, a third of them 3x that, ..."""
@@ -466,7 +474,8 @@ def worker_loop(spec: WorkerSpec) -> int:
     """Ask, run and tell trials until the study has n_trials (or the timeout passes)."""
     logging.basicConfig(level=logging.INFO, format="[%(asctime)s][worker %(process)d] %(message)s")
     optuna.logging.set_verbosity(optuna.logging.WARNING)
-    if spec.threads:
+    if spec.threads:  # K workers on the cores: torch and the kernels' OpenMP runtime both follow
+        os.environ["OMP_NUM_THREADS"] = str(spec.threads)
         import torch
 
         torch.set_num_threads(spec.threads)

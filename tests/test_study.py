@@ -232,7 +232,7 @@ def test_every_shipped_sweep_composes(name):
     assert metrics[0].startswith("val/") and not any(m.startswith("test/") for m in metrics)  # selected on val
     assert resolved["confirm_seeds"] >= 2 and resolved["max_epochs"] == cfg.train.epochs
     # multi-fidelity by default; Optuna cannot prune several objectives
-    assert resolved["pruner"] == ("hyperband" if len(resolved["objectives"]) == 1 else "none")
+    assert resolved["pruner"] == ("successive_halving" if len(resolved["objectives"]) == 1 else "none")
     # the default config is trial 0: it lies in every shipped space
     point, why = st.baseline_point(space, [f"+sweep={name}"])
     assert point is not None, why

@@ -21,7 +21,7 @@ sweep:
   pruner: none                 # hyperband (successive halving over epochs) | median | none                # Optuna cannot prune several objectives
   min_epochs: 1                # the smallest budget a trial gets before the pruner may stop it
   max_epochs: ${train.epochs}  # the largest: every trial trains at most train.epochs
-  reduction_factor: 3          # hyperband: a third of the trials go on to each next rung
+  reduction_factor: 3          # the best third of the trials at a rung go on to the next
   confirm_seeds: 2             # re-train the best with this many new seeds (val and test mean ± std)
   seed: 0
   storage: sqlite:///${hydra:runtime.cwd}/optuna.db

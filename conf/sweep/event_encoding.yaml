@@ -16,10 +16,10 @@ sweep:
   n_trials: 12                 # total over every run of this command (resume continues)
   timeout_s: 2700              # no new trial starts after this many seconds
   sampler: tpe                 # tpe | random | grid | cmaes | nsga2
-  pruner: hyperband            # hyperband (successive halving over epochs) | median | none
+  pruner: successive_halving   # successive_halving | hyperband (both over epochs) | median | none
   min_epochs: 1                # the smallest budget a trial gets before the pruner may stop it
   max_epochs: ${train.epochs}  # the largest: every trial trains at most train.epochs
-  reduction_factor: 3          # hyperband: a third of the trials go on to each next rung
+  reduction_factor: 3          # the best third of the trials at a rung go on to the next
   confirm_seeds: 2             # re-train the best with this many new seeds (val and test mean ± std)
   seed: 0
   storage: sqlite:///${hydra:runtime.cwd}/optuna.db
