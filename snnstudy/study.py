@@ -573,7 +573,7 @@ def _parent_run(study: optuna.Study, cfg, tracking_cfg) -> str:
     return run.info.run_id
 
 
-def _lock_path(cfg, sweep: Mapping, name: str) -> Path:
+def _lock_path(cfg, name: str) -> Path:
     return Path(str(cfg.cache_dir)).expanduser() / "locks" / f"study-{name}.lock"
 
 
@@ -635,7 +635,7 @@ def optimize(cfg) -> optuna.Study:
     base = _base_overrides(cfg)
     validate_space(space, base)
     tracking_cfg = OmegaConf.to_container(cfg.tracking, resolve=True)
-    lock = _lock_path(cfg, sweep, name)
+    lock = _lock_path(cfg, name)
     with tracking.file_lock(lock):
         study, parent, invocation = _open_study(name, sweep, space, objs, base, cfg, tracking_cfg)
     out = Path(HydraConfig.get().runtime.output_dir)
