@@ -34,24 +34,50 @@ def encoders(encoding: Mapping, arm: str) -> list:
 
 
 class ArmDataset(Dataset):
-    """Recordings encoded on the fly into the arm's spike tensors: (*inputs, label)."""
+    """Recordings encoded into the arm's spike tensors: (*inputs, label).
 
-    def __init__(self, recordings: Sequence[Recording], encoders: Sequence):
+    ``cache``: a deterministic encoder's spikes are kept after the first time they are asked
+    for, bit-packed when they are 0/1 (8x smaller than uint8), instead of re-encoded every epoch
+    (UTD-MHAD depth: about 49 ms a sample). ``augment(x, rng)`` changes every sample as it is
+    handed out (training only), after the cache, from a generator seeded with ``seed``.
+    """
+
+    def __init__(self, recordings: Sequence[Recording], encoders: Sequence, cache: bool = False,
+                 augment=None, seed: int = 0):
         self.recordings = list(recordings)
         self.encoders = list(encoders)
+        self.cache = [{} if cache and getattr(enc, "deterministic", False) else None for enc in self.encoders]
+        self.augment = augment
+        self.rng = np.random.default_rng(seed)
 
     def __len__(self) -> int:
         return len(self.recordings)
 
-    def __getitem__(self, i):
-        rec = self.recordings[i]
+    def spikes(self, i: int, k: int) -> np.ndarray:
+        """Input ``k`` of recording ``i`` as uint8 (C, H, W, T), unaugmented."""
+        store = self.cache[k]
+        if store is not None and i in store:
+            shape, packed, bits = store[i]
+            return np.unpackbits(packed, count=int(np.prod(shape))).reshape(shape) if bits else packed
         # Spikes travel as uint8 (4x less host memory and transfer at paper scale, T=2000);
         # the network converts them to float once, on its device.
-        xs = [torch.from_numpy(np.minimum(enc(rec), 255).astype(np.uint8)) for enc in self.encoders]
-        return (*xs, torch.tensor(rec.label, dtype=torch.long))
+        x = np.minimum(self.encoders[k](self.recordings[i]), 255).astype(np.uint8)
+        if store is not None:
+            bits = x.max(initial=0) <= 1
+            store[i] = (x.shape, np.packbits(x.reshape(-1)) if bits else x, bits)
+        return x
+
+    def __getitem__(self, i):
+        xs = []
+        for k in range(len(self.encoders)):
+            x = self.spikes(i, k)
+            if self.augment is not None:
+                x = self.augment(x, self.rng)
+            xs.append(torch.from_numpy(np.ascontiguousarray(x)))
+        return (*xs, torch.tensor(self.recordings[i].label, dtype=torch.long))
 
     def input_shapes(self) -> list[tuple[int, ...]]:
-        return [tuple(x.shape) for x in self[0][:-1]]
+        return [tuple(self.spikes(0, k).shape) for k in range(len(self.encoders))]
 
 
 def _norm(neuron: Mapping) -> bool:

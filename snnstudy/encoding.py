@@ -17,7 +17,7 @@ from snnstudy.data.resize import downsample_depth
 from snnstudy.data.types import EVENT_DTYPE
 from snnstudy.errors import ConfigError
 from snnstudy.registry import Registry
-from snnstudy.schema import Accumulate, DMax, Ordering, Polarity, Transform
+from snnstudy.schema import Accumulate, DepthCrop, DMax, Ordering, Polarity, Timing, Transform
 
 __all__ = [
     "EVENT_DTYPE",
@@ -30,6 +30,11 @@ __all__ = [
     "make_encoder",
     "EventEncoder",
     "DepthEncoder",
+    "Augment",
+    "augment_spikes",
+    "crop_box",
+    "fit_frame_times",
+    "person_box",
 ]
 
 # Tolerance (in bins) when flooring float times, so that a time that is mathematically on a bin
@@ -315,6 +320,118 @@ def depth_to_spikes(
 
 
 # --------------------------------------------------------------------------------------------
+# What depth gestures need before encoding: the whole gesture in the window, whatever its length,
+# and the person, wherever they stand, filling the input.
+# --------------------------------------------------------------------------------------------
+
+
+def fit_frame_times(n_frames: int, sample_ms: float) -> tuple[np.ndarray, float]:
+    """Frame start times (us) that spread ``n_frames`` evenly over ``sample_ms``, and the time
+    each frame then owns (ms). UTD-MHAD gestures last 1.4-4.2 s: a window from the start cuts
+    the long ones and leaves the short ones silent at the end; fitted, every one fills it."""
+    step_ms = _check_positive("sample_ms", sample_ms) / max(int(n_frames), 1)
+    return np.floor(np.arange(int(n_frames)) * step_ms * 1e3).astype(np.int64), step_ms
+
+
+def person_box(depth: np.ndarray, aspect: float, margin: float = 0.1,
+               min_frac: float = 0.02) -> tuple[int, int, int, int]:
+    """(x0, y0, width, height) of the person over a recording (F, H, W), grown by ``margin`` of
+    its size on each side and then to ``aspect`` (width / height), around its centre.
+
+    The person is the pixels with a return in at least ``min_frac`` of the frames: UTD-MHAD's
+    frames hold only the person (about 8% of the pixels), and the union over time includes
+    where the arms reach, while single-frame speckle stays out. The box may reach past the
+    frame (:func:`crop_box` pads it); no pixel seen: the whole frame.
+    """
+    depth = np.asarray(depth)
+    n, h, w = depth.shape
+    seen = (depth > 0).sum(axis=0) >= max(1.0, float(min_frac) * n)
+    if not seen.any():
+        return 0, 0, w, h
+    ys, xs = np.flatnonzero(seen.any(axis=1)), np.flatnonzero(seen.any(axis=0))
+    cx, cy = (xs[0] + xs[-1] + 1) / 2, (ys[0] + ys[-1] + 1) / 2
+    bw, bh = (xs[-1] + 1 - xs[0]) * (1 + 2 * margin), (ys[-1] + 1 - ys[0]) * (1 + 2 * margin)
+    bw, bh = max(bw, bh * aspect), max(bh, bw / aspect)
+    bw, bh = max(1, int(round(bw))), max(1, int(round(bh)))
+    return int(round(cx - bw / 2)), int(round(cy - bh / 2)), bw, bh
+
+
+def crop_box(depth: np.ndarray, box: tuple[int, int, int, int]) -> np.ndarray:
+    """``depth`` (F, H, W) cut to ``box`` (x0, y0, width, height); what lies outside the frame
+    is 0 (no return)."""
+    x0, y0, bw, bh = (int(v) for v in box)
+    n, h, w = depth.shape
+    out = np.zeros((n, bh, bw), dtype=depth.dtype)
+    sx0, sy0, sx1, sy1 = max(x0, 0), max(y0, 0), min(x0 + bw, w), min(y0 + bh, h)
+    if sx1 > sx0 and sy1 > sy0:
+        out[:, sy0 - y0 : sy1 - y0, sx0 - x0 : sx1 - x0] = depth[:, sy0:sy1, sx0:sx1]
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# Training-time augmentation, on the encoded spikes (so the deterministic encoding can be kept):
+# small moves in space and time and holes. Never a mirror: it turns swipe_left into swipe_right.
+# --------------------------------------------------------------------------------------------
+
+
+def _take_or_zero(x: np.ndarray, idx: np.ndarray, axis: int) -> np.ndarray:
+    """``x`` re-indexed along ``axis`` (nearest neighbour); indices outside it give 0."""
+    n = x.shape[axis]
+    out = np.take(x, np.clip(idx, 0, n - 1), axis=axis)
+    inside = (idx >= 0) & (idx < n)
+    if not inside.all():
+        shape = [1] * x.ndim
+        shape[axis] = len(idx)
+        out *= inside.reshape(shape).astype(out.dtype)
+    return out
+
+
+def _resample_index(n: int, factor: float, shift: float) -> np.ndarray:
+    """Source index of every output cell when the axis is scaled by ``factor`` about its centre
+    and moved by ``shift`` cells."""
+    centre = (n - 1) / 2
+    return np.floor((np.arange(n) - centre - shift) / factor + centre + 0.5).astype(np.int64)
+
+
+def augment_spikes(x: np.ndarray, rng: np.random.Generator, shift: float = 0.0, scale: float = 0.0,
+                   stretch: float = 0.0, offset: float = 0.0, drop: float = 0.0) -> np.ndarray:
+    """A random variant of a spike tensor (C, H, W, T): moved by up to ``shift`` of its height and
+    width, zoomed by up to ``scale``, played up to ``stretch`` slower or faster and ``offset`` of
+    the window earlier or later, and each spike dropped with probability ``drop``. All 0: ``x``."""
+    _, h, w, t = x.shape
+    if shift or scale:
+        factor = 1.0 + rng.uniform(-scale, scale)
+        dy, dx = rng.uniform(-shift, shift, 2) * (h, w)
+        x = _take_or_zero(x, _resample_index(h, factor, dy), 1)
+        x = _take_or_zero(x, _resample_index(w, factor, dx), 2)
+    if stretch or offset:
+        factor = 1.0 + rng.uniform(-stretch, stretch)
+        x = _take_or_zero(x, _resample_index(t, factor, rng.uniform(-offset, offset) * t), 3)
+    if drop:
+        x = x * (rng.random(x.shape, dtype=np.float32) >= drop).astype(x.dtype)
+    return x
+
+
+class Augment:
+    """``encoding.augment`` bound to :func:`augment_spikes`; ``None`` from :meth:`from_config`
+    when every amount is 0."""
+
+    KEYS = ("shift", "scale", "stretch", "offset", "drop")
+
+    def __init__(self, **amounts):
+        self.amounts = {k: float(amounts.get(k, 0.0)) for k in self.KEYS}
+
+    @classmethod
+    def from_config(cls, encoding) -> Augment | None:
+        aug = encoding.get("augment") or {}
+        made = cls(**{k: aug[k] for k in cls.KEYS if k in aug})
+        return made if any(made.amounts.values()) else None
+
+    def __call__(self, x: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        return augment_spikes(x, rng, **self.amounts)
+
+
+# --------------------------------------------------------------------------------------------
 # Encoders: an ``encoding`` config bound to the pure functions, applied to a Recording. Each
 # modality's encoders are registered by name (encoding.<modality>.name); an encoder is built by
 # ``from_config(encoding)`` from the shared time base and its own part of the config.
@@ -326,6 +443,8 @@ class Encoder(Protocol):
     recording. Registered classes are built by ``from_config(encoding)``."""
 
     size: tuple[int, int]
+    #: Same recording, same spikes: the arm may keep them instead of encoding every epoch.
+    deterministic: bool
 
     def __call__(self, rec) -> np.ndarray: ...
 
@@ -344,6 +463,8 @@ def make_encoder(encoding, modality: str) -> Encoder:
 @ENCODERS["event"].register("binned")
 class EventEncoder:
     """Recording -> event spike tensor (2, H, W, T): events binned onto the time grid."""
+
+    deterministic = True
 
     def __init__(self, size, dt_ms, sample_ms, accumulate="binary"):
         self.size = _check_size("encoding.event.size", size)
@@ -368,12 +489,20 @@ class DepthEncoder:
     """Recording -> depth TTFS spike tensor (C, H, W, T), from the ``encoding`` config."""
 
     KEYS = ("transform", "ordering", "d_max", "d_max_mm", "polarity", "min_change_mm", "window_ms")
+    FRAMING = ("timing", "crop", "crop_margin")  # what the frames are before TTFS
     CHOICES = {"transform": _TRANSFORMS, "ordering": _ORDERINGS, "d_max": _D_MAX_MODES, "polarity": _POLARITIES}
+    deterministic = True
 
-    def __init__(self, size, dt_ms, sample_ms, **options):
+    def __init__(self, size, dt_ms, sample_ms, timing="start", crop="none", crop_margin=0.1, **options):
         self.size = _check_size("encoding.depth.size", size)
         self.dt_ms, self.sample_ms = float(dt_ms), float(sample_ms)
         _check_grid(self.dt_ms, self.sample_ms, "encoding.")
+        self.timing, self.crop = str(timing), str(crop)
+        _check_choice("encoding.depth.timing", self.timing, tuple(Timing))
+        _check_choice("encoding.depth.crop", self.crop, tuple(DepthCrop))
+        self.crop_margin = float(crop_margin)
+        if not np.isfinite(self.crop_margin) or not 0 <= self.crop_margin <= 1:
+            raise ConfigError("encoding.depth.crop_margin", crop_margin, "must be a fraction in [0, 1]")
         unknown = sorted(set(options) - set(self.KEYS))
         if unknown:
             raise ConfigError(f"encoding.depth.{unknown[0]}", options[unknown[0]], f"not a TTFS option; have {list(self.KEYS)}")
@@ -395,10 +524,16 @@ class DepthEncoder:
     @classmethod
     def from_config(cls, enc) -> DepthEncoder:
         dp = enc["depth"]
-        return cls(dp["size"], enc["dt_ms"], enc["sample_ms"], **{k: dp[k] for k in cls.KEYS if k in dp})
+        return cls(dp["size"], enc["dt_ms"], enc["sample_ms"], **{k: dp[k] for k in cls.KEYS + cls.FRAMING if k in dp})
 
     def __call__(self, rec) -> np.ndarray:
         if rec.depth is None:
             raise ValueError(f"recording (subject {rec.subject}, trial {rec.trial}) has no depth frames")
-        return depth_to_spikes(rec.depth, rec.depth_t_us, rec.fps, self.size, self.dt_ms, self.sample_ms,
-                               **self.options)
+        depth, t_us, options = rec.depth, rec.depth_t_us, dict(self.options)
+        if self.crop == "person":
+            depth = crop_box(depth, person_box(depth, self.size[0] / self.size[1], self.crop_margin))
+        if self.timing == "fit":
+            t_us, step_ms = fit_frame_times(len(depth), self.sample_ms)
+            if options.get("window_ms") is None:
+                options["window_ms"] = step_ms
+        return depth_to_spikes(depth, t_us, rec.fps, self.size, self.dt_ms, self.sample_ms, **options)

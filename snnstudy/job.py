@@ -14,6 +14,7 @@ from torch.utils.data import DataLoader
 
 from snnstudy import arms, plots, records, tracking
 from snnstudy.data import arm_data, load_dataset
+from snnstudy.encoding import Augment
 from snnstudy.train import evaluate, fit, make_loss, measure_latency, pick_device, seed_everything
 from snnstudy.validate import validate
 
@@ -78,8 +79,11 @@ def _figures(summary: dict, n_classes: int, sample_ms: float, tags: dict) -> lis
     """The summary's figure lines: accuracy, then latency by engine and its conditions."""
     val = (f"val accuracy {100 * summary[records.VAL_ACCURACY]:.1f}%, " if records.VAL_ACCURACY in summary
            else "")
-    lines = [f"{val}test accuracy {100 * summary[records.TEST_ACCURACY]:.1f}% (chance {100 / n_classes:.1f}%), "
-             f"test loss {summary[records.TEST_LOSS]:.4f}"]
+    if records.TEST_ACCURACY in summary:
+        lines = [f"{val}test accuracy {100 * summary[records.TEST_ACCURACY]:.1f}% (chance {100 / n_classes:.1f}%), "
+                 f"test loss {summary[records.TEST_LOSS]:.4f}"]
+    else:
+        lines = [f"{val}chance {100 / n_classes:.1f}%; no test accuracy (no test recordings)"]
     lat = f"latency per {sample_ms:.0f} ms sample, batch 1:"
     if records.LATENCY_EVENT_MS in summary:
         lat += (f" event engine ({tags.get(records.LATENCY_EVENT_BACKEND_TAG)}) "
@@ -118,9 +122,18 @@ def run(cfg: DictConfig, output_dir: str | Path | None = None, progress: bool = 
     missing = set(arms.modalities(arm)) - set(split.modalities)
     if missing:
         raise ValueError(f"arm={arm} needs {sorted(missing)} data, which data={data_cfg.name} does not have")
+    if not split.test and not split.val:
+        raise ValueError(f"data.root={data_cfg.get('root')}: no test recordings and data.val_subjects=[]: "
+                         f"nothing to score; name a training subject in data.val_subjects")
+    if not split.test:
+        print(f"data: no test recordings (the test subjects {list(data_cfg.get('test_subjects') or [])} are "
+              f"missing under data.root={data_cfg.get('root')}): scoring validation subjects "
+              f"{sorted({r.subject for r in split.val})} only, no test accuracy", flush=True)
     encs = arms.encoders(cfg.encoding, arm)
-    train_ds, test_ds = arms.ArmDataset(split.train, encs), arms.ArmDataset(split.test, encs)
-    val_ds = arms.ArmDataset(split.val, encs) if split.val else None
+    cache = bool(cfg.encoding.get("cache_spikes", False))
+    train_ds = arms.ArmDataset(split.train, encs, cache, Augment.from_config(cfg.encoding), int(cfg.train.seed))
+    test_ds = arms.ArmDataset(split.test, encs, cache)
+    val_ds = arms.ArmDataset(split.val, encs, cache) if split.val else None
     shapes = train_ds.input_shapes()
     n_classes = len(split.classes)
     log.info("arm=%s: %d train / %d val / %d test recordings, %d classes, inputs %s on %s",
@@ -149,7 +162,7 @@ def run(cfg: DictConfig, output_dir: str | Path | None = None, progress: bool = 
     gen = torch.Generator().manual_seed(int(cfg.train.seed))
     bs = int(cfg.train.batch_size)
     train_loader = DataLoader(train_ds, batch_size=bs, shuffle=True, generator=gen)
-    test_loader = DataLoader(test_ds, batch_size=bs, shuffle=False)
+    test_loader = DataLoader(test_ds, batch_size=bs, shuffle=False) if len(test_ds) else None
     val_loader = DataLoader(val_ds, batch_size=bs, shuffle=False) if val_ds is not None else None
 
     resolved = OmegaConf.to_container(cfg, resolve=True)
@@ -190,26 +203,27 @@ def run(cfg: DictConfig, output_dir: str | Path | None = None, progress: bool = 
                 else:
                     log.warning("no model.nir: %s", why)
 
-        final = evaluate(model, test_loader, make_loss(cfg.train), device)
+        # The test split scores the final model; without one (a release's training half) validation does.
+        scored, scored_ds, scored_loader = ("test", test_ds, test_loader) if test_loader else ("val", val_ds, val_loader)
+        final = evaluate(model, scored_loader, make_loss(cfg.train), device)
         cm = plots.confusion_matrix(final["y_true"], final["y_pred"], n_classes)
-        rec.log_figure(plots.confusion_figure(cm, split.classes, f"{arm} arm, test"), "confusion_matrix.png")
+        rec.log_figure(plots.confusion_figure(cm, split.classes, f"{arm} arm, {scored}"), "confusion_matrix.png")
         rec.log_figure(plots.accuracy_figure(history, n_classes, f"{arm} arm"), "accuracy.png")
         rec.log_text("\n".join(",".join(map(str, row)) for row in cm), "confusion_matrix.csv")
 
-        latency, conditions, times = _latency(model, test_ds, cfg, device)
+        latency, conditions, times = _latency(model, scored_ds, cfg, device)
         for artifact, values in times.items():
             rec.log_text("\n".join(f"{t:.4f}" for t in values), artifact)
         sample_ms = float(cfg.encoding.sample_ms)
         summary = {
             **{k: history[-1][k] for k in (records.VAL_ACCURACY, records.VAL_LOSS) if k in history[-1]},
-            records.TEST_ACCURACY: final["accuracy"],
-            records.TEST_LOSS: final["loss"],
+            **({records.TEST_ACCURACY: final["accuracy"], records.TEST_LOSS: final["loss"]} if scored == "test" else {}),
             **latency,
         }
         rec.log_metrics(latency)  # measured once: no epoch step
         rec.set_tags(conditions)
-        log.info("arm=%s done: test accuracy %.1f%% (chance %.1f%%), %.1f ms per %.0f ms sample (x%.1f real time); run %s",
-                 arm, 100 * final["accuracy"], 100 / n_classes, summary[records.LATENCY_SAMPLE_MS], sample_ms,
+        log.info("arm=%s done: %s accuracy %.1f%% (chance %.1f%%), %.1f ms per %.0f ms sample (x%.1f real time); run %s",
+                 arm, scored, 100 * final["accuracy"], 100 / n_classes, summary[records.LATENCY_SAMPLE_MS], sample_ms,
                  summary[records.LATENCY_REALTIME], rec.run_id)
     if parent_run_id is None:
         title = f"{arm} run {rec.run_name!r} finished"

@@ -39,10 +39,12 @@ def confusion_figure(cm: np.ndarray, classes: list[str], title: str = "confusion
 
 
 def accuracy_figure(history: list[dict], n_classes: int, title: str = ""):
-    """Train/test accuracy and loss per epoch, with the chance level."""
+    """Train/val/test accuracy and loss per epoch (the splits the history has), with the chance level."""
     epochs = [h["epoch"] for h in history]
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(9, 3.4))
-    for split, style in (("train", "-o"), ("test", "-s")):
+    for split, style in (("train", "-o"), ("val", "-^"), ("test", "-s")):
+        if not history or f"{split}/accuracy" not in history[0]:
+            continue
         a1.plot(epochs, [h[f"{split}/accuracy"] for h in history], style, ms=3, label=split)
         a2.plot(epochs, [h[f"{split}/loss"] for h in history], style, ms=3, label=split)
     a1.axhline(1 / n_classes, color="gray", ls="--", lw=1, label="chance")

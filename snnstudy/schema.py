@@ -71,6 +71,16 @@ class Polarity(StrEnum):
     frame_difference = "frame_difference"  # [OFF, ON] from depth changes between frames
 
 
+class Timing(StrEnum):
+    start = "start"  # frames at their own times from the recording's start; the window cuts the rest
+    fit = "fit"  # every recording's frames spread evenly over the window (time-normalised)
+
+
+class DepthCrop(StrEnum):
+    none = "none"  # the whole frame
+    person = "person"  # the box of the pixels the person fills over the recording
+
+
 class Norm(StrEnum):
     mean_only = "mean_only"
     none = "none"
@@ -124,6 +134,20 @@ class DepthTTFSSchema:
     polarity: Polarity = MISSING
     min_change_mm: Number = MISSING
     window_ms: Number | None = MISSING
+    timing: Timing = MISSING
+    crop: DepthCrop = MISSING
+    crop_margin: Number = MISSING
+
+
+@dataclass
+class AugmentSchema:
+    """Training-only random changes of the encoded spikes (0 = off): each a largest fraction."""
+
+    shift: Number = MISSING  # of the width / height, either way
+    scale: Number = MISSING  # zoom in or out by up to this
+    stretch: Number = MISSING  # of the duration, slower or faster
+    offset: Number = MISSING  # of the window, earlier or later
+    drop: Number = MISSING  # probability that a spike is removed (depth holes, dropped returns)
 
 
 @dataclass
@@ -135,6 +159,8 @@ class EncodingSchema:
     sample_ms: Number = MISSING
     event: Any = MISSING
     depth: Any = MISSING
+    cache_spikes: bool = MISSING  # keep deterministic encodings (bit-packed) instead of re-encoding every epoch
+    augment: AugmentSchema = field(default_factory=AugmentSchema)
 
 
 @dataclass
@@ -286,6 +312,10 @@ def _encoding(encoding: Mapping) -> None:
     value = encoding.get("sample_ms")
     if not (isinstance(value, int | float) and math.isfinite(value) and value >= dt):
         raise ConfigError("encoding.sample_ms", value, f"must be a finite number >= encoding.dt_ms ({dt:g})")
+    augment = encoding.get("augment") or {}
+    for key in ("shift", "scale", "stretch", "offset"):
+        check_range(augment, key, "encoding.augment", 0, 0.5)
+    check_range(augment, "drop", "encoding.augment", 0, 1, high_open=True)
 
 
 def _topology(topology: Mapping) -> None:

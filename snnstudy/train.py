@@ -116,7 +116,7 @@ def evaluate(model, loader: DataLoader, loss_fn, device) -> dict:
 def fit(
     model: torch.nn.Module,
     train_loader: DataLoader,
-    test_loader: DataLoader,
+    test_loader: DataLoader | None,
     cfg: Mapping,
     device: torch.device,
     on_epoch: Callable[[int, dict], None] | None = None,
@@ -126,7 +126,8 @@ def fit(
     """Train for cfg.epochs; after each epoch call ``on_epoch(epoch, metrics)``.
 
     Every epoch is scored on the validation split (``val/*``, what studies select and prune on)
-    and on the test split (``test/*``, kept for the record and its curve, never for choices).
+    and on the test split (``test/*``, kept for the record and its curve, never for choices);
+    a missing or empty ``test_loader`` (a release without its test half) scores only validation.
     ``on_epoch`` may raise to stop early (a pruner does); the history so far is kept by the caller.
     """
     from snnstudy.progress import bar as progress_bar
@@ -168,11 +169,13 @@ def fit(
         if val_loader is not None:
             val = evaluate(model, val_loader, loss_fn, device)
             metrics.update({VAL_LOSS: val["loss"], VAL_ACCURACY: val["accuracy"]})
-        test = evaluate(model, test_loader, loss_fn, device)
-        metrics.update({TEST_LOSS: test["loss"], TEST_ACCURACY: test["accuracy"]})
+        if test_loader is not None and len(test_loader.dataset):
+            test = evaluate(model, test_loader, loss_fn, device)
+            metrics.update({TEST_LOSS: test["loss"], TEST_ACCURACY: test["accuracy"]})
         history.append({"epoch": epoch, **metrics})
         shown = VAL_ACCURACY if val_loader is not None else TEST_ACCURACY
-        bar.set_postfix(loss=f"{metrics[TRAIN_LOSS]:.4f}", **{shown.replace("/accuracy", "_acc"): f"{metrics[shown]:.3f}"})
+        scores = {shown.replace("/accuracy", "_acc"): f"{metrics[shown]:.3f}"} if shown in metrics else {}
+        bar.set_postfix(loss=f"{metrics[TRAIN_LOSS]:.4f}", **scores)
         if on_epoch is not None:
             on_epoch(epoch, metrics)
     return history

@@ -4,6 +4,7 @@ root: ${oc.env:SNNSTUDY_UTD_MHAD_ROOT,null}   # folder of aA_sS_tT_depth.mat fil
 variable: d_depth
 test_subjects: [2, 4, 6, 8]  # standard cross-subject split: odd subjects train, even test
 val_subjects: [7]           # validation: one of the training subjects 1/3/5/7 ([] = no validation)
+val_without_test: []        # with val_subjects [] and no test subject under root: validate on these
 fps: 30
 actions: [swipe_left, swipe_right, wave, clap, throw, arm_cross, basketball_shoot, draw_x,
           draw_circle_cw, draw_circle_ccw, draw_triangle, bowling, boxing, baseball_swing,

@@ -95,7 +95,8 @@ def choice(key: str, value, allowed: tuple):
 # Keys that never change what is decoded: they pick files, labels or the split (the index reads
 # them again every time), so changing them reuses the cache.
 NOT_DECODING = frozenset({"name", "module", "root", "test_subjects", "val_subjects", "vocabulary", "on_error",
-                          "cache", "classes", "actions", "subject_pattern", "labels", "bag_labels", "workers"})
+                          "cache", "classes", "actions", "subject_pattern", "labels", "bag_labels", "workers",
+                          "val_without_test"})
 
 
 # ------------------------------------------------------------------------------------------

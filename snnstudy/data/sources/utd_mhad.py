@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -13,6 +14,8 @@ from ..readers.errors import DataFormatError
 from ..resize import clip, crop_depth, resize_depth, resize_for
 from ..types import Recording, Sample
 from . import ReleaseConfig, Source, require_root
+
+log = logging.getLogger(__name__)
 
 ACTIONS = ["swipe_left", "swipe_right", "wave", "clap", "throw", "arm_cross", "basketball_shoot", "draw_x",
            "draw_circle_cw", "draw_circle_ccw", "draw_triangle", "bowling", "boxing", "baseball_swing",
@@ -29,6 +32,9 @@ class UtdConfig(ReleaseConfig):
     fps: float = 30.0
     actions: list[str] = field(default_factory=lambda: list(ACTIONS))  # 1-based file order
     resize: Any = field(default_factory=lambda: [160, 120])  # the network's depth input
+    # validation subjects when val_subjects is [] and no test subject is under root (the release's
+    # training half only): a run then still has something to score
+    val_without_test: list[int] = field(default_factory=list)
 
 
 class UtdMhad(Source):
@@ -55,6 +61,11 @@ class UtdMhad(Source):
             samples.append(Sample(p, actions[a - 1], s, t, "test" if s in test else "train"))
         if not samples:
             raise FileNotFoundError(f"{root}: no aA_sS_tT{self.suffix} files found")
+        if not self.cfg.val_subjects and self.cfg.val_without_test and not any(s.split == "test" for s in samples):
+            self.cfg.val_subjects = list(self.cfg.val_without_test)
+            log.warning("data.root=%s has none of the test subjects %s: validating on subject(s) %s "
+                        "(data.val_without_test) instead, and there is no test accuracy", root,
+                        list(self.cfg.test_subjects), self.cfg.val_subjects)
         return samples, actions
 
     def decode(self, path: Path, samples: list[Sample]) -> list[Recording]:
