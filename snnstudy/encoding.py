@@ -17,7 +17,7 @@ from snnstudy.data.resize import downsample_depth
 from snnstudy.data.types import EVENT_DTYPE
 from snnstudy.errors import ConfigError
 from snnstudy.registry import Registry
-from snnstudy.schema import Accumulate, DepthCrop, DMax, Ordering, Polarity, Timing, Transform
+from snnstudy.schema import Accumulate, DMax, Ordering, Polarity, Timing, Transform
 
 __all__ = [
     "EVENT_DTYPE",
@@ -32,9 +32,8 @@ __all__ = [
     "DepthEncoder",
     "Augment",
     "augment_spikes",
-    "crop_box",
     "fit_frame_times",
-    "person_box",
+    "resample_frames",
 ]
 
 # Tolerance (in bins) when flooring float times, so that a time that is mathematically on a bin
@@ -320,9 +319,17 @@ def depth_to_spikes(
 
 
 # --------------------------------------------------------------------------------------------
-# What depth gestures need before encoding: the whole gesture in the window, whatever its length,
-# and the person, wherever they stand, filling the input.
+# The whole gesture in the window, whatever its length (the person crop is a data step:
+# snnstudy.data.resize.person_box, data.person_crop).
 # --------------------------------------------------------------------------------------------
+
+
+def resample_frames(n_frames: int, sample_ms: float, fps: float) -> np.ndarray:
+    """Indices of the frames that resample a recording of ``n_frames`` to the window at its own
+    frame rate: ``sample_ms * fps`` frames evenly over the whole recording (frames repeated for a
+    short one, skipped for a long one), so every gesture fills the window at the same density."""
+    n_out = max(1, int(round(_check_positive("sample_ms", sample_ms) * _check_positive("fps", fps) / 1e3)))
+    return np.minimum((np.arange(n_out) * max(int(n_frames), 1)) // n_out, max(int(n_frames) - 1, 0))
 
 
 def fit_frame_times(n_frames: int, sample_ms: float) -> tuple[np.ndarray, float]:
@@ -331,41 +338,6 @@ def fit_frame_times(n_frames: int, sample_ms: float) -> tuple[np.ndarray, float]
     the long ones and leaves the short ones silent at the end; fitted, every one fills it."""
     step_ms = _check_positive("sample_ms", sample_ms) / max(int(n_frames), 1)
     return np.floor(np.arange(int(n_frames)) * step_ms * 1e3).astype(np.int64), step_ms
-
-
-def person_box(depth: np.ndarray, aspect: float, margin: float = 0.1,
-               min_frac: float = 0.02) -> tuple[int, int, int, int]:
-    """(x0, y0, width, height) of the person over a recording (F, H, W), grown by ``margin`` of
-    its size on each side and then to ``aspect`` (width / height), around its centre.
-
-    The person is the pixels with a return in at least ``min_frac`` of the frames: UTD-MHAD's
-    frames hold only the person (about 8% of the pixels), and the union over time includes
-    where the arms reach, while single-frame speckle stays out. The box may reach past the
-    frame (:func:`crop_box` pads it); no pixel seen: the whole frame.
-    """
-    depth = np.asarray(depth)
-    n, h, w = depth.shape
-    seen = (depth > 0).sum(axis=0) >= max(1.0, float(min_frac) * n)
-    if not seen.any():
-        return 0, 0, w, h
-    ys, xs = np.flatnonzero(seen.any(axis=1)), np.flatnonzero(seen.any(axis=0))
-    cx, cy = (xs[0] + xs[-1] + 1) / 2, (ys[0] + ys[-1] + 1) / 2
-    bw, bh = (xs[-1] + 1 - xs[0]) * (1 + 2 * margin), (ys[-1] + 1 - ys[0]) * (1 + 2 * margin)
-    bw, bh = max(bw, bh * aspect), max(bh, bw / aspect)
-    bw, bh = max(1, int(round(bw))), max(1, int(round(bh)))
-    return int(round(cx - bw / 2)), int(round(cy - bh / 2)), bw, bh
-
-
-def crop_box(depth: np.ndarray, box: tuple[int, int, int, int]) -> np.ndarray:
-    """``depth`` (F, H, W) cut to ``box`` (x0, y0, width, height); what lies outside the frame
-    is 0 (no return)."""
-    x0, y0, bw, bh = (int(v) for v in box)
-    n, h, w = depth.shape
-    out = np.zeros((n, bh, bw), dtype=depth.dtype)
-    sx0, sy0, sx1, sy1 = max(x0, 0), max(y0, 0), min(x0 + bw, w), min(y0 + bh, h)
-    if sx1 > sx0 and sy1 > sy0:
-        out[:, sy0 - y0 : sy1 - y0, sx0 - x0 : sx1 - x0] = depth[:, sy0:sy1, sx0:sx1]
-    return out
 
 
 # --------------------------------------------------------------------------------------------
@@ -489,20 +461,16 @@ class DepthEncoder:
     """Recording -> depth TTFS spike tensor (C, H, W, T), from the ``encoding`` config."""
 
     KEYS = ("transform", "ordering", "d_max", "d_max_mm", "polarity", "min_change_mm", "window_ms")
-    FRAMING = ("timing", "crop", "crop_margin")  # what the frames are before TTFS
+    FRAMING = ("timing",)  # where the frames sit in the window
     CHOICES = {"transform": _TRANSFORMS, "ordering": _ORDERINGS, "d_max": _D_MAX_MODES, "polarity": _POLARITIES}
     deterministic = True
 
-    def __init__(self, size, dt_ms, sample_ms, timing="start", crop="none", crop_margin=0.1, **options):
+    def __init__(self, size, dt_ms, sample_ms, timing="start", **options):
         self.size = _check_size("encoding.depth.size", size)
         self.dt_ms, self.sample_ms = float(dt_ms), float(sample_ms)
         _check_grid(self.dt_ms, self.sample_ms, "encoding.")
-        self.timing, self.crop = str(timing), str(crop)
+        self.timing = str(timing)
         _check_choice("encoding.depth.timing", self.timing, tuple(Timing))
-        _check_choice("encoding.depth.crop", self.crop, tuple(DepthCrop))
-        self.crop_margin = float(crop_margin)
-        if not np.isfinite(self.crop_margin) or not 0 <= self.crop_margin <= 1:
-            raise ConfigError("encoding.depth.crop_margin", crop_margin, "must be a fraction in [0, 1]")
         unknown = sorted(set(options) - set(self.KEYS))
         if unknown:
             raise ConfigError(f"encoding.depth.{unknown[0]}", options[unknown[0]], f"not a TTFS option; have {list(self.KEYS)}")
@@ -530,9 +498,10 @@ class DepthEncoder:
         if rec.depth is None:
             raise ValueError(f"recording (subject {rec.subject}, trial {rec.trial}) has no depth frames")
         depth, t_us, options = rec.depth, rec.depth_t_us, dict(self.options)
-        if self.crop == "person":
-            depth = crop_box(depth, person_box(depth, self.size[0] / self.size[1], self.crop_margin))
-        if self.timing == "fit":
+        if self.timing == "resample":
+            depth = depth[resample_frames(len(depth), self.sample_ms, rec.fps)]
+            t_us = np.round(np.arange(len(depth)) * 1e6 / rec.fps).astype(np.int64)
+        elif self.timing == "fit":
             t_us, step_ms = fit_frame_times(len(depth), self.sample_ms)
             if options.get("window_ms") is None:
                 options["window_ms"] = step_ms

@@ -74,11 +74,7 @@ class Polarity(StrEnum):
 class Timing(StrEnum):
     start = "start"  # frames at their own times from the recording's start; the window cuts the rest
     fit = "fit"  # every recording's frames spread evenly over the window (time-normalised)
-
-
-class DepthCrop(StrEnum):
-    none = "none"  # the whole frame
-    person = "person"  # the box of the pixels the person fills over the recording
+    resample = "resample"  # every recording resampled to the window's length at its own frame rate
 
 
 class Norm(StrEnum):
@@ -135,8 +131,6 @@ class DepthTTFSSchema:
     min_change_mm: Number = MISSING
     window_ms: Number | None = MISSING
     timing: Timing = MISSING
-    crop: DepthCrop = MISSING
-    crop_margin: Number = MISSING
 
 
 @dataclass

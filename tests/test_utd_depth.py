@@ -10,14 +10,8 @@ from snnstudy import compose
 from snnstudy.arms import ArmDataset
 from snnstudy.data import Recording
 from snnstudy.data.readers import utd
-from snnstudy.encoding import (
-    DepthEncoder,
-    augment_spikes,
-    crop_box,
-    depth_to_spikes,
-    fit_frame_times,
-    person_box,
-)
+from snnstudy.data.resize import crop_box, person_box
+from snnstudy.encoding import DepthEncoder, augment_spikes, depth_to_spikes, fit_frame_times
 from snnstudy.validate import validate
 
 UTD = SHARED / "data" / "utd_mhad_train"
@@ -53,7 +47,7 @@ def test_the_recipe_composes_and_validates():
     assert list(cfg.data.test_subjects) == [2, 4, 6, 8]
     assert list(cfg.data.val_subjects) == []  # all four training subjects train
     assert list(cfg.data.val_without_test) == [7]  # ... unless the test half is missing
-    assert cfg.encoding.depth.timing == "fit" and cfg.encoding.depth.crop == "person"
+    assert cfg.encoding.depth.timing == "fit" and cfg.data.person_crop is True
     assert cfg.encoding.cache_spikes is True
 
 
@@ -98,13 +92,12 @@ def test_fit_frame_times_spread_any_length_over_the_window():
 
 @needs_utd
 def test_fitted_timing_covers_the_whole_gesture_short_or_long():
-    enc = DepthEncoder([32, 48], 10, 1500, timing="fit", crop="person", polarity="frame_difference",
-                       min_change_mm=30)
-    start = DepthEncoder([32, 48], 10, 1500, timing="start", crop="person", polarity="frame_difference",
-                         min_change_mm=30)
+    enc = DepthEncoder([32, 48], 10, 1500, timing="fit", polarity="frame_difference", min_change_mm=30)
+    start = DepthEncoder([32, 48], 10, 1500, timing="start", polarity="frame_difference", min_change_mm=30)
     lengths = {}
     for action in (1, 21, 22):  # swipe_left, pickup_throw, jog: short to long recordings
         depth = _read(action)
+        depth = crop_box(depth, person_box(depth, 32 / 48))
         lengths[action] = len(depth) / FPS
         x = enc(_rec(depth))
         assert x.shape == (2, 48, 32, 150)
@@ -130,8 +123,7 @@ def _centre_x(x: np.ndarray) -> np.ndarray:
 
 @needs_utd
 def test_augmentation_keeps_shape_and_never_swaps_swipe_left_and_right():
-    enc = DepthEncoder([32, 48], 10, 1500, timing="fit", crop="none", polarity="frame_difference",
-                       min_change_mm=30)
+    enc = DepthEncoder([32, 48], 10, 1500, timing="fit", polarity="frame_difference", min_change_mm=30)
     rng = np.random.default_rng(0)
     for action in (1, 2):  # swipe_left, swipe_right: only the direction tells them apart
         x = enc(_rec(_read(action))).astype(np.uint8)

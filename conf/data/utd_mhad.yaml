@@ -13,6 +13,8 @@ actions: [swipe_left, swipe_right, wave, clap, throw, arm_cross, basketball_shoo
 clip_ms: null               # keep only the first clip_ms of each sample (null = all)
 window_ms: null             # deprecated name of clip_ms (accepted with a warning for one release)
 crop: null                  # [x0, y0, width, height]
+person_crop: false          # true: crop each recording to the box its person fills (+ person_margin of it
+person_margin: 0.1          # on each side), to resize's aspect ratio, before resizing and caching
 resize: [160, 120]          # [width, height]: scale down to this before caching (the network's depth
                             # input, encoding.depth.size; null keeps the full frames)
 vocabulary: null

@@ -11,11 +11,12 @@ defaults:
 data:
   val_subjects: []
   val_without_test: [7]
+  person_crop: true
+  resize: [32, 48]
 
 encoding:
   depth:
     timing: fit
-    crop: person
     size: [32, 48]
 
 topology:

@@ -123,6 +123,41 @@ def crop_depth(depth: np.ndarray, crop):
     return np.ascontiguousarray(depth[:, y0 : y0 + h, x0 : x0 + w])
 
 
+def person_box(depth: np.ndarray, aspect: float, margin: float = 0.1,
+               min_frac: float = 0.02) -> tuple[int, int, int, int]:
+    """(x0, y0, width, height) of the person over a recording (F, H, W), grown by ``margin`` of
+    its size on each side and then to ``aspect`` (width / height), around its centre.
+
+    The person is the pixels with a return in at least ``min_frac`` of the frames: UTD-MHAD's
+    frames hold only the person (about 8% of the pixels), and the union over time includes
+    where the arms reach, while single-frame speckle stays out. The box may reach past the
+    frame (:func:`crop_box` pads it); no pixel seen: the whole frame.
+    """
+    depth = np.asarray(depth)
+    n, h, w = depth.shape
+    seen = (depth > 0).sum(axis=0) >= max(1.0, float(min_frac) * n)
+    if not seen.any():
+        return 0, 0, w, h
+    ys, xs = np.flatnonzero(seen.any(axis=1)), np.flatnonzero(seen.any(axis=0))
+    cx, cy = (xs[0] + xs[-1] + 1) / 2, (ys[0] + ys[-1] + 1) / 2
+    bw, bh = (xs[-1] + 1 - xs[0]) * (1 + 2 * margin), (ys[-1] + 1 - ys[0]) * (1 + 2 * margin)
+    bw, bh = max(bw, bh * aspect), max(bh, bw / aspect)
+    bw, bh = max(1, int(round(bw))), max(1, int(round(bh)))
+    return int(round(cx - bw / 2)), int(round(cy - bh / 2)), bw, bh
+
+
+def crop_box(depth: np.ndarray, box: tuple[int, int, int, int]) -> np.ndarray:
+    """``depth`` (F, H, W) cut to ``box`` (x0, y0, width, height); what lies outside the frame
+    is 0 (no return)."""
+    x0, y0, bw, bh = (int(v) for v in box)
+    n, h, w = depth.shape
+    out = np.zeros((n, bh, bw), dtype=depth.dtype)
+    sx0, sy0, sx1, sy1 = max(x0, 0), max(y0, 0), min(x0 + bw, w), min(y0 + bh, h)
+    if sx1 > sx0 and sy1 > sy0:
+        out[:, sy0 - y0 : sy1 - y0, sx0 - x0 : sx1 - x0] = depth[:, sy0:sy1, sx0:sx1]
+    return out
+
+
 def resize_events(ev: np.ndarray, size, resize):
     if resize is None or size is None:
         return ev, size

@@ -14,6 +14,4 @@ min_change_mm: 30            # smallest depth change that counts for frame_diffe
 window_ms: null              # TTFS window; null = 1/fps (the paper's T_s)
 timing: start                # start (frames at their own times; sample_ms cuts the rest) | fit (each
                              # recording's frames spread evenly over sample_ms: the whole gesture, any length)
-crop: none                   # none | person (the box the person's pixels fill over the recording, to the
-                             # aspect ratio of size, so every subject fills the input the same way)
-crop_margin: 0.1             # crop=person: margin around the box, a fraction of its size on each side
+                             # | resample (sample_ms * fps frames picked evenly from the whole recording)

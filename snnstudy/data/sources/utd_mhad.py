@@ -9,9 +9,11 @@ from typing import Any
 
 import numpy as np
 
+from snnstudy.errors import ConfigError
+
 from ..readers import utd
 from ..readers.errors import DataFormatError
-from ..resize import clip, crop_depth, resize_depth, resize_for
+from ..resize import clip, crop_box, crop_depth, person_box, resize_depth, resize_for
 from ..types import Recording, Sample
 from . import ReleaseConfig, Source, require_root
 
@@ -32,6 +34,10 @@ class UtdConfig(ReleaseConfig):
     fps: float = 30.0
     actions: list[str] = field(default_factory=lambda: list(ACTIONS))  # 1-based file order
     resize: Any = field(default_factory=lambda: [160, 120])  # the network's depth input
+    # crop each recording to the box its person fills (person_box, grown by person_margin of
+    # its size on each side, to resize's aspect ratio) before resizing and caching
+    person_crop: bool = False
+    person_margin: float = 0.1
     # validation subjects when val_subjects is [] and no test subject is under root (the release's
     # training half only): a run then still has something to score
     val_without_test: list[int] = field(default_factory=list)
@@ -42,6 +48,11 @@ class UtdMhad(Source):
     modalities = ("depth",)
     Config = UtdConfig
     suffix = "_depth.mat"
+
+    def __init__(self, cfg, key: str = "data"):
+        super().__init__(cfg, key)
+        if not 0 <= float(cfg.person_margin) <= 1:
+            raise ConfigError(f"{key}.person_margin", cfg.person_margin, "a fraction of the box in [0, 1]")
 
     def index(self, skips):
         root = require_root(self.cfg, self.name)
@@ -70,7 +81,11 @@ class UtdMhad(Source):
 
     def decode(self, path: Path, samples: list[Sample]) -> list[Recording]:
         depth = crop_depth(utd.read_depth_mat(path, self.cfg.variable), self.cfg.crop)
-        depth = resize_depth(depth, resize_for(self.cfg.resize, "depth"))
+        size = resize_for(self.cfg.resize, "depth")
+        if self.cfg.person_crop:
+            aspect = size[0] / size[1] if size else depth.shape[2] / depth.shape[1]
+            depth = crop_box(depth, person_box(depth, aspect, float(self.cfg.person_margin)))
+        depth = resize_depth(depth, size)
         fps = float(self.cfg.fps)
         t = np.round(np.arange(len(depth)) * 1e6 / fps).astype(np.int64)
         _, depth, t = clip(None, depth, t, self.cfg.clip_ms)
