@@ -11,7 +11,7 @@ from snnstudy.arms import ArmDataset
 from snnstudy.data import Recording
 from snnstudy.data.readers import utd
 from snnstudy.data.resize import crop_box, person_box
-from snnstudy.encoding import DepthEncoder, augment_spikes, depth_to_spikes, fit_frame_times
+from snnstudy.encoding import DepthEncoder, augment_spikes, depth_to_spikes, fit_frame_times, resample_frames
 from snnstudy.validate import validate
 
 UTD = SHARED / "data" / "utd_mhad_train"
@@ -90,9 +90,18 @@ def test_fit_frame_times_spread_any_length_over_the_window():
         assert step == pytest.approx(1500 / n)
 
 
+def test_resample_frames_pick_the_window_s_worth_evenly_from_the_whole_recording():
+    for n in (41, 67, 125):  # shorter and longer than 1.5 s at 30 fps
+        idx = resample_frames(n, 1500, 30)
+        assert len(idx) == 45 and idx[0] == 0 and np.all(np.diff(idx) >= 0) and idx[-1] < n
+        assert idx[-1] >= n - 1 - n / 45  # reaches the end of the gesture
+        assert len(np.unique(idx)) == min(n, 45)
+
+
 @needs_utd
-def test_fitted_timing_covers_the_whole_gesture_short_or_long():
-    enc = DepthEncoder([32, 48], 10, 1500, timing="fit", polarity="frame_difference", min_change_mm=30)
+@pytest.mark.parametrize("timing", ["fit", "resample"])
+def test_fitted_timing_covers_the_whole_gesture_short_or_long(timing):
+    enc = DepthEncoder([32, 48], 10, 1500, timing=timing, polarity="frame_difference", min_change_mm=30)
     start = DepthEncoder([32, 48], 10, 1500, timing="start", polarity="frame_difference", min_change_mm=30)
     lengths = {}
     for action in (1, 21, 22):  # swipe_left, pickup_throw, jog: short to long recordings
