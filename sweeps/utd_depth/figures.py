@@ -41,8 +41,8 @@ def main() -> None:
     exp = c.get_experiment_by_name(args.experiment)
     runs = c.search_runs([exp.experiment_id], order_by=["attributes.start_time ASC"])
     by_name = {}
-    print("| run | epochs | best val | last val | last train | wall |")
-    print("|---|---|---|---|---|---|")
+    print("| run | epochs | last val | mean val, last 5 epochs | best val (epoch) | last train | wall |")
+    print("|---|---|---|---|---|---|---|")
     for r in runs:
         if r.info.status != "FINISHED":
             continue
@@ -51,13 +51,14 @@ def main() -> None:
             continue
         by_name[r.info.run_name] = (r, h)
         wall = (r.info.end_time - r.info.start_time) / 60e3
-        best = max(x["val/accuracy"] for x in h)
-        print(f"| {r.info.run_name} | {len(h)} | {100 * best:.1f}% | {100 * h[-1]['val/accuracy']:.1f}% "
-              f"| {100 * h[-1]['train/accuracy']:.1f}% | {wall:.1f} min |")
+        val = [x["val/accuracy"] for x in h]
+        best = int(np.argmax(val))
+        print(f"| {r.info.run_name} | {len(h)} | {100 * val[-1]:.1f}% | {100 * np.mean(val[-5:]):.1f}% "
+              f"| {100 * val[best]:.1f}% ({best + 1}) | {100 * h[-1]['train/accuracy']:.1f}% | {wall:.1f} min |")
     if args.final is None:
         return
     run, hist = by_name[args.final]
-    fig = plots.accuracy_figure(hist, 27, f"UTD-MHAD depth recipe: train subjects 1, 3, 5; validation subject 7")
+    fig = plots.accuracy_figure(hist, 27, "UTD-MHAD depth recipe: train subjects 1, 3, 5; validation subject 7")
     if args.baseline in by_name:
         base = by_name[args.baseline][1]
         fig.axes[0].plot([x["epoch"] for x in base], [x["val/accuracy"] for x in base], ":", color="gray",
