@@ -1,6 +1,9 @@
 """The UTD-MHAD depth recipe (+experiment=utd_depth): it composes, and its crop, time fit,
 augmentation and spike cache do what they claim on real recordings of the release's training half."""
 
+import os
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -14,7 +17,8 @@ from snnstudy.data.resize import crop_box, person_box
 from snnstudy.encoding import DepthEncoder, augment_spikes, depth_to_spikes, fit_frame_times, resample_frames
 from snnstudy.validate import validate
 
-UTD = SHARED / "data" / "utd_mhad_train"
+# The release's training half (subjects 1, 3, 5, 7); SNNSTUDY_UTD_MHAD_TRAIN points elsewhere (a worktree).
+UTD = Path(os.environ.get("SNNSTUDY_UTD_MHAD_TRAIN", SHARED / "data" / "utd_mhad_train"))
 needs_utd = pytest.mark.skipif(not (UTD / "a1_s1_t1_depth.mat").exists(),
                                reason=f"{UTD} (the UTD-MHAD training half) is not here")
 FPS = 30.0
@@ -47,8 +51,10 @@ def test_the_recipe_composes_and_validates():
     assert list(cfg.data.test_subjects) == [2, 4, 6, 8]
     assert list(cfg.data.val_subjects) == []  # all four training subjects train
     assert list(cfg.data.val_without_test) == [7]  # ... unless the test half is missing
-    assert cfg.encoding.depth.timing == "fit" and cfg.data.person_crop is True
+    assert cfg.data.person_crop is True and list(cfg.data.resize) == list(cfg.encoding.depth.size)
+    assert cfg.topology.input_pool == 1 and cfg.encoding.depth.timing == "start"
     assert cfg.encoding.cache_spikes is True
+    assert 0 < cfg.encoding.augment.shift and "mirror" not in cfg.encoding.augment  # no class-swapping flip
 
 
 # --- crop ---------------------------------------------------------------------------------------

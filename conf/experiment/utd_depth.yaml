@@ -32,12 +32,12 @@ encoding:
     timing: start              # timing=resample 59.3% against 64.8% (crop + 20 ms, 10 epochs)
     size: [32, 48]             # = data.resize: no resize in the encoder
     polarity: frame_difference # kept: the default's ON/OFF depth changes (the motion)
-  augment:                     # AUGMENT_COMMENT
-    shift: 0
-    scale: 0
-    stretch: 0
-    offset: 0
-    drop: 0
+  augment:                     # chosen, training only, light: val 69.4% -> 72.2% (30 epochs, lr 0.005;
+    shift: 0.05                # mean of the last 5 epochs 65.2% -> 70.0%) against train 98.5%
+    scale: 0.05                # without it. A stronger one (shift 0.08, scale 0.1, stretch 0.15,
+    stretch: 0.1               # offset 0.05, drop 0.1) underfit: train 60.4%, val 63.0% (30 epochs,
+    offset: 0.03               # lr 0.01). No mirror: it would turn swipe_left into swipe_right
+    drop: 0                    # (the stronger one's spike drop is not kept)
   cache_spikes: true           # every epoch after the first reads the kept spikes (44 -> 28 s an epoch
                                # for the default depth run on the training half, one core)
 
@@ -45,8 +45,10 @@ topology:
   input_pool: 1                # chosen with the crop: the 32x48 crop is the input, no pooling
 
 train:
-  lr: 0.005                    # LR_COMMENT
-  epochs: 30                   # EPOCHS_COMMENT
+  lr: 0.005                    # chosen: val 69.4% against 67.6% at 0.01 (30 epochs, no augmentation),
+                               # and steadier: its last 10 epochs stay >= 61%, 0.01 fell to 37% once
+  epochs: 30                   # chosen: 30 epochs: val 64.8% at 10 -> 67.6% at 30 (lr 0.01, no
+                               # augmentation); about 9 min on one core for the training half
   schedule: cosine             # kept: the default, decays to 0 over the epochs
 
 tracking:

@@ -74,9 +74,8 @@ class UtdMhad(Source):
             raise FileNotFoundError(f"{root}: no aA_sS_tT{self.suffix} files found")
         if not self.cfg.val_subjects and self.cfg.val_without_test and not any(s.split == "test" for s in samples):
             self.cfg.val_subjects = list(self.cfg.val_without_test)
-            log.warning("data.root=%s has none of the test subjects %s: validating on subject(s) %s "
-                        "(data.val_without_test) instead, and there is no test accuracy", root,
-                        list(self.cfg.test_subjects), self.cfg.val_subjects)
+            log.info("data.val_without_test: no test subject under data.root, so subject(s) %s validate",
+                     self.cfg.val_subjects)
         return samples, actions
 
     def decode(self, path: Path, samples: list[Sample]) -> list[Recording]:
