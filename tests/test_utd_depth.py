@@ -57,6 +57,19 @@ def test_the_recipe_composes_and_validates():
     assert 0 < cfg.encoding.augment.shift and "mirror" not in cfg.encoding.augment  # no class-swapping flip
 
 
+@pytest.mark.parametrize("override, key", [("encoding.augment.shift=0.9", "encoding.augment.shift"),
+                                           ("encoding.augment.drop=1", "encoding.augment.drop"),
+                                           ("data.person_margin=2", "data.person_margin")])
+def test_bad_recipe_values_stop_before_any_data_loads(override, key, tmp_path):
+    from snnstudy.data import load_dataset
+    from snnstudy.errors import ConfigError
+
+    cfg = _recipe(override)
+    with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
+        validate(cfg)
+        load_dataset(cfg.data, tmp_path)  # data keys are the source's: checked before anything is read
+
+
 # --- crop ---------------------------------------------------------------------------------------
 
 
