@@ -17,7 +17,7 @@ from snnstudy.data.resize import downsample_depth
 from snnstudy.data.types import EVENT_DTYPE
 from snnstudy.errors import ConfigError
 from snnstudy.registry import Registry
-from snnstudy.schema import Accumulate, DMax, Ordering, Polarity, Transform
+from snnstudy.schema import Accumulate, DMax, Ordering, Polarity, Timing, Transform
 
 __all__ = [
     "EVENT_DTYPE",
@@ -30,6 +30,10 @@ __all__ = [
     "make_encoder",
     "EventEncoder",
     "DepthEncoder",
+    "Augment",
+    "augment_spikes",
+    "fit_frame_times",
+    "resample_frames",
 ]
 
 # Tolerance (in bins) when flooring float times, so that a time that is mathematically on a bin
@@ -315,6 +319,91 @@ def depth_to_spikes(
 
 
 # --------------------------------------------------------------------------------------------
+# The whole gesture in the window, whatever its length (the person crop is a data step:
+# snnstudy.data.resize.person_box, data.person_crop).
+# --------------------------------------------------------------------------------------------
+
+
+def resample_frames(n_frames: int, sample_ms: float, fps: float) -> np.ndarray:
+    """Indices of the frames that resample a recording of ``n_frames`` to the window at its own
+    frame rate: ``sample_ms * fps`` frames evenly over the whole recording (frames repeated for a
+    short one, skipped for a long one), so every gesture fills the window at the same density."""
+    n_out = max(1, int(round(_check_positive("sample_ms", sample_ms) * _check_positive("fps", fps) / 1e3)))
+    return np.minimum((np.arange(n_out) * max(int(n_frames), 1)) // n_out, max(int(n_frames) - 1, 0))
+
+
+def fit_frame_times(n_frames: int, sample_ms: float) -> tuple[np.ndarray, float]:
+    """Frame start times (us) that spread ``n_frames`` evenly over ``sample_ms``, and the time
+    each frame then owns (ms). UTD-MHAD gestures last 1.4-4.2 s: a window from the start cuts
+    the long ones and leaves the short ones silent at the end; fitted, every one fills it."""
+    step_ms = _check_positive("sample_ms", sample_ms) / max(int(n_frames), 1)
+    return np.floor(np.arange(int(n_frames)) * step_ms * 1e3).astype(np.int64), step_ms
+
+
+# --------------------------------------------------------------------------------------------
+# Training-time augmentation, on the encoded spikes (so the deterministic encoding can be kept):
+# small moves in space and time and holes. Never a mirror: it turns swipe_left into swipe_right.
+# --------------------------------------------------------------------------------------------
+
+
+def _take_or_zero(x: np.ndarray, idx: np.ndarray, axis: int) -> np.ndarray:
+    """``x`` re-indexed along ``axis`` (nearest neighbour); indices outside it give 0."""
+    n = x.shape[axis]
+    out = np.take(x, np.clip(idx, 0, n - 1), axis=axis)
+    inside = (idx >= 0) & (idx < n)
+    if not inside.all():
+        shape = [1] * x.ndim
+        shape[axis] = len(idx)
+        out *= inside.reshape(shape).astype(out.dtype)
+    return out
+
+
+def _resample_index(n: int, factor: float, shift: float) -> np.ndarray:
+    """Source index of every output cell when the axis is scaled by ``factor`` about its centre
+    and moved by ``shift`` cells."""
+    centre = (n - 1) / 2
+    return np.floor((np.arange(n) - centre - shift) / factor + centre + 0.5).astype(np.int64)
+
+
+def augment_spikes(x: np.ndarray, rng: np.random.Generator, shift: float = 0.0, scale: float = 0.0,
+                   stretch: float = 0.0, offset: float = 0.0, drop: float = 0.0) -> np.ndarray:
+    """A random variant of a spike tensor (C, H, W, T): moved by up to ``shift`` of its height and
+    width, zoomed by up to ``scale``, played up to ``stretch`` slower or faster and ``offset`` of
+    the window earlier or later, and each spike dropped with probability ``drop``. All 0: ``x``."""
+    _, h, w, t = x.shape
+    if shift or scale:
+        factor = 1.0 + rng.uniform(-scale, scale)
+        dy, dx = rng.uniform(-shift, shift, 2) * (h, w)
+        x = _take_or_zero(x, _resample_index(h, factor, dy), 1)
+        x = _take_or_zero(x, _resample_index(w, factor, dx), 2)
+    if stretch or offset:
+        factor = 1.0 + rng.uniform(-stretch, stretch)
+        x = _take_or_zero(x, _resample_index(t, factor, rng.uniform(-offset, offset) * t), 3)
+    if drop:
+        x = x * (rng.random(x.shape, dtype=np.float32) >= drop).astype(x.dtype)
+    return x
+
+
+class Augment:
+    """``encoding.augment`` bound to :func:`augment_spikes`; ``None`` from :meth:`from_config`
+    when every amount is 0."""
+
+    KEYS = ("shift", "scale", "stretch", "offset", "drop")
+
+    def __init__(self, **amounts):
+        self.amounts = {k: float(amounts.get(k, 0.0)) for k in self.KEYS}
+
+    @classmethod
+    def from_config(cls, encoding) -> Augment | None:
+        aug = encoding.get("augment") or {}
+        made = cls(**{k: aug[k] for k in cls.KEYS if k in aug})
+        return made if any(made.amounts.values()) else None
+
+    def __call__(self, x: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        return augment_spikes(x, rng, **self.amounts)
+
+
+# --------------------------------------------------------------------------------------------
 # Encoders: an ``encoding`` config bound to the pure functions, applied to a Recording. Each
 # modality's encoders are registered by name (encoding.<modality>.name); an encoder is built by
 # ``from_config(encoding)`` from the shared time base and its own part of the config.
@@ -326,6 +415,8 @@ class Encoder(Protocol):
     recording. Registered classes are built by ``from_config(encoding)``."""
 
     size: tuple[int, int]
+    #: Same recording, same spikes: the arm may keep them instead of encoding every epoch.
+    deterministic: bool
 
     def __call__(self, rec) -> np.ndarray: ...
 
@@ -344,6 +435,8 @@ def make_encoder(encoding, modality: str) -> Encoder:
 @ENCODERS["event"].register("binned")
 class EventEncoder:
     """Recording -> event spike tensor (2, H, W, T): events binned onto the time grid."""
+
+    deterministic = True
 
     def __init__(self, size, dt_ms, sample_ms, accumulate="binary"):
         self.size = _check_size("encoding.event.size", size)
@@ -368,12 +461,16 @@ class DepthEncoder:
     """Recording -> depth TTFS spike tensor (C, H, W, T), from the ``encoding`` config."""
 
     KEYS = ("transform", "ordering", "d_max", "d_max_mm", "polarity", "min_change_mm", "window_ms")
+    FRAMING = ("timing",)  # where the frames sit in the window
     CHOICES = {"transform": _TRANSFORMS, "ordering": _ORDERINGS, "d_max": _D_MAX_MODES, "polarity": _POLARITIES}
+    deterministic = True
 
-    def __init__(self, size, dt_ms, sample_ms, **options):
+    def __init__(self, size, dt_ms, sample_ms, timing="start", **options):
         self.size = _check_size("encoding.depth.size", size)
         self.dt_ms, self.sample_ms = float(dt_ms), float(sample_ms)
         _check_grid(self.dt_ms, self.sample_ms, "encoding.")
+        self.timing = str(timing)
+        _check_choice("encoding.depth.timing", self.timing, tuple(Timing))
         unknown = sorted(set(options) - set(self.KEYS))
         if unknown:
             raise ConfigError(f"encoding.depth.{unknown[0]}", options[unknown[0]], f"not a TTFS option; have {list(self.KEYS)}")
@@ -395,10 +492,17 @@ class DepthEncoder:
     @classmethod
     def from_config(cls, enc) -> DepthEncoder:
         dp = enc["depth"]
-        return cls(dp["size"], enc["dt_ms"], enc["sample_ms"], **{k: dp[k] for k in cls.KEYS if k in dp})
+        return cls(dp["size"], enc["dt_ms"], enc["sample_ms"], **{k: dp[k] for k in cls.KEYS + cls.FRAMING if k in dp})
 
     def __call__(self, rec) -> np.ndarray:
         if rec.depth is None:
             raise ValueError(f"recording (subject {rec.subject}, trial {rec.trial}) has no depth frames")
-        return depth_to_spikes(rec.depth, rec.depth_t_us, rec.fps, self.size, self.dt_ms, self.sample_ms,
-                               **self.options)
+        depth, t_us, options = rec.depth, rec.depth_t_us, dict(self.options)
+        if self.timing == "resample":
+            depth = depth[resample_frames(len(depth), self.sample_ms, rec.fps)]
+            t_us = np.round(np.arange(len(depth)) * 1e6 / rec.fps).astype(np.int64)
+        elif self.timing == "fit":
+            t_us, step_ms = fit_frame_times(len(depth), self.sample_ms)
+            if options.get("window_ms") is None:
+                options["window_ms"] = step_ms
+        return depth_to_spikes(depth, t_us, rec.fps, self.size, self.dt_ms, self.sample_ms, **options)

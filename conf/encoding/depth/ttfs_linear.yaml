@@ -12,3 +12,6 @@ d_max_mm: 4000               # used when d_max=fixed
 polarity: frame_difference   # none (1 channel) | frame_difference (OFF/ON from depth changes)
 min_change_mm: 30            # smallest depth change that counts for frame_difference
 window_ms: null              # TTFS window; null = 1/fps (the paper's T_s)
+timing: start                # start (frames at their own times; sample_ms cuts the rest) | fit (each
+                             # recording's frames spread evenly over sample_ms: the whole gesture, any length)
+                             # | resample (sample_ms * fps frames picked evenly from the whole recording)
