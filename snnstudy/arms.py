@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -15,6 +16,8 @@ from snnstudy.errors import ConfigError
 from snnstudy.model import SCNN, FusionSCNN
 from snnstudy.model.neuron_models import neuron_params
 from snnstudy.schema import ArmName
+
+log = logging.getLogger(__name__)
 
 #: The arms, as the config schema types ``arm.name``.
 ARMS = tuple(str(a) for a in ArmName)
@@ -33,20 +36,53 @@ def encoders(encoding: Mapping, arm: str) -> list:
     return [make_encoder(encoding, m) for m in modalities(arm)]
 
 
+class SpikeCache:
+    """Deterministic encodings kept in memory, bit-packed where they are 0/1 (8x smaller than
+    uint8), up to ``limit_mib`` for all the datasets that share it. Past the limit the rest are
+    encoded every epoch, as without a cache: a paper-scale DVS-Gesture run (2 x 128 x 128 x 2000
+    steps, 8 MB a sample packed) would otherwise hold its whole training set, 9 GB."""
+
+    def __init__(self, limit_mib: float = 1024):
+        self.limit = int(float(limit_mib) * 2**20)
+        self.used = 0
+        self.full = False
+        self.store: dict = {}
+
+    def get(self, key) -> np.ndarray | None:
+        hit = self.store.get(key)
+        if hit is None:
+            return None
+        shape, packed, bits = hit
+        return np.unpackbits(packed, count=int(np.prod(shape))).reshape(shape) if bits else packed
+
+    def put(self, key, x: np.ndarray) -> None:
+        bits = x.max(initial=0) <= 1
+        kept = np.packbits(x.reshape(-1)) if bits else x.copy()
+        if self.used + kept.nbytes > self.limit:
+            if not self.full:
+                self.full = True
+                log.warning("encoding.cache_spikes_mib=%g reached after %d samples: the rest are encoded "
+                            "every epoch (raise it to keep more)", self.limit / 2**20, len(self.store))
+            return
+        self.store[key] = (x.shape, kept, bits)
+        self.used += kept.nbytes
+
+
 class ArmDataset(Dataset):
     """Recordings encoded into the arm's spike tensors: (*inputs, label).
 
-    ``cache``: a deterministic encoder's spikes are kept after the first time they are asked
-    for, bit-packed when they are 0/1 (8x smaller than uint8), instead of re-encoded every epoch
-    (UTD-MHAD depth: about 49 ms a sample). ``augment(x, rng)`` changes every sample as it is
-    handed out (training only), after the cache, from a generator seeded with ``seed``.
+    ``cache``: a :class:`SpikeCache` (shared by the run's datasets) that keeps a deterministic
+    encoder's spikes after the first time they are asked for, instead of re-encoding them every
+    epoch (UTD-MHAD depth: about 49 ms a sample). ``augment(x, rng)`` changes every sample as it
+    is handed out (training only), after the cache, from a generator seeded with ``seed``.
     """
 
-    def __init__(self, recordings: Sequence[Recording], encoders: Sequence, cache: bool = False,
+    def __init__(self, recordings: Sequence[Recording], encoders: Sequence, cache: SpikeCache | None = None,
                  augment=None, seed: int = 0):
         self.recordings = list(recordings)
         self.encoders = list(encoders)
-        self.cache = [{} if cache and getattr(enc, "deterministic", False) else None for enc in self.encoders]
+        self.cache = cache
+        self.cached = [cache is not None and bool(getattr(enc, "deterministic", False)) for enc in self.encoders]
         self.augment = augment
         self.rng = np.random.default_rng(seed)
 
@@ -55,16 +91,16 @@ class ArmDataset(Dataset):
 
     def spikes(self, i: int, k: int) -> np.ndarray:
         """Input ``k`` of recording ``i`` as uint8 (C, H, W, T), unaugmented."""
-        store = self.cache[k]
-        if store is not None and i in store:
-            shape, packed, bits = store[i]
-            return np.unpackbits(packed, count=int(np.prod(shape))).reshape(shape) if bits else packed
+        key = (id(self), i, k)
+        if self.cached[k]:
+            hit = self.cache.get(key)
+            if hit is not None:
+                return hit
         # Spikes travel as uint8 (4x less host memory and transfer at paper scale, T=2000);
         # the network converts them to float once, on its device.
         x = np.minimum(self.encoders[k](self.recordings[i]), 255).astype(np.uint8)
-        if store is not None:
-            bits = x.max(initial=0) <= 1
-            store[i] = (x.shape, np.packbits(x.reshape(-1)) if bits else x, bits)
+        if self.cached[k]:
+            self.cache.put(key, x)
         return x
 
     def __getitem__(self, i):

@@ -130,7 +130,8 @@ def run(cfg: DictConfig, output_dir: str | Path | None = None, progress: bool = 
               f"missing under data.root={data_cfg.get('root')}): scoring validation subjects "
               f"{sorted({r.subject for r in split.val})} only, no test accuracy", flush=True)
     encs = arms.encoders(cfg.encoding, arm)
-    cache = bool(cfg.encoding.get("cache_spikes", False))
+    cache = (arms.SpikeCache(cfg.encoding.get("cache_spikes_mib", 1024))
+             if cfg.encoding.get("cache_spikes", False) else None)
     train_ds = arms.ArmDataset(split.train, encs, cache, Augment.from_config(cfg.encoding), int(cfg.train.seed))
     test_ds = arms.ArmDataset(split.test, encs, cache)
     val_ds = arms.ArmDataset(split.val, encs, cache) if split.val else None

@@ -154,6 +154,7 @@ class EncodingSchema:
     event: Any = MISSING
     depth: Any = MISSING
     cache_spikes: bool = MISSING  # keep deterministic encodings (bit-packed) instead of re-encoding every epoch
+    cache_spikes_mib: Number = 1024  # at most this much memory for them, all of a run's splits together
     augment: AugmentSchema = field(default_factory=AugmentSchema)
 
 
@@ -306,6 +307,8 @@ def _encoding(encoding: Mapping) -> None:
     value = encoding.get("sample_ms")
     if not (isinstance(value, int | float) and math.isfinite(value) and value >= dt):
         raise ConfigError("encoding.sample_ms", value, f"must be a finite number >= encoding.dt_ms ({dt:g})")
+    if "cache_spikes_mib" in encoding:
+        check_range(encoding, "cache_spikes_mib", "encoding", 0)
     augment = encoding.get("augment") or {}
     for key in ("shift", "scale", "stretch", "offset"):
         check_range(augment, key, "encoding.augment", 0, 0.5)

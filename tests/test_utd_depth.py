@@ -10,7 +10,7 @@ import torch
 from conftest import SHARED
 
 from snnstudy import compose
-from snnstudy.arms import ArmDataset
+from snnstudy.arms import ArmDataset, SpikeCache
 from snnstudy.data import Recording
 from snnstudy.data.readers import utd
 from snnstudy.data.resize import crop_box, person_box
@@ -196,12 +196,28 @@ def test_the_spike_cache_encodes_once_and_gives_the_same_spikes():
     rng = np.random.default_rng(0)
     recs = [_rec(rng.integers(1000, 3000, (9, 12, 16)).astype(np.uint16), label=k) for k in range(3)]
     enc, plain = _Counting(), _Counting()
-    cached, fresh = ArmDataset(recs, [enc], cache=True), ArmDataset(recs, [plain])
+    cached, fresh = ArmDataset(recs, [enc], cache=SpikeCache()), ArmDataset(recs, [plain])
     for _epoch in range(3):
         for i in range(len(recs)):
             a, b = cached[i], fresh[i]
             assert torch.equal(a[0], b[0]) and a[0].dtype == torch.uint8 and int(a[1]) == i
     assert enc.calls == len(recs) and plain.calls == 3 * len(recs)
+
+
+def test_the_spike_cache_stops_at_its_limit_and_the_rest_are_encoded_every_epoch(caplog):
+    rng = np.random.default_rng(0)
+    recs = [_rec(rng.integers(1000, 3000, (9, 12, 16)).astype(np.uint16), label=k) for k in range(3)]
+    one = np.packbits(np.minimum(_Counting()(recs[0]), 1).astype(np.uint8).reshape(-1)).nbytes
+    enc = _Counting()
+    cache = SpikeCache(limit_mib=1.5 * one / 2**20)  # room for one sample, not two
+    ds = ArmDataset(recs, [enc], cache=cache)
+    with caplog.at_level("WARNING"):
+        for _epoch in range(2):
+            for i in range(len(recs)):
+                ds[i]
+    assert len(cache.store) == 1 and cache.used == one
+    assert enc.calls == 1 + 2 * (len(recs) - 1)
+    assert sum("cache_spikes_mib" in r.getMessage() for r in caplog.records) == 1
 
 
 # --- a smoke run on two training subjects -------------------------------------------------------
