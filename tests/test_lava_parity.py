@@ -219,7 +219,18 @@ def _run_gesture(dtype: torch.dtype) -> dict:
 def gesture_runs():
     if "gesture" not in CASES:
         pytest.skip(f"{PATH} has no gesture case")
-    return {dtype: _run_gesture(dtype) for dtype in (torch.float32, torch.float64)}
+    runs = {dtype: _run_gesture(dtype) for dtype in (torch.float32, torch.float64)}
+    # float32 as a dense (BLAS/oneDNN) implementation such as lava's computes it: the zero-skipping
+    # synapses sum their weight gradients in double, so their own float32 result is no measure of
+    # how far a float32 reference can be off
+    from snnstudy.model import blocks
+
+    saved, blocks.SPARSE_MAX_RATE = blocks.SPARSE_MAX_RATE, -1.0
+    try:
+        runs["dense_f32"] = _run_gesture(torch.float32)
+    finally:
+        blocks.SPARSE_MAX_RATE = saved
+    return runs
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64], ids=["f32", "f64"])
@@ -246,20 +257,22 @@ def test_lava_gesture_gradients(gesture_runs):
     The first conv's weight gradient is a sum of ~20k products of positive spikes with a
     zero-mean (norm-centred) gradient, cancelling ~100x: our float32 and float64 results differ by
     ~1e-4 there, so lava's float32 value carries that error too and no reduction order other than
-    lava's own could reproduce it to 1e-5. The float32-vs-float64 spread measures it, per array.
+    lava's own could reproduce it to 1e-5. The float32-vs-float64 spread measures it, per array
+    (float32 with the dense synapses: the zero-skipping ones sum in double, closer to float64).
     """
     g32, g64 = gesture_runs[torch.float32]["grads"], gesture_runs[torch.float64]["grads"]
+    dense32 = gesture_runs["dense_f32"]["grads"]
     report = []
     for name in g32:
         ref = _t(_need("gesture", name), torch.float64)
-        spread = _rel(g32[name], g64[name])
+        spread = _rel(dense32[name], g64[name])
         tol = [max(GRAD_RTOL, 2 * s) for s in spread]
         for dtype, grads in (("f32", g32), ("f64", g64)):
             err = _rel(grads[name], ref)
             report.append(f"{name} {dtype}: err {err[0]:.1e}/{err[1]:.1e}, tol {tol[0]:.1e}/{tol[1]:.1e}")
             assert err[0] < tol[0] and err[1] < tol[1], "\n".join(report)
     # the loosened bound must stay the exception: deeper layers are well conditioned
-    strict = [n for n in g32 if _rel(g32[n], g64[n])[0] < GRAD_RTOL]
+    strict = [n for n in g32 if _rel(dense32[n], g64[n])[0] < GRAD_RTOL]
     assert len(strict) >= len(g32) - 1, "\n".join(report)
 
 

@@ -8,6 +8,7 @@ from types import MappingProxyType
 
 import pytest
 import torch
+import torch.nn.functional as F
 
 from snnstudy.model import SCNN, CubaLIF, CubaParams, FusionSCNN, SpikeRate, predict
 from snnstudy.model.blocks import Conv, Dense, Flatten, Pool, SpikeDropout, delay_shift, to_time_major
@@ -729,3 +730,73 @@ def test_fused_neuron_refuses_a_second_backward():
     s.sum().backward(retain_graph=True)
     with pytest.raises(RuntimeError, match="backward ran twice"):
         s.sum().backward()
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64], ids=["f32", "f64"])
+@pytest.mark.parametrize("channels_last", [False, True])
+@pytest.mark.parametrize("geometry", [(2, 16, 5, 2, 12, 12), (16, 32, 3, 1, 8, 8), (3, 5, 3, 0, 7, 9),
+                                      (2, 4, 5, 3, 6, 5), (1, 3, 1, 0, 4, 4)])
+def test_zero_skipping_conv_matches_conv2d(dtype, channels_last, geometry):
+    """The C conv that loops over non-zero inputs gives conv2d's output and both gradients (float
+    rounding only), for any input values and paddings, channel-first or channels-last frames."""
+    from snnstudy.model import blocks, native
+
+    if native.lib() is None:
+        pytest.skip("no C compiler: the zero-skipping synapse is not used")
+    c, o, k, pad, h, w = geometry
+    gen = torch.Generator().manual_seed(5)
+    x = (torch.rand(6, c, h, w, generator=gen) < 0.1).to(dtype) * (1 + torch.rand(6, c, h, w, generator=gen))
+    if channels_last:
+        x = x.contiguous(memory_format=torch.channels_last)
+    weight = torch.randn(o, c, k, k, dtype=dtype, generator=gen, requires_grad=True)
+    x_ref, x_ours = x.clone().requires_grad_(), x.clone().requires_grad_()
+    y_ref = F.conv2d(x_ref, weight, padding=pad)
+    g = torch.randn(y_ref.shape, dtype=dtype, generator=gen)
+    grads_ref = torch.autograd.grad(y_ref, (x_ref, weight), g)
+    y = blocks.conv_synapse(x_ours, weight, pad)
+    assert type(y.grad_fn).__name__ == "SpikeConvBackward"
+    grads = torch.autograd.grad(y, (x_ours, weight), g)
+    tol = 1e-5 if dtype == torch.float32 else 1e-12
+    torch.testing.assert_close(y, y_ref, rtol=tol, atol=tol)
+    for ours, ref in zip(grads, grads_ref, strict=True):
+        assert ((ours - ref).norm() / ref.norm()).item() < tol
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64], ids=["f32", "f64"])
+@pytest.mark.parametrize("out_features", [11, 128, 300])
+def test_zero_skipping_linear_matches_linear(dtype, out_features):
+    from snnstudy.model import blocks, native
+
+    if native.lib() is None:
+        pytest.skip("no C compiler: the zero-skipping synapse is not used")
+    gen = torch.Generator().manual_seed(6)
+    x = ((torch.rand(3, 70, 200, generator=gen) < 0.05).to(dtype) / 0.9).requires_grad_()
+    weight = torch.randn(out_features, 200, dtype=dtype, generator=gen, requires_grad=True)
+    y_ref = F.linear(x, weight)
+    g = torch.randn(y_ref.shape, dtype=dtype, generator=gen)
+    grads_ref = torch.autograd.grad(y_ref, (x, weight), g)
+    y = blocks.linear_synapse(x, weight)
+    assert type(y.grad_fn.next_functions[0][0]).__name__ == "SpikeLinearBackward"
+    grads = torch.autograd.grad(y, (x, weight), g)
+    tol = 1e-5 if dtype == torch.float32 else 1e-12
+    torch.testing.assert_close(y, y_ref, rtol=tol, atol=tol)
+    for ours, ref in zip(grads, grads_ref, strict=True):
+        torch.testing.assert_close(ours, ref, rtol=tol, atol=tol * ref.abs().max().item())
+
+
+def test_zero_skipping_synapse_is_bit_exact_on_the_exact_grid_and_steps_aside_when_dense():
+    """Spikes times 8-bit weights (multiples of 1/32) sum exactly in float32, in any order: exact
+    mode stays bit for bit. Above SPARSE_MAX_RATE non-zero inputs the dense op runs."""
+    from snnstudy.model import blocks, native
+
+    if native.lib() is None:
+        pytest.skip("no C compiler: the zero-skipping synapse is not used")
+    gen = torch.Generator().manual_seed(7)
+    x = (torch.rand(40, 16, 10, 10, generator=gen) < 0.1).float().contiguous(memory_format=torch.channels_last)
+    weight = torch.randint(-128, 128, (32, 16, 3, 3), generator=gen).float() / 32
+    weight.requires_grad_()
+    y = blocks.conv_synapse(x, weight, 1)
+    assert type(y.grad_fn).__name__ == "SpikeConvBackward"
+    assert torch.equal(y, F.conv2d(x.double(), weight.detach().double(), padding=1).float())
+    dense = (torch.rand(40, 16, 10, 10, generator=gen) < 0.6).float().requires_grad_()
+    assert type(blocks.conv_synapse(dense, weight, 1).grad_fn).__name__ != "SpikeConvBackward"

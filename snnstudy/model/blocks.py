@@ -262,6 +262,136 @@ class SumPool(torch.autograd.Function):
         return gx, None, None
 
 
+#: Synapses skip zero inputs (C kernels) where at most this fraction of the inputs is non-zero;
+#: above it the dense BLAS/oneDNN op is faster (measured on the bench network, 1 and 2 threads).
+SPARSE_MAX_RATE = 0.25
+
+
+def _spike_lib(x: torch.Tensor, w: torch.Tensor):
+    """The C kernels if the zero-skipping synapse may run on x (CPU, float32/64, mostly zeros)."""
+    if x.device.type != "cpu" or x.dtype not in (torch.float32, torch.float64) or w.dtype != x.dtype \
+            or x.numel() == 0:
+        return None
+    from . import native
+
+    lib = native.lib()
+    if lib is None:
+        return None
+    flat = x if x.is_contiguous() or x.is_contiguous(memory_format=torch.channels_last) else x.contiguous()
+    nonzero = getattr(lib, f"count_nonzero_{_sfx(x)}")(flat.data_ptr(), flat.numel())
+    return lib if nonzero <= SPARSE_MAX_RATE * x.numel() else None
+
+
+def _frames_layout(x: torch.Tensor) -> int | None:
+    """x (F, C, H, W): 1 if each frame is channels-last (H, W, C) in memory, 0 if (C, H, W), None
+    if the frames are not dense and back to back (then the kernel cannot read it)."""
+    f, c, h, w = x.shape
+    if x.stride(0) != c * h * w and f > 1:
+        return None
+    if x[0].is_contiguous():
+        return 0
+    if x[0].permute(1, 2, 0).is_contiguous():
+        return 1
+    return None
+
+
+class SpikeConv(torch.autograd.Function):
+    """Stride-1 conv2d of mostly-zero frames (F, C, H, W) whose forward and weight gradient loop
+    over the non-zero inputs only (C kernels); the input gradient is the dense one. Output and
+    its gradient are channels-last, like oneDNN's convolution on channels-last input."""
+
+    @staticmethod
+    def forward(ctx, x, w, padding: int, lib, cl: int):
+        f, c, h, wd = x.shape
+        o, _, k, _ = w.shape
+        ho, wo = h + 2 * padding - k + 1, wd + 2 * padding - k + 1
+        wt = w.detach().flip(3).permute(1, 2, 3, 0).contiguous()
+        y = x.new_empty((f, ho, wo, o))
+        getattr(lib, f"spike_conv_fwd_{_sfx(x)}")(x.data_ptr(), wt.data_ptr(), y.data_ptr(), f, c, h, wd, o, k,
+                                                   padding, cl, torch.get_num_threads())
+        ctx.padding, ctx.lib, ctx.cl = padding, lib, cl
+        ctx.save_for_backward(x, w)
+        return y.permute(0, 3, 1, 2)
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, g):
+        x, w = ctx.saved_tensors
+        f, c, h, wd = x.shape
+        o, _, k, _ = w.shape
+        gl = g.permute(0, 2, 3, 1)
+        if not gl.is_contiguous():
+            gl = gl.contiguous()
+        gx = gw = None
+        if ctx.needs_input_grad[0]:
+            gx = torch.ops.aten.convolution_backward(gl.permute(0, 3, 1, 2), x, w, None, [1, 1],
+                                                     [ctx.padding] * 2, [1, 1], False, [0, 0], 1,
+                                                     [True, False, False])[0]
+        if ctx.needs_input_grad[1]:
+            dwt = x.new_empty((c, k, k, o))
+            getattr(ctx.lib, f"spike_conv_wgrad_{_sfx(x)}")(x.data_ptr(), gl.data_ptr(), dwt.data_ptr(), f, c, h,
+                                                             wd, o, k, ctx.padding, ctx.cl, torch.get_num_threads())
+            gw = dwt.permute(3, 0, 1, 2).flip(3)
+        return gx, gw, None, None, None
+
+
+class SpikeLinear(torch.autograd.Function):
+    """``x @ w.T`` for mostly-zero rows x (F, C) (C contiguous): forward and weight gradient loop
+    over the non-zero inputs (C kernels); the input gradient is the dense ``g @ w``."""
+
+    @staticmethod
+    def forward(ctx, x, w, lib):
+        f, c = x.shape
+        o = w.shape[0]
+        wt = w.detach().t().contiguous()
+        y = x.new_empty((f, o))
+        getattr(lib, f"spike_linear_fwd_{_sfx(x)}")(x.data_ptr(), wt.data_ptr(), y.data_ptr(), f, c, o,
+                                                     torch.get_num_threads())
+        ctx.lib = lib
+        ctx.save_for_backward(x, w)
+        return y
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, g):
+        x, w = ctx.saved_tensors
+        f, c = x.shape
+        o = w.shape[0]
+        g = g.contiguous()
+        gx = g @ w if ctx.needs_input_grad[0] else None
+        gw = None
+        if ctx.needs_input_grad[1]:
+            dwt = x.new_empty((c, o))
+            getattr(ctx.lib, f"spike_linear_wgrad_{_sfx(x)}")(x.data_ptr(), g.data_ptr(), dwt.data_ptr(), f, c, o,
+                                                               torch.get_num_threads())
+            gw = dwt.t()
+        return gx, gw, None
+
+
+def _sfx(x: torch.Tensor) -> str:
+    return "f32" if x.dtype == torch.float32 else "f64"
+
+
+def conv_synapse(x: torch.Tensor, w: torch.Tensor, padding: int) -> torch.Tensor:
+    """conv2d (stride 1, no bias) of frames x (F, C, H, W): zero-skipping where x is sparse."""
+    lib = _spike_lib(x, w)
+    cl = None if lib is None else _frames_layout(x)
+    if cl is None:
+        return F.conv2d(x, w, padding=padding)
+    return SpikeConv.apply(x, w, padding, lib, cl)
+
+
+def linear_synapse(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """``x @ w.T`` over the last axis of x (..., C): zero-skipping where x is sparse."""
+    lib = _spike_lib(x, w)
+    if lib is None:
+        return F.linear(x, w)
+    rows = x.reshape(-1, x.shape[-1])
+    if not rows.is_contiguous():
+        rows = rows.contiguous()
+    return SpikeLinear.apply(rows, w, lib).view(*x.shape[:-1], w.shape[0])
+
+
 class Pool(SpikingBlock):
     """SUM pool (fixed weight ``weight_scale``), stride = kernel, neuron without norm."""
 
@@ -336,7 +466,7 @@ class Conv(_WeightedBlock):
 
     def synapse(self, x: torch.Tensor) -> torch.Tensor:
         w = self.effective_weight()
-        y = F.conv2d(_as_float(fold_time(x), w.dtype), w, padding=self.padding)
+        y = conv_synapse(_as_float(fold_time(x), w.dtype), w, self.padding)
         return unfold_time(y, x.shape[0])
 
 
@@ -366,7 +496,7 @@ class Dense(_WeightedBlock):
             raise ValueError(f"Dense expects (N, C, T), got shape {tuple(x.shape)}")
         w = self.effective_weight()
         # (N, T, C) @ w.T -> (N, T, out); transposing back is a view, memory stays time-major.
-        return F.linear(_as_float(x, w.dtype).transpose(1, 2), w).transpose(1, 2)
+        return linear_synapse(_as_float(x, w.dtype).transpose(1, 2), w).transpose(1, 2)
 
 
 class Flatten(nn.Module):

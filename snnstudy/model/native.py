@@ -12,6 +12,8 @@ The kernels take raw pointers to contiguous tensors:
   time recurrences of the dense path, one call per layer instead of several torch ops per time
   step; memory is (N, T, M) time-major, samples run in parallel (OpenMP).
 * ``input_pool``: the sum pool on the raw uint8 input.
+* ``spike_conv_*`` / ``spike_linear_*``: synapses (forward and weight gradient) that skip the
+  zero inputs, for spike trains after the first spiking layer.
 * ``snn_event_run``: the event-driven exact-mode network (see ``snnstudy.model.event``).
 """
 
@@ -57,6 +59,12 @@ def _declare(h) -> None:
                                                    i32, p, i64, i64, i64, f64, i32, i64]
     for suf in ("f32", "f64"):
         getattr(h, f"input_pool_{suf}").argtypes = [p, p, i64, i64, i64, i64, i64, i64, f64, i32, i64]
+        for kernel in ("spike_conv_fwd", "spike_conv_wgrad"):
+            getattr(h, f"{kernel}_{suf}").argtypes = [p, p, p, i64, i64, i64, i64, i64, i64, i64, i32, i64]
+        for kernel in ("spike_linear_fwd", "spike_linear_wgrad"):
+            getattr(h, f"{kernel}_{suf}").argtypes = [p, p, p, i64, i64, i64, i64]
+        getattr(h, f"count_nonzero_{suf}").argtypes = [p, i64]
+        getattr(h, f"count_nonzero_{suf}").restype = i64
     h.snn_event_run.argtypes = [p, i64, p, i64, i64, i64, i64, p, i64, p]
     h.snn_event_uses_table.argtypes = [p]
     h.snn_event_uses_table.restype = i64

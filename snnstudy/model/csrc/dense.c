@@ -383,3 +383,261 @@ void input_pool_##SUF(const uint8_t* x, T_* out, int64_t n, int64_t C, int64_t H
 }
 DEFINE_INPUT_POOL(float, f32)
 DEFINE_INPUT_POOL(double, f64)
+
+/* ---- spike synapses: conv / linear that skip zero inputs ---------------------------------
+   After the first spiking layer a synapse's input is mostly zeros (spike rates of a few %), so
+   the forward and the weight gradient loop over the non-zero inputs only: each adds its value
+   times one run of weights (forward) or of output gradients (weight gradient). Any input
+   values work (not only 0/1); only the order of the float additions differs from a dense conv.
+   Frames (N*T) are independent; x per frame is (C, H, W) or channels-last (H, W, C), the
+   output (and its gradient) per frame is channels-last (Ho, Wo, O). Conv weights are passed
+   as wt[C][k][k][O] with kx reversed (wt[c][ky][k-1-kx][o] = w[o][c][ky][kx]), so the taps of
+   one input row land on one contiguous run of outputs. */
+#define SPIKE_OCHUNK 128
+
+/* GCC vector types (any ISA: zmm in the avx512f clone, 2 ymm in avx2, xmm otherwise); plain
+   loops here were unrolled-and-jammed into scalar code. aligned(...) allows unaligned access. */
+typedef float vec_f32 __attribute__((vector_size(64), aligned(4)));
+typedef double vec_f64 __attribute__((vector_size(64), aligned(8)));
+#define VLEN_f32 16
+#define VLEN_f64 8
+#define SPIKE_FBLOCK 64
+
+#define DEFINE_SPIKE_SYNAPSE(T_, SUF)                                                          \
+/* the non-zero entries of xf (branch-free: spikes are too random to predict) */               \
+static inline int64_t spike_gather_##SUF(const T_* restrict xf, int64_t len,                   \
+        int32_t* restrict ids, T_* restrict vals) {                                           \
+    int64_t nz = 0;                                                                            \
+    for (int64_t i = 0; i < len; ++i) { ids[nz] = (int32_t)i; vals[nz] = xf[i]; nz += xf[i] != (T_)0; } \
+    return nz;                                                                                 \
+}                                                                                              \
+static inline void spike_axpy_##SUF(T_* restrict d, const T_* restrict s, T_ v, int64_t len) { \
+    int64_t i = 0;                                                                             \
+    const vec_##SUF vv = v + (vec_##SUF){0};                                                   \
+    for (; i + VLEN_##SUF <= len; i += VLEN_##SUF)                                             \
+        *(vec_##SUF*)(d + i) += vv * *(const vec_##SUF*)(s + i);                               \
+    for (; i < len; ++i) d[i] += v * s[i];                                                     \
+}                                                                                              \
+/* the linear's output chunk [o0, o0 + SPIKE_OCHUNK) of a frame with nz inputs, kept in vector \
+   registers: y = sum_j v_j wt[id_j][o0 ..] */                                                 \
+SNN_CLONES static void spike_linear_chunk_##SUF(const int32_t* restrict ids, const T_* restrict vals, \
+        int64_t nz, const T_* restrict wt, T_* restrict y, int64_t O) {                        \
+    vec_##SUF acc[SPIKE_OCHUNK / VLEN_##SUF];                                                  \
+    _Pragma("GCC unroll 16")                                                                   \
+    for (int q = 0; q < SPIKE_OCHUNK / VLEN_##SUF; ++q) acc[q] = (vec_##SUF){0};               \
+    for (int64_t j = 0; j < nz; ++j) {                                                         \
+        const T_* s = wt + (int64_t)ids[j] * O;                                                \
+        const vec_##SUF vv = vals[j] + (vec_##SUF){0};                                         \
+        _Pragma("GCC unroll 16")                                                               \
+        for (int q = 0; q < SPIKE_OCHUNK / VLEN_##SUF; ++q)                                    \
+            acc[q] += vv * *(const vec_##SUF*)(s + q * VLEN_##SUF);                            \
+    }                                                                                          \
+    _Pragma("GCC unroll 16")                                                                   \
+    for (int q = 0; q < SPIKE_OCHUNK / VLEN_##SUF; ++q) *(vec_##SUF*)(y + q * VLEN_##SUF) = acc[q]; \
+}                                                                                              \
+/* a frame block's rows for one output chunk of oc: forward (wgrad = 0) or weight gradient */  \
+SNN_CLONES static void spike_linear_block_##SUF(const int32_t* ids, const T_* vals,            \
+        const int64_t* nzs, int64_t nf, int64_t C, const T_* src, T_* dst, int64_t O, int64_t o0, \
+        int64_t oc, int wgrad) {                                                               \
+    for (int64_t f = 0; f < nf; ++f) {                                                         \
+        const int32_t* id = ids + f * C; const T_* va = vals + f * C;                          \
+        if (wgrad) {                                                                           \
+            const T_* gf = src + f * O + o0;                                                   \
+            for (int64_t j = 0; j < nzs[f]; ++j) spike_axpy_##SUF(dst + (int64_t)id[j] * O + o0, gf, va[j], oc); \
+        } else if (oc == SPIKE_OCHUNK) {                                                       \
+            spike_linear_chunk_##SUF(id, va, nzs[f], src + o0, dst + f * O + o0, O);            \
+        } else {                                                                               \
+            T_* yf = dst + f * O + o0;                                                         \
+            for (int64_t o = 0; o < oc; ++o) yf[o] = (T_)0;                                    \
+            for (int64_t j = 0; j < nzs[f]; ++j) spike_axpy_##SUF(yf, src + (int64_t)id[j] * O + o0, va[j], oc); \
+        }                                                                                      \
+    }                                                                                          \
+}                                                                                              \
+/* Conv frames run on a zero-padded copy of the output (gradient) frame, (Ho + 2(k-1)) x         \
+   (Wo + 2(k-1)) x O: every spike's taps are then k runs of k*O values at fixed offsets, with   \
+   no bounds tests. A spike at (c, iy, ix) and tap row ky meets padded row iy + pad - ky + k-1,  \
+   columns ix + pad ... ix + pad + k-1. The non-zero inputs are gathered channel by channel.   */ \
+static inline int64_t spike_gather_ch_##SUF(const T_* restrict xf, int64_t C, int64_t HW, int cl, \
+        int32_t* restrict pix, T_* restrict vals, int64_t* restrict cstart) {                  \
+    int64_t nz = 0;                                                                            \
+    for (int64_t c = 0; c < C; ++c) {                                                          \
+        cstart[c] = nz;                                                                        \
+        const T_* xc = cl ? xf + c : xf + c * HW;                                              \
+        const int64_t step = cl ? C : 1;                                                       \
+        for (int64_t i = 0; i < HW; ++i) {                                                     \
+            const T_ v = xc[i * step];                                                         \
+            pix[nz] = (int32_t)i; vals[nz] = v; nz += v != (T_)0;                              \
+        }                                                                                      \
+    }                                                                                          \
+    cstart[C] = nz;                                                                            \
+    return nz;                                                                                 \
+}                                                                                              \
+SNN_CLONES static void spike_conv_fwd_frame_##SUF(const T_* restrict xf, const T_* restrict wt, \
+        T_* restrict yf, T_* restrict yp, int32_t* restrict pix, T_* restrict vals,            \
+        int64_t* restrict cstart, int64_t C, int64_t H, int64_t W, int64_t O, int64_t k,       \
+        int64_t pad, int cl) {                                                                 \
+    const int64_t Ho = H + 2 * pad - k + 1, Wo = W + 2 * pad - k + 1, Wp = Wo + 2 * (k - 1);   \
+    const int64_t Hp = Ho + 2 * (k - 1), run = k * O;                                          \
+    memset(yp, 0, Hp * Wp * O * sizeof(T_));                                                   \
+    spike_gather_ch_##SUF(xf, C, H * W, cl, pix, vals, cstart);                                \
+    for (int64_t c = 0; c < C; ++c)                                                            \
+        for (int64_t j = cstart[c]; j < cstart[c + 1]; ++j) {                                  \
+            const int64_t iy = pix[j] / W, ix = pix[j] % W;                                    \
+            T_* base = yp + ((iy + pad + k - 1) * Wp + ix + pad) * O;                          \
+            for (int64_t ky = 0; ky < k; ++ky)                                                 \
+                spike_axpy_##SUF(base - ky * Wp * O, wt + (c * k + ky) * run, vals[j], run);   \
+        }                                                                                      \
+    for (int64_t oy = 0; oy < Ho; ++oy)                                                        \
+        memcpy(yf + oy * Wo * O, yp + ((oy + k - 1) * Wp + k - 1) * O, Wo * O * sizeof(T_));   \
+}                                                                                              \
+/* the weight gradient's k*O values of (c, ky) summed over channel c's spikes; NV vectors kept \
+   in registers (NV is a constant where this is inlined) */                                    \
+static inline __attribute__((always_inline)) void spike_wg_rows_##SUF(const int32_t* restrict pix, \
+        const T_* restrict vals, int64_t j0, int64_t j1, const T_* restrict gp, int64_t W,       \
+        int64_t Wp, int64_t O, int64_t off, int64_t cpad, double* restrict tot, const int NV) {               \
+    vec_##SUF acc[16];                                                                         \
+    for (int q = 0; q < NV; ++q) acc[q] = (vec_##SUF){0};                                      \
+    for (int64_t j = j0; j < j1; ++j) {                                                        \
+        const int64_t iy = pix[j] / W, ix = pix[j] % W;                                        \
+        const T_* s = gp + ((iy + off) * Wp + ix + cpad) * O;                                   \
+        const vec_##SUF vv = vals[j] + (vec_##SUF){0};                                         \
+        for (int q = 0; q < NV; ++q) acc[q] += vv * *(const vec_##SUF*)(s + q * VLEN_##SUF);   \
+    }                                                                                          \
+    for (int q = 0; q < NV; ++q)                                                               \
+        for (int e = 0; e < VLEN_##SUF; ++e) tot[q * VLEN_##SUF + e] += (double)acc[q][e];     \
+}                                                                                              \
+SNN_CLONES static void spike_conv_wgrad_frame_##SUF(const T_* restrict xf, const T_* restrict gf, \
+        double* restrict tot, T_* restrict gp, int32_t* restrict pix, T_* restrict vals,        \
+        int64_t* restrict cstart, int64_t C, int64_t H, int64_t W, int64_t O, int64_t k,       \
+        int64_t pad, int cl) {                                                                 \
+    const int64_t Ho = H + 2 * pad - k + 1, Wo = W + 2 * pad - k + 1, Wp = Wo + 2 * (k - 1);   \
+    const int64_t Hp = Ho + 2 * (k - 1), run = k * O;                                          \
+    if (!spike_gather_ch_##SUF(xf, C, H * W, cl, pix, vals, cstart)) return;                   \
+    memset(gp, 0, Hp * Wp * O * sizeof(T_));                                                   \
+    for (int64_t oy = 0; oy < Ho; ++oy)                                                        \
+        memcpy(gp + ((oy + k - 1) * Wp + k - 1) * O, gf + oy * Wo * O, Wo * O * sizeof(T_));   \
+    const int nv = run % VLEN_##SUF == 0 && run / VLEN_##SUF <= 16 ? (int)(run / VLEN_##SUF) : 0; \
+    for (int64_t c = 0; c < C; ++c)                                                            \
+        for (int64_t ky = 0; ky < k; ++ky) {                                                   \
+            /* padded row of a spike at iy for tap row ky: iy + pad - ky + k - 1 */            \
+            const int64_t off = pad + k - 1 - ky, j0 = cstart[c], j1 = cstart[c + 1];          \
+            double* t = tot + (c * k + ky) * run;                                              \
+            const T_* g0 = gp;                                                                 \
+            switch (nv) {                                                                      \
+            case 1: spike_wg_rows_##SUF(pix, vals, j0, j1, g0, W, Wp, O, off, pad, t, 1); break; \
+            case 2: spike_wg_rows_##SUF(pix, vals, j0, j1, g0, W, Wp, O, off, pad, t, 2); break;    \
+            case 3: spike_wg_rows_##SUF(pix, vals, j0, j1, g0, W, Wp, O, off, pad, t, 3); break;    \
+            case 4: spike_wg_rows_##SUF(pix, vals, j0, j1, g0, W, Wp, O, off, pad, t, 4); break;    \
+            case 5: spike_wg_rows_##SUF(pix, vals, j0, j1, g0, W, Wp, O, off, pad, t, 5); break;    \
+            case 6: spike_wg_rows_##SUF(pix, vals, j0, j1, g0, W, Wp, O, off, pad, t, 6); break;    \
+            case 8: spike_wg_rows_##SUF(pix, vals, j0, j1, g0, W, Wp, O, off, pad, t, 8); break;    \
+            case 9: spike_wg_rows_##SUF(pix, vals, j0, j1, g0, W, Wp, O, off, pad, t, 9); break;    \
+            case 10: spike_wg_rows_##SUF(pix, vals, j0, j1, g0, W, Wp, O, off, pad, t, 10); break;  \
+            case 12: spike_wg_rows_##SUF(pix, vals, j0, j1, g0, W, Wp, O, off, pad, t, 12); break;  \
+            case 14: spike_wg_rows_##SUF(pix, vals, j0, j1, g0, W, Wp, O, off, pad, t, 14); break;  \
+            case 15: spike_wg_rows_##SUF(pix, vals, j0, j1, g0, W, Wp, O, off, pad, t, 15); break;  \
+            case 16: spike_wg_rows_##SUF(pix, vals, j0, j1, g0, W, Wp, O, off, pad, t, 16); break;  \
+            default:                                                                           \
+                for (int64_t j = j0; j < j1; ++j) {                                            \
+                    const int64_t iy = pix[j] / W, ix = pix[j] % W;                            \
+                    const T_* src = gp + ((iy + off) * Wp + ix + pad) * O;                     \
+                    for (int64_t i = 0; i < run; ++i) t[i] += (double)(vals[j] * src[i]);      \
+                }                                                                              \
+            }                                                                                  \
+        }                                                                                      \
+}                                                                                              \
+void spike_conv_fwd_##SUF(const T_* x, const T_* wt, T_* y, int64_t F, int64_t C, int64_t H,    \
+        int64_t W, int64_t O, int64_t k, int64_t pad, int cl, int64_t nthreads) {               \
+    const int64_t Ho = H + 2 * pad - k + 1, Wo = W + 2 * pad - k + 1;                          \
+    const int64_t fin = C * H * W, fout = Ho * Wo * O, fpad = (Ho + 2 * k) * (Wo + 2 * k) * O;  \
+    _Pragma("omp parallel num_threads(nthreads)")                                             \
+    {                                                                                          \
+        int32_t* pix = (int32_t*)malloc(fin * sizeof(int32_t));                                \
+        T_* vals = (T_*)malloc(fin * sizeof(T_));                                              \
+        int64_t* cstart = (int64_t*)malloc((C + 1) * sizeof(int64_t));                         \
+        T_* yp = (T_*)malloc(fpad * sizeof(T_));                                               \
+        _Pragma("omp for schedule(static)")                                                    \
+        for (int64_t f = 0; f < F; ++f)                                                        \
+            spike_conv_fwd_frame_##SUF(x + f * fin, wt, y + f * fout, yp, pix, vals, cstart, C, H, W, O, k, pad, cl); \
+        free(pix); free(vals); free(cstart); free(yp);                                         \
+    }                                                                                          \
+}                                                                                              \
+/* dwt[c][ky][k-1-kx][o] = sum_f sum_pos x[f][c][iy][ix] g[f][oy][ox][o]: each frame's sums   \
+   (in T_, in registers) are added to the thread's double totals, which are added at the end. */ \
+void spike_conv_wgrad_##SUF(const T_* x, const T_* g, T_* dwt, int64_t F, int64_t C, int64_t H, \
+        int64_t W, int64_t O, int64_t k, int64_t pad, int cl, int64_t nthreads) {               \
+    const int64_t Ho = H + 2 * pad - k + 1, Wo = W + 2 * pad - k + 1;                          \
+    const int64_t fin = C * H * W, fout = Ho * Wo * O, fpad = (Ho + 2 * k) * (Wo + 2 * k) * O;  \
+    const int64_t nw = C * k * k * O;                                                          \
+    double* tots = (double*)calloc(nthreads * nw, sizeof(double));                             \
+    _Pragma("omp parallel num_threads(nthreads)")                                             \
+    {                                                                                          \
+        double* tot = tots + omp_get_thread_num() * nw;                                        \
+        int32_t* pix = (int32_t*)malloc(fin * sizeof(int32_t));                                \
+        T_* vals = (T_*)malloc(fin * sizeof(T_));                                              \
+        int64_t* cstart = (int64_t*)malloc((C + 1) * sizeof(int64_t));                         \
+        T_* gp = (T_*)malloc(fpad * sizeof(T_));                                               \
+        _Pragma("omp for schedule(static)")                                                    \
+        for (int64_t f = 0; f < F; ++f)                                                        \
+            spike_conv_wgrad_frame_##SUF(x + f * fin, g + f * fout, tot, gp, pix, vals, cstart, C, H, W, O, k, pad, cl); \
+        free(pix); free(vals); free(cstart); free(gp);                                         \
+    }                                                                                          \
+    for (int64_t i = 0; i < nw; ++i) {                                                         \
+        double s = 0.0;                                                                        \
+        for (int64_t q = 0; q < nthreads; ++q) s += tots[q * nw + i];                          \
+        dwt[i] = (T_)s;                                                                        \
+    }                                                                                          \
+    free(tots);                                                                                \
+}                                                                                              \
+/* Linear: blocks of SPIKE_FBLOCK frames are gathered once, then run chunk by chunk of         \
+   SPIKE_OCHUNK outputs, so one chunk's weight rows stay in cache across the block.            \
+   Forward: y[f][o] = sum_c x[f][c] wt[c][o]. Weight gradient (wgrad = 1, dst = dwt [C][O]):    \
+   sum_f x[f][c] g[f][o], per thread in T_, flushed into double every 4 blocks (each weight   \
+   gets at most one term per frame), the threads' doubles then added. */                       \
+static void spike_linear_##SUF(const T_* x, const T_* src, T_* dst, int64_t F, int64_t C, int64_t O, \
+        int wgrad, int64_t nthreads) {                                                         \
+    const int64_t nw = C * O, nb = (F + SPIKE_FBLOCK - 1) / SPIKE_FBLOCK;                      \
+    double* tots = wgrad ? (double*)calloc(nthreads * nw, sizeof(double)) : NULL;              \
+    _Pragma("omp parallel num_threads(nthreads)")                                             \
+    {                                                                                          \
+        int32_t* ids = (int32_t*)malloc(SPIKE_FBLOCK * C * sizeof(int32_t));                   \
+        T_* vals = (T_*)malloc(SPIKE_FBLOCK * C * sizeof(T_));                                 \
+        int64_t nzs[SPIKE_FBLOCK];                                                             \
+        T_* acc = wgrad ? (T_*)calloc(nw, sizeof(T_)) : NULL;                                  \
+        double* tot = wgrad ? tots + omp_get_thread_num() * nw : NULL;                         \
+        int64_t blocks_done = 0;                                                               \
+        _Pragma("omp for schedule(static)")                                                    \
+        for (int64_t blk = 0; blk < nb; ++blk) {                                               \
+            const int64_t f0 = blk * SPIKE_FBLOCK, nf = F - f0 < SPIKE_FBLOCK ? F - f0 : SPIKE_FBLOCK; \
+            for (int64_t f = 0; f < nf; ++f) nzs[f] = spike_gather_##SUF(x + (f0 + f) * C, C, ids + f * C, vals + f * C); \
+            for (int64_t o0 = 0; o0 < O; o0 += SPIKE_OCHUNK) {                                 \
+                const int64_t oc = O - o0 < SPIKE_OCHUNK ? O - o0 : SPIKE_OCHUNK;              \
+                if (wgrad) spike_linear_block_##SUF(ids, vals, nzs, nf, C, src + f0 * O, acc, O, o0, oc, 1); \
+                else spike_linear_block_##SUF(ids, vals, nzs, nf, C, src, dst + f0 * O, O, o0, oc, 0); \
+            }                                                                                  \
+            if (wgrad && ++blocks_done % 4 == 0)  /* <= 256 terms per weight in T_ */        \
+                for (int64_t i = 0; i < nw; ++i) { tot[i] += (double)acc[i]; acc[i] = (T_)0; } \
+        }                                                                                      \
+        if (wgrad) for (int64_t i = 0; i < nw; ++i) tot[i] += (double)acc[i];                  \
+        free(ids); free(vals); free(acc);                                                      \
+    }                                                                                          \
+    if (!wgrad) return;                                                                        \
+    for (int64_t i = 0; i < nw; ++i) {                                                         \
+        double s = 0.0;                                                                        \
+        for (int64_t q = 0; q < nthreads; ++q) s += tots[q * nw + i];                          \
+        dst[i] = (T_)s;                                                                        \
+    }                                                                                          \
+    free(tots);                                                                                \
+}                                                                                              \
+void spike_linear_fwd_##SUF(const T_* x, const T_* wt, T_* y, int64_t F, int64_t C, int64_t O,  \
+        int64_t nthreads) { spike_linear_##SUF(x, wt, y, F, C, O, 0, nthreads); }               \
+void spike_linear_wgrad_##SUF(const T_* x, const T_* g, T_* dwt, int64_t F, int64_t C, int64_t O, \
+        int64_t nthreads) { spike_linear_##SUF(x, g, dwt, F, C, O, 1, nthreads); }              \
+int64_t count_nonzero_##SUF(const T_* x, int64_t len) {                                        \
+    int64_t nz = 0;                                                                            \
+    for (int64_t i = 0; i < len; ++i) nz += x[i] != (T_)0;                                     \
+    return nz;                                                                                 \
+}
+
+DEFINE_SPIKE_SYNAPSE(float, f32)
+DEFINE_SPIKE_SYNAPSE(double, f64)

@@ -31,7 +31,16 @@ void neuron_bwd_##SUF(const T_* v, const T_* gs, const T_* mask, T_* g, int64_t 
         double c, int delay, int norm, const T_* inside, int64_t pk, int64_t H, int64_t W,       \
         double pscale, int cl, int64_t nthreads);                                               \
 void input_pool_##SUF(const uint8_t* x, T_* out, int64_t n, int64_t C, int64_t H, int64_t W,     \
-                      int64_t steps, int64_t k, double scale, int cl, int64_t nthreads);
+                      int64_t steps, int64_t k, double scale, int cl, int64_t nthreads);     \
+void spike_conv_fwd_##SUF(const T_* x, const T_* wt, T_* y, int64_t F, int64_t C, int64_t H,     \
+        int64_t W, int64_t O, int64_t k, int64_t pad, int cl, int64_t nthreads);                 \
+void spike_conv_wgrad_##SUF(const T_* x, const T_* g, T_* dwt, int64_t F, int64_t C, int64_t H,  \
+        int64_t W, int64_t O, int64_t k, int64_t pad, int cl, int64_t nthreads);                 \
+void spike_linear_fwd_##SUF(const T_* x, const T_* wt, T_* y, int64_t F, int64_t C, int64_t O,   \
+        int64_t nthreads);                                                                      \
+void spike_linear_wgrad_##SUF(const T_* x, const T_* g, T_* dwt, int64_t F, int64_t C,           \
+        int64_t O, int64_t nthreads);                                                           \
+int64_t count_nonzero_##SUF(const T_* x, int64_t len);
 
 SNN_DECLARE_DENSE(float, f32)
 SNN_DECLARE_DENSE(double, f64)
