@@ -800,3 +800,47 @@ def test_zero_skipping_synapse_is_bit_exact_on_the_exact_grid_and_steps_aside_wh
     assert torch.equal(y, F.conv2d(x.double(), weight.detach().double(), padding=1).float())
     dense = (torch.rand(40, 16, 10, 10, generator=gen) < 0.6).float().requires_grad_()
     assert type(blocks.conv_synapse(dense, weight, 1).grad_fn).__name__ != "SpikeConvBackward"
+
+
+@pytest.mark.parametrize("mode", ["float", "exact"])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64], ids=["f32", "f64"])
+@pytest.mark.parametrize("pooled", [False, True])
+def test_norm_link_between_zero_skipping_conv_and_neuron_changes_nothing(mode, dtype, pooled, monkeypatch):
+    """The zero-skipping conv hands its channel sums to the neuron's batch norm, and the neuron
+    leaves the norm's gradient to the conv (NormLink): spikes, running means and the input and
+    weight gradients are those of the dense conv with the neuron's own norm."""
+    from snnstudy.model import blocks, native, neuron
+
+    if native.lib() is None:
+        pytest.skip("no C compiler: the zero-skipping synapse is not used")
+    p = CubaParams(mode=mode, threshold=0.5)
+    torch.manual_seed(2)
+    conv = Conv(3, 4, 3, p, dropout=0.2, weight_scale=5.0).to(dtype)
+    pool = Pool(2, p)
+    x = ((torch.rand(2, 3, 8, 6, 30) < 0.15).to(dtype))
+    seen = []
+    real = neuron.FusedNeuron.apply
+    monkeypatch.setattr(neuron.FusedNeuron, "apply", lambda *a: seen.append(a[-1]) or real(*a))
+
+    def run(dense):
+        net = __import__("copy").deepcopy(conv).train()
+        saved = blocks.SPARSE_MAX_RATE
+        blocks.SPARSE_MAX_RATE = -1.0 if dense else saved
+        try:
+            xin = to_time_major(x).requires_grad_()
+            torch.manual_seed(9)
+            z, link = net.synapse_linked(xin)
+            assert (link is None) == dense
+            out = net.activate_pooled(z, pool, consume=True, link=link) if pooled else \
+                net.activate(z, consume=True, link=link)
+            (out * torch.linspace(-1, 2, out.shape[-1], dtype=dtype)).sum().backward()
+        finally:
+            blocks.SPARSE_MAX_RATE = saved
+        return out, xin.grad, net.weight.grad, net.neuron.running_mean
+
+    linked, plain = run(False), run(True)
+    assert isinstance(seen[0], neuron.NormLink) and seen[1] is None
+    assert torch.equal(linked[0], plain[0]) and linked[0].abs().sum() > 0
+    tol = 1e-5 if dtype == torch.float32 else 1e-11
+    for a, b in zip(linked[1:], plain[1:], strict=True):
+        torch.testing.assert_close(a, b, rtol=tol, atol=tol * b.abs().max().item())

@@ -19,7 +19,7 @@ import torch.nn.functional as F
 from torch import nn
 from torch.autograd.function import once_differentiable
 
-from .neuron import MAX_DELAY, quantize_8bit
+from .neuron import MAX_DELAY, CubaLIF, NormLink, quantize_8bit
 
 
 @runtime_checkable
@@ -200,16 +200,24 @@ class SpikingBlock(nn.Module):
     def synapse(self, x: torch.Tensor) -> torch.Tensor:  # pragma: no cover - abstract
         raise NotImplementedError
 
-    def forward(self, x: torch.Tensor, drop_mask: torch.Tensor | None = None) -> torch.Tensor:
-        return self.activate(self.synapse(x), drop_mask, consume=True)
+    def synapse_linked(self, x: torch.Tensor) -> tuple[torch.Tensor, NormLink | None]:
+        """``synapse(x)``, and the NormLink its zero-skipping kernel filled (None: no link)."""
+        return self.synapse(x), None
 
-    def activate(self, z: torch.Tensor, drop_mask: torch.Tensor | None = None, consume: bool = False) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, drop_mask: torch.Tensor | None = None) -> torch.Tensor:
+        z, link = self.synapse_linked(x)
+        return self.activate(z, drop_mask, consume=True, link=link)
+
+    def activate(self, z: torch.Tensor, drop_mask: torch.Tensor | None = None, consume: bool = False,
+                 link: NormLink | None = None) -> torch.Tensor:
         """Everything after the synapse: neuron, dropout, delays, for synaptic input z
-        (``consume=True``: z is a temporary nothing else uses, which the neuron may overwrite)."""
+        (``consume=True``: z is a temporary nothing else uses, which the neuron may overwrite;
+        ``link``: what ``synapse_linked`` returned with z)."""
         # The dropout mask is constant in time, so dropout and the 1-step delay commute; the
         # neuron emits already-delayed, already-dropped spikes (same result as
         # delay_shift(dropout(s))) in one fused pass.
-        out = self.neuron(z, delay=True, mask=self.dropout.scaled_mask(z, drop_mask), consume=consume)
+        out = self.neuron(z, delay=True, mask=self.dropout.scaled_mask(z, drop_mask), consume=consume,
+                          **_linked(link, consume))
         return out if self.delay is None else self.delay(out)
 
     def can_fuse_pool(self, z: torch.Tensor, pool: Pool) -> bool:
@@ -217,11 +225,18 @@ class SpikingBlock(nn.Module):
         return self.delay is None and isinstance(pool, Pool) and self.neuron.fusable(z, pool.kernel)
 
     def activate_pooled(self, z: torch.Tensor, pool: Pool, drop_mask: torch.Tensor | None = None,
-                        consume: bool = False) -> torch.Tensor:
+                        consume: bool = False, link: NormLink | None = None) -> torch.Tensor:
         """``pool.synapse(self.activate(z))`` in one fused pass: the spikes are summed into the
         pool's windows as they are produced, so the full-size spike tensor is never stored."""
         mask = self.dropout.scaled_mask(z, drop_mask)
-        return self.neuron(z, delay=True, mask=mask, pool=(pool.kernel, pool.pool_weight()), consume=consume)
+        return self.neuron(z, delay=True, mask=mask, pool=(pool.kernel, pool.pool_weight()), consume=consume,
+                           **_linked(link, consume))
+
+
+def _linked(link: NormLink | None, consume: bool) -> dict:
+    """The neuron's ``link`` argument, passed only where there is one (other neuron models take
+    none) and only for a consumed z (the link's deferred gradient needs z to have no other use)."""
+    return {"link": link} if link is not None and consume else {}
 
 
 def _init_weight(weight: nn.Parameter, scale: float) -> None:
@@ -301,15 +316,19 @@ class SpikeConv(torch.autograd.Function):
     its gradient are channels-last, like oneDNN's convolution on channels-last input."""
 
     @staticmethod
-    def forward(ctx, x, w, padding: int, lib, cl: int):
+    def forward(ctx, x, w, padding: int, lib, cl: int, link: NormLink | None = None):
         f, c, h, wd = x.shape
         o, _, k, _ = w.shape
         ho, wo = h + 2 * padding - k + 1, wd + 2 * padding - k + 1
         wt = w.detach().flip(3).permute(1, 2, 3, 0).contiguous()
         y = x.new_empty((f, ho, wo, o))
+        csum = None if link is None else torch.zeros(o, dtype=torch.float64)
         getattr(lib, f"spike_conv_fwd_{_sfx(x)}")(x.data_ptr(), wt.data_ptr(), y.data_ptr(), f, c, h, wd, o, k,
-                                                   padding, cl, torch.get_num_threads())
-        ctx.padding, ctx.lib, ctx.cl = padding, lib, cl
+                                                   padding, cl, None if csum is None else csum.data_ptr(),
+                                                   int(link is not None and link.quantized), torch.get_num_threads())
+        if link is not None:
+            link.channel_sum, link.count, link.grad_offset = csum, f * ho * wo, None
+        ctx.padding, ctx.lib, ctx.cl, ctx.link = padding, lib, cl, link
         ctx.save_for_backward(x, w)
         return y.permute(0, 3, 1, 2)
 
@@ -319,20 +338,37 @@ class SpikeConv(torch.autograd.Function):
         x, w = ctx.saved_tensors
         f, c, h, wd = x.shape
         o, _, k, _ = w.shape
+        pad = ctx.padding
         gl = g.permute(0, 2, 3, 1)
         if not gl.is_contiguous():
             gl = gl.contiguous()
+        # the neuron may have left its batch mean's gradient m (per output channel) to us: the
+        # true output gradient is g - m, and both gradients are linear in it
+        m = None if ctx.link is None else ctx.link.grad_offset
         gx = gw = None
         if ctx.needs_input_grad[0]:
-            gx = torch.ops.aten.convolution_backward(gl.permute(0, 3, 1, 2), x, w, None, [1, 1],
-                                                     [ctx.padding] * 2, [1, 1], False, [0, 0], 1,
-                                                     [True, False, False])[0]
+            gx = torch.ops.aten.convolution_backward(gl.permute(0, 3, 1, 2), x, w, None, [1, 1], [pad] * 2,
+                                                     [1, 1], False, [0, 0], 1, [True, False, False])[0]
+            if m is not None:  # minus conv_transpose(m): the same (C, H, W) for every frame
+                ho, wo = h + 2 * pad - k + 1, wd + 2 * pad - k + 1
+                ones = m.to(w.dtype).view(1, o, 1, 1).expand(1, o, ho, wo)
+                gx.sub_(F.conv_transpose2d(ones, w.detach(), padding=pad))
         if ctx.needs_input_grad[1]:
             dwt = x.new_empty((c, k, k, o))
+            xsum = None if m is None else torch.empty((c, h, wd), dtype=torch.float64)  # x over the frames
             getattr(ctx.lib, f"spike_conv_wgrad_{_sfx(x)}")(x.data_ptr(), gl.data_ptr(), dwt.data_ptr(), f, c, h,
-                                                             wd, o, k, ctx.padding, ctx.cl, torch.get_num_threads())
+                                                             wd, o, k, pad, ctx.cl,
+                                                             None if xsum is None else xsum.data_ptr(),
+                                                             torch.get_num_threads())
             gw = dwt.permute(3, 0, 1, 2).flip(3)
-        return gx, gw, None, None, None
+            if m is not None:  # minus m[o] times each tap's input sum over the outputs it reaches
+                ho, wo = h + 2 * pad - k + 1, wd + 2 * pad - k + 1
+                xsum = F.pad(xsum, (pad, pad, pad, pad))
+                taps = F.conv2d(xsum.unsqueeze(1), xsum.new_ones((1, 1, ho, wo)))[:, 0]  # (C, k, k)
+                gw = gw - (m.double().view(o, 1, 1, 1) * taps.unsqueeze(0)).to(gw.dtype)
+        if ctx.link is not None:
+            ctx.link.grad_offset = None
+        return gx, gw, None, None, None, None
 
 
 class SpikeLinear(torch.autograd.Function):
@@ -372,13 +408,14 @@ def _sfx(x: torch.Tensor) -> str:
     return "f32" if x.dtype == torch.float32 else "f64"
 
 
-def conv_synapse(x: torch.Tensor, w: torch.Tensor, padding: int) -> torch.Tensor:
-    """conv2d (stride 1, no bias) of frames x (F, C, H, W): zero-skipping where x is sparse."""
+def conv_synapse(x: torch.Tensor, w: torch.Tensor, padding: int, link: NormLink | None = None) -> torch.Tensor:
+    """conv2d (stride 1, no bias) of frames x (F, C, H, W): zero-skipping where x is sparse (then
+    ``link``, if given, is filled, see NormLink)."""
     lib = _spike_lib(x, w)
     cl = None if lib is None else _frames_layout(x)
     if cl is None:
         return F.conv2d(x, w, padding=padding)
-    return SpikeConv.apply(x, w, padding, lib, cl)
+    return SpikeConv.apply(x, w, padding, lib, cl, link)
 
 
 def linear_synapse(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
@@ -465,9 +502,13 @@ class Conv(_WeightedBlock):
         return f"{self.in_channels}, {self.out_channels}, kernel={self.kernel}, padding={self.padding}"
 
     def synapse(self, x: torch.Tensor) -> torch.Tensor:
+        return self.synapse_linked(x)[0]
+
+    def synapse_linked(self, x: torch.Tensor) -> tuple[torch.Tensor, NormLink | None]:
         w = self.effective_weight()
-        y = conv_synapse(_as_float(fold_time(x), w.dtype), w, self.padding)
-        return unfold_time(y, x.shape[0])
+        link = NormLink(quantized=self.exact) if isinstance(self.neuron, CubaLIF) and self.neuron.norm else None
+        y = conv_synapse(_as_float(fold_time(x), w.dtype), w, self.padding, link)
+        return unfold_time(y, x.shape[0]), None if link is None or link.channel_sum is None else link
 
 
 class Dense(_WeightedBlock):

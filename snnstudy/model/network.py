@@ -86,13 +86,13 @@ def run_features(features: nn.Sequential, x: torch.Tensor, dtype: torch.dtype) -
         block = blocks[i]
         nxt = blocks[i + 1] if i + 1 < len(blocks) else None
         if isinstance(block, (Conv, Pool)) and isinstance(nxt, Pool):
-            z = block.synapse(out)
+            z, link = block.synapse_linked(out)
             if block.can_fuse_pool(z, nxt):
                 # this block's spikes go straight into the pool's sums (same values, no full-size
                 # spike tensor); then the pool's own neuron
-                out = nxt.activate(block.activate_pooled(z, nxt, consume=True), consume=True)
+                out = nxt.activate(block.activate_pooled(z, nxt, consume=True, link=link), consume=True)
             else:
-                out = nxt(block.activate(z, consume=True))
+                out = nxt(block.activate(z, consume=True, link=link))
             i += 2
             continue
         out = block(out)

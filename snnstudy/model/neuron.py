@@ -466,6 +466,24 @@ def _channel_dims(x: torch.Tensor) -> list[int]:
     return [0, *range(2, x.dim())]
 
 
+class NormLink:
+    """The batch norm's handshake between a zero-skipping conv synapse and the one neuron layer
+    that consumes its output (``consume=True``, no current filter in between).
+
+    Forward: the synapse leaves its output's per-channel sums (``channel_sum``, float64, over
+    ``count`` values each; of the exact-mode current ``trunc(4096 z) / 4096`` when
+    ``quantized``), so the neuron needs no pass over z for the batch mean. Backward: the neuron
+    leaves the batch mean's gradient per channel (``grad_offset``) unsubtracted, and the
+    synapse takes it out of its own (smaller, or weight-sized) gradients instead of a pass over
+    the neuron's full-size gradient."""
+
+    def __init__(self, quantized: bool) -> None:
+        self.quantized = bool(quantized)
+        self.channel_sum: torch.Tensor | None = None
+        self.count = 0
+        self.grad_offset: torch.Tensor | None = None
+
+
 class FusedNeuron(torch.autograd.Function):
     """Norm offset, voltage, threshold, hard reset, dropout scale and the 1-step delay in one C
     pass forward and one backward (surrogate, dropout, reverse scan and the batch mean's
@@ -483,7 +501,7 @@ class FusedNeuron(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, u, params: CubaParams, offset, inside, mask, norm_grad: bool, delay: bool, pool, lib,
-                consume: bool = False):
+                consume: bool = False, qcur: bool = False, link: NormLink | None = None):
         ut = time_major(u)
         cl = _channels_last_step(ut)
         if not cl and not ut[0, 0].is_contiguous():
@@ -516,8 +534,9 @@ class FusedNeuron(torch.autograd.Function):
             vt.data_ptr(), st.data_ptr(), n, steps, m, per_channel, channels, int(params.exact),
             float(params.retain_voltage), float(params.spike_threshold),
             STATE_SCALE - params.voltage_decay_int, params.threshold_int, int(delay), pk, ph, pw, pscale,
-            int(cl), torch.get_num_threads())
+            int(cl), int(qcur), torch.get_num_threads())
         ctx.params, ctx.delay, ctx.norm_grad, ctx.lib = params, bool(delay), bool(norm_grad), lib
+        ctx.link = link if norm_grad else None
         ctx.per_channel, ctx.has_mask, ctx.has_inside = per_channel, mk is not None, inside is not None
         ctx.pool, ctx.consumed, ctx.cl, ctx.channels = (pk, ph, pw, pscale), False, cl, channels
         ctx.out_layout = (tuple(st.shape), tuple(st.stride()))
@@ -543,13 +562,16 @@ class FusedNeuron(torch.autograd.Function):
         n, steps, m = _dims(vt)
         pk, ph, pw, pscale = ctx.pool
         g = vt  # in place: each voltage is read once, just before its gradient is written
+        sub = None if ctx.link is None else vt.new_empty(ctx.channels)  # deferred to the synapse
         getattr(ctx.lib, f"neuron_bwd_{_suffix(vt)}")(
             vt.data_ptr(), gs.data_ptr(), None if mk is None else mk.data_ptr(), g.data_ptr(), n, steps, m,
             ctx.per_channel, ctx.channels, float(p.retain_voltage), float(p.spike_threshold),
             float(p.surrogate_tau), float(p.surrogate_scale / (2 * p.surrogate_tau)), int(ctx.delay),
             int(ctx.norm_grad), None if ins is None else ins.data_ptr(), pk, ph, pw, pscale, int(ctx.cl),
-            torch.get_num_threads())
-        return g.movedim(1, -1), None, None, None, None, None, None, None, None, None
+            None if sub is None else sub.data_ptr(), torch.get_num_threads())
+        if sub is not None:
+            ctx.link.grad_offset = sub
+        return g.movedim(1, -1), None, None, None, None, None, None, None, None, None, None, None
 
 
 class CubaLIF(nn.Module):
@@ -647,16 +669,19 @@ class CubaLIF(nn.Module):
                                    and z.shape[3] % pool_kernel == 0)
 
     def forward(self, z: torch.Tensor, delay: bool = False, mask: torch.Tensor | None = None,
-                pool: tuple[int, float] | None = None, consume: bool = False) -> torch.Tensor:
+                pool: tuple[int, float] | None = None, consume: bool = False,
+                link: NormLink | None = None) -> torch.Tensor:
         """Spikes of z (same shape); ``delay=True`` shifts them one step later (``out[..., 0] = 0``).
 
         ``mask``: an already scaled dropout mask of shape ``z.shape[:-1]``, multiplied into the
         spikes. ``pool=(k, scale)``: return ``scale`` times the k x k sums of the spikes instead
         (N, C, H/k, W/k, T), what a following sum-pool synapse computes; needs ``fusable(z, k)``.
         ``consume=True``: z is the caller's temporary, used by nothing else; the fused kernel may
-        then overwrite it (it holds the voltage saved for backward).
+        then overwrite it (it holds the voltage saved for backward). ``link``: the zero-skipping
+        conv synapse that made z (see ``NormLink``; used with ``consume`` only).
         With the C kernels the norm, voltage, dropout, delay (and pool) run fused (one pass
-        forward, one backward, only the voltage saved); otherwise as ``dynamics``."""
+        forward, one backward, only the voltage saved), exact mode's current too where its decay
+        is 1; otherwise as ``dynamics``."""
         if z.dim() < 3:
             raise ValueError(f"expected (N, C, ..., T), got shape {tuple(z.shape)}")
         lib = _native_for(z)
@@ -665,7 +690,14 @@ class CubaLIF(nn.Module):
         if lib is None:
             spikes = self.dynamics(z, delay)[2]
             return spikes if mask is None else spikes * mask.to(spikes.dtype).unsqueeze(-1)
-        u = self.current(z)
+        p = self.params
+        # the current is the identity (float) or lava's trunc(4096 z) / 4096 (exact): no pass of its own
+        identity = p.current_decay_int == STATE_SCALE if p.exact else p.retain_current == 0.0
+        if link is not None and not (consume and identity and link.channel_sum is not None
+                                     and link.quantized == p.exact):
+            link = None
+        qcur = p.exact and identity and (not (self.norm and self.training) or link is not None)
+        u = z if qcur else self.current(z)
         offset = inside = None
         norm_grad = False
         if self.norm:
@@ -673,7 +705,10 @@ class CubaLIF(nn.Module):
                 raise ValueError(f"expected {self.num_channels} channels, got shape {tuple(u.shape)}")
             if self.training:
                 with torch.no_grad():
-                    mu = u.detach().mean(dim=_channel_dims(u))
+                    if link is not None:
+                        mu = (link.channel_sum / link.count).to(u.dtype)
+                    else:
+                        mu = u.detach().mean(dim=_channel_dims(u))
                     if self.params.exact:  # as QuantMeanCenter: u - clamp(q8(mu)), grad where not clamped
                         q = torch.round(mu / Q8_STEP) * Q8_STEP
                         inside = (q >= Q8_MIN) & (q <= Q8_MAX)
@@ -686,4 +721,4 @@ class CubaLIF(nn.Module):
             else:
                 offset = self.norm_offset().detach().to(u.dtype)
         return FusedNeuron.apply(u, self.params, offset, inside, mask, norm_grad, bool(delay), pool, lib,
-                                 bool(consume))
+                                 bool(consume), qcur, link)

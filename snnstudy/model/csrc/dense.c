@@ -143,6 +143,8 @@ static inline float exp_neg_f32(float x) {
 static inline double exp_neg_f64(double x) { return exp(x); }
 static inline float abs_f32(float x) { return fabsf(x); }
 static inline double abs_f64(double x) { return fabs(x); }
+static inline float trunc_f32(float x) { return truncf(x); }
+static inline double trunc_f64(double x) { return trunc(x); }
 
 /* One step of a chunk of neurons; separate (cloned) functions so the vector ISA of the CPU is
    used: OpenMP's outlined loop bodies do not inherit target_clones. */
@@ -166,23 +168,23 @@ SNN_CLONES static void fwd_float_step_##SUF(const T_* ut, const T_* restrict of,
         }                                                                                      \
     }                                                                                          \
 }                                                                                              \
+/* Exact mode in double arithmetic on integer values (states < 2^53, so every step is exact:      \
+   trunc(ist keep / 4096) is the integer shift, truncf(4096 u) the float -> int conversion), which \
+   vectorizes where int64 multiplies and int64 <-> float conversions (AVX-512DQ) may not exist.  \
+   qcur: u is the raw synaptic input z and the current is lava's trunc(4096 z) / 4096 (a current \
+   decay of 1: the exact current pass, fused here). */                                        \
 SNN_CLONES static void fwd_exact_step_##SUF(const T_* ut, const T_* restrict of,              \
-        const T_* restrict mk, T_* vt, T_* restrict st, int64_t* restrict ist,                 \
-        int64_t len, int64_t keep, int64_t ith) {                                              \
-    if (st) {                                                                                  \
-        _Pragma("GCC ivdep")                                                                   \
-        for (int64_t i = 0; i < len; ++i) {                                                    \
-            const int64_t x = (ist[i] * keep) / 4096 + (int64_t)((ut[i] - of[i]) * (T_)4096);  \
-            vt[i] = (T_)x / (T_)4096;                                                          \
-            const int fire = x > ith;                                                          \
-            ist[i] = fire ? 0 : x; st[i] = fire ? mk[i] : (T_)0;                               \
-        }                                                                                      \
-    } else {                                                                                   \
-        _Pragma("GCC ivdep")                                                                   \
-        for (int64_t i = 0; i < len; ++i) {                                                    \
-            const int64_t x = (ist[i] * keep) / 4096 + (int64_t)((ut[i] - of[i]) * (T_)4096);  \
-            vt[i] = (T_)x / (T_)4096; ist[i] = x > ith ? 0 : x;                                \
-        }                                                                                      \
+        const T_* restrict mk, T_* vt, T_* restrict st, double* restrict ist,                  \
+        int64_t len, int64_t keep, int64_t ith, int qcur) {                                    \
+    const double dk = (double)keep / 4096.0, dth = (double)ith;                                \
+    _Pragma("GCC ivdep")                                                                       \
+    for (int64_t i = 0; i < len; ++i) {                                                        \
+        const T_ u = qcur ? trunc_##SUF(ut[i] * (T_)4096) / (T_)4096 : ut[i];                 \
+        const double x = trunc(ist[i] * dk) + (double)trunc_##SUF((u - of[i]) * (T_)4096);    \
+        vt[i] = (T_)x / (T_)4096;                                                              \
+        const int fire = x > dth;                                                              \
+        ist[i] = fire ? 0.0 : x;                                                               \
+        if (st) st[i] = fire ? mk[i] : (T_)0;                                                  \
     }                                                                                          \
 }                                                                                              \
 /* ot may be vt (the gradient overwrites the saved voltage in place): element i is read and    \
@@ -247,7 +249,7 @@ SNN_CLONES static void pool_sum_cl_##SUF(const T_* restrict tmp, double* restric
 void neuron_fwd_##SUF(const T_* u, const T_* off, const T_* mask, T_* v, T_* s,                \
         int64_t n, int64_t steps, int64_t m, int64_t S, int64_t C, int exact, double a,          \
         double theta, int64_t keep, int64_t ith, int delay, int64_t pk, int64_t H, int64_t W,    \
-        double pscale, int cl, int64_t nthreads) {                                              \
+        double pscale, int cl, int qcur, int64_t nthreads) {                                    \
     const int64_t chunk = fused_chunk(pk, cl ? W * C : W), nchunk = (m + chunk - 1) / chunk;   \
     const int64_t mp = pk ? m / (pk * pk) : m;                                                 \
     _Pragma("omp parallel for schedule(static) num_threads(nthreads)")                        \
@@ -256,13 +258,13 @@ void neuron_fwd_##SUF(const T_* u, const T_* off, const T_* mask, T_* v, T_* s, 
         const int64_t len = m - i0 < chunk ? m - i0 : chunk, lp = pk ? len / (pk * pk) : len;  \
         T_* fst = (T_*)malloc(4 * chunk * sizeof(T_)); T_* of = fst + chunk; T_* mk = of + chunk; \
         T_* tmp = mk + chunk;                                                                  \
-        int64_t* ist = (int64_t*)malloc(chunk * sizeof(int64_t));                              \
+        double* ist = (double*)malloc(chunk * sizeof(double));                                  \
         int32_t* lpool = pk ? (int32_t*)malloc(chunk * sizeof(int32_t)) : NULL;                \
         double* pacc = pk ? (double*)malloc(lp * sizeof(double)) : NULL;                       \
         int64_t p0 = i0;                                                                       \
         if (pk) pool_map(i0, len, pk, H, W, C, cl, lpool, &p0);                                \
         for (int64_t i = 0; i < len; ++i) {                                                    \
-            fst[i] = (T_)0; ist[i] = 0;                                                        \
+            fst[i] = (T_)0; ist[i] = 0.0;                                                      \
             of[i] = off ? off[((i0 + i) / S) % C] : (T_)0;                                     \
             mk[i] = mask ? mask[b * m + i0 + i] : (T_)1;                                       \
         }                                                                                      \
@@ -272,7 +274,7 @@ void neuron_fwd_##SUF(const T_* u, const T_* off, const T_* mask, T_* v, T_* s, 
         for (int64_t t = 0; t < steps; ++t) {                                                  \
             T_* st = delay ? (t + 1 < steps ? sb + (t + 1) * mp : NULL) : sb + t * mp;         \
             T_* dst = pk ? (st ? tmp : NULL) : st;                                             \
-            if (exact) fwd_exact_step_##SUF(ub + t * m, of, mk, vb + t * m, dst, ist, len, keep, ith); \
+            if (exact) fwd_exact_step_##SUF(ub + t * m, of, mk, vb + t * m, dst, ist, len, keep, ith, qcur); \
             else fwd_float_step_##SUF(ub + t * m, of, mk, vb + t * m, dst, fst, len, (T_)a, (T_)theta); \
             if (pk && st) {                                                                    \
                 for (int64_t j = 0; j < lp; ++j) pacc[j] = 0.0;                                \
@@ -291,7 +293,7 @@ void neuron_fwd_##SUF(const T_* u, const T_* off, const T_* mask, T_* v, T_* s, 
 void neuron_bwd_##SUF(const T_* v, const T_* gs, const T_* mask, T_* g, int64_t n,             \
         int64_t steps, int64_t m, int64_t S, int64_t C, double a, double theta, double tau,      \
         double c, int delay, int norm, const T_* inside, int64_t pk, int64_t H, int64_t W,       \
-        double pscale, int cl, int64_t nthreads) {                                              \
+        double pscale, int cl, T_* sub_out, int64_t nthreads) {                                 \
     const int64_t chunk = fused_chunk(pk, cl ? W * C : W), nchunk = (m + chunk - 1) / chunk;   \
     const int64_t mp = pk ? m / (pk * pk) : m;                                                 \
     double* sums = norm ? (double*)calloc(C * nthreads, sizeof(double)) : NULL;                \
@@ -339,6 +341,9 @@ void neuron_bwd_##SUF(const T_* v, const T_* gs, const T_* mask, T_* g, int64_t 
         sub[ch] = (T_)(tot / (double)(n * steps * (m / C))) * (inside ? inside[ch] : (T_)1);   \
     }                                                                                          \
     free(sums);                                                                                \
+    if (sub_out) {  /* the caller subtracts it later, where it is cheaper than a pass over g */ \
+        memcpy(sub_out, sub, C * sizeof(T_)); free(sub); return;                               \
+    }                                                                                          \
     T_* subv = (T_*)malloc(m * sizeof(T_));  /* per neuron */                                  \
     for (int64_t i = 0; i < m; ++i) subv[i] = sub[(i / S) % C];                                \
     _Pragma("omp parallel for schedule(static) num_threads(nthreads)")                        \
@@ -472,6 +477,14 @@ static inline int64_t spike_gather_ch_##SUF(const T_* restrict xf, int64_t C, in
     cstart[C] = nz;                                                                            \
     return nz;                                                                                 \
 }                                                                                              \
+SNN_CLONES static void spike_channel_sums_##SUF(const T_* restrict yf, int64_t npos, int64_t O, \
+        int qsum, double* restrict sum) {                                                      \
+    for (int64_t p = 0; p < npos; ++p) {                                                       \
+        const T_* r = yf + p * O;                                                              \
+        if (qsum) for (int64_t o = 0; o < O; ++o) sum[o] += (double)((T_)(int64_t)(r[o] * (T_)4096) / (T_)4096); \
+        else for (int64_t o = 0; o < O; ++o) sum[o] += (double)r[o];                          \
+    }                                                                                          \
+}                                                                                              \
 SNN_CLONES static void spike_conv_fwd_frame_##SUF(const T_* restrict xf, const T_* restrict wt, \
         T_* restrict yf, T_* restrict yp, int32_t* restrict pix, T_* restrict vals,            \
         int64_t* restrict cstart, int64_t C, int64_t H, int64_t W, int64_t O, int64_t k,       \
@@ -509,10 +522,13 @@ static inline __attribute__((always_inline)) void spike_wg_rows_##SUF(const int3
 SNN_CLONES static void spike_conv_wgrad_frame_##SUF(const T_* restrict xf, const T_* restrict gf, \
         double* restrict tot, T_* restrict gp, int32_t* restrict pix, T_* restrict vals,        \
         int64_t* restrict cstart, int64_t C, int64_t H, int64_t W, int64_t O, int64_t k,       \
-        int64_t pad, int cl) {                                                                 \
+        int64_t pad, int cl, double* restrict xsum) {                                          \
     const int64_t Ho = H + 2 * pad - k + 1, Wo = W + 2 * pad - k + 1, Wp = Wo + 2 * (k - 1);   \
     const int64_t Hp = Ho + 2 * (k - 1), run = k * O;                                          \
     if (!spike_gather_ch_##SUF(xf, C, H * W, cl, pix, vals, cstart)) return;                   \
+    if (xsum)                                                                                  \
+        for (int64_t c = 0; c < C; ++c)                                                        \
+            for (int64_t j = cstart[c]; j < cstart[c + 1]; ++j) xsum[c * H * W + pix[j]] += (double)vals[j]; \
     memset(gp, 0, Hp * Wp * O * sizeof(T_));                                                   \
     for (int64_t oy = 0; oy < Ho; ++oy)                                                        \
         memcpy(gp + ((oy + k - 1) * Wp + k - 1) * O, gf + oy * Wo * O, Wo * O * sizeof(T_));   \
@@ -546,46 +562,63 @@ SNN_CLONES static void spike_conv_wgrad_frame_##SUF(const T_* restrict xf, const
             }                                                                                  \
         }                                                                                      \
 }                                                                                              \
+/* csum (optional, [O]): the output's sums per channel over all frames and positions, taken  \
+   while each frame is in cache (what a following batch norm needs); qsum: of trunc(4096 y) /   \
+   4096, the exact-mode current */                                                           \
 void spike_conv_fwd_##SUF(const T_* x, const T_* wt, T_* y, int64_t F, int64_t C, int64_t H,    \
-        int64_t W, int64_t O, int64_t k, int64_t pad, int cl, int64_t nthreads) {               \
+        int64_t W, int64_t O, int64_t k, int64_t pad, int cl, double* csum, int qsum,            \
+        int64_t nthreads) {                                                                    \
     const int64_t Ho = H + 2 * pad - k + 1, Wo = W + 2 * pad - k + 1;                          \
     const int64_t fin = C * H * W, fout = Ho * Wo * O, fpad = (Ho + 2 * k) * (Wo + 2 * k) * O;  \
+    double* sums = csum ? (double*)calloc(nthreads * O, sizeof(double)) : NULL;                \
     _Pragma("omp parallel num_threads(nthreads)")                                             \
     {                                                                                          \
         int32_t* pix = (int32_t*)malloc(fin * sizeof(int32_t));                                \
         T_* vals = (T_*)malloc(fin * sizeof(T_));                                              \
         int64_t* cstart = (int64_t*)malloc((C + 1) * sizeof(int64_t));                         \
         T_* yp = (T_*)malloc(fpad * sizeof(T_));                                               \
+        double* my = csum ? sums + omp_get_thread_num() * O : NULL;                            \
         _Pragma("omp for schedule(static)")                                                    \
-        for (int64_t f = 0; f < F; ++f)                                                        \
+        for (int64_t f = 0; f < F; ++f) {                                                      \
             spike_conv_fwd_frame_##SUF(x + f * fin, wt, y + f * fout, yp, pix, vals, cstart, C, H, W, O, k, pad, cl); \
+            if (my) spike_channel_sums_##SUF(y + f * fout, Ho * Wo, O, qsum, my);              \
+        }                                                                                      \
         free(pix); free(vals); free(cstart); free(yp);                                         \
     }                                                                                          \
+    if (!csum) return;                                                                         \
+    for (int64_t o = 0; o < O; ++o) {                                                          \
+        double t = 0.0;                                                                        \
+        for (int64_t q = 0; q < nthreads; ++q) t += sums[q * O + o];                           \
+        csum[o] = t;                                                                           \
+    }                                                                                          \
+    free(sums);                                                                                \
 }                                                                                              \
 /* dwt[c][ky][k-1-kx][o] = sum_f sum_pos x[f][c][iy][ix] g[f][oy][ox][o]: each frame's sums   \
-   (in T_, in registers) are added to the thread's double totals, which are added at the end. */ \
+   (in T_, in registers) are added to the thread's double totals, which are added at the end.  \
+   xsum (optional, [C][H][W] double): the input summed over the frames. */                    \
 void spike_conv_wgrad_##SUF(const T_* x, const T_* g, T_* dwt, int64_t F, int64_t C, int64_t H, \
-        int64_t W, int64_t O, int64_t k, int64_t pad, int cl, int64_t nthreads) {               \
+        int64_t W, int64_t O, int64_t k, int64_t pad, int cl, double* xsum, int64_t nthreads) {  \
     const int64_t Ho = H + 2 * pad - k + 1, Wo = W + 2 * pad - k + 1;                          \
     const int64_t fin = C * H * W, fout = Ho * Wo * O, fpad = (Ho + 2 * k) * (Wo + 2 * k) * O;  \
-    const int64_t nw = C * k * k * O;                                                          \
-    double* tots = (double*)calloc(nthreads * nw, sizeof(double));                             \
+    const int64_t nw = C * k * k * O, nx = xsum ? fin : 0;                                     \
+    double* tots = (double*)calloc(nthreads * (nw + nx), sizeof(double));                      \
     _Pragma("omp parallel num_threads(nthreads)")                                             \
     {                                                                                          \
-        double* tot = tots + omp_get_thread_num() * nw;                                        \
+        double* tot = tots + omp_get_thread_num() * (nw + nx);                                 \
         int32_t* pix = (int32_t*)malloc(fin * sizeof(int32_t));                                \
         T_* vals = (T_*)malloc(fin * sizeof(T_));                                              \
         int64_t* cstart = (int64_t*)malloc((C + 1) * sizeof(int64_t));                         \
         T_* gp = (T_*)malloc(fpad * sizeof(T_));                                               \
         _Pragma("omp for schedule(static)")                                                    \
         for (int64_t f = 0; f < F; ++f)                                                        \
-            spike_conv_wgrad_frame_##SUF(x + f * fin, g + f * fout, tot, gp, pix, vals, cstart, C, H, W, O, k, pad, cl); \
+            spike_conv_wgrad_frame_##SUF(x + f * fin, g + f * fout, tot, gp, pix, vals, cstart, C, H, W, O, k, pad, cl, \
+                                         xsum ? tot + nw : NULL);                              \
         free(pix); free(vals); free(cstart); free(gp);                                         \
     }                                                                                          \
-    for (int64_t i = 0; i < nw; ++i) {                                                         \
+    for (int64_t i = 0; i < nw + nx; ++i) {                                                    \
         double s = 0.0;                                                                        \
-        for (int64_t q = 0; q < nthreads; ++q) s += tots[q * nw + i];                          \
-        dwt[i] = (T_)s;                                                                        \
+        for (int64_t q = 0; q < nthreads; ++q) s += tots[q * (nw + nx) + i];                   \
+        if (i < nw) dwt[i] = (T_)s; else xsum[i - nw] = s;                                     \
     }                                                                                          \
     free(tots);                                                                                \
 }                                                                                              \
