@@ -25,3 +25,28 @@ def test_bench_rejects_an_unknown_mode():
     proc = subprocess.run([sys.executable, "-m", "snnstudy.bench", "--modes", "cubic"], capture_output=True,
                           text=True, cwd=REPO, timeout=300)
     assert proc.returncode != 0 and "unknown mode 'cubic'" in proc.stderr
+
+
+def test_bench_case_names_its_input_shape():
+    cmd = [sys.executable, "-m", "snnstudy.bench", "--cases", "train:1:6:1x20x24", "--modes", "float",
+           "--no-ref", "--repeats", "1", "--warmup", "0", "--threads", "1"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO, env=os.environ.copy(), timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    (line,) = [json.loads(line) for line in proc.stdout.splitlines()]
+    assert (line["case"], line["in_shape"], line["T"]) == ("train", [1, 20, 24], 6)
+    bad = subprocess.run([sys.executable, "-m", "snnstudy.bench", "--cases", "train:1:6:1x20"],
+                         capture_output=True, text=True, cwd=REPO, timeout=300)
+    assert bad.returncode != 0 and "train:1:6:1x20" in bad.stderr
+
+
+def test_bench_study_mode_counts_trained_epochs_and_threads():
+    """One real (tiny) study: the epochs counted are those the trials reported, and every trial
+    ran with the cores // workers torch threads the study gives its workers."""
+    cmd = [sys.executable, "-m", "snnstudy.bench", "--study", "--study-workers", "1", "--study-trials", "1",
+           "--study-epochs", "1"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO, env=os.environ.copy(), timeout=900)
+    assert proc.returncode == 0, proc.stderr
+    (line,) = [json.loads(line) for line in proc.stdout.splitlines()]
+    assert (line["case"], line["workers"], line["trials"], line["epochs"]) == ("study", 1, 1, 1)
+    assert line["torch_threads_per_trial"] == [max(1, (os.cpu_count() or 1))]
+    assert line["epochs_per_hour"] > 0

@@ -844,3 +844,35 @@ def test_norm_link_between_zero_skipping_conv_and_neuron_changes_nothing(mode, d
     tol = 1e-5 if dtype == torch.float32 else 1e-11
     for a, b in zip(linked[1:], plain[1:], strict=True):
         torch.testing.assert_close(a, b, rtol=tol, atol=tol * b.abs().max().item())
+
+
+@pytest.mark.parametrize("mode", ["float", "exact"])
+@pytest.mark.parametrize("channels_last", [False, True])
+@pytest.mark.parametrize("hwk", [(7, 9, 2), (9, 6, 3), (15, 20, 2), (4, 5, 4)])
+def test_fused_pool_drops_the_rows_and_columns_past_the_last_window(mode, channels_last, hwk):
+    """The neuron fused with a k x k sum pool equals neuron -> SumPool (avg_pool2d's floor: no
+    window for the trailing rows/columns) where H or W is not a multiple of k, in both layouts."""
+    from snnstudy.model import native
+
+    if native.lib() is None:
+        pytest.skip("no C compiler: the fused path is not used")
+    h, w, k = hwk
+    p = CubaParams(mode=mode, threshold=0.6)
+    torch.manual_seed(4)
+    block = Conv(2, 3, 3, p, dropout=0.2).double()
+    pool = Pool(k, p, weight_scale=1.5)
+    z0 = torch.randn(2, 5, h, w, 3, dtype=torch.float64) + 0.4  # (N, T, H, W, C) or (N, T, C, H, W)
+    base = z0.permute(0, 4, 2, 3, 1) if channels_last else z0.permute(0, 1, 4, 2, 3).contiguous().permute(0, 2, 3, 4, 1)
+
+    def run(fused):
+        z = base.detach().clone(memory_format=torch.preserve_format).requires_grad_()
+        torch.manual_seed(8)
+        out = block.activate_pooled(z, pool) if fused else pool.synapse(block.activate(z))
+        (out * torch.linspace(-1, 1, out.shape[-1], dtype=out.dtype)).sum().backward()
+        return out, z.grad
+
+    assert block.can_fuse_pool(base, pool)
+    (a, ga), (b, gb) = run(True), run(False)
+    assert a.shape == (2, 3, h // k, w // k, 5) and a.abs().sum() > 0
+    torch.testing.assert_close(a, b, rtol=0, atol=1e-12)
+    torch.testing.assert_close(ga, gb, rtol=1e-10, atol=1e-12)

@@ -17,7 +17,12 @@ Modes: ``float`` and ``exact`` are the dense paths; ``event`` (inference only, C
 event-driven engine ``snnstudy.model.event.EventSCNN``, which runs exact-mode numerics.
 
 Inputs are Bernoulli spike trains of ``--density`` events per pixel and step (DVS gestures at 1 ms
-bins are ~1-2 %); the layer spike rates are printed so silent-network artefacts are visible.
+bins are ~1-2 %); the layer spike rates are printed so silent-network artefacts are visible. A
+case may name its input shape (``train:8:500:2x120x160`` is the depth arm's 160 x 120 frames).
+
+``--study`` measures what users wait for instead: trained epochs per hour of a small real study
+(the default ``depth_encoding`` sweep on ``+debug=smoke`` data) with 1 and 2 worker processes,
+and the torch threads each trial ran with (a study gives each worker cores // workers).
 """
 
 from __future__ import annotations
@@ -45,9 +50,12 @@ PAPER_TOPOLOGY = {
     "weight_scale": 4.0,
 }
 IN_SHAPE = (2, 128, 128)
+#: the depth arm's input: 160 x 120 TTFS frames, 2 polarity channels (frame_difference; 1 with none)
+DEPTH_SHAPE = (2, 120, 160)
 N_CLASSES = 11
-#: (case, batch, T) of the issue; modes are run for each where they apply.
-DEFAULT_CASES = ["train:8:100", "train:8:500", "infer:8:500", "infer:1:2000"]
+#: (case, batch, T[, CxHxW]) of the issue; modes are run for each where they apply.
+DEFAULT_CASES = ["train:8:100", "train:8:500", "infer:8:500", "infer:1:2000",
+                 "train:8:500:" + "x".join(str(v) for v in DEPTH_SHAPE)]
 TRAIN_MODES = ("float", "exact")
 INFER_MODES = ("float", "exact", "event")
 
@@ -143,22 +151,22 @@ class ReferenceSCNN(torch.nn.Module):
 # ---------------------------------------------------------------------------------------------
 
 
-def _spikes(batch: int, steps: int, density: float, seed: int = 0) -> torch.Tensor:
+def _spikes(batch: int, steps: int, density: float, seed: int = 0, shape=IN_SHAPE) -> torch.Tensor:
     """One sample at a time: the float draws of a whole batch (0.5 GB at b8 T=500) would set the
     peak RSS that the benchmark is meant to report for the network."""
     gen = torch.Generator().manual_seed(seed)
-    x = torch.empty(batch, *IN_SHAPE, steps, dtype=torch.uint8)
+    x = torch.empty(batch, *shape, steps, dtype=torch.uint8)
     for i in range(batch):
-        x[i] = torch.rand(*IN_SHAPE, steps, generator=gen) < density
+        x[i] = torch.rand(*shape, steps, generator=gen) < density
     return x
 
 
-def _build(mode: str, device: str):
+def _build(mode: str, device: str, shape=IN_SHAPE):
     from snnstudy.model import SCNN, CubaParams
 
     torch.manual_seed(0)
     params = CubaParams(mode="float" if mode == "float" else "exact")  # event runs exact numerics
-    return SCNN(IN_SHAPE, N_CLASSES, PAPER_TOPOLOGY, params, dropout=0.1, norm=True).to(device)
+    return SCNN(tuple(shape), N_CLASSES, PAPER_TOPOLOGY, params, dropout=0.1, norm=True).to(device)
 
 
 def _timed(fn, warmup: int, repeats: int, device: str) -> list[float]:
@@ -202,8 +210,9 @@ def worker(spec: dict) -> dict:
     device, case, impl = spec["device"], spec["case"], spec["impl"]
     batch, steps = spec["batch"], spec["T"]
     mode = spec["mode"]
-    x_cpu = _spikes(batch, steps, spec["density"])
-    net = _build(mode, device)
+    shape = tuple(spec.get("in_shape") or IN_SHAPE)
+    x_cpu = _spikes(batch, steps, spec["density"], shape=shape)
+    net = _build(mode, device, shape)
     record = {}
     if impl == "ref":
         from snnstudy.model.blocks import to_time_major
@@ -245,7 +254,7 @@ def worker(spec: dict) -> dict:
     record["runs_ms_per_sample"] = [round(1000 * t / batch, 2) for t in times]
     record["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     if impl == "ours" and spec.get("rates"):
-        record["layer_rates"] = _layer_rates(_build(mode, device), x)
+        record["layer_rates"] = _layer_rates(_build(mode, device, shape), x)
     return record
 
 
@@ -257,30 +266,90 @@ def _run_sub(spec: dict) -> dict:
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
-def _parse_case(text: str) -> tuple[str, int, int]:
+def _parse_case(text: str) -> tuple[str, int, int, tuple[int, int, int]]:
     try:
-        case, batch, steps = text.split(":")
-        if case not in ("train", "infer"):
+        case, batch, steps, *rest = text.split(":")
+        if case not in ("train", "infer") or len(rest) > 1:
             raise ValueError
-        return case, int(batch), int(steps)
+        shape = tuple(int(v) for v in rest[0].split("x")) if rest else IN_SHAPE
+        if len(shape) != 3 or min(shape) < 1 or int(batch) < 1 or int(steps) < 1:
+            raise ValueError
+        return case, int(batch), int(steps), shape
     except ValueError:
-        raise SystemExit(f"--cases: {text!r} is not train|infer:BATCH:T") from None
+        raise SystemExit(f"--cases: {text!r} is not train|infer:BATCH:T[:CxHxW]") from None
+
+
+def study_throughput(workers: int, trials: int, epochs: int, timeout_s: float) -> dict:
+    """Trained epochs per hour of a small real study (the default depth_encoding sweep on the
+    +debug=smoke data, no pruning, no confirmation) with ``workers`` worker processes, run in a
+    fresh directory; with the torch threads each trial recorded (cores // workers expected)."""
+    import sqlite3
+    import tempfile
+    from pathlib import Path
+
+    import optuna
+
+    from snnstudy.records import DUPLICATE_ATTR, LATENCY_THREADS_TAG
+
+    repo = str(Path(__file__).resolve().parents[2])
+    path = os.pathsep.join(p for p in (repo, os.environ.get("PYTHONPATH")) if p)
+    cmd = [sys.executable, "-m", "snnstudy", "+sweep=depth_encoding", "+debug=smoke", f"sweep.n_workers={workers}",
+           f"sweep.n_trials={trials}", "sweep.pruner=none", "sweep.confirm_seeds=0", "sweep.timeout_s=null",
+           f"train.epochs={epochs}"]
+    with tempfile.TemporaryDirectory(prefix="snnstudy-bench-study-") as tmp:
+        t0 = time.perf_counter()
+        proc = subprocess.run(cmd, cwd=tmp, env={**os.environ, "PYTHONPATH": path}, capture_output=True, text=True,
+                              timeout=timeout_s)
+        wall = time.perf_counter() - t0
+        if proc.returncode != 0:
+            raise RuntimeError(f"study with {workers} worker(s) failed:\n{(proc.stderr or proc.stdout)[-4000:]}")
+        storage = f"sqlite:///{tmp}/optuna.db"
+        optuna.logging.set_verbosity(optuna.logging.WARNING)
+        (summary,) = optuna.get_all_study_summaries(storage)
+        study = optuna.load_study(study_name=summary.study_name, storage=storage)
+        trained = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE
+                   and DUPLICATE_ATTR not in t.user_attrs]
+        n_epochs = sum(len(t.intermediate_values) for t in trained)
+        trial_s = sorted((t.datetime_complete - t.datetime_start).total_seconds() for t in trained)
+        with sqlite3.connect(f"{tmp}/mlflow.db") as db:
+            threads = sorted({int(v) for (v,) in db.execute("SELECT value FROM tags WHERE key = ?",
+                                                           (LATENCY_THREADS_TAG,))})
+    return OrderedDict(case="study", sweep="depth_encoding +debug=smoke", workers=workers, trials=len(trained),
+                       epochs=n_epochs, wall_s=round(wall, 1), epochs_per_hour=round(3600 * n_epochs / wall, 1),
+                       trial_s_median=round(trial_s[len(trial_s) // 2], 1) if trial_s else None,
+                       torch_threads_per_trial=threads, cpu_count=os.cpu_count())
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m snnstudy.bench", description=__doc__.split("\n\n")[0])
     ap.add_argument("--device", default="cpu", help="cpu or cuda[:i]")
-    ap.add_argument("--cases", default=",".join(DEFAULT_CASES), help="comma list of train|infer:BATCH:T")
+    ap.add_argument("--cases", default=",".join(DEFAULT_CASES),
+                    help="comma list of train|infer:BATCH:T[:CxHxW] (input shape; default 2x128x128)")
     ap.add_argument("--modes", default=None, help="comma list of float,exact,event (default: all that apply)")
     ap.add_argument("--repeats", type=int, default=3, help="timed runs per case (median reported)")
     ap.add_argument("--warmup", type=int, default=1)
     ap.add_argument("--density", type=float, default=0.02, help="input events per pixel per step")
     ap.add_argument("--no-ref", action="store_true", help="skip the plain-PyTorch reference")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    ap.add_argument("--study", action="store_true",
+                    help="instead: study throughput (trained epochs per hour) for --study-workers")
+    ap.add_argument("--study-workers", default="1,2", help="comma list of worker counts for --study")
+    ap.add_argument("--study-trials", type=int, default=4, help="trials per --study run")
+    ap.add_argument("--study-epochs", type=int, default=2, help="epochs per trial in --study")
     ap.add_argument("--worker", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.worker:
         print(json.dumps(worker(json.loads(args.worker))))
+        return 0
+    if args.study:
+        try:
+            counts = [int(v) for v in args.study_workers.split(",")]
+        except ValueError:
+            raise SystemExit(f"--study-workers: {args.study_workers!r} is not a comma list of integers") from None
+        if min(counts) < 1 or args.study_trials < 1 or args.study_epochs < 1:
+            raise SystemExit("--study-workers, --study-trials and --study-epochs must be >= 1")
+        for k in counts:
+            print(json.dumps(study_throughput(k, args.study_trials, args.study_epochs, timeout_s=3600)), flush=True)
         return 0
     if args.device.startswith("cuda") and not torch.cuda.is_available():
         raise SystemExit("--device cuda: no CUDA device here")
@@ -289,9 +358,9 @@ def main(argv: list[str] | None = None) -> int:
         if m not in INFER_MODES:
             raise SystemExit(f"--modes: unknown mode {m!r} (choose from {INFER_MODES})")
     for text in args.cases.split(","):
-        case, batch, steps = _parse_case(text)
+        case, batch, steps, shape = _parse_case(text)
         base = {"device": args.device, "case": case, "batch": batch, "T": steps, "density": args.density,
-                "warmup": args.warmup, "repeats": args.repeats, "threads": args.threads}
+                "warmup": args.warmup, "repeats": args.repeats, "threads": args.threads, "in_shape": list(shape)}
         ref = None
         if not args.no_ref:
             ref = _run_sub({**base, "impl": "ref", "mode": "float"})
@@ -301,7 +370,7 @@ def main(argv: list[str] | None = None) -> int:
             if mode == "event" and args.device != "cpu":
                 continue  # the event-driven engine is a CPU path
             ours = _run_sub({**base, "impl": "ours", "mode": mode, "rates": mode != "event"})
-            line = OrderedDict(case=case, mode=mode, batch=batch, T=steps,
+            line = OrderedDict(case=case, mode=mode, batch=batch, T=steps, in_shape=list(shape),
                                ms_per_sample=round(ours["ms_per_sample"], 2),
                                ref_ms_per_sample=None if ref is None else round(ref["ms_per_sample"], 2),
                                ratio=None if ref is None else round(ours["ms_per_sample"] / ref["ms_per_sample"], 4),

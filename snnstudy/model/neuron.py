@@ -665,8 +665,7 @@ class CubaLIF(nn.Module):
         """Whether ``forward`` runs the fused C kernels on z (with a following k x k sum pool)."""
         if _native_for(z) is None or z.dim() < 3:
             return False
-        return not pool_kernel or (z.dim() == 5 and z.shape[2] % pool_kernel == 0
-                                   and z.shape[3] % pool_kernel == 0)
+        return not pool_kernel or (z.dim() == 5 and z.shape[2] >= pool_kernel and z.shape[3] >= pool_kernel)
 
     def forward(self, z: torch.Tensor, delay: bool = False, mask: torch.Tensor | None = None,
                 pool: tuple[int, float] | None = None, consume: bool = False,
@@ -686,7 +685,7 @@ class CubaLIF(nn.Module):
             raise ValueError(f"expected (N, C, ..., T), got shape {tuple(z.shape)}")
         lib = _native_for(z)
         if pool is not None and not self.fusable(z, pool[0]):
-            raise ValueError("pool fusion needs the C kernels and H, W divisible by the pool kernel")
+            raise ValueError("pool fusion needs the C kernels and H, W of at least the pool kernel")
         if lib is None:
             spikes = self.dynamics(z, delay)[2]
             return spikes if mask is None else spikes * mask.to(spikes.dtype).unsqueeze(-1)

@@ -206,27 +206,34 @@ SNN_CLONES static void bwd_step_##SUF(const T_* vt, const T_* restrict gt,      
     }                                                                                          \
 }
 
-/* Chunks of neurons per job. With a fused k x k sum pool (H, W divisible by k) a chunk is made
-   of whole groups of k rows, so every pooled output belongs to exactly one chunk; lpool[i] is
-   neuron i's pooled index relative to the chunk's first pooled output. */
-static int64_t fused_chunk(int64_t pk, int64_t W) {
+/* Chunks of neurons per job. With a fused k x k sum pool (stride k; rows and columns past the
+   last whole window have no output, as in avg_pool2d) a chunk is made of whole groups of k rows
+   (channel-first with H not divisible by k: of whole channel planes), so every pooled output
+   belongs to exactly one chunk and a chunk's outputs are one contiguous run. */
+static int64_t fused_chunk(int64_t pk, int64_t H, int64_t W, int64_t C, int cl) {
     if (!pk) return FUSED_CHUNK;
-    const int64_t base = pk * W;
+    const int64_t base = cl ? pk * W * C : (H % pk ? H * W : pk * W);
     return base >= FUSED_CHUNK ? base : (FUSED_CHUNK / base) * base;
 }
-static void pool_map(int64_t i0, int64_t len, int64_t pk, int64_t H, int64_t W, int64_t C, int cl,
-                     int32_t* lpool, int64_t* p0) {
+/* lpool[i]: neuron i's pooled index relative to the chunk's first pooled output *p0, or -1 (no
+   window); returns the chunk's number of pooled outputs */
+static int64_t pool_map(int64_t i0, int64_t len, int64_t pk, int64_t H, int64_t W, int64_t C, int cl,
+                        int32_t* lpool, int64_t* p0) {
     const int64_t Ho = H / pk, Wo = W / pk;
-    int64_t first = -1;
+    int64_t first = -1, last = -1;
     for (int64_t i = 0; i < len; ++i) {
         const int64_t g = i0 + i;
-        int64_t p;
-        if (cl) { const int64_t c = g % C, x = (g / C) % W, y = g / (C * W); p = ((y / pk) * Wo + x / pk) * C + c; }
-        else { const int64_t c = g / (H * W), y = (g / W) % H, x = g % W; p = c * Ho * Wo + (y / pk) * Wo + x / pk; }
+        int64_t c, y, x;
+        if (cl) { c = g % C; x = (g / C) % W; y = g / (C * W); }
+        else { c = g / (H * W); y = (g / W) % H; x = g % W; }
+        if (y / pk >= Ho || x / pk >= Wo) { lpool[i] = -1; continue; }
+        const int64_t p = cl ? ((y / pk) * Wo + x / pk) * C + c : c * Ho * Wo + (y / pk) * Wo + x / pk;
         if (first < 0) first = p;
+        if (p > last) last = p;
         lpool[i] = (int32_t)(p - first);
     }
-    *p0 = first;
+    *p0 = first < 0 ? 0 : first;
+    return first < 0 ? 0 : last - first + 1;
 }
 
 #define DEFINE_FUSED_KERNELS(T_, SUF)                                                           \
@@ -250,19 +257,20 @@ void neuron_fwd_##SUF(const T_* u, const T_* off, const T_* mask, T_* v, T_* s, 
         int64_t n, int64_t steps, int64_t m, int64_t S, int64_t C, int exact, double a,          \
         double theta, int64_t keep, int64_t ith, int delay, int64_t pk, int64_t H, int64_t W,    \
         double pscale, int cl, int qcur, int64_t nthreads) {                                    \
-    const int64_t chunk = fused_chunk(pk, cl ? W * C : W), nchunk = (m + chunk - 1) / chunk;   \
-    const int64_t mp = pk ? m / (pk * pk) : m;                                                 \
+    const int64_t chunk = fused_chunk(pk, H, W, C, cl), nchunk = (m + chunk - 1) / chunk;      \
+    const int64_t mp = pk ? (H / pk) * (W / pk) * C : m;                                       \
     _Pragma("omp parallel for schedule(static) num_threads(nthreads)")                        \
     for (int64_t job = 0; job < n * nchunk; ++job) {                                           \
         const int64_t b = job / nchunk, i0 = (job % nchunk) * chunk;                           \
-        const int64_t len = m - i0 < chunk ? m - i0 : chunk, lp = pk ? len / (pk * pk) : len;  \
+        const int64_t len = m - i0 < chunk ? m - i0 : chunk;                                   \
+        int64_t lp = len;                                                                      \
         T_* fst = (T_*)malloc(4 * chunk * sizeof(T_)); T_* of = fst + chunk; T_* mk = of + chunk; \
         T_* tmp = mk + chunk;                                                                  \
         double* ist = (double*)malloc(chunk * sizeof(double));                                  \
         int32_t* lpool = pk ? (int32_t*)malloc(chunk * sizeof(int32_t)) : NULL;                \
-        double* pacc = pk ? (double*)malloc(lp * sizeof(double)) : NULL;                       \
+        double* pacc = pk ? (double*)malloc(chunk * sizeof(double)) : NULL;                    \
         int64_t p0 = i0;                                                                       \
-        if (pk) pool_map(i0, len, pk, H, W, C, cl, lpool, &p0);                                \
+        if (pk) lp = pool_map(i0, len, pk, H, W, C, cl, lpool, &p0);                           \
         for (int64_t i = 0; i < len; ++i) {                                                    \
             fst[i] = (T_)0; ist[i] = 0.0;                                                      \
             of[i] = off ? off[((i0 + i) / S) % C] : (T_)0;                                     \
@@ -278,8 +286,8 @@ void neuron_fwd_##SUF(const T_* u, const T_* off, const T_* mask, T_* v, T_* s, 
             else fwd_float_step_##SUF(ub + t * m, of, mk, vb + t * m, dst, fst, len, (T_)a, (T_)theta); \
             if (pk && st) {                                                                    \
                 for (int64_t j = 0; j < lp; ++j) pacc[j] = 0.0;                                \
-                if (cl) pool_sum_cl_##SUF(tmp, pacc, len, pk, W, C);                           \
-                else for (int64_t i = 0; i < len; ++i) pacc[lpool[i]] += (double)tmp[i];       \
+                if (cl && W % pk == 0) pool_sum_cl_##SUF(tmp, pacc, len, pk, W, C);            \
+                else for (int64_t i = 0; i < len; ++i) if (lpool[i] >= 0) pacc[lpool[i]] += (double)tmp[i]; \
                 if (pscale != 1.0) for (int64_t j = 0; j < lp; ++j) st[j] = (T_)pacc[j] * (T_)pscale; \
                 else for (int64_t j = 0; j < lp; ++j) st[j] = (T_)pacc[j];                     \
             }                                                                                  \
@@ -294,8 +302,8 @@ void neuron_bwd_##SUF(const T_* v, const T_* gs, const T_* mask, T_* g, int64_t 
         int64_t steps, int64_t m, int64_t S, int64_t C, double a, double theta, double tau,      \
         double c, int delay, int norm, const T_* inside, int64_t pk, int64_t H, int64_t W,       \
         double pscale, int cl, T_* sub_out, int64_t nthreads) {                                 \
-    const int64_t chunk = fused_chunk(pk, cl ? W * C : W), nchunk = (m + chunk - 1) / chunk;   \
-    const int64_t mp = pk ? m / (pk * pk) : m;                                                 \
+    const int64_t chunk = fused_chunk(pk, H, W, C, cl), nchunk = (m + chunk - 1) / chunk;      \
+    const int64_t mp = pk ? (H / pk) * (W / pk) * C : m;                                       \
     double* sums = norm ? (double*)calloc(C * nthreads, sizeof(double)) : NULL;                \
     _Pragma("omp parallel num_threads(nthreads)")                                             \
     {                                                                                          \
@@ -319,8 +327,8 @@ void neuron_bwd_##SUF(const T_* v, const T_* gs, const T_* mask, T_* g, int64_t 
             for (int64_t t = steps - 1; t >= 0; --t) {                                         \
                 const T_* gt = delay ? (t + 1 < steps ? gb + (t + 1) * mp : NULL) : gb + t * mp; \
                 if (pk && gt) {                                                                \
-                    if (pscale != 1.0) for (int64_t i = 0; i < len; ++i) tmp[i] = gt[lpool[i]] * (T_)pscale; \
-                    else for (int64_t i = 0; i < len; ++i) tmp[i] = gt[lpool[i]];              \
+                    for (int64_t i = 0; i < len; ++i)                                          \
+                        tmp[i] = lpool[i] < 0 ? (T_)0 : pscale != 1.0 ? gt[lpool[i]] * (T_)pscale : gt[lpool[i]]; \
                     gt = tmp;                                                                  \
                 }                                                                              \
                 bwd_step_##SUF(vb + t * m, gt, mk, acc, ob + t * m, cs, len, (T_)a, (T_)theta,  \
