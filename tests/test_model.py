@@ -876,3 +876,66 @@ def test_fused_pool_drops_the_rows_and_columns_past_the_last_window(mode, channe
     assert a.shape == (2, 3, h // k, w // k, 5) and a.abs().sum() > 0
     torch.testing.assert_close(a, b, rtol=0, atol=1e-12)
     torch.testing.assert_close(ga, gb, rtol=1e-10, atol=1e-12)
+
+
+@pytest.mark.parametrize("mode", ["float", "exact"])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64], ids=["f32", "f64"])
+@pytest.mark.parametrize("training", [True, False])
+@pytest.mark.parametrize("geometry", [(8, 6, 2, True), (7, 9, 2, False), (6, 6, 3, True)])
+def test_conv_fused_with_neuron_and_pool_matches_the_blocks(mode, dtype, training, geometry):
+    """SpikeConvNeuron (conv, neuron and pool sums in one pass, z never stored, the batch mean
+    from the input sums) equals conv -> neuron -> sum pool: spikes exactly, running means,
+    input and weight gradients to float rounding."""
+    from snnstudy.model import blocks, native
+
+    if native.lib() is None:
+        pytest.skip("no C compiler: nothing is fused")
+    h, w, k, x_grad = geometry
+    p = CubaParams(mode=mode, threshold=0.5)
+    torch.manual_seed(3)
+    conv = Conv(3, 4, 3, p, dropout=0.2, weight_scale=5.0).to(dtype).train(training)
+    if not training:
+        conv.neuron.running_mean.copy_(torch.linspace(-0.2, 0.3, 4))
+    pool = Pool(k, p, weight_scale=1.0)
+    x = (torch.rand(2, 3, h, w, 25) < 0.15).to(dtype)
+
+    def run(fused):
+        net = __import__("copy").deepcopy(conv)
+        xin = to_time_major(x).requires_grad_(x_grad)
+        torch.manual_seed(9)
+        if fused:
+            out = blocks.conv_neuron(net, xin, pool)
+            assert type(out.grad_fn).__name__ == "SpikeConvNeuronBackward"
+        else:
+            out = pool.synapse(net.activate(F.conv2d(blocks.fold_time(xin), net.effective_weight(),
+                                                     padding=1).unflatten(0, (2, 25)).permute(0, 2, 3, 4, 1)))
+        (out * torch.linspace(-1, 2, out.shape[-1], dtype=dtype)).sum().backward()
+        return out, xin.grad, net.weight.grad, net.neuron.running_mean
+
+    fused, plain = run(True), run(False)
+    assert torch.equal(fused[0], plain[0]) and fused[0].abs().sum() > 0
+    tol = 1e-5 if dtype == torch.float32 else 1e-11
+    for a, b in zip(fused[1:], plain[1:], strict=True):
+        if b is None:
+            assert a is None
+            continue
+        torch.testing.assert_close(a, b, rtol=tol, atol=tol * max(b.abs().max().item(), 1e-30))
+
+
+def test_buffer_cache_reuses_only_free_buffers_and_keeps_layouts():
+    from snnstudy.model import buffers
+
+    cache = buffers.BufferCache()
+    n = buffers.MIN_BYTES // 4 * 2
+    a = cache.empty((n,), torch.float32)
+    b = cache.empty((n,), torch.float32)
+    assert a.data_ptr() != b.data_ptr()  # a is still in use
+    ptr = a.data_ptr()
+    view = a[:10]
+    del a
+    assert cache.empty((n,), torch.float32).data_ptr() != ptr  # a view still uses its storage
+    del view
+    assert cache.empty((2, n // 2), torch.float32).data_ptr() == ptr  # free again: reused
+    like = torch.empty(8, 5, 3, 4, 16).permute(0, 4, 2, 3, 1)
+    out = buffers.empty_like(like)
+    assert out.shape == like.shape and out.stride() == like.stride()

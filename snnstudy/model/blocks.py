@@ -19,7 +19,8 @@ import torch.nn.functional as F
 from torch import nn
 from torch.autograd.function import once_differentiable
 
-from .neuron import MAX_DELAY, CubaLIF, NormLink, quantize_8bit
+from . import buffers
+from .neuron import MAX_DELAY, STATE_SCALE, CubaLIF, CubaParams, NormLink, quantize_8bit
 
 
 @runtime_checkable
@@ -336,39 +337,150 @@ class SpikeConv(torch.autograd.Function):
     @once_differentiable
     def backward(ctx, g):
         x, w = ctx.saved_tensors
-        f, c, h, wd = x.shape
-        o, _, k, _ = w.shape
-        pad = ctx.padding
         gl = g.permute(0, 2, 3, 1)
         if not gl.is_contiguous():
             gl = gl.contiguous()
-        # the neuron may have left its batch mean's gradient m (per output channel) to us: the
-        # true output gradient is g - m, and both gradients are linear in it
+        # the neuron may have left its batch mean's gradient (per output channel) to us
         m = None if ctx.link is None else ctx.link.grad_offset
-        gx = gw = None
-        if ctx.needs_input_grad[0]:
-            gx = torch.ops.aten.convolution_backward(gl.permute(0, 3, 1, 2), x, w, None, [1, 1], [pad] * 2,
-                                                     [1, 1], False, [0, 0], 1, [True, False, False])[0]
-            if m is not None:  # minus conv_transpose(m): the same (C, H, W) for every frame
-                ho, wo = h + 2 * pad - k + 1, wd + 2 * pad - k + 1
-                ones = m.to(w.dtype).view(1, o, 1, 1).expand(1, o, ho, wo)
-                gx.sub_(F.conv_transpose2d(ones, w.detach(), padding=pad))
-        if ctx.needs_input_grad[1]:
-            dwt = x.new_empty((c, k, k, o))
-            xsum = None if m is None else torch.empty((c, h, wd), dtype=torch.float64)  # x over the frames
-            getattr(ctx.lib, f"spike_conv_wgrad_{_sfx(x)}")(x.data_ptr(), gl.data_ptr(), dwt.data_ptr(), f, c, h,
-                                                             wd, o, k, pad, ctx.cl,
-                                                             None if xsum is None else xsum.data_ptr(),
-                                                             torch.get_num_threads())
-            gw = dwt.permute(3, 0, 1, 2).flip(3)
-            if m is not None:  # minus m[o] times each tap's input sum over the outputs it reaches
-                ho, wo = h + 2 * pad - k + 1, wd + 2 * pad - k + 1
-                xsum = F.pad(xsum, (pad, pad, pad, pad))
-                taps = F.conv2d(xsum.unsqueeze(1), xsum.new_ones((1, 1, ho, wo)))[:, 0]  # (C, k, k)
-                gw = gw - (m.double().view(o, 1, 1, 1) * taps.unsqueeze(0)).to(gw.dtype)
         if ctx.link is not None:
             ctx.link.grad_offset = None
+        gx, gw = _spike_conv_grads(ctx.lib, x, w, gl, ctx.padding, ctx.cl, m, ctx.needs_input_grad[:2])
         return gx, gw, None, None, None, None
+
+
+def _spike_conv_grads(lib, x, w, gl, pad: int, cl: int, m, needs):
+    """Input and weight gradients of the zero-skipping conv for the output gradient gl (F, Ho,
+    Wo, O) contiguous, minus ``m`` (per output channel, or None): the true output gradient is
+    gl - m, and both gradients are linear in it, so m comes off the small results instead."""
+    f, c, h, wd = x.shape
+    o, _, k, _ = w.shape
+    ho, wo = h + 2 * pad - k + 1, wd + 2 * pad - k + 1
+    gx = gw = None
+    if needs[0]:
+        gx = torch.ops.aten.convolution_backward(gl.permute(0, 3, 1, 2), x, w, None, [1, 1], [pad] * 2,
+                                                 [1, 1], False, [0, 0], 1, [True, False, False])[0]
+        if m is not None:  # minus conv_transpose(m): the same (C, H, W) for every frame
+            ones = m.to(w.dtype).view(1, o, 1, 1).expand(1, o, ho, wo)
+            gx.sub_(F.conv_transpose2d(ones, w.detach(), padding=pad))
+    if needs[1]:
+        dwt = x.new_empty((c, k, k, o))
+        xsum = None if m is None else torch.empty((c, h, wd), dtype=torch.float64)  # x over the frames
+        getattr(lib, f"spike_conv_wgrad_{_sfx(x)}")(x.data_ptr(), gl.data_ptr(), dwt.data_ptr(), f, c, h, wd, o, k,
+                                                     pad, cl, None if xsum is None else xsum.data_ptr(),
+                                                     torch.get_num_threads())
+        gw = dwt.permute(3, 0, 1, 2).flip(3)
+        if m is not None:  # minus m[o] times each tap's input sum over the outputs it reaches
+            gw = gw - (m.double().view(o, 1, 1, 1) * _tap_sums(xsum, pad, ho, wo).unsqueeze(0)).to(gw.dtype)
+    return gx, gw
+
+
+def _tap_sums(xsum: torch.Tensor, pad: int, ho: int, wo: int) -> torch.Tensor:
+    """(C, k, k): for each weight tap, the sum of the inputs (x summed over frames, (C, H, W)) it
+    multiplies over all output positions."""
+    xp = F.pad(xsum, (pad, pad, pad, pad))
+    return F.conv2d(xp.unsqueeze(1), xp.new_ones((1, 1, ho, wo)))[:, 0]
+
+
+class SpikeConvNeuron(torch.autograd.Function):
+    """The zero-skipping conv and the CUBA neuron after it (and the neuron's sum pool) in one C
+    pass per sample and step: the synaptic input z is never stored (see conv_neuron_fwd in
+    dense.c). Backward: the fused neuron backward on the saved voltage (in place), the norm's
+    gradient left to the conv's gradients (see _spike_conv_grads). Returns the spikes, or their
+    pooled sums, time-last (N, O, Ho', Wo', T) with time-major channels-last memory."""
+
+    @staticmethod
+    def forward(ctx, x, w, params, padding: int, cl: int, n: int, offset, inside, mask, norm_grad: bool,
+                pool, lib):
+        f, c, h, wd = x.shape
+        o, _, k, _ = w.shape
+        steps = f // n
+        ho, wo = h + 2 * padding - k + 1, wd + 2 * padding - k + 1
+        pk, pscale = (0, 1.0) if pool is None else (int(pool[0]), float(pool[1]))
+        wt = w.detach().flip(3).permute(1, 2, 3, 0).contiguous()
+        v = buffers.empty((n, steps, ho, wo, o), x.dtype)
+        st = buffers.empty((n, steps, ho // pk, wo // pk, o) if pk else (n, steps, ho, wo, o), x.dtype)
+        off = None if offset is None else offset.to(x.dtype).contiguous()
+        mk = None if mask is None else mask.to(x.dtype).contiguous()
+        getattr(lib, f"conv_neuron_fwd_{_sfx(x)}")(
+            x.data_ptr(), wt.data_ptr(), n, steps, c, h, wd, o, k, padding, cl,
+            None if off is None else off.data_ptr(), None if mk is None else mk.data_ptr(), v.data_ptr(), st.data_ptr(),
+            int(params.exact), float(params.retain_voltage), float(params.spike_threshold),
+            STATE_SCALE - params.voltage_decay_int, params.threshold_int, 1, pk, pscale, int(params.exact),
+            torch.get_num_threads())
+        ctx.params, ctx.padding, ctx.cl, ctx.lib, ctx.norm_grad = params, padding, cl, lib, bool(norm_grad)
+        ctx.pool, ctx.shape, ctx.has_mask, ctx.has_inside = (pk, pscale), (ho, wo, o), mk is not None, inside is not None
+        ins = None if inside is None else inside.to(x.dtype).contiguous()
+        ctx.save_for_backward(x, w, v, *([mk] if mk is not None else []), *([ins] if ins is not None else []))
+        ctx.consumed = False
+        return st.permute(0, 4, 2, 3, 1)
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad_out):
+        if ctx.consumed:
+            raise RuntimeError("SpikeConvNeuron: backward ran twice through the same graph (its saved voltage "
+                               "holds the first backward's gradient); retain_graph is not supported here")
+        ctx.consumed = True
+        x, w, v, *rest = ctx.saved_tensors
+        mk = rest.pop(0) if ctx.has_mask else None
+        ins = rest.pop(0) if ctx.has_inside else None
+        p: CubaParams = ctx.params
+        n, steps = v.shape[:2]
+        ho, wo, o = ctx.shape
+        pk, pscale = ctx.pool
+        gs = grad_out.permute(0, 4, 2, 3, 1)
+        if not gs.is_contiguous():
+            gs = gs.contiguous()
+        sub = v.new_empty(o) if ctx.norm_grad else None
+        getattr(ctx.lib, f"neuron_bwd_{_sfx(v)}")(
+            v.data_ptr(), gs.data_ptr(), None if mk is None else mk.data_ptr(), v.data_ptr(), n, steps, ho * wo * o,
+            1, o, float(p.retain_voltage), float(p.spike_threshold), float(p.surrogate_tau),
+            float(p.surrogate_scale / (2 * p.surrogate_tau)), 1, int(ctx.norm_grad),
+            None if ins is None else ins.data_ptr(), pk, ho, wo, pscale, 1,
+            None if sub is None else sub.data_ptr(), torch.get_num_threads())
+        gl = v.view(n * steps, ho, wo, o)
+        gx, gw = _spike_conv_grads(ctx.lib, x, w, gl, ctx.padding, ctx.cl, sub, ctx.needs_input_grad[:2])
+        return gx, gw, None, None, None, None, None, None, None, None, None, None
+
+
+def conv_neuron(block: Conv, x: torch.Tensor, pool: Pool | None, drop_mask: torch.Tensor | None = None):
+    """``block``'s synapse and neuron (and ``pool``'s synapse after it) as one SpikeConvNeuron
+    pass, or None where that does not apply (then run them one by one): a CubaLIF neuron whose
+    current is the identity, no axonal delay, C kernels, sparse float input frames; in exact
+    mode with the batch norm, integer inputs (so that the batch mean of z follows from them)."""
+    neuron = block.neuron
+    if not isinstance(neuron, CubaLIF) or block.delay is not None or not neuron.identity_current:
+        return None
+    w = block.effective_weight()
+    xf = _as_float(fold_time(x), w.dtype)
+    lib = _spike_lib(xf, w)
+    cl = None if lib is None else _frames_layout(xf)
+    if cl is None:
+        return None
+    n = x.shape[0]
+    f, c, h, wd = xf.shape
+    o, k, pad = block.out_channels, block.kernel, block.padding
+    ho, wo = h + 2 * pad - k + 1, wd + 2 * pad - k + 1
+    if pool is not None and (ho < pool.kernel or wo < pool.kernel):
+        return None
+    mu = None
+    if neuron.norm and neuron.training:
+        xsum = torch.empty((c, h, wd), dtype=torch.float64)
+        integral = torch.zeros(1, dtype=torch.int64)
+        getattr(lib, f"spike_frame_sum_{_sfx(xf)}")(xf.data_ptr(), f, c * h * wd, xsum.data_ptr(),
+                                                     integral.data_ptr(), torch.get_num_threads())
+        if block.exact and not integral.item():
+            return None  # z may be off the 1/4096 grid: its quantized current's mean needs z itself
+        with torch.no_grad():  # sum_o z = sum over taps of w times the inputs that tap reaches
+            taps = _tap_sums(xsum, pad, ho, wo)
+            mu = ((w.detach().double() * taps.unsqueeze(0)).sum(dim=(1, 2, 3)) / (f * ho * wo)).to(w.dtype)
+    offset, inside, norm_grad = neuron.norm_terms(mu, w.dtype)
+    shape_like = xf.new_zeros(()).expand(n, o, ho, wo, 1)  # what the dropout mask is drawn for
+    mask = block.dropout.scaled_mask(shape_like, drop_mask)
+    if mask is not None:
+        mask = mask.permute(0, 2, 3, 1).reshape(n, ho * wo * o)  # the neurons' channels-last order
+    pool_arg = None if pool is None else (pool.kernel, pool.pool_weight())
+    return SpikeConvNeuron.apply(xf, w, neuron.params, pad, cl, n, offset, inside, mask, norm_grad, pool_arg, lib)
 
 
 class SpikeLinear(torch.autograd.Function):
@@ -460,7 +572,7 @@ class Pool(SpikingBlock):
             lib = native.lib()
             if lib is not None:  # one C pass, written time-major and channels-last (what the
                 # CPU convolutions run fastest on; the layout then carries through the blocks)
-                out = torch.empty((n, t, ho, wo, c), dtype=dtype)
+                out = buffers.empty((n, t, ho, wo, c), dtype)
                 getattr(lib, "input_pool_" + ("f32" if dtype == torch.float32 else "f64"))(
                     x.data_ptr(), out.data_ptr(), n, c, h, w, t, k, self.pool_weight(), 1, torch.get_num_threads())
                 return out.permute(0, 4, 2, 3, 1)

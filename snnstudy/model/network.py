@@ -10,7 +10,7 @@ from torch import nn
 
 from snnstudy.errors import ConfigError
 
-from .blocks import Conv, Dense, Flatten, NeuronParams, Pool, to_time_major
+from .blocks import Conv, Dense, Flatten, NeuronParams, Pool, conv_neuron, to_time_major
 from .neuron import CubaParams
 
 #: The feature extractor's layers in order; a pool of 1 is left out.
@@ -85,6 +85,12 @@ def run_features(features: nn.Sequential, x: torch.Tensor, dtype: torch.dtype) -
     while i < len(blocks):
         block = blocks[i]
         nxt = blocks[i + 1] if i + 1 < len(blocks) else None
+        if isinstance(block, Conv) and isinstance(nxt, Pool) and nxt.delay is None:
+            pooled = conv_neuron(block, out, nxt)  # conv, neuron and pool sums in one pass
+            if pooled is not None:
+                out = nxt.activate(pooled, consume=True)
+                i += 2
+                continue
         if isinstance(block, (Conv, Pool)) and isinstance(nxt, Pool):
             z, link = block.synapse_linked(out)
             if block.can_fuse_pool(z, nxt):

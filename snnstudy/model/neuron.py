@@ -18,6 +18,8 @@ import torch
 from torch import nn
 from torch.autograd.function import once_differentiable
 
+from . import buffers
+
 #: lava's spike threshold offset (``0.01 / 4096``). Float mode INCLUDES it, so a voltage exactly
 #: at ``threshold`` does not spike, as in lava; the surrogate is centred on ``threshold + eps``.
 SPIKE_EPS = 0.01 / 4096
@@ -514,16 +516,16 @@ class FusedNeuron(torch.autograd.Function):
             pk, pscale = int(pool[0]), float(pool[1])
             ph, pw = ut.shape[-2:]
             if cl:
-                st = ut.new_empty((n, steps, ph // pk, pw // pk, channels)).permute(0, 1, 4, 2, 3)
+                st = buffers.empty((n, steps, ph // pk, pw // pk, channels), ut.dtype).permute(0, 1, 4, 2, 3)
             else:
-                st = ut.new_empty((n, steps, channels, ph // pk, pw // pk))
+                st = buffers.empty((n, steps, channels, ph // pk, pw // pk), ut.dtype)
         else:
-            st = time_last_empty(ut)
+            st = buffers.empty_like(ut)
         # a consumed u (the caller's own temporary, saved by no one) holds its voltage in place:
         # the kernel reads each u[t] just before writing v[t] there (one large buffer fewer)
         owns = consume and ut.storage_offset() == 0 and \
             ut.untyped_storage().nbytes() == ut.numel() * ut.element_size()
-        vt = ut if owns else time_last_empty(ut)
+        vt = ut if owns else buffers.empty_like(ut)
         off = None if offset is None else offset.to(ut.dtype).contiguous()
         mk = None
         if mask is not None:  # in the neurons' memory order
@@ -690,34 +692,46 @@ class CubaLIF(nn.Module):
             spikes = self.dynamics(z, delay)[2]
             return spikes if mask is None else spikes * mask.to(spikes.dtype).unsqueeze(-1)
         p = self.params
-        # the current is the identity (float) or lava's trunc(4096 z) / 4096 (exact): no pass of its own
-        identity = p.current_decay_int == STATE_SCALE if p.exact else p.retain_current == 0.0
+        identity = self.identity_current
         if link is not None and not (consume and identity and link.channel_sum is not None
                                      and link.quantized == p.exact):
             link = None
         qcur = p.exact and identity and (not (self.norm and self.training) or link is not None)
         u = z if qcur else self.current(z)
-        offset = inside = None
-        norm_grad = False
-        if self.norm:
-            if u.shape[1] != self.num_channels:
-                raise ValueError(f"expected {self.num_channels} channels, got shape {tuple(u.shape)}")
-            if self.training:
-                with torch.no_grad():
-                    if link is not None:
-                        mu = (link.channel_sum / link.count).to(u.dtype)
-                    else:
-                        mu = u.detach().mean(dim=_channel_dims(u))
-                    if self.params.exact:  # as QuantMeanCenter: u - clamp(q8(mu)), grad where not clamped
-                        q = torch.round(mu / Q8_STEP) * Q8_STEP
-                        inside = (q >= Q8_MIN) & (q <= Q8_MAX)
-                        offset = q.clamp(Q8_MIN, Q8_MAX)
-                    else:
-                        offset = mu
-                    self.running_mean.mul_(1.0 - self.momentum).add_(
-                        mu.to(self.running_mean.dtype), alpha=self.momentum)
-                norm_grad = True
-            else:
-                offset = self.norm_offset().detach().to(u.dtype)
+        if self.norm and u.shape[1] != self.num_channels:
+            raise ValueError(f"expected {self.num_channels} channels, got shape {tuple(u.shape)}")
+        mu = None
+        if self.norm and self.training:
+            with torch.no_grad():
+                mu = (link.channel_sum / link.count).to(u.dtype) if link is not None else \
+                    u.detach().mean(dim=_channel_dims(u))
+        offset, inside, norm_grad = self.norm_terms(mu, u.dtype)
         return FusedNeuron.apply(u, self.params, offset, inside, mask, norm_grad, bool(delay), pool, lib,
                                  bool(consume), qcur, link)
+
+    @property
+    def identity_current(self) -> bool:
+        """The current is z itself (float) or lava's trunc(4096 z) / 4096 (exact): a current decay
+        of 1, so the fused kernels need no current pass of their own."""
+        p = self.params
+        return p.current_decay_int == STATE_SCALE if p.exact else p.retain_current == 0.0
+
+    def norm_terms(self, mu: torch.Tensor | None, dtype: torch.dtype):
+        """(offset, inside, norm_grad) of the fused kernels: no norm: (None, None, False); eval:
+        the running mean's offset; training: from the batch mean ``mu`` of the current (exact:
+        ``clamp(q8(mu))``, gradient where not clamped, as QuantMeanCenter), updating the running
+        mean."""
+        if not self.norm:
+            return None, None, False
+        if not self.training:
+            return self.norm_offset().detach().to(dtype), None, False
+        inside = None
+        with torch.no_grad():
+            if self.params.exact:
+                q = torch.round(mu / Q8_STEP) * Q8_STEP
+                inside = (q >= Q8_MIN) & (q <= Q8_MAX)
+                offset = q.clamp(Q8_MIN, Q8_MAX)
+            else:
+                offset = mu
+            self.running_mean.mul_(1.0 - self.momentum).add_(mu.to(self.running_mean.dtype), alpha=self.momentum)
+        return offset, inside, True

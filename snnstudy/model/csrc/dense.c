@@ -493,6 +493,23 @@ SNN_CLONES static void spike_channel_sums_##SUF(const T_* restrict yf, int64_t n
         else for (int64_t o = 0; o < O; ++o) sum[o] += (double)r[o];                          \
     }                                                                                          \
 }                                                                                              \
+/* the conv of one frame into the zero-padded frame buffer yp (output at rows/cols + k-1) */    \
+SNN_CLONES static void spike_conv_pad_frame_##SUF(const T_* restrict xf, const T_* restrict wt, \
+        T_* restrict yp, int32_t* restrict pix, T_* restrict vals,                             \
+        int64_t* restrict cstart, int64_t C, int64_t H, int64_t W, int64_t O, int64_t k,       \
+        int64_t pad, int cl) {                                                                 \
+    const int64_t Ho = H + 2 * pad - k + 1, Wo = W + 2 * pad - k + 1, Wp = Wo + 2 * (k - 1);   \
+    const int64_t Hp = Ho + 2 * (k - 1), run = k * O;                                          \
+    memset(yp, 0, Hp * Wp * O * sizeof(T_));                                                   \
+    spike_gather_ch_##SUF(xf, C, H * W, cl, pix, vals, cstart);                                \
+    for (int64_t c = 0; c < C; ++c)                                                            \
+        for (int64_t j = cstart[c]; j < cstart[c + 1]; ++j) {                                  \
+            const int64_t iy = pix[j] / W, ix = pix[j] % W;                                    \
+            T_* base = yp + ((iy + pad + k - 1) * Wp + ix + pad) * O;                          \
+            for (int64_t ky = 0; ky < k; ++ky)                                                 \
+                spike_axpy_##SUF(base - ky * Wp * O, wt + (c * k + ky) * run, vals[j], run);   \
+        }                                                                                      \
+}                                                                                              \
 SNN_CLONES static void spike_conv_fwd_frame_##SUF(const T_* restrict xf, const T_* restrict wt, \
         T_* restrict yf, T_* restrict yp, int32_t* restrict pix, T_* restrict vals,            \
         int64_t* restrict cstart, int64_t C, int64_t H, int64_t W, int64_t O, int64_t k,       \
@@ -682,3 +699,89 @@ int64_t count_nonzero_##SUF(const T_* x, int64_t len) {                         
 
 DEFINE_SPIKE_SYNAPSE(float, f32)
 DEFINE_SPIKE_SYNAPSE(double, f64)
+
+/* ---- zero-skipping conv fused with the neuron (and its sum pool) ---------------------------
+   Frame by frame per sample: the conv's frame is computed into the padded buffer (in cache)
+   and the neuron's step runs on it right away, so the synaptic input z is never stored; only
+   the voltage (saved for backward) and the (pooled) spikes are written. Neurons are
+   channels-last (Ho, Wo, O) per step; the norm offset, dropout mask and pool are those of
+   neuron_fwd. xsum: input x summed over frames per (c, iy, ix) (the batch mean of z follows from
+   it and the weights); all_int: whether every input value is an integer. */
+#define DEFINE_CONV_NEURON(T_, SUF)                                                            \
+void spike_frame_sum_##SUF(const T_* x, int64_t F, int64_t fin, double* xsum, int64_t* all_int, \
+        int64_t nthreads) {                                                                    \
+    double* sums = (double*)calloc(nthreads * fin, sizeof(double));                            \
+    int64_t bad = 0;                                                                           \
+    _Pragma("omp parallel num_threads(nthreads) reduction(|:bad)")                            \
+    {                                                                                          \
+        double* my = sums + omp_get_thread_num() * fin;                                        \
+        _Pragma("omp for schedule(static)")                                                    \
+        for (int64_t f = 0; f < F; ++f) {                                                      \
+            const T_* xf = x + f * fin;                                                        \
+            for (int64_t i = 0; i < fin; ++i) { my[i] += (double)xf[i]; bad |= xf[i] != trunc_##SUF(xf[i]); } \
+        }                                                                                      \
+    }                                                                                          \
+    for (int64_t i = 0; i < fin; ++i) {                                                        \
+        double t = 0.0;                                                                        \
+        for (int64_t q = 0; q < nthreads; ++q) t += sums[q * fin + i];                         \
+        xsum[i] = t;                                                                           \
+    }                                                                                          \
+    free(sums);                                                                                \
+    *all_int = !bad;                                                                           \
+}                                                                                              \
+void conv_neuron_fwd_##SUF(const T_* x, const T_* wt, int64_t n, int64_t steps, int64_t C,      \
+        int64_t H, int64_t W, int64_t O, int64_t k, int64_t pad, int xcl, const T_* off,         \
+        const T_* mask, T_* v, T_* s, int exact, double a, double theta, int64_t keep,           \
+        int64_t ith, int delay, int64_t pk, double pscale, int qcur, int64_t nthreads) {         \
+    const int64_t Ho = H + 2 * pad - k + 1, Wo = W + 2 * pad - k + 1, Wp = Wo + 2 * (k - 1);   \
+    const int64_t fin = C * H * W, m = Ho * Wo * O, fpad = (Ho + 2 * k) * (Wo + 2 * k) * O;    \
+    const int64_t mp = pk ? (Ho / pk) * (Wo / pk) * O : m;                                     \
+    _Pragma("omp parallel num_threads(nthreads)")                                             \
+    {                                                                                          \
+        int32_t* pix = (int32_t*)malloc(fin * sizeof(int32_t));                                \
+        T_* vals = (T_*)malloc(fin * sizeof(T_));                                              \
+        int64_t* cstart = (int64_t*)malloc((C + 1) * sizeof(int64_t));                         \
+        T_* yp = (T_*)malloc(fpad * sizeof(T_));                                               \
+        T_* fst = (T_*)malloc(4 * m * sizeof(T_)); T_* of = fst + m; T_* mk = of + m; T_* tmp = mk + m; \
+        double* ist = (double*)malloc(m * sizeof(double));                                     \
+        int32_t* lpool = pk ? (int32_t*)malloc(m * sizeof(int32_t)) : NULL;                    \
+        double* pacc = pk ? (double*)malloc(m * sizeof(double)) : NULL;                        \
+        int64_t p0 = 0;                                                                        \
+        if (pk) pool_map(0, m, pk, Ho, Wo, O, 1, lpool, &p0);                                  \
+        for (int64_t i = 0; i < m; ++i) of[i] = off ? off[i % O] : (T_)0;                      \
+        _Pragma("omp for schedule(dynamic, 1)")                                                \
+        for (int64_t b = 0; b < n; ++b) {                                                      \
+            for (int64_t i = 0; i < m; ++i) {                                                  \
+                fst[i] = (T_)0; ist[i] = 0.0; mk[i] = mask ? mask[b * m + i] : (T_)1;          \
+            }                                                                                  \
+            T_* sb = s + b * steps * mp;                                                       \
+            if (delay) for (int64_t i = 0; i < mp; ++i) sb[i] = (T_)0;                         \
+            for (int64_t t = 0; t < steps; ++t) {                                              \
+                const int64_t f = b * steps + t;                                               \
+                spike_conv_pad_frame_##SUF(x + f * fin, wt, yp, pix, vals, cstart, C, H, W, O, k, pad, xcl); \
+                T_* st = delay ? (t + 1 < steps ? sb + (t + 1) * mp : NULL) : sb + t * mp;     \
+                T_* dst = pk ? (st ? tmp : NULL) : st;                                         \
+                T_* vf = v + f * m;                                                            \
+                for (int64_t oy = 0; oy < Ho; ++oy) {                                          \
+                    const int64_t i0 = oy * Wo * O, len = Wo * O;                              \
+                    const T_* ut = yp + ((oy + k - 1) * Wp + k - 1) * O;                       \
+                    if (exact) fwd_exact_step_##SUF(ut, of + i0, mk + i0, vf + i0, dst ? dst + i0 : NULL, ist + i0, \
+                                                    len, keep, ith, qcur);                     \
+                    else fwd_float_step_##SUF(ut, of + i0, mk + i0, vf + i0, dst ? dst + i0 : NULL, fst + i0, \
+                                              len, (T_)a, (T_)theta);                          \
+                }                                                                              \
+                if (pk && st) {                                                                \
+                    for (int64_t j = 0; j < mp; ++j) pacc[j] = 0.0;                            \
+                    if (Wo % pk == 0) pool_sum_cl_##SUF(tmp, pacc, (Ho / pk) * pk * Wo * O, pk, Wo, O); \
+                    else for (int64_t i = 0; i < m; ++i) if (lpool[i] >= 0) pacc[lpool[i]] += (double)tmp[i]; \
+                    if (pscale != 1.0) for (int64_t j = 0; j < mp; ++j) st[j] = (T_)pacc[j] * (T_)pscale; \
+                    else for (int64_t j = 0; j < mp; ++j) st[j] = (T_)pacc[j];                 \
+                }                                                                              \
+            }                                                                                  \
+        }                                                                                      \
+        free(pix); free(vals); free(cstart); free(yp); free(fst); free(ist); free(lpool); free(pacc); \
+    }                                                                                          \
+}
+
+DEFINE_CONV_NEURON(float, f32)
+DEFINE_CONV_NEURON(double, f64)
