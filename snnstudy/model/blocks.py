@@ -294,7 +294,7 @@ def _spike_lib(x: torch.Tensor, w: torch.Tensor):
     if lib is None:
         return None
     flat = x if x.is_contiguous() or x.is_contiguous(memory_format=torch.channels_last) else x.contiguous()
-    nonzero = getattr(lib, f"count_nonzero_{_sfx(x)}")(flat.data_ptr(), flat.numel())
+    nonzero = getattr(lib, f"count_nonzero_{_sfx(x)}")(flat.data_ptr(), flat.numel(), torch.get_num_threads())
     return lib if nonzero <= SPARSE_MAX_RATE * x.numel() else None
 
 

@@ -65,7 +65,7 @@ def _declare(h) -> None:
                                                          i64]
         for kernel in ("spike_linear_fwd", "spike_linear_wgrad"):
             getattr(h, f"{kernel}_{suf}").argtypes = [p, p, p, i64, i64, i64, i64]
-        getattr(h, f"count_nonzero_{suf}").argtypes = [p, i64]
+        getattr(h, f"count_nonzero_{suf}").argtypes = [p, i64, i64]
         getattr(h, f"count_nonzero_{suf}").restype = i64
         getattr(h, f"spike_frame_sum_{suf}").argtypes = [p, i64, i64, p, p, i64]
         getattr(h, f"conv_neuron_fwd_{suf}").argtypes = [p, p, i64, i64, i64, i64, i64, i64, i64, i64, i32, p, p, p,

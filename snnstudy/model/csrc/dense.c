@@ -251,6 +251,20 @@ SNN_CLONES static void pool_sum_cl_##SUF(const T_* restrict tmp, double* restric
                 for (int64_t c = 0; c < C; ++c) dst[c] += (double)src[c];                      \
             }                                                                                  \
 }                                                                                              \
+/* the reverse of pool_sum_cl: every neuron of whole k-row groups gets its window's gradient   \
+   times pscale (rows past the last whole group: zero) */                                      \
+SNN_CLONES static void pool_spread_cl_##SUF(const T_* restrict gp, T_* restrict tmp, int64_t len, \
+        int64_t k, int64_t W, int64_t C, T_ pscale) {                                          \
+    const int64_t Wo = W / k, groups = len / (k * W * C);                                      \
+    for (int64_t g = 0; g < groups; ++g)                                                       \
+        for (int64_t dy = 0; dy < k; ++dy)                                                     \
+            for (int64_t x = 0; x < W; ++x) {                                                  \
+                T_* dst = tmp + ((g * k + dy) * W + x) * C;                                    \
+                const T_* src = gp + (g * Wo + x / k) * C;                                     \
+                for (int64_t c = 0; c < C; ++c) dst[c] = src[c] * pscale;                      \
+            }                                                                                  \
+    for (int64_t i = groups * k * W * C; i < len; ++i) tmp[i] = (T_)0;                         \
+}                                                                                              \
 /* s: spikes (N, T, M), or with pk > 0 their k x k sums times pscale (N, T, M / k^2). Sums are   \
    accumulated in double, like avg_pool2d's, so they do not depend on the order. */            \
 void neuron_fwd_##SUF(const T_* u, const T_* off, const T_* mask, T_* v, T_* s,                \
@@ -327,8 +341,9 @@ void neuron_bwd_##SUF(const T_* v, const T_* gs, const T_* mask, T_* g, int64_t 
             for (int64_t t = steps - 1; t >= 0; --t) {                                         \
                 const T_* gt = delay ? (t + 1 < steps ? gb + (t + 1) * mp : NULL) : gb + t * mp; \
                 if (pk && gt) {                                                                \
-                    for (int64_t i = 0; i < len; ++i)                                          \
-                        tmp[i] = lpool[i] < 0 ? (T_)0 : pscale != 1.0 ? gt[lpool[i]] * (T_)pscale : gt[lpool[i]]; \
+                    if (cl && W % pk == 0) pool_spread_cl_##SUF(gt, tmp, len, pk, W, C, (T_)pscale); \
+                    else for (int64_t i = 0; i < len; ++i)                                     \
+                        tmp[i] = lpool[i] < 0 ? (T_)0 : gt[lpool[i]] * (T_)pscale;             \
                     gt = tmp;                                                                  \
                 }                                                                              \
                 bwd_step_##SUF(vb + t * m, gt, mk, acc, ob + t * m, cs, len, (T_)a, (T_)theta,  \
@@ -691,8 +706,9 @@ void spike_linear_fwd_##SUF(const T_* x, const T_* wt, T_* y, int64_t F, int64_t
         int64_t nthreads) { spike_linear_##SUF(x, wt, y, F, C, O, 0, nthreads); }               \
 void spike_linear_wgrad_##SUF(const T_* x, const T_* g, T_* dwt, int64_t F, int64_t C, int64_t O, \
         int64_t nthreads) { spike_linear_##SUF(x, g, dwt, F, C, O, 1, nthreads); }              \
-int64_t count_nonzero_##SUF(const T_* x, int64_t len) {                                        \
+int64_t count_nonzero_##SUF(const T_* x, int64_t len, int64_t nthreads) {                      \
     int64_t nz = 0;                                                                            \
+    _Pragma("omp parallel for schedule(static) reduction(+:nz) num_threads(nthreads)")        \
     for (int64_t i = 0; i < len; ++i) nz += x[i] != (T_)0;                                     \
     return nz;                                                                                 \
 }

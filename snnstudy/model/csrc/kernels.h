@@ -41,7 +41,7 @@ void spike_linear_fwd_##SUF(const T_* x, const T_* wt, T_* y, int64_t F, int64_t
         int64_t nthreads);                                                                      \
 void spike_linear_wgrad_##SUF(const T_* x, const T_* g, T_* dwt, int64_t F, int64_t C,           \
         int64_t O, int64_t nthreads);                                                           \
-int64_t count_nonzero_##SUF(const T_* x, int64_t len);                                          \
+int64_t count_nonzero_##SUF(const T_* x, int64_t len, int64_t nthreads);                                          \
 void spike_frame_sum_##SUF(const T_* x, int64_t F, int64_t fin, double* xsum, int64_t* all_int,  \
         int64_t nthreads);                                                                      \
 void conv_neuron_fwd_##SUF(const T_* x, const T_* wt, int64_t n, int64_t steps, int64_t C,       \
