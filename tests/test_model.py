@@ -764,13 +764,16 @@ def test_zero_skipping_conv_matches_conv2d(dtype, channels_last, geometry):
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64], ids=["f32", "f64"])
 @pytest.mark.parametrize("out_features", [11, 128, 300])
-def test_zero_skipping_linear_matches_linear(dtype, out_features):
+@pytest.mark.parametrize("binary", [False, True])
+def test_zero_skipping_linear_matches_linear(dtype, out_features, binary, monkeypatch):
+    """Also with 0/1 inputs, which backward keeps as uint8 (PACK_MIN_BYTES lowered to use it)."""
     from snnstudy.model import blocks, native
 
     if native.lib() is None:
         pytest.skip("no C compiler: the zero-skipping synapse is not used")
+    monkeypatch.setattr(blocks, "PACK_MIN_BYTES", 0)
     gen = torch.Generator().manual_seed(6)
-    x = ((torch.rand(3, 70, 200, generator=gen) < 0.05).to(dtype) / 0.9).requires_grad_()
+    x = ((torch.rand(3, 70, 200, generator=gen) < 0.05).to(dtype) / (1.0 if binary else 0.9)).requires_grad_()
     weight = torch.randn(out_features, 200, dtype=dtype, generator=gen, requires_grad=True)
     y_ref = F.linear(x, weight)
     g = torch.randn(y_ref.shape, dtype=dtype, generator=gen)
@@ -882,7 +885,8 @@ def test_fused_pool_drops_the_rows_and_columns_past_the_last_window(mode, channe
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64], ids=["f32", "f64"])
 @pytest.mark.parametrize("training", [True, False])
 @pytest.mark.parametrize("geometry", [(8, 6, 2, True), (7, 9, 2, False), (6, 6, 3, True)])
-def test_conv_fused_with_neuron_and_pool_matches_the_blocks(mode, dtype, training, geometry):
+@pytest.mark.parametrize("pack", [False, True])
+def test_conv_fused_with_neuron_and_pool_matches_the_blocks(mode, dtype, training, geometry, pack, monkeypatch):
     """SpikeConvNeuron (conv, neuron and pool sums in one pass, z never stored, the batch mean
     from the input sums) equals conv -> neuron -> sum pool: spikes exactly, running means,
     input and weight gradients to float rounding."""
@@ -891,6 +895,7 @@ def test_conv_fused_with_neuron_and_pool_matches_the_blocks(mode, dtype, trainin
     if native.lib() is None:
         pytest.skip("no C compiler: nothing is fused")
     h, w, k, x_grad = geometry
+    monkeypatch.setattr(blocks, "PACK_MIN_BYTES", 0 if pack else 1 << 40)  # the saved spikes as uint8, or not
     p = CubaParams(mode=mode, threshold=0.5)
     torch.manual_seed(3)
     conv = Conv(3, 4, 3, p, dropout=0.2, weight_scale=5.0).to(dtype).train(training)

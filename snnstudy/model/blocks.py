@@ -330,7 +330,8 @@ class SpikeConv(torch.autograd.Function):
         if link is not None:
             link.channel_sum, link.count, link.grad_offset = csum, f * ho * wo, None
         ctx.padding, ctx.lib, ctx.cl, ctx.link = padding, lib, cl, link
-        ctx.save_for_backward(x, w)
+        kept, ctx.xmeta = _keep_spikes(lib, x)
+        ctx.save_for_backward(kept, w)
         return y.permute(0, 3, 1, 2)
 
     @staticmethod
@@ -344,30 +345,49 @@ class SpikeConv(torch.autograd.Function):
         m = None if ctx.link is None else ctx.link.grad_offset
         if ctx.link is not None:
             ctx.link.grad_offset = None
-        gx, gw = _spike_conv_grads(ctx.lib, x, w, gl, ctx.padding, ctx.cl, m, ctx.needs_input_grad[:2])
+        gx, gw = _spike_conv_grads(ctx.lib, x, ctx.xmeta, w, gl, ctx.padding, ctx.cl, m, ctx.needs_input_grad[:2])
         return gx, gw, None, None, None, None
 
 
-def _spike_conv_grads(lib, x, w, gl, pad: int, cl: int, m, needs):
+#: inputs at least this large are kept as uint8 for backward where they are 0/1 spikes
+PACK_MIN_BYTES = 1 << 20
+
+
+def _keep_spikes(lib, x: torch.Tensor):
+    """What a synapse saves of its input x (dense memory) for backward: a uint8 copy where every
+    value is 0 or 1 (spikes: a quarter of the memory), else x itself; and the copy's (shape,
+    strides, dtype), or None."""
+    if x.numel() * x.element_size() < PACK_MIN_BYTES:
+        return x, None
+    packed = torch.empty(x.numel(), dtype=torch.uint8)
+    if not getattr(lib, f"pack_spikes_{_sfx(x)}")(x.data_ptr(), x.numel(), packed.data_ptr(), torch.get_num_threads()):
+        return x, None
+    return packed, (tuple(x.shape), tuple(x.stride()), x.dtype)
+
+
+def _spike_conv_grads(lib, x, xmeta, w, gl, pad: int, cl: int, m, needs):
     """Input and weight gradients of the zero-skipping conv for the output gradient gl (F, Ho,
     Wo, O) contiguous, minus ``m`` (per output channel, or None): the true output gradient is
-    gl - m, and both gradients are linear in it, so m comes off the small results instead."""
-    f, c, h, wd = x.shape
+    gl - m, and both gradients are linear in it, so m comes off the small results instead.
+    x: the saved input, or with ``xmeta`` its uint8 copy (see _keep_spikes)."""
+    f, c, h, wd = x.shape if xmeta is None else xmeta[0]
     o, _, k, _ = w.shape
     ho, wo = h + 2 * pad - k + 1, wd + 2 * pad - k + 1
     gx = gw = None
-    if needs[0]:
-        gx = torch.ops.aten.convolution_backward(gl.permute(0, 3, 1, 2), x, w, None, [1, 1], [pad] * 2,
+    if needs[0]:  # the input gradient reads only the input's layout: an untouched buffer will do
+        like = x if xmeta is None else torch.empty_strided(xmeta[0], xmeta[1], dtype=xmeta[2])
+        gx = torch.ops.aten.convolution_backward(gl.permute(0, 3, 1, 2), like, w, None, [1, 1], [pad] * 2,
                                                  [1, 1], False, [0, 0], 1, [True, False, False])[0]
         if m is not None:  # minus conv_transpose(m): the same (C, H, W) for every frame
             ones = m.to(w.dtype).view(1, o, 1, 1).expand(1, o, ho, wo)
             gx.sub_(F.conv_transpose2d(ones, w.detach(), padding=pad))
     if needs[1]:
-        dwt = x.new_empty((c, k, k, o))
+        dwt = w.new_empty((c, k, k, o))
         xsum = None if m is None else torch.empty((c, h, wd), dtype=torch.float64)  # x over the frames
-        getattr(lib, f"spike_conv_wgrad_{_sfx(x)}")(x.data_ptr(), gl.data_ptr(), dwt.data_ptr(), f, c, h, wd, o, k,
-                                                     pad, cl, None if xsum is None else xsum.data_ptr(),
-                                                     torch.get_num_threads())
+        getattr(lib, f"spike_conv_wgrad_{_sfx(w)}")(None if xmeta else x.data_ptr(), gl.data_ptr(), dwt.data_ptr(),
+                                                     f, c, h, wd, o, k, pad, cl,
+                                                     None if xsum is None else xsum.data_ptr(),
+                                                     x.data_ptr() if xmeta else None, torch.get_num_threads())
         gw = dwt.permute(3, 0, 1, 2).flip(3)
         if m is not None:  # minus m[o] times each tap's input sum over the outputs it reaches
             gw = gw - (m.double().view(o, 1, 1, 1) * _tap_sums(xsum, pad, ho, wo).unsqueeze(0)).to(gw.dtype)
@@ -410,7 +430,8 @@ class SpikeConvNeuron(torch.autograd.Function):
         ctx.params, ctx.padding, ctx.cl, ctx.lib, ctx.norm_grad = params, padding, cl, lib, bool(norm_grad)
         ctx.pool, ctx.shape, ctx.has_mask, ctx.has_inside = (pk, pscale), (ho, wo, o), mk is not None, inside is not None
         ins = None if inside is None else inside.to(x.dtype).contiguous()
-        ctx.save_for_backward(x, w, v, *([mk] if mk is not None else []), *([ins] if ins is not None else []))
+        kept, ctx.xmeta = _keep_spikes(lib, x)
+        ctx.save_for_backward(kept, w, v, *([mk] if mk is not None else []), *([ins] if ins is not None else []))
         ctx.consumed = False
         return st.permute(0, 4, 2, 3, 1)
 
@@ -439,7 +460,7 @@ class SpikeConvNeuron(torch.autograd.Function):
             None if ins is None else ins.data_ptr(), pk, ho, wo, pscale, 1,
             None if sub is None else sub.data_ptr(), torch.get_num_threads())
         gl = v.view(n * steps, ho, wo, o)
-        gx, gw = _spike_conv_grads(ctx.lib, x, w, gl, ctx.padding, ctx.cl, sub, ctx.needs_input_grad[:2])
+        gx, gw = _spike_conv_grads(ctx.lib, x, ctx.xmeta, w, gl, ctx.padding, ctx.cl, sub, ctx.needs_input_grad[:2])
         return gx, gw, None, None, None, None, None, None, None, None, None, None
 
 
@@ -496,21 +517,24 @@ class SpikeLinear(torch.autograd.Function):
         getattr(lib, f"spike_linear_fwd_{_sfx(x)}")(x.data_ptr(), wt.data_ptr(), y.data_ptr(), f, c, o,
                                                      torch.get_num_threads())
         ctx.lib = lib
-        ctx.save_for_backward(x, w)
+        kept, ctx.xmeta = _keep_spikes(lib, x)
+        ctx.save_for_backward(kept, w)
         return y
 
     @staticmethod
     @once_differentiable
     def backward(ctx, g):
         x, w = ctx.saved_tensors
-        f, c = x.shape
+        f, c = x.shape if ctx.xmeta is None else ctx.xmeta[0]
         o = w.shape[0]
         g = g.contiguous()
         gx = g @ w if ctx.needs_input_grad[0] else None
         gw = None
         if ctx.needs_input_grad[1]:
-            dwt = x.new_empty((c, o))
-            getattr(ctx.lib, f"spike_linear_wgrad_{_sfx(x)}")(x.data_ptr(), g.data_ptr(), dwt.data_ptr(), f, c, o,
+            dwt = w.new_empty((c, o))
+            packed = ctx.xmeta is not None
+            getattr(ctx.lib, f"spike_linear_wgrad_{_sfx(w)}")(None if packed else x.data_ptr(), g.data_ptr(),
+                                                               dwt.data_ptr(), f, c, o, x.data_ptr() if packed else None,
                                                                torch.get_num_threads())
             gw = dwt.t()
         return gx, gw, None

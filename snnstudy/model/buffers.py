@@ -3,9 +3,10 @@
 A fresh allocation of hundreds of MiB is mmapped, and its first touch page-faults and zeroes
 every page: 10-20 % of a training step at T=500 on the bench machine. A kept buffer is reused
 as is. A buffer is free again once no tensor uses its storage (autograd dropped the saved
-voltage or the spikes after backward, the caller dropped the output). Free buffers of other
-sizes are released whenever a new one is made, so the cache holds no more than the largest
-live set of a step (the peak memory does not grow); small buffers are not kept.
+voltage after backward). Free buffers of other sizes are released whenever a new one is made;
+small buffers are not kept. Only buffers that live through the step anyway belong here (the
+voltages saved for backward, the synaptic inputs that become them in place): a kept buffer
+is not returned to malloc when freed, so short-lived ones would raise the peak memory.
 """
 
 from __future__ import annotations

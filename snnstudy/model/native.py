@@ -62,9 +62,11 @@ def _declare(h) -> None:
         getattr(h, f"spike_conv_fwd_{suf}").argtypes = [p, p, p, i64, i64, i64, i64, i64, i64, i64, i32, p, i32,
                                                        i64]
         getattr(h, f"spike_conv_wgrad_{suf}").argtypes = [p, p, p, i64, i64, i64, i64, i64, i64, i64, i32, p,
-                                                         i64]
-        for kernel in ("spike_linear_fwd", "spike_linear_wgrad"):
-            getattr(h, f"{kernel}_{suf}").argtypes = [p, p, p, i64, i64, i64, i64]
+                                                         p, i64]
+        getattr(h, f"spike_linear_fwd_{suf}").argtypes = [p, p, p, i64, i64, i64, i64]
+        getattr(h, f"spike_linear_wgrad_{suf}").argtypes = [p, p, p, i64, i64, i64, p, i64]
+        getattr(h, f"pack_spikes_{suf}").argtypes = [p, i64, p, i64]
+        getattr(h, f"pack_spikes_{suf}").restype = i64
         getattr(h, f"count_nonzero_{suf}").argtypes = [p, i64, i64]
         getattr(h, f"count_nonzero_{suf}").restype = i64
         getattr(h, f"spike_frame_sum_{suf}").argtypes = [p, i64, i64, p, p, i64]

@@ -519,8 +519,8 @@ class FusedNeuron(torch.autograd.Function):
                 st = buffers.empty((n, steps, ph // pk, pw // pk, channels), ut.dtype).permute(0, 1, 4, 2, 3)
             else:
                 st = buffers.empty((n, steps, channels, ph // pk, pw // pk), ut.dtype)
-        else:
-            st = buffers.empty_like(ut)
+        else:  # spikes: the next synapse keeps a uint8 copy, so they die early (not a kept buffer)
+            st = time_last_empty(ut)
         # a consumed u (the caller's own temporary, saved by no one) holds its voltage in place:
         # the kernel reads each u[t] just before writing v[t] there (one large buffer fewer)
         owns = consume and ut.storage_offset() == 0 and \

@@ -432,6 +432,9 @@ typedef double vec_f64 __attribute__((vector_size(64), aligned(8)));
 #define SPIKE_FBLOCK 64
 
 #define DEFINE_SPIKE_SYNAPSE(T_, SUF)                                                          \
+static inline void spike_unpack_##SUF(const uint8_t* restrict q, T_* restrict x, int64_t len) { \
+    for (int64_t i = 0; i < len; ++i) x[i] = (T_)q[i];                                         \
+}                                                                                              \
 /* the non-zero entries of xf (branch-free: spikes are too random to predict) */               \
 static inline int64_t spike_gather_##SUF(const T_* restrict xf, int64_t len,                   \
         int32_t* restrict ids, T_* restrict vals) {                                           \
@@ -637,7 +640,8 @@ void spike_conv_fwd_##SUF(const T_* x, const T_* wt, T_* y, int64_t F, int64_t C
    (in T_, in registers) are added to the thread's double totals, which are added at the end.  \
    xsum (optional, [C][H][W] double): the input summed over the frames. */                    \
 void spike_conv_wgrad_##SUF(const T_* x, const T_* g, T_* dwt, int64_t F, int64_t C, int64_t H, \
-        int64_t W, int64_t O, int64_t k, int64_t pad, int cl, double* xsum, int64_t nthreads) {  \
+        int64_t W, int64_t O, int64_t k, int64_t pad, int cl, double* xsum, const uint8_t* xq,    \
+        int64_t nthreads) {                                                                    \
     const int64_t Ho = H + 2 * pad - k + 1, Wo = W + 2 * pad - k + 1;                          \
     const int64_t fin = C * H * W, fout = Ho * Wo * O, fpad = (Ho + 2 * k) * (Wo + 2 * k) * O;  \
     const int64_t nw = C * k * k * O, nx = xsum ? fin : 0;                                     \
@@ -649,11 +653,15 @@ void spike_conv_wgrad_##SUF(const T_* x, const T_* g, T_* dwt, int64_t F, int64_
         T_* vals = (T_*)malloc(fin * sizeof(T_));                                              \
         int64_t* cstart = (int64_t*)malloc((C + 1) * sizeof(int64_t));                         \
         T_* gp = (T_*)malloc(fpad * sizeof(T_));                                               \
+        T_* xb = xq ? (T_*)malloc(fin * sizeof(T_)) : NULL;                                    \
         _Pragma("omp for schedule(static)")                                                    \
-        for (int64_t f = 0; f < F; ++f)                                                        \
-            spike_conv_wgrad_frame_##SUF(x + f * fin, g + f * fout, tot, gp, pix, vals, cstart, C, H, W, O, k, pad, cl, \
+        for (int64_t f = 0; f < F; ++f) {                                                      \
+            const T_* xf = x + f * fin;                                                        \
+            if (xq) { spike_unpack_##SUF(xq + f * fin, xb, fin); xf = xb; }                    \
+            spike_conv_wgrad_frame_##SUF(xf, g + f * fout, tot, gp, pix, vals, cstart, C, H, W, O, k, pad, cl, \
                                          xsum ? tot + nw : NULL);                              \
-        free(pix); free(vals); free(cstart); free(gp);                                         \
+        }                                                                                      \
+        free(pix); free(vals); free(cstart); free(gp); free(xb);                               \
     }                                                                                          \
     for (int64_t i = 0; i < nw + nx; ++i) {                                                    \
         double s = 0.0;                                                                        \
@@ -667,13 +675,14 @@ void spike_conv_wgrad_##SUF(const T_* x, const T_* g, T_* dwt, int64_t F, int64_
    Forward: y[f][o] = sum_c x[f][c] wt[c][o]. Weight gradient (wgrad = 1, dst = dwt [C][O]):    \
    sum_f x[f][c] g[f][o], per thread in T_, flushed into double every 4 blocks (each weight   \
    gets at most one term per frame), the threads' doubles then added. */                       \
-static void spike_linear_##SUF(const T_* x, const T_* src, T_* dst, int64_t F, int64_t C, int64_t O, \
+static void spike_linear_##SUF(const T_* x, const uint8_t* xq, const T_* src, T_* dst, int64_t F, int64_t C, int64_t O, \
         int wgrad, int64_t nthreads) {                                                         \
     const int64_t nw = C * O, nb = (F + SPIKE_FBLOCK - 1) / SPIKE_FBLOCK;                      \
     double* tots = wgrad ? (double*)calloc(nthreads * nw, sizeof(double)) : NULL;              \
     _Pragma("omp parallel num_threads(nthreads)")                                             \
     {                                                                                          \
         int32_t* ids = (int32_t*)malloc(SPIKE_FBLOCK * C * sizeof(int32_t));                   \
+        T_* xb = xq ? (T_*)malloc(C * sizeof(T_)) : NULL;                                      \
         T_* vals = (T_*)malloc(SPIKE_FBLOCK * C * sizeof(T_));                                 \
         int64_t nzs[SPIKE_FBLOCK];                                                             \
         T_* acc = wgrad ? (T_*)calloc(nw, sizeof(T_)) : NULL;                                  \
@@ -682,7 +691,11 @@ static void spike_linear_##SUF(const T_* x, const T_* src, T_* dst, int64_t F, i
         _Pragma("omp for schedule(static)")                                                    \
         for (int64_t blk = 0; blk < nb; ++blk) {                                               \
             const int64_t f0 = blk * SPIKE_FBLOCK, nf = F - f0 < SPIKE_FBLOCK ? F - f0 : SPIKE_FBLOCK; \
-            for (int64_t f = 0; f < nf; ++f) nzs[f] = spike_gather_##SUF(x + (f0 + f) * C, C, ids + f * C, vals + f * C); \
+            for (int64_t f = 0; f < nf; ++f) {                                                 \
+                const T_* xf = x + (f0 + f) * C;                                               \
+                if (xq) { spike_unpack_##SUF(xq + (f0 + f) * C, xb, C); xf = xb; }             \
+                nzs[f] = spike_gather_##SUF(xf, C, ids + f * C, vals + f * C);                 \
+            }                                                                                  \
             for (int64_t o0 = 0; o0 < O; o0 += SPIKE_OCHUNK) {                                 \
                 const int64_t oc = O - o0 < SPIKE_OCHUNK ? O - o0 : SPIKE_OCHUNK;              \
                 if (wgrad) spike_linear_block_##SUF(ids, vals, nzs, nf, C, src + f0 * O, acc, O, o0, oc, 1); \
@@ -692,7 +705,7 @@ static void spike_linear_##SUF(const T_* x, const T_* src, T_* dst, int64_t F, i
                 for (int64_t i = 0; i < nw; ++i) { tot[i] += (double)acc[i]; acc[i] = (T_)0; } \
         }                                                                                      \
         if (wgrad) for (int64_t i = 0; i < nw; ++i) tot[i] += (double)acc[i];                  \
-        free(ids); free(vals); free(acc);                                                      \
+        free(ids); free(vals); free(acc); free(xb);                                            \
     }                                                                                          \
     if (!wgrad) return;                                                                        \
     for (int64_t i = 0; i < nw; ++i) {                                                         \
@@ -703,9 +716,16 @@ static void spike_linear_##SUF(const T_* x, const T_* src, T_* dst, int64_t F, i
     free(tots);                                                                                \
 }                                                                                              \
 void spike_linear_fwd_##SUF(const T_* x, const T_* wt, T_* y, int64_t F, int64_t C, int64_t O,  \
-        int64_t nthreads) { spike_linear_##SUF(x, wt, y, F, C, O, 0, nthreads); }               \
+        int64_t nthreads) { spike_linear_##SUF(x, NULL, wt, y, F, C, O, 0, nthreads); }         \
 void spike_linear_wgrad_##SUF(const T_* x, const T_* g, T_* dwt, int64_t F, int64_t C, int64_t O, \
-        int64_t nthreads) { spike_linear_##SUF(x, g, dwt, F, C, O, 1, nthreads); }              \
+        const uint8_t* xq, int64_t nthreads) { spike_linear_##SUF(x, xq, g, dwt, F, C, O, 1, nthreads); } \
+/* spike trains kept for backward as uint8: 1 if every value is 0 or 1 (then out holds them) */ \
+int64_t pack_spikes_##SUF(const T_* x, int64_t len, uint8_t* out, int64_t nthreads) {          \
+    int64_t bad = 0;                                                                           \
+    _Pragma("omp parallel for schedule(static) reduction(|:bad) num_threads(nthreads)")       \
+    for (int64_t i = 0; i < len; ++i) { bad |= x[i] != (T_)0 && x[i] != (T_)1; out[i] = (uint8_t)(x[i] != (T_)0); } \
+    return !bad;                                                                               \
+}                                                                                              \
 int64_t count_nonzero_##SUF(const T_* x, int64_t len, int64_t nthreads) {                      \
     int64_t nz = 0;                                                                            \
     _Pragma("omp parallel for schedule(static) reduction(+:nz) num_threads(nthreads)")        \
