@@ -886,7 +886,9 @@ def test_fused_pool_drops_the_rows_and_columns_past_the_last_window(mode, channe
 @pytest.mark.parametrize("training", [True, False])
 @pytest.mark.parametrize("geometry", [(8, 6, 2, True), (7, 9, 2, False), (6, 6, 3, True)])
 @pytest.mark.parametrize("pack", [False, True])
-def test_conv_fused_with_neuron_and_pool_matches_the_blocks(mode, dtype, training, geometry, pack, monkeypatch):
+@pytest.mark.parametrize("channels_last", [False, True])
+def test_conv_fused_with_neuron_and_pool_matches_the_blocks(mode, dtype, training, geometry, pack, channels_last,
+                                                           monkeypatch):
     """SpikeConvNeuron (conv, neuron and pool sums in one pass, z never stored, the batch mean
     from the input sums) equals conv -> neuron -> sum pool: spikes exactly, running means,
     input and weight gradients to float rounding."""
@@ -906,7 +908,8 @@ def test_conv_fused_with_neuron_and_pool_matches_the_blocks(mode, dtype, trainin
 
     def run(fused):
         net = __import__("copy").deepcopy(conv)
-        xin = to_time_major(x).requires_grad_(x_grad)
+        xin = x.permute(0, 4, 2, 3, 1).contiguous().permute(0, 4, 2, 3, 1) if channels_last else to_time_major(x)
+        xin = xin.requires_grad_(x_grad)
         torch.manual_seed(9)
         if fused:
             out = blocks.conv_neuron(net, xin, pool)

@@ -283,8 +283,17 @@ class SumPool(torch.autograd.Function):
 SPARSE_MAX_RATE = 0.25
 
 
-def _spike_lib(x: torch.Tensor, w: torch.Tensor):
-    """The C kernels if the zero-skipping synapse may run on x (CPU, float32/64, mostly zeros)."""
+class _Scan:
+    """What one pass over a synapse's input found (see spike_stats in dense.c)."""
+
+    def __init__(self, lib, integral: bool, xsum: torch.Tensor | None, packed: torch.Tensor | None) -> None:
+        self.lib, self.integral, self.xsum, self.packed = lib, integral, xsum, packed
+
+
+def _spike_scan(x: torch.Tensor, w: torch.Tensor, frame: int = 0, sums: bool = False) -> _Scan | None:
+    """Whether the zero-skipping synapse may run on x (CPU, float32/64, C kernels, at most
+    SPARSE_MAX_RATE non-zero): None, or in the same pass over x its frame sums (``sums``, frames
+    of ``frame`` values) and, where backward will need x and x is 0/1 spikes, a uint8 copy."""
     if x.device.type != "cpu" or x.dtype not in (torch.float32, torch.float64) or w.dtype != x.dtype \
             or x.numel() == 0:
         return None
@@ -294,8 +303,20 @@ def _spike_lib(x: torch.Tensor, w: torch.Tensor):
     if lib is None:
         return None
     flat = x if x.is_contiguous() or x.is_contiguous(memory_format=torch.channels_last) else x.contiguous()
-    nonzero = getattr(lib, f"count_nonzero_{_sfx(x)}")(flat.data_ptr(), flat.numel(), torch.get_num_threads())
-    return lib if nonzero <= SPARSE_MAX_RATE * x.numel() else None
+    frame = frame or flat.numel()
+    xsum = torch.empty(frame, dtype=torch.float64) if sums else None
+    grad = torch.is_grad_enabled() and (x.requires_grad or w.requires_grad)
+    packed = torch.empty(flat.numel(), dtype=torch.uint8) \
+        if grad and flat.numel() * flat.element_size() >= PACK_MIN_BYTES else None
+    flags = torch.zeros(3, dtype=torch.int64)
+    getattr(lib, f"spike_stats_{_sfx(x)}")(flat.data_ptr(), flat.numel() // frame, frame,
+                                            None if xsum is None else xsum.data_ptr(),
+                                            None if packed is None else packed.data_ptr(), flags.data_ptr(),
+                                            torch.get_num_threads())
+    nonzero, integral, binary = flags.tolist()
+    if nonzero > SPARSE_MAX_RATE * x.numel():
+        return None
+    return _Scan(lib, bool(integral), xsum, packed if binary else None)
 
 
 def _frames_layout(x: torch.Tensor) -> int | None:
@@ -317,7 +338,7 @@ class SpikeConv(torch.autograd.Function):
     its gradient are channels-last, like oneDNN's convolution on channels-last input."""
 
     @staticmethod
-    def forward(ctx, x, w, padding: int, lib, cl: int, link: NormLink | None = None):
+    def forward(ctx, x, w, padding: int, lib, cl: int, link: NormLink | None = None, packed=None):
         f, c, h, wd = x.shape
         o, _, k, _ = w.shape
         ho, wo = h + 2 * padding - k + 1, wd + 2 * padding - k + 1
@@ -330,7 +351,7 @@ class SpikeConv(torch.autograd.Function):
         if link is not None:
             link.channel_sum, link.count, link.grad_offset = csum, f * ho * wo, None
         ctx.padding, ctx.lib, ctx.cl, ctx.link = padding, lib, cl, link
-        kept, ctx.xmeta = _keep_spikes(lib, x)
+        kept, ctx.xmeta = _keep_spikes(x, packed)
         ctx.save_for_backward(kept, w)
         return y.permute(0, 3, 1, 2)
 
@@ -346,21 +367,18 @@ class SpikeConv(torch.autograd.Function):
         if ctx.link is not None:
             ctx.link.grad_offset = None
         gx, gw = _spike_conv_grads(ctx.lib, x, ctx.xmeta, w, gl, ctx.padding, ctx.cl, m, ctx.needs_input_grad[:2])
-        return gx, gw, None, None, None, None
+        return gx, gw, None, None, None, None, None
 
 
 #: inputs at least this large are kept as uint8 for backward where they are 0/1 spikes
 PACK_MIN_BYTES = 1 << 20
 
 
-def _keep_spikes(lib, x: torch.Tensor):
-    """What a synapse saves of its input x (dense memory) for backward: a uint8 copy where every
-    value is 0 or 1 (spikes: a quarter of the memory), else x itself; and the copy's (shape,
-    strides, dtype), or None."""
-    if x.numel() * x.element_size() < PACK_MIN_BYTES:
-        return x, None
-    packed = torch.empty(x.numel(), dtype=torch.uint8)
-    if not getattr(lib, f"pack_spikes_{_sfx(x)}")(x.data_ptr(), x.numel(), packed.data_ptr(), torch.get_num_threads()):
+def _keep_spikes(x: torch.Tensor, packed: torch.Tensor | None):
+    """What a synapse saves of its input x for backward: its uint8 copy where _spike_scan made
+    one (0/1 spikes: a quarter of the memory), else x itself; and the copy's (shape, strides,
+    dtype), or None."""
+    if packed is None:
         return x, None
     return packed, (tuple(x.shape), tuple(x.stride()), x.dtype)
 
@@ -410,7 +428,7 @@ class SpikeConvNeuron(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, x, w, params, padding: int, cl: int, n: int, offset, inside, mask, norm_grad: bool,
-                pool, lib):
+                pool, lib, packed=None):
         f, c, h, wd = x.shape
         o, _, k, _ = w.shape
         steps = f // n
@@ -430,7 +448,7 @@ class SpikeConvNeuron(torch.autograd.Function):
         ctx.params, ctx.padding, ctx.cl, ctx.lib, ctx.norm_grad = params, padding, cl, lib, bool(norm_grad)
         ctx.pool, ctx.shape, ctx.has_mask, ctx.has_inside = (pk, pscale), (ho, wo, o), mk is not None, inside is not None
         ins = None if inside is None else inside.to(x.dtype).contiguous()
-        kept, ctx.xmeta = _keep_spikes(lib, x)
+        kept, ctx.xmeta = _keep_spikes(x, packed)
         ctx.save_for_backward(kept, w, v, *([mk] if mk is not None else []), *([ins] if ins is not None else []))
         ctx.consumed = False
         return st.permute(0, 4, 2, 3, 1)
@@ -461,7 +479,7 @@ class SpikeConvNeuron(torch.autograd.Function):
             None if sub is None else sub.data_ptr(), torch.get_num_threads())
         gl = v.view(n * steps, ho, wo, o)
         gx, gw = _spike_conv_grads(ctx.lib, x, ctx.xmeta, w, gl, ctx.padding, ctx.cl, sub, ctx.needs_input_grad[:2])
-        return gx, gw, None, None, None, None, None, None, None, None, None, None
+        return gx, gw, None, None, None, None, None, None, None, None, None, None, None
 
 
 def conv_neuron(block: Conv, x: torch.Tensor, pool: Pool | None, drop_mask: torch.Tensor | None = None):
@@ -474,24 +492,23 @@ def conv_neuron(block: Conv, x: torch.Tensor, pool: Pool | None, drop_mask: torc
         return None
     w = block.effective_weight()
     xf = _as_float(fold_time(x), w.dtype)
-    lib = _spike_lib(xf, w)
-    cl = None if lib is None else _frames_layout(xf)
-    if cl is None:
-        return None
+    cl = _frames_layout(xf)
     n = x.shape[0]
     f, c, h, wd = xf.shape
     o, k, pad = block.out_channels, block.kernel, block.padding
     ho, wo = h + 2 * pad - k + 1, wd + 2 * pad - k + 1
-    if pool is not None and (ho < pool.kernel or wo < pool.kernel):
+    if cl is None or (pool is not None and (ho < pool.kernel or wo < pool.kernel)):
+        return None
+    training_norm = neuron.norm and neuron.training
+    scan = _spike_scan(xf, w, frame=c * h * wd, sums=training_norm)
+    if scan is None:
         return None
     mu = None
-    if neuron.norm and neuron.training:
-        xsum = torch.empty((c, h, wd), dtype=torch.float64)
-        integral = torch.zeros(1, dtype=torch.int64)
-        getattr(lib, f"spike_frame_sum_{_sfx(xf)}")(xf.data_ptr(), f, c * h * wd, xsum.data_ptr(),
-                                                     integral.data_ptr(), torch.get_num_threads())
-        if block.exact and not integral.item():
+    if training_norm:
+        if block.exact and not scan.integral:
             return None  # z may be off the 1/4096 grid: its quantized current's mean needs z itself
+        # the frame sums in x's memory order, as (C, H, W)
+        xsum = scan.xsum.view(h, wd, c).permute(2, 0, 1) if cl else scan.xsum.view(c, h, wd)
         with torch.no_grad():  # sum_o z = sum over taps of w times the inputs that tap reaches
             taps = _tap_sums(xsum, pad, ho, wo)
             mu = ((w.detach().double() * taps.unsqueeze(0)).sum(dim=(1, 2, 3)) / (f * ho * wo)).to(w.dtype)
@@ -501,7 +518,8 @@ def conv_neuron(block: Conv, x: torch.Tensor, pool: Pool | None, drop_mask: torc
     if mask is not None:
         mask = mask.permute(0, 2, 3, 1).reshape(n, ho * wo * o)  # the neurons' channels-last order
     pool_arg = None if pool is None else (pool.kernel, pool.pool_weight())
-    return SpikeConvNeuron.apply(xf, w, neuron.params, pad, cl, n, offset, inside, mask, norm_grad, pool_arg, lib)
+    return SpikeConvNeuron.apply(xf, w, neuron.params, pad, cl, n, offset, inside, mask, norm_grad, pool_arg, scan.lib,
+                                 scan.packed)
 
 
 class SpikeLinear(torch.autograd.Function):
@@ -509,7 +527,7 @@ class SpikeLinear(torch.autograd.Function):
     over the non-zero inputs (C kernels); the input gradient is the dense ``g @ w``."""
 
     @staticmethod
-    def forward(ctx, x, w, lib):
+    def forward(ctx, x, w, lib, packed=None):
         f, c = x.shape
         o = w.shape[0]
         wt = w.detach().t().contiguous()
@@ -517,7 +535,7 @@ class SpikeLinear(torch.autograd.Function):
         getattr(lib, f"spike_linear_fwd_{_sfx(x)}")(x.data_ptr(), wt.data_ptr(), y.data_ptr(), f, c, o,
                                                      torch.get_num_threads())
         ctx.lib = lib
-        kept, ctx.xmeta = _keep_spikes(lib, x)
+        kept, ctx.xmeta = _keep_spikes(x, packed)
         ctx.save_for_backward(kept, w)
         return y
 
@@ -537,7 +555,7 @@ class SpikeLinear(torch.autograd.Function):
                                                                dwt.data_ptr(), f, c, o, x.data_ptr() if packed else None,
                                                                torch.get_num_threads())
             gw = dwt.t()
-        return gx, gw, None
+        return gx, gw, None, None
 
 
 def _sfx(x: torch.Tensor) -> str:
@@ -547,22 +565,22 @@ def _sfx(x: torch.Tensor) -> str:
 def conv_synapse(x: torch.Tensor, w: torch.Tensor, padding: int, link: NormLink | None = None) -> torch.Tensor:
     """conv2d (stride 1, no bias) of frames x (F, C, H, W): zero-skipping where x is sparse (then
     ``link``, if given, is filled, see NormLink)."""
-    lib = _spike_lib(x, w)
-    cl = None if lib is None else _frames_layout(x)
-    if cl is None:
+    cl = _frames_layout(x)
+    scan = None if cl is None else _spike_scan(x, w)
+    if scan is None:
         return F.conv2d(x, w, padding=padding)
-    return SpikeConv.apply(x, w, padding, lib, cl, link)
+    return SpikeConv.apply(x, w, padding, scan.lib, cl, link, scan.packed)
 
 
 def linear_synapse(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
     """``x @ w.T`` over the last axis of x (..., C): zero-skipping where x is sparse."""
-    lib = _spike_lib(x, w)
-    if lib is None:
-        return F.linear(x, w)
     rows = x.reshape(-1, x.shape[-1])
+    scan = _spike_scan(rows, w)
+    if scan is None:
+        return F.linear(x, w)
     if not rows.is_contiguous():
         rows = rows.contiguous()
-    return SpikeLinear.apply(rows, w, lib).view(*x.shape[:-1], w.shape[0])
+    return SpikeLinear.apply(rows, w, scan.lib, scan.packed).view(*x.shape[:-1], w.shape[0])
 
 
 class Pool(SpikingBlock):

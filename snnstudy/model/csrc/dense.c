@@ -718,20 +718,7 @@ static void spike_linear_##SUF(const T_* x, const uint8_t* xq, const T_* src, T_
 void spike_linear_fwd_##SUF(const T_* x, const T_* wt, T_* y, int64_t F, int64_t C, int64_t O,  \
         int64_t nthreads) { spike_linear_##SUF(x, NULL, wt, y, F, C, O, 0, nthreads); }         \
 void spike_linear_wgrad_##SUF(const T_* x, const T_* g, T_* dwt, int64_t F, int64_t C, int64_t O, \
-        const uint8_t* xq, int64_t nthreads) { spike_linear_##SUF(x, xq, g, dwt, F, C, O, 1, nthreads); } \
-/* spike trains kept for backward as uint8: 1 if every value is 0 or 1 (then out holds them) */ \
-int64_t pack_spikes_##SUF(const T_* x, int64_t len, uint8_t* out, int64_t nthreads) {          \
-    int64_t bad = 0;                                                                           \
-    _Pragma("omp parallel for schedule(static) reduction(|:bad) num_threads(nthreads)")       \
-    for (int64_t i = 0; i < len; ++i) { bad |= x[i] != (T_)0 && x[i] != (T_)1; out[i] = (uint8_t)(x[i] != (T_)0); } \
-    return !bad;                                                                               \
-}                                                                                              \
-int64_t count_nonzero_##SUF(const T_* x, int64_t len, int64_t nthreads) {                      \
-    int64_t nz = 0;                                                                            \
-    _Pragma("omp parallel for schedule(static) reduction(+:nz) num_threads(nthreads)")        \
-    for (int64_t i = 0; i < len; ++i) nz += x[i] != (T_)0;                                     \
-    return nz;                                                                                 \
-}
+        const uint8_t* xq, int64_t nthreads) { spike_linear_##SUF(x, xq, g, dwt, F, C, O, 1, nthreads); }
 
 DEFINE_SPIKE_SYNAPSE(float, f32)
 DEFINE_SPIKE_SYNAPSE(double, f64)
@@ -744,26 +731,41 @@ DEFINE_SPIKE_SYNAPSE(double, f64)
    neuron_fwd. xsum: input x summed over frames per (c, iy, ix) (the batch mean of z follows from
    it and the weights); all_int: whether every input value is an integer. */
 #define DEFINE_CONV_NEURON(T_, SUF)                                                            \
-void spike_frame_sum_##SUF(const T_* x, int64_t F, int64_t fin, double* xsum, int64_t* all_int, \
-        int64_t nthreads) {                                                                    \
-    double* sums = (double*)calloc(nthreads * fin, sizeof(double));                            \
-    int64_t bad = 0;                                                                           \
-    _Pragma("omp parallel num_threads(nthreads) reduction(|:bad)")                            \
-    {                                                                                          \
-        double* my = sums + omp_get_thread_num() * fin;                                        \
-        _Pragma("omp for schedule(static)")                                                    \
-        for (int64_t f = 0; f < F; ++f) {                                                      \
-            const T_* xf = x + f * fin;                                                        \
-            for (int64_t i = 0; i < fin; ++i) { my[i] += (double)xf[i]; bad |= xf[i] != trunc_##SUF(xf[i]); } \
-        }                                                                                      \
-    }                                                                                          \
+/* One pass over a synapse's input x (F frames of fin values, dense memory): flags[0] its      \
+   non-zero count, flags[1] whether every value is an integer, flags[2] whether every value is   \
+   0 or 1; optional xsum[fin] (double, summed over the frames) and packed[F * fin] (x != 0 as     \
+   uint8, what backward keeps of 0/1 spikes). */                                              \
+SNN_CLONES static void spike_stats_frame_##SUF(const T_* restrict xf, int64_t fin, double* restrict my, \
+        uint8_t* restrict q, int64_t* restrict nz, int64_t* restrict bad_int, int64_t* restrict bad_bin) { \
+    int64_t n = 0, bi = 0, bb = 0;                                                             \
     for (int64_t i = 0; i < fin; ++i) {                                                        \
-        double t = 0.0;                                                                        \
-        for (int64_t q = 0; q < nthreads; ++q) t += sums[q * fin + i];                         \
-        xsum[i] = t;                                                                           \
+        const T_ v = xf[i];                                                                    \
+        n += v != (T_)0; bi |= v != trunc_##SUF(v); bb |= v != (T_)0 && v != (T_)1;            \
     }                                                                                          \
-    free(sums);                                                                                \
-    *all_int = !bad;                                                                           \
+    if (q) for (int64_t i = 0; i < fin; ++i) q[i] = (uint8_t)(xf[i] != (T_)0);                 \
+    if (my) for (int64_t i = 0; i < fin; ++i) my[i] += (double)xf[i];                          \
+    *nz += n; *bad_int |= bi; *bad_bin |= bb;                                                  \
+}                                                                                              \
+void spike_stats_##SUF(const T_* x, int64_t F, int64_t fin, double* xsum, uint8_t* packed,      \
+        int64_t* flags, int64_t nthreads) {                                                    \
+    double* sums = xsum ? (double*)calloc(nthreads * fin, sizeof(double)) : NULL;              \
+    int64_t nz = 0, bad_int = 0, bad_bin = 0;                                                  \
+    _Pragma("omp parallel num_threads(nthreads) reduction(+:nz) reduction(|:bad_int, bad_bin)") \
+    {                                                                                          \
+        double* my = xsum ? sums + omp_get_thread_num() * fin : NULL;                          \
+        _Pragma("omp for schedule(static)")                                                    \
+        for (int64_t f = 0; f < F; ++f)                                                        \
+            spike_stats_frame_##SUF(x + f * fin, fin, my, packed ? packed + f * fin : NULL, &nz, &bad_int, &bad_bin); \
+    }                                                                                          \
+    if (xsum) {                                                                                \
+        for (int64_t i = 0; i < fin; ++i) {                                                    \
+            double t = 0.0;                                                                    \
+            for (int64_t q = 0; q < nthreads; ++q) t += sums[q * fin + i];                     \
+            xsum[i] = t;                                                                       \
+        }                                                                                      \
+        free(sums);                                                                            \
+    }                                                                                          \
+    flags[0] = nz; flags[1] = !bad_int; flags[2] = !bad_bin;                                   \
 }                                                                                              \
 void conv_neuron_fwd_##SUF(const T_* x, const T_* wt, int64_t n, int64_t steps, int64_t C,      \
         int64_t H, int64_t W, int64_t O, int64_t k, int64_t pad, int xcl, const T_* off,         \

@@ -42,10 +42,8 @@ void spike_linear_fwd_##SUF(const T_* x, const T_* wt, T_* y, int64_t F, int64_t
         int64_t nthreads);                                                                      \
 void spike_linear_wgrad_##SUF(const T_* x, const T_* g, T_* dwt, int64_t F, int64_t C,           \
         int64_t O, const uint8_t* xq, int64_t nthreads);                                        \
-int64_t pack_spikes_##SUF(const T_* x, int64_t len, uint8_t* out, int64_t nthreads);            \
-int64_t count_nonzero_##SUF(const T_* x, int64_t len, int64_t nthreads);                                          \
-void spike_frame_sum_##SUF(const T_* x, int64_t F, int64_t fin, double* xsum, int64_t* all_int,  \
-        int64_t nthreads);                                                                      \
+void spike_stats_##SUF(const T_* x, int64_t F, int64_t fin, double* xsum, uint8_t* packed,       \
+        int64_t* flags, int64_t nthreads);                                                      \
 void conv_neuron_fwd_##SUF(const T_* x, const T_* wt, int64_t n, int64_t steps, int64_t C,       \
         int64_t H, int64_t W, int64_t O, int64_t k, int64_t pad, int xcl, const T_* off,         \
         const T_* mask, T_* v, T_* s, int exact, double a, double theta, int64_t keep,           \
