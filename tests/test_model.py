@@ -947,3 +947,20 @@ def test_buffer_cache_reuses_only_free_buffers_and_keeps_layouts():
     like = torch.empty(8, 5, 3, 4, 16).permute(0, 4, 2, 3, 1)
     out = buffers.empty_like(like)
     assert out.shape == like.shape and out.stride() == like.stride()
+
+
+@pytest.mark.parametrize("mode", ["float", "exact"])
+def test_conv_fused_without_a_graph_writes_no_voltage_and_gives_the_same_spikes(mode):
+    from snnstudy.model import blocks, native
+
+    if native.lib() is None:
+        pytest.skip("no C compiler: nothing is fused")
+    torch.manual_seed(1)
+    p = CubaParams(mode=mode, threshold=0.5)
+    conv = Conv(2, 4, 3, p, dropout=0.0, weight_scale=5.0).eval()
+    x = to_time_major((torch.rand(2, 2, 9, 8, 30) < 0.15).float())
+    with_graph = blocks.conv_neuron(conv, x, Pool(2, p))
+    with torch.no_grad():
+        without = blocks.conv_neuron(conv, x, Pool(2, p))
+    assert without.grad_fn is None and with_graph.grad_fn is not None
+    assert torch.equal(without, with_graph) and without.abs().sum() > 0

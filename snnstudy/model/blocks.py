@@ -428,20 +428,22 @@ class SpikeConvNeuron(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, x, w, params, padding: int, cl: int, n: int, offset, inside, mask, norm_grad: bool,
-                pool, lib, packed=None):
+                pool, lib, packed=None, graph: bool = True):
         f, c, h, wd = x.shape
         o, _, k, _ = w.shape
         steps = f // n
         ho, wo = h + 2 * padding - k + 1, wd + 2 * padding - k + 1
         pk, pscale = (0, 1.0) if pool is None else (int(pool[0]), float(pool[1]))
         wt = w.detach().flip(3).permute(1, 2, 3, 0).contiguous()
-        v = buffers.empty((n, steps, ho, wo, o), x.dtype)
+        # the voltage is saved for backward only: without a graph it is not even written
+        v = buffers.empty((n, steps, ho, wo, o), x.dtype) if graph else None
         st = buffers.empty((n, steps, ho // pk, wo // pk, o) if pk else (n, steps, ho, wo, o), x.dtype)
         off = None if offset is None else offset.to(x.dtype).contiguous()
         mk = None if mask is None else mask.to(x.dtype).contiguous()
         getattr(lib, f"conv_neuron_fwd_{_sfx(x)}")(
             x.data_ptr(), wt.data_ptr(), n, steps, c, h, wd, o, k, padding, cl,
-            None if off is None else off.data_ptr(), None if mk is None else mk.data_ptr(), v.data_ptr(), st.data_ptr(),
+            None if off is None else off.data_ptr(), None if mk is None else mk.data_ptr(),
+            None if v is None else v.data_ptr(), st.data_ptr(),
             int(params.exact), float(params.retain_voltage), float(params.spike_threshold),
             STATE_SCALE - params.voltage_decay_int, params.threshold_int, 1, pk, pscale, int(params.exact),
             torch.get_num_threads())
@@ -449,6 +451,8 @@ class SpikeConvNeuron(torch.autograd.Function):
         ctx.pool, ctx.shape, ctx.has_mask, ctx.has_inside = (pk, pscale), (ho, wo, o), mk is not None, inside is not None
         ins = None if inside is None else inside.to(x.dtype).contiguous()
         kept, ctx.xmeta = _keep_spikes(x, packed)
+        if v is None:
+            return st.permute(0, 4, 2, 3, 1)
         ctx.save_for_backward(kept, w, v, *([mk] if mk is not None else []), *([ins] if ins is not None else []))
         ctx.consumed = False
         return st.permute(0, 4, 2, 3, 1)
@@ -479,7 +483,7 @@ class SpikeConvNeuron(torch.autograd.Function):
             None if sub is None else sub.data_ptr(), torch.get_num_threads())
         gl = v.view(n * steps, ho, wo, o)
         gx, gw = _spike_conv_grads(ctx.lib, x, ctx.xmeta, w, gl, ctx.padding, ctx.cl, sub, ctx.needs_input_grad[:2])
-        return gx, gw, None, None, None, None, None, None, None, None, None, None, None
+        return gx, gw, None, None, None, None, None, None, None, None, None, None, None, None
 
 
 def conv_neuron(block: Conv, x: torch.Tensor, pool: Pool | None, drop_mask: torch.Tensor | None = None):
@@ -518,8 +522,9 @@ def conv_neuron(block: Conv, x: torch.Tensor, pool: Pool | None, drop_mask: torc
     if mask is not None:
         mask = mask.permute(0, 2, 3, 1).reshape(n, ho * wo * o)  # the neurons' channels-last order
     pool_arg = None if pool is None else (pool.kernel, pool.pool_weight())
+    graph = torch.is_grad_enabled() and (xf.requires_grad or w.requires_grad)
     return SpikeConvNeuron.apply(xf, w, neuron.params, pad, cl, n, offset, inside, mask, norm_grad, pool_arg, scan.lib,
-                                 scan.packed)
+                                 scan.packed, graph)
 
 
 class SpikeLinear(torch.autograd.Function):

@@ -728,8 +728,7 @@ DEFINE_SPIKE_SYNAPSE(double, f64)
    and the neuron's step runs on it right away, so the synaptic input z is never stored; only
    the voltage (saved for backward) and the (pooled) spikes are written. Neurons are
    channels-last (Ho, Wo, O) per step; the norm offset, dropout mask and pool are those of
-   neuron_fwd. xsum: input x summed over frames per (c, iy, ix) (the batch mean of z follows from
-   it and the weights); all_int: whether every input value is an integer. */
+   neuron_fwd. v may be NULL (inference: no voltage saved, none written). */
 #define DEFINE_CONV_NEURON(T_, SUF)                                                            \
 /* One pass over a synapse's input x (F frames of fin values, dense memory): flags[0] its      \
    non-zero count, flags[1] whether every value is an integer, flags[2] whether every value is   \
@@ -784,6 +783,7 @@ void conv_neuron_fwd_##SUF(const T_* x, const T_* wt, int64_t n, int64_t steps, 
         double* ist = (double*)malloc(m * sizeof(double));                                     \
         int32_t* lpool = pk ? (int32_t*)malloc(m * sizeof(int32_t)) : NULL;                    \
         double* pacc = pk ? (double*)malloc(m * sizeof(double)) : NULL;                        \
+        T_* vrow = v ? NULL : (T_*)malloc(Wo * O * sizeof(T_));                                \
         int64_t p0 = 0;                                                                        \
         if (pk) pool_map(0, m, pk, Ho, Wo, O, 1, lpool, &p0);                                  \
         for (int64_t i = 0; i < m; ++i) of[i] = off ? off[i % O] : (T_)0;                      \
@@ -799,13 +799,13 @@ void conv_neuron_fwd_##SUF(const T_* x, const T_* wt, int64_t n, int64_t steps, 
                 spike_conv_pad_frame_##SUF(x + f * fin, wt, yp, pix, vals, cstart, C, H, W, O, k, pad, xcl); \
                 T_* st = delay ? (t + 1 < steps ? sb + (t + 1) * mp : NULL) : sb + t * mp;     \
                 T_* dst = pk ? (st ? tmp : NULL) : st;                                         \
-                T_* vf = v + f * m;                                                            \
                 for (int64_t oy = 0; oy < Ho; ++oy) {                                          \
                     const int64_t i0 = oy * Wo * O, len = Wo * O;                              \
                     const T_* ut = yp + ((oy + k - 1) * Wp + k - 1) * O;                       \
-                    if (exact) fwd_exact_step_##SUF(ut, of + i0, mk + i0, vf + i0, dst ? dst + i0 : NULL, ist + i0, \
+                    T_* vt = v ? v + f * m + i0 : vrow;  /* no v: nothing to save (inference) */ \
+                    if (exact) fwd_exact_step_##SUF(ut, of + i0, mk + i0, vt, dst ? dst + i0 : NULL, ist + i0, \
                                                     len, keep, ith, qcur);                     \
-                    else fwd_float_step_##SUF(ut, of + i0, mk + i0, vf + i0, dst ? dst + i0 : NULL, fst + i0, \
+                    else fwd_float_step_##SUF(ut, of + i0, mk + i0, vt, dst ? dst + i0 : NULL, fst + i0, \
                                               len, (T_)a, (T_)theta);                          \
                 }                                                                              \
                 if (pk && st) {                                                                \
@@ -817,7 +817,7 @@ void conv_neuron_fwd_##SUF(const T_* x, const T_* wt, int64_t n, int64_t steps, 
                 }                                                                              \
             }                                                                                  \
         }                                                                                      \
-        free(pix); free(vals); free(cstart); free(yp); free(fst); free(ist); free(lpool); free(pacc); \
+        free(pix); free(vals); free(cstart); free(yp); free(fst); free(ist); free(lpool); free(pacc); free(vrow); \
     }                                                                                          \
 }
 
