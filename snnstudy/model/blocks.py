@@ -475,6 +475,8 @@ class SpikeConvNeuron(torch.autograd.Function):
         if not gs.is_contiguous():
             gs = gs.contiguous()
         sub = v.new_empty(o) if ctx.norm_grad else None
+        if not ctx.needs_input_grad[0]:  # the weight gradient alone: from each gradient frame as it is made
+            return SpikeConvNeuron._weight_grad_only(ctx, x, w, v, gs, mk, ins, sub)
         getattr(ctx.lib, f"neuron_bwd_{_sfx(v)}")(
             v.data_ptr(), gs.data_ptr(), None if mk is None else mk.data_ptr(), v.data_ptr(), n, steps, ho * wo * o,
             1, o, float(p.retain_voltage), float(p.spike_threshold), float(p.surrogate_tau),
@@ -484,6 +486,33 @@ class SpikeConvNeuron(torch.autograd.Function):
         gl = v.view(n * steps, ho, wo, o)
         gx, gw = _spike_conv_grads(ctx.lib, x, ctx.xmeta, w, gl, ctx.padding, ctx.cl, sub, ctx.needs_input_grad[:2])
         return gx, gw, None, None, None, None, None, None, None, None, None, None, None, None
+
+    @staticmethod
+    def _weight_grad_only(ctx, x, w, v, gs, mk, ins, sub):
+        """conv_neuron_bwd_wgrad (dense.c): the neuron's backward and the weight gradient in one
+        pass per sample; no gradient tensor of the neuron's size is stored."""
+        p: CubaParams = ctx.params
+        n, steps = v.shape[:2]
+        ho, wo, o = ctx.shape
+        f, c, h, wd = x.shape if ctx.xmeta is None else ctx.xmeta[0]
+        k, pad = w.shape[2], ctx.padding
+        pk, pscale = ctx.pool
+        packed = ctx.xmeta is not None
+        dwt = w.new_empty((c, k, k, o))
+        xsum = torch.empty((c, h, wd), dtype=torch.float64) if sub is not None else None
+        if ctx.needs_input_grad[1]:
+            getattr(ctx.lib, f"conv_neuron_bwd_wgrad_{_sfx(v)}")(
+                None if packed else x.data_ptr(), x.data_ptr() if packed else None, v.data_ptr(), gs.data_ptr(),
+                None if mk is None else mk.data_ptr(), dwt.data_ptr(), None if xsum is None else xsum.data_ptr(),
+                None if sub is None else sub.data_ptr(), None if ins is None else ins.data_ptr(), n, steps, c, h, wd,
+                o, k, pad, ctx.cl, float(p.retain_voltage), float(p.spike_threshold), float(p.surrogate_tau),
+                float(p.surrogate_scale / (2 * p.surrogate_tau)), pk, pscale, torch.get_num_threads())
+        gw = None
+        if ctx.needs_input_grad[1]:
+            gw = dwt.permute(3, 0, 1, 2).flip(3)
+            if sub is not None:  # the batch mean's gradient, off the weight gradient (see _spike_conv_grads)
+                gw = gw - (sub.double().view(o, 1, 1, 1) * _tap_sums(xsum, pad, ho, wo).unsqueeze(0)).to(gw.dtype)
+        return None, gw, None, None, None, None, None, None, None, None, None, None, None, None
 
 
 def conv_neuron(block: Conv, x: torch.Tensor, pool: Pool | None, drop_mask: torch.Tensor | None = None):

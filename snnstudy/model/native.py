@@ -66,6 +66,8 @@ def _declare(h) -> None:
         getattr(h, f"spike_linear_fwd_{suf}").argtypes = [p, p, p, i64, i64, i64, i64]
         getattr(h, f"spike_linear_wgrad_{suf}").argtypes = [p, p, p, i64, i64, i64, p, i64]
         getattr(h, f"spike_stats_{suf}").argtypes = [p, i64, i64, p, p, p, i64]
+        getattr(h, f"conv_neuron_bwd_wgrad_{suf}").argtypes = [p, p, p, p, p, p, p, p, p, i64, i64, i64, i64, i64,
+                                                              i64, i64, i64, i32, f64, f64, f64, f64, i64, f64, i64]
         getattr(h, f"conv_neuron_fwd_{suf}").argtypes = [p, p, i64, i64, i64, i64, i64, i64, i64, i64, i32, p, p, p,
                                                         p, i32, f64, f64, i64, i64, i32, i64, f64, i32, i64]
     h.snn_event_run.argtypes = [p, i64, p, i64, i64, i64, i64, p, i64, p]

@@ -819,6 +819,73 @@ void conv_neuron_fwd_##SUF(const T_* x, const T_* wt, int64_t n, int64_t steps, 
         }                                                                                      \
         free(pix); free(vals); free(cstart); free(yp); free(fst); free(ist); free(lpool); free(pacc); free(vrow); \
     }                                                                                          \
+}                                                                                              \
+/* Backward of conv_neuron_fwd where the conv's input needs no gradient (the first conv): the   \
+   neuron's reverse scan runs frame by frame per sample (g[t] = a g[t+1] + sur(v[t]) mask       \
+   gs[t+1], gs the pooled gradient spread over each window), and each gradient frame goes       \
+   straight into the weight gradient with the input frame: g is never stored. sub_out (norm):   \
+   the batch mean's gradient per channel (times inside), left for the caller to take off the   \
+   weight gradient (with xsum, the input's frame sums). x or its uint8 copy xq. */             \
+void conv_neuron_bwd_wgrad_##SUF(const T_* x, const uint8_t* xq, const T_* v, const T_* gs,     \
+        const T_* mask, T_* dwt, double* xsum, T_* sub_out, const T_* inside, int64_t n,         \
+        int64_t steps, int64_t C, int64_t H, int64_t W, int64_t O, int64_t k, int64_t pad, int xcl, \
+        double a, double theta, double tau, double c, int64_t pk, double pscale, int64_t nthreads) { \
+    const int64_t Ho = H + 2 * pad - k + 1, Wo = W + 2 * pad - k + 1;                          \
+    const int64_t fin = C * H * W, m = Ho * Wo * O, fpad = (Ho + 2 * k) * (Wo + 2 * k) * O;    \
+    const int64_t mp = pk ? (Ho / pk) * (Wo / pk) * O : m, nw = C * k * k * O, nx = xsum ? fin : 0; \
+    double* tots = (double*)calloc(nthreads * (nw + nx + O), sizeof(double));                  \
+    _Pragma("omp parallel num_threads(nthreads)")                                             \
+    {                                                                                          \
+        double* tot = tots + omp_get_thread_num() * (nw + nx + O);                             \
+        double* chs = tot + nw + nx;  /* per-channel sums of g */                              \
+        int32_t* pix = (int32_t*)malloc(fin * sizeof(int32_t));                                \
+        T_* vals = (T_*)malloc(fin * sizeof(T_));                                              \
+        int64_t* cstart = (int64_t*)malloc((C + 1) * sizeof(int64_t));                         \
+        T_* gp = (T_*)malloc(fpad * sizeof(T_));                                               \
+        T_* xb = (T_*)malloc(fin * sizeof(T_));                                                \
+        T_* acc = (T_*)malloc(5 * m * sizeof(T_)); T_* mk = acc + m; T_* cs = mk + m;          \
+        T_* tmp = cs + m; T_* gfr = tmp + m;                                                   \
+        double* ctot = (double*)malloc(m * sizeof(double));                                    \
+        int32_t* lpool = pk ? (int32_t*)malloc(m * sizeof(int32_t)) : NULL;                    \
+        int64_t p0 = 0;                                                                        \
+        if (pk) pool_map(0, m, pk, Ho, Wo, O, 1, lpool, &p0);                                  \
+        _Pragma("omp for schedule(dynamic, 1)")                                                \
+        for (int64_t b = 0; b < n; ++b) {                                                      \
+            for (int64_t i = 0; i < m; ++i) {                                                  \
+                acc[i] = (T_)0; cs[i] = (T_)0; ctot[i] = 0.0;                                  \
+                mk[i] = (mask ? mask[b * m + i] : (T_)1) * (T_)c;                              \
+            }                                                                                  \
+            for (int64_t t = steps - 1; t >= 0; --t) {                                         \
+                const int64_t f = b * steps + t;                                               \
+                const T_* gt = t + 1 < steps ? gs + (f + 1) * mp : NULL;  /* 1-step delay */   \
+                if (pk && gt) {                                                                \
+                    if (Wo % pk == 0) pool_spread_cl_##SUF(gt, tmp, m, pk, Wo, O, (T_)pscale); \
+                    else for (int64_t i = 0; i < m; ++i) tmp[i] = lpool[i] < 0 ? (T_)0 : gt[lpool[i]] * (T_)pscale; \
+                    gt = tmp;                                                                  \
+                }                                                                              \
+                bwd_step_##SUF(v + f * m, gt, mk, acc, gfr, cs, m, (T_)a, (T_)theta, (T_)(-1.0 / tau)); \
+                if ((t & 15) == 0)                                                             \
+                    for (int64_t i = 0; i < m; ++i) { ctot[i] += (double)cs[i]; cs[i] = (T_)0; } \
+                const T_* xf = x ? x + f * fin : xb;                                           \
+                if (!x) spike_unpack_##SUF(xq + f * fin, xb, fin);                              \
+                spike_conv_wgrad_frame_##SUF(xf, gfr, tot, gp, pix, vals, cstart, C, H, W, O, k, pad, xcl, \
+                                             xsum ? tot + nw : NULL);                          \
+            }                                                                                  \
+            for (int64_t i = 0; i < m; ++i) chs[i % O] += ctot[i] + (double)cs[i];             \
+        }                                                                                      \
+        free(pix); free(vals); free(cstart); free(gp); free(xb); free(acc); free(ctot); free(lpool); \
+    }                                                                                          \
+    for (int64_t i = 0; i < nw + nx + O; ++i) {                                                \
+        double t = 0.0;                                                                        \
+        for (int64_t q = 0; q < nthreads; ++q) t += tots[q * (nw + nx + O) + i];               \
+        if (i < nw) dwt[i] = (T_)t;                                                            \
+        else if (i < nw + nx) xsum[i - nw] = t;                                                \
+        else if (sub_out) {                                                                    \
+            const int64_t o = i - nw - nx;                                                     \
+            sub_out[o] = (T_)(t / (double)(n * steps * Ho * Wo)) * (inside ? inside[o] : (T_)1); \
+        }                                                                                      \
+    }                                                                                          \
+    free(tots);                                                                                \
 }
 
 DEFINE_CONV_NEURON(float, f32)

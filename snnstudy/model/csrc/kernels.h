@@ -47,7 +47,11 @@ void spike_stats_##SUF(const T_* x, int64_t F, int64_t fin, double* xsum, uint8_
 void conv_neuron_fwd_##SUF(const T_* x, const T_* wt, int64_t n, int64_t steps, int64_t C,       \
         int64_t H, int64_t W, int64_t O, int64_t k, int64_t pad, int xcl, const T_* off,         \
         const T_* mask, T_* v, T_* s, int exact, double a, double theta, int64_t keep,           \
-        int64_t ith, int delay, int64_t pk, double pscale, int qcur, int64_t nthreads);
+        int64_t ith, int delay, int64_t pk, double pscale, int qcur, int64_t nthreads);          \
+void conv_neuron_bwd_wgrad_##SUF(const T_* x, const uint8_t* xq, const T_* v, const T_* gs,      \
+        const T_* mask, T_* dwt, double* xsum, T_* sub_out, const T_* inside, int64_t n,         \
+        int64_t steps, int64_t C, int64_t H, int64_t W, int64_t O, int64_t k, int64_t pad, int xcl, \
+        double a, double theta, double tau, double c, int64_t pk, double pscale, int64_t nthreads);
 
 SNN_DECLARE_DENSE(float, f32)
 SNN_DECLARE_DENSE(double, f64)
