@@ -12,8 +12,9 @@ The kernels take raw pointers to contiguous tensors:
   time recurrences of the dense path, one call per layer instead of several torch ops per time
   step; memory is (N, T, M) time-major, samples run in parallel (OpenMP).
 * ``input_pool``: the sum pool on the raw uint8 input.
-* ``spike_conv_*`` / ``spike_linear_*``: synapses (forward and weight gradient) that skip the
-  zero inputs, for spike trains after the first spiking layer.
+* ``spike_stats``, ``spike_conv_*`` / ``spike_linear_*``: synapses (forward and weight gradient)
+  that skip the zero inputs, for spike trains after the first spiking layer; ``conv_neuron_*``:
+  such a conv fused with the neuron (and sum pool) after it.
 * ``snn_event_run``: the event-driven exact-mode network (see ``snnstudy.model.event``).
 """
 

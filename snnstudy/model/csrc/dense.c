@@ -1,6 +1,7 @@
 /* Dense-path kernels of snnstudy.model (see native.py): the neuron time recurrences on
-   time-major (N, T, M) memory, the fused neuron and the raw-input sum pool. Samples (and chunks
-   of neurons) run in parallel with OpenMP. */
+   time-major (N, T, M) memory, the fused neuron and the raw-input sum pool, the zero-skipping
+   spike synapses (conv, linear) and the conv fused with its neuron. Samples (and chunks of
+   neurons, or frames) run in parallel with OpenMP. */
 #include <math.h>
 #include <stdlib.h>
 #include <string.h>
@@ -528,21 +529,13 @@ SNN_CLONES static void spike_conv_pad_frame_##SUF(const T_* restrict xf, const T
                 spike_axpy_##SUF(base - ky * Wp * O, wt + (c * k + ky) * run, vals[j], run);   \
         }                                                                                      \
 }                                                                                              \
+/* one frame of the conv into its output frame yf (Ho, Wo, O) */                              \
 SNN_CLONES static void spike_conv_fwd_frame_##SUF(const T_* restrict xf, const T_* restrict wt, \
         T_* restrict yf, T_* restrict yp, int32_t* restrict pix, T_* restrict vals,            \
         int64_t* restrict cstart, int64_t C, int64_t H, int64_t W, int64_t O, int64_t k,       \
         int64_t pad, int cl) {                                                                 \
     const int64_t Ho = H + 2 * pad - k + 1, Wo = W + 2 * pad - k + 1, Wp = Wo + 2 * (k - 1);   \
-    const int64_t Hp = Ho + 2 * (k - 1), run = k * O;                                          \
-    memset(yp, 0, Hp * Wp * O * sizeof(T_));                                                   \
-    spike_gather_ch_##SUF(xf, C, H * W, cl, pix, vals, cstart);                                \
-    for (int64_t c = 0; c < C; ++c)                                                            \
-        for (int64_t j = cstart[c]; j < cstart[c + 1]; ++j) {                                  \
-            const int64_t iy = pix[j] / W, ix = pix[j] % W;                                    \
-            T_* base = yp + ((iy + pad + k - 1) * Wp + ix + pad) * O;                          \
-            for (int64_t ky = 0; ky < k; ++ky)                                                 \
-                spike_axpy_##SUF(base - ky * Wp * O, wt + (c * k + ky) * run, vals[j], run);   \
-        }                                                                                      \
+    spike_conv_pad_frame_##SUF(xf, wt, yp, pix, vals, cstart, C, H, W, O, k, pad, cl);          \
     for (int64_t oy = 0; oy < Ho; ++oy)                                                        \
         memcpy(yf + oy * Wo * O, yp + ((oy + k - 1) * Wp + k - 1) * O, Wo * O * sizeof(T_));   \
 }                                                                                              \
@@ -550,7 +543,7 @@ SNN_CLONES static void spike_conv_fwd_frame_##SUF(const T_* restrict xf, const T
    in registers (NV is a constant where this is inlined) */                                    \
 static inline __attribute__((always_inline)) void spike_wg_rows_##SUF(const int32_t* restrict pix, \
         const T_* restrict vals, int64_t j0, int64_t j1, const T_* restrict gp, int64_t W,       \
-        int64_t Wp, int64_t O, int64_t off, int64_t cpad, double* restrict tot, const int NV) {               \
+        int64_t Wp, int64_t O, int64_t off, int64_t cpad, double* restrict tot, const int NV) { \
     vec_##SUF acc[16];                                                                         \
     for (int q = 0; q < NV; ++q) acc[q] = (vec_##SUF){0};                                      \
     for (int64_t j = j0; j < j1; ++j) {                                                        \
