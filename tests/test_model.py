@@ -964,3 +964,17 @@ def test_conv_fused_without_a_graph_writes_no_voltage_and_gives_the_same_spikes(
         without = blocks.conv_neuron(conv, x, Pool(2, p))
     assert without.grad_fn is None and with_graph.grad_fn is not None
     assert torch.equal(without, with_graph) and without.abs().sum() > 0
+
+
+def test_every_openmp_region_of_the_kernels_takes_torchs_thread_count():
+    """Study workers set torch's threads to cores // workers; the C kernels follow because every
+    parallel region is sized by the thread count the caller passes (torch.get_num_threads()),
+    not by OpenMP's default of all cores."""
+    import re
+
+    from snnstudy.model import native
+
+    regions = [(src.name, line) for src in native.SOURCES for line in src.read_text().splitlines()
+               if re.search(r"omp parallel", line)]
+    assert len(regions) > 10
+    assert [r for r in regions if "num_threads(" not in r[1]] == []

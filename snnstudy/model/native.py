@@ -6,7 +6,8 @@ new dependency. Where no compiler is found, the build fails (logged; an error un
 ``SNNSTUDY_REQUIRE_NATIVE=1``) or ``SNNSTUDY_NATIVE=0``, ``lib()`` returns None and callers fall
 back to their pure-torch paths, which compute the same values (tests check both).
 
-The kernels take raw pointers to contiguous tensors:
+The kernels take raw pointers to contiguous tensors, and every OpenMP one the thread count to
+use (torch's, ``torch.get_num_threads()``, which a study's workers set to cores // workers):
 
 * ``float_voltage_fwd``, ``exact_*_fwd``, ``scan``, ``neuron_fwd`` / ``neuron_bwd``: the neuron
   time recurrences of the dense path, one call per layer instead of several torch ops per time
@@ -49,11 +50,11 @@ def lib():
 def _declare(h) -> None:
     p, i64, f64, i32 = ctypes.c_void_p, ctypes.c_int64, ctypes.c_double, ctypes.c_int
     for suf in ("f32", "f64"):
-        getattr(h, f"float_voltage_fwd_{suf}").argtypes = [p, p, p, i64, i64, i64, f64, f64, i32]
-        getattr(h, f"float_voltage_bwd_{suf}").argtypes = [p, p, p, i64, i64, i64, f64, f64, f64, f64, i32]
-        getattr(h, f"scan_{suf}").argtypes = [p, p, i64, i64, i64, f64, i32]
-        getattr(h, f"exact_current_fwd_{suf}").argtypes = [p, p, i64, i64, i64, i64]
-        getattr(h, f"exact_voltage_fwd_{suf}").argtypes = [p, p, p, i64, i64, i64, i64, i64, i32]
+        getattr(h, f"float_voltage_fwd_{suf}").argtypes = [p, p, p, i64, i64, i64, f64, f64, i32, i64]
+        getattr(h, f"float_voltage_bwd_{suf}").argtypes = [p, p, p, i64, i64, i64, f64, f64, f64, f64, i32, i64]
+        getattr(h, f"scan_{suf}").argtypes = [p, p, i64, i64, i64, f64, i32, i64]
+        getattr(h, f"exact_current_fwd_{suf}").argtypes = [p, p, i64, i64, i64, i64, i64]
+        getattr(h, f"exact_voltage_fwd_{suf}").argtypes = [p, p, p, i64, i64, i64, i64, i64, i32, i64]
         getattr(h, f"neuron_fwd_{suf}").argtypes = [p, p, p, p, p, i64, i64, i64, i64, i64, i32, f64, f64, i64,
                                                    i64, i32, i64, i64, i64, f64, i32, i32, i64]
         getattr(h, f"neuron_bwd_{suf}").argtypes = [p, p, p, p, i64, i64, i64, i64, i64, f64, f64, f64, f64, i32,

@@ -203,11 +203,12 @@ def _suffix(x: torch.Tensor) -> str:
 
 
 def _native_call(lib, kernel: str, x: torch.Tensor, *args, outputs: int = 1, in_place: bool = False):
-    """Runs the C ``<kernel>_f32|f64(x, out_1, .., out_k, n, steps, m, *args)`` on x's time-major
+    """Runs the C ``<kernel>_f32|f64(x, out_1, .., out_k, n, steps, m, *args, threads)`` on x's time-major
     memory and returns the k outputs time-last. ``in_place``: the one output is x's own memory."""
     xt = time_major(x)
     outs = [xt] if in_place else [time_last_empty(xt) for _ in range(outputs)]
-    getattr(lib, f"{kernel}_{_suffix(x)}")(xt.data_ptr(), *(o.data_ptr() for o in outs), *_dims(xt), *args)
+    getattr(lib, f"{kernel}_{_suffix(x)}")(xt.data_ptr(), *(o.data_ptr() for o in outs), *_dims(xt), *args,
+                                           torch.get_num_threads())
     return [o.movedim(1, -1) for o in outs]
 
 

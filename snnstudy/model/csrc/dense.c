@@ -12,8 +12,8 @@
 /* ---- dense-path recurrences, time-major (N, T, M) ------------------------------------- */
 #define DEFINE_FLOAT_KERNELS(T_, SUF)                                                          \
 void float_voltage_fwd_##SUF(const T_* u, T_* v, T_* s, int64_t n, int64_t steps, int64_t m, \
-                             double a, double theta, int delay) {                              \
-    _Pragma("omp parallel for schedule(static)")                                              \
+                             double a, double theta, int delay, int64_t nthreads) {            \
+    _Pragma("omp parallel for schedule(static) num_threads(nthreads)")                                              \
     for (int64_t b = 0; b < n; ++b) {                                                          \
         T_* state = (T_*)calloc(m, sizeof(T_));                                                \
         const T_ aa = (T_)a, th = (T_)theta;                                                    \
@@ -35,8 +35,9 @@ void float_voltage_fwd_##SUF(const T_* u, T_* v, T_* s, int64_t n, int64_t steps
 }                                                                                              \
 /* g_u[t] = a g_u[t+1] + sur(v[t]) g_s[t(+1)], sur = c exp(-|v - theta| / tau) */              \
 void float_voltage_bwd_##SUF(const T_* v, const T_* gs, T_* gu, int64_t n, int64_t steps,      \
-                             int64_t m, double a, double theta, double tau, double c, int delay) { \
-    _Pragma("omp parallel for schedule(static)")                                              \
+                             int64_t m, double a, double theta, double tau, double c, int delay, \
+                             int64_t nthreads) {                                               \
+    _Pragma("omp parallel for schedule(static) num_threads(nthreads)")                                              \
     for (int64_t b = 0; b < n; ++b) {                                                          \
         T_* acc = (T_*)calloc(m, sizeof(T_));                                                  \
         const T_ aa = (T_)a, th = (T_)theta, itau = (T_)(1.0 / tau), cc = (T_)c;                \
@@ -54,8 +55,9 @@ void float_voltage_bwd_##SUF(const T_* v, const T_* gs, T_* gu, int64_t n, int64
     }                                                                                          \
 }                                                                                              \
 /* y[t] = a y[t -/+ 1] + x[t]; forward (reverse = 0) or reverse scan; out may alias x */       \
-void scan_##SUF(const T_* x, T_* y, int64_t n, int64_t steps, int64_t m, double a, int reverse) { \
-    _Pragma("omp parallel for schedule(static)")                                              \
+void scan_##SUF(const T_* x, T_* y, int64_t n, int64_t steps, int64_t m, double a, int reverse, \
+                 int64_t nthreads) {                                                           \
+    _Pragma("omp parallel for schedule(static) num_threads(nthreads)")                                              \
     for (int64_t b = 0; b < n; ++b) {                                                          \
         const T_ aa = (T_)a;                                                                   \
         const T_* xb = x + b * steps * m; T_* yb = y + b * steps * m;                          \
@@ -69,8 +71,9 @@ void scan_##SUF(const T_* x, T_* y, int64_t n, int64_t steps, int64_t m, double 
     }                                                                                          \
 }                                                                                              \
 /* exact current: U[t] = rstz(U[t-1] keep) + trunc(4096 z[t]); out = U / 4096 */               \
-void exact_current_fwd_##SUF(const T_* z, T_* out, int64_t n, int64_t steps, int64_t m, int64_t keep) { \
-    _Pragma("omp parallel for schedule(static)")                                              \
+void exact_current_fwd_##SUF(const T_* z, T_* out, int64_t n, int64_t steps, int64_t m, int64_t keep, \
+                             int64_t nthreads) {                                               \
+    _Pragma("omp parallel for schedule(static) num_threads(nthreads)")                                              \
     for (int64_t b = 0; b < n; ++b) {                                                          \
         int64_t* st = (int64_t*)calloc(m, sizeof(int64_t));                                    \
         const T_* zb = z + b * steps * m; T_* ob = out + b * steps * m;                        \
@@ -86,8 +89,8 @@ void exact_current_fwd_##SUF(const T_* z, T_* out, int64_t n, int64_t steps, int
 }                                                                                              \
 /* exact voltage with hard reset: V = rstz(Vs keep) + trunc(4096 u); spike iff V > theta */    \
 void exact_voltage_fwd_##SUF(const T_* u, T_* v, T_* s, int64_t n, int64_t steps, int64_t m,   \
-                             int64_t keep, int64_t theta, int delay) {                          \
-    _Pragma("omp parallel for schedule(static)")                                              \
+                             int64_t keep, int64_t theta, int delay, int64_t nthreads) {       \
+    _Pragma("omp parallel for schedule(static) num_threads(nthreads)")                                              \
     for (int64_t b = 0; b < n; ++b) {                                                          \
         int64_t* st = (int64_t*)calloc(m, sizeof(int64_t));                                    \
         const T_* ub = u + b * steps * m; T_* vb = v + b * steps * m; T_* sb = s + b * steps * m; \

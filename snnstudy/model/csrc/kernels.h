@@ -15,13 +15,16 @@
 /* ---- dense path (dense.c); SUF f32 for float, f64 for double ---------------------------- */
 #define SNN_DECLARE_DENSE(T_, SUF)                                                              \
 void float_voltage_fwd_##SUF(const T_* u, T_* v, T_* s, int64_t n, int64_t steps, int64_t m,    \
-                             double a, double theta, int delay);                                 \
+                             double a, double theta, int delay, int64_t nthreads);               \
 void float_voltage_bwd_##SUF(const T_* v, const T_* gs, T_* gu, int64_t n, int64_t steps,        \
-                             int64_t m, double a, double theta, double tau, double c, int delay); \
-void scan_##SUF(const T_* x, T_* y, int64_t n, int64_t steps, int64_t m, double a, int reverse); \
-void exact_current_fwd_##SUF(const T_* z, T_* out, int64_t n, int64_t steps, int64_t m, int64_t keep); \
+                             int64_t m, double a, double theta, double tau, double c, int delay,  \
+                             int64_t nthreads);                                                  \
+void scan_##SUF(const T_* x, T_* y, int64_t n, int64_t steps, int64_t m, double a, int reverse,  \
+                 int64_t nthreads);                                                              \
+void exact_current_fwd_##SUF(const T_* z, T_* out, int64_t n, int64_t steps, int64_t m, int64_t keep, \
+                             int64_t nthreads);                                                  \
 void exact_voltage_fwd_##SUF(const T_* u, T_* v, T_* s, int64_t n, int64_t steps, int64_t m,    \
-                             int64_t keep, int64_t theta, int delay);                            \
+                             int64_t keep, int64_t theta, int delay, int64_t nthreads);          \
 void neuron_fwd_##SUF(const T_* u, const T_* off, const T_* mask, T_* v, T_* s,                  \
         int64_t n, int64_t steps, int64_t m, int64_t S, int64_t C, int exact, double a,          \
         double theta, int64_t keep, int64_t ith, int delay, int64_t pk, int64_t H, int64_t W,    \
