@@ -8,6 +8,7 @@ from types import MappingProxyType
 
 import pytest
 import torch
+import torch.nn.functional as F
 
 from snnstudy.model import SCNN, CubaLIF, CubaParams, FusionSCNN, SpikeRate, predict
 from snnstudy.model.blocks import Conv, Dense, Flatten, Pool, SpikeDropout, delay_shift, to_time_major
@@ -729,3 +730,251 @@ def test_fused_neuron_refuses_a_second_backward():
     s.sum().backward(retain_graph=True)
     with pytest.raises(RuntimeError, match="backward ran twice"):
         s.sum().backward()
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64], ids=["f32", "f64"])
+@pytest.mark.parametrize("channels_last", [False, True])
+@pytest.mark.parametrize("geometry", [(2, 16, 5, 2, 12, 12), (16, 32, 3, 1, 8, 8), (3, 5, 3, 0, 7, 9),
+                                      (2, 4, 5, 3, 6, 5), (1, 3, 1, 0, 4, 4)])
+def test_zero_skipping_conv_matches_conv2d(dtype, channels_last, geometry):
+    """The C conv that loops over non-zero inputs gives conv2d's output and both gradients (float
+    rounding only), for any input values and paddings, channel-first or channels-last frames."""
+    from snnstudy.model import blocks, native
+
+    if native.lib() is None:
+        pytest.skip("no C compiler: the zero-skipping synapse is not used")
+    c, o, k, pad, h, w = geometry
+    gen = torch.Generator().manual_seed(5)
+    x = (torch.rand(6, c, h, w, generator=gen) < 0.1).to(dtype) * (1 + torch.rand(6, c, h, w, generator=gen))
+    if channels_last:
+        x = x.contiguous(memory_format=torch.channels_last)
+    weight = torch.randn(o, c, k, k, dtype=dtype, generator=gen, requires_grad=True)
+    x_ref, x_ours = x.clone().requires_grad_(), x.clone().requires_grad_()
+    y_ref = F.conv2d(x_ref, weight, padding=pad)
+    g = torch.randn(y_ref.shape, dtype=dtype, generator=gen)
+    grads_ref = torch.autograd.grad(y_ref, (x_ref, weight), g)
+    y = blocks.conv_synapse(x_ours, weight, pad)
+    assert type(y.grad_fn).__name__ == "SpikeConvBackward"
+    grads = torch.autograd.grad(y, (x_ours, weight), g)
+    tol = 1e-5 if dtype == torch.float32 else 1e-12
+    torch.testing.assert_close(y, y_ref, rtol=tol, atol=tol)
+    for ours, ref in zip(grads, grads_ref, strict=True):
+        assert ((ours - ref).norm() / ref.norm()).item() < tol
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64], ids=["f32", "f64"])
+@pytest.mark.parametrize("out_features", [11, 128, 300])
+@pytest.mark.parametrize("binary", [False, True])
+def test_zero_skipping_linear_matches_linear(dtype, out_features, binary, monkeypatch):
+    """Also with 0/1 inputs, which backward keeps as uint8 (PACK_MIN_BYTES lowered to use it)."""
+    from snnstudy.model import blocks, native
+
+    if native.lib() is None:
+        pytest.skip("no C compiler: the zero-skipping synapse is not used")
+    monkeypatch.setattr(blocks, "PACK_MIN_BYTES", 0)
+    gen = torch.Generator().manual_seed(6)
+    x = ((torch.rand(3, 70, 200, generator=gen) < 0.05).to(dtype) / (1.0 if binary else 0.9)).requires_grad_()
+    weight = torch.randn(out_features, 200, dtype=dtype, generator=gen, requires_grad=True)
+    y_ref = F.linear(x, weight)
+    g = torch.randn(y_ref.shape, dtype=dtype, generator=gen)
+    grads_ref = torch.autograd.grad(y_ref, (x, weight), g)
+    y = blocks.linear_synapse(x, weight)
+    assert type(y.grad_fn.next_functions[0][0]).__name__ == "SpikeLinearBackward"
+    grads = torch.autograd.grad(y, (x, weight), g)
+    tol = 1e-5 if dtype == torch.float32 else 1e-12
+    torch.testing.assert_close(y, y_ref, rtol=tol, atol=tol)
+    for ours, ref in zip(grads, grads_ref, strict=True):
+        torch.testing.assert_close(ours, ref, rtol=tol, atol=tol * ref.abs().max().item())
+
+
+def test_zero_skipping_synapse_is_bit_exact_on_the_exact_grid_and_steps_aside_when_dense():
+    """Spikes times 8-bit weights (multiples of 1/32) sum exactly in float32, in any order: exact
+    mode stays bit for bit. Above SPARSE_MAX_RATE non-zero inputs the dense op runs."""
+    from snnstudy.model import blocks, native
+
+    if native.lib() is None:
+        pytest.skip("no C compiler: the zero-skipping synapse is not used")
+    gen = torch.Generator().manual_seed(7)
+    x = (torch.rand(40, 16, 10, 10, generator=gen) < 0.1).float().contiguous(memory_format=torch.channels_last)
+    weight = torch.randint(-128, 128, (32, 16, 3, 3), generator=gen).float() / 32
+    weight.requires_grad_()
+    y = blocks.conv_synapse(x, weight, 1)
+    assert type(y.grad_fn).__name__ == "SpikeConvBackward"
+    assert torch.equal(y, F.conv2d(x.double(), weight.detach().double(), padding=1).float())
+    dense = (torch.rand(40, 16, 10, 10, generator=gen) < 0.6).float().requires_grad_()
+    assert type(blocks.conv_synapse(dense, weight, 1).grad_fn).__name__ != "SpikeConvBackward"
+
+
+@pytest.mark.parametrize("mode", ["float", "exact"])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64], ids=["f32", "f64"])
+@pytest.mark.parametrize("pooled", [False, True])
+def test_norm_link_between_zero_skipping_conv_and_neuron_changes_nothing(mode, dtype, pooled, monkeypatch):
+    """The zero-skipping conv hands its channel sums to the neuron's batch norm, and the neuron
+    leaves the norm's gradient to the conv (NormLink): spikes, running means and the input and
+    weight gradients are those of the dense conv with the neuron's own norm."""
+    from snnstudy.model import blocks, native, neuron
+
+    if native.lib() is None:
+        pytest.skip("no C compiler: the zero-skipping synapse is not used")
+    p = CubaParams(mode=mode, threshold=0.5)
+    torch.manual_seed(2)
+    conv = Conv(3, 4, 3, p, dropout=0.2, weight_scale=5.0).to(dtype)
+    pool = Pool(2, p)
+    x = ((torch.rand(2, 3, 8, 6, 30) < 0.15).to(dtype))
+    seen = []
+    real = neuron.FusedNeuron.apply
+    monkeypatch.setattr(neuron.FusedNeuron, "apply", lambda *a: seen.append(a[-1]) or real(*a))
+
+    def run(dense):
+        net = __import__("copy").deepcopy(conv).train()
+        saved = blocks.SPARSE_MAX_RATE
+        blocks.SPARSE_MAX_RATE = -1.0 if dense else saved
+        try:
+            xin = to_time_major(x).requires_grad_()
+            torch.manual_seed(9)
+            z, link = net.synapse_linked(xin)
+            assert (link is None) == dense
+            out = net.activate_pooled(z, pool, consume=True, link=link) if pooled else \
+                net.activate(z, consume=True, link=link)
+            (out * torch.linspace(-1, 2, out.shape[-1], dtype=dtype)).sum().backward()
+        finally:
+            blocks.SPARSE_MAX_RATE = saved
+        return out, xin.grad, net.weight.grad, net.neuron.running_mean
+
+    linked, plain = run(False), run(True)
+    assert isinstance(seen[0], neuron.NormLink) and seen[1] is None
+    assert torch.equal(linked[0], plain[0]) and linked[0].abs().sum() > 0
+    tol = 1e-5 if dtype == torch.float32 else 1e-11
+    for a, b in zip(linked[1:], plain[1:], strict=True):
+        torch.testing.assert_close(a, b, rtol=tol, atol=tol * b.abs().max().item())
+
+
+@pytest.mark.parametrize("mode", ["float", "exact"])
+@pytest.mark.parametrize("channels_last", [False, True])
+@pytest.mark.parametrize("hwk", [(7, 9, 2), (9, 6, 3), (15, 20, 2), (4, 5, 4)])
+def test_fused_pool_drops_the_rows_and_columns_past_the_last_window(mode, channels_last, hwk):
+    """The neuron fused with a k x k sum pool equals neuron -> SumPool (avg_pool2d's floor: no
+    window for the trailing rows/columns) where H or W is not a multiple of k, in both layouts."""
+    from snnstudy.model import native
+
+    if native.lib() is None:
+        pytest.skip("no C compiler: the fused path is not used")
+    h, w, k = hwk
+    p = CubaParams(mode=mode, threshold=0.6)
+    torch.manual_seed(4)
+    block = Conv(2, 3, 3, p, dropout=0.2).double()
+    pool = Pool(k, p, weight_scale=1.5)
+    z0 = torch.randn(2, 5, h, w, 3, dtype=torch.float64) + 0.4  # (N, T, H, W, C) or (N, T, C, H, W)
+    base = z0.permute(0, 4, 2, 3, 1) if channels_last else z0.permute(0, 1, 4, 2, 3).contiguous().permute(0, 2, 3, 4, 1)
+
+    def run(fused):
+        z = base.detach().clone(memory_format=torch.preserve_format).requires_grad_()
+        torch.manual_seed(8)
+        out = block.activate_pooled(z, pool) if fused else pool.synapse(block.activate(z))
+        (out * torch.linspace(-1, 1, out.shape[-1], dtype=out.dtype)).sum().backward()
+        return out, z.grad
+
+    assert block.can_fuse_pool(base, pool)
+    (a, ga), (b, gb) = run(True), run(False)
+    assert a.shape == (2, 3, h // k, w // k, 5) and a.abs().sum() > 0
+    torch.testing.assert_close(a, b, rtol=0, atol=1e-12)
+    torch.testing.assert_close(ga, gb, rtol=1e-10, atol=1e-12)
+
+
+@pytest.mark.parametrize("mode", ["float", "exact"])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64], ids=["f32", "f64"])
+@pytest.mark.parametrize("training", [True, False])
+@pytest.mark.parametrize("geometry", [(8, 6, 2, True), (7, 9, 2, False), (6, 6, 3, True)])
+@pytest.mark.parametrize("pack", [False, True])
+@pytest.mark.parametrize("channels_last", [False, True])
+def test_conv_fused_with_neuron_and_pool_matches_the_blocks(mode, dtype, training, geometry, pack, channels_last,
+                                                           monkeypatch):
+    """SpikeConvNeuron (conv, neuron and pool sums in one pass, z never stored, the batch mean
+    from the input sums) equals conv -> neuron -> sum pool: spikes exactly, running means,
+    input and weight gradients to float rounding."""
+    from snnstudy.model import blocks, native
+
+    if native.lib() is None:
+        pytest.skip("no C compiler: nothing is fused")
+    h, w, k, x_grad = geometry
+    monkeypatch.setattr(blocks, "PACK_MIN_BYTES", 0 if pack else 1 << 40)  # the saved spikes as uint8, or not
+    p = CubaParams(mode=mode, threshold=0.5)
+    torch.manual_seed(3)
+    conv = Conv(3, 4, 3, p, dropout=0.2, weight_scale=5.0).to(dtype).train(training)
+    if not training:
+        conv.neuron.running_mean.copy_(torch.linspace(-0.2, 0.3, 4))
+    pool = Pool(k, p, weight_scale=1.0)
+    x = (torch.rand(2, 3, h, w, 25) < 0.15).to(dtype)
+
+    def run(fused):
+        net = __import__("copy").deepcopy(conv)
+        xin = x.permute(0, 4, 2, 3, 1).contiguous().permute(0, 4, 2, 3, 1) if channels_last else to_time_major(x)
+        xin = xin.requires_grad_(x_grad)
+        torch.manual_seed(9)
+        if fused:
+            out = blocks.conv_neuron(net, xin, pool)
+            assert type(out.grad_fn).__name__ == "SpikeConvNeuronBackward"
+        else:
+            out = pool.synapse(net.activate(F.conv2d(blocks.fold_time(xin), net.effective_weight(),
+                                                     padding=1).unflatten(0, (2, 25)).permute(0, 2, 3, 4, 1)))
+        (out * torch.linspace(-1, 2, out.shape[-1], dtype=dtype)).sum().backward()
+        return out, xin.grad, net.weight.grad, net.neuron.running_mean
+
+    fused, plain = run(True), run(False)
+    assert torch.equal(fused[0], plain[0]) and fused[0].abs().sum() > 0
+    tol = 1e-5 if dtype == torch.float32 else 1e-11
+    for a, b in zip(fused[1:], plain[1:], strict=True):
+        if b is None:
+            assert a is None
+            continue
+        torch.testing.assert_close(a, b, rtol=tol, atol=tol * max(b.abs().max().item(), 1e-30))
+
+
+def test_buffer_cache_reuses_only_free_buffers_and_keeps_layouts():
+    from snnstudy.model import buffers
+
+    cache = buffers.BufferCache()
+    n = buffers.MIN_BYTES // 4 * 2
+    a = cache.empty((n,), torch.float32)
+    b = cache.empty((n,), torch.float32)
+    assert a.data_ptr() != b.data_ptr()  # a is still in use
+    ptr = a.data_ptr()
+    view = a[:10]
+    del a
+    assert cache.empty((n,), torch.float32).data_ptr() != ptr  # a view still uses its storage
+    del view
+    assert cache.empty((2, n // 2), torch.float32).data_ptr() == ptr  # free again: reused
+    like = torch.empty(8, 5, 3, 4, 16).permute(0, 4, 2, 3, 1)
+    out = buffers.empty_like(like)
+    assert out.shape == like.shape and out.stride() == like.stride()
+
+
+@pytest.mark.parametrize("mode", ["float", "exact"])
+def test_conv_fused_without_a_graph_writes_no_voltage_and_gives_the_same_spikes(mode):
+    from snnstudy.model import blocks, native
+
+    if native.lib() is None:
+        pytest.skip("no C compiler: nothing is fused")
+    torch.manual_seed(1)
+    p = CubaParams(mode=mode, threshold=0.5)
+    conv = Conv(2, 4, 3, p, dropout=0.0, weight_scale=5.0).eval()
+    x = to_time_major((torch.rand(2, 2, 9, 8, 30) < 0.15).float())
+    with_graph = blocks.conv_neuron(conv, x, Pool(2, p))
+    with torch.no_grad():
+        without = blocks.conv_neuron(conv, x, Pool(2, p))
+    assert without.grad_fn is None and with_graph.grad_fn is not None
+    assert torch.equal(without, with_graph) and without.abs().sum() > 0
+
+
+def test_every_openmp_region_of_the_kernels_takes_torchs_thread_count():
+    """Study workers set torch's threads to cores // workers; the C kernels follow because every
+    parallel region is sized by the thread count the caller passes (torch.get_num_threads()),
+    not by OpenMP's default of all cores."""
+    import re
+
+    from snnstudy.model import native
+
+    regions = [(src.name, line) for src in native.SOURCES for line in src.read_text().splitlines()
+               if re.search(r"omp parallel", line)]
+    assert len(regions) > 10
+    assert [r for r in regions if "num_threads(" not in r[1]] == []

@@ -6,12 +6,16 @@ new dependency. Where no compiler is found, the build fails (logged; an error un
 ``SNNSTUDY_REQUIRE_NATIVE=1``) or ``SNNSTUDY_NATIVE=0``, ``lib()`` returns None and callers fall
 back to their pure-torch paths, which compute the same values (tests check both).
 
-The kernels take raw pointers to contiguous tensors:
+The kernels take raw pointers to contiguous tensors, and every OpenMP one the thread count to
+use (torch's, ``torch.get_num_threads()``, which a study's workers set to cores // workers):
 
 * ``float_voltage_fwd``, ``exact_*_fwd``, ``scan``, ``neuron_fwd`` / ``neuron_bwd``: the neuron
   time recurrences of the dense path, one call per layer instead of several torch ops per time
   step; memory is (N, T, M) time-major, samples run in parallel (OpenMP).
 * ``input_pool``: the sum pool on the raw uint8 input.
+* ``spike_stats``, ``spike_conv_*`` / ``spike_linear_*``: synapses (forward and weight gradient)
+  that skip the zero inputs, for spike trains after the first spiking layer; ``conv_neuron_*``:
+  such a conv fused with the neuron (and sum pool) after it.
 * ``snn_event_run``: the event-driven exact-mode network (see ``snnstudy.model.event``).
 """
 
@@ -46,17 +50,28 @@ def lib():
 def _declare(h) -> None:
     p, i64, f64, i32 = ctypes.c_void_p, ctypes.c_int64, ctypes.c_double, ctypes.c_int
     for suf in ("f32", "f64"):
-        getattr(h, f"float_voltage_fwd_{suf}").argtypes = [p, p, p, i64, i64, i64, f64, f64, i32]
-        getattr(h, f"float_voltage_bwd_{suf}").argtypes = [p, p, p, i64, i64, i64, f64, f64, f64, f64, i32]
-        getattr(h, f"scan_{suf}").argtypes = [p, p, i64, i64, i64, f64, i32]
-        getattr(h, f"exact_current_fwd_{suf}").argtypes = [p, p, i64, i64, i64, i64]
-        getattr(h, f"exact_voltage_fwd_{suf}").argtypes = [p, p, p, i64, i64, i64, i64, i64, i32]
+        getattr(h, f"float_voltage_fwd_{suf}").argtypes = [p, p, p, i64, i64, i64, f64, f64, i32, i64]
+        getattr(h, f"float_voltage_bwd_{suf}").argtypes = [p, p, p, i64, i64, i64, f64, f64, f64, f64, i32, i64]
+        getattr(h, f"scan_{suf}").argtypes = [p, p, i64, i64, i64, f64, i32, i64]
+        getattr(h, f"exact_current_fwd_{suf}").argtypes = [p, p, i64, i64, i64, i64, i64]
+        getattr(h, f"exact_voltage_fwd_{suf}").argtypes = [p, p, p, i64, i64, i64, i64, i64, i32, i64]
         getattr(h, f"neuron_fwd_{suf}").argtypes = [p, p, p, p, p, i64, i64, i64, i64, i64, i32, f64, f64, i64,
-                                                   i64, i32, i64, i64, i64, f64, i32, i64]
+                                                   i64, i32, i64, i64, i64, f64, i32, i32, i64]
         getattr(h, f"neuron_bwd_{suf}").argtypes = [p, p, p, p, i64, i64, i64, i64, i64, f64, f64, f64, f64, i32,
-                                                   i32, p, i64, i64, i64, f64, i32, i64]
+                                                   i32, p, i64, i64, i64, f64, i32, p, i64]
     for suf in ("f32", "f64"):
         getattr(h, f"input_pool_{suf}").argtypes = [p, p, i64, i64, i64, i64, i64, i64, f64, i32, i64]
+        getattr(h, f"spike_conv_fwd_{suf}").argtypes = [p, p, p, i64, i64, i64, i64, i64, i64, i64, i32, p, i32,
+                                                       i64]
+        getattr(h, f"spike_conv_wgrad_{suf}").argtypes = [p, p, p, i64, i64, i64, i64, i64, i64, i64, i32, p,
+                                                         p, i64]
+        getattr(h, f"spike_linear_fwd_{suf}").argtypes = [p, p, p, i64, i64, i64, i64]
+        getattr(h, f"spike_linear_wgrad_{suf}").argtypes = [p, p, p, i64, i64, i64, p, i64]
+        getattr(h, f"spike_stats_{suf}").argtypes = [p, i64, i64, p, p, p, i64]
+        getattr(h, f"conv_neuron_bwd_wgrad_{suf}").argtypes = [p, p, p, p, p, p, p, p, p, i64, i64, i64, i64, i64,
+                                                              i64, i64, i64, i32, f64, f64, f64, f64, i64, f64, i64]
+        getattr(h, f"conv_neuron_fwd_{suf}").argtypes = [p, p, i64, i64, i64, i64, i64, i64, i64, i64, i32, p, p, p,
+                                                        p, i32, f64, f64, i64, i64, i32, i64, f64, i32, i64]
     h.snn_event_run.argtypes = [p, i64, p, i64, i64, i64, i64, p, i64, p]
     h.snn_event_uses_table.argtypes = [p]
     h.snn_event_uses_table.restype = i64

@@ -18,6 +18,8 @@ import torch
 from torch import nn
 from torch.autograd.function import once_differentiable
 
+from . import buffers
+
 #: lava's spike threshold offset (``0.01 / 4096``). Float mode INCLUDES it, so a voltage exactly
 #: at ``threshold`` does not spike, as in lava; the surrogate is centred on ``threshold + eps``.
 SPIKE_EPS = 0.01 / 4096
@@ -201,11 +203,12 @@ def _suffix(x: torch.Tensor) -> str:
 
 
 def _native_call(lib, kernel: str, x: torch.Tensor, *args, outputs: int = 1, in_place: bool = False):
-    """Runs the C ``<kernel>_f32|f64(x, out_1, .., out_k, n, steps, m, *args)`` on x's time-major
+    """Runs the C ``<kernel>_f32|f64(x, out_1, .., out_k, n, steps, m, *args, threads)`` on x's time-major
     memory and returns the k outputs time-last. ``in_place``: the one output is x's own memory."""
     xt = time_major(x)
     outs = [xt] if in_place else [time_last_empty(xt) for _ in range(outputs)]
-    getattr(lib, f"{kernel}_{_suffix(x)}")(xt.data_ptr(), *(o.data_ptr() for o in outs), *_dims(xt), *args)
+    getattr(lib, f"{kernel}_{_suffix(x)}")(xt.data_ptr(), *(o.data_ptr() for o in outs), *_dims(xt), *args,
+                                           torch.get_num_threads())
     return [o.movedim(1, -1) for o in outs]
 
 
@@ -466,6 +469,24 @@ def _channel_dims(x: torch.Tensor) -> list[int]:
     return [0, *range(2, x.dim())]
 
 
+class NormLink:
+    """The batch norm's handshake between a zero-skipping conv synapse and the one neuron layer
+    that consumes its output (``consume=True``, no current filter in between).
+
+    Forward: the synapse leaves its output's per-channel sums (``channel_sum``, float64, over
+    ``count`` values each; of the exact-mode current ``trunc(4096 z) / 4096`` when
+    ``quantized``), so the neuron needs no pass over z for the batch mean. Backward: the neuron
+    leaves the batch mean's gradient per channel (``grad_offset``) unsubtracted, and the
+    synapse takes it out of its own (smaller, or weight-sized) gradients instead of a pass over
+    the neuron's full-size gradient."""
+
+    def __init__(self, quantized: bool) -> None:
+        self.quantized = bool(quantized)
+        self.channel_sum: torch.Tensor | None = None
+        self.count = 0
+        self.grad_offset: torch.Tensor | None = None
+
+
 class FusedNeuron(torch.autograd.Function):
     """Norm offset, voltage, threshold, hard reset, dropout scale and the 1-step delay in one C
     pass forward and one backward (surrogate, dropout, reverse scan and the batch mean's
@@ -483,7 +504,7 @@ class FusedNeuron(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, u, params: CubaParams, offset, inside, mask, norm_grad: bool, delay: bool, pool, lib,
-                consume: bool = False):
+                consume: bool = False, qcur: bool = False, link: NormLink | None = None):
         ut = time_major(u)
         cl = _channels_last_step(ut)
         if not cl and not ut[0, 0].is_contiguous():
@@ -496,16 +517,16 @@ class FusedNeuron(torch.autograd.Function):
             pk, pscale = int(pool[0]), float(pool[1])
             ph, pw = ut.shape[-2:]
             if cl:
-                st = ut.new_empty((n, steps, ph // pk, pw // pk, channels)).permute(0, 1, 4, 2, 3)
+                st = buffers.empty((n, steps, ph // pk, pw // pk, channels), ut.dtype).permute(0, 1, 4, 2, 3)
             else:
-                st = ut.new_empty((n, steps, channels, ph // pk, pw // pk))
-        else:
+                st = buffers.empty((n, steps, channels, ph // pk, pw // pk), ut.dtype)
+        else:  # spikes: the next synapse keeps a uint8 copy, so they die early (not a kept buffer)
             st = time_last_empty(ut)
         # a consumed u (the caller's own temporary, saved by no one) holds its voltage in place:
         # the kernel reads each u[t] just before writing v[t] there (one large buffer fewer)
         owns = consume and ut.storage_offset() == 0 and \
             ut.untyped_storage().nbytes() == ut.numel() * ut.element_size()
-        vt = ut if owns else time_last_empty(ut)
+        vt = ut if owns else buffers.empty_like(ut)
         off = None if offset is None else offset.to(ut.dtype).contiguous()
         mk = None
         if mask is not None:  # in the neurons' memory order
@@ -516,8 +537,9 @@ class FusedNeuron(torch.autograd.Function):
             vt.data_ptr(), st.data_ptr(), n, steps, m, per_channel, channels, int(params.exact),
             float(params.retain_voltage), float(params.spike_threshold),
             STATE_SCALE - params.voltage_decay_int, params.threshold_int, int(delay), pk, ph, pw, pscale,
-            int(cl), torch.get_num_threads())
+            int(cl), int(qcur), torch.get_num_threads())
         ctx.params, ctx.delay, ctx.norm_grad, ctx.lib = params, bool(delay), bool(norm_grad), lib
+        ctx.link = link if norm_grad else None
         ctx.per_channel, ctx.has_mask, ctx.has_inside = per_channel, mk is not None, inside is not None
         ctx.pool, ctx.consumed, ctx.cl, ctx.channels = (pk, ph, pw, pscale), False, cl, channels
         ctx.out_layout = (tuple(st.shape), tuple(st.stride()))
@@ -543,13 +565,16 @@ class FusedNeuron(torch.autograd.Function):
         n, steps, m = _dims(vt)
         pk, ph, pw, pscale = ctx.pool
         g = vt  # in place: each voltage is read once, just before its gradient is written
+        sub = None if ctx.link is None else vt.new_empty(ctx.channels)  # deferred to the synapse
         getattr(ctx.lib, f"neuron_bwd_{_suffix(vt)}")(
             vt.data_ptr(), gs.data_ptr(), None if mk is None else mk.data_ptr(), g.data_ptr(), n, steps, m,
             ctx.per_channel, ctx.channels, float(p.retain_voltage), float(p.spike_threshold),
             float(p.surrogate_tau), float(p.surrogate_scale / (2 * p.surrogate_tau)), int(ctx.delay),
             int(ctx.norm_grad), None if ins is None else ins.data_ptr(), pk, ph, pw, pscale, int(ctx.cl),
-            torch.get_num_threads())
-        return g.movedim(1, -1), None, None, None, None, None, None, None, None, None
+            None if sub is None else sub.data_ptr(), torch.get_num_threads())
+        if sub is not None:
+            ctx.link.grad_offset = sub
+        return g.movedim(1, -1), None, None, None, None, None, None, None, None, None, None, None
 
 
 class CubaLIF(nn.Module):
@@ -643,47 +668,71 @@ class CubaLIF(nn.Module):
         """Whether ``forward`` runs the fused C kernels on z (with a following k x k sum pool)."""
         if _native_for(z) is None or z.dim() < 3:
             return False
-        return not pool_kernel or (z.dim() == 5 and z.shape[2] % pool_kernel == 0
-                                   and z.shape[3] % pool_kernel == 0)
+        return not pool_kernel or (z.dim() == 5 and z.shape[2] >= pool_kernel and z.shape[3] >= pool_kernel)
 
     def forward(self, z: torch.Tensor, delay: bool = False, mask: torch.Tensor | None = None,
-                pool: tuple[int, float] | None = None, consume: bool = False) -> torch.Tensor:
+                pool: tuple[int, float] | None = None, consume: bool = False,
+                link: NormLink | None = None) -> torch.Tensor:
         """Spikes of z (same shape); ``delay=True`` shifts them one step later (``out[..., 0] = 0``).
 
         ``mask``: an already scaled dropout mask of shape ``z.shape[:-1]``, multiplied into the
         spikes. ``pool=(k, scale)``: return ``scale`` times the k x k sums of the spikes instead
         (N, C, H/k, W/k, T), what a following sum-pool synapse computes; needs ``fusable(z, k)``.
         ``consume=True``: z is the caller's temporary, used by nothing else; the fused kernel may
-        then overwrite it (it holds the voltage saved for backward).
+        then overwrite it (it holds the voltage saved for backward). ``link``: the zero-skipping
+        conv synapse that made z (see ``NormLink``; used with ``consume`` only).
         With the C kernels the norm, voltage, dropout, delay (and pool) run fused (one pass
-        forward, one backward, only the voltage saved); otherwise as ``dynamics``."""
+        forward, one backward, only the voltage saved), exact mode's current too where its decay
+        is 1; otherwise as ``dynamics``."""
         if z.dim() < 3:
             raise ValueError(f"expected (N, C, ..., T), got shape {tuple(z.shape)}")
         lib = _native_for(z)
         if pool is not None and not self.fusable(z, pool[0]):
-            raise ValueError("pool fusion needs the C kernels and H, W divisible by the pool kernel")
+            raise ValueError("pool fusion needs the C kernels and H, W of at least the pool kernel")
         if lib is None:
             spikes = self.dynamics(z, delay)[2]
             return spikes if mask is None else spikes * mask.to(spikes.dtype).unsqueeze(-1)
-        u = self.current(z)
-        offset = inside = None
-        norm_grad = False
-        if self.norm:
-            if u.shape[1] != self.num_channels:
-                raise ValueError(f"expected {self.num_channels} channels, got shape {tuple(u.shape)}")
-            if self.training:
-                with torch.no_grad():
-                    mu = u.detach().mean(dim=_channel_dims(u))
-                    if self.params.exact:  # as QuantMeanCenter: u - clamp(q8(mu)), grad where not clamped
-                        q = torch.round(mu / Q8_STEP) * Q8_STEP
-                        inside = (q >= Q8_MIN) & (q <= Q8_MAX)
-                        offset = q.clamp(Q8_MIN, Q8_MAX)
-                    else:
-                        offset = mu
-                    self.running_mean.mul_(1.0 - self.momentum).add_(
-                        mu.to(self.running_mean.dtype), alpha=self.momentum)
-                norm_grad = True
-            else:
-                offset = self.norm_offset().detach().to(u.dtype)
+        p = self.params
+        identity = self.identity_current
+        if link is not None and not (consume and identity and link.channel_sum is not None
+                                     and link.quantized == p.exact):
+            link = None
+        qcur = p.exact and identity and (not (self.norm and self.training) or link is not None)
+        u = z if qcur else self.current(z)
+        if self.norm and u.shape[1] != self.num_channels:
+            raise ValueError(f"expected {self.num_channels} channels, got shape {tuple(u.shape)}")
+        mu = None
+        if self.norm and self.training:
+            with torch.no_grad():
+                mu = (link.channel_sum / link.count).to(u.dtype) if link is not None else \
+                    u.detach().mean(dim=_channel_dims(u))
+        offset, inside, norm_grad = self.norm_terms(mu, u.dtype)
         return FusedNeuron.apply(u, self.params, offset, inside, mask, norm_grad, bool(delay), pool, lib,
-                                 bool(consume))
+                                 bool(consume), qcur, link)
+
+    @property
+    def identity_current(self) -> bool:
+        """The current is z itself (float) or lava's trunc(4096 z) / 4096 (exact): a current decay
+        of 1, so the fused kernels need no current pass of their own."""
+        p = self.params
+        return p.current_decay_int == STATE_SCALE if p.exact else p.retain_current == 0.0
+
+    def norm_terms(self, mu: torch.Tensor | None, dtype: torch.dtype):
+        """(offset, inside, norm_grad) of the fused kernels: no norm: (None, None, False); eval:
+        the running mean's offset; training: from the batch mean ``mu`` of the current (exact:
+        ``clamp(q8(mu))``, gradient where not clamped, as QuantMeanCenter), updating the running
+        mean."""
+        if not self.norm:
+            return None, None, False
+        if not self.training:
+            return self.norm_offset().detach().to(dtype), None, False
+        inside = None
+        with torch.no_grad():
+            if self.params.exact:
+                q = torch.round(mu / Q8_STEP) * Q8_STEP
+                inside = (q >= Q8_MIN) & (q <= Q8_MAX)
+                offset = q.clamp(Q8_MIN, Q8_MAX)
+            else:
+                offset = mu
+            self.running_mean.mul_(1.0 - self.momentum).add_(mu.to(self.running_mean.dtype), alpha=self.momentum)
+        return offset, inside, True

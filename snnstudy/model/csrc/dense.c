@@ -1,6 +1,7 @@
 /* Dense-path kernels of snnstudy.model (see native.py): the neuron time recurrences on
-   time-major (N, T, M) memory, the fused neuron and the raw-input sum pool. Samples (and chunks
-   of neurons) run in parallel with OpenMP. */
+   time-major (N, T, M) memory, the fused neuron and the raw-input sum pool, the zero-skipping
+   spike synapses (conv, linear) and the conv fused with its neuron. Samples (and chunks of
+   neurons, or frames) run in parallel with OpenMP. */
 #include <math.h>
 #include <stdlib.h>
 #include <string.h>
@@ -11,8 +12,8 @@
 /* ---- dense-path recurrences, time-major (N, T, M) ------------------------------------- */
 #define DEFINE_FLOAT_KERNELS(T_, SUF)                                                          \
 void float_voltage_fwd_##SUF(const T_* u, T_* v, T_* s, int64_t n, int64_t steps, int64_t m, \
-                             double a, double theta, int delay) {                              \
-    _Pragma("omp parallel for schedule(static)")                                              \
+                             double a, double theta, int delay, int64_t nthreads) {            \
+    _Pragma("omp parallel for schedule(static) num_threads(nthreads)")                                              \
     for (int64_t b = 0; b < n; ++b) {                                                          \
         T_* state = (T_*)calloc(m, sizeof(T_));                                                \
         const T_ aa = (T_)a, th = (T_)theta;                                                    \
@@ -34,8 +35,9 @@ void float_voltage_fwd_##SUF(const T_* u, T_* v, T_* s, int64_t n, int64_t steps
 }                                                                                              \
 /* g_u[t] = a g_u[t+1] + sur(v[t]) g_s[t(+1)], sur = c exp(-|v - theta| / tau) */              \
 void float_voltage_bwd_##SUF(const T_* v, const T_* gs, T_* gu, int64_t n, int64_t steps,      \
-                             int64_t m, double a, double theta, double tau, double c, int delay) { \
-    _Pragma("omp parallel for schedule(static)")                                              \
+                             int64_t m, double a, double theta, double tau, double c, int delay, \
+                             int64_t nthreads) {                                               \
+    _Pragma("omp parallel for schedule(static) num_threads(nthreads)")                                              \
     for (int64_t b = 0; b < n; ++b) {                                                          \
         T_* acc = (T_*)calloc(m, sizeof(T_));                                                  \
         const T_ aa = (T_)a, th = (T_)theta, itau = (T_)(1.0 / tau), cc = (T_)c;                \
@@ -53,8 +55,9 @@ void float_voltage_bwd_##SUF(const T_* v, const T_* gs, T_* gu, int64_t n, int64
     }                                                                                          \
 }                                                                                              \
 /* y[t] = a y[t -/+ 1] + x[t]; forward (reverse = 0) or reverse scan; out may alias x */       \
-void scan_##SUF(const T_* x, T_* y, int64_t n, int64_t steps, int64_t m, double a, int reverse) { \
-    _Pragma("omp parallel for schedule(static)")                                              \
+void scan_##SUF(const T_* x, T_* y, int64_t n, int64_t steps, int64_t m, double a, int reverse, \
+                 int64_t nthreads) {                                                           \
+    _Pragma("omp parallel for schedule(static) num_threads(nthreads)")                                              \
     for (int64_t b = 0; b < n; ++b) {                                                          \
         const T_ aa = (T_)a;                                                                   \
         const T_* xb = x + b * steps * m; T_* yb = y + b * steps * m;                          \
@@ -68,8 +71,9 @@ void scan_##SUF(const T_* x, T_* y, int64_t n, int64_t steps, int64_t m, double 
     }                                                                                          \
 }                                                                                              \
 /* exact current: U[t] = rstz(U[t-1] keep) + trunc(4096 z[t]); out = U / 4096 */               \
-void exact_current_fwd_##SUF(const T_* z, T_* out, int64_t n, int64_t steps, int64_t m, int64_t keep) { \
-    _Pragma("omp parallel for schedule(static)")                                              \
+void exact_current_fwd_##SUF(const T_* z, T_* out, int64_t n, int64_t steps, int64_t m, int64_t keep, \
+                             int64_t nthreads) {                                               \
+    _Pragma("omp parallel for schedule(static) num_threads(nthreads)")                                              \
     for (int64_t b = 0; b < n; ++b) {                                                          \
         int64_t* st = (int64_t*)calloc(m, sizeof(int64_t));                                    \
         const T_* zb = z + b * steps * m; T_* ob = out + b * steps * m;                        \
@@ -85,8 +89,8 @@ void exact_current_fwd_##SUF(const T_* z, T_* out, int64_t n, int64_t steps, int
 }                                                                                              \
 /* exact voltage with hard reset: V = rstz(Vs keep) + trunc(4096 u); spike iff V > theta */    \
 void exact_voltage_fwd_##SUF(const T_* u, T_* v, T_* s, int64_t n, int64_t steps, int64_t m,   \
-                             int64_t keep, int64_t theta, int delay) {                          \
-    _Pragma("omp parallel for schedule(static)")                                              \
+                             int64_t keep, int64_t theta, int delay, int64_t nthreads) {       \
+    _Pragma("omp parallel for schedule(static) num_threads(nthreads)")                                              \
     for (int64_t b = 0; b < n; ++b) {                                                          \
         int64_t* st = (int64_t*)calloc(m, sizeof(int64_t));                                    \
         const T_* ub = u + b * steps * m; T_* vb = v + b * steps * m; T_* sb = s + b * steps * m; \
@@ -143,6 +147,8 @@ static inline float exp_neg_f32(float x) {
 static inline double exp_neg_f64(double x) { return exp(x); }
 static inline float abs_f32(float x) { return fabsf(x); }
 static inline double abs_f64(double x) { return fabs(x); }
+static inline float trunc_f32(float x) { return truncf(x); }
+static inline double trunc_f64(double x) { return trunc(x); }
 
 /* One step of a chunk of neurons; separate (cloned) functions so the vector ISA of the CPU is
    used: OpenMP's outlined loop bodies do not inherit target_clones. */
@@ -166,23 +172,23 @@ SNN_CLONES static void fwd_float_step_##SUF(const T_* ut, const T_* restrict of,
         }                                                                                      \
     }                                                                                          \
 }                                                                                              \
+/* Exact mode in double arithmetic on integer values (states < 2^53, so every step is exact:      \
+   trunc(ist keep / 4096) is the integer shift, truncf(4096 u) the float -> int conversion), which \
+   vectorizes where int64 multiplies and int64 <-> float conversions (AVX-512DQ) may not exist.  \
+   qcur: u is the raw synaptic input z and the current is lava's trunc(4096 z) / 4096 (a current \
+   decay of 1: the exact current pass, fused here). */                                        \
 SNN_CLONES static void fwd_exact_step_##SUF(const T_* ut, const T_* restrict of,              \
-        const T_* restrict mk, T_* vt, T_* restrict st, int64_t* restrict ist,                 \
-        int64_t len, int64_t keep, int64_t ith) {                                              \
-    if (st) {                                                                                  \
-        _Pragma("GCC ivdep")                                                                   \
-        for (int64_t i = 0; i < len; ++i) {                                                    \
-            const int64_t x = (ist[i] * keep) / 4096 + (int64_t)((ut[i] - of[i]) * (T_)4096);  \
-            vt[i] = (T_)x / (T_)4096;                                                          \
-            const int fire = x > ith;                                                          \
-            ist[i] = fire ? 0 : x; st[i] = fire ? mk[i] : (T_)0;                               \
-        }                                                                                      \
-    } else {                                                                                   \
-        _Pragma("GCC ivdep")                                                                   \
-        for (int64_t i = 0; i < len; ++i) {                                                    \
-            const int64_t x = (ist[i] * keep) / 4096 + (int64_t)((ut[i] - of[i]) * (T_)4096);  \
-            vt[i] = (T_)x / (T_)4096; ist[i] = x > ith ? 0 : x;                                \
-        }                                                                                      \
+        const T_* restrict mk, T_* vt, T_* restrict st, double* restrict ist,                  \
+        int64_t len, int64_t keep, int64_t ith, int qcur) {                                    \
+    const double dk = (double)keep / 4096.0, dth = (double)ith;                                \
+    _Pragma("GCC ivdep")                                                                       \
+    for (int64_t i = 0; i < len; ++i) {                                                        \
+        const T_ u = qcur ? trunc_##SUF(ut[i] * (T_)4096) / (T_)4096 : ut[i];                 \
+        const double x = trunc(ist[i] * dk) + (double)trunc_##SUF((u - of[i]) * (T_)4096);    \
+        vt[i] = (T_)x / (T_)4096;                                                              \
+        const int fire = x > dth;                                                              \
+        ist[i] = fire ? 0.0 : x;                                                               \
+        if (st) st[i] = fire ? mk[i] : (T_)0;                                                  \
     }                                                                                          \
 }                                                                                              \
 /* ot may be vt (the gradient overwrites the saved voltage in place): element i is read and    \
@@ -204,27 +210,34 @@ SNN_CLONES static void bwd_step_##SUF(const T_* vt, const T_* restrict gt,      
     }                                                                                          \
 }
 
-/* Chunks of neurons per job. With a fused k x k sum pool (H, W divisible by k) a chunk is made
-   of whole groups of k rows, so every pooled output belongs to exactly one chunk; lpool[i] is
-   neuron i's pooled index relative to the chunk's first pooled output. */
-static int64_t fused_chunk(int64_t pk, int64_t W) {
+/* Chunks of neurons per job. With a fused k x k sum pool (stride k; rows and columns past the
+   last whole window have no output, as in avg_pool2d) a chunk is made of whole groups of k rows
+   (channel-first with H not divisible by k: of whole channel planes), so every pooled output
+   belongs to exactly one chunk and a chunk's outputs are one contiguous run. */
+static int64_t fused_chunk(int64_t pk, int64_t H, int64_t W, int64_t C, int cl) {
     if (!pk) return FUSED_CHUNK;
-    const int64_t base = pk * W;
+    const int64_t base = cl ? pk * W * C : (H % pk ? H * W : pk * W);
     return base >= FUSED_CHUNK ? base : (FUSED_CHUNK / base) * base;
 }
-static void pool_map(int64_t i0, int64_t len, int64_t pk, int64_t H, int64_t W, int64_t C, int cl,
-                     int32_t* lpool, int64_t* p0) {
+/* lpool[i]: neuron i's pooled index relative to the chunk's first pooled output *p0, or -1 (no
+   window); returns the chunk's number of pooled outputs */
+static int64_t pool_map(int64_t i0, int64_t len, int64_t pk, int64_t H, int64_t W, int64_t C, int cl,
+                        int32_t* lpool, int64_t* p0) {
     const int64_t Ho = H / pk, Wo = W / pk;
-    int64_t first = -1;
+    int64_t first = -1, last = -1;
     for (int64_t i = 0; i < len; ++i) {
         const int64_t g = i0 + i;
-        int64_t p;
-        if (cl) { const int64_t c = g % C, x = (g / C) % W, y = g / (C * W); p = ((y / pk) * Wo + x / pk) * C + c; }
-        else { const int64_t c = g / (H * W), y = (g / W) % H, x = g % W; p = c * Ho * Wo + (y / pk) * Wo + x / pk; }
+        int64_t c, y, x;
+        if (cl) { c = g % C; x = (g / C) % W; y = g / (C * W); }
+        else { c = g / (H * W); y = (g / W) % H; x = g % W; }
+        if (y / pk >= Ho || x / pk >= Wo) { lpool[i] = -1; continue; }
+        const int64_t p = cl ? ((y / pk) * Wo + x / pk) * C + c : c * Ho * Wo + (y / pk) * Wo + x / pk;
         if (first < 0) first = p;
+        if (p > last) last = p;
         lpool[i] = (int32_t)(p - first);
     }
-    *p0 = first;
+    *p0 = first < 0 ? 0 : first;
+    return first < 0 ? 0 : last - first + 1;
 }
 
 #define DEFINE_FUSED_KERNELS(T_, SUF)                                                           \
@@ -242,27 +255,42 @@ SNN_CLONES static void pool_sum_cl_##SUF(const T_* restrict tmp, double* restric
                 for (int64_t c = 0; c < C; ++c) dst[c] += (double)src[c];                      \
             }                                                                                  \
 }                                                                                              \
+/* the reverse of pool_sum_cl: every neuron of whole k-row groups gets its window's gradient   \
+   times pscale (rows past the last whole group: zero) */                                      \
+SNN_CLONES static void pool_spread_cl_##SUF(const T_* restrict gp, T_* restrict tmp, int64_t len, \
+        int64_t k, int64_t W, int64_t C, T_ pscale) {                                          \
+    const int64_t Wo = W / k, groups = len / (k * W * C);                                      \
+    for (int64_t g = 0; g < groups; ++g)                                                       \
+        for (int64_t dy = 0; dy < k; ++dy)                                                     \
+            for (int64_t x = 0; x < W; ++x) {                                                  \
+                T_* dst = tmp + ((g * k + dy) * W + x) * C;                                    \
+                const T_* src = gp + (g * Wo + x / k) * C;                                     \
+                for (int64_t c = 0; c < C; ++c) dst[c] = src[c] * pscale;                      \
+            }                                                                                  \
+    for (int64_t i = groups * k * W * C; i < len; ++i) tmp[i] = (T_)0;                         \
+}                                                                                              \
 /* s: spikes (N, T, M), or with pk > 0 their k x k sums times pscale (N, T, M / k^2). Sums are   \
    accumulated in double, like avg_pool2d's, so they do not depend on the order. */            \
 void neuron_fwd_##SUF(const T_* u, const T_* off, const T_* mask, T_* v, T_* s,                \
         int64_t n, int64_t steps, int64_t m, int64_t S, int64_t C, int exact, double a,          \
         double theta, int64_t keep, int64_t ith, int delay, int64_t pk, int64_t H, int64_t W,    \
-        double pscale, int cl, int64_t nthreads) {                                              \
-    const int64_t chunk = fused_chunk(pk, cl ? W * C : W), nchunk = (m + chunk - 1) / chunk;   \
-    const int64_t mp = pk ? m / (pk * pk) : m;                                                 \
+        double pscale, int cl, int qcur, int64_t nthreads) {                                    \
+    const int64_t chunk = fused_chunk(pk, H, W, C, cl), nchunk = (m + chunk - 1) / chunk;      \
+    const int64_t mp = pk ? (H / pk) * (W / pk) * C : m;                                       \
     _Pragma("omp parallel for schedule(static) num_threads(nthreads)")                        \
     for (int64_t job = 0; job < n * nchunk; ++job) {                                           \
         const int64_t b = job / nchunk, i0 = (job % nchunk) * chunk;                           \
-        const int64_t len = m - i0 < chunk ? m - i0 : chunk, lp = pk ? len / (pk * pk) : len;  \
+        const int64_t len = m - i0 < chunk ? m - i0 : chunk;                                   \
+        int64_t lp = len;                                                                      \
         T_* fst = (T_*)malloc(4 * chunk * sizeof(T_)); T_* of = fst + chunk; T_* mk = of + chunk; \
         T_* tmp = mk + chunk;                                                                  \
-        int64_t* ist = (int64_t*)malloc(chunk * sizeof(int64_t));                              \
+        double* ist = (double*)malloc(chunk * sizeof(double));                                  \
         int32_t* lpool = pk ? (int32_t*)malloc(chunk * sizeof(int32_t)) : NULL;                \
-        double* pacc = pk ? (double*)malloc(lp * sizeof(double)) : NULL;                       \
+        double* pacc = pk ? (double*)malloc(chunk * sizeof(double)) : NULL;                    \
         int64_t p0 = i0;                                                                       \
-        if (pk) pool_map(i0, len, pk, H, W, C, cl, lpool, &p0);                                \
+        if (pk) lp = pool_map(i0, len, pk, H, W, C, cl, lpool, &p0);                           \
         for (int64_t i = 0; i < len; ++i) {                                                    \
-            fst[i] = (T_)0; ist[i] = 0;                                                        \
+            fst[i] = (T_)0; ist[i] = 0.0;                                                      \
             of[i] = off ? off[((i0 + i) / S) % C] : (T_)0;                                     \
             mk[i] = mask ? mask[b * m + i0 + i] : (T_)1;                                       \
         }                                                                                      \
@@ -272,12 +300,12 @@ void neuron_fwd_##SUF(const T_* u, const T_* off, const T_* mask, T_* v, T_* s, 
         for (int64_t t = 0; t < steps; ++t) {                                                  \
             T_* st = delay ? (t + 1 < steps ? sb + (t + 1) * mp : NULL) : sb + t * mp;         \
             T_* dst = pk ? (st ? tmp : NULL) : st;                                             \
-            if (exact) fwd_exact_step_##SUF(ub + t * m, of, mk, vb + t * m, dst, ist, len, keep, ith); \
+            if (exact) fwd_exact_step_##SUF(ub + t * m, of, mk, vb + t * m, dst, ist, len, keep, ith, qcur); \
             else fwd_float_step_##SUF(ub + t * m, of, mk, vb + t * m, dst, fst, len, (T_)a, (T_)theta); \
             if (pk && st) {                                                                    \
                 for (int64_t j = 0; j < lp; ++j) pacc[j] = 0.0;                                \
-                if (cl) pool_sum_cl_##SUF(tmp, pacc, len, pk, W, C);                           \
-                else for (int64_t i = 0; i < len; ++i) pacc[lpool[i]] += (double)tmp[i];       \
+                if (cl && W % pk == 0) pool_sum_cl_##SUF(tmp, pacc, len, pk, W, C);            \
+                else for (int64_t i = 0; i < len; ++i) if (lpool[i] >= 0) pacc[lpool[i]] += (double)tmp[i]; \
                 if (pscale != 1.0) for (int64_t j = 0; j < lp; ++j) st[j] = (T_)pacc[j] * (T_)pscale; \
                 else for (int64_t j = 0; j < lp; ++j) st[j] = (T_)pacc[j];                     \
             }                                                                                  \
@@ -291,9 +319,9 @@ void neuron_fwd_##SUF(const T_* u, const T_* off, const T_* mask, T_* v, T_* s, 
 void neuron_bwd_##SUF(const T_* v, const T_* gs, const T_* mask, T_* g, int64_t n,             \
         int64_t steps, int64_t m, int64_t S, int64_t C, double a, double theta, double tau,      \
         double c, int delay, int norm, const T_* inside, int64_t pk, int64_t H, int64_t W,       \
-        double pscale, int cl, int64_t nthreads) {                                              \
-    const int64_t chunk = fused_chunk(pk, cl ? W * C : W), nchunk = (m + chunk - 1) / chunk;   \
-    const int64_t mp = pk ? m / (pk * pk) : m;                                                 \
+        double pscale, int cl, T_* sub_out, int64_t nthreads) {                                 \
+    const int64_t chunk = fused_chunk(pk, H, W, C, cl), nchunk = (m + chunk - 1) / chunk;      \
+    const int64_t mp = pk ? (H / pk) * (W / pk) * C : m;                                       \
     double* sums = norm ? (double*)calloc(C * nthreads, sizeof(double)) : NULL;                \
     _Pragma("omp parallel num_threads(nthreads)")                                             \
     {                                                                                          \
@@ -317,8 +345,9 @@ void neuron_bwd_##SUF(const T_* v, const T_* gs, const T_* mask, T_* g, int64_t 
             for (int64_t t = steps - 1; t >= 0; --t) {                                         \
                 const T_* gt = delay ? (t + 1 < steps ? gb + (t + 1) * mp : NULL) : gb + t * mp; \
                 if (pk && gt) {                                                                \
-                    if (pscale != 1.0) for (int64_t i = 0; i < len; ++i) tmp[i] = gt[lpool[i]] * (T_)pscale; \
-                    else for (int64_t i = 0; i < len; ++i) tmp[i] = gt[lpool[i]];              \
+                    if (cl && W % pk == 0) pool_spread_cl_##SUF(gt, tmp, len, pk, W, C, (T_)pscale); \
+                    else for (int64_t i = 0; i < len; ++i)                                     \
+                        tmp[i] = lpool[i] < 0 ? (T_)0 : gt[lpool[i]] * (T_)pscale;             \
                     gt = tmp;                                                                  \
                 }                                                                              \
                 bwd_step_##SUF(vb + t * m, gt, mk, acc, ob + t * m, cs, len, (T_)a, (T_)theta,  \
@@ -339,6 +368,9 @@ void neuron_bwd_##SUF(const T_* v, const T_* gs, const T_* mask, T_* g, int64_t 
         sub[ch] = (T_)(tot / (double)(n * steps * (m / C))) * (inside ? inside[ch] : (T_)1);   \
     }                                                                                          \
     free(sums);                                                                                \
+    if (sub_out) {  /* the caller subtracts it later, where it is cheaper than a pass over g */ \
+        memcpy(sub_out, sub, C * sizeof(T_)); free(sub); return;                               \
+    }                                                                                          \
     T_* subv = (T_*)malloc(m * sizeof(T_));  /* per neuron */                                  \
     for (int64_t i = 0; i < m; ++i) subv[i] = sub[(i / S) % C];                                \
     _Pragma("omp parallel for schedule(static) num_threads(nthreads)")                        \
@@ -383,3 +415,474 @@ void input_pool_##SUF(const uint8_t* x, T_* out, int64_t n, int64_t C, int64_t H
 }
 DEFINE_INPUT_POOL(float, f32)
 DEFINE_INPUT_POOL(double, f64)
+
+/* ---- spike synapses: conv / linear that skip zero inputs ---------------------------------
+   After the first spiking layer a synapse's input is mostly zeros (spike rates of a few %), so
+   the forward and the weight gradient loop over the non-zero inputs only: each adds its value
+   times one run of weights (forward) or of output gradients (weight gradient). Any input
+   values work (not only 0/1); only the order of the float additions differs from a dense conv.
+   Frames (N*T) are independent; x per frame is (C, H, W) or channels-last (H, W, C), the
+   output (and its gradient) per frame is channels-last (Ho, Wo, O). Conv weights are passed
+   as wt[C][k][k][O] with kx reversed (wt[c][ky][k-1-kx][o] = w[o][c][ky][kx]), so the taps of
+   one input row land on one contiguous run of outputs. */
+#define SPIKE_OCHUNK 128
+
+/* GCC vector types (any ISA: zmm in the avx512f clone, 2 ymm in avx2, xmm otherwise); plain
+   loops here were unrolled-and-jammed into scalar code. aligned(...) allows unaligned access. */
+typedef float vec_f32 __attribute__((vector_size(64), aligned(4)));
+typedef double vec_f64 __attribute__((vector_size(64), aligned(8)));
+#define VLEN_f32 16
+#define VLEN_f64 8
+#define SPIKE_FBLOCK 64
+
+#define DEFINE_SPIKE_SYNAPSE(T_, SUF)                                                          \
+static inline void spike_unpack_##SUF(const uint8_t* restrict q, T_* restrict x, int64_t len) { \
+    for (int64_t i = 0; i < len; ++i) x[i] = (T_)q[i];                                         \
+}                                                                                              \
+/* the non-zero entries of xf (branch-free: spikes are too random to predict) */               \
+static inline int64_t spike_gather_##SUF(const T_* restrict xf, int64_t len,                   \
+        int32_t* restrict ids, T_* restrict vals) {                                           \
+    int64_t nz = 0;                                                                            \
+    for (int64_t i = 0; i < len; ++i) { ids[nz] = (int32_t)i; vals[nz] = xf[i]; nz += xf[i] != (T_)0; } \
+    return nz;                                                                                 \
+}                                                                                              \
+static inline void spike_axpy_##SUF(T_* restrict d, const T_* restrict s, T_ v, int64_t len) { \
+    int64_t i = 0;                                                                             \
+    const vec_##SUF vv = v + (vec_##SUF){0};                                                   \
+    for (; i + VLEN_##SUF <= len; i += VLEN_##SUF)                                             \
+        *(vec_##SUF*)(d + i) += vv * *(const vec_##SUF*)(s + i);                               \
+    for (; i < len; ++i) d[i] += v * s[i];                                                     \
+}                                                                                              \
+/* the linear's output chunk [o0, o0 + SPIKE_OCHUNK) of a frame with nz inputs, kept in vector \
+   registers: y = sum_j v_j wt[id_j][o0 ..] */                                                 \
+SNN_CLONES static void spike_linear_chunk_##SUF(const int32_t* restrict ids, const T_* restrict vals, \
+        int64_t nz, const T_* restrict wt, T_* restrict y, int64_t O) {                        \
+    vec_##SUF acc[SPIKE_OCHUNK / VLEN_##SUF];                                                  \
+    _Pragma("GCC unroll 16")                                                                   \
+    for (int q = 0; q < SPIKE_OCHUNK / VLEN_##SUF; ++q) acc[q] = (vec_##SUF){0};               \
+    for (int64_t j = 0; j < nz; ++j) {                                                         \
+        const T_* s = wt + (int64_t)ids[j] * O;                                                \
+        const vec_##SUF vv = vals[j] + (vec_##SUF){0};                                         \
+        _Pragma("GCC unroll 16")                                                               \
+        for (int q = 0; q < SPIKE_OCHUNK / VLEN_##SUF; ++q)                                    \
+            acc[q] += vv * *(const vec_##SUF*)(s + q * VLEN_##SUF);                            \
+    }                                                                                          \
+    _Pragma("GCC unroll 16")                                                                   \
+    for (int q = 0; q < SPIKE_OCHUNK / VLEN_##SUF; ++q) *(vec_##SUF*)(y + q * VLEN_##SUF) = acc[q]; \
+}                                                                                              \
+/* a frame block's rows for one output chunk of oc: forward (wgrad = 0) or weight gradient */  \
+SNN_CLONES static void spike_linear_block_##SUF(const int32_t* ids, const T_* vals,            \
+        const int64_t* nzs, int64_t nf, int64_t C, const T_* src, T_* dst, int64_t O, int64_t o0, \
+        int64_t oc, int wgrad) {                                                               \
+    for (int64_t f = 0; f < nf; ++f) {                                                         \
+        const int32_t* id = ids + f * C; const T_* va = vals + f * C;                          \
+        if (wgrad) {                                                                           \
+            const T_* gf = src + f * O + o0;                                                   \
+            for (int64_t j = 0; j < nzs[f]; ++j) spike_axpy_##SUF(dst + (int64_t)id[j] * O + o0, gf, va[j], oc); \
+        } else if (oc == SPIKE_OCHUNK) {                                                       \
+            spike_linear_chunk_##SUF(id, va, nzs[f], src + o0, dst + f * O + o0, O);            \
+        } else {                                                                               \
+            T_* yf = dst + f * O + o0;                                                         \
+            for (int64_t o = 0; o < oc; ++o) yf[o] = (T_)0;                                    \
+            for (int64_t j = 0; j < nzs[f]; ++j) spike_axpy_##SUF(yf, src + (int64_t)id[j] * O + o0, va[j], oc); \
+        }                                                                                      \
+    }                                                                                          \
+}                                                                                              \
+/* Conv frames run on a zero-padded copy of the output (gradient) frame, (Ho + 2(k-1)) x         \
+   (Wo + 2(k-1)) x O: every spike's taps are then k runs of k*O values at fixed offsets, with   \
+   no bounds tests. A spike at (c, iy, ix) and tap row ky meets padded row iy + pad - ky + k-1,  \
+   columns ix + pad ... ix + pad + k-1. The non-zero inputs are gathered channel by channel.   */ \
+static inline int64_t spike_gather_ch_##SUF(const T_* restrict xf, int64_t C, int64_t HW, int cl, \
+        int32_t* restrict pix, T_* restrict vals, int64_t* restrict cstart) {                  \
+    int64_t nz = 0;                                                                            \
+    for (int64_t c = 0; c < C; ++c) {                                                          \
+        cstart[c] = nz;                                                                        \
+        const T_* xc = cl ? xf + c : xf + c * HW;                                              \
+        const int64_t step = cl ? C : 1;                                                       \
+        for (int64_t i = 0; i < HW; ++i) {                                                     \
+            const T_ v = xc[i * step];                                                         \
+            pix[nz] = (int32_t)i; vals[nz] = v; nz += v != (T_)0;                              \
+        }                                                                                      \
+    }                                                                                          \
+    cstart[C] = nz;                                                                            \
+    return nz;                                                                                 \
+}                                                                                              \
+SNN_CLONES static void spike_channel_sums_##SUF(const T_* restrict yf, int64_t npos, int64_t O, \
+        int qsum, double* restrict sum) {                                                      \
+    for (int64_t p = 0; p < npos; ++p) {                                                       \
+        const T_* r = yf + p * O;                                                              \
+        if (qsum) for (int64_t o = 0; o < O; ++o) sum[o] += (double)((T_)(int64_t)(r[o] * (T_)4096) / (T_)4096); \
+        else for (int64_t o = 0; o < O; ++o) sum[o] += (double)r[o];                          \
+    }                                                                                          \
+}                                                                                              \
+/* the conv of one frame into the zero-padded frame buffer yp (output at rows/cols + k-1) */    \
+SNN_CLONES static void spike_conv_pad_frame_##SUF(const T_* restrict xf, const T_* restrict wt, \
+        T_* restrict yp, int32_t* restrict pix, T_* restrict vals,                             \
+        int64_t* restrict cstart, int64_t C, int64_t H, int64_t W, int64_t O, int64_t k,       \
+        int64_t pad, int cl) {                                                                 \
+    const int64_t Ho = H + 2 * pad - k + 1, Wo = W + 2 * pad - k + 1, Wp = Wo + 2 * (k - 1);   \
+    const int64_t Hp = Ho + 2 * (k - 1), run = k * O;                                          \
+    memset(yp, 0, Hp * Wp * O * sizeof(T_));                                                   \
+    spike_gather_ch_##SUF(xf, C, H * W, cl, pix, vals, cstart);                                \
+    for (int64_t c = 0; c < C; ++c)                                                            \
+        for (int64_t j = cstart[c]; j < cstart[c + 1]; ++j) {                                  \
+            const int64_t iy = pix[j] / W, ix = pix[j] % W;                                    \
+            T_* base = yp + ((iy + pad + k - 1) * Wp + ix + pad) * O;                          \
+            for (int64_t ky = 0; ky < k; ++ky)                                                 \
+                spike_axpy_##SUF(base - ky * Wp * O, wt + (c * k + ky) * run, vals[j], run);   \
+        }                                                                                      \
+}                                                                                              \
+/* one frame of the conv into its output frame yf (Ho, Wo, O) */                              \
+SNN_CLONES static void spike_conv_fwd_frame_##SUF(const T_* restrict xf, const T_* restrict wt, \
+        T_* restrict yf, T_* restrict yp, int32_t* restrict pix, T_* restrict vals,            \
+        int64_t* restrict cstart, int64_t C, int64_t H, int64_t W, int64_t O, int64_t k,       \
+        int64_t pad, int cl) {                                                                 \
+    const int64_t Ho = H + 2 * pad - k + 1, Wo = W + 2 * pad - k + 1, Wp = Wo + 2 * (k - 1);   \
+    spike_conv_pad_frame_##SUF(xf, wt, yp, pix, vals, cstart, C, H, W, O, k, pad, cl);          \
+    for (int64_t oy = 0; oy < Ho; ++oy)                                                        \
+        memcpy(yf + oy * Wo * O, yp + ((oy + k - 1) * Wp + k - 1) * O, Wo * O * sizeof(T_));   \
+}                                                                                              \
+/* the weight gradient's k*O values of (c, ky) summed over channel c's spikes; NV vectors kept \
+   in registers (NV is a constant where this is inlined) */                                    \
+static inline __attribute__((always_inline)) void spike_wg_rows_##SUF(const int32_t* restrict pix, \
+        const T_* restrict vals, int64_t j0, int64_t j1, const T_* restrict gp, int64_t W,       \
+        int64_t Wp, int64_t O, int64_t off, int64_t cpad, double* restrict tot, const int NV) { \
+    vec_##SUF acc[16];                                                                         \
+    for (int q = 0; q < NV; ++q) acc[q] = (vec_##SUF){0};                                      \
+    for (int64_t j = j0; j < j1; ++j) {                                                        \
+        const int64_t iy = pix[j] / W, ix = pix[j] % W;                                        \
+        const T_* s = gp + ((iy + off) * Wp + ix + cpad) * O;                                   \
+        const vec_##SUF vv = vals[j] + (vec_##SUF){0};                                         \
+        for (int q = 0; q < NV; ++q) acc[q] += vv * *(const vec_##SUF*)(s + q * VLEN_##SUF);   \
+    }                                                                                          \
+    for (int q = 0; q < NV; ++q)                                                               \
+        for (int e = 0; e < VLEN_##SUF; ++e) tot[q * VLEN_##SUF + e] += (double)acc[q][e];     \
+}                                                                                              \
+SNN_CLONES static void spike_conv_wgrad_frame_##SUF(const T_* restrict xf, const T_* restrict gf, \
+        double* restrict tot, T_* restrict gp, int32_t* restrict pix, T_* restrict vals,        \
+        int64_t* restrict cstart, int64_t C, int64_t H, int64_t W, int64_t O, int64_t k,       \
+        int64_t pad, int cl, double* restrict xsum) {                                          \
+    const int64_t Ho = H + 2 * pad - k + 1, Wo = W + 2 * pad - k + 1, Wp = Wo + 2 * (k - 1);   \
+    const int64_t Hp = Ho + 2 * (k - 1), run = k * O;                                          \
+    if (!spike_gather_ch_##SUF(xf, C, H * W, cl, pix, vals, cstart)) return;                   \
+    if (xsum)                                                                                  \
+        for (int64_t c = 0; c < C; ++c)                                                        \
+            for (int64_t j = cstart[c]; j < cstart[c + 1]; ++j) xsum[c * H * W + pix[j]] += (double)vals[j]; \
+    memset(gp, 0, Hp * Wp * O * sizeof(T_));                                                   \
+    for (int64_t oy = 0; oy < Ho; ++oy)                                                        \
+        memcpy(gp + ((oy + k - 1) * Wp + k - 1) * O, gf + oy * Wo * O, Wo * O * sizeof(T_));   \
+    const int nv = run % VLEN_##SUF == 0 && run / VLEN_##SUF <= 16 ? (int)(run / VLEN_##SUF) : 0; \
+    for (int64_t c = 0; c < C; ++c)                                                            \
+        for (int64_t ky = 0; ky < k; ++ky) {                                                   \
+            /* padded row of a spike at iy for tap row ky: iy + pad - ky + k - 1 */            \
+            const int64_t off = pad + k - 1 - ky, j0 = cstart[c], j1 = cstart[c + 1];          \
+            double* t = tot + (c * k + ky) * run;                                              \
+            const T_* g0 = gp;                                                                 \
+            switch (nv) {                                                                      \
+            case 1: spike_wg_rows_##SUF(pix, vals, j0, j1, g0, W, Wp, O, off, pad, t, 1); break; \
+            case 2: spike_wg_rows_##SUF(pix, vals, j0, j1, g0, W, Wp, O, off, pad, t, 2); break;    \
+            case 3: spike_wg_rows_##SUF(pix, vals, j0, j1, g0, W, Wp, O, off, pad, t, 3); break;    \
+            case 4: spike_wg_rows_##SUF(pix, vals, j0, j1, g0, W, Wp, O, off, pad, t, 4); break;    \
+            case 5: spike_wg_rows_##SUF(pix, vals, j0, j1, g0, W, Wp, O, off, pad, t, 5); break;    \
+            case 6: spike_wg_rows_##SUF(pix, vals, j0, j1, g0, W, Wp, O, off, pad, t, 6); break;    \
+            case 8: spike_wg_rows_##SUF(pix, vals, j0, j1, g0, W, Wp, O, off, pad, t, 8); break;    \
+            case 9: spike_wg_rows_##SUF(pix, vals, j0, j1, g0, W, Wp, O, off, pad, t, 9); break;    \
+            case 10: spike_wg_rows_##SUF(pix, vals, j0, j1, g0, W, Wp, O, off, pad, t, 10); break;  \
+            case 12: spike_wg_rows_##SUF(pix, vals, j0, j1, g0, W, Wp, O, off, pad, t, 12); break;  \
+            case 14: spike_wg_rows_##SUF(pix, vals, j0, j1, g0, W, Wp, O, off, pad, t, 14); break;  \
+            case 15: spike_wg_rows_##SUF(pix, vals, j0, j1, g0, W, Wp, O, off, pad, t, 15); break;  \
+            case 16: spike_wg_rows_##SUF(pix, vals, j0, j1, g0, W, Wp, O, off, pad, t, 16); break;  \
+            default:                                                                           \
+                for (int64_t j = j0; j < j1; ++j) {                                            \
+                    const int64_t iy = pix[j] / W, ix = pix[j] % W;                            \
+                    const T_* src = gp + ((iy + off) * Wp + ix + pad) * O;                     \
+                    for (int64_t i = 0; i < run; ++i) t[i] += (double)(vals[j] * src[i]);      \
+                }                                                                              \
+            }                                                                                  \
+        }                                                                                      \
+}                                                                                              \
+/* csum (optional, [O]): the output's sums per channel over all frames and positions, taken  \
+   while each frame is in cache (what a following batch norm needs); qsum: of trunc(4096 y) /   \
+   4096, the exact-mode current */                                                           \
+void spike_conv_fwd_##SUF(const T_* x, const T_* wt, T_* y, int64_t F, int64_t C, int64_t H,    \
+        int64_t W, int64_t O, int64_t k, int64_t pad, int cl, double* csum, int qsum,            \
+        int64_t nthreads) {                                                                    \
+    const int64_t Ho = H + 2 * pad - k + 1, Wo = W + 2 * pad - k + 1;                          \
+    const int64_t fin = C * H * W, fout = Ho * Wo * O, fpad = (Ho + 2 * k) * (Wo + 2 * k) * O;  \
+    double* sums = csum ? (double*)calloc(nthreads * O, sizeof(double)) : NULL;                \
+    _Pragma("omp parallel num_threads(nthreads)")                                             \
+    {                                                                                          \
+        int32_t* pix = (int32_t*)malloc(fin * sizeof(int32_t));                                \
+        T_* vals = (T_*)malloc(fin * sizeof(T_));                                              \
+        int64_t* cstart = (int64_t*)malloc((C + 1) * sizeof(int64_t));                         \
+        T_* yp = (T_*)malloc(fpad * sizeof(T_));                                               \
+        double* my = csum ? sums + omp_get_thread_num() * O : NULL;                            \
+        _Pragma("omp for schedule(static)")                                                    \
+        for (int64_t f = 0; f < F; ++f) {                                                      \
+            spike_conv_fwd_frame_##SUF(x + f * fin, wt, y + f * fout, yp, pix, vals, cstart, C, H, W, O, k, pad, cl); \
+            if (my) spike_channel_sums_##SUF(y + f * fout, Ho * Wo, O, qsum, my);              \
+        }                                                                                      \
+        free(pix); free(vals); free(cstart); free(yp);                                         \
+    }                                                                                          \
+    if (!csum) return;                                                                         \
+    for (int64_t o = 0; o < O; ++o) {                                                          \
+        double t = 0.0;                                                                        \
+        for (int64_t q = 0; q < nthreads; ++q) t += sums[q * O + o];                           \
+        csum[o] = t;                                                                           \
+    }                                                                                          \
+    free(sums);                                                                                \
+}                                                                                              \
+/* dwt[c][ky][k-1-kx][o] = sum_f sum_pos x[f][c][iy][ix] g[f][oy][ox][o]: each frame's sums   \
+   (in T_, in registers) are added to the thread's double totals, which are added at the end.  \
+   xsum (optional, [C][H][W] double): the input summed over the frames. */                    \
+void spike_conv_wgrad_##SUF(const T_* x, const T_* g, T_* dwt, int64_t F, int64_t C, int64_t H, \
+        int64_t W, int64_t O, int64_t k, int64_t pad, int cl, double* xsum, const uint8_t* xq,    \
+        int64_t nthreads) {                                                                    \
+    const int64_t Ho = H + 2 * pad - k + 1, Wo = W + 2 * pad - k + 1;                          \
+    const int64_t fin = C * H * W, fout = Ho * Wo * O, fpad = (Ho + 2 * k) * (Wo + 2 * k) * O;  \
+    const int64_t nw = C * k * k * O, nx = xsum ? fin : 0;                                     \
+    double* tots = (double*)calloc(nthreads * (nw + nx), sizeof(double));                      \
+    _Pragma("omp parallel num_threads(nthreads)")                                             \
+    {                                                                                          \
+        double* tot = tots + omp_get_thread_num() * (nw + nx);                                 \
+        int32_t* pix = (int32_t*)malloc(fin * sizeof(int32_t));                                \
+        T_* vals = (T_*)malloc(fin * sizeof(T_));                                              \
+        int64_t* cstart = (int64_t*)malloc((C + 1) * sizeof(int64_t));                         \
+        T_* gp = (T_*)malloc(fpad * sizeof(T_));                                               \
+        T_* xb = xq ? (T_*)malloc(fin * sizeof(T_)) : NULL;                                    \
+        _Pragma("omp for schedule(static)")                                                    \
+        for (int64_t f = 0; f < F; ++f) {                                                      \
+            const T_* xf = x + f * fin;                                                        \
+            if (xq) { spike_unpack_##SUF(xq + f * fin, xb, fin); xf = xb; }                    \
+            spike_conv_wgrad_frame_##SUF(xf, g + f * fout, tot, gp, pix, vals, cstart, C, H, W, O, k, pad, cl, \
+                                         xsum ? tot + nw : NULL);                              \
+        }                                                                                      \
+        free(pix); free(vals); free(cstart); free(gp); free(xb);                               \
+    }                                                                                          \
+    for (int64_t i = 0; i < nw + nx; ++i) {                                                    \
+        double s = 0.0;                                                                        \
+        for (int64_t q = 0; q < nthreads; ++q) s += tots[q * (nw + nx) + i];                   \
+        if (i < nw) dwt[i] = (T_)s; else xsum[i - nw] = s;                                     \
+    }                                                                                          \
+    free(tots);                                                                                \
+}                                                                                              \
+/* Linear: blocks of SPIKE_FBLOCK frames are gathered once, then run chunk by chunk of         \
+   SPIKE_OCHUNK outputs, so one chunk's weight rows stay in cache across the block.            \
+   Forward: y[f][o] = sum_c x[f][c] wt[c][o]. Weight gradient (wgrad = 1, dst = dwt [C][O]):    \
+   sum_f x[f][c] g[f][o], per thread in T_, flushed into double every 4 blocks (each weight   \
+   gets at most one term per frame), the threads' doubles then added. */                       \
+static void spike_linear_##SUF(const T_* x, const uint8_t* xq, const T_* src, T_* dst, int64_t F, int64_t C, int64_t O, \
+        int wgrad, int64_t nthreads) {                                                         \
+    const int64_t nw = C * O, nb = (F + SPIKE_FBLOCK - 1) / SPIKE_FBLOCK;                      \
+    double* tots = wgrad ? (double*)calloc(nthreads * nw, sizeof(double)) : NULL;              \
+    _Pragma("omp parallel num_threads(nthreads)")                                             \
+    {                                                                                          \
+        int32_t* ids = (int32_t*)malloc(SPIKE_FBLOCK * C * sizeof(int32_t));                   \
+        T_* xb = xq ? (T_*)malloc(C * sizeof(T_)) : NULL;                                      \
+        T_* vals = (T_*)malloc(SPIKE_FBLOCK * C * sizeof(T_));                                 \
+        int64_t nzs[SPIKE_FBLOCK];                                                             \
+        T_* acc = wgrad ? (T_*)calloc(nw, sizeof(T_)) : NULL;                                  \
+        double* tot = wgrad ? tots + omp_get_thread_num() * nw : NULL;                         \
+        int64_t blocks_done = 0;                                                               \
+        _Pragma("omp for schedule(static)")                                                    \
+        for (int64_t blk = 0; blk < nb; ++blk) {                                               \
+            const int64_t f0 = blk * SPIKE_FBLOCK, nf = F - f0 < SPIKE_FBLOCK ? F - f0 : SPIKE_FBLOCK; \
+            for (int64_t f = 0; f < nf; ++f) {                                                 \
+                const T_* xf = x + (f0 + f) * C;                                               \
+                if (xq) { spike_unpack_##SUF(xq + (f0 + f) * C, xb, C); xf = xb; }             \
+                nzs[f] = spike_gather_##SUF(xf, C, ids + f * C, vals + f * C);                 \
+            }                                                                                  \
+            for (int64_t o0 = 0; o0 < O; o0 += SPIKE_OCHUNK) {                                 \
+                const int64_t oc = O - o0 < SPIKE_OCHUNK ? O - o0 : SPIKE_OCHUNK;              \
+                if (wgrad) spike_linear_block_##SUF(ids, vals, nzs, nf, C, src + f0 * O, acc, O, o0, oc, 1); \
+                else spike_linear_block_##SUF(ids, vals, nzs, nf, C, src, dst + f0 * O, O, o0, oc, 0); \
+            }                                                                                  \
+            if (wgrad && ++blocks_done % 4 == 0)  /* <= 256 terms per weight in T_ */        \
+                for (int64_t i = 0; i < nw; ++i) { tot[i] += (double)acc[i]; acc[i] = (T_)0; } \
+        }                                                                                      \
+        if (wgrad) for (int64_t i = 0; i < nw; ++i) tot[i] += (double)acc[i];                  \
+        free(ids); free(vals); free(acc); free(xb);                                            \
+    }                                                                                          \
+    if (!wgrad) return;                                                                        \
+    for (int64_t i = 0; i < nw; ++i) {                                                         \
+        double s = 0.0;                                                                        \
+        for (int64_t q = 0; q < nthreads; ++q) s += tots[q * nw + i];                          \
+        dst[i] = (T_)s;                                                                        \
+    }                                                                                          \
+    free(tots);                                                                                \
+}                                                                                              \
+void spike_linear_fwd_##SUF(const T_* x, const T_* wt, T_* y, int64_t F, int64_t C, int64_t O,  \
+        int64_t nthreads) { spike_linear_##SUF(x, NULL, wt, y, F, C, O, 0, nthreads); }         \
+void spike_linear_wgrad_##SUF(const T_* x, const T_* g, T_* dwt, int64_t F, int64_t C, int64_t O, \
+        const uint8_t* xq, int64_t nthreads) { spike_linear_##SUF(x, xq, g, dwt, F, C, O, 1, nthreads); }
+
+DEFINE_SPIKE_SYNAPSE(float, f32)
+DEFINE_SPIKE_SYNAPSE(double, f64)
+
+/* ---- zero-skipping conv fused with the neuron (and its sum pool) ---------------------------
+   Frame by frame per sample: the conv's frame is computed into the padded buffer (in cache)
+   and the neuron's step runs on it right away, so the synaptic input z is never stored; only
+   the voltage (saved for backward) and the (pooled) spikes are written. Neurons are
+   channels-last (Ho, Wo, O) per step; the norm offset, dropout mask and pool are those of
+   neuron_fwd. v may be NULL (inference: no voltage saved, none written). */
+#define DEFINE_CONV_NEURON(T_, SUF)                                                            \
+/* One pass over a synapse's input x (F frames of fin values, dense memory): flags[0] its      \
+   non-zero count, flags[1] whether every value is an integer, flags[2] whether every value is   \
+   0 or 1; optional xsum[fin] (double, summed over the frames) and packed[F * fin] (x != 0 as     \
+   uint8, what backward keeps of 0/1 spikes). */                                              \
+SNN_CLONES static void spike_stats_frame_##SUF(const T_* restrict xf, int64_t fin, double* restrict my, \
+        uint8_t* restrict q, int64_t* restrict nz, int64_t* restrict bad_int, int64_t* restrict bad_bin) { \
+    int64_t n = 0, bi = 0, bb = 0;                                                             \
+    for (int64_t i = 0; i < fin; ++i) {                                                        \
+        const T_ v = xf[i];                                                                    \
+        n += v != (T_)0; bi |= v != trunc_##SUF(v); bb |= v != (T_)0 && v != (T_)1;            \
+    }                                                                                          \
+    if (q) for (int64_t i = 0; i < fin; ++i) q[i] = (uint8_t)(xf[i] != (T_)0);                 \
+    if (my) for (int64_t i = 0; i < fin; ++i) my[i] += (double)xf[i];                          \
+    *nz += n; *bad_int |= bi; *bad_bin |= bb;                                                  \
+}                                                                                              \
+void spike_stats_##SUF(const T_* x, int64_t F, int64_t fin, double* xsum, uint8_t* packed,      \
+        int64_t* flags, int64_t nthreads) {                                                    \
+    double* sums = xsum ? (double*)calloc(nthreads * fin, sizeof(double)) : NULL;              \
+    int64_t nz = 0, bad_int = 0, bad_bin = 0;                                                  \
+    _Pragma("omp parallel num_threads(nthreads) reduction(+:nz) reduction(|:bad_int, bad_bin)") \
+    {                                                                                          \
+        double* my = xsum ? sums + omp_get_thread_num() * fin : NULL;                          \
+        _Pragma("omp for schedule(static)")                                                    \
+        for (int64_t f = 0; f < F; ++f)                                                        \
+            spike_stats_frame_##SUF(x + f * fin, fin, my, packed ? packed + f * fin : NULL, &nz, &bad_int, &bad_bin); \
+    }                                                                                          \
+    if (xsum) {                                                                                \
+        for (int64_t i = 0; i < fin; ++i) {                                                    \
+            double t = 0.0;                                                                    \
+            for (int64_t q = 0; q < nthreads; ++q) t += sums[q * fin + i];                     \
+            xsum[i] = t;                                                                       \
+        }                                                                                      \
+        free(sums);                                                                            \
+    }                                                                                          \
+    flags[0] = nz; flags[1] = !bad_int; flags[2] = !bad_bin;                                   \
+}                                                                                              \
+void conv_neuron_fwd_##SUF(const T_* x, const T_* wt, int64_t n, int64_t steps, int64_t C,      \
+        int64_t H, int64_t W, int64_t O, int64_t k, int64_t pad, int xcl, const T_* off,         \
+        const T_* mask, T_* v, T_* s, int exact, double a, double theta, int64_t keep,           \
+        int64_t ith, int delay, int64_t pk, double pscale, int qcur, int64_t nthreads) {         \
+    const int64_t Ho = H + 2 * pad - k + 1, Wo = W + 2 * pad - k + 1, Wp = Wo + 2 * (k - 1);   \
+    const int64_t fin = C * H * W, m = Ho * Wo * O, fpad = (Ho + 2 * k) * (Wo + 2 * k) * O;    \
+    const int64_t mp = pk ? (Ho / pk) * (Wo / pk) * O : m;                                     \
+    _Pragma("omp parallel num_threads(nthreads)")                                             \
+    {                                                                                          \
+        int32_t* pix = (int32_t*)malloc(fin * sizeof(int32_t));                                \
+        T_* vals = (T_*)malloc(fin * sizeof(T_));                                              \
+        int64_t* cstart = (int64_t*)malloc((C + 1) * sizeof(int64_t));                         \
+        T_* yp = (T_*)malloc(fpad * sizeof(T_));                                               \
+        T_* fst = (T_*)malloc(4 * m * sizeof(T_)); T_* of = fst + m; T_* mk = of + m; T_* tmp = mk + m; \
+        double* ist = (double*)malloc(m * sizeof(double));                                     \
+        int32_t* lpool = pk ? (int32_t*)malloc(m * sizeof(int32_t)) : NULL;                    \
+        double* pacc = pk ? (double*)malloc(m * sizeof(double)) : NULL;                        \
+        T_* vrow = v ? NULL : (T_*)malloc(Wo * O * sizeof(T_));                                \
+        int64_t p0 = 0;                                                                        \
+        if (pk) pool_map(0, m, pk, Ho, Wo, O, 1, lpool, &p0);                                  \
+        for (int64_t i = 0; i < m; ++i) of[i] = off ? off[i % O] : (T_)0;                      \
+        _Pragma("omp for schedule(dynamic, 1)")                                                \
+        for (int64_t b = 0; b < n; ++b) {                                                      \
+            for (int64_t i = 0; i < m; ++i) {                                                  \
+                fst[i] = (T_)0; ist[i] = 0.0; mk[i] = mask ? mask[b * m + i] : (T_)1;          \
+            }                                                                                  \
+            T_* sb = s + b * steps * mp;                                                       \
+            if (delay) for (int64_t i = 0; i < mp; ++i) sb[i] = (T_)0;                         \
+            for (int64_t t = 0; t < steps; ++t) {                                              \
+                const int64_t f = b * steps + t;                                               \
+                spike_conv_pad_frame_##SUF(x + f * fin, wt, yp, pix, vals, cstart, C, H, W, O, k, pad, xcl); \
+                T_* st = delay ? (t + 1 < steps ? sb + (t + 1) * mp : NULL) : sb + t * mp;     \
+                T_* dst = pk ? (st ? tmp : NULL) : st;                                         \
+                for (int64_t oy = 0; oy < Ho; ++oy) {                                          \
+                    const int64_t i0 = oy * Wo * O, len = Wo * O;                              \
+                    const T_* ut = yp + ((oy + k - 1) * Wp + k - 1) * O;                       \
+                    T_* vt = v ? v + f * m + i0 : vrow;  /* no v: nothing to save (inference) */ \
+                    if (exact) fwd_exact_step_##SUF(ut, of + i0, mk + i0, vt, dst ? dst + i0 : NULL, ist + i0, \
+                                                    len, keep, ith, qcur);                     \
+                    else fwd_float_step_##SUF(ut, of + i0, mk + i0, vt, dst ? dst + i0 : NULL, fst + i0, \
+                                              len, (T_)a, (T_)theta);                          \
+                }                                                                              \
+                if (pk && st) {                                                                \
+                    for (int64_t j = 0; j < mp; ++j) pacc[j] = 0.0;                            \
+                    if (Wo % pk == 0) pool_sum_cl_##SUF(tmp, pacc, (Ho / pk) * pk * Wo * O, pk, Wo, O); \
+                    else for (int64_t i = 0; i < m; ++i) if (lpool[i] >= 0) pacc[lpool[i]] += (double)tmp[i]; \
+                    if (pscale != 1.0) for (int64_t j = 0; j < mp; ++j) st[j] = (T_)pacc[j] * (T_)pscale; \
+                    else for (int64_t j = 0; j < mp; ++j) st[j] = (T_)pacc[j];                 \
+                }                                                                              \
+            }                                                                                  \
+        }                                                                                      \
+        free(pix); free(vals); free(cstart); free(yp); free(fst); free(ist); free(lpool); free(pacc); free(vrow); \
+    }                                                                                          \
+}                                                                                              \
+/* Backward of conv_neuron_fwd where the conv's input needs no gradient (the first conv): the   \
+   neuron's reverse scan runs frame by frame per sample (g[t] = a g[t+1] + sur(v[t]) mask       \
+   gs[t+1], gs the pooled gradient spread over each window), and each gradient frame goes       \
+   straight into the weight gradient with the input frame: g is never stored. sub_out (norm):   \
+   the batch mean's gradient per channel (times inside), left for the caller to take off the   \
+   weight gradient (with xsum, the input's frame sums). x or its uint8 copy xq. */             \
+void conv_neuron_bwd_wgrad_##SUF(const T_* x, const uint8_t* xq, const T_* v, const T_* gs,     \
+        const T_* mask, T_* dwt, double* xsum, T_* sub_out, const T_* inside, int64_t n,         \
+        int64_t steps, int64_t C, int64_t H, int64_t W, int64_t O, int64_t k, int64_t pad, int xcl, \
+        double a, double theta, double tau, double c, int64_t pk, double pscale, int64_t nthreads) { \
+    const int64_t Ho = H + 2 * pad - k + 1, Wo = W + 2 * pad - k + 1;                          \
+    const int64_t fin = C * H * W, m = Ho * Wo * O, fpad = (Ho + 2 * k) * (Wo + 2 * k) * O;    \
+    const int64_t mp = pk ? (Ho / pk) * (Wo / pk) * O : m, nw = C * k * k * O, nx = xsum ? fin : 0; \
+    double* tots = (double*)calloc(nthreads * (nw + nx + O), sizeof(double));                  \
+    _Pragma("omp parallel num_threads(nthreads)")                                             \
+    {                                                                                          \
+        double* tot = tots + omp_get_thread_num() * (nw + nx + O);                             \
+        double* chs = tot + nw + nx;  /* per-channel sums of g */                              \
+        int32_t* pix = (int32_t*)malloc(fin * sizeof(int32_t));                                \
+        T_* vals = (T_*)malloc(fin * sizeof(T_));                                              \
+        int64_t* cstart = (int64_t*)malloc((C + 1) * sizeof(int64_t));                         \
+        T_* gp = (T_*)malloc(fpad * sizeof(T_));                                               \
+        T_* xb = (T_*)malloc(fin * sizeof(T_));                                                \
+        T_* acc = (T_*)malloc(5 * m * sizeof(T_)); T_* mk = acc + m; T_* cs = mk + m;          \
+        T_* tmp = cs + m; T_* gfr = tmp + m;                                                   \
+        double* ctot = (double*)malloc(m * sizeof(double));                                    \
+        int32_t* lpool = pk ? (int32_t*)malloc(m * sizeof(int32_t)) : NULL;                    \
+        int64_t p0 = 0;                                                                        \
+        if (pk) pool_map(0, m, pk, Ho, Wo, O, 1, lpool, &p0);                                  \
+        _Pragma("omp for schedule(dynamic, 1)")                                                \
+        for (int64_t b = 0; b < n; ++b) {                                                      \
+            for (int64_t i = 0; i < m; ++i) {                                                  \
+                acc[i] = (T_)0; cs[i] = (T_)0; ctot[i] = 0.0;                                  \
+                mk[i] = (mask ? mask[b * m + i] : (T_)1) * (T_)c;                              \
+            }                                                                                  \
+            for (int64_t t = steps - 1; t >= 0; --t) {                                         \
+                const int64_t f = b * steps + t;                                               \
+                const T_* gt = t + 1 < steps ? gs + (f + 1) * mp : NULL;  /* 1-step delay */   \
+                if (pk && gt) {                                                                \
+                    if (Wo % pk == 0) pool_spread_cl_##SUF(gt, tmp, m, pk, Wo, O, (T_)pscale); \
+                    else for (int64_t i = 0; i < m; ++i) tmp[i] = lpool[i] < 0 ? (T_)0 : gt[lpool[i]] * (T_)pscale; \
+                    gt = tmp;                                                                  \
+                }                                                                              \
+                bwd_step_##SUF(v + f * m, gt, mk, acc, gfr, cs, m, (T_)a, (T_)theta, (T_)(-1.0 / tau)); \
+                if ((t & 15) == 0)                                                             \
+                    for (int64_t i = 0; i < m; ++i) { ctot[i] += (double)cs[i]; cs[i] = (T_)0; } \
+                const T_* xf = x ? x + f * fin : xb;                                           \
+                if (!x) spike_unpack_##SUF(xq + f * fin, xb, fin);                              \
+                spike_conv_wgrad_frame_##SUF(xf, gfr, tot, gp, pix, vals, cstart, C, H, W, O, k, pad, xcl, \
+                                             xsum ? tot + nw : NULL);                          \
+            }                                                                                  \
+            for (int64_t i = 0; i < m; ++i) chs[i % O] += ctot[i] + (double)cs[i];             \
+        }                                                                                      \
+        free(pix); free(vals); free(cstart); free(gp); free(xb); free(acc); free(ctot); free(lpool); \
+    }                                                                                          \
+    for (int64_t i = 0; i < nw + nx + O; ++i) {                                                \
+        double t = 0.0;                                                                        \
+        for (int64_t q = 0; q < nthreads; ++q) t += tots[q * (nw + nx + O) + i];               \
+        if (i < nw) dwt[i] = (T_)t;                                                            \
+        else if (i < nw + nx) xsum[i - nw] = t;                                                \
+        else if (sub_out) {                                                                    \
+            const int64_t o = i - nw - nx;                                                     \
+            sub_out[o] = (T_)(t / (double)(n * steps * Ho * Wo)) * (inside ? inside[o] : (T_)1); \
+        }                                                                                      \
+    }                                                                                          \
+    free(tots);                                                                                \
+}
+
+DEFINE_CONV_NEURON(float, f32)
+DEFINE_CONV_NEURON(double, f64)
