@@ -20,7 +20,7 @@ from torch import nn
 from torch.autograd.function import once_differentiable
 
 from . import buffers
-from .neuron import MAX_DELAY, STATE_SCALE, CubaLIF, CubaParams, NormLink, quantize_8bit
+from .neuron import MAX_DELAY, STATE_SCALE, CubaLIF, CubaParams, NormLink, quantize_8bit, saved_once
 
 
 @runtime_checkable
@@ -460,13 +460,7 @@ class SpikeConvNeuron(torch.autograd.Function):
     @staticmethod
     @once_differentiable
     def backward(ctx, grad_out):
-        if ctx.consumed:
-            raise RuntimeError("SpikeConvNeuron: backward ran twice through the same graph (its saved voltage "
-                               "holds the first backward's gradient); retain_graph is not supported here")
-        ctx.consumed = True
-        x, w, v, *rest = ctx.saved_tensors
-        mk = rest.pop(0) if ctx.has_mask else None
-        ins = rest.pop(0) if ctx.has_inside else None
+        x, w, v, mk, ins = saved_once(ctx, "SpikeConvNeuron", 3)
         p: CubaParams = ctx.params
         n, steps = v.shape[:2]
         ho, wo, o = ctx.shape

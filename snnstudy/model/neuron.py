@@ -487,6 +487,20 @@ class NormLink:
         self.grad_offset: torch.Tensor | None = None
 
 
+def saved_once(ctx, name: str, n_fixed: int) -> tuple:
+    """The fused kernels' saved tensors: ``n_fixed`` always there, then the dropout mask and the
+    pool's inside map, each ``None`` when absent. Their backward writes its gradient into the saved
+    voltage in place, so a second backward through the same graph would read garbage: refuse it."""
+    if ctx.consumed:
+        raise RuntimeError(f"{name}: backward ran twice through the same graph (its saved voltage "
+                           "holds the first backward's gradient); retain_graph is not supported here")
+    ctx.consumed = True
+    fixed, rest = ctx.saved_tensors[:n_fixed], list(ctx.saved_tensors[n_fixed:])
+    mk = rest.pop(0) if ctx.has_mask else None
+    ins = rest.pop(0) if ctx.has_inside else None
+    return (*fixed, mk, ins)
+
+
 class FusedNeuron(torch.autograd.Function):
     """Norm offset, voltage, threshold, hard reset, dropout scale and the 1-step delay in one C
     pass forward and one backward (surrogate, dropout, reverse scan and the batch mean's
@@ -550,13 +564,7 @@ class FusedNeuron(torch.autograd.Function):
     @staticmethod
     @once_differentiable
     def backward(ctx, grad_out):
-        if ctx.consumed:
-            raise RuntimeError("FusedNeuron: backward ran twice through the same graph (its saved voltage "
-                               "holds the first backward's gradient); retain_graph is not supported here")
-        ctx.consumed = True
-        vt, *rest = ctx.saved_tensors
-        mk = rest.pop(0) if ctx.has_mask else None
-        ins = rest.pop(0) if ctx.has_inside else None
+        vt, mk, ins = saved_once(ctx, "FusedNeuron", 1)
         gs = grad_out.to(vt.dtype).movedim(-1, 1)
         shape, stride = ctx.out_layout
         if tuple(gs.stride()) != stride:  # the kernel reads it in the spikes' memory layout
