@@ -26,6 +26,7 @@ CONFIRM_TAG = "snnstudy.confirm"  # a study's confirmation run: the seed it was 
 PIPELINE_TAG = "snnstudy.pipeline"
 SEED_TAG = "snnstudy.seed"
 FINGERPRINT_TAG = "snnstudy.fingerprint"
+PROCESS_TAG = "snnstudy.process"  # host:pid of the process that writes the run (finds abandoned runs)
 PARENT_TAG = "mlflow.parentRunId"
 RUN_NAME_TAG = "mlflow.runName"
 # The latency figures' conditions: torch's thread count, the 1/5/15-minute load average just

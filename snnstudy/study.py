@@ -498,7 +498,7 @@ def worker_loop(spec: WorkerSpec) -> int:
                 continue
             return done
         state, values = TrialState.COMPLETE, None
-        trial.set_user_attr(WORKER_ATTR, f"{os.uname().nodename}:{os.getpid()}")
+        trial.set_user_attr(WORKER_ATTR, tracking.process_label())
         with _Heartbeat(storage, trial._trial_id, _beats(spec.sweep)[0]):
             try:
                 values = _run_trial(spec, space, study, trial)
@@ -685,19 +685,28 @@ def _completed(study) -> bool:
 def _interrupted(study: optuna.Study, spec: WorkerSpec, c) -> None:
     """After a stop request: no trial left RUNNING, no run left RUNNING, one line on resuming."""
     log.info("workers stopped; closing the records")
-    mine = {f"{os.uname().nodename}:{p}" for p in spec.extra.get("pids", [])} | {
-        f"{os.uname().nodename}:{os.getpid()}"}
+    mine = {tracking.process_label(p) for p in spec.extra.get("pids", [])} | {tracking.process_label()}
     for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
         if t.user_attrs.get(WORKER_ATTR) in mine or WORKER_ATTR not in t.user_attrs:
             with contextlib.suppress(Exception):
                 trial = optuna.Trial(study, t._trial_id)
                 _requeue(study, trial)
     _close_orphans(study, spec.tracking)
+    _end_abandoned(c, spec, mine, "stopped by Ctrl-C or SIGTERM; the trial is re-run on resume")
     with contextlib.suppress(Exception):
         c.set_terminated(spec.parent_run_id, "KILLED")
     queued = sum(1 for t in study.get_trials(deepcopy=False, states=(TrialState.WAITING,)))
     print(f"study {spec.study_name} interrupted; {queued} trial(s) queued to re-run with their params. "
           f"Run the same command again to resume.", flush=True)
+
+
+def _end_abandoned(c, spec: WorkerSpec, stopped: set[str], why: str) -> None:
+    """The runs no trial points to yet (or whose own clean-up was cut short) are ended too."""
+    try:
+        for run_id in tracking.end_abandoned_runs(c, spec.parent_run_id, stopped, why):
+            log.info("MLflow run %s was left running by a stopped process: ended as KILLED", run_id)
+    except Exception as exc:  # the store is unreachable: say so, the trials themselves are safe
+        log.warning("could not close the abandoned MLflow runs: %s", tracking.redact(exc))
 
 
 def _run_workers(spec: WorkerSpec, n_workers: int) -> None:
@@ -723,6 +732,9 @@ def _run_workers(spec: WorkerSpec, n_workers: int) -> None:
                     continue
                 p.join()
                 del procs[i]
+                if p.exitcode != 0:
+                    _end_abandoned(tracking.client(spec.tracking["uri"]), spec, {tracking.process_label(p.pid)},
+                                   f"worker died (exit code {p.exitcode}); the trial is re-run")
                 if p.exitcode != 0 and restarts < 2 * n_workers:
                     log.warning("worker %d died (exit code %s); starting a replacement", i, p.exitcode)
                     restarts += 1

@@ -29,6 +29,7 @@ from snnstudy.records import (
     MACHINE_TAG,
     MODEL_ARTIFACT,
     PARENT_TAG,
+    PROCESS_TAG,
     PRUNED_TAG,
     STATE_TAG,
 )
@@ -189,6 +190,45 @@ def experiment_id(c: MlflowClient, name: str, artifact_root: str | None) -> str:
         return exp.experiment_id
 
 
+def process_label(pid: int | None = None) -> str:
+    """host:pid, the writer of a run or trial (a study's workers are processes on one host)."""
+    return f"{os.uname().nodename}:{pid or os.getpid()}"
+
+
+def _gone(label: str, stopped: set[str]) -> bool:
+    host, _, pid = label.rpartition(":")
+    if label in stopped:
+        return True
+    if host != os.uname().nodename or not pid.isdigit():
+        return False  # another machine's worker: its heartbeat decides
+    try:
+        os.kill(int(pid), 0)
+    except ProcessLookupError:
+        return True
+    except OSError:
+        return False
+    return False
+
+
+def end_abandoned_runs(c: MlflowClient, parent_run_id: str, stopped: set[str], why: str) -> list[str]:
+    """End as KILLED the child runs of ``parent_run_id`` still RUNNING although the process that
+    wrote them has stopped (one of ``stopped``, or dead on this host). A stop request can land
+    where no clean-up of the run itself can follow: inside its creation, or inside its own
+    clean-up. Returns the ended run ids."""
+    exp = c.get_run(parent_run_id).info.experiment_id
+    ended = []
+    for r in c.search_runs([exp], filter_string=f"tags.`{PARENT_TAG}` = '{parent_run_id}' and "
+                                                "attributes.status = 'RUNNING'"):
+        label = r.data.tags.get(PROCESS_TAG)
+        if label is None or not _gone(label, stopped):
+            continue
+        _with_retry(lambda r=r: c.set_tag(r.info.run_id, STATE_TAG, "failed"))
+        _with_retry(lambda r=r: c.set_tag(r.info.run_id, ERROR_TAG, why))
+        _with_retry(lambda r=r: c.set_terminated(r.info.run_id, "KILLED"))
+        ended.append(r.info.run_id)
+    return ended
+
+
 class Run:
     """A context manager around one MLflow run, ended FAILED with the error text on exceptions.
 
@@ -200,14 +240,19 @@ class Run:
         self.uri = tracking["uri"]
         self.client = client(self.uri)
         self.experiment_id = experiment_id(self.client, tracking["experiment"], tracking.get("artifact_root"))
-        all_tags = {k: redact(v) for k, v in tags.items()}
+        all_tags = {k: redact(v) for k, v in tags.items()} | {PROCESS_TAG: process_label()}
         if parent_run_id:
             all_tags[PARENT_TAG] = parent_run_id
         run = self.client.create_run(self.experiment_id, run_name=redact(run_name) if run_name else None,
                                      tags=all_tags)
         self.run_id = run.info.run_id
         self.run_name = run.info.run_name
-        log_params(self.client, self.run_id, params)
+        try:  # a stop request or error before __enter__ must not leave the new run RUNNING
+            log_params(self.client, self.run_id, params)
+        except BaseException as exc:
+            with contextlib.suppress(Exception):
+                self.__exit__(type(exc), exc, exc.__traceback__)
+            raise
 
     def __enter__(self) -> Run:
         return self

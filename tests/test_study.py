@@ -167,8 +167,9 @@ def test_a_failing_trial_is_recorded_and_the_study_goes_on(tmp_path):
 
 
 def test_killed_worker_loses_nothing(tmp_path):
+    # no pruner: a pruned trial is finished but not complete, and which one the pruner stops depends on timing
     cmd = _study_cmd(tmp_path, "sweep.n_trials=3", "sweep.n_workers=2", "++sweep.heartbeat_s=1",
-                     "++sweep.grace_s=4", "train.epochs=3")
+                     "++sweep.grace_s=4", "train.epochs=3", "sweep.pruner=none")
     proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     victim, deadline = None, time.time() + 240
     while victim is None and time.time() < deadline and proc.poll() is None:

@@ -73,6 +73,42 @@ def test_experiments_are_model_training_ones(tmp_path):
     assert c.get_experiment(old).tags[records.EXPERIMENT_KIND_TAG] == records.EXPERIMENT_KIND_TRAINING
 
 
+def test_a_stop_while_a_run_is_created_ends_that_run(tmp_path, monkeypatch):
+    cfg = {"uri": f"sqlite:///{tmp_path}/mlflow.db", "experiment": "e"}
+
+    def interrupted(*args):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(tracking, "log_params", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        tracking.Run(cfg, {}, {"a": "1"})
+    c = tracking.client(cfg["uri"])
+    (run,) = c.search_runs([c.get_experiment_by_name("e").experiment_id])
+    assert run.info.status == "KILLED" and run.data.tags[records.STATE_TAG] == "failed"
+    assert run.data.tags[records.PROCESS_TAG] == tracking.process_label()
+
+
+def test_runs_abandoned_by_stopped_processes_are_ended(tmp_path):
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    c = tracking.client(uri)
+    exp = tracking.experiment_id(c, "e", None)
+    parent = c.create_run(exp).info.run_id
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
+                          text=True).stdout.strip()
+    labels = {"dead": tracking.process_label(int(dead)), "stopped": tracking.process_label(),
+              "alive": tracking.process_label(os.getppid()), "remote": "elsewhere:1"}
+    runs = {k: c.create_run(exp, tags={records.PARENT_TAG: parent, records.PROCESS_TAG: v}).info.run_id
+            for k, v in labels.items()}
+    other = c.create_run(exp, tags={records.PROCESS_TAG: labels["dead"]}).info.run_id  # another parent's
+    ended = tracking.end_abandoned_runs(c, parent, {labels["stopped"]}, "why")
+    assert sorted(ended) == sorted([runs["dead"], runs["stopped"]])
+    for k, run_id in runs.items():
+        info = c.get_run(run_id)
+        assert info.info.status == ("KILLED" if k in ("dead", "stopped") else "RUNNING")
+        assert (info.data.tags.get(records.ERROR_TAG) == "why") == (k in ("dead", "stopped"))
+    assert c.get_run(other).info.status == "RUNNING" and c.get_run(parent).info.status == "RUNNING"
+
+
 def test_file_lock_excludes_another_process(tmp_path):
     lock = tmp_path / "x.lock"
     child = ("import sys, fcntl; f = open(sys.argv[1], 'a+')\n"
