@@ -693,8 +693,10 @@ def _interrupted(study: optuna.Study, spec: WorkerSpec, c) -> None:
                 _requeue(study, trial)
     _close_orphans(study, spec.tracking)
     _end_abandoned(c, spec, mine, "stopped by Ctrl-C or SIGTERM; the trial is re-run on resume")
-    with contextlib.suppress(Exception):
-        c.set_terminated(spec.parent_run_id, "KILLED")
+    try:
+        tracking.with_retry(lambda: c.set_terminated(spec.parent_run_id, "KILLED"))
+    except Exception as exc:
+        log.warning("could not end the parent MLflow run %s: %s", spec.parent_run_id, tracking.redact(exc))
     queued = sum(1 for t in study.get_trials(deepcopy=False, states=(TrialState.WAITING,)))
     print(f"study {spec.study_name} interrupted; {queued} trial(s) queued to re-run with their params. "
           f"Run the same command again to resume.", flush=True)

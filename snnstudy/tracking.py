@@ -135,7 +135,8 @@ _RACE_TEXTS = ("already exists", "duplicate column", "online migration", "databa
 _READY: set[str] = set()  # stores this process has opened under the lock
 
 
-def _with_retry(what, attempts: int = 4):
+def with_retry(what, attempts: int = 4):
+    """``what()``, retried on the transient errors of a store another process writes at the same time."""
     for attempt in range(attempts):
         try:
             return what()
@@ -153,7 +154,7 @@ def locked_first_use(uri: str) -> None:
         return
     with file_lock(lock_path(uri)):
         try:
-            _with_retry(lambda: MlflowClient(tracking_uri=uri).search_experiments(max_results=1))
+            with_retry(lambda: MlflowClient(tracking_uri=uri).search_experiments(max_results=1))
         except Exception as exc:
             raise TrackingError(f"tracking.uri={redact(uri)}: cannot open the MLflow store: "
                                 f"{redact(exc)}"[:2000]) from None
@@ -222,9 +223,9 @@ def end_abandoned_runs(c: MlflowClient, parent_run_id: str, stopped: set[str], w
         label = r.data.tags.get(PROCESS_TAG)
         if label is None or not _gone(label, stopped):
             continue
-        _with_retry(lambda r=r: c.set_tag(r.info.run_id, STATE_TAG, "failed"))
-        _with_retry(lambda r=r: c.set_tag(r.info.run_id, ERROR_TAG, why))
-        _with_retry(lambda r=r: c.set_terminated(r.info.run_id, "KILLED"))
+        with_retry(lambda r=r: c.set_tag(r.info.run_id, STATE_TAG, "failed"))
+        with_retry(lambda r=r: c.set_tag(r.info.run_id, ERROR_TAG, why))
+        with_retry(lambda r=r: c.set_terminated(r.info.run_id, "KILLED"))
         ended.append(r.info.run_id)
     return ended
 
