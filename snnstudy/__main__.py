@@ -15,11 +15,15 @@ import hydra
 from omegaconf import DictConfig
 
 from snnstudy import CONF_DIR
-from snnstudy.errors import ConfigError
+from snnstudy.errors import ConfigError, StopError
 from snnstudy.redact import redact
 
 #: Exit status of a config that is not allowed (argparse's "usage error").
 CONFIG_ERROR_STATUS = 2
+#: Exit status of a run stopped by a ``StopError`` (a store out of reach, a corrupt file, ...).
+STOP_STATUS = 1
+#: The user asked for full tracebacks (main() sets the variable itself so Hydra raises to us).
+_FULL_ERROR = os.environ.get("HYDRA_FULL_ERROR", "") not in ("", "0")
 
 
 class RedactedStream:
@@ -50,6 +54,10 @@ def error_line(exc: BaseException) -> str:
     if isinstance(exc, ConfigError):
         return str(exc)
     if isinstance(exc, OverrideParseException):
+        key, sep, value = (exc.override or "").partition("=")
+        if sep and "=" in value and not value.startswith(("'", '"')):
+            return (f"{exc.override}: Hydra reads a second '=' as the end of the value; quote the value, "
+                    f"e.g. '{key}=\"{value}\"'")
         return f"{exc.override}: {_first_line(exc.message)}"
     if isinstance(exc, MissingConfigException) and exc.missing_cfg_file:
         group, _, option = exc.missing_cfg_file.rpartition("/")
@@ -116,18 +124,24 @@ def _app(cfg: DictConfig) -> None:
     if "sweep" in cfg and "pipeline" in cfg:
         raise SystemExit("choose a sweep (+sweep=...) or a pipeline (+experiment=...), not both")
     _check(cfg)
-    if "pipeline" in cfg:
-        from snnstudy.pipeline import run_pipeline
+    try:
+        if "pipeline" in cfg:
+            from snnstudy.pipeline import run_pipeline
 
-        run_pipeline(cfg)
-    elif "sweep" in cfg:
-        from snnstudy.study import optimize
+            run_pipeline(cfg)
+        elif "sweep" in cfg:
+            from snnstudy.study import optimize
 
-        optimize(cfg)
-    else:
-        from snnstudy.job import run
+            optimize(cfg)
+        else:
+            from snnstudy.job import run
 
-        run(cfg)
+            run(cfg)
+    except StopError as exc:  # raised here, not to Hydra, which would print its own line first
+        if _FULL_ERROR:
+            raise
+        print(f"error: {redact(_first_line(str(exc)))}", file=sys.stderr)
+        raise SystemExit(STOP_STATUS) from None
 
 
 def main() -> None:
@@ -135,7 +149,7 @@ def main() -> None:
     from omegaconf.errors import OmegaConfBaseException
 
     sys.stdout, sys.stderr = RedactedStream(sys.stdout), RedactedStream(sys.stderr)
-    full_error = os.environ.get("HYDRA_FULL_ERROR", "") not in ("", "0")
+    full_error = _FULL_ERROR
     os.environ["HYDRA_FULL_ERROR"] = "1"  # Hydra raises its errors to us instead of printing them
     try:
         _check_before_hydra(sys.argv[1:])

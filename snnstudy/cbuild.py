@@ -29,6 +29,8 @@ import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
+from snnstudy.errors import StopError
+
 log = logging.getLogger(__name__)
 
 #: every build: warnings are errors, so the kernels stay clean under ``-Wall``
@@ -39,7 +41,7 @@ BUILD_TIMEOUT_S = 300
 _TRAILER = b"snnstudy-native-sha256:"  # then the 32-byte digest of everything before it
 
 
-class NativeBuildError(RuntimeError):
+class NativeBuildError(StopError, RuntimeError):
     """A native library that could not be built or loaded (raised under SNNSTUDY_REQUIRE_NATIVE=1)."""
 
 

@@ -3,6 +3,16 @@
 from __future__ import annotations
 
 
+class StopError(Exception):
+    """A run that cannot go on for a reason the user can act on (a store that cannot be reached,
+    a corrupt file, a NaN loss): the command line prints ``str(exc)`` as one line, exit status 1.
+    Each subclass's message names the key or the file."""
+
+
+class StorageError(StopError, RuntimeError):
+    """The study's Optuna storage cannot be opened; the message names the (redacted) URL."""
+
+
 class ConfigError(ValueError):
     """A config value that is not allowed; raised before any data is loaded or any record made.
 

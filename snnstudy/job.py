@@ -113,6 +113,7 @@ def run(cfg: DictConfig, output_dir: str | Path | None = None, progress: bool = 
     if cfg.train.get("num_threads"):
         torch.set_num_threads(int(cfg.train.num_threads))
     device = pick_device(cfg.train.device)
+    tracking.client(cfg.tracking.uri)  # a store out of reach stops the run before the data loads
 
     data_cfg = arm_data(cfg.data, arm)
     split = load_dataset(data_cfg, cfg.cache_dir, progress=progress)

@@ -39,7 +39,7 @@ from optuna.trial import TrialState
 
 from snnstudy import tracking
 from snnstudy.compose import command_overrides, compose, fingerprint
-from snnstudy.errors import ConfigError
+from snnstudy.errors import ConfigError, StorageError
 from snnstudy.records import (
     ARM_TAG,
     BASELINE_ATTR,
@@ -581,9 +581,15 @@ def _open_study(name: str, sweep: Mapping, space: Mapping[str, Param], objs, bas
                 tracking_cfg) -> tuple[optuna.Study, str, int]:
     """Create or resume the study, its parent run and its baseline, once, under a lock, so that
     invocations started together neither crash on a fresh store nor duplicate anything."""
-    storage = make_storage(sweep["storage"], *_beats(sweep))
-    study = optuna.create_study(study_name=name, storage=storage, load_if_exists=True,
-                                directions=[d for _, d in objs])
+    import sqlalchemy.exc
+
+    try:
+        storage = make_storage(sweep["storage"], *_beats(sweep))
+        study = optuna.create_study(study_name=name, storage=storage, load_if_exists=True,
+                                    directions=[d for _, d in objs])
+    except (sqlalchemy.exc.SQLAlchemyError, ImportError, optuna.exceptions.StorageInternalError) as exc:
+        raise StorageError(f"sweep.storage={tracking.redact(sweep['storage'])}: cannot open the Optuna "
+                           f"storage: {tracking.store_error_text(exc)}"[:2000]) from None
     if list(study.directions) != [optuna.study.StudyDirection[d.upper()] for _, d in objs]:
         raise ConfigError("sweep.study_name", name, "the study exists with other objective directions; "
                           "set sweep.study_name=<new name> to start another")

@@ -18,6 +18,7 @@ import mlflow
 from mlflow.entities import Metric, Param, RunStatus, RunTag
 from mlflow.tracking import MlflowClient
 
+from snnstudy.errors import StopError
 from snnstudy.records import (
     ARM_TAG,
     COMMAND_TAG,
@@ -40,7 +41,7 @@ __all__ = ["ARM_TAG", "KIND_TAG", "STATE_TAG", "redact"]
 log = logging.getLogger(__name__)
 
 
-class TrackingError(RuntimeError):
+class TrackingError(StopError, RuntimeError):
     """The tracking store cannot be reached or created; the message names the (redacted) URI."""
 
 
@@ -152,13 +153,57 @@ def locked_first_use(uri: str) -> None:
     the errors of a concurrent creation; once per process and store."""
     if uri in _READY:
         return
-    with file_lock(lock_path(uri)):
+    with file_lock(lock_path(uri)), _few_retries():
         try:
             with_retry(lambda: MlflowClient(tracking_uri=uri).search_experiments(max_results=1))
         except Exception as exc:
             raise TrackingError(f"tracking.uri={redact(uri)}: cannot open the MLflow store: "
-                                f"{redact(exc)}"[:2000]) from None
+                                f"{store_error_text(exc)}"[:2000]) from None
     _READY.add(uri)
+
+
+#: Database drivers by module name: what to install when SQLAlchemy cannot import one.
+DRIVERS = {"psycopg": "psycopg[binary]", "psycopg2": "psycopg2-binary", "pymysql": "pymysql"}
+
+
+def store_error_text(exc: BaseException) -> str:
+    """A store's error as one redacted line, with the package to install for a missing driver."""
+    root = exc
+    while root.__cause__ is not None or root.__context__ is not None:
+        if isinstance(root, ImportError):
+            break
+        root = root.__cause__ or root.__context__
+    if isinstance(root, ImportError) and root.name:
+        package = DRIVERS.get(root.name.split(".")[0], root.name)
+        return f"no database driver {root.name!r}: pip install '{package}'"
+    return redact(next((line.strip() for line in str(exc).splitlines() if line.strip()), type(exc).__name__))
+
+
+#: The first request to a store: MLflow's defaults (7 HTTP retries with backoff factor 2; 10
+#: database connection attempts) take minutes to report a store that is not there. Later requests
+#: keep MLflow's (or the user's) values.
+FIRST_USE_HTTP = {"MLFLOW_HTTP_REQUEST_MAX_RETRIES": "2", "MLFLOW_HTTP_REQUEST_BACKOFF_FACTOR": "1",
+                  "MLFLOW_HTTP_REQUEST_TIMEOUT": "20"}
+FIRST_USE_DB_ATTEMPTS = 4
+
+
+@contextlib.contextmanager
+def _few_retries():
+    import mlflow.store.db.utils as db_utils
+
+    saved = {k: os.environ.get(k) for k in FIRST_USE_HTTP}
+    os.environ.update({k: v for k, v in FIRST_USE_HTTP.items() if saved[k] is None})
+    attempts = getattr(db_utils, "MAX_RETRY_COUNT", None)
+    if attempts is not None:
+        db_utils.MAX_RETRY_COUNT = min(attempts, FIRST_USE_DB_ATTEMPTS)
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+        if attempts is not None:
+            db_utils.MAX_RETRY_COUNT = attempts
 
 
 def client(uri: str) -> MlflowClient:

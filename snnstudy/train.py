@@ -11,7 +11,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
-from snnstudy.errors import ConfigError
+from snnstudy.errors import ConfigError, StopError
 from snnstudy.model import SpikeRate, predict
 from snnstudy.records import (
     TEST_ACCURACY,
@@ -24,7 +24,7 @@ from snnstudy.records import (
 from snnstudy.registry import Registry
 
 
-class NonFiniteLossError(RuntimeError):
+class NonFiniteLossError(StopError, RuntimeError):
     """The loss became NaN or infinite: the run cannot go on."""
 
 

@@ -288,11 +288,34 @@ def test_hydras_error_line_is_redacted(tmp_path):
     url = f"postgresql+psycopg2://u:{SECRET}@127.0.0.1:1/db"
     res = run_cli(["+sweep=depth_encoding", "+debug=smoke", f"sweep.storage={url}"], cwd=tmp_path,
                   env_extra={"SNNSTUDY_CACHE_DIR": str(tmp_path / "cache")})
-    assert res.returncode != 0
-    assert "u:***@127.0.0.1" in res.stderr  # the line is there, masked
+    assert res.returncode == 1 and "Traceback" not in res.stderr
+    last = res.stderr.strip().splitlines()[-1]
+    assert last.startswith("error: sweep.storage=postgresql+psycopg2://u:***@127.0.0.1:1/db: cannot open"), last
     assert SECRET not in res.stdout + res.stderr
     for f in tmp_path.rglob("*"):
         assert not f.is_file() or SECRET.encode() not in f.read_bytes(), f
+
+
+@pytest.mark.parametrize("uri, shown", [
+    (f"http://u:{SECRET}@127.0.0.1:9/", "tracking.uri=http://u:***@127.0.0.1:9/: cannot open the MLflow store"),
+    (f'"postgresql+psycopg2://u@127.0.0.1:9/db?password={SECRET}"',
+     "tracking.uri=postgresql+psycopg2://u@127.0.0.1:9/db?password=*** cannot open the MLflow store"),
+])
+def test_a_store_out_of_reach_stops_the_run_with_one_line_before_any_data(tmp_path, uri, shown):
+    res = run_cli(["+debug=smoke", f"tracking.uri={uri}"], cwd=tmp_path,
+                  env_extra={"SNNSTUDY_CACHE_DIR": str(tmp_path / "cache")})
+    assert res.returncode == 1 and "Traceback" not in res.stderr and "Error executing job" not in res.stderr
+    assert res.stderr.strip().splitlines()[-1].startswith("error: " + shown), res.stderr[-2000:]
+    assert SECRET not in res.stdout + res.stderr
+    assert not (tmp_path / "cache").exists()  # stopped before the data was generated
+    for f in tmp_path.rglob("*"):
+        assert not f.is_file() or SECRET.encode() not in f.read_bytes(), f
+
+
+def test_an_unquoted_equals_sign_says_how_to_quote(tmp_path):
+    res = run_cli(["+debug=smoke", f"tracking.uri=postgresql://u@h/db?password={SECRET}"], cwd=tmp_path)
+    assert res.returncode == 2 and SECRET not in res.stdout + res.stderr
+    assert "quote the value, e.g. 'tracking.uri=\"postgresql://u@h/db?password=***\"'" in res.stderr
 
 
 @pytest.mark.parametrize("args", [

@@ -12,6 +12,8 @@ import errno
 import logging
 from pathlib import Path
 
+from snnstudy.errors import StopError
+
 from .readers.errors import DataFormatError
 
 log = logging.getLogger(__name__)
@@ -42,7 +44,7 @@ def is_transient(exc: BaseException) -> bool:
     return False
 
 
-class EmptySplitError(ValueError):
+class EmptySplitError(StopError, ValueError):
     """No training recordings are left: every file was skipped, or none has a usable label."""
 
 

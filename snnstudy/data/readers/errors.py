@@ -4,8 +4,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from snnstudy.errors import StopError
 
-class DataFormatError(ValueError):
+
+class DataFormatError(StopError, ValueError):
     """A file is not what its reader expects; the message always names the file."""
 
     def __init__(self, path: str | Path, what: str):
