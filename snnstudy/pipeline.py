@@ -133,7 +133,7 @@ def summarise(c, experiment_id: str, parent_id: str, arms, seeds) -> dict:
     for arm in arms:
         runs = [done[(s, arm)] for s in seeds if (s, arm) in done]
         stats = {}
-        for key in ("train/accuracy", "test/accuracy", "latency/sample_ms"):
+        for key in ("train/accuracy", "test/accuracy", "latency/sample_ms", "latency/event_sample_ms"):
             vals = [r.data.metrics[key] for r in runs if key in r.data.metrics]
             if vals:
                 mean = sum(vals) / len(vals)
@@ -150,7 +150,8 @@ def summarise(c, experiment_id: str, parent_id: str, arms, seeds) -> dict:
 
 def format_summary(name: str, summary: Mapping) -> str:
     lines = [f"\npipeline {name}: mean +- std over seeds",
-             f"{'arm':<8} {'runs':>4} {'train acc':>16} {'test acc':>16} {'ms/sample':>12}"]
+             f"{'arm':<8} {'runs':>4} {'train acc':>16} {'test acc':>16} {'ms/sample dense':>16} "
+             f"{'ms/sample event':>16}"]
 
     def cell(stats, key, scale=100.0, unit="%"):
         if key not in stats:
@@ -159,5 +160,5 @@ def format_summary(name: str, summary: Mapping) -> str:
 
     for arm, s in summary.items():
         lines.append(f"{arm:<8} {len(s['runs']):>4} {cell(s, 'train/accuracy'):>16} {cell(s, 'test/accuracy'):>16} "
-                     f"{cell(s, 'latency/sample_ms', 1.0, ''):>12}")
+                     f"{cell(s, 'latency/sample_ms', 1.0, ''):>16} {cell(s, 'latency/event_sample_ms', 1.0, ''):>16}")
     return "\n".join(lines)

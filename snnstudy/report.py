@@ -31,6 +31,13 @@ from snnstudy.records import (
     DATA_TAG,
     DUPLICATE_ATTR,
     KIND_TAG,
+    LATENCY_ARTIFACT,
+    LATENCY_EVENT_ARTIFACT,
+    LATENCY_EVENT_BACKEND_TAG,
+    LATENCY_EVENT_MS,
+    LATENCY_LOAD_TAG,
+    LATENCY_SAMPLE_MS,
+    LATENCY_THREADS_TAG,
     MACHINE_TAG,
     PIPELINE_TAG,
     SEED_TAG,
@@ -102,9 +109,34 @@ class Records:
         names = classes.strip().splitlines() if classes else [str(i) for i in range(len(m))]
         return m, names
 
-    def latencies(self, run_id: str) -> list[float]:
-        t = self.text(run_id, "latency_ms.txt")
+    def latencies(self, run_id: str, artifact: str = LATENCY_ARTIFACT) -> list[float]:
+        t = self.text(run_id, artifact)
         return [float(v) for v in t.split()] if t else []
+
+
+#: The two engines a run times each test sample with (batch 1), by artifact.
+ENGINES = {LATENCY_ARTIFACT: "dense float model (torch)",
+           LATENCY_EVENT_ARTIFACT: "event-driven exact engine"}
+
+
+def latency_table(rec: Records, runs_by_arm: dict[str, list], sample_ms: float) -> list[str]:
+    """Per arm and engine: mean, p95 and real-time factor over every timed sample, with the
+    conditions the runs recorded (threads, load average, the event engine's back end)."""
+    lines = ["| arm | engine | samples | mean ms | p95 ms | × real time | threads | load average |",
+             "|---|---|---|---|---|---|---|---|"]
+    for arm, rs in runs_by_arm.items():
+        threads = sorted({r.data.tags.get(LATENCY_THREADS_TAG, "?") for r in rs})
+        load = sorted({r.data.tags.get(LATENCY_LOAD_TAG, "?") for r in rs})
+        for artifact, engine in ENGINES.items():
+            t = [v for r in rs for v in rec.latencies(r.info.run_id, artifact)]
+            if not t:
+                continue
+            a = np.asarray(t)
+            if artifact == LATENCY_EVENT_ARTIFACT:
+                engine += f" ({', '.join(sorted({r.data.tags.get(LATENCY_EVENT_BACKEND_TAG, '?') for r in rs}))})"
+            lines.append(f"| {arm} | {engine} | {len(a)} | {a.mean():.1f} | {np.percentile(a, 95):.1f} | "
+                         f"{sample_ms / a.mean():.1f} | {', '.join(threads)} | {'; '.join(load)} |")
+    return lines
 
 
 # --------------------------------------------------------------------------------------------
@@ -209,21 +241,20 @@ def pipeline_report(rec: Records, parent, out: Path, command: str) -> Path:
               "seeds, the band ± one std (no band with one seed); dashed: chance.*", "",
               "## Best run (Fig. 6a)", "", *_best_run_figures(rec, best, out, f"{best.data.tags[ARM_TAG]} arm"),
               "## Execution time (Fig. 6b)", "", f"![execution time per sample]({f_lat})", "",
-              f"*Wall time to run one {sample_ms:.0f} ms test sample at batch 1 on the training machine, per arm "
-              f"(every timed sample of every run); red: real time. The paper's Jetson needed 2.02 s per "
-              f"2 s sample.*", "", "| arm | mean ms | p95 ms | × real time |", "|---|---|---|---|"]
-    for arm, t in times.items():
-        if t:
-            a = np.asarray(t)
-            lines.append(f"| {arm} | {a.mean():.1f} | {np.percentile(a, 95):.1f} | {sample_ms / a.mean():.1f} |")
-    lines += ["", "## Runs", "", "| arm | seed | run | epochs | train acc | test acc | ms/sample |",
-              "|---|---|---|---|---|---|---|"]
+              f"*Wall time to run one {sample_ms:.0f} ms test sample at batch 1 on the training machine with the "
+              f"dense float model, per arm (every timed sample of every run); red: real time. The paper's Jetson "
+              f"needed 2.02 s per 2 s sample.* The table gives both engines: the dense float model and the "
+              f"event-driven exact engine (event and depth arms; the fusion network has no event form).", "",
+              *latency_table(rec, runs, sample_ms)]
+    lines += ["", "## Runs", "", "| arm | seed | run | epochs | train acc | test acc | ms/sample (dense float) "
+              "| ms/sample (event engine) |", "|---|---|---|---|---|---|---|---|"]
     for arm, rs in runs.items():
         for r in rs:
             m = r.data.metrics
             lines.append(f"| {arm} | {r.data.tags.get(SEED_TAG, '0')} | `{r.info.run_id}` | "
                          f"{r.data.params.get('train.epochs', '-')} | {_pct(m.get('train/accuracy'))} | "
-                         f"{_pct(m.get('test/accuracy'))} | {m.get('latency/sample_ms', float('nan')):.1f} |")
+                         f"{_pct(m.get('test/accuracy'))} | {m.get(LATENCY_SAMPLE_MS, float('nan')):.1f} | "
+                         f"{m.get(LATENCY_EVENT_MS, float('nan')):.1f} |")
     path = out / "REPORT.md"
     path.write_text("\n".join(lines) + "\n")
     return path
@@ -356,7 +387,8 @@ def study_report(rec: Records, parent, out: Path, command: str, storage: str | N
             f = _save(plots.latency_figure({run.data.tags[ARM_TAG]: t}, _sample_ms(run)),
                       out / "best_execution_time.png")
             lines += [f"![execution time]({f})", "", f"*Execution time per {_sample_ms(run):.0f} ms test sample "
-                      f"of trial {best[0].number} at batch 1 (dense float model); red: real time.*", ""]
+                      f"of trial {best[0].number} at batch 1 (dense float model); red: real time.*", "",
+                      *latency_table(rec, {run.data.tags[ARM_TAG]: [run]}, _sample_ms(run)), ""]
     lines += ["## All trials", "", "Values are the validation objective(s); pruned trials show their last reported "
               "value and epoch. Test accuracy is recorded for every trained run but never read by the study.", "",
               "| trial | state | " + " | ".join(metrics) + " | test/accuracy | params |",

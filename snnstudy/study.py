@@ -717,6 +717,11 @@ def _end_abandoned(c, spec: WorkerSpec, stopped: set[str], why: str) -> None:
         log.warning("could not close the abandoned MLflow runs: %s", tracking.redact(exc))
 
 
+#: Seconds a worker gets to close its own trial after a stop request. A worker busy inside a long
+#: kernel call may not get there; it is killed, and the main process closes its trial and run.
+STOP_GRACE_S = 5
+
+
 def _run_workers(spec: WorkerSpec, n_workers: int) -> None:
     """K spawned workers; one that dies is replaced (its trial is retried via heartbeats). A stop
     request is passed on to the workers, which fail and re-queue their trials themselves."""
@@ -753,7 +758,7 @@ def _run_workers(spec: WorkerSpec, n_workers: int) -> None:
         for p in procs.values():
             with contextlib.suppress(OSError):
                 os.kill(p.pid, signal.SIGTERM)
-        deadline = time.monotonic() + 10
+        deadline = time.monotonic() + STOP_GRACE_S
         for p in procs.values():
             p.join(max(0.1, deadline - time.monotonic()))
             if p.is_alive():

@@ -102,6 +102,14 @@ def test_pipeline_links_resumes_and_repeats_seeds(tmp_path):
     mean = 100 * m["event/test_accuracy_mean"]
     assert f"{mean:.1f} ± " in text.split("| event | 2 |")[1].split("\n")[0]
     assert "+experiment=paper data=synthetic" in text and "- commit: " in text and "- machine: " in text
+    # every execution-time figure names its engine; fusion has no event-driven form
+    rows = [line for line in text.splitlines() if line.startswith(("| event | ", "| depth | ", "| fusion | "))]
+    for arm in ("event", "depth", "fusion"):
+        assert any(r.startswith(f"| {arm} | dense float model (torch) |") for r in rows)
+    for arm in ("event", "depth"):
+        assert any(r.startswith(f"| {arm} | event-driven exact engine (") for r in rows)
+    assert not any(r.startswith("| fusion | event-driven") for r in rows)
+    assert "ms/sample (event engine)" in text
 
 
 

@@ -340,7 +340,8 @@ def test_baseline_confirmation_best_config_and_a_changed_space_is_refused(tmp_pa
     assert len(_trials(tmp_path)) == 2
 
 
-def test_sigint_to_the_main_process_stops_everything_cleanly(tmp_path):
+@pytest.mark.parametrize("stop", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_sigint_to_the_main_process_stops_everything_cleanly(tmp_path, stop):
     cmd = _study_cmd(tmp_path, "sweep.n_trials=4", "sweep.n_workers=2", "train.epochs=4")
     proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline, running = time.time() + 240, []
@@ -351,7 +352,7 @@ def test_sigint_to_the_main_process_stops_everything_cleanly(tmp_path):
         except Exception:  # the study does not exist yet
             continue
     assert running, "no running trial seen"
-    proc.send_signal(signal.SIGINT)
+    proc.send_signal(stop)
     t0 = time.time()
     out, err = proc.communicate(timeout=60)
     assert time.time() - t0 < 15 and proc.returncode == 130
