@@ -307,6 +307,7 @@ def test_baseline_confirmation_best_config_and_a_changed_space_is_refused(tmp_pa
     assert trials[0].params == {"encoding.dt_ms": 10, "encoding.event.accumulate": "binary"}
     assert "selected on validation; test reported once" in res.stdout and "(baseline)" in res.stdout
     study = optuna.load_study(study_name="event_encoding", storage=f"sqlite:///{tmp_path}/optuna.db")
+    assert study.metric_names == ["val/accuracy"]  # optuna-dashboard labels the objective
     c = MlflowClient(f"sqlite:///{tmp_path}/mlflow.db")
     parent = c.get_run(study.user_attrs[PARENT_RUN_ATTR])
     for key in ("confirm/val/accuracy_mean", "confirm/val/accuracy_std", "confirm/test/accuracy_mean",
