@@ -154,3 +154,21 @@ def test_event_engine_generic_update_path_matches(monkeypatch):
     env = {**__import__("os").environ, "SNNSTUDY_AVX512": "0"}
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
     assert proc.returncode == 0 and "ok" in proc.stdout, proc.stderr[-2000:]
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("threads,batch", [(2, 1), (1, 2)])
+def test_event_layer0_ahead_odd_rows_counts_and_chunks(backend, threads, batch):
+    """Layer 0 (the input sum pool) runs a whole call ahead of the others: rows of 28 neurons
+    (bitmap tiles that straddle words and no word-aligned split between threads), a step count
+    that is no multiple of the 32-step blocks, counts above 1, current memory, fed in chunks."""
+    net = trained_net(CubaParams(current_decay=0.5, voltage_decay=0.2), in_shape=(2, 20, 28))
+    x = spikes(batch, 45, shape=(2, 20, 28), density=0.15, counts=True)
+    ref = dense_exact(net, x)
+    eng = EventSCNN(net, threads=threads, backend=backend)
+    whole = eng(x)
+    assert ref.sum() > 10 and torch.equal(whole, ref)
+    first = eng.spike_counts()[0]
+    parts = [eng(x[..., :13]), eng.feed(x[..., 13:14]), eng.feed(x[..., 14:])]
+    assert torch.equal(torch.cat(parts, -1), ref)
+    assert eng.spike_counts()[0] == first > 0

@@ -9,7 +9,9 @@ Per step and layer it scatters the weight rows of the previous layer's spikes (a
 pixel adds to one neuron, a conv input to ``k*k*out_c``, a dense input to ``out``), then updates
 every neuron of the layer (current, norm offset as a bias, voltage, threshold, hard reset).
 Because every block emits with lava's 1-step delay, the layers of one step are independent; with
-fewer samples than threads they run in parallel, one barrier per step.
+fewer samples than threads they run in parallel as a pipeline of stages. A first layer that is a
+sum pool on the raw input depends on nothing but the input, so the C kernel runs it for all of a
+call's steps before the others (one pass over the dense input, its spikes kept as a bitmap).
 
 State persists across calls (``feed``), so a sample fed in chunks gives exactly the spikes of one
 pass; ``reset`` (or ``__call__``) starts from zero. Two back ends compute the same values:
@@ -79,9 +81,17 @@ class _Layer:
     def theta(self) -> int:
         return self.params.threshold_int
 
+    @property
+    def ahead(self) -> bool:
+        """Whether the C kernel runs this layer for all steps before the others (its
+        ``snn_event_layer0_ahead``): a sum pool on the raw input whose k*k counts fit uint16."""
+        return self.kind == "pool" and self.in_cf and self.k * self.k * 255 <= 65535
+
     def cost(self) -> float:
         """Rough work per step (updates + vectorised scatter at a 10 % input rate + scanning the
         input), to balance the pipeline stages."""
+        if self.ahead:
+            return 0.0
         fan = {"pool": 1, "conv": self.k * self.k * self.out_shape[0], "dense": self.out_shape[0]}[self.kind]
         return self.n_out + 0.1 * self.n_in * fan / 8 + (self.n_in if self.in_cf else 0) / 8
 
@@ -185,7 +195,6 @@ class EventSCNN:
         self._maps = None
         self._weights = None
         self._narrow = None
-        self._tab = torch.empty(0, dtype=torch.int16)  # the C engine's layer-0 table, reused across calls
         if lib is None:
             self._tables = [_fan_table(layer) for layer in self.layers]
         self._assign_owners()
@@ -301,14 +310,8 @@ class EventSCNN:
         out = torch.zeros(n, self.n_classes, steps, dtype=torch.float32)
         n_in = x[0, ..., 0].numel()
         layers = ctypes.cast(self._structs, ctypes.c_void_p)
-        tab = None
-        if self._lib.snn_event_uses_table(layers):
-            need = max(1, min(n, self.threads)) * steps * self.layers[0].n_out
-            if self._tab.numel() < need:
-                self._tab = torch.empty(need, dtype=torch.int16)
-            tab = self._tab.data_ptr()
         self._lib.snn_event_run(layers, len(self.layers), x.data_ptr(), n, steps, n_in, self.steps_done,
-                                out.data_ptr(), self.threads, tab)
+                                out.data_ptr(), self.threads)
         return out
 
     def _run_torch(self, x: torch.Tensor) -> torch.Tensor:

@@ -72,9 +72,7 @@ def _declare(h) -> None:
                                                               i64, i64, i64, i32, f64, f64, f64, f64, i64, f64, i64]
         getattr(h, f"conv_neuron_fwd_{suf}").argtypes = [p, p, i64, i64, i64, i64, i64, i64, i64, i64, i32, p, p, p,
                                                         p, i32, f64, f64, i64, i64, i32, i64, f64, i32, i64]
-    h.snn_event_run.argtypes = [p, i64, p, i64, i64, i64, i64, p, i64, p]
-    h.snn_event_uses_table.argtypes = [p]
-    h.snn_event_uses_table.restype = i64
+    h.snn_event_run.argtypes = [p, i64, p, i64, i64, i64, i64, p, i64]
 
 
 class Layer(ctypes.Structure):

@@ -6,6 +6,8 @@
    independent: layer l at step t reads layer l-1's spike list of step t-1, kept in a ring of
    `ring` slots indexed by the global step. States and rings persist across calls (streaming);
    the caller zeroes them to reset.
+   A first layer that is a sum pool on the raw input runs ahead: for all of the call's steps, before
+   the others (layer0_run), its spikes kept as a bitmap that layer 1 reads.
    Batch >= threads: samples run in parallel. Fewer samples than threads: the layers are split
    into contiguous stages, one thread each, pipelined through the rings (a stage waits only when
    its input is not produced yet or its output ring is full: no per-step barrier). */
@@ -329,16 +331,23 @@ static int64_t update(const layer_t* L, void* restrict acc, int32_t* restrict u,
     return update_generic(L, acc, u, v, spk, fire);
 }
 
-/* Layer 0 a sum pool (stride = kernel) on the raw channel-first input: the input sum of every
-   output neuron and step, tab[steps][n_out] uint16 (times pool_w at use). The input is streamed
-   once in its time-last layout, one output row at a time: the k*k rows of each output are summed
-   into sums[c][xo][steps] (sequential reads and adds), then written out transposed.
-   Output rows [yo_lo, yo_hi) only (callers split the work). */
-SNN_CLONES static void pool_table_generic(const layer_t* L, const uint8_t* x, int64_t steps, uint16_t* tab,
-                                  int64_t yo_lo, int64_t yo_hi) {
+/* Layer 0 a sum pool (stride = kernel) on the raw channel-first input, run for all the call's
+   steps at once: it reads only the input, so its whole time course can be computed before the
+   other layers start. Its spikes go to a bitmap bits[step][words] (bit i: neuron i fired), which
+   layer 1 reads; its states persist in L->u / L->v like any layer's. The input is streamed once
+   in its time-last layout, one output row at a time: the k*k rows of each output are summed into
+   sums[c][xo][steps] (sequential reads and adds), then every neuron of the row runs through time.
+   Output rows [yo_lo, yo_hi) only (callers split the work on 64-neuron word boundaries, so no two
+   threads write one word). Returns the number of spikes. */
+SNN_CLONES static int64_t layer0_generic(const layer_t* L, const uint8_t* x, int64_t steps, int64_t b, uint64_t* bits,
+                                       int64_t words, int64_t yo_lo, int64_t yo_hi) {
     const int64_t C = L->out_c, ow = L->out_w, k = L->k, H = L->in_h, W = L->in_w, n0 = layer_n(L);
-    const int64_t row_n = ow * C;     /* outputs of one output row, contiguous in tab */
+    const int64_t row_n = ow * C;     /* outputs of one output row, consecutive neuron ids */
+    const int32_t w0 = (int32_t)L->pool_w, kc = (int32_t)L->keep_c, kv = (int32_t)L->keep_v, th = (int32_t)L->theta;
+    int32_t* u = L->u + b * n0;
+    int32_t* v = L->v + b * n0;
     uint16_t* sums = (uint16_t*)malloc(row_n * steps * sizeof(uint16_t));
+    int64_t count = 0;
     for (int64_t yo = yo_lo; yo < yo_hi; ++yo) {
         memset(sums, 0, row_n * steps * sizeof(uint16_t));
         for (int64_t c = 0; c < C; ++c)
@@ -348,27 +357,51 @@ SNN_CLONES static void pool_table_generic(const layer_t* L, const uint8_t* x, in
                     uint16_t* restrict s = sums + (xi / k * C + c) * steps;
                     for (int64_t t = 0; t < steps; ++t) s[t] += row[t];
                 }
-        for (int64_t t0 = 0; t0 < steps; t0 += 32) {
-            const int64_t t1 = t0 + 32 < steps ? t0 + 32 : steps;
-            for (int64_t t = t0; t < t1; ++t) {
-                uint16_t* restrict out = tab + t * n0 + yo * row_n;
-                for (int64_t j = 0; j < row_n; ++j) out[j] = sums[j * steps + t];
+        for (int64_t j = 0; j < row_n; ++j) {
+            const int64_t i = yo * row_n + j;
+            const uint16_t* restrict s = sums + j * steps;
+            int32_t U = u[i], V = v[i];
+            for (int64_t t = 0; t < steps; ++t) {
+                const int32_t A = w0 * (int32_t)s[t];
+                U = A * 128 + (kc != 0 ? rstz32(U, kc) : 0);
+                V = U - L->bias[i] + rstz32(V, kv);
+                if (V > th) { V = 0; bits[t * words + (i >> 6)] |= (uint64_t)1 << (i & 63); ++count; }
             }
+            if (kc != 0) u[i] = U;
+            v[i] = V;
         }
     }
     free(sums);
+    return count;
 }
 
 #ifdef SNN_HAVE_AVX512
-/* The same with 32-step blocks: sums[block][j][32] (one vector per output and block), then each
-   32 x 32 tile transposed in registers, 5 rounds of pairwise block swaps (round b exchanges bit b
-   of the row and column indices; one two-source permute per row). */
-AVX512 static void pool_table_avx512(const layer_t* L, const uint8_t* x, int64_t steps, uint16_t* tab,
-                                     int64_t yo_lo, int64_t yo_hi) {
+/* rstz32 on 16 lanes; |x| < 2^19 (the usual case) needs one product: |x| keep < 2^31 */
+AVX512 static inline __m512i rstz_avx512(__m512i x, __m512i k) {
+    const __m512i a = _mm512_abs_epi32(x);
+    const __m512i r = _mm512_cmpgt_epi32_mask(a, _mm512_set1_epi32((1 << 19) - 1))
+        ? _mm512_add_epi32(_mm512_mullo_epi32(_mm512_srai_epi32(a, 12), k),
+                           _mm512_srai_epi32(_mm512_mullo_epi32(_mm512_and_si512(a, _mm512_set1_epi32(4095)), k), 12))
+        : _mm512_srai_epi32(_mm512_mullo_epi32(a, k), 12);
+    return _mm512_mask_sub_epi32(r, _mm512_cmplt_epi32_mask(x, _mm512_setzero_si512()), _mm512_setzero_si512(), r);
+}
+
+/* The same with 32-step blocks: sums[block][j][32] (one vector per output and block); then for
+   each tile of 32 neurons, block by block, the 32 x 32 tile is transposed in registers (5 rounds
+   of pairwise block swaps; round b exchanges bit b of the row and column indices) and its 32
+   neurons step through the block's 32 steps, their states in registers. */
+AVX512 static int64_t layer0_avx512(const layer_t* L, const uint8_t* x, int64_t steps, int64_t b, uint64_t* bits,
+                                    int64_t words, int64_t yo_lo, int64_t yo_hi) {
     const int64_t C = L->out_c, ow = L->out_w, k = L->k, H = L->in_h, W = L->in_w, n0 = layer_n(L);
     /* a block holds rows32 + 1 vectors: the spare one keeps consecutive blocks off a 4 KiB stride,
        which would map them all to one L1 set */
     const int64_t row_n = ow * C, nb = (steps + 31) / 32, rows32 = (row_n + 31) / 32 * 32, bstride = (rows32 + 1) * 32;
+    const int kc = L->keep_c != 0;
+    const __m512i vkc = _mm512_set1_epi32((int32_t)L->keep_c), vkv = _mm512_set1_epi32((int32_t)L->keep_v);
+    const __m512i th = _mm512_set1_epi32((int32_t)L->theta), w0 = _mm512_set1_epi32((int32_t)L->pool_w);
+    const __m512i zero = _mm512_setzero_si512();
+    int32_t* u = L->u + b * n0;
+    int32_t* v = L->v + b * n0;
     uint16_t* sums = (uint16_t*)aligned_alloc(64, nb * bstride * sizeof(uint16_t));
     __m512i lo_idx[5], hi_idx[5];
     for (int r = 0; r < 5; ++r) {
@@ -382,6 +415,7 @@ AVX512 static void pool_table_avx512(const layer_t* L, const uint8_t* x, int64_t
         hi_idx[r] = _mm512_loadu_si512(hi);
     }
     const __mmask32 tail = steps % 32 ? (__mmask32)((1u << (steps % 32)) - 1) : (__mmask32)0xFFFFFFFFu;
+    int64_t count = 0;
     for (int64_t yo = yo_lo; yo < yo_hi; ++yo) {
         if (row_n < rows32) memset(sums, 0, nb * bstride * sizeof(uint16_t));  /* unused tile rows */
         for (int64_t c = 0; c < C; ++c)
@@ -397,9 +431,17 @@ AVX512 static void pool_table_avx512(const layer_t* L, const uint8_t* x, int64_t
                         _mm512_store_si512(d, first ? in : _mm512_add_epi16(_mm512_load_si512(d), in));
                     }
                 }
-        for (int64_t blk = 0; blk < nb; ++blk) {
-            const int64_t nt = blk + 1 < nb ? 32 : steps - 32 * blk;
-            for (int64_t j0 = 0; j0 < row_n; j0 += 32) {
+        for (int64_t j0 = 0; j0 < row_n; j0 += 32) {
+            const int64_t i0 = yo * row_n + j0, nl = row_n - j0 < 32 ? row_n - j0 : 32;
+            const __mmask32 cols = nl == 32 ? (__mmask32)0xFFFFFFFFu : (__mmask32)((1u << nl) - 1);
+            const __mmask16 m0 = (__mmask16)cols, m1 = (__mmask16)(cols >> 16);
+            __m512i U0 = _mm512_maskz_loadu_epi32(m0, u + i0), U1 = _mm512_maskz_loadu_epi32(m1, u + i0 + 16);
+            __m512i V0 = _mm512_maskz_loadu_epi32(m0, v + i0), V1 = _mm512_maskz_loadu_epi32(m1, v + i0 + 16);
+            const __m512i B0 = _mm512_maskz_loadu_epi32(m0, L->bias + i0), B1 = _mm512_maskz_loadu_epi32(m1, L->bias + i0 + 16);
+            uint64_t* word = bits + (i0 >> 6);
+            const int sh = (int)(i0 & 63);
+            for (int64_t blk = 0; blk < nb; ++blk) {
+                const int64_t nt = blk + 1 < nb ? 32 : steps - 32 * blk;
                 __m512i* r = (__m512i*)(sums + blk * bstride + j0 * 32);  /* the tile, transposed in place */
                 for (int lev = 0; lev < 5; ++lev) {
                     const int bit = 1 << lev;
@@ -410,21 +452,59 @@ AVX512 static void pool_table_avx512(const layer_t* L, const uint8_t* x, int64_t
                         r[i + bit] = _mm512_permutex2var_epi16(a, hi_idx[lev], bb);
                     }
                 }
-                const __mmask32 cols = row_n - j0 >= 32 ? (__mmask32)0xFFFFFFFFu : (__mmask32)((1u << (row_n - j0)) - 1);
-                for (int64_t t = 0; t < nt; ++t)
-                    _mm512_mask_storeu_epi16(tab + (32 * blk + t) * n0 + yo * row_n + j0, cols, r[t]);
+                for (int64_t t = 0; t < nt; ++t) {  /* r[t]: the 32 neurons' input sums at step 32 blk + t */
+                    const __m512i A0 = _mm512_slli_epi32(_mm512_mullo_epi32(w0, _mm512_cvtepu16_epi32(_mm512_castsi512_si256(r[t]))), 7);
+                    const __m512i A1 = _mm512_slli_epi32(_mm512_mullo_epi32(w0, _mm512_cvtepu16_epi32(_mm512_extracti64x4_epi64(r[t], 1))), 7);
+                    if (kc) {
+                        U0 = _mm512_add_epi32(A0, rstz_avx512(U0, vkc));
+                        U1 = _mm512_add_epi32(A1, rstz_avx512(U1, vkc));
+                    } else { U0 = A0; U1 = A1; }
+                    V0 = _mm512_add_epi32(_mm512_sub_epi32(U0, B0), rstz_avx512(V0, vkv));
+                    V1 = _mm512_add_epi32(_mm512_sub_epi32(U1, B1), rstz_avx512(V1, vkv));
+                    const __mmask16 f0 = _mm512_mask_cmpgt_epi32_mask(m0, V0, th), f1 = _mm512_mask_cmpgt_epi32_mask(m1, V1, th);
+                    V0 = _mm512_mask_mov_epi32(V0, f0, zero);
+                    V1 = _mm512_mask_mov_epi32(V1, f1, zero);
+                    const uint64_t f = (uint64_t)f0 | (uint64_t)f1 << 16;
+                    if (f) {
+                        uint64_t* w = word + (32 * blk + t) * words;
+                        w[0] |= f << sh;
+                        if (sh > 32) w[1] |= f >> (64 - sh);
+                        count += __builtin_popcountll(f);
+                    }
+                }
             }
+            if (kc) { _mm512_mask_storeu_epi32(u + i0, m0, U0); _mm512_mask_storeu_epi32(u + i0 + 16, m1, U1); }
+            _mm512_mask_storeu_epi32(v + i0, m0, V0);
+            _mm512_mask_storeu_epi32(v + i0 + 16, m1, V1);
         }
     }
     free(sums);
+    return count;
 }
 #endif
 
-static void pool_table(const layer_t* L, const uint8_t* x, int64_t steps, uint16_t* tab, int64_t yo_lo, int64_t yo_hi) {
+static int64_t layer0_run(const layer_t* L, const uint8_t* x, int64_t steps, int64_t b, uint64_t* bits, int64_t words,
+                          int64_t yo_lo, int64_t yo_hi) {
 #ifdef SNN_HAVE_AVX512
-    if (use_avx512()) { pool_table_avx512(L, x, steps, tab, yo_lo, yo_hi); return; }
+    if (use_avx512()) return layer0_avx512(L, x, steps, b, bits, words, yo_lo, yo_hi);
 #endif
-    pool_table_generic(L, x, steps, tab, yo_lo, yo_hi);
+    return layer0_generic(L, x, steps, b, bits, words, yo_lo, yo_hi);
+}
+
+/* the ids of the bits set in one bitmap row (ascending) */
+static int64_t bits_to_ids(const uint64_t* row, int64_t words, int32_t* ids) {
+    int64_t ns = 0;
+    for (int64_t w = 0; w < words; ++w)
+        for (uint64_t m = row[w]; m; m &= m - 1) ids[ns++] = (int32_t)(64 * w + __builtin_ctzll(m));
+    return ns;
+}
+
+/* After a call: layer 0's last spike list into its ring (layer 1 reads it at the next call's
+   first step) and its spike count. */
+static void layer0_finish(layer_t* L, int64_t b, int64_t tg_last, const uint64_t* last_row, int64_t words, int64_t count) {
+    const int64_t slot = tg_last % L->ring;
+    L->nspk[b * L->ring + slot] = bits_to_ids(last_row, words, spk_slot(L, b, slot));
+    L->count[b] += count;
 }
 
 /* input events of one sample in CSR by local step: ids [off[t], off[t+1]) */
@@ -471,21 +551,21 @@ static void build_csr(const uint8_t* x, int64_t steps, int64_t r0, int64_t r1, c
 
 static void free_csr(csr_t* c) { free(c->off); free(c->id); free(c->cnt); }
 
+/* bits: layer 0's spike bitmap of this call (layer0_run), or NULL: layer 0 then steps like the
+   others, on the CSR input `in`; ids: scratch for one step's layer-0 spike list */
 static void layer_step(layer_t* layers, int64_t l, int64_t b, int64_t tg, const csr_t* in, int64_t nparts,
-                       int64_t tl, uint8_t* fire, const uint16_t* tab) {
+                       int64_t tl, uint8_t* fire, const uint64_t* bits, int64_t words, int32_t* ids) {
     layer_t* L = &layers[l];
+    if (l == 0 && bits) return;  /* already run for the whole call */
     const int64_t n = layer_n(L), cur = tg % L->ring;
     void* acc_ = L->acc16 ? (void*)((int16_t*)L->acc + b * n) : (void*)(L->acc + b * n);
-    int32_t* restrict acc = (int32_t*)acc_;  /* layer 0 is never narrow */
-    if (l == 0 && tab) {
-        const uint16_t* restrict row = tab + tl * n;
-        const int32_t w0 = (int32_t)L->pool_w;
-        for (int64_t i = 0; i < n; ++i) acc[i] += w0 * (int32_t)row[i];
-    } else if (l == 0) {
+    if (l == 0) {
         for (int64_t p = 0; p < nparts; ++p) {
             const int64_t a = in[p].off[tl], e = in[p].off[tl + 1];
-            scatter(L, acc, in[p].id + a, in[p].cnt + a, e - a);
+            scatter(L, acc_, in[p].id + a, in[p].cnt + a, e - a);
         }
+    } else if (l == 1 && bits && tl > 0) {
+        scatter(L, acc_, ids, NULL, bits_to_ids(bits + (tl - 1) * words, words, ids));
     } else if (tg > 0) {
         const layer_t* P = &layers[l - 1];
         const int64_t prev = (tg - 1) % P->ring;
@@ -511,18 +591,27 @@ static void wait_until(volatile int64_t* counter, int64_t at_least) {
     }
 }
 
-/* Whether layer 0 reads its input through pool_table: a sum pool with stride = kernel on the
+/* Whether layer 0 runs ahead of the others (layer0_run): a sum pool with stride = kernel on the
    raw channel-first input whose k*k inputs of 0..255 fit the uint16 sums. */
-int64_t snn_event_uses_table(const layer_t* layers) {
+int64_t snn_event_layer0_ahead(const layer_t* layers) {
     const layer_t* L = &layers[0];
     return L->type == 0 && L->in_cf && L->k * L->k * 255 <= 65535;
 }
 
+/* The first output row of part s of nt of layer 0's rows: a row whose first neuron starts a
+   bitmap word (parts never share a word; a part may be empty). */
+static int64_t layer0_part(const layer_t* L, int64_t s, int64_t nt) {
+    const int64_t oh = L->out_h, row_n = L->out_w * L->out_c;
+    if (s >= nt) return oh;
+    int64_t yo = oh * s / nt;
+    while (yo < oh && (yo * row_n) % 64) ++yo;
+    return yo;
+}
+
 /* x: [B][n_in][steps] uint8 counts, time-last (the model's (N, C, H, W, T) layout); t0: global
-   index of the first step; out: [B][K][steps] float, zeroed by the caller; tab: scratch of
-   steps * n_out(layer 0) uint16 per thread that runs samples (see snn_event_uses_table), or NULL. */
+   index of the first step; out: [B][K][steps] float, zeroed by the caller. */
 void snn_event_run(layer_t* layers, int64_t n_layers, const uint8_t* x, int64_t batch, int64_t steps,
-                   int64_t n_in, int64_t t0, float* out, int64_t nthreads, uint16_t* tab_mem) {
+                   int64_t n_in, int64_t t0, float* out, int64_t nthreads) {
     const layer_t* last = &layers[n_layers - 1];
     const int64_t K = layer_n(last);
     int64_t nmax = 0, nstages = 1;
@@ -531,25 +620,29 @@ void snn_event_run(layer_t* layers, int64_t n_layers, const uint8_t* x, int64_t 
         if (layers[l].stage + 1 > nstages) nstages = layers[l].stage + 1;
     }
     if (nthreads < 1) nthreads = 1;
-    const int use_tab = tab_mem != NULL && snn_event_uses_table(layers);
-    const int64_t n0 = layer_n(&layers[0]), oh0 = layers[0].out_h;
+    const int ahead = snn_event_layer0_ahead(layers) != 0;
+    layer_t* L0 = &layers[0];
+    const int64_t n0 = layer_n(L0), oh0 = L0->out_h, words = (n0 + 63) / 64 + 1;  /* +1: a tile's bits may spill over */
     if (batch >= nthreads || nthreads == 1 || nstages == 1) {
         const int64_t nt = batch < nthreads ? batch : nthreads;
         _Pragma("omp parallel for schedule(dynamic) num_threads(nt)")
         for (int64_t b = 0; b < batch; ++b) {
             uint8_t* fire = (uint8_t*)malloc(nmax + 8);
+            int32_t* ids = (int32_t*)malloc(n0 * sizeof(int32_t));
             csr_t in = {NULL, NULL, NULL};
-            uint16_t* tab = use_tab ? tab_mem + omp_get_thread_num() * steps * n0 : NULL;
-            if (use_tab) pool_table(&layers[0], x + b * n_in * steps, steps, tab, 0, oh0);
+            uint64_t* bits = ahead ? (uint64_t*)calloc(steps * words, sizeof(uint64_t)) : NULL;
+            int64_t c0 = 0;
+            if (ahead) c0 = layer0_run(L0, x + b * n_in * steps, steps, b, bits, words, 0, oh0);
             else build_csr(x + b * n_in * steps, steps, 0, n_in, &in);
             float* ob = out + b * K * steps;
             for (int64_t tl = 0; tl < steps; ++tl) {
                 const int64_t tg = t0 + tl;
                 emit(last, b, tg, tl, steps, ob);
-                for (int64_t l = 0; l < n_layers; ++l) layer_step(layers, l, b, tg, &in, 1, tl, fire, tab);
+                for (int64_t l = 0; l < n_layers; ++l) layer_step(layers, l, b, tg, &in, 1, tl, fire, bits, words, ids);
             }
-            if (!use_tab) free_csr(&in);
-            free(fire);
+            if (ahead) layer0_finish(L0, b, t0 + steps - 1, bits + (steps - 1) * words, words, c0);
+            else free_csr(&in);
+            free(bits); free(ids); free(fire);
         }
         return;
     }
@@ -565,14 +658,18 @@ void snn_event_run(layer_t* layers, int64_t n_layers, const uint8_t* x, int64_t 
         if (l < lo[s]) lo[s] = l;
         if (l > hi[s]) hi[s] = l;
     }
-    uint16_t* tab = use_tab ? tab_mem : NULL;
+    uint64_t* bits = ahead ? (uint64_t*)malloc(steps * words * sizeof(uint64_t)) : NULL;
+    int32_t* ids = (int32_t*)malloc(n0 * sizeof(int32_t));  /* used by layer 1's stage only */
     for (int64_t b = 0; b < batch; ++b) {
         for (int64_t s = 0; s < nstages; ++s) done[s * 8] = 0;
-        _Pragma("omp parallel num_threads(nstages)")
+        if (ahead) memset(bits, 0, steps * words * sizeof(uint64_t));
+        int64_t c0 = 0;
+        _Pragma("omp parallel num_threads(nstages) reduction(+:c0)")
         {
             const int64_t s = omp_get_thread_num(), nt = omp_get_num_threads();
             uint8_t* fire = (uint8_t*)malloc(nmax + 8);
-            if (use_tab) pool_table(&layers[0], x + b * n_in * steps, steps, tab, oh0 * s / nt, oh0 * (s + 1) / nt);
+            if (ahead) c0 += layer0_run(L0, x + b * n_in * steps, steps, b, bits, words,
+                                        layer0_part(L0, s, nt), layer0_part(L0, s + 1, nt));
             else build_csr(x + b * n_in * steps, steps, n_in * s / nt, n_in * (s + 1) / nt, &parts[s]);
             _Pragma("omp barrier")
             if (nt == nstages) {
@@ -584,7 +681,7 @@ void snn_event_run(layer_t* layers, int64_t n_layers, const uint8_t* x, int64_t 
                     if (s + 1 < nstages) wait_until(&done[(s + 1) * 8], tl - out_ring + 2);
                     for (int64_t l = lo[s]; l <= hi[s]; ++l) {
                         if (l == n_layers - 1) emit(last, b, tg, tl, steps, ob);
-                        layer_step(layers, l, b, tg, parts, nt, tl, fire, tab);
+                        layer_step(layers, l, b, tg, parts, nt, tl, fire, bits, words, ids);
                     }
                     __atomic_store_n(&done[s * 8], tl + 1, __ATOMIC_RELEASE);
                 }
@@ -593,13 +690,14 @@ void snn_event_run(layer_t* layers, int64_t n_layers, const uint8_t* x, int64_t 
                 for (int64_t tl = 0; tl < steps; ++tl) {
                     const int64_t tg = t0 + tl;
                     emit(last, b, tg, tl, steps, ob);
-                    for (int64_t l = 0; l < n_layers; ++l) layer_step(layers, l, b, tg, parts, nt, tl, fire, tab);
+                    for (int64_t l = 0; l < n_layers; ++l) layer_step(layers, l, b, tg, parts, nt, tl, fire, bits, words, ids);
                 }
             }
             _Pragma("omp barrier")
             free(fire);
-            if (!use_tab) free_csr(&parts[s]);
+            if (!ahead) free_csr(&parts[s]);
         }
+        if (ahead) layer0_finish(L0, b, t0 + steps - 1, bits + (steps - 1) * words, words, c0);
     }
-    free(parts); free(done); free(lo); free(hi);
+    free(parts); free(done); free(lo); free(hi); free(bits); free(ids);
 }

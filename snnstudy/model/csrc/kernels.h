@@ -85,8 +85,8 @@ typedef struct {
 } layer_t;
 
 
-int64_t snn_event_uses_table(const layer_t* layers);
+int64_t snn_event_layer0_ahead(const layer_t* layers);
 void snn_event_run(layer_t* layers, int64_t n_layers, const uint8_t* x, int64_t batch, int64_t steps,
-                   int64_t n_in, int64_t t0, float* out, int64_t nthreads, uint16_t* tab_mem);
+                   int64_t n_in, int64_t t0, float* out, int64_t nthreads);
 
 #endif
