@@ -110,11 +110,13 @@ WIDE_TOPO = {"input_pool": 2, "conv1": {"channels": 16, "kernel": 5, "padding": 
 # tap rows of 40 and 112 int16 lanes: the C engine's 2- and 4-vector conv rows (WIDE_TOPO: 3 and 3)
 WIDE_TOPO_2 = {"input_pool": 2, "conv1": {"channels": 8, "kernel": 5, "padding": 2}, "pool1": 1,
                "conv2": {"channels": 16, "kernel": 7, "padding": 3}, "pool2": 2, "dense": 40, "weight_scale": 4.0}
+# a dense layer of 600: the C engine's register runs of 16, 2 and 1 vectors (int16) or 16, 16, 4, 2 (int32)
+WIDE_DENSE_TOPO = {**SMALL_TOPO, "dense": 600}
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("narrow", [True, False])
-@pytest.mark.parametrize("topo", [WIDE_TOPO, WIDE_TOPO_2], ids=["rows3", "rows2-4"])
+@pytest.mark.parametrize("topo", [WIDE_TOPO, WIDE_TOPO_2, WIDE_DENSE_TOPO], ids=["rows3", "rows2-4", "dense600"])
 def test_event_full_vector_rows_and_both_accumulator_widths(backend, narrow, topo, monkeypatch):
     """Channel counts of 16 and 32 run the full-width vector rows (the small nets only reach the
     tails); with the int16 accumulators refused, every layer accumulates in int32."""

@@ -151,19 +151,6 @@ AVX512 static inline void add_i8_avx512(int32_t* restrict a, const int8_t* restr
     for (; o < n; ++o) a[o] += c * (int32_t)w[o];
 }
 
-/* the same into int16 lanes (spike inputs, c = 1): 32 per vector, a masked tail */
-AVX512 static inline void add_i8_16_avx512(int16_t* restrict a, const int8_t* restrict w, int64_t n) {
-    int64_t o = 0;
-    for (; o + 32 <= n; o += 32)
-        _mm512_storeu_si512(a + o, _mm512_add_epi16(_mm512_loadu_si512(a + o),
-                            _mm512_cvtepi8_epi16(_mm256_loadu_si256((const __m256i*)(w + o)))));
-    if (o < n) {
-        const __mmask32 m = (__mmask32)((1u << (n - o)) - 1);
-        const __m512i wv = _mm512_cvtepi8_epi16(_mm256_maskz_loadu_epi8(m, w + o));
-        _mm512_mask_storeu_epi16(a + o, m, _mm512_add_epi16(_mm512_maskz_loadu_epi16(m, a + o), wv));
-    }
-}
-
 /* int16 weights into int16 lanes (a conv with acc16), a masked tail */
 AVX512 static inline void add_i16_16_avx512(int16_t* restrict a, const int16_t* restrict w, int64_t n) {
     int64_t o = 0;
@@ -209,6 +196,88 @@ DEFINE_CONV16(2)
 DEFINE_CONV16(3)
 DEFINE_CONV16(4)
 
+/* A dense layer's outputs [o0, o0 + NV vectors) summed over all the step's spikes in registers,
+   then added to acc once: no read-modify-write of acc per spike (the rows of successive spikes hit
+   the same outputs, a chain through memory). Int16 lanes (acc16: the exact step total fits int16,
+   so the wrapping partial sums still end exact) or int32 lanes; the last vector takes `last`. */
+#define DEFINE_DENSE(NV)                                                                        \
+AVX512 static void dense16_##NV(int16_t* restrict acc, const int8_t* restrict wt, int64_t oc, int64_t o0, \
+                                __mmask32 last, const int32_t* idx, int64_t ne) {              \
+    __m512i s[NV];                                                                             \
+    _Pragma("GCC unroll 16") for (int v = 0; v < NV; ++v) s[v] = _mm512_setzero_si512();       \
+    for (int64_t j = 0; j < ne; ++j) {                                                         \
+        const int8_t* w = wt + (int64_t)idx[j] * oc + o0;                                      \
+        if (j + 4 < ne) {  /* the rows are scattered over a large matrix: fetch ahead */        \
+            const char* p = (const char*)(wt + (int64_t)idx[j + 4] * oc + o0);                  \
+            _Pragma("GCC unroll 16") for (int q = 0; q < (NV + 1) / 2; ++q) _mm_prefetch(p + 64 * q, _MM_HINT_T0); \
+        }                                                                                      \
+        _Pragma("GCC unroll 16") for (int v = 0; v < NV - 1; ++v)                              \
+            s[v] = _mm512_add_epi16(s[v], _mm512_cvtepi8_epi16(_mm256_loadu_si256((const __m256i*)(w + 32 * v)))); \
+        s[NV - 1] = _mm512_add_epi16(s[NV - 1], _mm512_cvtepi8_epi16(_mm256_maskz_loadu_epi8(last, w + 32 * (NV - 1)))); \
+    }                                                                                          \
+    _Pragma("GCC unroll 16") for (int v = 0; v < NV - 1; ++v)                                  \
+        _mm512_storeu_si512(acc + o0 + 32 * v, _mm512_add_epi16(_mm512_loadu_si512(acc + o0 + 32 * v), s[v])); \
+    int16_t* a = acc + o0 + 32 * (NV - 1);                                                     \
+    _mm512_mask_storeu_epi16(a, last, _mm512_add_epi16(_mm512_maskz_loadu_epi16(last, a), s[NV - 1])); \
+}                                                                                              \
+AVX512 static void dense32_##NV(int32_t* restrict acc, const int8_t* restrict wt, int64_t oc, int64_t o0, \
+                                __mmask16 last, const int32_t* idx, int64_t ne) {              \
+    __m512i s[NV];                                                                             \
+    _Pragma("GCC unroll 16") for (int v = 0; v < NV; ++v) s[v] = _mm512_setzero_si512();       \
+    for (int64_t j = 0; j < ne; ++j) {                                                         \
+        const int8_t* w = wt + (int64_t)idx[j] * oc + o0;                                      \
+        if (j + 4 < ne) {                                                                      \
+            const char* p = (const char*)(wt + (int64_t)idx[j + 4] * oc + o0);                  \
+            _Pragma("GCC unroll 16") for (int q = 0; q < (NV + 3) / 4; ++q) _mm_prefetch(p + 64 * q, _MM_HINT_T0); \
+        }                                                                                      \
+        _Pragma("GCC unroll 16") for (int v = 0; v < NV - 1; ++v)                              \
+            s[v] = _mm512_add_epi32(s[v], _mm512_cvtepi8_epi32(_mm_loadu_si128((const __m128i*)(w + 16 * v)))); \
+        s[NV - 1] = _mm512_add_epi32(s[NV - 1], _mm512_cvtepi8_epi32(_mm_maskz_loadu_epi8(last, w + 16 * (NV - 1)))); \
+    }                                                                                          \
+    _Pragma("GCC unroll 16") for (int v = 0; v < NV - 1; ++v)                                  \
+        _mm512_storeu_si512(acc + o0 + 16 * v, _mm512_add_epi32(_mm512_loadu_si512(acc + o0 + 16 * v), s[v])); \
+    int32_t* a = acc + o0 + 16 * (NV - 1);                                                     \
+    _mm512_mask_storeu_epi32(a, last, _mm512_add_epi32(_mm512_maskz_loadu_epi32(last, a), s[NV - 1])); \
+}
+DEFINE_DENSE(1)
+DEFINE_DENSE(2)
+DEFINE_DENSE(4)
+DEFINE_DENSE(8)
+DEFINE_DENSE(16)
+
+/* spike inputs (no counts) of a dense layer: the outputs in runs of 16, 8, 4, 2 or 1 vectors */
+AVX512 static void dense_avx512(const layer_t* L, void* restrict acc_, const int32_t* idx, int64_t ne) {
+    const int64_t oc = L->out_c, lanes = L->acc16 ? 32 : 16;
+    const int8_t* wt = (const int8_t*)L->w;
+    for (int64_t o = 0; o < oc;) {
+        const int64_t r = (oc - o + lanes - 1) / lanes;  /* vectors left */
+        const int nv = r >= 16 ? 16 : r >= 8 ? 8 : r >= 4 ? 4 : r >= 2 ? 2 : 1;
+        const int64_t rem = oc - o - (nv - 1) * lanes;  /* lanes of the run's last vector, if it ends the row */
+        if (L->acc16) {
+            int16_t* a = (int16_t*)acc_;
+            const __mmask32 m = rem >= 32 ? (__mmask32)0xFFFFFFFFu : (__mmask32)((1u << rem) - 1);
+            switch (nv) {
+            case 16: dense16_16(a, wt, oc, o, m, idx, ne); break;
+            case 8: dense16_8(a, wt, oc, o, m, idx, ne); break;
+            case 4: dense16_4(a, wt, oc, o, m, idx, ne); break;
+            case 2: dense16_2(a, wt, oc, o, m, idx, ne); break;
+            default: dense16_1(a, wt, oc, o, m, idx, ne);
+            }
+        } else {
+            int32_t* a = (int32_t*)acc_;
+            const __mmask16 m = rem >= 16 ? (__mmask16)0xFFFF : (__mmask16)((1u << rem) - 1);
+            switch (nv) {
+            case 16: dense32_16(a, wt, oc, o, m, idx, ne); break;
+            case 8: dense32_8(a, wt, oc, o, m, idx, ne); break;
+            case 4: dense32_4(a, wt, oc, o, m, idx, ne); break;
+            case 2: dense32_2(a, wt, oc, o, m, idx, ne); break;
+            default: dense32_1(a, wt, oc, o, m, idx, ne);
+            }
+        }
+        o += nv * lanes;
+    }
+}
+
 AVX512 static void scatter_avx512(const layer_t* L, void* restrict acc_, const int32_t* idx, const uint8_t* cnt, int64_t ne) {
     const int64_t oc = L->out_c, k = L->k;
     const int8_t* restrict wt = (const int8_t*)L->w;
@@ -225,12 +294,9 @@ AVX512 static void scatter_avx512(const layer_t* L, void* restrict acc_, const i
         default: scatter_generic(L, acc_, idx, cnt, ne); return;
         }
     }
-    if (L->type == 2) {
-        for (int64_t j = 0; j < ne; ++j) {
-            const int8_t* w = wt + (int64_t)idx[j] * oc;
-            if (L->acc16) add_i8_16_avx512(a16, w, oc);
-            else add_i8_avx512(acc, w, oc, cnt ? (int32_t)cnt[j] : 1);
-        }
+    if (L->type == 2 && !cnt) { dense_avx512(L, acc_, idx, ne); return; }
+    if (L->type == 2) {  /* counts: the first layer */
+        for (int64_t j = 0; j < ne; ++j) add_i8_avx512(acc, wt + (int64_t)idx[j] * oc, oc, (int32_t)cnt[j]);
         return;
     }
     const int64_t astep = L->out_w * oc, wstep = k * oc;
