@@ -174,3 +174,27 @@ def test_event_layer0_ahead_odd_rows_counts_and_chunks(backend, threads, batch):
     parts = [eng(x[..., :13]), eng.feed(x[..., 13:14]), eng.feed(x[..., 14:])]
     assert torch.equal(torch.cat(parts, -1), ref)
     assert eng.spike_counts()[0] == first > 0
+
+
+def test_event_pipeline_rebalances_at_measured_rates():
+    """reset() re-cuts the pipeline stages at the spike rates of the run just ended (here a dense
+    input makes the first conv far busier than the default rate assumes); spikes stay exact."""
+    if not native_available():
+        pytest.skip("no C compiler")
+    net = trained_net(CubaParams(threshold=0.6), topo=WIDE_TOPO, in_shape=(2, 24, 32))
+    x = spikes(1, 40, shape=(2, 24, 32), density=0.5)
+    ref = dense_exact(net, x)
+    eng = EventSCNN(net, threads=2, backend="native")
+    assert eng.measured_rates() is None
+    default = list(eng._stage)
+    assert torch.equal(eng(x), ref)
+    rates = eng.measured_rates()
+    assert rates[0] == EventSCNN.DEFAULT_RATE and all(0 < r < 1 for r in rates[1:])
+    costs = [layer.cost(rate) for layer, rate in zip(eng.layers, rates, strict=True)]
+    best = min(max(sum(costs[:j]), sum(costs[j:])) for j in range(1, len(costs)))
+    out = eng(x)  # resets: re-balanced
+    cut = eng._stage.index(1)
+    assert eng._stage != default and max(sum(costs[:cut]), sum(costs[cut:])) == best
+    assert eng._ring[cut - 1] == EventSCNN.RING
+    assert torch.equal(out, ref)
+    assert torch.equal(torch.cat([eng(x[..., :17]), eng.feed(x[..., 17:])], -1), ref)

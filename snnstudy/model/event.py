@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import copy
 import ctypes
+import math
 import os
 from dataclasses import dataclass, replace
 
@@ -87,13 +88,18 @@ class _Layer:
         ``snn_event_layer0_ahead``): a sum pool on the raw input whose k*k counts fit uint16."""
         return self.kind == "pool" and self.in_cf and self.k * self.k * 255 <= 65535
 
-    def cost(self) -> float:
-        """Rough work per step (updates + vectorised scatter at a 10 % input rate + scanning the
-        input), to balance the pipeline stages."""
+    def cost(self, in_rate: float) -> float:
+        """Rough work per step, in 512-bit vector operations (weights fitted to the C kernel's
+        timings), to balance the pipeline stages: every neuron's update (about 3 per 16 neurons)
+        and the scatter of input spikes at rate ``in_rate`` (a conv spike adds k tap rows of
+        32-lane vectors, a pool spike one value, a dense spike its row, summed in registers at
+        about half the cost). A layer run ahead costs nothing per step."""
         if self.ahead:
             return 0.0
-        fan = {"pool": 1, "conv": self.k * self.k * self.out_shape[0], "dense": self.out_shape[0]}[self.kind]
-        return self.n_out + 0.1 * self.n_in * fan / 8 + (self.n_in if self.in_cf else 0) / 8
+        oc = self.out_shape[0]
+        per_spike = {"pool": 1.0, "conv": self.k * math.ceil(self.k * oc / 32),
+                     "dense": 0.45 * math.ceil(oc / 32)}[self.kind]
+        return 0.2 * self.n_out + in_rate * self.n_in * per_spike
 
 
 def _q32(w: torch.Tensor) -> torch.Tensor:
@@ -173,6 +179,8 @@ class EventSCNN:
 
     #: spike lists buffered between pipeline stages (how far one stage may run ahead)
     RING = 64
+    #: input spike rate per input and step assumed for a layer until a run has measured it
+    DEFAULT_RATE = 0.1
 
     def __init__(self, net: nn.Module, threads: int | None = None, backend: str = "auto") -> None:
         if backend not in ("auto", "native", "torch"):
@@ -203,11 +211,13 @@ class EventSCNN:
     def backend(self) -> str:
         return "native" if self._lib is not None else "torch"
 
-    def _assign_owners(self) -> None:
+    def _assign_owners(self, rates: list[float] | None = None) -> None:
         """Contiguous pipeline stages (one thread each, used when batch < threads) that minimise
-        the largest stage's estimated work; the last layer of a stage feeds the next stage
-        through a ring of ``RING`` spike lists, every other layer through 2."""
-        costs = [layer.cost() for layer in self.layers]
+        the largest stage's estimated work at the layers' input spike ``rates`` (default
+        ``DEFAULT_RATE``); the last layer of a stage feeds the next stage through a ring of
+        ``RING`` spike lists, every other layer through 2."""
+        rates = rates or [self.DEFAULT_RATE] * len(self.layers)
+        costs = [layer.cost(rate) for layer, rate in zip(self.layers, rates, strict=True)]
         n, k = len(costs), min(self.threads, len(costs))
         best: dict = {}
 
@@ -231,8 +241,24 @@ class EventSCNN:
         self._ring = [self.RING if (i + 1 in cuts) else 2 for i in range(n)]
 
     # -- state -------------------------------------------------------------------------------
+    def measured_rates(self) -> list[float] | None:
+        """Each layer's input spike rate (per input and step) since the last reset, from the
+        spike counts; the raw input's is not counted (``DEFAULT_RATE``). None before a run."""
+        if not self.steps_done or not self.batch:
+            return None
+        per = self.steps_done * self.batch
+        return [self.DEFAULT_RATE] + [st_count / (per * layer.n_out) for st_count, layer in
+                                      zip(self.spike_counts()[:-1], self.layers[:-1], strict=True)]
+
     def reset(self, batch: int) -> None:
-        """Zero all states for ``batch`` samples."""
+        """Zero all states for ``batch`` samples. The C engine first re-balances its pipeline
+        stages at the spike rates of the run just ended (spikes do not depend on the stages)."""
+        rates = self.measured_rates() if self._lib is not None else None
+        if rates is not None:
+            stages = (self._stage, self._ring)
+            self._assign_owners(rates)
+            if (self._stage, self._ring) != stages:
+                self.state = []  # ring sizes changed: allocate anew
         if self._lib is not None and getattr(self, "state", None) and int(batch) == self.batch:
             for st in self.state:  # same shapes: zero in place (fresh pages would fault in again)
                 for t in st.values():
