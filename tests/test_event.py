@@ -110,11 +110,13 @@ WIDE_TOPO = {"input_pool": 2, "conv1": {"channels": 16, "kernel": 5, "padding": 
 # tap rows of 40 and 112 int16 lanes: the C engine's 2- and 4-vector conv rows (WIDE_TOPO: 3 and 3)
 WIDE_TOPO_2 = {"input_pool": 2, "conv1": {"channels": 8, "kernel": 5, "padding": 2}, "pool1": 1,
                "conv2": {"channels": 16, "kernel": 7, "padding": 3}, "pool2": 2, "dense": 40, "weight_scale": 4.0}
+# a dense layer of 600: the C engine's register runs of 16, 2 and 1 vectors (int16) or 16, 16, 4, 2 (int32)
+WIDE_DENSE_TOPO = {**SMALL_TOPO, "dense": 600}
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("narrow", [True, False])
-@pytest.mark.parametrize("topo", [WIDE_TOPO, WIDE_TOPO_2], ids=["rows3", "rows2-4"])
+@pytest.mark.parametrize("topo", [WIDE_TOPO, WIDE_TOPO_2, WIDE_DENSE_TOPO], ids=["rows3", "rows2-4", "dense600"])
 def test_event_full_vector_rows_and_both_accumulator_widths(backend, narrow, topo, monkeypatch):
     """Channel counts of 16 and 32 run the full-width vector rows (the small nets only reach the
     tails); with the int16 accumulators refused, every layer accumulates in int32."""
@@ -154,3 +156,45 @@ def test_event_engine_generic_update_path_matches(monkeypatch):
     env = {**__import__("os").environ, "SNNSTUDY_AVX512": "0"}
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
     assert proc.returncode == 0 and "ok" in proc.stdout, proc.stderr[-2000:]
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("threads,batch", [(2, 1), (1, 2)])
+def test_event_layer0_ahead_odd_rows_counts_and_chunks(backend, threads, batch):
+    """Layer 0 (the input sum pool) runs a whole call ahead of the others: rows of 28 neurons
+    (bitmap tiles that straddle words and no word-aligned split between threads), a step count
+    that is no multiple of the 32-step blocks, counts above 1, current memory, fed in chunks."""
+    net = trained_net(CubaParams(current_decay=0.5, voltage_decay=0.2), in_shape=(2, 20, 28))
+    x = spikes(batch, 45, shape=(2, 20, 28), density=0.15, counts=True)
+    ref = dense_exact(net, x)
+    eng = EventSCNN(net, threads=threads, backend=backend)
+    whole = eng(x)
+    assert ref.sum() > 10 and torch.equal(whole, ref)
+    first = eng.spike_counts()[0]
+    parts = [eng(x[..., :13]), eng.feed(x[..., 13:14]), eng.feed(x[..., 14:])]
+    assert torch.equal(torch.cat(parts, -1), ref)
+    assert eng.spike_counts()[0] == first > 0
+
+
+def test_event_pipeline_rebalances_at_measured_rates():
+    """reset() re-cuts the pipeline stages at the spike rates of the run just ended (here a dense
+    input makes the first conv far busier than the default rate assumes); spikes stay exact."""
+    if not native_available():
+        pytest.skip("no C compiler")
+    net = trained_net(CubaParams(threshold=0.6), topo=WIDE_TOPO, in_shape=(2, 24, 32))
+    x = spikes(1, 40, shape=(2, 24, 32), density=0.5)
+    ref = dense_exact(net, x)
+    eng = EventSCNN(net, threads=2, backend="native")
+    assert eng.measured_rates() is None
+    default = list(eng._stage)
+    assert torch.equal(eng(x), ref)
+    rates = eng.measured_rates()
+    assert rates[0] == EventSCNN.DEFAULT_RATE and all(0 < r < 1 for r in rates[1:])
+    costs = [layer.cost(rate) for layer, rate in zip(eng.layers, rates, strict=True)]
+    best = min(max(sum(costs[:j]), sum(costs[j:])) for j in range(1, len(costs)))
+    out = eng(x)  # resets: re-balanced
+    cut = eng._stage.index(1)
+    assert eng._stage != default and max(sum(costs[:cut]), sum(costs[cut:])) == best
+    assert eng._ring[cut - 1] == EventSCNN.RING
+    assert torch.equal(out, ref)
+    assert torch.equal(torch.cat([eng(x[..., :17]), eng.feed(x[..., 17:])], -1), ref)
