@@ -398,7 +398,8 @@ def _spike_conv_grads(lib, x, xmeta, w, gl, pad: int, cl: int, m, needs):
                                                  [1, 1], False, [0, 0], 1, [True, False, False])[0]
         if m is not None:  # minus conv_transpose(m): the same (C, H, W) for every frame
             ones = m.to(w.dtype).view(1, o, 1, 1).expand(1, o, ho, wo)
-            gx.sub_(F.conv_transpose2d(ones, w.detach(), padding=pad))
+            # in gx's own memory layout (channels-last): a broadcast across layouts is 3x slower
+            gx.sub_(torch.empty_like(gx[:1]).copy_(F.conv_transpose2d(ones, w.detach(), padding=pad)))
     if needs[1]:
         dwt = w.new_empty((c, k, k, o))
         xsum = None if m is None else torch.empty((c, h, wd), dtype=torch.float64)  # x over the frames
