@@ -823,7 +823,7 @@ def test_norm_link_between_zero_skipping_conv_and_neuron_changes_nothing(mode, d
     x = ((torch.rand(2, 3, 8, 6, 30) < 0.15).to(dtype))
     seen = []
     real = neuron.FusedNeuron.apply
-    monkeypatch.setattr(neuron.FusedNeuron, "apply", lambda *a: seen.append(a[-1]) or real(*a))
+    monkeypatch.setattr(neuron.FusedNeuron, "apply", lambda *a: seen.append(a[11]) or real(*a))  # a[11]: link
 
     def run(dense):
         net = __import__("copy").deepcopy(conv).train()
@@ -978,3 +978,46 @@ def test_every_openmp_region_of_the_kernels_takes_torchs_thread_count():
                if re.search(r"omp parallel", line)]
     assert len(regions) > 10
     assert [r for r in regions if "num_threads(" not in r[1]] == []
+
+
+@pytest.mark.parametrize("mode", ["float", "exact"])
+def test_channels_first_hint_changes_only_the_spikes_memory_layout(mode):
+    """``channels_first=True`` (what a layer before a Flatten asks for) writes the spikes of
+    channels-last neurons channel-first per step, and backward reads their gradient in that
+    layout: the same spikes and the same input gradient, bit for bit, as without the hint."""
+    from snnstudy.model import native
+
+    if native.lib() is None:
+        pytest.skip("no C compiler: the hint only applies to the fused C kernels")
+    torch.manual_seed(4)
+    p = CubaParams(mode=mode, threshold=0.5)
+    z0 = torch.randn(3, 9, 5, 6, 5)  # (N, T, H, W, C) memory
+    mask = (torch.rand(3, 5, 5, 6) < 0.8).float() / 0.8
+    results = []
+    for hint in (False, True):
+        lif = CubaLIF(p, num_channels=5, norm=True).train()
+        z = z0.clone().permute(0, 4, 2, 3, 1).requires_grad_()  # logical (N, C, H, W, T)
+        out = lif(z.clone(), delay=True, mask=mask, consume=True, channels_first=hint)
+        if hint:  # channel-first, time-major memory: (N, T, C, H, W) contiguous
+            assert out.permute(0, 4, 1, 2, 3).is_contiguous()
+        (out * torch.linspace(-1, 2, out.numel()).view(out.shape)).sum().backward()
+        results.append((out.detach(), z.grad, lif.running_mean.clone()))
+    assert results[0][0].abs().sum() > 0
+    for a, b in zip(*results, strict=True):
+        assert torch.equal(a, b)
+
+
+def test_scnn_flatten_reads_the_last_pool_spikes_without_a_copy():
+    """The last pool's spikes are written channel-first, so the Flatten before the head is a view."""
+    from snnstudy.model import native
+
+    if native.lib() is None:
+        pytest.skip("no C compiler")
+    topo = {"input_pool": 2, "conv1": {"channels": 4, "kernel": 3}, "pool1": 2,
+            "conv2": {"channels": 6, "kernel": 3}, "pool2": 2, "dense": 8}
+    torch.manual_seed(1)
+    net = SCNN((2, 16, 16), 3, topo, CubaParams(threshold=0.3), dropout=0.1).train()
+    x = (torch.rand(2, 2, 16, 16, 12) < 0.3).to(torch.uint8)
+    feats = net.extract(x)
+    assert feats.shape == (2, 6 * 2 * 2, 12)
+    assert feats.transpose(1, 2).is_contiguous() and feats._base is not None  # a view of the spikes

@@ -210,15 +210,18 @@ class SpikingBlock(nn.Module):
         return self.activate(z, drop_mask, consume=True, link=link)
 
     def activate(self, z: torch.Tensor, drop_mask: torch.Tensor | None = None, consume: bool = False,
-                 link: NormLink | None = None) -> torch.Tensor:
+                 link: NormLink | None = None, channels_first: bool = False) -> torch.Tensor:
         """Everything after the synapse: neuron, dropout, delays, for synaptic input z
         (``consume=True``: z is a temporary nothing else uses, which the neuron may overwrite;
-        ``link``: what ``synapse_linked`` returned with z)."""
+        ``link``: what ``synapse_linked`` returned with z; ``channels_first``: a layout hint, the
+        spikes are wanted channel-first per step in memory, as a following Flatten reads them
+        without a copy)."""
         # The dropout mask is constant in time, so dropout and the 1-step delay commute; the
         # neuron emits already-delayed, already-dropped spikes (same result as
         # delay_shift(dropout(s))) in one fused pass.
+        hint = {"channels_first": True} if channels_first and isinstance(self.neuron, CubaLIF) else {}
         out = self.neuron(z, delay=True, mask=self.dropout.scaled_mask(z, drop_mask), consume=consume,
-                          **_linked(link, consume))
+                          **_linked(link, consume), **hint)
         return out if self.delay is None else self.delay(out)
 
     def can_fuse_pool(self, z: torch.Tensor, pool: Pool) -> bool:
@@ -477,7 +480,7 @@ class SpikeConvNeuron(torch.autograd.Function):
             1, o, float(p.retain_voltage), float(p.spike_threshold), float(p.surrogate_tau),
             float(p.surrogate_scale / (2 * p.surrogate_tau)), 1, int(ctx.norm_grad),
             None if ins is None else ins.data_ptr(), pk, ho, wo, pscale, 1,
-            None if sub is None else sub.data_ptr(), torch.get_num_threads())
+            None if sub is None else sub.data_ptr(), 0, torch.get_num_threads())
         gl = v.view(n * steps, ho, wo, o)
         gx, gw = _spike_conv_grads(ctx.lib, x, ctx.xmeta, w, gl, ctx.padding, ctx.cl, sub, ctx.needs_input_grad[:2])
         return gx, gw, None, None, None, None, None, None, None, None, None, None, None, None
@@ -583,7 +586,7 @@ class SpikeLinear(torch.autograd.Function):
             getattr(ctx.lib, f"spike_linear_wgrad_{_sfx(w)}")(None if packed else x.data_ptr(), g.data_ptr(),
                                                                dwt.data_ptr(), f, c, o, x.data_ptr() if packed else None,
                                                                torch.get_num_threads())
-            gw = dwt.t()
+            gw = dwt.t().contiguous()  # a transposed gradient slows every op after it (clamp, Adam)
         return gx, gw, None, None
 
 

@@ -56,9 +56,9 @@ def _declare(h) -> None:
         getattr(h, f"exact_current_fwd_{suf}").argtypes = [p, p, i64, i64, i64, i64, i64]
         getattr(h, f"exact_voltage_fwd_{suf}").argtypes = [p, p, p, i64, i64, i64, i64, i64, i32, i64]
         getattr(h, f"neuron_fwd_{suf}").argtypes = [p, p, p, p, p, i64, i64, i64, i64, i64, i32, f64, f64, i64,
-                                                   i64, i32, i64, i64, i64, f64, i32, i32, i64]
+                                                   i64, i32, i64, i64, i64, f64, i32, i32, i32, i64]
         getattr(h, f"neuron_bwd_{suf}").argtypes = [p, p, p, p, i64, i64, i64, i64, i64, f64, f64, f64, f64, i32,
-                                                   i32, p, i64, i64, i64, f64, i32, p, i64]
+                                                   i32, p, i64, i64, i64, f64, i32, p, i32, i64]
     for suf in ("f32", "f64"):
         getattr(h, f"input_pool_{suf}").argtypes = [p, p, i64, i64, i64, i64, i64, i64, f64, i32, i64]
         getattr(h, f"spike_conv_fwd_{suf}").argtypes = [p, p, p, i64, i64, i64, i64, i64, i64, i64, i32, p, i32,

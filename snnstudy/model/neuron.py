@@ -518,7 +518,8 @@ class FusedNeuron(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, u, params: CubaParams, offset, inside, mask, norm_grad: bool, delay: bool, pool, lib,
-                consume: bool = False, qcur: bool = False, link: NormLink | None = None):
+                consume: bool = False, qcur: bool = False, link: NormLink | None = None,
+                channels_first: bool = False):
         ut = time_major(u)
         cl = _channels_last_step(ut)
         if not cl and not ut[0, 0].is_contiguous():
@@ -534,7 +535,12 @@ class FusedNeuron(torch.autograd.Function):
                 st = buffers.empty((n, steps, ph // pk, pw // pk, channels), ut.dtype).permute(0, 1, 4, 2, 3)
             else:
                 st = buffers.empty((n, steps, channels, ph // pk, pw // pk), ut.dtype)
-        else:  # spikes: the next synapse keeps a uint8 copy, so they die early (not a kept buffer)
+        # spikes: the next synapse keeps a uint8 copy, so they die early (not a kept buffer);
+        # channels-last neurons may write them channel-first (ocf), what a Flatten reads as is
+        ocf = bool(channels_first and cl and pool is None)
+        if pool is None and ocf:
+            st = torch.empty((n, steps, *ut.shape[2:]), dtype=ut.dtype, device=ut.device)
+        elif pool is None:
             st = time_last_empty(ut)
         # a consumed u (the caller's own temporary, saved by no one) holds its voltage in place:
         # the kernel reads each u[t] just before writing v[t] there (one large buffer fewer)
@@ -551,11 +557,11 @@ class FusedNeuron(torch.autograd.Function):
             vt.data_ptr(), st.data_ptr(), n, steps, m, per_channel, channels, int(params.exact),
             float(params.retain_voltage), float(params.spike_threshold),
             STATE_SCALE - params.voltage_decay_int, params.threshold_int, int(delay), pk, ph, pw, pscale,
-            int(cl), int(qcur), torch.get_num_threads())
+            int(cl), int(qcur), int(ocf), torch.get_num_threads())
         ctx.params, ctx.delay, ctx.norm_grad, ctx.lib = params, bool(delay), bool(norm_grad), lib
         ctx.link = link if norm_grad else None
         ctx.per_channel, ctx.has_mask, ctx.has_inside = per_channel, mk is not None, inside is not None
-        ctx.pool, ctx.consumed, ctx.cl, ctx.channels = (pk, ph, pw, pscale), False, cl, channels
+        ctx.pool, ctx.consumed, ctx.cl, ctx.channels, ctx.ocf = (pk, ph, pw, pscale), False, cl, channels, ocf
         ctx.out_layout = (tuple(st.shape), tuple(st.stride()))
         ins = None if inside is None else inside.to(ut.dtype).contiguous()
         ctx.save_for_backward(vt, *([mk] if mk is not None else []), *([ins] if ins is not None else []))
@@ -579,10 +585,10 @@ class FusedNeuron(torch.autograd.Function):
             ctx.per_channel, ctx.channels, float(p.retain_voltage), float(p.spike_threshold),
             float(p.surrogate_tau), float(p.surrogate_scale / (2 * p.surrogate_tau)), int(ctx.delay),
             int(ctx.norm_grad), None if ins is None else ins.data_ptr(), pk, ph, pw, pscale, int(ctx.cl),
-            None if sub is None else sub.data_ptr(), torch.get_num_threads())
+            None if sub is None else sub.data_ptr(), int(ctx.ocf), torch.get_num_threads())
         if sub is not None:
             ctx.link.grad_offset = sub
-        return g.movedim(1, -1), None, None, None, None, None, None, None, None, None, None, None
+        return g.movedim(1, -1), None, None, None, None, None, None, None, None, None, None, None, None
 
 
 class CubaLIF(nn.Module):
@@ -680,7 +686,7 @@ class CubaLIF(nn.Module):
 
     def forward(self, z: torch.Tensor, delay: bool = False, mask: torch.Tensor | None = None,
                 pool: tuple[int, float] | None = None, consume: bool = False,
-                link: NormLink | None = None) -> torch.Tensor:
+                link: NormLink | None = None, channels_first: bool = False) -> torch.Tensor:
         """Spikes of z (same shape); ``delay=True`` shifts them one step later (``out[..., 0] = 0``).
 
         ``mask``: an already scaled dropout mask of shape ``z.shape[:-1]``, multiplied into the
@@ -689,6 +695,8 @@ class CubaLIF(nn.Module):
         ``consume=True``: z is the caller's temporary, used by nothing else; the fused kernel may
         then overwrite it (it holds the voltage saved for backward). ``link``: the zero-skipping
         conv synapse that made z (see ``NormLink``; used with ``consume`` only).
+        ``channels_first``: a layout hint (same values): spikes of channels-last neurons are
+        written channel-first per step, which a following Flatten reads without a copy.
         With the C kernels the norm, voltage, dropout, delay (and pool) run fused (one pass
         forward, one backward, only the voltage saved), exact mode's current too where its decay
         is 1; otherwise as ``dynamics``."""
@@ -716,7 +724,7 @@ class CubaLIF(nn.Module):
                     u.detach().mean(dim=_channel_dims(u))
         offset, inside, norm_grad = self.norm_terms(mu, u.dtype)
         return FusedNeuron.apply(u, self.params, offset, inside, mask, norm_grad, bool(delay), pool, lib,
-                                 bool(consume), qcur, link)
+                                 bool(consume), qcur, link, bool(channels_first))
 
     @property
     def identity_current(self) -> bool:

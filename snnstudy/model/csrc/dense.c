@@ -269,13 +269,20 @@ SNN_CLONES static void pool_spread_cl_##SUF(const T_* restrict gp, T_* restrict 
             }                                                                                  \
     for (int64_t i = groups * k * W * C; i < len; ++i) tmp[i] = (T_)0;                         \
 }                                                                                              \
+/* one step's (P, C) channels-last values to (C, P) channel-first (back = 0), or back (1) */    \
+static void transpose_cl_##SUF(const T_* restrict src, T_* restrict dst, int64_t P, int64_t C, int back) { \
+    if (back) for (int64_t p = 0; p < P; ++p) for (int64_t c = 0; c < C; ++c) dst[p * C + c] = src[c * P + p]; \
+    else for (int64_t p = 0; p < P; ++p) for (int64_t c = 0; c < C; ++c) dst[c * P + p] = src[p * C + c]; \
+}                                                                                              \
 /* s: spikes (N, T, M), or with pk > 0 their k x k sums times pscale (N, T, M / k^2). Sums are   \
    accumulated in double, like avg_pool2d's, so they do not depend on the order. */            \
 void neuron_fwd_##SUF(const T_* u, const T_* off, const T_* mask, T_* v, T_* s,                \
         int64_t n, int64_t steps, int64_t m, int64_t S, int64_t C, int exact, double a,          \
         double theta, int64_t keep, int64_t ith, int delay, int64_t pk, int64_t H, int64_t W,    \
-        double pscale, int cl, int qcur, int64_t nthreads) {                                    \
-    const int64_t chunk = fused_chunk(pk, H, W, C, cl), nchunk = (m + chunk - 1) / chunk;      \
+        double pscale, int cl, int qcur, int ocf, int64_t nthreads) {                           \
+    /* ocf (channels-last neurons, no pool): spikes written channel-first per step (what a      \
+       following flatten reads as is); a job is then a whole sample */                         \
+    const int64_t chunk = ocf ? m : fused_chunk(pk, H, W, C, cl), nchunk = (m + chunk - 1) / chunk; \
     const int64_t mp = pk ? (H / pk) * (W / pk) * C : m;                                       \
     _Pragma("omp parallel for schedule(static) num_threads(nthreads)")                        \
     for (int64_t job = 0; job < n * nchunk; ++job) {                                           \
@@ -299,7 +306,7 @@ void neuron_fwd_##SUF(const T_* u, const T_* off, const T_* mask, T_* v, T_* s, 
         if (delay) for (int64_t i = 0; i < lp; ++i) sb[i] = (T_)0;                             \
         for (int64_t t = 0; t < steps; ++t) {                                                  \
             T_* st = delay ? (t + 1 < steps ? sb + (t + 1) * mp : NULL) : sb + t * mp;         \
-            T_* dst = pk ? (st ? tmp : NULL) : st;                                             \
+            T_* dst = pk || ocf ? (st ? tmp : NULL) : st;                                      \
             if (exact) fwd_exact_step_##SUF(ub + t * m, of, mk, vb + t * m, dst, ist, len, keep, ith, qcur); \
             else fwd_float_step_##SUF(ub + t * m, of, mk, vb + t * m, dst, fst, len, (T_)a, (T_)theta); \
             if (pk && st) {                                                                    \
@@ -309,6 +316,7 @@ void neuron_fwd_##SUF(const T_* u, const T_* off, const T_* mask, T_* v, T_* s, 
                 if (pscale != 1.0) for (int64_t j = 0; j < lp; ++j) st[j] = (T_)pacc[j] * (T_)pscale; \
                 else for (int64_t j = 0; j < lp; ++j) st[j] = (T_)pacc[j];                     \
             }                                                                                  \
+            if (ocf && st) transpose_cl_##SUF(tmp, st, m / C, C, 0);                            \
         }                                                                                      \
         free(fst); free(ist); free(lpool); free(pacc);                                         \
     }                                                                                          \
@@ -319,8 +327,9 @@ void neuron_fwd_##SUF(const T_* u, const T_* off, const T_* mask, T_* v, T_* s, 
 void neuron_bwd_##SUF(const T_* v, const T_* gs, const T_* mask, T_* g, int64_t n,             \
         int64_t steps, int64_t m, int64_t S, int64_t C, double a, double theta, double tau,      \
         double c, int delay, int norm, const T_* inside, int64_t pk, int64_t H, int64_t W,       \
-        double pscale, int cl, T_* sub_out, int64_t nthreads) {                                 \
-    const int64_t chunk = fused_chunk(pk, H, W, C, cl), nchunk = (m + chunk - 1) / chunk;      \
+        double pscale, int cl, T_* sub_out, int gcf, int64_t nthreads) {                        \
+    /* gcf: gs is channel-first per step (the layout neuron_fwd's ocf wrote) */                \
+    const int64_t chunk = gcf ? m : fused_chunk(pk, H, W, C, cl), nchunk = (m + chunk - 1) / chunk; \
     const int64_t mp = pk ? (H / pk) * (W / pk) * C : m;                                       \
     double* sums = norm ? (double*)calloc(C * nthreads, sizeof(double)) : NULL;                \
     _Pragma("omp parallel num_threads(nthreads)")                                             \
@@ -348,6 +357,9 @@ void neuron_bwd_##SUF(const T_* v, const T_* gs, const T_* mask, T_* g, int64_t 
                     if (cl && W % pk == 0) pool_spread_cl_##SUF(gt, tmp, len, pk, W, C, (T_)pscale); \
                     else for (int64_t i = 0; i < len; ++i)                                     \
                         tmp[i] = lpool[i] < 0 ? (T_)0 : gt[lpool[i]] * (T_)pscale;             \
+                    gt = tmp;                                                                  \
+                } else if (gcf && gt) {                                                        \
+                    transpose_cl_##SUF(gt, tmp, m / C, C, 1);                                   \
                     gt = tmp;                                                                  \
                 }                                                                              \
                 bwd_step_##SUF(vb + t * m, gt, mk, acc, ob + t * m, cs, len, (T_)a, (T_)theta,  \

@@ -28,11 +28,11 @@ void exact_voltage_fwd_##SUF(const T_* u, T_* v, T_* s, int64_t n, int64_t steps
 void neuron_fwd_##SUF(const T_* u, const T_* off, const T_* mask, T_* v, T_* s,                  \
         int64_t n, int64_t steps, int64_t m, int64_t S, int64_t C, int exact, double a,          \
         double theta, int64_t keep, int64_t ith, int delay, int64_t pk, int64_t H, int64_t W,    \
-        double pscale, int cl, int qcur, int64_t nthreads);                                     \
+        double pscale, int cl, int qcur, int ocf, int64_t nthreads);                            \
 void neuron_bwd_##SUF(const T_* v, const T_* gs, const T_* mask, T_* g, int64_t n,               \
         int64_t steps, int64_t m, int64_t S, int64_t C, double a, double theta, double tau,      \
         double c, int delay, int norm, const T_* inside, int64_t pk, int64_t H, int64_t W,       \
-        double pscale, int cl, T_* sub_out, int64_t nthreads);                                  \
+        double pscale, int cl, T_* sub_out, int gcf, int64_t nthreads);                         \
 void input_pool_##SUF(const uint8_t* x, T_* out, int64_t n, int64_t C, int64_t H, int64_t W,     \
                       int64_t steps, int64_t k, double scale, int cl, int64_t nthreads);     \
 void spike_conv_fwd_##SUF(const T_* x, const T_* wt, T_* y, int64_t F, int64_t C, int64_t H,     \
