@@ -9,6 +9,10 @@
 
 #include "kernels.h"
 
+/* 64-byte aligned scratch (a cache line, a zmm): the rows the vector loops read and write at
+   multiples of 16 floats from it then never straddle two lines */
+static inline void* snn_alloc(size_t bytes) { return aligned_alloc(64, (bytes + 63) / 64 * 64); }
+
 /* ---- dense-path recurrences, time-major (N, T, M) ------------------------------------- */
 #define DEFINE_FLOAT_KERNELS(T_, SUF)                                                          \
 void float_voltage_fwd_##SUF(const T_* u, T_* v, T_* s, int64_t n, int64_t steps, int64_t m, \
@@ -289,11 +293,11 @@ void neuron_fwd_##SUF(const T_* u, const T_* off, const T_* mask, T_* v, T_* s, 
         const int64_t b = job / nchunk, i0 = (job % nchunk) * chunk;                           \
         const int64_t len = m - i0 < chunk ? m - i0 : chunk;                                   \
         int64_t lp = len;                                                                      \
-        T_* fst = (T_*)malloc(4 * chunk * sizeof(T_)); T_* of = fst + chunk; T_* mk = of + chunk; \
+        T_* fst = (T_*)snn_alloc(4 * chunk * sizeof(T_)); T_* of = fst + chunk; T_* mk = of + chunk; \
         T_* tmp = mk + chunk;                                                                  \
-        double* ist = (double*)malloc(chunk * sizeof(double));                                  \
+        double* ist = (double*)snn_alloc(chunk * sizeof(double));                                  \
         int32_t* lpool = pk ? (int32_t*)malloc(chunk * sizeof(int32_t)) : NULL;                \
-        double* pacc = pk ? (double*)malloc(chunk * sizeof(double)) : NULL;                    \
+        double* pacc = pk ? (double*)snn_alloc(chunk * sizeof(double)) : NULL;                    \
         int64_t p0 = i0;                                                                       \
         if (pk) lp = pool_map(i0, len, pk, H, W, C, cl, lpool, &p0);                           \
         for (int64_t i = 0; i < len; ++i) {                                                    \
@@ -339,9 +343,9 @@ void neuron_bwd_##SUF(const T_* v, const T_* gs, const T_* mask, T_* g, int64_t 
         for (int64_t job = 0; job < n * nchunk; ++job) {                                       \
             const int64_t b = job / nchunk, i0 = (job % nchunk) * chunk;                       \
             const int64_t len = m - i0 < chunk ? m - i0 : chunk;                               \
-            T_* acc = (T_*)malloc(4 * chunk * sizeof(T_)); T_* mk = acc + chunk;               \
+            T_* acc = (T_*)snn_alloc(4 * chunk * sizeof(T_)); T_* mk = acc + chunk;               \
             T_* cs = mk + chunk; T_* tmp = cs + chunk;                                         \
-            double* ctot = (double*)malloc(chunk * sizeof(double));                            \
+            double* ctot = (double*)snn_alloc(chunk * sizeof(double));                            \
             int32_t* lpool = pk ? (int32_t*)malloc(chunk * sizeof(int32_t)) : NULL;            \
             int64_t p0 = i0;                                                                   \
             if (pk) pool_map(i0, len, pk, H, W, C, cl, lpool, &p0);                            \
@@ -627,7 +631,7 @@ void spike_conv_fwd_##SUF(const T_* x, const T_* wt, T_* y, int64_t F, int64_t C
         int32_t* pix = (int32_t*)malloc(fin * sizeof(int32_t));                                \
         T_* vals = (T_*)malloc(fin * sizeof(T_));                                              \
         int64_t* cstart = (int64_t*)malloc((C + 1) * sizeof(int64_t));                         \
-        T_* yp = (T_*)malloc(fpad * sizeof(T_));                                               \
+        T_* yp = (T_*)snn_alloc(fpad * sizeof(T_));                                               \
         double* my = csum ? sums + omp_get_thread_num() * O : NULL;                            \
         _Pragma("omp for schedule(static)")                                                    \
         for (int64_t f = 0; f < F; ++f) {                                                      \
@@ -660,8 +664,8 @@ void spike_conv_wgrad_##SUF(const T_* x, const T_* g, T_* dwt, int64_t F, int64_
         int32_t* pix = (int32_t*)malloc(fin * sizeof(int32_t));                                \
         T_* vals = (T_*)malloc(fin * sizeof(T_));                                              \
         int64_t* cstart = (int64_t*)malloc((C + 1) * sizeof(int64_t));                         \
-        T_* gp = (T_*)malloc(fpad * sizeof(T_));                                               \
-        T_* xb = xq ? (T_*)malloc(fin * sizeof(T_)) : NULL;                                    \
+        T_* gp = (T_*)snn_alloc(fpad * sizeof(T_));                                               \
+        T_* xb = xq ? (T_*)snn_alloc(fin * sizeof(T_)) : NULL;                                    \
         _Pragma("omp for schedule(static)")                                                    \
         for (int64_t f = 0; f < F; ++f) {                                                      \
             const T_* xf = x + f * fin;                                                        \
@@ -786,11 +790,11 @@ void conv_neuron_fwd_##SUF(const T_* x, const T_* wt, int64_t n, int64_t steps, 
         int32_t* pix = (int32_t*)malloc(fin * sizeof(int32_t));                                \
         T_* vals = (T_*)malloc(fin * sizeof(T_));                                              \
         int64_t* cstart = (int64_t*)malloc((C + 1) * sizeof(int64_t));                         \
-        T_* yp = (T_*)malloc(fpad * sizeof(T_));                                               \
-        T_* fst = (T_*)malloc(4 * m * sizeof(T_)); T_* of = fst + m; T_* mk = of + m; T_* tmp = mk + m; \
-        double* ist = (double*)malloc(m * sizeof(double));                                     \
+        T_* yp = (T_*)snn_alloc(fpad * sizeof(T_));                                               \
+        T_* fst = (T_*)snn_alloc(4 * m * sizeof(T_)); T_* of = fst + m; T_* mk = of + m; T_* tmp = mk + m; \
+        double* ist = (double*)snn_alloc(m * sizeof(double));                                     \
         int32_t* lpool = pk ? (int32_t*)malloc(m * sizeof(int32_t)) : NULL;                    \
-        double* pacc = pk ? (double*)malloc(m * sizeof(double)) : NULL;                        \
+        double* pacc = pk ? (double*)snn_alloc(m * sizeof(double)) : NULL;                        \
         T_* vrow = v ? NULL : (T_*)malloc(Wo * O * sizeof(T_));                                \
         int64_t p0 = 0;                                                                        \
         if (pk) pool_map(0, m, pk, Ho, Wo, O, 1, lpool, &p0);                                  \
@@ -849,11 +853,11 @@ void conv_neuron_bwd_wgrad_##SUF(const T_* x, const uint8_t* xq, const T_* v, co
         int32_t* pix = (int32_t*)malloc(fin * sizeof(int32_t));                                \
         T_* vals = (T_*)malloc(fin * sizeof(T_));                                              \
         int64_t* cstart = (int64_t*)malloc((C + 1) * sizeof(int64_t));                         \
-        T_* gp = (T_*)malloc(fpad * sizeof(T_));                                               \
-        T_* xb = (T_*)malloc(fin * sizeof(T_));                                                \
-        T_* acc = (T_*)malloc(5 * m * sizeof(T_)); T_* mk = acc + m; T_* cs = mk + m;          \
+        T_* gp = (T_*)snn_alloc(fpad * sizeof(T_));                                               \
+        T_* xb = (T_*)snn_alloc(fin * sizeof(T_));                                                \
+        T_* acc = (T_*)snn_alloc(5 * m * sizeof(T_)); T_* mk = acc + m; T_* cs = mk + m;          \
         T_* tmp = cs + m; T_* gfr = tmp + m;                                                   \
-        double* ctot = (double*)malloc(m * sizeof(double));                                    \
+        double* ctot = (double*)snn_alloc(m * sizeof(double));                                    \
         int32_t* lpool = pk ? (int32_t*)malloc(m * sizeof(int32_t)) : NULL;                    \
         int64_t p0 = 0;                                                                        \
         if (pk) pool_map(0, m, pk, Ho, Wo, O, 1, lpool, &p0);                                  \
