@@ -13,6 +13,36 @@
    multiples of 16 floats from it then never straddle two lines */
 static inline void* snn_alloc(size_t bytes) { return aligned_alloc(64, (bytes + 63) / 64 * 64); }
 
+/* Copies of rows into a large buffer that is read again only much later (the voltage a conv's
+   neuron saves for backward) bypass the caches (non-temporal stores): no read of each fresh line
+   before it is written, no eviction of what the next frames use. stream_fence() before other
+   threads read them. Portable builds copy plainly. */
+#if defined(__GNUC__) && defined(__x86_64__)
+#include <immintrin.h>
+__attribute__((target("avx512f"))) static void stream_rows_avx512(float* restrict d, const float* restrict s,
+                                                                   int64_t n) {
+    int64_t i = 0;
+    for (; i + 16 <= n; i += 16) _mm512_stream_ps(d + i, _mm512_loadu_ps(s + i));
+    for (; i < n; ++i) d[i] = s[i];
+}
+static void stream_copy_f32(float* restrict d, const float* restrict s, int64_t n) {
+    if (((uintptr_t)d & 63) == 0 && __builtin_cpu_supports("avx512f")) { stream_rows_avx512(d, s, n); return; }
+    if (((uintptr_t)d & 15) != 0) { memcpy(d, s, n * sizeof(float)); return; }
+    int64_t i = 0;
+    for (; i + 4 <= n; i += 4) _mm_stream_ps(d + i, _mm_loadu_ps(s + i));
+    for (; i < n; ++i) d[i] = s[i];
+}
+static inline void stream_fence(void) { _mm_sfence(); }
+#else
+static void stream_copy_f32(float* restrict d, const float* restrict s, int64_t n) {
+    memcpy(d, s, n * sizeof(float));
+}
+static inline void stream_fence(void) {}
+#endif
+static void stream_copy_f64(double* restrict d, const double* restrict s, int64_t n) {
+    memcpy(d, s, n * sizeof(double));
+}
+
 /* ---- dense-path recurrences, time-major (N, T, M) ------------------------------------- */
 #define DEFINE_FLOAT_KERNELS(T_, SUF)                                                          \
 void float_voltage_fwd_##SUF(const T_* u, T_* v, T_* s, int64_t n, int64_t steps, int64_t m, \
@@ -795,7 +825,7 @@ void conv_neuron_fwd_##SUF(const T_* x, const T_* wt, int64_t n, int64_t steps, 
         double* ist = (double*)snn_alloc(m * sizeof(double));                                     \
         int32_t* lpool = pk ? (int32_t*)malloc(m * sizeof(int32_t)) : NULL;                    \
         double* pacc = pk ? (double*)snn_alloc(m * sizeof(double)) : NULL;                        \
-        T_* vrow = v ? NULL : (T_*)malloc(Wo * O * sizeof(T_));                                \
+        T_* vrow = (T_*)snn_alloc(Wo * O * sizeof(T_));  /* one row's voltage, then streamed to v */ \
         int64_t p0 = 0;                                                                        \
         if (pk) pool_map(0, m, pk, Ho, Wo, O, 1, lpool, &p0);                                  \
         for (int64_t i = 0; i < m; ++i) of[i] = off ? off[i % O] : (T_)0;                      \
@@ -814,11 +844,11 @@ void conv_neuron_fwd_##SUF(const T_* x, const T_* wt, int64_t n, int64_t steps, 
                 for (int64_t oy = 0; oy < Ho; ++oy) {                                          \
                     const int64_t i0 = oy * Wo * O, len = Wo * O;                              \
                     const T_* ut = yp + ((oy + k - 1) * Wp + k - 1) * O;                       \
-                    T_* vt = v ? v + f * m + i0 : vrow;  /* no v: nothing to save (inference) */ \
-                    if (exact) fwd_exact_step_##SUF(ut, of + i0, mk + i0, vt, dst ? dst + i0 : NULL, ist + i0, \
+                    if (exact) fwd_exact_step_##SUF(ut, of + i0, mk + i0, vrow, dst ? dst + i0 : NULL, ist + i0, \
                                                     len, keep, ith, qcur);                     \
-                    else fwd_float_step_##SUF(ut, of + i0, mk + i0, vt, dst ? dst + i0 : NULL, fst + i0, \
+                    else fwd_float_step_##SUF(ut, of + i0, mk + i0, vrow, dst ? dst + i0 : NULL, fst + i0, \
                                               len, (T_)a, (T_)theta);                          \
+                    if (v) stream_copy_##SUF(v + f * m + i0, vrow, len);  /* no v: inference */   \
                 }                                                                              \
                 if (pk && st) {                                                                \
                     for (int64_t j = 0; j < mp; ++j) pacc[j] = 0.0;                            \
@@ -830,6 +860,7 @@ void conv_neuron_fwd_##SUF(const T_* x, const T_* wt, int64_t n, int64_t steps, 
             }                                                                                  \
         }                                                                                      \
         free(pix); free(vals); free(cstart); free(yp); free(fst); free(ist); free(lpool); free(pacc); free(vrow); \
+        stream_fence();                                                                        \
     }                                                                                          \
 }                                                                                              \
 /* Backward of conv_neuron_fwd where the conv's input needs no gradient (the first conv): the   \
