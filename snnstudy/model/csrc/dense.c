@@ -604,19 +604,21 @@ static inline __attribute__((always_inline)) void spike_wg_rows_##SUF(const int3
     for (int q = 0; q < NV; ++q)                                                               \
         for (int e = 0; e < VLEN_##SUF; ++e) tot[q * VLEN_##SUF + e] += (double)acc[q][e];     \
 }                                                                                              \
+/* gp: the padded gradient frame, whose border the caller zeroed once (it is never written); gf:  \
+   the frame's gradient, copied into gp's interior, or NULL where the caller wrote it there */   \
 SNN_CLONES static void spike_conv_wgrad_frame_##SUF(const T_* restrict xf, const T_* restrict gf, \
         double* restrict tot, T_* restrict gp, int32_t* restrict pix, T_* restrict vals,        \
         int64_t* restrict cstart, int64_t C, int64_t H, int64_t W, int64_t O, int64_t k,       \
         int64_t pad, int cl, double* restrict xsum) {                                          \
     const int64_t Ho = H + 2 * pad - k + 1, Wo = W + 2 * pad - k + 1, Wp = Wo + 2 * (k - 1);   \
-    const int64_t Hp = Ho + 2 * (k - 1), run = k * O;                                          \
+    const int64_t run = k * O;                                                                 \
     if (!spike_gather_ch_##SUF(xf, C, H * W, cl, pix, vals, cstart)) return;                   \
     if (xsum)                                                                                  \
         for (int64_t c = 0; c < C; ++c)                                                        \
             for (int64_t j = cstart[c]; j < cstart[c + 1]; ++j) xsum[c * H * W + pix[j]] += (double)vals[j]; \
-    memset(gp, 0, Hp * Wp * O * sizeof(T_));                                                   \
-    for (int64_t oy = 0; oy < Ho; ++oy)                                                        \
-        memcpy(gp + ((oy + k - 1) * Wp + k - 1) * O, gf + oy * Wo * O, Wo * O * sizeof(T_));   \
+    if (gf)                                                                                    \
+        for (int64_t oy = 0; oy < Ho; ++oy)                                                    \
+            memcpy(gp + ((oy + k - 1) * Wp + k - 1) * O, gf + oy * Wo * O, Wo * O * sizeof(T_)); \
     const int nv = run % VLEN_##SUF == 0 && run / VLEN_##SUF <= 16 ? (int)(run / VLEN_##SUF) : 0; \
     for (int64_t c = 0; c < C; ++c)                                                            \
         for (int64_t ky = 0; ky < k; ++ky) {                                                   \
@@ -694,8 +696,9 @@ void spike_conv_wgrad_##SUF(const T_* x, const T_* g, T_* dwt, int64_t F, int64_
         int32_t* pix = (int32_t*)malloc(fin * sizeof(int32_t));                                \
         T_* vals = (T_*)malloc(fin * sizeof(T_));                                              \
         int64_t* cstart = (int64_t*)malloc((C + 1) * sizeof(int64_t));                         \
-        T_* gp = (T_*)snn_alloc(fpad * sizeof(T_));                                               \
-        T_* xb = xq ? (T_*)snn_alloc(fin * sizeof(T_)) : NULL;                                    \
+        T_* gp = (T_*)snn_alloc(fpad * sizeof(T_));                                            \
+        memset(gp, 0, fpad * sizeof(T_));  /* the border stays zero */                         \
+        T_* xb = xq ? (T_*)snn_alloc(fin * sizeof(T_)) : NULL;                                 \
         _Pragma("omp for schedule(static)")                                                    \
         for (int64_t f = 0; f < F; ++f) {                                                      \
             const T_* xf = x + f * fin;                                                        \
@@ -873,7 +876,7 @@ void conv_neuron_bwd_wgrad_##SUF(const T_* x, const uint8_t* xq, const T_* v, co
         const T_* mask, T_* dwt, double* xsum, T_* sub_out, const T_* inside, int64_t n,         \
         int64_t steps, int64_t C, int64_t H, int64_t W, int64_t O, int64_t k, int64_t pad, int xcl, \
         double a, double theta, double tau, double c, int64_t pk, double pscale, int64_t nthreads) { \
-    const int64_t Ho = H + 2 * pad - k + 1, Wo = W + 2 * pad - k + 1;                          \
+    const int64_t Ho = H + 2 * pad - k + 1, Wo = W + 2 * pad - k + 1, Wp = Wo + 2 * (k - 1);   \
     const int64_t fin = C * H * W, m = Ho * Wo * O, fpad = (Ho + 2 * k) * (Wo + 2 * k) * O;    \
     const int64_t mp = pk ? (Ho / pk) * (Wo / pk) * O : m, nw = C * k * k * O, nx = xsum ? fin : 0; \
     double* tots = (double*)calloc(nthreads * (nw + nx + O), sizeof(double));                  \
@@ -884,10 +887,11 @@ void conv_neuron_bwd_wgrad_##SUF(const T_* x, const uint8_t* xq, const T_* v, co
         int32_t* pix = (int32_t*)malloc(fin * sizeof(int32_t));                                \
         T_* vals = (T_*)malloc(fin * sizeof(T_));                                              \
         int64_t* cstart = (int64_t*)malloc((C + 1) * sizeof(int64_t));                         \
-        T_* gp = (T_*)snn_alloc(fpad * sizeof(T_));                                               \
-        T_* xb = (T_*)snn_alloc(fin * sizeof(T_));                                                \
-        T_* acc = (T_*)snn_alloc(5 * m * sizeof(T_)); T_* mk = acc + m; T_* cs = mk + m;          \
-        T_* tmp = cs + m; T_* gfr = tmp + m;                                                   \
+        T_* gp = (T_*)snn_alloc(fpad * sizeof(T_));                                            \
+        memset(gp, 0, fpad * sizeof(T_));  /* the border stays zero */                         \
+        T_* xb = (T_*)snn_alloc(fin * sizeof(T_));                                             \
+        T_* acc = (T_*)snn_alloc(4 * m * sizeof(T_)); T_* mk = acc + m; T_* cs = mk + m;       \
+        T_* tmp = cs + m;                                                                      \
         double* ctot = (double*)snn_alloc(m * sizeof(double));                                    \
         int32_t* lpool = pk ? (int32_t*)malloc(m * sizeof(int32_t)) : NULL;                    \
         int64_t p0 = 0;                                                                        \
@@ -906,12 +910,17 @@ void conv_neuron_bwd_wgrad_##SUF(const T_* x, const uint8_t* xq, const T_* v, co
                     else for (int64_t i = 0; i < m; ++i) tmp[i] = lpool[i] < 0 ? (T_)0 : gt[lpool[i]] * (T_)pscale; \
                     gt = tmp;                                                                  \
                 }                                                                              \
-                bwd_step_##SUF(v + f * m, gt, mk, acc, gfr, cs, m, (T_)a, (T_)theta, (T_)(-1.0 / tau)); \
+                for (int64_t oy = 0; oy < Ho; ++oy) {  /* straight into the padded frame */  \
+                    const int64_t i0 = oy * Wo * O;                                            \
+                    bwd_step_##SUF(v + f * m + i0, gt ? gt + i0 : NULL, mk + i0, acc + i0,     \
+                                   gp + ((oy + k - 1) * Wp + k - 1) * O, cs + i0, Wo * O, (T_)a, (T_)theta, \
+                                   (T_)(-1.0 / tau));                                          \
+                }                                                                              \
                 if ((t & 15) == 0)                                                             \
                     for (int64_t i = 0; i < m; ++i) { ctot[i] += (double)cs[i]; cs[i] = (T_)0; } \
                 const T_* xf = x ? x + f * fin : xb;                                           \
                 if (!x) spike_unpack_##SUF(xq + f * fin, xb, fin);                              \
-                spike_conv_wgrad_frame_##SUF(xf, gfr, tot, gp, pix, vals, cstart, C, H, W, O, k, pad, xcl, \
+                spike_conv_wgrad_frame_##SUF(xf, NULL, tot, gp, pix, vals, cstart, C, H, W, O, k, pad, xcl, \
                                              xsum ? tot + nw : NULL);                          \
             }                                                                                  \
             for (int64_t i = 0; i < m; ++i) chs[i % O] += ctot[i] + (double)cs[i];             \
