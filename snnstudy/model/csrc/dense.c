@@ -561,14 +561,15 @@ SNN_CLONES static void spike_channel_sums_##SUF(const T_* restrict yf, int64_t n
         else for (int64_t o = 0; o < O; ++o) sum[o] += (double)r[o];                          \
     }                                                                                          \
 }                                                                                              \
-/* the conv of one frame into the zero-padded frame buffer yp (output at rows/cols + k-1) */    \
+/* the conv of one frame into the padded frame buffer yp (output at rows/cols + k-1), whose      \
+   interior the caller zeroed (it zeroes each row once it has read it; the border only collects   \
+   taps that fall outside the output and is never read, so it is never cleared) */              \
 SNN_CLONES static void spike_conv_pad_frame_##SUF(const T_* restrict xf, const T_* restrict wt, \
         T_* restrict yp, int32_t* restrict pix, T_* restrict vals,                             \
         int64_t* restrict cstart, int64_t C, int64_t H, int64_t W, int64_t O, int64_t k,       \
         int64_t pad, int cl) {                                                                 \
-    const int64_t Ho = H + 2 * pad - k + 1, Wo = W + 2 * pad - k + 1, Wp = Wo + 2 * (k - 1);   \
-    const int64_t Hp = Ho + 2 * (k - 1), run = k * O;                                          \
-    memset(yp, 0, Hp * Wp * O * sizeof(T_));                                                   \
+    const int64_t Wo = W + 2 * pad - k + 1, Wp = Wo + 2 * (k - 1);                             \
+    const int64_t run = k * O;                                                                 \
     spike_gather_ch_##SUF(xf, C, H * W, cl, pix, vals, cstart);                                \
     for (int64_t c = 0; c < C; ++c)                                                            \
         for (int64_t j = cstart[c]; j < cstart[c + 1]; ++j) {                                  \
@@ -585,8 +586,11 @@ SNN_CLONES static void spike_conv_fwd_frame_##SUF(const T_* restrict xf, const T
         int64_t pad, int cl) {                                                                 \
     const int64_t Ho = H + 2 * pad - k + 1, Wo = W + 2 * pad - k + 1, Wp = Wo + 2 * (k - 1);   \
     spike_conv_pad_frame_##SUF(xf, wt, yp, pix, vals, cstart, C, H, W, O, k, pad, cl);          \
-    for (int64_t oy = 0; oy < Ho; ++oy)                                                        \
-        memcpy(yf + oy * Wo * O, yp + ((oy + k - 1) * Wp + k - 1) * O, Wo * O * sizeof(T_));   \
+    for (int64_t oy = 0; oy < Ho; ++oy) {                                                      \
+        T_* row = yp + ((oy + k - 1) * Wp + k - 1) * O;                                        \
+        memcpy(yf + oy * Wo * O, row, Wo * O * sizeof(T_));                                    \
+        memset(row, 0, Wo * O * sizeof(T_));                                                   \
+    }                                                                                          \
 }                                                                                              \
 /* the weight gradient's k*O values of (c, ky) summed over channel c's spikes; NV vectors kept \
    in registers (NV is a constant where this is inlined) */                                    \
@@ -663,7 +667,8 @@ void spike_conv_fwd_##SUF(const T_* x, const T_* wt, T_* y, int64_t F, int64_t C
         int32_t* pix = (int32_t*)malloc(fin * sizeof(int32_t));                                \
         T_* vals = (T_*)malloc(fin * sizeof(T_));                                              \
         int64_t* cstart = (int64_t*)malloc((C + 1) * sizeof(int64_t));                         \
-        T_* yp = (T_*)snn_alloc(fpad * sizeof(T_));                                               \
+        T_* yp = (T_*)snn_alloc(fpad * sizeof(T_));                                            \
+        memset(yp, 0, fpad * sizeof(T_));                                                      \
         double* my = csum ? sums + omp_get_thread_num() * O : NULL;                            \
         _Pragma("omp for schedule(static)")                                                    \
         for (int64_t f = 0; f < F; ++f) {                                                      \
@@ -823,7 +828,8 @@ void conv_neuron_fwd_##SUF(const T_* x, const T_* wt, int64_t n, int64_t steps, 
         int32_t* pix = (int32_t*)malloc(fin * sizeof(int32_t));                                \
         T_* vals = (T_*)malloc(fin * sizeof(T_));                                              \
         int64_t* cstart = (int64_t*)malloc((C + 1) * sizeof(int64_t));                         \
-        T_* yp = (T_*)snn_alloc(fpad * sizeof(T_));                                               \
+        T_* yp = (T_*)snn_alloc(fpad * sizeof(T_));                                            \
+        memset(yp, 0, fpad * sizeof(T_));                                                      \
         T_* fst = (T_*)snn_alloc(4 * m * sizeof(T_)); T_* of = fst + m; T_* mk = of + m; T_* tmp = mk + m; \
         double* ist = (double*)snn_alloc(m * sizeof(double));                                     \
         int32_t* lpool = pk ? (int32_t*)malloc(m * sizeof(int32_t)) : NULL;                    \
@@ -852,6 +858,7 @@ void conv_neuron_fwd_##SUF(const T_* x, const T_* wt, int64_t n, int64_t steps, 
                     else fwd_float_step_##SUF(ut, of + i0, mk + i0, vrow, dst ? dst + i0 : NULL, fst + i0, \
                                               len, (T_)a, (T_)theta);                          \
                     if (v) stream_copy_##SUF(v + f * m + i0, vrow, len);  /* no v: inference */   \
+                    memset((T_*)ut, 0, len * sizeof(T_));  /* read: cleared for the next frame */ \
                 }                                                                              \
                 if (pk && st) {                                                                \
                     for (int64_t j = 0; j < mp; ++j) pacc[j] = 0.0;                            \
