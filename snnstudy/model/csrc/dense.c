@@ -837,7 +837,9 @@ void conv_neuron_fwd_##SUF(const T_* x, const T_* wt, int64_t n, int64_t steps, 
         T_* vrow = (T_*)snn_alloc(Wo * O * sizeof(T_));  /* one row's voltage, then streamed to v */ \
         int64_t p0 = 0;                                                                        \
         if (pk) pool_map(0, m, pk, Ho, Wo, O, 1, lpool, &p0);                                  \
-        for (int64_t i = 0; i < m; ++i) of[i] = off ? off[i % O] : (T_)0;                      \
+        /* of[i] = off[i % O]: every output row (Wo * O values) has the same offsets, so each   \
+           row's step reads the first row's, which stays in L1 */                             \
+        for (int64_t i = 0; i < Wo * O; ++i) of[i] = off ? off[i % O] : (T_)0;                 \
         _Pragma("omp for schedule(dynamic, 1)")                                                \
         for (int64_t b = 0; b < n; ++b) {                                                      \
             for (int64_t i = 0; i < m; ++i) {                                                  \
@@ -853,9 +855,9 @@ void conv_neuron_fwd_##SUF(const T_* x, const T_* wt, int64_t n, int64_t steps, 
                 for (int64_t oy = 0; oy < Ho; ++oy) {                                          \
                     const int64_t i0 = oy * Wo * O, len = Wo * O;                              \
                     const T_* ut = yp + ((oy + k - 1) * Wp + k - 1) * O;                       \
-                    if (exact) fwd_exact_step_##SUF(ut, of + i0, mk + i0, vrow, dst ? dst + i0 : NULL, ist + i0, \
+                    if (exact) fwd_exact_step_##SUF(ut, of, mk + i0, vrow, dst ? dst + i0 : NULL, ist + i0, \
                                                     len, keep, ith, qcur);                     \
-                    else fwd_float_step_##SUF(ut, of + i0, mk + i0, vrow, dst ? dst + i0 : NULL, fst + i0, \
+                    else fwd_float_step_##SUF(ut, of, mk + i0, vrow, dst ? dst + i0 : NULL, fst + i0, \
                                               len, (T_)a, (T_)theta);                          \
                     if (v) stream_copy_##SUF(v + f * m + i0, vrow, len);  /* no v: inference */   \
                     memset((T_*)ut, 0, len * sizeof(T_));  /* read: cleared for the next frame */ \
