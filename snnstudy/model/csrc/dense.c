@@ -303,10 +303,11 @@ SNN_CLONES static void pool_spread_cl_##SUF(const T_* restrict gp, T_* restrict 
             }                                                                                  \
     for (int64_t i = groups * k * W * C; i < len; ++i) tmp[i] = (T_)0;                         \
 }                                                                                              \
-/* one step's (P, C) channels-last values to (C, P) channel-first (back = 0), or back (1) */    \
-static void transpose_cl_##SUF(const T_* restrict src, T_* restrict dst, int64_t P, int64_t C, int back) { \
+/* one step's (P, C) channels-last values to (C, P) channel-first (back = 0), or back (1); the   \
+   destination is written in order (its source read with a stride: vector gathers) */         \
+SNN_CLONES static void transpose_cl_##SUF(const T_* restrict src, T_* restrict dst, int64_t P, int64_t C, int back) { \
     if (back) for (int64_t p = 0; p < P; ++p) for (int64_t c = 0; c < C; ++c) dst[p * C + c] = src[c * P + p]; \
-    else for (int64_t p = 0; p < P; ++p) for (int64_t c = 0; c < C; ++c) dst[c * P + p] = src[p * C + c]; \
+    else for (int64_t c = 0; c < C; ++c) for (int64_t p = 0; p < P; ++p) dst[c * P + p] = src[p * C + c]; \
 }                                                                                              \
 /* s: spikes (N, T, M), or with pk > 0 their k x k sums times pscale (N, T, M / k^2). Sums are   \
    accumulated in double, like avg_pool2d's, so they do not depend on the order. */            \
