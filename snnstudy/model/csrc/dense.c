@@ -9,6 +9,40 @@
 
 #include "kernels.h"
 
+/* 64-byte aligned scratch (a cache line, a zmm): the rows the vector loops read and write at
+   multiples of 16 floats from it then never straddle two lines */
+static inline void* snn_alloc(size_t bytes) { return aligned_alloc(64, (bytes + 63) / 64 * 64); }
+
+/* Copies of rows into a large buffer that is read again only much later (the voltage a conv's
+   neuron saves for backward) bypass the caches (non-temporal stores): no read of each fresh line
+   before it is written, no eviction of what the next frames use. stream_fence() before other
+   threads read them. Portable builds copy plainly. */
+#if defined(__GNUC__) && defined(__x86_64__)
+#include <immintrin.h>
+__attribute__((target("avx512f"))) static void stream_rows_avx512(float* restrict d, const float* restrict s,
+                                                                   int64_t n) {
+    int64_t i = 0;
+    for (; i + 16 <= n; i += 16) _mm512_stream_ps(d + i, _mm512_loadu_ps(s + i));
+    for (; i < n; ++i) d[i] = s[i];
+}
+static void stream_copy_f32(float* restrict d, const float* restrict s, int64_t n) {
+    if (((uintptr_t)d & 63) == 0 && __builtin_cpu_supports("avx512f")) { stream_rows_avx512(d, s, n); return; }
+    if (((uintptr_t)d & 15) != 0) { memcpy(d, s, n * sizeof(float)); return; }
+    int64_t i = 0;
+    for (; i + 4 <= n; i += 4) _mm_stream_ps(d + i, _mm_loadu_ps(s + i));
+    for (; i < n; ++i) d[i] = s[i];
+}
+static inline void stream_fence(void) { _mm_sfence(); }
+#else
+static void stream_copy_f32(float* restrict d, const float* restrict s, int64_t n) {
+    memcpy(d, s, n * sizeof(float));
+}
+static inline void stream_fence(void) {}
+#endif
+static void stream_copy_f64(double* restrict d, const double* restrict s, int64_t n) {
+    memcpy(d, s, n * sizeof(double));
+}
+
 /* ---- dense-path recurrences, time-major (N, T, M) ------------------------------------- */
 #define DEFINE_FLOAT_KERNELS(T_, SUF)                                                          \
 void float_voltage_fwd_##SUF(const T_* u, T_* v, T_* s, int64_t n, int64_t steps, int64_t m, \
@@ -269,24 +303,32 @@ SNN_CLONES static void pool_spread_cl_##SUF(const T_* restrict gp, T_* restrict 
             }                                                                                  \
     for (int64_t i = groups * k * W * C; i < len; ++i) tmp[i] = (T_)0;                         \
 }                                                                                              \
+/* one step's (P, C) channels-last values to (C, P) channel-first (back = 0), or back (1); the   \
+   destination is written in order (its source read with a stride: vector gathers) */         \
+SNN_CLONES static void transpose_cl_##SUF(const T_* restrict src, T_* restrict dst, int64_t P, int64_t C, int back) { \
+    if (back) for (int64_t p = 0; p < P; ++p) for (int64_t c = 0; c < C; ++c) dst[p * C + c] = src[c * P + p]; \
+    else for (int64_t c = 0; c < C; ++c) for (int64_t p = 0; p < P; ++p) dst[c * P + p] = src[p * C + c]; \
+}                                                                                              \
 /* s: spikes (N, T, M), or with pk > 0 their k x k sums times pscale (N, T, M / k^2). Sums are   \
    accumulated in double, like avg_pool2d's, so they do not depend on the order. */            \
 void neuron_fwd_##SUF(const T_* u, const T_* off, const T_* mask, T_* v, T_* s,                \
         int64_t n, int64_t steps, int64_t m, int64_t S, int64_t C, int exact, double a,          \
         double theta, int64_t keep, int64_t ith, int delay, int64_t pk, int64_t H, int64_t W,    \
-        double pscale, int cl, int qcur, int64_t nthreads) {                                    \
-    const int64_t chunk = fused_chunk(pk, H, W, C, cl), nchunk = (m + chunk - 1) / chunk;      \
+        double pscale, int cl, int qcur, int ocf, int64_t nthreads) {                           \
+    /* ocf (channels-last neurons, no pool): spikes written channel-first per step (what a      \
+       following flatten reads as is); a job is then a whole sample */                         \
+    const int64_t chunk = ocf ? m : fused_chunk(pk, H, W, C, cl), nchunk = (m + chunk - 1) / chunk; \
     const int64_t mp = pk ? (H / pk) * (W / pk) * C : m;                                       \
     _Pragma("omp parallel for schedule(static) num_threads(nthreads)")                        \
     for (int64_t job = 0; job < n * nchunk; ++job) {                                           \
         const int64_t b = job / nchunk, i0 = (job % nchunk) * chunk;                           \
         const int64_t len = m - i0 < chunk ? m - i0 : chunk;                                   \
         int64_t lp = len;                                                                      \
-        T_* fst = (T_*)malloc(4 * chunk * sizeof(T_)); T_* of = fst + chunk; T_* mk = of + chunk; \
+        T_* fst = (T_*)snn_alloc(4 * chunk * sizeof(T_)); T_* of = fst + chunk; T_* mk = of + chunk; \
         T_* tmp = mk + chunk;                                                                  \
-        double* ist = (double*)malloc(chunk * sizeof(double));                                  \
+        double* ist = (double*)snn_alloc(chunk * sizeof(double));                                  \
         int32_t* lpool = pk ? (int32_t*)malloc(chunk * sizeof(int32_t)) : NULL;                \
-        double* pacc = pk ? (double*)malloc(chunk * sizeof(double)) : NULL;                    \
+        double* pacc = pk ? (double*)snn_alloc(chunk * sizeof(double)) : NULL;                    \
         int64_t p0 = i0;                                                                       \
         if (pk) lp = pool_map(i0, len, pk, H, W, C, cl, lpool, &p0);                           \
         for (int64_t i = 0; i < len; ++i) {                                                    \
@@ -299,7 +341,7 @@ void neuron_fwd_##SUF(const T_* u, const T_* off, const T_* mask, T_* v, T_* s, 
         if (delay) for (int64_t i = 0; i < lp; ++i) sb[i] = (T_)0;                             \
         for (int64_t t = 0; t < steps; ++t) {                                                  \
             T_* st = delay ? (t + 1 < steps ? sb + (t + 1) * mp : NULL) : sb + t * mp;         \
-            T_* dst = pk ? (st ? tmp : NULL) : st;                                             \
+            T_* dst = pk || ocf ? (st ? tmp : NULL) : st;                                      \
             if (exact) fwd_exact_step_##SUF(ub + t * m, of, mk, vb + t * m, dst, ist, len, keep, ith, qcur); \
             else fwd_float_step_##SUF(ub + t * m, of, mk, vb + t * m, dst, fst, len, (T_)a, (T_)theta); \
             if (pk && st) {                                                                    \
@@ -309,6 +351,7 @@ void neuron_fwd_##SUF(const T_* u, const T_* off, const T_* mask, T_* v, T_* s, 
                 if (pscale != 1.0) for (int64_t j = 0; j < lp; ++j) st[j] = (T_)pacc[j] * (T_)pscale; \
                 else for (int64_t j = 0; j < lp; ++j) st[j] = (T_)pacc[j];                     \
             }                                                                                  \
+            if (ocf && st) transpose_cl_##SUF(tmp, st, m / C, C, 0);                            \
         }                                                                                      \
         free(fst); free(ist); free(lpool); free(pacc);                                         \
     }                                                                                          \
@@ -319,8 +362,9 @@ void neuron_fwd_##SUF(const T_* u, const T_* off, const T_* mask, T_* v, T_* s, 
 void neuron_bwd_##SUF(const T_* v, const T_* gs, const T_* mask, T_* g, int64_t n,             \
         int64_t steps, int64_t m, int64_t S, int64_t C, double a, double theta, double tau,      \
         double c, int delay, int norm, const T_* inside, int64_t pk, int64_t H, int64_t W,       \
-        double pscale, int cl, T_* sub_out, int64_t nthreads) {                                 \
-    const int64_t chunk = fused_chunk(pk, H, W, C, cl), nchunk = (m + chunk - 1) / chunk;      \
+        double pscale, int cl, T_* sub_out, int gcf, int64_t nthreads) {                        \
+    /* gcf: gs is channel-first per step (the layout neuron_fwd's ocf wrote) */                \
+    const int64_t chunk = gcf ? m : fused_chunk(pk, H, W, C, cl), nchunk = (m + chunk - 1) / chunk; \
     const int64_t mp = pk ? (H / pk) * (W / pk) * C : m;                                       \
     double* sums = norm ? (double*)calloc(C * nthreads, sizeof(double)) : NULL;                \
     _Pragma("omp parallel num_threads(nthreads)")                                             \
@@ -330,9 +374,9 @@ void neuron_bwd_##SUF(const T_* v, const T_* gs, const T_* mask, T_* g, int64_t 
         for (int64_t job = 0; job < n * nchunk; ++job) {                                       \
             const int64_t b = job / nchunk, i0 = (job % nchunk) * chunk;                       \
             const int64_t len = m - i0 < chunk ? m - i0 : chunk;                               \
-            T_* acc = (T_*)malloc(4 * chunk * sizeof(T_)); T_* mk = acc + chunk;               \
+            T_* acc = (T_*)snn_alloc(4 * chunk * sizeof(T_)); T_* mk = acc + chunk;               \
             T_* cs = mk + chunk; T_* tmp = cs + chunk;                                         \
-            double* ctot = (double*)malloc(chunk * sizeof(double));                            \
+            double* ctot = (double*)snn_alloc(chunk * sizeof(double));                            \
             int32_t* lpool = pk ? (int32_t*)malloc(chunk * sizeof(int32_t)) : NULL;            \
             int64_t p0 = i0;                                                                   \
             if (pk) pool_map(i0, len, pk, H, W, C, cl, lpool, &p0);                            \
@@ -348,6 +392,9 @@ void neuron_bwd_##SUF(const T_* v, const T_* gs, const T_* mask, T_* g, int64_t 
                     if (cl && W % pk == 0) pool_spread_cl_##SUF(gt, tmp, len, pk, W, C, (T_)pscale); \
                     else for (int64_t i = 0; i < len; ++i)                                     \
                         tmp[i] = lpool[i] < 0 ? (T_)0 : gt[lpool[i]] * (T_)pscale;             \
+                    gt = tmp;                                                                  \
+                } else if (gcf && gt) {                                                        \
+                    transpose_cl_##SUF(gt, tmp, m / C, C, 1);                                   \
                     gt = tmp;                                                                  \
                 }                                                                              \
                 bwd_step_##SUF(vb + t * m, gt, mk, acc, ob + t * m, cs, len, (T_)a, (T_)theta,  \
@@ -515,14 +562,15 @@ SNN_CLONES static void spike_channel_sums_##SUF(const T_* restrict yf, int64_t n
         else for (int64_t o = 0; o < O; ++o) sum[o] += (double)r[o];                          \
     }                                                                                          \
 }                                                                                              \
-/* the conv of one frame into the zero-padded frame buffer yp (output at rows/cols + k-1) */    \
+/* the conv of one frame into the padded frame buffer yp (output at rows/cols + k-1), whose      \
+   interior the caller zeroed (it zeroes each row once it has read it; the border only collects   \
+   taps that fall outside the output and is never read, so it is never cleared) */              \
 SNN_CLONES static void spike_conv_pad_frame_##SUF(const T_* restrict xf, const T_* restrict wt, \
         T_* restrict yp, int32_t* restrict pix, T_* restrict vals,                             \
         int64_t* restrict cstart, int64_t C, int64_t H, int64_t W, int64_t O, int64_t k,       \
         int64_t pad, int cl) {                                                                 \
-    const int64_t Ho = H + 2 * pad - k + 1, Wo = W + 2 * pad - k + 1, Wp = Wo + 2 * (k - 1);   \
-    const int64_t Hp = Ho + 2 * (k - 1), run = k * O;                                          \
-    memset(yp, 0, Hp * Wp * O * sizeof(T_));                                                   \
+    const int64_t Wo = W + 2 * pad - k + 1, Wp = Wo + 2 * (k - 1);                             \
+    const int64_t run = k * O;                                                                 \
     spike_gather_ch_##SUF(xf, C, H * W, cl, pix, vals, cstart);                                \
     for (int64_t c = 0; c < C; ++c)                                                            \
         for (int64_t j = cstart[c]; j < cstart[c + 1]; ++j) {                                  \
@@ -539,8 +587,11 @@ SNN_CLONES static void spike_conv_fwd_frame_##SUF(const T_* restrict xf, const T
         int64_t pad, int cl) {                                                                 \
     const int64_t Ho = H + 2 * pad - k + 1, Wo = W + 2 * pad - k + 1, Wp = Wo + 2 * (k - 1);   \
     spike_conv_pad_frame_##SUF(xf, wt, yp, pix, vals, cstart, C, H, W, O, k, pad, cl);          \
-    for (int64_t oy = 0; oy < Ho; ++oy)                                                        \
-        memcpy(yf + oy * Wo * O, yp + ((oy + k - 1) * Wp + k - 1) * O, Wo * O * sizeof(T_));   \
+    for (int64_t oy = 0; oy < Ho; ++oy) {                                                      \
+        T_* row = yp + ((oy + k - 1) * Wp + k - 1) * O;                                        \
+        memcpy(yf + oy * Wo * O, row, Wo * O * sizeof(T_));                                    \
+        memset(row, 0, Wo * O * sizeof(T_));                                                   \
+    }                                                                                          \
 }                                                                                              \
 /* the weight gradient's k*O values of (c, ky) summed over channel c's spikes; NV vectors kept \
    in registers (NV is a constant where this is inlined) */                                    \
@@ -558,19 +609,21 @@ static inline __attribute__((always_inline)) void spike_wg_rows_##SUF(const int3
     for (int q = 0; q < NV; ++q)                                                               \
         for (int e = 0; e < VLEN_##SUF; ++e) tot[q * VLEN_##SUF + e] += (double)acc[q][e];     \
 }                                                                                              \
+/* gp: the padded gradient frame, whose border the caller zeroed once (it is never written); gf:  \
+   the frame's gradient, copied into gp's interior, or NULL where the caller wrote it there */   \
 SNN_CLONES static void spike_conv_wgrad_frame_##SUF(const T_* restrict xf, const T_* restrict gf, \
         double* restrict tot, T_* restrict gp, int32_t* restrict pix, T_* restrict vals,        \
         int64_t* restrict cstart, int64_t C, int64_t H, int64_t W, int64_t O, int64_t k,       \
         int64_t pad, int cl, double* restrict xsum) {                                          \
     const int64_t Ho = H + 2 * pad - k + 1, Wo = W + 2 * pad - k + 1, Wp = Wo + 2 * (k - 1);   \
-    const int64_t Hp = Ho + 2 * (k - 1), run = k * O;                                          \
+    const int64_t run = k * O;                                                                 \
     if (!spike_gather_ch_##SUF(xf, C, H * W, cl, pix, vals, cstart)) return;                   \
     if (xsum)                                                                                  \
         for (int64_t c = 0; c < C; ++c)                                                        \
             for (int64_t j = cstart[c]; j < cstart[c + 1]; ++j) xsum[c * H * W + pix[j]] += (double)vals[j]; \
-    memset(gp, 0, Hp * Wp * O * sizeof(T_));                                                   \
-    for (int64_t oy = 0; oy < Ho; ++oy)                                                        \
-        memcpy(gp + ((oy + k - 1) * Wp + k - 1) * O, gf + oy * Wo * O, Wo * O * sizeof(T_));   \
+    if (gf)                                                                                    \
+        for (int64_t oy = 0; oy < Ho; ++oy)                                                    \
+            memcpy(gp + ((oy + k - 1) * Wp + k - 1) * O, gf + oy * Wo * O, Wo * O * sizeof(T_)); \
     const int nv = run % VLEN_##SUF == 0 && run / VLEN_##SUF <= 16 ? (int)(run / VLEN_##SUF) : 0; \
     for (int64_t c = 0; c < C; ++c)                                                            \
         for (int64_t ky = 0; ky < k; ++ky) {                                                   \
@@ -615,7 +668,8 @@ void spike_conv_fwd_##SUF(const T_* x, const T_* wt, T_* y, int64_t F, int64_t C
         int32_t* pix = (int32_t*)malloc(fin * sizeof(int32_t));                                \
         T_* vals = (T_*)malloc(fin * sizeof(T_));                                              \
         int64_t* cstart = (int64_t*)malloc((C + 1) * sizeof(int64_t));                         \
-        T_* yp = (T_*)malloc(fpad * sizeof(T_));                                               \
+        T_* yp = (T_*)snn_alloc(fpad * sizeof(T_));                                            \
+        memset(yp, 0, fpad * sizeof(T_));                                                      \
         double* my = csum ? sums + omp_get_thread_num() * O : NULL;                            \
         _Pragma("omp for schedule(static)")                                                    \
         for (int64_t f = 0; f < F; ++f) {                                                      \
@@ -648,8 +702,9 @@ void spike_conv_wgrad_##SUF(const T_* x, const T_* g, T_* dwt, int64_t F, int64_
         int32_t* pix = (int32_t*)malloc(fin * sizeof(int32_t));                                \
         T_* vals = (T_*)malloc(fin * sizeof(T_));                                              \
         int64_t* cstart = (int64_t*)malloc((C + 1) * sizeof(int64_t));                         \
-        T_* gp = (T_*)malloc(fpad * sizeof(T_));                                               \
-        T_* xb = xq ? (T_*)malloc(fin * sizeof(T_)) : NULL;                                    \
+        T_* gp = (T_*)snn_alloc(fpad * sizeof(T_));                                            \
+        memset(gp, 0, fpad * sizeof(T_));  /* the border stays zero */                         \
+        T_* xb = xq ? (T_*)snn_alloc(fin * sizeof(T_)) : NULL;                                 \
         _Pragma("omp for schedule(static)")                                                    \
         for (int64_t f = 0; f < F; ++f) {                                                      \
             const T_* xf = x + f * fin;                                                        \
@@ -774,15 +829,18 @@ void conv_neuron_fwd_##SUF(const T_* x, const T_* wt, int64_t n, int64_t steps, 
         int32_t* pix = (int32_t*)malloc(fin * sizeof(int32_t));                                \
         T_* vals = (T_*)malloc(fin * sizeof(T_));                                              \
         int64_t* cstart = (int64_t*)malloc((C + 1) * sizeof(int64_t));                         \
-        T_* yp = (T_*)malloc(fpad * sizeof(T_));                                               \
-        T_* fst = (T_*)malloc(4 * m * sizeof(T_)); T_* of = fst + m; T_* mk = of + m; T_* tmp = mk + m; \
-        double* ist = (double*)malloc(m * sizeof(double));                                     \
+        T_* yp = (T_*)snn_alloc(fpad * sizeof(T_));                                            \
+        memset(yp, 0, fpad * sizeof(T_));                                                      \
+        T_* fst = (T_*)snn_alloc(4 * m * sizeof(T_)); T_* of = fst + m; T_* mk = of + m; T_* tmp = mk + m; \
+        double* ist = (double*)snn_alloc(m * sizeof(double));                                     \
         int32_t* lpool = pk ? (int32_t*)malloc(m * sizeof(int32_t)) : NULL;                    \
-        double* pacc = pk ? (double*)malloc(m * sizeof(double)) : NULL;                        \
-        T_* vrow = v ? NULL : (T_*)malloc(Wo * O * sizeof(T_));                                \
+        double* pacc = pk ? (double*)snn_alloc(m * sizeof(double)) : NULL;                        \
+        T_* vrow = (T_*)snn_alloc(Wo * O * sizeof(T_));  /* one row's voltage, then streamed to v */ \
         int64_t p0 = 0;                                                                        \
         if (pk) pool_map(0, m, pk, Ho, Wo, O, 1, lpool, &p0);                                  \
-        for (int64_t i = 0; i < m; ++i) of[i] = off ? off[i % O] : (T_)0;                      \
+        /* of[i] = off[i % O]: every output row (Wo * O values) has the same offsets, so each   \
+           row's step reads the first row's, which stays in L1 */                             \
+        for (int64_t i = 0; i < Wo * O; ++i) of[i] = off ? off[i % O] : (T_)0;                 \
         _Pragma("omp for schedule(dynamic, 1)")                                                \
         for (int64_t b = 0; b < n; ++b) {                                                      \
             for (int64_t i = 0; i < m; ++i) {                                                  \
@@ -798,11 +856,12 @@ void conv_neuron_fwd_##SUF(const T_* x, const T_* wt, int64_t n, int64_t steps, 
                 for (int64_t oy = 0; oy < Ho; ++oy) {                                          \
                     const int64_t i0 = oy * Wo * O, len = Wo * O;                              \
                     const T_* ut = yp + ((oy + k - 1) * Wp + k - 1) * O;                       \
-                    T_* vt = v ? v + f * m + i0 : vrow;  /* no v: nothing to save (inference) */ \
-                    if (exact) fwd_exact_step_##SUF(ut, of + i0, mk + i0, vt, dst ? dst + i0 : NULL, ist + i0, \
+                    if (exact) fwd_exact_step_##SUF(ut, of, mk + i0, vrow, dst ? dst + i0 : NULL, ist + i0, \
                                                     len, keep, ith, qcur);                     \
-                    else fwd_float_step_##SUF(ut, of + i0, mk + i0, vt, dst ? dst + i0 : NULL, fst + i0, \
+                    else fwd_float_step_##SUF(ut, of, mk + i0, vrow, dst ? dst + i0 : NULL, fst + i0, \
                                               len, (T_)a, (T_)theta);                          \
+                    if (v) stream_copy_##SUF(v + f * m + i0, vrow, len);  /* no v: inference */   \
+                    memset((T_*)ut, 0, len * sizeof(T_));  /* read: cleared for the next frame */ \
                 }                                                                              \
                 if (pk && st) {                                                                \
                     for (int64_t j = 0; j < mp; ++j) pacc[j] = 0.0;                            \
@@ -814,6 +873,7 @@ void conv_neuron_fwd_##SUF(const T_* x, const T_* wt, int64_t n, int64_t steps, 
             }                                                                                  \
         }                                                                                      \
         free(pix); free(vals); free(cstart); free(yp); free(fst); free(ist); free(lpool); free(pacc); free(vrow); \
+        stream_fence();                                                                        \
     }                                                                                          \
 }                                                                                              \
 /* Backward of conv_neuron_fwd where the conv's input needs no gradient (the first conv): the   \
@@ -826,7 +886,7 @@ void conv_neuron_bwd_wgrad_##SUF(const T_* x, const uint8_t* xq, const T_* v, co
         const T_* mask, T_* dwt, double* xsum, T_* sub_out, const T_* inside, int64_t n,         \
         int64_t steps, int64_t C, int64_t H, int64_t W, int64_t O, int64_t k, int64_t pad, int xcl, \
         double a, double theta, double tau, double c, int64_t pk, double pscale, int64_t nthreads) { \
-    const int64_t Ho = H + 2 * pad - k + 1, Wo = W + 2 * pad - k + 1;                          \
+    const int64_t Ho = H + 2 * pad - k + 1, Wo = W + 2 * pad - k + 1, Wp = Wo + 2 * (k - 1);   \
     const int64_t fin = C * H * W, m = Ho * Wo * O, fpad = (Ho + 2 * k) * (Wo + 2 * k) * O;    \
     const int64_t mp = pk ? (Ho / pk) * (Wo / pk) * O : m, nw = C * k * k * O, nx = xsum ? fin : 0; \
     double* tots = (double*)calloc(nthreads * (nw + nx + O), sizeof(double));                  \
@@ -837,11 +897,12 @@ void conv_neuron_bwd_wgrad_##SUF(const T_* x, const uint8_t* xq, const T_* v, co
         int32_t* pix = (int32_t*)malloc(fin * sizeof(int32_t));                                \
         T_* vals = (T_*)malloc(fin * sizeof(T_));                                              \
         int64_t* cstart = (int64_t*)malloc((C + 1) * sizeof(int64_t));                         \
-        T_* gp = (T_*)malloc(fpad * sizeof(T_));                                               \
-        T_* xb = (T_*)malloc(fin * sizeof(T_));                                                \
-        T_* acc = (T_*)malloc(5 * m * sizeof(T_)); T_* mk = acc + m; T_* cs = mk + m;          \
-        T_* tmp = cs + m; T_* gfr = tmp + m;                                                   \
-        double* ctot = (double*)malloc(m * sizeof(double));                                    \
+        T_* gp = (T_*)snn_alloc(fpad * sizeof(T_));                                            \
+        memset(gp, 0, fpad * sizeof(T_));  /* the border stays zero */                         \
+        T_* xb = (T_*)snn_alloc(fin * sizeof(T_));                                             \
+        T_* acc = (T_*)snn_alloc(4 * m * sizeof(T_)); T_* mk = acc + m; T_* cs = mk + m;       \
+        T_* tmp = cs + m;                                                                      \
+        double* ctot = (double*)snn_alloc(m * sizeof(double));                                    \
         int32_t* lpool = pk ? (int32_t*)malloc(m * sizeof(int32_t)) : NULL;                    \
         int64_t p0 = 0;                                                                        \
         if (pk) pool_map(0, m, pk, Ho, Wo, O, 1, lpool, &p0);                                  \
@@ -859,12 +920,17 @@ void conv_neuron_bwd_wgrad_##SUF(const T_* x, const uint8_t* xq, const T_* v, co
                     else for (int64_t i = 0; i < m; ++i) tmp[i] = lpool[i] < 0 ? (T_)0 : gt[lpool[i]] * (T_)pscale; \
                     gt = tmp;                                                                  \
                 }                                                                              \
-                bwd_step_##SUF(v + f * m, gt, mk, acc, gfr, cs, m, (T_)a, (T_)theta, (T_)(-1.0 / tau)); \
+                for (int64_t oy = 0; oy < Ho; ++oy) {  /* straight into the padded frame */  \
+                    const int64_t i0 = oy * Wo * O;                                            \
+                    bwd_step_##SUF(v + f * m + i0, gt ? gt + i0 : NULL, mk + i0, acc + i0,     \
+                                   gp + ((oy + k - 1) * Wp + k - 1) * O, cs + i0, Wo * O, (T_)a, (T_)theta, \
+                                   (T_)(-1.0 / tau));                                          \
+                }                                                                              \
                 if ((t & 15) == 0)                                                             \
                     for (int64_t i = 0; i < m; ++i) { ctot[i] += (double)cs[i]; cs[i] = (T_)0; } \
                 const T_* xf = x ? x + f * fin : xb;                                           \
                 if (!x) spike_unpack_##SUF(xq + f * fin, xb, fin);                              \
-                spike_conv_wgrad_frame_##SUF(xf, gfr, tot, gp, pix, vals, cstart, C, H, W, O, k, pad, xcl, \
+                spike_conv_wgrad_frame_##SUF(xf, NULL, tot, gp, pix, vals, cstart, C, H, W, O, k, pad, xcl, \
                                              xsum ? tot + nw : NULL);                          \
             }                                                                                  \
             for (int64_t i = 0; i < m; ++i) chs[i % O] += ctot[i] + (double)cs[i];             \
