@@ -349,7 +349,8 @@ def study_report(rec: Records, parent, out: Path, command: str, storage: str | N
         lines += [f"- baseline (the default config, trial {t.number}): {metrics[0]} {_pct(t.values[0])}, "
                   f"test/accuracy {_pct(test_of(t))}"]
     for t in best:
-        vals = ", ".join(f"{m} {v:.4g}" for m, v in zip(metrics, t.values, strict=True))
+        vals = ", ".join(f"{m} {_pct(v) if m.endswith('accuracy') else f'{v:.4g}'}"
+                         for m, v in zip(metrics, t.values, strict=True))
         lines += [f"- best trial {t.number}: {vals}, test/accuracy {_pct(test_of(t))}; "
                   + ", ".join(f"`{k}={_param(v)}`" for k, v in t.params.items())]
     if not best:

@@ -1,4 +1,4 @@
-# Trial 15, the best trial of a snnstudy study, as a config. Train it with
+# Trial 10, the best trial of a snnstudy study, as a config. Train it with
 #   python -m snnstudy --config-dir <this folder> --config-name best_config
 data:
   name: synthetic
@@ -55,13 +55,22 @@ encoding:
     size:
     - 160
     - 120
-    transform: linear
+    transform: log
     ordering: near_first
-    d_max: fixed
+    d_max: frame
     d_max_mm: 4000
     polarity: frame_difference
-    min_change_mm: 35
+    min_change_mm: 51
     window_ms: null
+    timing: start
+  cache_spikes: true
+  cache_spikes_mib: 1024
+  augment:
+    shift: 0
+    scale: 0
+    stretch: 0
+    offset: 0
+    drop: 0
 neuron:
   name: cuba
   threshold: 1.25
