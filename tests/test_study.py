@@ -201,8 +201,9 @@ def test_killed_worker_loses_nothing(tmp_path):
 def test_postgres_storage_with_two_workers(tmp_path):
     url = os.environ["SNNSTUDY_TEST_POSTGRES"]
     name = f"pg{os.getpid()}"
+    # no pruner: which of two parallel trials the pruner stops depends on timing
     res = _run(_study_cmd(tmp_path, "sweep.n_trials=2", "sweep.n_workers=2", f"sweep.storage={url}",
-                          f"sweep.study_name={name}"), tmp_path)
+                          f"sweep.study_name={name}", "sweep.pruner=none"), tmp_path)
     study = optuna.load_study(study_name=name, storage=url)
     assert len(study.trials) == 2 and all(t.state == TrialState.COMPLETE for t in study.trials)
     password = url.split("://", 1)[1].split("@", 1)[0].split(":", 1)[1]
