@@ -114,9 +114,20 @@ def _random(space, seed):
     return optuna.samplers.RandomSampler(seed=seed)
 
 
+class _AskTellGrid(optuna.samplers.GridSampler):
+    """Optuna's grid sampler calls ``study.stop()`` once the grid is used up, which only works
+    inside ``study.optimize``. Our ask/tell loop asks ``exhausted`` before each ask instead."""
+
+    def after_trial(self, study, trial, state, values) -> None:
+        pass
+
+    def exhausted(self, study) -> bool:
+        return self.is_exhausted(study)
+
+
 @SAMPLERS.register("grid")
 def _grid(space, seed):
-    return optuna.samplers.GridSampler({k: p.grid() for k, p in space.items()}, seed=seed)
+    return _AskTellGrid({k: p.grid() for k, p in space.items()}, seed=seed)
 
 
 @SAMPLERS.register("cmaes")
@@ -490,9 +501,13 @@ def worker_loop(spec: WorkerSpec) -> int:
             optuna.storages.fail_stale_trials(study)
             n, running = counted(study)
             timed_out = spec.timeout_s is not None and time.monotonic() - start > spec.timeout_s
-            trial = study.ask() if n < spec.n_trials and not timed_out else None
+            used_up = (getattr(study.sampler, "exhausted", lambda s: False)(study)  # a grid's every point...
+                       and not study.get_trials(deepcopy=False, states=(TrialState.WAITING,)))  # ...no re-run queued
+            trial = study.ask() if n < spec.n_trials and not timed_out and not used_up else None
         _close_orphans(study, spec.tracking)
         if trial is None:
+            if used_up and n < spec.n_trials and not running:
+                log.info("the grid's %d points are all tried: the study ends at %d trials", n, n)
             if running and not timed_out:  # maybe a dead worker's trial: wait for its retry
                 time.sleep(5)
                 continue

@@ -385,3 +385,23 @@ def test_two_invocations_started_together_share_one_study(tmp_path):
     assert len(trials) == 4 and len({t.number for t in trials}) == 4
     assert len({tuple(sorted(t.params.items())) for t in trials}) >= 3
     assert sum(bool(t.user_attrs.get(BASELINE_ATTR)) for t in trials) == 1
+
+
+def test_the_readme_sweep_params_example_runs_in_smoke_form(tmp_path):
+    """The README's search space given on the command line (issue: its quoting once broke) runs a
+    real trial, with tiny data, and the trial's params are the command line's. A grid of 2 points
+    under sweep.n_trials=3 ends after its 2 points (Optuna's grid sampler would call study.stop()
+    outside optimize() and crash the ask/tell loop)."""
+    sys.path.insert(0, str(Path(__file__).parent))
+    from test_config import _readme_commands
+
+    (example,) = [c for c in _readme_commands() if any(w.startswith("+sweep.params=") for w in c)]
+    cmd = [sys.executable, "-m", "snnstudy", *example, "+debug=smoke", *TINY_DATA, "train.epochs=1",
+           "sweep.n_trials=3", "sweep.confirm_seeds=0", "sweep.sampler=grid", "sweep.pruner=none",
+           f"tracking.uri=sqlite:///{tmp_path}/mlflow.db", f"cache_dir={tmp_path}/cache"]
+    res = _run(cmd, tmp_path)
+    assert "the grid's 2 points are all tried" in res.stdout + res.stderr
+    study = optuna.load_study(study_name="topology-smoke", storage=f"sqlite:///{tmp_path}/optuna.db")
+    assert [t.state for t in study.trials] == [TrialState.COMPLETE] * 2
+    assert sorted(t.params["topology.dense"] for t in study.trials) == [128, 256]
+    assert all(set(t.params) == {"topology.dense"} for t in study.trials)
