@@ -15,7 +15,7 @@ import hydra
 from omegaconf import DictConfig
 
 from snnstudy import CONF_DIR
-from snnstudy.errors import ConfigError, StopError
+from snnstudy.errors import ConfigError, StopError, first_line
 from snnstudy.redact import redact
 
 #: Exit status of a config that is not allowed (argparse's "usage error").
@@ -58,15 +58,15 @@ def error_line(exc: BaseException) -> str:
         if sep and "=" in value and not value.startswith(("'", '"')):
             return (f"{exc.override}: Hydra reads a second '=' as the end of the value; quote the value, "
                     f"e.g. '{key}=\"{value}\"'")
-        return f"{exc.override}: {_first_line(exc.message)}"
+        return f"{exc.override}: {first_line(exc.message)}"
     if isinstance(exc, MissingConfigException) and exc.missing_cfg_file:
         group, _, option = exc.missing_cfg_file.rpartition("/")
         if exc.options:
             return f"{group}={option}: no option {exc.missing_cfg_file!r}; choose one of {sorted(exc.options)}"
-        return f"{exc.missing_cfg_file}: {_first_line(str(exc))}"
+        return f"{exc.missing_cfg_file}: {first_line(str(exc))}"
     cause = exc if isinstance(exc, OmegaConfBaseException) else (exc.__cause__ or exc.__context__)
     if not isinstance(cause, OmegaConfBaseException):
-        return _first_line(str(exc))
+        return first_line(str(exc))
     key = cause.full_key or ""
     if getattr(cause.object_type, "__name__", "").endswith("Sweep"):
         # a sweep (choice(...), ...) inside a {...} value is parsed as an object, not as text
@@ -78,15 +78,15 @@ def error_line(exc: BaseException) -> str:
             return f"{key}: renamed to {RENAMED[key]}"
         if dataclasses.is_dataclass(cause.object_type):
             return f"{key}: no such key; the keys here are {[f.name for f in dataclasses.fields(cause.object_type)]}"
-        return f"{key}: no such key ({_first_line(cause.msg or str(cause))})"
-    return f"{key}: {_first_line(cause.msg or str(cause))}" if key else _first_line(str(exc))
-
-
-def _first_line(text: str) -> str:
-    return next((line.strip() for line in str(text).splitlines() if line.strip()), "")
+        return f"{key}: no such key ({first_line(cause.msg or str(cause))})"
+    return f"{key}: {first_line(cause.msg or str(cause))}" if key else first_line(str(exc))
 
 
 def _stop(exc: BaseException) -> None:
+    """One line and the exit status: 1 for a run stopped by a ``StopError``, 2 for a config."""
+    if isinstance(exc, StopError):
+        print(f"error: {redact(first_line(exc))}", file=sys.stderr)
+        raise SystemExit(STOP_STATUS)
     print(f"error: {redact(error_line(exc))}", file=sys.stderr)
     raise SystemExit(CONFIG_ERROR_STATUS)
 
@@ -137,11 +137,10 @@ def _app(cfg: DictConfig) -> None:
             from snnstudy.job import run
 
             run(cfg)
-    except StopError as exc:  # raised here, not to Hydra, which would print its own line first
+    except StopError as exc:  # stopped here, not raised to Hydra, which would print its own line first
         if _FULL_ERROR:
             raise
-        print(f"error: {redact(_first_line(str(exc)))}", file=sys.stderr)
-        raise SystemExit(STOP_STATUS) from None
+        _stop(exc)
 
 
 def main() -> None:
@@ -149,13 +148,12 @@ def main() -> None:
     from omegaconf.errors import OmegaConfBaseException
 
     sys.stdout, sys.stderr = RedactedStream(sys.stdout), RedactedStream(sys.stderr)
-    full_error = _FULL_ERROR
     os.environ["HYDRA_FULL_ERROR"] = "1"  # Hydra raises its errors to us instead of printing them
     try:
         _check_before_hydra(sys.argv[1:])
         _app()
     except (ConfigError, HydraException, OmegaConfBaseException) as exc:
-        if full_error:
+        if _FULL_ERROR:
             raise
         _stop(exc)
 

@@ -3,6 +3,11 @@
 from __future__ import annotations
 
 
+def first_line(text) -> str:
+    """The first non-blank line of ``text``: what a one-line error keeps of a longer message."""
+    return next((line.strip() for line in str(text).splitlines() if line.strip()), "")
+
+
 class StopError(Exception):
     """A run that cannot go on for a reason the user can act on (a store that cannot be reached,
     a corrupt file, a NaN loss): the command line prints ``str(exc)`` as one line, exit status 1.

@@ -20,7 +20,18 @@ from snnstudy import tracking
 from snnstudy.arms import ARMS
 from snnstudy.compose import command_overrides, compose
 from snnstudy.compose import fingerprint as compose_fingerprint
-from snnstudy.records import ARM_TAG, ERROR_TAG, FINGERPRINT_TAG, KIND_TAG, PIPELINE_TAG, SEED_TAG
+from snnstudy.records import (
+    ARM_TAG,
+    ERROR_TAG,
+    FINGERPRINT_TAG,
+    KIND_TAG,
+    LATENCY_EVENT_MS,
+    LATENCY_SAMPLE_MS,
+    PIPELINE_TAG,
+    SEED_TAG,
+    TEST_ACCURACY,
+    TRAIN_ACCURACY,
+)
 
 log = logging.getLogger(__name__)
 
@@ -133,7 +144,7 @@ def summarise(c, experiment_id: str, parent_id: str, arms, seeds) -> dict:
     for arm in arms:
         runs = [done[(s, arm)] for s in seeds if (s, arm) in done]
         stats = {}
-        for key in ("train/accuracy", "test/accuracy", "latency/sample_ms", "latency/event_sample_ms"):
+        for key in (TRAIN_ACCURACY, TEST_ACCURACY, LATENCY_SAMPLE_MS, LATENCY_EVENT_MS):
             vals = [r.data.metrics[key] for r in runs if key in r.data.metrics]
             if vals:
                 mean = sum(vals) / len(vals)
@@ -159,6 +170,6 @@ def format_summary(name: str, summary: Mapping) -> str:
         return f"{scale * stats[key]['mean']:.1f} +- {scale * stats[key]['std']:.1f}{unit}"
 
     for arm, s in summary.items():
-        lines.append(f"{arm:<8} {len(s['runs']):>4} {cell(s, 'train/accuracy'):>16} {cell(s, 'test/accuracy'):>16} "
-                     f"{cell(s, 'latency/sample_ms', 1.0, ''):>16} {cell(s, 'latency/event_sample_ms', 1.0, ''):>16}")
+        lines.append(f"{arm:<8} {len(s['runs']):>4} {cell(s, TRAIN_ACCURACY):>16} {cell(s, TEST_ACCURACY):>16} "
+                     f"{cell(s, LATENCY_SAMPLE_MS, 1.0, ''):>16} {cell(s, LATENCY_EVENT_MS, 1.0, ''):>16}")
     return "\n".join(lines)

@@ -83,6 +83,7 @@ class Records:
         self.uri = uri
         self.c = tracking.client(uri)
         self.experiments = [e.experiment_id for e in self.c.search_experiments()]
+        self._texts: dict[tuple[str, str], str | None] = {}  # a finished run's artifacts do not change
 
     def find(self, flt: str, order: str = "DESC"):
         if not self.experiments:
@@ -95,11 +96,14 @@ class Records:
         return [m.value for m in hist]
 
     def text(self, run_id: str, name: str) -> str | None:
-        with tempfile.TemporaryDirectory() as tmp:
-            try:
-                return Path(self.c.download_artifacts(run_id, name, tmp)).read_text()
-            except Exception:  # an old run without that artifact
-                return None
+        """An artifact's text, downloaded once per report (None: an old run without it)."""
+        if (run_id, name) not in self._texts:
+            with tempfile.TemporaryDirectory() as tmp:
+                try:
+                    self._texts[run_id, name] = Path(self.c.download_artifacts(run_id, name, tmp)).read_text()
+                except Exception:
+                    self._texts[run_id, name] = None
+        return self._texts[run_id, name]
 
     def confusion(self, run_id: str):
         cm, classes = self.text(run_id, "confusion_matrix.csv"), self.text(run_id, "classes.txt")

@@ -49,7 +49,6 @@ from snnstudy.records import (
     CONFIRM_TAG,
     DUPLICATE_ATTR,
     ERROR_ATTR,
-    ERROR_TAG,
     FINGERPRINT_ATTR,
     INTERRUPTED_ATTR,
     INVOCATIONS_ATTR,
@@ -59,7 +58,6 @@ from snnstudy.records import (
     RETRY_OF_ATTR,
     RUN_ID_ATTR,
     SPACE_ATTR,
-    STATE_TAG,
     STUDY_TAG,
     TEST_ACCURACY,
     TEST_PREFIX,
@@ -116,13 +114,10 @@ def _random(space, seed):
 
 class _AskTellGrid(optuna.samplers.GridSampler):
     """Optuna's grid sampler calls ``study.stop()`` once the grid is used up, which only works
-    inside ``study.optimize``. Our ask/tell loop asks ``exhausted`` before each ask instead."""
+    inside ``study.optimize``. Our ask/tell loop asks ``is_exhausted`` before each ask instead."""
 
     def after_trial(self, study, trial, state, values) -> None:
         pass
-
-    def exhausted(self, study) -> bool:
-        return self.is_exhausted(study)
 
 
 @SAMPLERS.register("grid")
@@ -413,9 +408,7 @@ def _close_orphans(study: optuna.Study, tracking_cfg: Mapping) -> None:
         c = c or tracking.client(tracking_cfg["uri"])
         with contextlib.suppress(Exception):
             if c.get_run(run_id).info.status == "RUNNING":
-                c.set_tag(run_id, STATE_TAG, "failed")
-                c.set_tag(run_id, ERROR_TAG, "worker died or was interrupted; the trial is re-run")
-                c.set_terminated(run_id, "KILLED")
+                tracking.end_killed(c, run_id, "worker died or was interrupted; the trial is re-run")
 
 
 def _trial_value(result: dict, metric: str) -> float:
@@ -501,8 +494,8 @@ def worker_loop(spec: WorkerSpec) -> int:
             optuna.storages.fail_stale_trials(study)
             n, running = counted(study)
             timed_out = spec.timeout_s is not None and time.monotonic() - start > spec.timeout_s
-            used_up = (getattr(study.sampler, "exhausted", lambda s: False)(study)  # a grid's every point...
-                       and not study.get_trials(deepcopy=False, states=(TrialState.WAITING,)))  # ...no re-run queued
+            used_up = (isinstance(study.sampler, optuna.samplers.GridSampler) and study.sampler.is_exhausted(study)
+                       and not study.get_trials(deepcopy=False, states=(TrialState.WAITING,)))  # no re-run queued
             trial = study.ask() if n < spec.n_trials and not timed_out and not used_up else None
         _close_orphans(study, spec.tracking)
         if trial is None:

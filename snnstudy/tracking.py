@@ -18,7 +18,7 @@ import mlflow
 from mlflow.entities import Metric, Param, RunStatus, RunTag
 from mlflow.tracking import MlflowClient
 
-from snnstudy.errors import StopError
+from snnstudy.errors import StopError, first_line
 from snnstudy.records import (
     ARM_TAG,
     COMMAND_TAG,
@@ -176,7 +176,7 @@ def store_error_text(exc: BaseException) -> str:
     if isinstance(root, ImportError) and root.name:
         package = DRIVERS.get(root.name.split(".")[0], root.name)
         return f"no database driver {root.name!r}: pip install '{package}'"
-    return redact(next((line.strip() for line in str(exc).splitlines() if line.strip()), type(exc).__name__))
+    return redact(first_line(exc) or type(exc).__name__)
 
 
 #: The first request to a store: MLflow's defaults (7 HTTP retries with backoff factor 2; 10
@@ -268,11 +268,16 @@ def end_abandoned_runs(c: MlflowClient, parent_run_id: str, stopped: set[str], w
         label = r.data.tags.get(PROCESS_TAG)
         if label is None or not _gone(label, stopped):
             continue
-        with_retry(lambda r=r: c.set_tag(r.info.run_id, STATE_TAG, "failed"))
-        with_retry(lambda r=r: c.set_tag(r.info.run_id, ERROR_TAG, why))
-        with_retry(lambda r=r: c.set_terminated(r.info.run_id, "KILLED"))
+        end_killed(c, r.info.run_id, why)
         ended.append(r.info.run_id)
     return ended
+
+
+def end_killed(c: MlflowClient, run_id: str, why: str) -> None:
+    """End a run whose process can no longer end it: state failed, the reason, status KILLED."""
+    with_retry(lambda: c.set_tag(run_id, STATE_TAG, "failed"))
+    with_retry(lambda: c.set_tag(run_id, ERROR_TAG, why))
+    with_retry(lambda: c.set_terminated(run_id, "KILLED"))
 
 
 class Run:
