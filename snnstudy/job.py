@@ -206,8 +206,9 @@ def run(cfg: DictConfig, output_dir: str | Path | None = None, progress: bool = 
                     log.warning("no model.nir: %s", why)
 
         # The test split scores the final model; without one (a release's training half) validation does.
+        # The last epoch evaluated the final model already: its labels and predictions are reused.
         scored, scored_ds, scored_loader = ("test", test_ds, test_loader) if test_loader else ("val", val_ds, val_loader)
-        final = evaluate(model, scored_loader, make_loss(cfg.train), device)
+        final = history.last.get(scored) or evaluate(model, scored_loader, make_loss(cfg.train), device)
         cm = plots.confusion_matrix(final["y_true"], final["y_pred"], n_classes)
         rec.log_figure(plots.confusion_figure(cm, split.classes, f"{arm} arm, {scored}"), "confusion_matrix.png")
         rec.log_figure(plots.accuracy_figure(history, n_classes, f"{arm} arm"), "accuracy.png")

@@ -113,6 +113,17 @@ def evaluate(model, loader: DataLoader, loss_fn, device) -> dict:
             "y_pred": y_pred}
 
 
+class History(list):
+    """The per-epoch metrics; ``last`` holds the final epoch's full evaluations by split name
+    ("val", "test"), labels and predictions included, so the caller need not evaluate again."""
+
+    last: dict
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.last = {}
+
+
 def fit(
     model: torch.nn.Module,
     train_loader: DataLoader,
@@ -122,7 +133,7 @@ def fit(
     on_epoch: Callable[[int, dict], None] | None = None,
     progress: bool = True,
     val_loader: DataLoader | None = None,
-) -> list[dict]:
+) -> History:
     """Train for cfg.epochs; after each epoch call ``on_epoch(epoch, metrics)``.
 
     Every epoch is scored on the validation split (``val/*``, what studies select and prune on)
@@ -134,7 +145,7 @@ def fit(
 
     loss_fn = make_loss(cfg)
     opt = make_optimizer([p for p in model.parameters() if p.requires_grad], cfg)
-    history: list[dict] = []
+    history = History()
     epochs = int(cfg["epochs"])
     sched = make_schedule(opt, cfg.get("schedule", "none"), epochs)
     clip = cfg.get("grad_clip")
@@ -166,11 +177,12 @@ def fit(
         if sched is not None:
             sched.step()
         metrics = {TRAIN_LOSS: total / max(n, 1), TRAIN_ACCURACY: correct / max(n, 1)}
+        history.last = {}
         if val_loader is not None:
-            val = evaluate(model, val_loader, loss_fn, device)
+            val = history.last["val"] = evaluate(model, val_loader, loss_fn, device)
             metrics.update({VAL_LOSS: val["loss"], VAL_ACCURACY: val["accuracy"]})
         if test_loader is not None and len(test_loader.dataset):
-            test = evaluate(model, test_loader, loss_fn, device)
+            test = history.last["test"] = evaluate(model, test_loader, loss_fn, device)
             metrics.update({TEST_LOSS: test["loss"], TEST_ACCURACY: test["accuracy"]})
         history.append({"epoch": epoch, **metrics})
         shown = VAL_ACCURACY if val_loader is not None else TEST_ACCURACY

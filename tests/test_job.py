@@ -75,6 +75,31 @@ def test_run_is_recorded_with_metrics_params_and_artifacts(store, event_and_dept
     assert c.get_experiment(r.info.experiment_id).artifact_location.startswith("file://")
 
 
+def test_the_final_model_is_evaluated_once_per_split(store, monkeypatch, tmp_path):
+    """The scored split's confusion matrix comes from the last epoch's evaluation, not a second pass."""
+    import snnstudy.job
+    import snnstudy.train
+
+    calls = []
+    real = snnstudy.train.evaluate
+
+    def counting(model, loader, *args):
+        calls.append(len(loader.dataset))
+        return real(model, loader, *args)
+
+    monkeypatch.setattr(snnstudy.train, "evaluate", counting)
+    monkeypatch.setattr(snnstudy.job, "evaluate", counting)
+    result = run(_cfg(store, "arm=event", "train.epochs=2", "tracking.log_model=false"),
+                 output_dir=tmp_path / "once", progress=False)
+    assert len(calls) == 4  # val and test, two epochs
+    c = MlflowClient(f"sqlite:///{store['root']}/mlflow.db")
+    path = c.download_artifacts(result["run_id"], "confusion_matrix.csv", str(tmp_path))
+    with open(path) as fh:
+        cm = [[int(v) for v in line.split(",")] for line in fh.read().splitlines()]
+    assert sum(map(sum, cm)) == calls[-1]
+    assert math.isclose(sum(cm[i][i] for i in range(len(cm))) / calls[-1], result["test/accuracy"])
+
+
 def test_latency_of_the_event_engine_and_its_conditions(store, event_and_depth):
     c = MlflowClient(f"sqlite:///{store['root']}/mlflow.db")
     for result in event_and_depth:
