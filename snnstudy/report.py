@@ -167,13 +167,13 @@ def _provenance(runs) -> list[str]:
     ]
 
 
-def _best_run_figures(rec: Records, run, out: Path, label: str) -> list[str]:
+def _best_run_figures(rec: Records, run, out: Path, label: str, chosen_on: str = "") -> list[str]:
     lines = []
     cm, classes = rec.confusion(run.info.run_id)
     if cm is not None:
         name = _save(plots.confusion_figure(cm, classes, f"{label}, test"), out / "confusion_best.png")
         lines += [f"![confusion matrix of the best run]({name})", "",
-                  f"*Confusion matrix on the test split of the best run ({label}, run "
+                  f"*Confusion matrix on the test split of the best run{chosen_on} ({label}, run "
                   f"`{run.info.run_id}`); counts in the cells, colour = fraction of the true class.*", ""]
     return lines
 
@@ -206,12 +206,16 @@ def pipeline_report(rec: Records, parent, out: Path, command: str) -> Path:
 
     curves = {}
     for arm, rs in runs.items():
-        for split in ("train", "test"):
+        for split in ("train", "val", "test"):
             curves[f"{arm}/{split}"] = [rec.curve(r.info.run_id, f"{split}/accuracy") for r in rs]
     out.mkdir(parents=True, exist_ok=True)
     f_curves = _save(plots.curves_figure(curves, n_classes, f"pipeline {name}: accuracy per epoch"),
                      out / "accuracy_per_epoch.png")
-    best = max(all_runs, key=lambda r: r.data.metrics.get("test/accuracy", -1))
+    # the best run is picked on validation (the test split only scores it); without validation, on test
+    pick = VAL_ACCURACY if all(VAL_ACCURACY in r.data.metrics for r in all_runs) else TEST_ACCURACY
+    best = max(all_runs, key=lambda r: r.data.metrics.get(pick, -1))
+    chosen_on = " (highest final validation accuracy)" if pick == VAL_ACCURACY else \
+        " (highest final test accuracy: these runs have no validation split)"
     times = {arm: [t for r in rs for t in rec.latencies(r.info.run_id)] for arm, rs in runs.items()}
     sample_ms = _sample_ms(best)
     f_lat = _save(plots.latency_figure(times, sample_ms, "execution time per sample"), out / "execution_time.png")
@@ -227,37 +231,39 @@ def pipeline_report(rec: Records, parent, out: Path, command: str) -> Path:
              "Fig. 5 (mean accuracies over runs on real data)."
              + ("" if paper_set else " Our data is not the paper's, so the two columns answer the same question "
                 "on different data; both of the paper's gesture sets are shown."), "",
-             "| arm | runs | our train | our test | paper core train | paper core test "
-             "| paper extended train | paper extended test |", "|---|---|---|---|---|---|---|---|"]
+             "| arm | runs | our train | our val | our test | paper core train | paper core test "
+             "| paper extended train | paper extended test |", "|---|---|---|---|---|---|---|---|---|"]
     for arm in ARMS:
         if arm not in runs:
             continue
         rs = runs[arm]
-        tr = [r.data.metrics["train/accuracy"] for r in rs if "train/accuracy" in r.data.metrics]
-        te = [r.data.metrics["test/accuracy"] for r in rs if "test/accuracy" in r.data.metrics]
+        tr, va, te = ([r.data.metrics[k] for r in rs if k in r.data.metrics]
+                      for k in ("train/accuracy", VAL_ACCURACY, TEST_ACCURACY))
         pc, pe = PAPER[("core", arm)], PAPER[("extended", arm)]
-        lines.append(f"| {arm} | {len(rs)} | {_mean_std(tr)} | {_mean_std(te)} | {_pct(pc[0])} | {_pct(pc[1])} "
-                     f"| {_pct(pe[0])} | {_pct(pe[1])} |")
+        lines.append(f"| {arm} | {len(rs)} | {_mean_std(tr)} | {_mean_std(va)} | {_mean_std(te)} | {_pct(pc[0])} "
+                     f"| {_pct(pc[1])} | {_pct(pe[0])} | {_pct(pe[1])} |")
     lines += ["", f"Chance level: {_pct(1 / n_classes) if n_classes else '-'}. "
               f"Paper deployment: {PAPER_DEPLOYMENT}.", "",
               "## Accuracy per epoch (Fig. 5)", "", f"![accuracy per epoch]({f_curves})", "",
-              "*Train (left) and test (right) accuracy after each epoch, per arm: the line is the mean over "
-              "seeds, the band ± one std (no band with one seed); dashed: chance.*", "",
-              "## Best run (Fig. 6a)", "", *_best_run_figures(rec, best, out, f"{best.data.tags[ARM_TAG]} arm"),
+              "*Train, validation (where the runs held one out) and test accuracy after each epoch, per arm: "
+              "the line is the mean over seeds, the band ± one std (no band with one seed); dashed: chance.*", "",
+              "## Best run (Fig. 6a)", "",
+              *_best_run_figures(rec, best, out, f"{best.data.tags[ARM_TAG]} arm", chosen_on),
               "## Execution time (Fig. 6b)", "", f"![execution time per sample]({f_lat})", "",
               f"*Wall time to run one {sample_ms:.0f} ms test sample at batch 1 on the training machine with the "
               f"dense float model, per arm (every timed sample of every run); red: real time. The paper's Jetson "
               f"needed 2.02 s per 2 s sample.* The table gives both engines: the dense float model and the "
               f"event-driven exact engine (event and depth arms; the fusion network has no event form).", "",
               *latency_table(rec, runs, sample_ms)]
-    lines += ["", "## Runs", "", "| arm | seed | run | epochs | train acc | test acc | ms/sample (dense float) "
-              "| ms/sample (event engine) |", "|---|---|---|---|---|---|---|---|"]
+    lines += ["", "## Runs", "", "| arm | seed | run | epochs | train acc | val acc | test acc "
+              "| ms/sample (dense float) | ms/sample (event engine) |", "|---|---|---|---|---|---|---|---|---|"]
     for arm, rs in runs.items():
         for r in rs:
             m = r.data.metrics
             lines.append(f"| {arm} | {r.data.tags.get(SEED_TAG, '0')} | `{r.info.run_id}` | "
                          f"{r.data.params.get('train.epochs', '-')} | {_pct(m.get('train/accuracy'))} | "
-                         f"{_pct(m.get('test/accuracy'))} | {m.get(LATENCY_SAMPLE_MS, float('nan')):.1f} | "
+                         f"{_pct(m.get(VAL_ACCURACY))} | {_pct(m.get(TEST_ACCURACY))} | "
+                         f"{m.get(LATENCY_SAMPLE_MS, float('nan')):.1f} | "
                          f"{m.get(LATENCY_EVENT_MS, float('nan')):.1f} |")
     path = out / "REPORT.md"
     path.write_text("\n".join(lines) + "\n")

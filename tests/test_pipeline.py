@@ -100,7 +100,16 @@ def test_pipeline_links_resumes_and_repeats_seeds(tmp_path):
         assert (path.parent / fig).stat().st_size > 10_000 and f"]({fig})" in text
     assert "| core | event |" not in text and "| fusion | 2 |" in text and "91.5%" in text  # beside the paper
     mean = 100 * m["event/test_accuracy_mean"]
-    assert f"{mean:.1f} ± " in text.split("| event | 2 |")[1].split("\n")[0]
+    event_row = text.split("| event | 2 |")[1].split("\n")[0]
+    assert f"{mean:.1f} ± " in event_row
+    # validation beside test; the best run is picked on validation, never on test
+    finished = [r for r in children if r.info.status == "FINISHED"]
+    vals = [r.data.metrics["val/accuracy"] for r in finished if r.data.tags["snnstudy.arm"] == "event"]
+    cells = [c.strip() for c in event_row.split("|")]  # train, val, test, then the paper's
+    assert cells[1].startswith(f"{100 * sum(vals) / 2:.1f} ± "), event_row
+    best = max(finished, key=lambda r: r.data.metrics["val/accuracy"])
+    assert f"best run (highest final validation accuracy) ({best.data.tags['snnstudy.arm']} arm, run " \
+           f"`{best.info.run_id}`)" in text
     assert "+experiment=paper data=synthetic" in text and "- commit: " in text and "- machine: " in text
     # every execution-time figure names its engine; fusion has no event-driven form
     rows = [line for line in text.splitlines() if line.startswith(("| event | ", "| depth | ", "| fusion | "))]
