@@ -720,6 +720,27 @@ def test_network_pool_fusion_and_input_pool_kernel_match_unfused(mode, dtype, mo
         torch.testing.assert_close(a, b)  # path sums a channels-last tensor (another order)
 
 
+@pytest.mark.parametrize("mode", ["float", "exact"])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64], ids=["f32", "f64"])
+@pytest.mark.parametrize("shape,k,steps", [((2, 32, 16), 2, 48), ((3, 40, 60), 4, 37), ((1, 12, 18), 3, 16),
+                                           ((2, 16, 64), 4, 5)])
+def test_input_pool_kernel_equals_the_torch_sum(mode, dtype, shape, k, steps, monkeypatch):
+    """The C input pool (vector tiles of 16 steps x 16 outputs, scalar edges) gives exactly the
+    torch sum pool, with a pool weight and in both modes."""
+    from snnstudy.model import native
+
+    if native.lib() is None:
+        pytest.skip("no C compiler")
+    pool = Pool(k, CubaParams(mode=mode), weight_scale=6.0)
+    gen = torch.Generator().manual_seed(3)
+    x = torch.randint(0, 4, (2, *shape, steps), generator=gen, dtype=torch.uint8)
+    ours = pool.synapse_raw(x, dtype)
+    monkeypatch.setattr(native, "lib", lambda: None)
+    ref = pool.synapse_raw(x, dtype)
+    assert ours.abs().sum() > 0 and ours.shape == ref.shape and ours.dtype == dtype
+    assert torch.equal(ours, ref)
+
+
 def test_fused_neuron_refuses_a_second_backward():
     from snnstudy.model import native
 
