@@ -31,6 +31,7 @@ from snnstudy.records import (
     SEED_TAG,
     TEST_ACCURACY,
     TRAIN_ACCURACY,
+    VAL_ACCURACY,
 )
 
 log = logging.getLogger(__name__)
@@ -144,7 +145,7 @@ def summarise(c, experiment_id: str, parent_id: str, arms, seeds) -> dict:
     for arm in arms:
         runs = [done[(s, arm)] for s in seeds if (s, arm) in done]
         stats = {}
-        for key in (TRAIN_ACCURACY, TEST_ACCURACY, LATENCY_SAMPLE_MS, LATENCY_EVENT_MS):
+        for key in (TRAIN_ACCURACY, VAL_ACCURACY, TEST_ACCURACY, LATENCY_SAMPLE_MS, LATENCY_EVENT_MS):
             vals = [r.data.metrics[key] for r in runs if key in r.data.metrics]
             if vals:
                 mean = sum(vals) / len(vals)
@@ -161,7 +162,7 @@ def summarise(c, experiment_id: str, parent_id: str, arms, seeds) -> dict:
 
 def format_summary(name: str, summary: Mapping) -> str:
     lines = [f"\npipeline {name}: mean +- std over seeds",
-             f"{'arm':<8} {'runs':>4} {'train acc':>16} {'test acc':>16} {'ms/sample dense':>16} "
+             f"{'arm':<8} {'runs':>4} {'train acc':>16} {'val acc':>16} {'test acc':>16} {'ms/sample dense':>16} "
              f"{'ms/sample event':>16}"]
 
     def cell(stats, key, scale=100.0, unit="%"):
@@ -170,6 +171,7 @@ def format_summary(name: str, summary: Mapping) -> str:
         return f"{scale * stats[key]['mean']:.1f} +- {scale * stats[key]['std']:.1f}{unit}"
 
     for arm, s in summary.items():
-        lines.append(f"{arm:<8} {len(s['runs']):>4} {cell(s, TRAIN_ACCURACY):>16} {cell(s, TEST_ACCURACY):>16} "
+        lines.append(f"{arm:<8} {len(s['runs']):>4} {cell(s, TRAIN_ACCURACY):>16} {cell(s, VAL_ACCURACY):>16} "
+                     f"{cell(s, TEST_ACCURACY):>16} "
                      f"{cell(s, LATENCY_SAMPLE_MS, 1.0, ''):>16} {cell(s, LATENCY_EVENT_MS, 1.0, ''):>16}")
     return "\n".join(lines)

@@ -85,6 +85,7 @@ def test_pipeline_links_resumes_and_repeats_seeds(tmp_path):
     summary = json.loads(c.download_artifacts(parent, "summary.json", str(tmp_path)) and
                          (tmp_path / "summary.json").read_text())
     assert summary["event"]["test/accuracy"]["n"] == 2 and len(summary["fusion"]["runs"]) == 2
+    assert summary["event"]["val/accuracy"]["n"] == 2 and "val acc" in res.stdout
     m = c.get_run(parent).data.metrics
     accs = [r.data.metrics["test/accuracy"] for r in children
             if r.data.tags["snnstudy.arm"] == "depth" and r.info.status == "FINISHED"]
