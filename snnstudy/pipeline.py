@@ -22,6 +22,7 @@ from snnstudy.compose import command_overrides, compose
 from snnstudy.compose import fingerprint as compose_fingerprint
 from snnstudy.records import (
     ARM_TAG,
+    COMMAND_TAG,
     ERROR_TAG,
     FINGERPRINT_TAG,
     KIND_TAG,
@@ -103,6 +104,8 @@ def run_pipeline(cfg: DictConfig) -> dict:
     else:
         parent_id = parent.info.run_id
         c.update_run(parent_id, status="RUNNING")
+        # the latest command is the one that reproduces every run (a resume may add seeds)
+        c.set_tag(parent_id, COMMAND_TAG, tracking.provenance()[COMMAND_TAG])
         log.info("pipeline %s: resuming parent run %s", name, parent_id)
 
     base = command_overrides(

@@ -86,6 +86,7 @@ def test_pipeline_links_resumes_and_repeats_seeds(tmp_path):
                          (tmp_path / "summary.json").read_text())
     assert summary["event"]["test/accuracy"]["n"] == 2 and len(summary["fusion"]["runs"]) == 2
     assert summary["event"]["val/accuracy"]["n"] == 2 and "val acc" in res.stdout
+    assert c.get_run(parent).data.tags["snnstudy.command"].endswith("pipeline.seeds=[0,1]")  # the latest
     m = c.get_run(parent).data.metrics
     accs = [r.data.metrics["test/accuracy"] for r in children
             if r.data.tags["snnstudy.arm"] == "depth" and r.info.status == "FINISHED"]
