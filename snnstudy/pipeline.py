@@ -104,8 +104,10 @@ def run_pipeline(cfg: DictConfig) -> dict:
     else:
         parent_id = parent.info.run_id
         c.update_run(parent_id, status="RUNNING")
-        # the latest command is the one that reproduces every run (a resume may add seeds)
-        c.set_tag(parent_id, COMMAND_TAG, tracking.provenance()[COMMAND_TAG])
+        # the latest command reproduces every run when it covers every seed run so far (a resume
+        # may add seeds); a resume of fewer seeds keeps the command that made them all
+        if {seed for seed, _ in arm_runs(c, exp, parent_id)} <= set(seeds):
+            c.set_tag(parent_id, COMMAND_TAG, tracking.provenance()[COMMAND_TAG])
         log.info("pipeline %s: resuming parent run %s", name, parent_id)
 
     base = command_overrides(

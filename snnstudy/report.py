@@ -45,6 +45,7 @@ from snnstudy.records import (
     TEST_ACCURACY,
     TRIAL_TAG,
     VAL_ACCURACY,
+    VAL_LOSS,
     confirm_metric,
     confirm_text,
     trial_label,
@@ -212,10 +213,12 @@ def pipeline_report(rec: Records, parent, out: Path, command: str) -> Path:
     f_curves = _save(plots.curves_figure(curves, n_classes, f"pipeline {name}: accuracy per epoch"),
                      out / "accuracy_per_epoch.png")
     # the best run is picked on validation (the test split only scores it); without validation, on test
-    pick = VAL_ACCURACY if all(VAL_ACCURACY in r.data.metrics for r in all_runs) else TEST_ACCURACY
-    best = max(all_runs, key=lambda r: r.data.metrics.get(pick, -1))
-    chosen_on = " (highest final validation accuracy)" if pick == VAL_ACCURACY else \
-        " (highest final test accuracy: these runs have no validation split)"
+    if all(VAL_ACCURACY in r.data.metrics for r in all_runs):  # ties: the lower validation loss
+        best = max(all_runs, key=lambda r: (r.data.metrics[VAL_ACCURACY], -r.data.metrics.get(VAL_LOSS, 0.0)))
+        chosen_on = " (highest final validation accuracy)"
+    else:
+        best = max(all_runs, key=lambda r: r.data.metrics.get(TEST_ACCURACY, -1))
+        chosen_on = " (highest final test accuracy: not every run held a validation split out)"
     times = {arm: [t for r in rs for t in rec.latencies(r.info.run_id)] for arm, rs in runs.items()}
     sample_ms = _sample_ms(best)
     f_lat = _save(plots.latency_figure(times, sample_ms, "execution time per sample"), out / "execution_time.png")

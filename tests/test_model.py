@@ -722,18 +722,20 @@ def test_network_pool_fusion_and_input_pool_kernel_match_unfused(mode, dtype, mo
 
 @pytest.mark.parametrize("mode", ["float", "exact"])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64], ids=["f32", "f64"])
-@pytest.mark.parametrize("shape,k,steps", [((2, 32, 16), 2, 48), ((3, 40, 60), 4, 37), ((1, 12, 18), 3, 16),
-                                           ((2, 16, 64), 4, 5)])
-def test_input_pool_kernel_equals_the_torch_sum(mode, dtype, shape, k, steps, monkeypatch):
-    """The C input pool (vector tiles of 16 steps x 16 outputs, scalar edges) gives exactly the
-    torch sum pool, with a pool weight and in both modes."""
+@pytest.mark.parametrize("shape,k,steps,top", [((2, 32, 16), 2, 48, 4), ((3, 40, 60), 4, 37, 4),
+                                               ((1, 12, 18), 3, 16, 4), ((2, 16, 64), 4, 5, 4),
+                                               ((2, 13, 35), 4, 33, 256), ((8, 16, 37), 16, 20, 256)])
+def test_input_pool_kernel_equals_the_torch_sum(mode, dtype, shape, k, steps, top, monkeypatch):
+    """The C input pool (vector tiles of 16 steps x 16 outputs, scalar edges, uint16 sums up to
+    16 x 16 x 255, rows and columns past the last window dropped) gives exactly the torch sum
+    pool, with a pool weight and in both modes."""
     from snnstudy.model import native
 
     if native.lib() is None:
         pytest.skip("no C compiler")
     pool = Pool(k, CubaParams(mode=mode), weight_scale=6.0)
     gen = torch.Generator().manual_seed(3)
-    x = torch.randint(0, 4, (2, *shape, steps), generator=gen, dtype=torch.uint8)
+    x = torch.randint(0, top, (2, *shape, steps), generator=gen, dtype=torch.uint8)
     ours = pool.synapse_raw(x, dtype)
     monkeypatch.setattr(native, "lib", lambda: None)
     ref = pool.synapse_raw(x, dtype)

@@ -109,9 +109,8 @@ def test_pipeline_links_resumes_and_repeats_seeds(tmp_path):
     vals = [r.data.metrics["val/accuracy"] for r in finished if r.data.tags["snnstudy.arm"] == "event"]
     cells = [c.strip() for c in event_row.split("|")]  # train, val, test, then the paper's
     assert cells[1].startswith(f"{100 * sum(vals) / 2:.1f} ± "), event_row
-    best = max(finished, key=lambda r: r.data.metrics["val/accuracy"])
-    assert f"best run (highest final validation accuracy) ({best.data.tags['snnstudy.arm']} arm, run " \
-           f"`{best.info.run_id}`)" in text
+    shown = text.split("best run (highest final validation accuracy) (")[1].split("`")[1]
+    assert c.get_run(shown).data.metrics["val/accuracy"] == max(r.data.metrics["val/accuracy"] for r in finished)
     assert "+experiment=paper data=synthetic" in text and "- commit: " in text and "- machine: " in text
     # every execution-time figure names its engine; fusion has no event-driven form
     rows = [line for line in text.splitlines() if line.startswith(("| event | ", "| depth | ", "| fusion | "))]

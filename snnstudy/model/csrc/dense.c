@@ -485,7 +485,7 @@ DEFINE_FUSED_KERNELS(double, f64)
 /* One output row oy of sample b of the channels-last input pool, all channels: the k*k input
    rows of every output (time-last, `steps` bytes each) are summed into acc[j][steps] (j = ox*C
    + c, uint16: k*k*255 fits), then acc is written transposed, one contiguous run of Wo*C outputs
-   per step. Vector adds of 16/32 lanes (the clones); the transpose reads acc column-wise from L1. */
+   per step. Vector adds of 16/32 lanes (the clones); acc (Wo*C*steps*2 bytes) stays in cache. */
 #define DEFINE_INPUT_POOL_ROW(T_, SUF)                                                         \
 SNN_CLONES static void input_pool_row_##SUF(const uint8_t* restrict x, T_* restrict out,        \
         uint16_t* restrict acc, int64_t b, int64_t oy, int64_t C, int64_t H, int64_t W,         \
@@ -517,6 +517,7 @@ DEFINE_INPUT_POOL_ROW(double, f64)
 void input_pool_##SUF(const uint8_t* x, T_* out, int64_t n, int64_t C, int64_t H, int64_t W,   \
                       int64_t steps, int64_t k, double scale, int cl, int64_t nthreads) {        \
     const int64_t Ho = H / k, Wo = W / k, M = C * Ho * Wo;                                     \
+    if (n * Ho * Wo * C * steps == 0) return;                                                 \
     if (cl && k * k * 255 <= 65535) {  /* channels-last (what the blocks use): vectorised rows */ \
         _Pragma("omp parallel num_threads(nthreads)")                                          \
         {                                                                                      \
