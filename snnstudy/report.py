@@ -43,6 +43,7 @@ from snnstudy.records import (
     SEED_TAG,
     STUDY_TAG,
     TEST_ACCURACY,
+    TRAIN_ACCURACY,
     TRIAL_TAG,
     VAL_ACCURACY,
     VAL_LOSS,
@@ -241,7 +242,7 @@ def pipeline_report(rec: Records, parent, out: Path, command: str) -> Path:
             continue
         rs = runs[arm]
         tr, va, te = ([r.data.metrics[k] for r in rs if k in r.data.metrics]
-                      for k in ("train/accuracy", VAL_ACCURACY, TEST_ACCURACY))
+                      for k in (TRAIN_ACCURACY, VAL_ACCURACY, TEST_ACCURACY))
         pc, pe = PAPER[("core", arm)], PAPER[("extended", arm)]
         lines.append(f"| {arm} | {len(rs)} | {_mean_std(tr)} | {_mean_std(va)} | {_mean_std(te)} | {_pct(pc[0])} "
                      f"| {_pct(pc[1])} | {_pct(pe[0])} | {_pct(pe[1])} |")
@@ -264,7 +265,7 @@ def pipeline_report(rec: Records, parent, out: Path, command: str) -> Path:
         for r in rs:
             m = r.data.metrics
             lines.append(f"| {arm} | {r.data.tags.get(SEED_TAG, '0')} | `{r.info.run_id}` | "
-                         f"{r.data.params.get('train.epochs', '-')} | {_pct(m.get('train/accuracy'))} | "
+                         f"{r.data.params.get('train.epochs', '-')} | {_pct(m.get(TRAIN_ACCURACY))} | "
                          f"{_pct(m.get(VAL_ACCURACY))} | {_pct(m.get(TEST_ACCURACY))} | "
                          f"{m.get(LATENCY_SAMPLE_MS, float('nan')):.1f} | "
                          f"{m.get(LATENCY_EVENT_MS, float('nan')):.1f} |")

@@ -73,23 +73,26 @@ __attribute__((target("avx512f"))) static void pool_tiles_avx512(const uint16_t*
     *t_done = T16;
     *j_done = J16;
 }
-static int pool_tiles_f32(const uint16_t* acc, int64_t J, int64_t steps, float* ob, int64_t M, float scale,
-                          int64_t* t_done, int64_t* j_done) {
-    if (!__builtin_cpu_supports("avx512f")) return 0;
-    pool_tiles_avx512(acc, J, steps, ob, M, scale, t_done, j_done);
-    return 1;
+/* the tiles where the CPU has AVX-512 (*t_done, *j_done: what they covered; untouched: nothing) */
+static void pool_tiles_f32(const uint16_t* acc, int64_t J, int64_t steps, float* ob, int64_t M, float scale,
+                           int64_t* t_done, int64_t* j_done) {
+    if (__builtin_cpu_supports("avx512f")) pool_tiles_avx512(acc, J, steps, ob, M, scale, t_done, j_done);
 }
 #else
 static void stream_copy_f32(float* restrict d, const float* restrict s, int64_t n) {
     memcpy(d, s, n * sizeof(float));
 }
 static inline void stream_fence(void) {}
-static int pool_tiles_f32(const uint16_t* acc, int64_t J, int64_t steps, float* ob, int64_t M, float scale,
-                          int64_t* t_done, int64_t* j_done) {
+static void pool_tiles_f32(const uint16_t* acc, int64_t J, int64_t steps, float* ob, int64_t M, float scale,
+                           int64_t* t_done, int64_t* j_done) {
     (void)acc; (void)J; (void)steps; (void)ob; (void)M; (void)scale; (void)t_done; (void)j_done;
-    return 0;
 }
 #endif
+/* double outputs have no vector tiles: the scalar loop writes them all */
+static void pool_tiles_f64(const uint16_t* acc, int64_t J, int64_t steps, double* ob, int64_t M, double scale,
+                           int64_t* t_done, int64_t* j_done) {
+    (void)acc; (void)J; (void)steps; (void)ob; (void)M; (void)scale; (void)t_done; (void)j_done;
+}
 static void stream_copy_f64(double* restrict d, const double* restrict s, int64_t n) {
     memcpy(d, s, n * sizeof(double));
 }
@@ -500,9 +503,8 @@ SNN_CLONES static void input_pool_row_##SUF(const uint8_t* restrict x, T_* restr
                 for (int64_t t = 0; t < steps; ++t) a[t] = (uint16_t)(a[t] + row[t]);          \
             }                                                                                  \
     T_* ob = out + b * steps * M + oy * J;                                                     \
-    int64_t t16 = 0, j16 = 0;  /* the part written by the vector tiles (float only) */         \
-    if (sizeof(T_) == sizeof(float))                                                           \
-        pool_tiles_f32(acc, J, steps, (float*)ob, M, (float)scale, &t16, &j16);                \
+    int64_t t16 = 0, j16 = 0;  /* the part written by the vector tiles */                      \
+    pool_tiles_##SUF(acc, J, steps, ob, M, scale, &t16, &j16);                                 \
     for (int64_t t = 0; t < steps; ++t) {                                                      \
         T_* restrict o = ob + t * M;                                                           \
         for (int64_t j = t < t16 ? j16 : 0; j < J; ++j) o[j] = (T_)acc[j * steps + t] * scale; \
