@@ -14,6 +14,7 @@ import sys
 import hydra
 from omegaconf import DictConfig
 
+import snnstudy._shadow  # noqa: F401  (a folder named snnstudy hiding the package: one line)
 from snnstudy import CONF_DIR
 from snnstudy.errors import ConfigError, StopError, first_line
 from snnstudy.redact import redact
@@ -137,7 +138,7 @@ def _app(cfg: DictConfig) -> None:
             from snnstudy.job import run
 
             run(cfg)
-    except StopError as exc:  # stopped here, not raised to Hydra, which would print its own line first
+    except (StopError, ConfigError) as exc:  # stopped here, not raised to Hydra, which prints its own line first
         if _FULL_ERROR:
             raise
         _stop(exc)
@@ -150,6 +151,9 @@ def main() -> None:
     sys.stdout, sys.stderr = RedactedStream(sys.stdout), RedactedStream(sys.stderr)
     os.environ["HYDRA_FULL_ERROR"] = "1"  # Hydra raises its errors to us instead of printing them
     try:
+        from snnstudy.best_of import rewrite
+
+        sys.argv[1:] = rewrite(sys.argv[1:])  # +best_of=NAME: the study's recommended config
         _check_before_hydra(sys.argv[1:])
         _app()
     except (ConfigError, HydraException, OmegaConfBaseException) as exc:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import logging
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -12,7 +13,7 @@ from torch.utils.data import Dataset
 
 from snnstudy.data import Recording
 from snnstudy.encoding import make_encoder
-from snnstudy.errors import ConfigError
+from snnstudy.errors import ConfigError, first_line
 from snnstudy.model import SCNN, FusionSCNN
 from snnstudy.model.neuron_models import neuron_params
 from snnstudy.schema import ArmName
@@ -42,11 +43,12 @@ class SpikeCache:
     encoded every epoch, as without a cache: a paper-scale DVS-Gesture run (2 x 128 x 128 x 2000
     steps, 8 MB a sample packed) would otherwise hold its whole training set, 9 GB."""
 
-    def __init__(self, limit_mib: float = 1024):
+    def __init__(self, limit_mib: float = 1024, context: str = ""):
         self.limit = int(float(limit_mib) * 2**20)
         self.used = 0
         self.full = False
         self.store: dict = {}
+        self.context = context  # what the spikes were encoded from: the data and encoding configs
 
     def get(self, key) -> np.ndarray | None:
         hit = self.store.get(key)
@@ -68,6 +70,20 @@ class SpikeCache:
         self.used += kept.nbytes
 
 
+_SHARED: SpikeCache | None = None
+
+
+def shared_spike_cache(limit_mib: float, context: str) -> SpikeCache:
+    """The process's spike cache for ``context`` (a fingerprint of the data and encoding configs):
+    the runs of one study trial (its subject folds) and of one confirmed config (its seeds and
+    folds) run one after another in a process and encode the same recordings the same way, so the
+    first run's encodings serve the others. A new context replaces the old one (one is kept)."""
+    global _SHARED
+    if _SHARED is None or _SHARED.context != context or _SHARED.limit != int(float(limit_mib) * 2**20):
+        _SHARED = SpikeCache(limit_mib, context)
+    return _SHARED
+
+
 class ArmDataset(Dataset):
     """Recordings encoded into the arm's spike tensors: (*inputs, label).
 
@@ -85,13 +101,24 @@ class ArmDataset(Dataset):
         self.cached = [cache is not None and bool(getattr(enc, "deterministic", False)) for enc in self.encoders]
         self.augment = augment
         self.rng = np.random.default_rng(seed)
+        self.digests: list[bytes | None] = [None] * len(self.recordings)
 
     def __len__(self) -> int:
         return len(self.recordings)
 
+    def _digest(self, i: int) -> bytes:
+        """A hash of the recording's content (what the encoders read), computed once."""
+        if self.digests[i] is None:
+            r, h = self.recordings[i], hashlib.blake2b(digest_size=16)
+            h.update(repr((r.duration_us, r.event_size, r.fps)).encode())
+            for a in (r.events, r.depth, r.depth_t_us):
+                h.update(b"-" if a is None else repr((a.dtype.str, a.shape)).encode() + np.ascontiguousarray(a).data)
+            self.digests[i] = h.digest()
+        return self.digests[i]
+
     def spikes(self, i: int, k: int) -> np.ndarray:
         """Input ``k`` of recording ``i`` as uint8 (C, H, W, T), unaugmented."""
-        key = (id(self), i, k)
+        key = (self._digest(i), k)  # the same recording gives the same key in every split and run
         if self.cached[k]:
             hit = self.cache.get(key)
             if hit is not None:
@@ -151,14 +178,46 @@ def save_checkpoint(path: Path, model: torch.nn.Module, arm: str, input_shapes, 
     return path
 
 
+def load_model(run: str, tracking_uri: str | None = None) -> torch.nn.Module:
+    """A logged run's trained network, safe to load from an untrusted store: the architecture
+    comes from the run's plain ``config.yaml`` (YAML, no objects) and the weights from its
+    ``model.pt`` read with ``weights_only=True``, so nothing in the artifacts can run code
+    (``mlflow.pytorch.load_model`` unpickles with whatever module the artifact names).
+    ``run``: a run id or ``runs:/<run id>``."""
+    import tempfile
+
+    from mlflow.tracking import MlflowClient
+    from omegaconf import OmegaConf
+
+    from snnstudy.records import CHECKPOINT_ARTIFACT, CONFIG_ARTIFACT
+
+    run_id = run.removeprefix("runs:/").split("/")[0]
+    c = MlflowClient(tracking_uri)
+    with tempfile.TemporaryDirectory() as tmp:
+        try:
+            cfg = OmegaConf.load(c.download_artifacts(run_id, CONFIG_ARTIFACT, tmp))
+            ckpt = load_checkpoint(c.download_artifacts(run_id, CHECKPOINT_ARTIFACT, tmp))
+        except OSError as exc:
+            raise ValueError(f"run {run_id}: cannot read its {CONFIG_ARTIFACT} and {CHECKPOINT_ARTIFACT}: {exc}") from None
+    if str(cfg.arm.name) != ckpt["arm"]:
+        raise ValueError(f"run {run_id}: {CONFIG_ARTIFACT} says arm={cfg.arm.name}, {CHECKPOINT_ARTIFACT} "
+                         f"arm={ckpt['arm']}")
+    model = build_model(cfg, [tuple(s) for s in ckpt["input_shapes"]], len(ckpt["classes"]))
+    model.load_state_dict(ckpt["state_dict"])
+    model.classes = list(ckpt["classes"])
+    return model.eval()
+
+
 def load_checkpoint(path: str | Path) -> dict:
     path = Path(path)
+    from snnstudy.data.readers import DataFormatError  # one line naming the file, exit 1
+
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # truncated, not a torch file, ...
-        raise ValueError(f"cannot read checkpoint {path}: {exc}") from exc
+    except Exception as exc:  # truncated, not a torch file, a pickle of anything but tensors (refused)
+        raise DataFormatError(path, f"cannot read checkpoint: {first_line(exc)[:300]}") from None
     if not isinstance(ckpt, dict) or "state_dict" not in ckpt or "arm" not in ckpt:
-        raise ValueError(f"{path} is not an snnstudy checkpoint (no 'arm'/'state_dict' entries)")
+        raise DataFormatError(path, "not an snnstudy checkpoint (no 'arm'/'state_dict' entries)")
     return ckpt
 
 

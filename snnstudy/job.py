@@ -75,6 +75,21 @@ def _latency(model, dataset, cfg: DictConfig, device: torch.device) -> tuple[dic
     return metrics, tags, times
 
 
+#: The params a logged model's page shows: what it is and how it was trained.
+MODEL_PAGE_PARAMS = ("arm.", "data.name", "encoding.dt_ms", "encoding.sample_ms", "neuron.", "topology.",
+                     "train.lr", "train.epochs", "train.seed", "train.optimizer")
+
+
+def _spike_context(cfg: DictConfig, data_cfg) -> str:
+    """What a run's spikes are encoded from: the data (but not which subjects validate) and the
+    encoding (augmentation comes after the cache), with the arm's encoders."""
+    from snnstudy.compose import fingerprint
+
+    data = {k: v for k, v in OmegaConf.to_container(data_cfg, resolve=True).items() if k != "val_subjects"}
+    enc = {k: v for k, v in OmegaConf.to_container(cfg.encoding, resolve=True).items() if k != "augment"}
+    return fingerprint(OmegaConf.create({"data": data, "encoding": enc, "arm": str(cfg.arm.name)}), ())
+
+
 def _figures(summary: dict, n_classes: int, sample_ms: float, tags: dict) -> list[str]:
     """The summary's figure lines: accuracy, then latency by engine and its conditions."""
     val = (f"val accuracy {100 * summary[records.VAL_ACCURACY]:.1f}%, " if records.VAL_ACCURACY in summary
@@ -131,7 +146,7 @@ def run(cfg: DictConfig, output_dir: str | Path | None = None, progress: bool = 
               f"missing under data.root={data_cfg.get('root')}): scoring validation subjects "
               f"{sorted({r.subject for r in split.val})} only, no test accuracy", flush=True)
     encs = arms.encoders(cfg.encoding, arm)
-    cache = (arms.SpikeCache(cfg.encoding.get("cache_spikes_mib", 1024))
+    cache = (arms.shared_spike_cache(cfg.encoding.get("cache_spikes_mib", 1024), _spike_context(cfg, data_cfg))
              if cfg.encoding.get("cache_spikes", False) else None)
     train_ds = arms.ArmDataset(split.train, encs, cache, Augment.from_config(cfg.encoding), int(cfg.train.seed))
     test_ds = arms.ArmDataset(split.test, encs, cache)
@@ -171,6 +186,8 @@ def run(cfg: DictConfig, output_dir: str | Path | None = None, progress: bool = 
     (out / "config.yaml").write_text(tracking.redact(OmegaConf.to_yaml(resolved)))
     tags = {records.ARM_TAG: arm, records.KIND_TAG: "run", records.DATA_TAG: _data_label(data_cfg),
             records.CLASSES_TAG: str(n_classes), **tracking.provenance(), **init_tags, **(extra_tags or {})}
+    if cfg.tracking.get("best_of"):
+        tags[records.BEST_OF_TAG] = str(cfg.tracking.best_of)
     name = run_name or cfg.tracking.run_name or tracking.run_name(arm, _data_label(data_cfg), _task_overrides())
     with tracking.Run(cfg.tracking, tags, tracking.flatten(resolved), run_name=name,
                       parent_run_id=parent_run_id) as rec:
@@ -192,7 +209,8 @@ def run(cfg: DictConfig, output_dir: str | Path | None = None, progress: bool = 
         ckpt = arms.save_checkpoint(out / "model.pt", model, arm, shapes, split.classes)
         if cfg.tracking.log_model:
             rec.log_artifact(ckpt)
-            rec.log_model(model, train_ds[0][:-1])
+            flat = tracking.flatten(resolved)
+            rec.log_model(model, train_ds[0][:-1], {k: v for k, v in flat.items() if k.startswith(MODEL_PAGE_PARAMS)})
             from snnstudy.model import netx
 
             if netx.exportable(model):  # Lava netx HDF5 and NIR (fusion has neither form)
@@ -214,6 +232,10 @@ def run(cfg: DictConfig, output_dir: str | Path | None = None, progress: bool = 
         rec.log_figure(plots.accuracy_figure(history, n_classes, f"{arm} arm"), "accuracy.png")
         rec.log_text("\n".join(",".join(map(str, row)) for row in cm), "confusion_matrix.csv")
 
+        predictions = _predictions(history.last, {"val": split.val, "test": split.test})
+        if predictions:
+            rec.log_text(predictions_csv(predictions), records.PREDICTIONS_CSV)
+
         latency, conditions, times = _latency(model, scored_ds, cfg, device)
         for artifact, values in times.items():
             rec.log_text("\n".join(f"{t:.4f}" for t in values), artifact)
@@ -223,7 +245,7 @@ def run(cfg: DictConfig, output_dir: str | Path | None = None, progress: bool = 
             **({records.TEST_ACCURACY: final["accuracy"], records.TEST_LOSS: final["loss"]} if scored == "test" else {}),
             **latency,
         }
-        rec.log_metrics(latency)  # measured once: no epoch step
+        rec.log_metrics(latency, of_model=True)  # measured once: no epoch step
         rec.set_tags(conditions)
         log.info("arm=%s done: %s accuracy %.1f%% (chance %.1f%%), %.1f ms per %.0f ms sample (x%.1f real time); run %s",
                  arm, scored, 100 * final["accuracy"], 100 / n_classes, summary[records.LATENCY_SAMPLE_MS], sample_ms,
@@ -232,4 +254,38 @@ def run(cfg: DictConfig, output_dir: str | Path | None = None, progress: bool = 
         title = f"{arm} run {rec.run_name!r} finished"
         print("\n".join(tracking.summary_lines(title, _figures(summary, n_classes, sample_ms, conditions), out,
                                                rec.run_id, cfg.tracking.uri, rec.experiment_id)), flush=True)
-    return {**summary, "run_id": rec.run_id, "history": history, "checkpoint": str(ckpt)}
+    return {**summary, "run_id": rec.run_id, "history": history, "checkpoint": str(ckpt), "predictions": predictions}
+
+
+def _predictions(last: dict, recordings: dict) -> dict[str, list[tuple[str, int, int]]]:
+    """The final epoch's (recording key, label, prediction) per scored split: a study's verdict
+    pairs two configs recording by recording."""
+    out = {}
+    for split, recs in recordings.items():
+        ev = last.get(split)
+        if not recs or not ev or len(ev["y_true"]) != len(recs):
+            continue
+        out[split] = [(records.recording_key(r.subject, int(y), r.trial), int(y), int(p))
+                      for r, y, p in zip(recs, ev["y_true"], ev["y_pred"], strict=True)]
+    return out
+
+
+def predictions_csv(predictions: dict) -> str:
+    rows = ["split,recording,label,prediction"]
+    rows += [f"{split},{key},{y},{p}" for split, items in predictions.items() for key, y, p in items]
+    return "\n".join(rows) + "\n"
+
+
+def read_predictions_csv(text: str) -> dict[str, dict[str, bool]]:
+    """predictions.csv as {split: {recording key: correct}}; a malformed row is a ValueError."""
+    out: dict[str, dict[str, bool]] = {}
+    lines = text.splitlines()
+    if not lines or lines[0].strip() != "split,recording,label,prediction":
+        raise ValueError(f"not a {records.PREDICTIONS_CSV} (header {lines[0][:80] if lines else ''!r})")
+    for n, line in enumerate(lines[1:], 2):
+        parts = line.strip().split(",")
+        if len(parts) != 4:
+            raise ValueError(f"{records.PREDICTIONS_CSV} line {n}: expected 4 fields")
+        split, key, y, p = parts
+        out.setdefault(split, {})[key] = int(y) == int(p)
+    return out

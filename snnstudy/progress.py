@@ -25,7 +25,7 @@ def interactive(stream=None) -> bool:
 
 class Lines:
     """tqdm's loop interface (iterate, ``update``, ``set_postfix``, ``close``) written as plain
-    lines: ``desc: n/total unit, elapsed s, key=value ...`` after each counted step."""
+    lines: ``desc: n/total unit, T s in all (t s/unit), key=value ...`` after each counted step."""
 
     def __init__(self, iterable: Iterable | None = None, desc: str = "", total: int | None = None,
                  unit: str = "it", leave: bool = True, disable: bool = False, lines: int | None = None,
@@ -70,7 +70,9 @@ class Lines:
 
     def line(self) -> str:
         count = f"{self.n}/{self.total}" if self.total is not None else str(self.n)
-        parts = [f"{self.desc}: {count} {self.unit}", f"{time.perf_counter() - self.start:.1f} s"]
+        elapsed = time.perf_counter() - self.start
+        parts = [f"{self.desc}: {count} {self.unit}",
+                 f"{elapsed:.1f} s in all" + (f" ({elapsed / self.n:.1f} s/{self.unit})" if self.n else "")]
         if self.postfix:
             parts.append(" ".join(f"{k}={v}" for k, v in self.postfix.items()))
         return ", ".join(parts)

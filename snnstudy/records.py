@@ -20,9 +20,14 @@ COMMIT_TAG = "snnstudy.commit"
 MACHINE_TAG = "snnstudy.machine"
 COMMAND_TAG = "snnstudy.command"
 STUDY_TAG = "snnstudy.study"
+BEST_OF_TAG = "snnstudy.best_of"  # a run of +best_of=NAME: the study whose recommended config it trains
 TRIAL_TAG = "snnstudy.trial"
 BASELINE_TAG = "snnstudy.baseline"
 CONFIRM_TAG = "snnstudy.confirm"  # a study's confirmation run: the seed it was trained with
+FOLD_TAG = "snnstudy.fold"  # a run trained on one subject fold: the fold's number (its val subjects held out)
+VERDICT_TAG = "snnstudy.verdict"  # a study's verdict: improved | no evidence | worse
+VERDICT_TEXT_TAG = "snnstudy.verdict.text"  # ... as one sentence, with its interval and design
+VERDICT_METHOD_TAG = "snnstudy.verdict.method"
 PIPELINE_TAG = "snnstudy.pipeline"
 SEED_TAG = "snnstudy.seed"
 FINGERPRINT_TAG = "snnstudy.fingerprint"
@@ -53,6 +58,8 @@ LATENCY_EVENT_MS = "latency/event_sample_ms"
 LATENCY_EVENT_P95_MS = "latency/event_p95_sample_ms"
 BEST_PREFIX = "best/"
 CONFIRM_PREFIX = "confirm/"  # + val/accuracy_mean, ..._std, test/accuracy_mean, ..._std
+CONFIRM_BASELINE_PREFIX = "confirm/baseline/"  # the same figures of the baseline, same seeds and folds
+VERDICT_PREFIX = "verdict/"  # + val|test / delta_mean, ci_low, ci_high, detectable
 
 # --- Artifacts ---------------------------------------------------------------------------------
 CONFIG_ARTIFACT = "config.yaml"
@@ -67,6 +74,7 @@ LATENCY_ARTIFACT = "latency_ms.txt"
 LATENCY_EVENT_ARTIFACT = "latency_event_ms.txt"
 MODEL_ARTIFACT = "model"  # the MLflow model: mlflow.pytorch.load_model("runs:/<run id>/model")
 TRIALS_CSV = "trials.csv"
+PREDICTIONS_CSV = "predictions.csv"  # split, recording, label, prediction: what a verdict pairs
 BEST_CONFIG_ARTIFACT = "best_config.yaml"
 
 # --- Optuna user attributes --------------------------------------------------------------------
@@ -82,6 +90,8 @@ RETRY_OF_ATTR = "retry_of"  # the interrupted trial a queued trial re-runs
 INVOCATIONS_ATTR = "invocations"  # study: how many study commands have started (seeds each one)
 SPACE_ATTR = "search_space"  # the study's stored search space, checked on resume
 OBJECTIVES_ATTR = "objectives"
+FOLDS_ATTR = "subject_folds"  # study: its subject folds, checked on resume
+FOLD_VALUES_ATTR = "fold_values"  # trial: its objective on each fold, before pooling
 
 
 def duplicate_note(trial) -> str:
@@ -100,12 +110,23 @@ def trial_label(trial) -> str:
     return state + duplicate_note(trial)
 
 
-def confirm_metric(split: str, stat: str, metric: str = "accuracy") -> str:
-    """``confirm/val/accuracy_mean`` and its siblings."""
-    return f"{CONFIRM_PREFIX}{split}/{metric}_{stat}"
+def confirm_metric(split: str, stat: str, metric: str = "accuracy", baseline: bool = False) -> str:
+    """``confirm/val/accuracy_mean`` and its siblings (``confirm/baseline/...`` for the baseline)."""
+    return f"{CONFIRM_BASELINE_PREFIX if baseline else CONFIRM_PREFIX}{split}/{metric}_{stat}"
 
 
-def confirm_text(metrics, split: str) -> str:
+def verdict_metric(split: str, stat: str) -> str:
+    """``verdict/val/delta_mean``, ``verdict/val/ci_low``, ... (accuracy differences, 0..1)."""
+    return f"{VERDICT_PREFIX}{split}/{stat}"
+
+
+def recording_key(subject: int, label: int, trial: int) -> str:
+    """One recording's name in predictions.csv, the same in every run that scores it."""
+    return f"s{subject}-c{label}-t{trial}"
+
+
+def confirm_text(metrics, split: str, baseline: bool = False) -> str:
     """``confirm/<split>/accuracy`` as "mean ± std%" (or "-" when not recorded)."""
-    mean, std = metrics.get(confirm_metric(split, "mean")), metrics.get(confirm_metric(split, "std"))
+    mean = metrics.get(confirm_metric(split, "mean", baseline=baseline))
+    std = metrics.get(confirm_metric(split, "std", baseline=baseline))
     return "-" if mean is None else f"{100 * mean:.1f} ± {100 * (std or 0):.1f}%"

@@ -23,6 +23,7 @@ from snnstudy.arms import ARMS
 from snnstudy.records import (
     ARM_TAG,
     BASELINE_ATTR,
+    BASELINE_TAG,
     BEST_CONFIG_ARTIFACT,
     CLASSES_TAG,
     COMMAND_TAG,
@@ -30,6 +31,8 @@ from snnstudy.records import (
     CONFIRM_TAG,
     DATA_TAG,
     DUPLICATE_ATTR,
+    FOLD_TAG,
+    FOLDS_ATTR,
     KIND_TAG,
     LATENCY_ARTIFACT,
     LATENCY_EVENT_ARTIFACT,
@@ -47,9 +50,13 @@ from snnstudy.records import (
     TRIAL_TAG,
     VAL_ACCURACY,
     VAL_LOSS,
+    VERDICT_METHOD_TAG,
+    VERDICT_TAG,
+    VERDICT_TEXT_TAG,
     confirm_metric,
     confirm_text,
     trial_label,
+    verdict_metric,
 )
 
 log = logging.getLogger(__name__)
@@ -300,19 +307,24 @@ def study_report(rec: Records, parent, out: Path, command: str, storage: str | N
     by_number = {t.number: t for t in trials}
     n_obj = len(study.directions)
     metrics = study.metric_names or _recorded_objectives(parent) or [f"objective {i}" for i in range(n_obj)]
-    children = {r.data.tags.get(TRIAL_TAG): r for r in rec.find(f"tags.`{STUDY_TAG}` = '{name}' and "
-                                                                   f"tags.`{KIND_TAG}` = 'trial'",
-                                                                   order="ASC")}
+    fold_runs: dict[str, list] = {}  # trial number -> its runs, one per subject fold (fold 0 first)
+    for r in rec.find(f"tags.`{STUDY_TAG}` = '{name}' and tags.`{KIND_TAG}` = 'trial'", order="ASC"):
+        fold_runs.setdefault(r.data.tags.get(TRIAL_TAG), []).append(r)
+    for runs_ in fold_runs.values():
+        runs_.sort(key=lambda r: int(r.data.tags.get(FOLD_TAG, 0)))
+    children = {k: v[0] for k, v in fold_runs.items()}
     confirms = sorted(rec.find(f"tags.`{STUDY_TAG}` = '{name}' and tags.`{KIND_TAG}` = 'confirm' and "
                                "attributes.status = 'FINISHED'", order="ASC"),
-                      key=lambda r: int(r.data.tags.get(CONFIRM_TAG, 0)))
+                      key=lambda r: (r.data.tags.get(TRIAL_TAG, ""), int(r.data.tags.get(CONFIRM_TAG, 0)),
+                                     int(r.data.tags.get(FOLD_TAG, 0))))
 
     def trained(t):  # a trial that reused an earlier trial's result has no run of its own
         return by_number.get(t.user_attrs.get(DUPLICATE_ATTR), t)
 
-    def test_of(t):
-        run = children.get(str(trained(t).number))
-        return run.data.metrics.get(TEST_ACCURACY) if run else None
+    def test_of(t):  # the mean over the trial's fold runs (each scores every test recording)
+        vals = [r.data.metrics[TEST_ACCURACY] for r in fold_runs.get(str(trained(t).number), [])
+                if TEST_ACCURACY in r.data.metrics]
+        return float(np.mean(vals)) if vals else None
 
     out.mkdir(parents=True, exist_ok=True)
     figs = {fname: _save(fig, out / fname) for fname, fig in plots.optuna_figures(study, metrics).items()
@@ -329,7 +341,9 @@ def study_report(rec: Records, parent, out: Path, command: str, storage: str | N
     best = list({trained(t).number: trained(t) for t in best}.values())
     counts = {s.name.lower(): sum(t.state == s for t in trials) for s in TrialState}
     wall = [t for t in trials if t.datetime_start and t.datetime_complete]
-    span = (max(t.datetime_complete for t in wall) - min(t.datetime_start for t in wall)) if wall else None
+    ends = [t.datetime_complete for t in wall] + [
+        dt.datetime.fromtimestamp(r.info.end_time / 1000) for r in confirms if r.info.end_time]
+    span = (max(ends) - min(t.datetime_start for t in wall)) if wall else None
     runs = list(children.values())
     p = parent.data.params
 
@@ -343,21 +357,16 @@ def study_report(rec: Records, parent, out: Path, command: str, storage: str | N
              f"- sampler {p.get('sweep.sampler', '-')}, pruner {p.get('sweep.pruner', '-')} "
              f"(epochs {p.get('sweep.min_epochs', '-')} to {p.get('sweep.max_epochs', '-')} per trial)",
              f"- trials: {len(trials)} ({', '.join(f'{v} {k}' for k, v in counts.items() if v)})"
-             + (f"; wall time {span.total_seconds() / 60:.1f} min" if span else ""), ""]
+             + (f"; wall time {span.total_seconds() / 60:.1f} min from the first trial's start to the last "
+                "confirmation run's end" if span else ""), ""]
 
-    lines += ["## The answer", "",
-              f"Selected on validation ({metrics[0]} of the validation subjects, drawn from the training "
-              "part); test reported once per run, never used for a choice.", ""]
-    pm = parent.data.metrics
-    if confirm_metric("val", "mean") in pm:
-        lines += [f"- **confirmed best**: {parent.data.tags.get(CONFIRM_TAG, '')}, re-trained at "
-                  f"{p.get('sweep.max_epochs', '-')} epochs: val accuracy "
-                  f"{confirm_text(pm, 'val')}, test accuracy {confirm_text(pm, 'test')} (mean ± std over the seeds)", "",
-                  "| seed | run | val/accuracy | test/accuracy |", "|---|---|---|---|"]
-        for r in confirms:
-            lines.append(f"| {r.data.tags.get(CONFIRM_TAG)} | `{r.info.run_id}` | "
-                         f"{_pct(r.data.metrics.get(VAL_ACCURACY))} | {_pct(r.data.metrics.get(TEST_ACCURACY))} |")
-        lines.append("")
+    folds = study.user_attrs.get(FOLDS_ATTR)
+    lines += ["## The answer", ""]
+    lines += _verdict_lines(parent, confirms, folds)
+    lines += [f"Selected on validation ({metrics[0]} of "
+              + (f"every training recording, pooled over the subject folds {folds}"
+                 if folds else "the validation subjects, drawn from the training part")
+              + "); test reported once per run, never used for a choice.", ""]
     base = [t for t in trials if t.user_attrs.get(BASELINE_ATTR) and t.values]
     for t in base:
         lines += [f"- baseline (the default config, trial {t.number}): {metrics[0]} {_pct(t.values[0])}, "
@@ -373,7 +382,7 @@ def study_report(rec: Records, parent, out: Path, command: str, storage: str | N
     best_yaml = rec.text(parent.info.run_id, BEST_CONFIG_ARTIFACT)
     if best_yaml:
         (out / BEST_CONFIG_ARTIFACT).write_text(best_yaml)
-        lines += [f"The best trial's full config is [`{BEST_CONFIG_ARTIFACT}`]({BEST_CONFIG_ARTIFACT}); train it "
+        lines += [f"The recommended config in full is [`{BEST_CONFIG_ARTIFACT}`]({BEST_CONFIG_ARTIFACT}); train it "
                   "(on all training subjects with `data.val_subjects=[]`) with", "", "```bash",
                   f"python -m snnstudy --config-dir {out.as_posix()} --config-name best_config", "```", ""]
 
@@ -418,6 +427,43 @@ def study_report(rec: Records, parent, out: Path, command: str, storage: str | N
     path = out / "REPORT.md"
     path.write_text("\n".join(lines) + "\n")
     return path
+
+
+def _verdict_lines(parent, confirms, folds) -> list[str]:
+    """The verdict first, then how it was reached: the paired design, the method, its power, and
+    each confirmation run's figures (validation pooled over the folds of a seed)."""
+    tags, pm, p = parent.data.tags, parent.data.metrics, parent.data.params
+    if VERDICT_TAG not in tags:
+        return ["No verdict recorded (a study from before verdicts, or one that did not reach its confirmation).", ""]
+    text = tags.get(VERDICT_TEXT_TAG, "")
+    out = [f"**Verdict: {tags[VERDICT_TAG]}.** {text[:1].upper() + text[1:]}.", ""]
+    if confirm_metric("val", "mean") not in pm:
+        return out
+    n_folds = len(folds) if folds else 1
+    out += [f"- design: {tags.get(CONFIRM_TAG, '')}: each re-trained with the same new seeds on the same "
+            f"{n_folds} subject fold(s), {p.get('sweep.max_epochs', '-')} epochs a run; paired recording by "
+            "recording (best − baseline)",
+            f"- method: {tags.get(VERDICT_METHOD_TAG, '-')}"]
+    if verdict_metric("val", "detectable") in pm:
+        out.append(f"- power: the smallest difference this design detects with 80% power at the 5% level is "
+                   f"{100 * pm[verdict_metric('val', 'detectable')]:.1f} points (from the observed spread)")
+    out += [f"- validation: best {confirm_text(pm, 'val')}, baseline {confirm_text(pm, 'val', baseline=True)} "
+            "(mean ± std over seeds, each seed pooled over the folds)"]
+    if verdict_metric("test", "delta_mean") in pm:
+        out.append(f"- test, for the record (never used for a choice): best {confirm_text(pm, 'test')}, baseline "
+                   f"{confirm_text(pm, 'test', baseline=True)}; Δ {100 * pm[verdict_metric('test', 'delta_mean')]:+.1f} "
+                   f"points ({100 * pm[verdict_metric('test', 'ci_low')]:+.1f} to "
+                   f"{100 * pm[verdict_metric('test', 'ci_high')]:+.1f})")
+    if tags[VERDICT_TAG] != "improved":
+        out.append(f"- [`{BEST_CONFIG_ARTIFACT}`]({BEST_CONFIG_ARTIFACT}) is the baseline's config: no trial was "
+                   "shown to beat it, so the study recommends keeping it")
+    out += ["", "| config | seed | fold | run | val/accuracy | test/accuracy |", "|---|---|---|---|---|---|"]
+    for r in confirms:
+        t = r.data.tags
+        who = f"baseline (trial {t.get(TRIAL_TAG)})" if t.get(BASELINE_TAG) else f"trial {t.get(TRIAL_TAG)}"
+        out.append(f"| {who} | {t.get(CONFIRM_TAG)} | {t.get(FOLD_TAG, '-')} | `{r.info.run_id}` | "
+                   f"{_pct(r.data.metrics.get(VAL_ACCURACY))} | {_pct(r.data.metrics.get(TEST_ACCURACY))} |")
+    return [*out, ""]
 
 
 def _recorded_objectives(parent) -> list[str] | None:

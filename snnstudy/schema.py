@@ -110,6 +110,7 @@ class TrainSchema:
     num_threads: int | None = MISSING
     loss: LossSchema = field(default_factory=LossSchema)
     latency_samples: int = MISSING
+    test_every: int | None = 1  # score the test split every N epochs and at the last; null: at the last only
 
 
 @dataclass
@@ -215,6 +216,7 @@ class TrackingSchema:
     experiment: str = MISSING
     run_name: str | None = MISSING
     log_model: bool = MISSING
+    best_of: str | None = None  # set by +best_of=NAME: the study whose recommended config this run trains
 
 
 @dataclass
@@ -280,6 +282,7 @@ def _train(train: Mapping) -> None:
     check_range(train, "seed", "train", 0, 2**32 - 1)
     check_range(train, "num_threads", "train", 1, optional=True)
     check_range(train, "latency_samples", "train", 1)
+    check_range(train, "test_every", "train", 1, optional=True)
     for key in ("true_rate", "false_rate"):
         check_range(train["loss"], key, "train.loss", 0, 1)
     device = str(train["device"])

@@ -14,8 +14,12 @@ What a study answers, and how it stays honest:
 - trial 0 is the composed default configuration (the baseline), so the best is never below it;
 - epochs are the budget of a successive-halving (Hyperband) pruner between ``sweep.min_epochs``
   and ``sweep.max_epochs``;
-- the best trial is re-trained with ``sweep.confirm_seeds`` new seeds; their validation and test
-  figures (test read once per run, for the record) lead the summary, and the best config is saved.
+- with ``sweep.cv_folds``, the training subjects are cut into folds and each trial trains one
+  model per fold; its objective pools the validation recordings of every fold (the pruner reads
+  the first fold, epoch by epoch);
+- the best trials and the baseline are re-trained with the same ``sweep.confirm_seeds`` new seeds
+  on the same folds, and the paired differences decide the verdict (snnstudy.confirm): it leads
+  the summary, and the config it keeps is saved.
 """
 
 from __future__ import annotations
@@ -37,19 +41,21 @@ import numpy as np
 import optuna
 from optuna.trial import TrialState
 
-from snnstudy import tracking
+from snnstudy import confirm as confirmation
+from snnstudy import tracking, verdict
 from snnstudy.compose import command_overrides, compose, fingerprint
-from snnstudy.errors import ConfigError, StorageError
+from snnstudy.errors import ConfigError, StopError, StorageError
 from snnstudy.records import (
     ARM_TAG,
     BASELINE_ATTR,
     BASELINE_TAG,
-    BEST_CONFIG_ARTIFACT,
     BEST_PREFIX,
-    CONFIRM_TAG,
     DUPLICATE_ATTR,
     ERROR_ATTR,
     FINGERPRINT_ATTR,
+    FOLD_TAG,
+    FOLD_VALUES_ATTR,
+    FOLDS_ATTR,
     INTERRUPTED_ATTR,
     INVOCATIONS_ATTR,
     KIND_TAG,
@@ -59,13 +65,10 @@ from snnstudy.records import (
     RUN_ID_ATTR,
     SPACE_ATTR,
     STUDY_TAG,
-    TEST_ACCURACY,
     TEST_PREFIX,
     TRIAL_TAG,
     TRIALS_CSV,
-    VAL_ACCURACY,
     WORKER_ATTR,
-    confirm_metric,
     confirm_text,
     trial_label,
 )
@@ -210,6 +213,11 @@ def check_sweep(sweep: Mapping, epochs: int) -> None:
     integer("n_trials", 1)
     integer("n_workers", 1)
     integer("confirm_seeds", 0, allow_none=True)
+    integer("confirm_top_k", 1, allow_none=True)
+    k = sweep.get("cv_folds")
+    if k is not None and k != "loso" and (isinstance(k, bool) or not isinstance(k, int) or k < 2):
+        raise ConfigError("sweep.cv_folds", k, "an integer >= 2 (subject folds), loso (one fold per training "
+                                               "subject), or null (validate on data.val_subjects)")
     integer("min_epochs", 1, allow_none=True)
     integer("max_epochs", 1, allow_none=True)
     t = sweep.get("timeout_s")
@@ -224,9 +232,33 @@ def check_sweep(sweep: Mapping, epochs: int) -> None:
     objectives(sweep)
 
 
+def study_folds(cfg, sweep: Mapping) -> tuple[list[list[int]] | None, str]:
+    """(the subject folds of ``sweep.cv_folds``, the key that holds a fold out), or (None, key)
+    for the configured validation split. The data source names the training subjects; the test
+    subjects are never among them."""
+    from snnstudy.data import arm_data, training_subjects
+
+    per_arm = cfg.data.get("name") == "per_arm"
+    key = f"data.{cfg.arm.name}.val_subjects" if per_arm else "data.val_subjects"
+    k = sweep.get("cv_folds")
+    if k is None:
+        return None, key
+    subjects = training_subjects(arm_data(cfg.data, str(cfg.arm.name)))
+    n = len(subjects) if k == "loso" else int(k)
+    if len(subjects) < 2 or n > len(subjects):
+        raise ConfigError("sweep.cv_folds", k, f"at most the number of training subjects ({len(subjects)}: "
+                                               f"{subjects}), and there must be two or more")
+    return verdict.subject_folds(subjects, n), key
+
+
 def validate_space(space: Mapping[str, Param], base_overrides: Sequence[str]) -> None:
     """Compose once per categorical option (and once for each range end) so an unknown key or
-    option fails before any trial starts, naming it."""
+    option, or a value its schema refuses (``encoding.dt_ms: choice(0, -1)``), fails before any
+    trial starts, naming it. A value refused only through another key (a kernel too large for
+    the input size, say) may still be valid beside other points of the space, and is left to
+    its trial."""
+    from snnstudy.validate import validate
+
     compose(base_overrides)
     for p in space.values():
         values = [format_value(x) for x in (p.choices if p.kind == "categorical" else (p.low, p.high))]
@@ -237,6 +269,11 @@ def validate_space(space: Mapping[str, Param], base_overrides: Sequence[str]) ->
                 raise ValueError(f"sweep.params.{p.key}={value}: {exc}") from exc
             if p.kind != "categorical" and not _exists(cfg, p.key):
                 raise ValueError(f"sweep.params.{p.key}: no such key in the config")
+            try:
+                validate(cfg)
+            except ConfigError as exc:
+                if exc.key == p.key:
+                    raise ConfigError(f"sweep.params.{p.key}", value, exc.allowed) from None
 
 
 def _exists(cfg, key: str) -> bool:
@@ -395,6 +432,8 @@ class WorkerSpec:
     worker: int = 0
     invocation: int = 0
     threads: int | None = None
+    folds: list[list[int]] | None = None  # subject folds (None: the configured validation split)
+    fold_key: str = "data.val_subjects"
     extra: dict = field(default_factory=dict)
 
 
@@ -420,6 +459,18 @@ def _trial_value(result: dict, metric: str) -> float:
     return float(value)
 
 
+def pooled_value(results: Sequence[dict], metric: str) -> float:
+    """One objective over a trial's folds: a validation metric weighted by each fold's recordings
+    (so val/accuracy is the accuracy over every recording of every fold), any other the mean."""
+    vals = [_trial_value(r, metric) for r in results]
+    if len(vals) == 1:
+        return vals[0]
+    sizes = [len((r.get("predictions") or {}).get("val", ())) for r in results]
+    if metric.startswith("val/") and all(sizes):
+        return float(sum(v * n for v, n in zip(vals, sizes, strict=True)) / sum(sizes))
+    return float(np.mean(vals))
+
+
 def _run_trial(spec: WorkerSpec, space: dict[str, Param], study: optuna.Study, trial: optuna.Trial):
     from snnstudy.job import run
 
@@ -437,7 +488,7 @@ def _run_trial(spec: WorkerSpec, space: dict[str, Param], study: optuna.Study, t
         log.info("trial %d: same config as trial %d, its result reused (no training)", trial.number, twin.number)
         return list(twin.values)
 
-    def on_epoch(epoch, metrics):
+    def on_epoch(epoch, metrics):  # the first fold's: the pruner compares trials on it
         if prune and primary in metrics:
             trial.report(float(metrics[primary]), epoch)
             if trial.should_prune():
@@ -450,9 +501,21 @@ def _run_trial(spec: WorkerSpec, space: dict[str, Param], study: optuna.Study, t
     tags = {STUDY_TAG: spec.study_name, TRIAL_TAG: str(trial.number), KIND_TAG: "trial"}
     if trial.user_attrs.get(BASELINE_ATTR):
         tags[BASELINE_TAG] = "true"
-    result = run(cfg, output_dir=out, progress=False, on_epoch=on_epoch, parent_run_id=spec.parent_run_id,
-                 extra_tags=tags, on_start=on_start, run_name=tracking.trial_run_name(spec.study_name, trial.number))
-    return [_trial_value(result, metric) for metric, _ in spec.objectives]
+    name = tracking.trial_run_name(spec.study_name, trial.number)
+    if not spec.folds:
+        result = run(cfg, output_dir=out, progress=False, on_epoch=on_epoch, parent_run_id=spec.parent_run_id,
+                     extra_tags=tags, on_start=on_start, run_name=name)
+        return [_trial_value(result, metric) for metric, _ in spec.objectives]
+    results = []
+    for j, fold in enumerate(spec.folds):  # fold 0 first, pruned epoch by epoch; the others once it survives
+        fold_cfg = compose([*spec.base_overrides, *sampled, *confirmation.fold_override(fold, spec.fold_key)])
+        results.append(run(fold_cfg, output_dir=out / f"fold-{j}", progress=False,
+                           on_epoch=on_epoch if j == 0 else None, parent_run_id=spec.parent_run_id,
+                           extra_tags={**tags, FOLD_TAG: str(j)}, on_start=on_start, run_name=f"{name} fold {j}"))
+        log.info("trial %d fold %d/%d: %s %.4f", trial.number, j + 1, len(spec.folds), primary,
+                 _trial_value(results[-1], primary))
+    trial.set_user_attr(FOLD_VALUES_ATTR, [_trial_value(r, primary) for r in results])
+    return [pooled_value(results, metric) for metric, _ in spec.objectives]
 
 
 def _finished_twin(study: optuna.Study, number: int, fp: str):
@@ -466,12 +529,14 @@ def _finished_twin(study: optuna.Study, number: int, fp: str):
 def _requeue(study: optuna.Study, trial: optuna.Trial) -> None:
     """Fail an interrupted trial now and queue a re-run with its params (and baseline mark)."""
     trial.set_user_attr(INTERRUPTED_ATTR, True)
+    # a queued trial (the baseline, a re-run) stopped before it drew its params still has them fixed
+    params = trial.params or study._storage.get_trial(trial._trial_id).system_attrs.get("fixed_params")
     study.tell(trial, state=TrialState.FAIL)
-    if trial.params:
+    if params:  # (a trial with none drawn yet does not count towards n_trials: another is asked instead)
         attrs = {RETRY_OF_ATTR: trial.number}
         if trial.user_attrs.get(BASELINE_ATTR):
             attrs[BASELINE_ATTR] = True
-        study.enqueue_trial(trial.params, user_attrs=attrs)
+        study.enqueue_trial(params, user_attrs=attrs)
 
 
 def worker_loop(spec: WorkerSpec) -> int:
@@ -489,7 +554,11 @@ def worker_loop(spec: WorkerSpec) -> int:
                               sampler=make_sampler(spec.sweep, space, spec.worker, spec.invocation),
                               pruner=make_pruner(spec.sweep, spec.epochs, len(spec.objectives)))
     start, done = time.monotonic(), 0
+    parent = spec.extra.get("parent_pid")
     while True:
+        if parent is not None and os.getppid() != parent:
+            log.warning("the study's main process (pid %s) is gone: this worker starts no new trial", parent)
+            return done
         with tracking.file_lock(spec.lock_path):
             optuna.storages.fail_stale_trials(study)
             n, running = counted(study)
@@ -527,9 +596,24 @@ def worker_loop(spec: WorkerSpec) -> int:
         done += 1
 
 
+def _die_with_parent(parent_pid: int) -> None:
+    """A worker whose main process is gone (SIGKILL, OOM) must not go on starting trials: Linux
+    sends it SIGTERM then (PR_SET_PDEATHSIG), which fails and re-queues its running trial like a
+    Ctrl-C. Elsewhere the worker loop's parent check stops it before its next trial."""
+    import ctypes
+    import sys
+
+    if sys.platform.startswith("linux"):
+        with contextlib.suppress(OSError, AttributeError):
+            ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGTERM), 0, 0, 0)  # PR_SET_PDEATHSIG
+    if os.getppid() != parent_pid:  # it died before the request took effect
+        raise SystemExit(130)
+
+
 def _worker_main(spec: WorkerSpec) -> None:
     """A spawned worker: a stop request ends it quietly with status 130 (no traceback)."""
     _stop_on_signals()
+    _die_with_parent(int(spec.extra.get("parent_pid", os.getppid())))
     try:
         worker_loop(spec)
     except KeyboardInterrupt:
@@ -575,7 +659,7 @@ def _parent_run(study: optuna.Study, cfg, tracking_cfg) -> str:
     exp = tracking.experiment_id(c, tracking_cfg["experiment"], tracking_cfg.get("artifact_root"))
     tags = {STUDY_TAG: study.study_name, ARM_TAG: str(cfg.arm.name), KIND_TAG: "study", **tracking.provenance()}
     run = c.create_run(exp, run_name=study.study_name, tags=tags)
-    sweep = OmegaConf.to_container(cfg.sweep, resolve=True)
+    sweep = {**OmegaConf.to_container(cfg.sweep, resolve=True), "study_name": study.study_name}  # -smoke included
     tracking.log_params(c, run.info.run_id, tracking.flatten({"sweep": sweep}))
     study.set_user_attr(PARENT_RUN_ATTR, run.info.run_id)
     return run.info.run_id
@@ -586,7 +670,7 @@ def _lock_path(cfg, name: str) -> Path:
 
 
 def _open_study(name: str, sweep: Mapping, space: Mapping[str, Param], objs, base: Sequence[str], cfg,
-                tracking_cfg) -> tuple[optuna.Study, str, int]:
+                tracking_cfg, folds: list[list[int]] | None = None) -> tuple[optuna.Study, str, int]:
     """Create or resume the study, its parent run and its baseline, once, under a lock, so that
     invocations started together neither crash on a fresh store nor duplicate anything."""
     import sqlalchemy.exc
@@ -610,9 +694,14 @@ def _open_study(name: str, sweep: Mapping, space: Mapping[str, Param], objs, bas
     if stored_objs is not None and stored_objs != current_objs:
         raise ConfigError("sweep.study_name", name, f"the stored study optimised {stored_objs}, this sweep "
                           f"{current_objs}; set sweep.study_name=<new name> to start another")
+    stored_folds = study.user_attrs.get(FOLDS_ATTR, "unset")
+    if stored_space is not None and stored_folds != "unset" and stored_folds != folds:
+        raise ConfigError("sweep.study_name", name, f"the stored study validated on the subject folds {stored_folds}, "
+                          f"this sweep on {folds}; set sweep.study_name=<new name> to start another")
     if stored_space is None:
         study.set_user_attr(SPACE_ATTR, current_space)
         study.set_user_attr(OBJECTIVES_ATTR, current_objs)
+        study.set_user_attr(FOLDS_ATTR, folds)
     study.set_metric_names(current_objs)  # optuna-dashboard labels the objectives by their metric
     invocation = int(study.user_attrs.get(INVOCATIONS_ATTR, 0))
     study.set_user_attr(INVOCATIONS_ATTR, invocation + 1)
@@ -642,27 +731,39 @@ def optimize(cfg) -> optuna.Study:
     space = parse_space(sweep.get("params") or {})
     if not space:
         raise ConfigError("sweep.params", {}, f"sweep {name} searches nothing; name at least one key")
-    if any(m.startswith("val/") for m, _ in objs) and not (cfg.data.get("val_subjects") or
+    folds, fold_key = study_folds(cfg, sweep)
+    if any(m.startswith("val/") for m, _ in objs) and not (folds or cfg.data.get("val_subjects") or
                                                            cfg.data.get("name") == "multi"):
         raise ConfigError("data.val_subjects", list(cfg.data.get("val_subjects") or []),
                           f"the objective {objs[0][0]} needs a validation split: name training subjects to hold out")
     base = _base_overrides(cfg)
+    log.info("study %s: checking the search space (%d parameter(s), each option composed and validated)",
+             name, len(space))
     validate_space(space, base)
     tracking_cfg = OmegaConf.to_container(cfg.tracking, resolve=True)
     lock = _lock_path(cfg, name)
     with tracking.file_lock(lock):
-        study, parent, invocation = _open_study(name, sweep, space, objs, base, cfg, tracking_cfg)
+        study, parent, invocation = _open_study(name, sweep, space, objs, base, cfg, tracking_cfg, folds)
     out = Path(HydraConfig.get().runtime.output_dir)
     before, _ = counted(study)
     n_workers = int(sweep["n_workers"])
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    if n_workers > cores and not sweep.get("oversubscribe"):
+        log.warning("sweep.n_workers=%d on %d core(s): starting %d worker(s) (each trains with a model and its "
+                    "data in memory; set sweep.oversubscribe=true to start them all)", n_workers, cores, cores)
+        n_workers = sweep["n_workers"] = cores
     log.info("study %s: %d/%d trials so far, storage %s, %d worker(s); MLflow parent run %s",
              name, before, sweep["n_trials"], tracking.redact(sweep["storage"]), n_workers, parent)
+    if folds:
+        log.info("study %s: %d subject folds %s: a trial trains one model per fold, validated on the fold's "
+                 "subjects; the test subjects are in none", name, len(folds), folds)
     threads = None if cfg.train.get("num_threads") else max(1, (os.cpu_count() or 1) // n_workers)
     spec = WorkerSpec(
         study_name=name, storage=sweep["storage"], params=flat_params(sweep["params"]),
         base_overrides=base, objectives=objs, n_trials=int(sweep["n_trials"]),
         timeout_s=sweep.get("timeout_s"), sweep=sweep, epochs=epochs, parent_run_id=parent,
         tracking=tracking_cfg, output_dir=str(out), lock_path=str(lock), invocation=invocation, threads=threads,
+        folds=folds, fold_key=fold_key,
     )
     c = tracking.client(tracking_cfg["uri"])
     _stop_on_signals()
@@ -671,7 +772,12 @@ def optimize(cfg) -> optuna.Study:
             worker_loop(spec)
         else:
             _run_workers(spec, n_workers)
-        best = confirm(study, spec, int(sweep.get("confirm_seeds") or 0), cfg) if _completed(study) else None
+        best = None
+        if _completed(study):
+            # one invocation confirms; another that finishes meanwhile waits here and then reuses its runs
+            with tracking.file_lock(lock.with_suffix(".confirm.lock")):
+                best = confirmation.confirm(study, spec, int(sweep.get("confirm_seeds") or 0),
+                                            int(sweep.get("confirm_top_k") or 1), int(cfg.train.seed))
     except KeyboardInterrupt:
         _quiet_signals()
         _interrupted(study, spec, c)
@@ -680,16 +786,46 @@ def optimize(cfg) -> optuna.Study:
         version = tracking.register_model(tracking_cfg["uri"], best["run_ids"][0], str(sweep["register_model"]))
         log.info("study %s: the confirmed best (run %s) is model %s version %s", name, best["run_ids"][0],
                  sweep["register_model"], version)
+    _stop_if_all_failed(study, c, parent)
     c.set_terminated(parent, "FINISHED")
     report(study, parent, tracking_cfg, objs, best)
-    figures = [f"trials: {len(study.trials)}"]
+    figures = [f"verdict: {best['text']}"] if best else ["verdict: none (no trial completed)"]
+    figures.append(f"trials: {len(study.trials)}" + (f", each on {len(folds)} subject folds" if folds else ""))
     if best and best["metrics"]:
-        figures.append(f"confirmed best trial {best['trial']}: val accuracy {confirm_text(best['metrics'], 'val')}, "
-                       f"test accuracy {confirm_text(best['metrics'], 'test')} over seeds {best['seeds']}")
+        figures += _confirmed_lines(best)
     exp = tracking.experiment_id(c, tracking_cfg["experiment"], tracking_cfg.get("artifact_root"))
     print("\n".join(tracking.summary_lines(f"study {name} done (selected on validation; test reported once)",
                                            figures, out, parent, tracking_cfg["uri"], exp)))
     return study
+
+
+def _stop_if_all_failed(study: optuna.Study, c, parent: str) -> None:
+    """A study whose every trial failed has no answer: its parent run is FAILED, and the command
+    stops with the first error instead of printing "done"."""
+    trials = study.get_trials(deepcopy=False)
+    if not trials or any(t.state in (TrialState.COMPLETE, TrialState.PRUNED) for t in trials):
+        return
+    failed = [t for t in trials if t.state == TrialState.FAIL and ERROR_ATTR in t.user_attrs]
+    if not failed:
+        return
+    with contextlib.suppress(Exception):
+        c.set_terminated(parent, "FAILED")
+    first = failed[0]
+    raise StopError(f"study {study.study_name}: every trial failed ({len(failed)}); trial {first.number}: "
+                    f"{first.user_attrs[ERROR_ATTR].splitlines()[0][:300]}")
+
+
+def _confirmed_lines(best: dict) -> list[str]:
+    m, comp = best["metrics"], best.get("comparison")
+    lines = [f"confirmed over seeds {best['seeds']} x {best['folds']} fold(s): trial {best['trial']} val accuracy "
+             f"{confirm_text(m, 'val')}, test {confirm_text(m, 'test')}; baseline val "
+             f"{confirm_text(m, 'val', baseline=True)}, test {confirm_text(m, 'test', baseline=True)}"]
+    if comp is not None:
+        lines.append(f"method: {comp.method()}; the smallest difference this design detects (80% power): "
+                     f"{100 * comp.detectable:.1f} points")
+    if best.get("test_comparison") is not None:
+        lines.append(f"test, for the record (never used for a choice): {best['test_comparison'].points()}")
+    return lines
 
 
 def _completed(study) -> bool:
@@ -737,12 +873,14 @@ def _run_workers(spec: WorkerSpec, n_workers: int) -> None:
     pids: list[int] = spec.extra.setdefault("pids", [])
 
     def start(i):
-        s = WorkerSpec(**{**spec.__dict__, "worker": i})
+        s = WorkerSpec(**{**spec.__dict__, "worker": i, "extra": {"parent_pid": os.getpid()}})
         p = ctx.Process(target=_worker_main, args=(s,), name=f"snnstudy-worker-{i}")
         p.start()
         pids.append(p.pid)
         return p
 
+    log.info("starting %d worker processes (each imports torch and loads the data before its first trial; "
+             "their lines follow)", n_workers)
     procs = {i: start(i) for i in range(n_workers)}
     restarts = 0
     try:
@@ -776,7 +914,7 @@ def _run_workers(spec: WorkerSpec, n_workers: int) -> None:
 
 
 # --------------------------------------------------------------------------------------------
-# The best, confirmed over seeds, and saved as a config
+# The best trials of the search
 # --------------------------------------------------------------------------------------------
 
 
@@ -788,103 +926,6 @@ def _best_trials(study: optuna.Study) -> list:
     by_number = {t.number: t for t in trials}
     out = [by_number.get(t.user_attrs.get(DUPLICATE_ATTR), t) for t in best]
     return list({t.number: t for t in out}.values())
-
-
-def _confirm_one(args) -> dict:
-    overrides, out, parent, tags, run_name, threads = args
-    if threads:
-        import torch
-
-        torch.set_num_threads(threads)
-    from snnstudy.job import run
-
-    result = run(compose(overrides), output_dir=out, progress=False, parent_run_id=parent, extra_tags=tags,
-                 run_name=run_name)
-    return {k: v for k, v in result.items() if isinstance(v, int | float | str)} | {
-        "history": result.get("history", [])}
-
-
-def confirm(study: optuna.Study, spec: WorkerSpec, k: int, cfg) -> dict | None:
-    """Re-train the best trial (for several objectives: the Pareto trial best on the first one)
-    at max_epochs with ``k`` new seeds, as child runs tagged ``snnstudy.confirm=<seed>``; log the
-    mean and std of their validation and test accuracy to the parent. Confirmation runs that
-    already finished (a resumed study) are reused, not re-trained."""
-    best = _best_trials(study)
-    sign = 1 if study.directions[0] == optuna.study.StudyDirection.MAXIMIZE else -1
-    trial = max(best, key=lambda t: sign * t.values[0])
-    params = [f"{key}={format_value(trial.params[key])}" for key in spec.params if key in trial.params]
-    seed0 = int(cfg.train.seed)
-    seeds = [seed0 + 1 + i for i in range(k)]
-    c = tracking.client(spec.tracking["uri"])
-    done = {}
-    if k:
-        exp = tracking.experiment_id(c, spec.tracking["experiment"], spec.tracking.get("artifact_root"))
-        for r in c.search_runs([exp], filter_string=f"tags.`mlflow.parentRunId` = '{spec.parent_run_id}' and "
-                                                    f"tags.`{TRIAL_TAG}` = '{trial.number}' and "
-                                                    "attributes.status = 'FINISHED'"):
-            if CONFIRM_TAG in r.data.tags:
-                done[int(r.data.tags[CONFIRM_TAG])] = {**r.data.metrics, "run_id": r.info.run_id}
-    todo = [s for s in seeds if s not in done]
-    jobs = [([*spec.base_overrides, *params, f"train.seed={s}"], str(Path(spec.output_dir) / f"confirm-seed{s}"),
-             spec.parent_run_id, {STUDY_TAG: spec.study_name, TRIAL_TAG: str(trial.number), KIND_TAG: "confirm",
-                                  CONFIRM_TAG: str(s)},
-             f"{spec.study_name} #{trial.number} seed {s}", spec.threads if len(todo) > 1 else None) for s in todo]
-    if jobs:
-        log.info("study %s: confirming trial %d with seeds %s", spec.study_name, trial.number, todo)
-    if len(jobs) > 1 and int(spec.sweep.get("n_workers", 1)) > 1:
-        from concurrent.futures import ProcessPoolExecutor
-
-        with ProcessPoolExecutor(min(len(jobs), int(spec.sweep["n_workers"])),
-                                 mp_context=mp.get_context("spawn")) as pool:
-            results = list(pool.map(_confirm_one, jobs))
-    else:
-        results = [_confirm_one(j) for j in jobs]
-    for s, res in zip(todo, results, strict=True):
-        done[s] = {**{m: v for m, v in res["history"][-1].items() if "/" in m}, **{
-            m: v for m, v in res.items() if "/" in m}, "run_id": res["run_id"]}
-    summary = {"trial": trial.number, "seeds": seeds, "runs": done,
-               "run_ids": [done[s]["run_id"] for s in seeds if "run_id" in done[s]]}
-    metrics = {}
-    for split, metric in (("val", VAL_ACCURACY), ("test", TEST_ACCURACY)):
-        vals = [done[s][metric] for s in seeds if metric in done[s]]
-        if vals:
-            metrics[confirm_metric(split, "mean")] = float(np.mean(vals))
-            metrics[confirm_metric(split, "std")] = float(np.std(vals, ddof=1)) if len(vals) > 1 else 0.0
-    summary["metrics"] = metrics
-    for key, v in metrics.items():
-        c.log_metric(spec.parent_run_id, key, v)
-    if seeds:
-        c.set_tag(spec.parent_run_id, CONFIRM_TAG, f"trial {trial.number}, seeds {seeds}")
-    _log_best_config(c, spec, params, trial.number)
-    return summary
-
-
-def best_config_yaml(base_overrides: Sequence[str], params: Sequence[str]) -> str:
-    """The best trial's full composed config as a primary Hydra config (secrets masked, no
-    sweep, where-to-record keys back at their defaults), trainable with --config-dir/--config-name."""
-    from omegaconf import OmegaConf
-
-    cfg = OmegaConf.to_container(compose([*base_overrides, *params]), resolve=False)
-    defaults = OmegaConf.to_container(compose([]), resolve=False)
-    cfg.pop("sweep", None)
-    cfg["cache_dir"] = defaults["cache_dir"]
-    for key in ("uri", "artifact_root"):
-        cfg["tracking"][key] = defaults["tracking"][key]
-    cfg["hydra"] = {"run": {"dir": "outputs/${now:%Y-%m-%d}/${now:%H-%M-%S}"}, "job": {"chdir": False},
-                    "output_subdir": None}
-    head = ("# The best trial of a snnstudy study, as a config. Train it with\n"
-            "#   python -m snnstudy --config-dir <this folder> --config-name best_config\n")
-    return head + tracking.redact(OmegaConf.to_yaml(OmegaConf.create(cfg)))
-
-
-def _log_best_config(c, spec: WorkerSpec, params: Sequence[str], number: int) -> None:
-    import tempfile
-
-    with tempfile.TemporaryDirectory() as tmp:
-        path = Path(tmp) / BEST_CONFIG_ARTIFACT
-        path.write_text(best_config_yaml(spec.base_overrides, params).replace(
-            "# The best trial", f"# Trial {number}, the best trial"))
-        c.log_artifact(spec.parent_run_id, str(path))
 
 
 # --------------------------------------------------------------------------------------------
@@ -907,12 +948,10 @@ def report(study: optuna.Study, parent: str, tracking_cfg: Mapping, objs, best: 
     if not _completed(study):
         print("no trial completed")
         return
-    if best and best["metrics"]:
-        m = best["metrics"]
-
-        print(f"confirmed best: trial {best['trial']} re-trained with seeds {best['seeds']}: "
-              f"val accuracy {confirm_text(m, 'val')}, test accuracy {confirm_text(m, 'test')} (selected on validation; "
-              "test reported once)")
+    if best:
+        print(f"verdict: {best['text']}")
+        for line in _confirmed_lines(best) if best["metrics"] else []:
+            print(f"  {line}")
     for t in _best_trials(study):
         print(f"best: trial {t.number} values {t.values} params {t.params}")
     c = tracking.client(tracking_cfg["uri"])

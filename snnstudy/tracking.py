@@ -298,6 +298,7 @@ class Run:
                                      tags=all_tags)
         self.run_id = run.info.run_id
         self.run_name = run.info.run_name
+        self.model_id: str | None = None  # the logged model, once there is one (its page lists its figures)
         try:  # a stop request or error before __enter__ must not leave the new run RUNNING
             log_params(self.client, self.run_id, params)
         except BaseException as exc:
@@ -324,12 +325,14 @@ class Run:
         self.client.set_terminated(self.run_id, "KILLED" if isinstance(exc, KeyboardInterrupt) else "FAILED")
         return False
 
-    def log_metrics(self, metrics: Mapping[str, float], step: int = 0) -> None:
+    def log_metrics(self, metrics: Mapping[str, float], step: int = 0, of_model: bool = False) -> None:
         """Log ``metrics`` at ``step``: the epoch for curves, MLflow's default 0 for a figure
-        measured once (the UI shows those as values, not as one point of a curve)."""
+        measured once (the UI shows those as values, not as one point of a curve). ``of_model``:
+        they describe the logged model too, and its page lists them."""
         now = int(time.time() * 1000)
+        model_id = self.model_id if of_model else None
         self.client.log_batch(
-            self.run_id, metrics=[Metric(k, float(v), now, step) for k, v in metrics.items()]
+            self.run_id, metrics=[Metric(k, float(v), now, step, model_id=model_id) for k, v in metrics.items()]
         )
 
     def set_tags(self, tags: Mapping[str, str]) -> None:
@@ -347,9 +350,13 @@ class Run:
     def log_text(self, text: str, name: str) -> None:
         self.client.log_text(self.run_id, redact(text), name)
 
-    def log_model(self, model, inputs: Sequence) -> str:
-        """Log ``model`` as this run's MLflow model (see ``log_model``); returns its model id."""
-        return log_model(self.client, self.experiment_id, self.run_id, model, inputs)
+    def log_model(self, model, inputs: Sequence, params: Mapping[str, str] = ()) -> str:
+        """Log ``model`` as this run's MLflow model (see ``log_model``) with ``params`` on its page;
+        returns its model id."""
+        self.model_id = log_model(self.client, self.experiment_id, self.run_id, model, inputs)
+        if params:
+            self.client.log_model_params(self.model_id, {k: redact(str(v))[:6000] for k, v in params.items()})
+        return self.model_id
 
 
 # --- the MLflow model --------------------------------------------------------------------------

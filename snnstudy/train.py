@@ -181,7 +181,8 @@ def fit(
         if val_loader is not None:
             val = history.last["val"] = evaluate(model, val_loader, loss_fn, device)
             metrics.update({VAL_LOSS: val["loss"], VAL_ACCURACY: val["accuracy"]})
-        if test_loader is not None and len(test_loader.dataset):
+        every = cfg.get("test_every", 1)
+        if test_loader is not None and len(test_loader.dataset) and (epoch == epochs or (every and epoch % every == 0)):
             test = history.last["test"] = evaluate(model, test_loader, loss_fn, device)
             metrics.update({TEST_LOSS: test["loss"], TEST_ACCURACY: test["accuracy"]})
         history.append({"epoch": epoch, **metrics})

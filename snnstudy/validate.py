@@ -29,10 +29,20 @@ def _arm_inputs(cfg: Mapping, encoders: Mapping) -> None:
 
 
 
+#: The root config's keys: its groups, what +sweep / +experiment / +debug add, the cache, free-form
+#: ``notes`` (``+notes.operator=ana``: recorded as params, read by nothing), and Hydra's own
+#: (present when a config is composed with it).
+TOP_LEVEL = ("data", "encoding", "neuron", "topology", "arm", "train", "tracking", "cache_dir", "debug", "sweep",
+             "pipeline", "notes", "hydra")
+
+
 def validate(cfg: Mapping) -> None:
     """Check every value of a composed config that its types cannot; raise ``ConfigError`` naming
     the first bad key, its value and what is allowed. Cheap checks first; those that need a
     registry (encoders, neuron models, optimizers, schedules) or torch come last."""
+    unknown = [k for k in cfg if k not in TOP_LEVEL]
+    if unknown:  # a nested unknown key is refused by its schema; a top-level one would be ignored
+        raise ConfigError(str(unknown[0]), cfg[unknown[0]], f"no such top-level key; the keys are {list(TOP_LEVEL)}")
     for group in ("train", "encoding", "neuron", "topology", "arm", "tracking", "debug"):
         if group in cfg:
             _no_unknown_keys(cfg[group], group)

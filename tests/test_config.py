@@ -341,8 +341,9 @@ def _readme_commands() -> list[list[str]]:
     for block in re.findall(r"```bash\n(.*?)```", text, re.S):
         for line in block.replace("\\\n", " ").splitlines():
             words = shlex.split(re.sub(r"<[^>]*>", "latest", line).replace("[...]", "[push]"), comments=True)
-            if words[:3] != ["python", "-m", "snnstudy"] or {"--config-dir", "--config-name"} & set(words):
-                continue  # another module, or a config a report writes (sweeps/NAME/best_config.yaml)
+            if (words[:3] != ["python", "-m", "snnstudy"] or {"--config-dir", "--config-name"} & set(words)
+                    or any(w.lstrip("+").startswith("best_of=") for w in words)):
+                continue  # another module, or a config a report or a study's store holds (best_config.yaml)
             commands.append([w for w in words[3:] if not w.startswith("-") and w != "job"])
     return commands
 

@@ -166,6 +166,28 @@ def test_inspect_ros2_empty_storage_id_and_bare_file(capsys, tmp_path, storage):
         assert out["t_last_us"] == int(ev["t"][-1] - ev["t"][0])
 
 
+def test_a_ros2_bag_with_idl_schemas_inspects_with_exact_counts(capsys, tmp_path):
+    """Current ROS 2 recorders store each connection's types as IDL (ros2idl), one IDL per type
+    with #include lines; such an .mcap reads like one with .msg text."""
+    import numpy as np
+
+    from snnstudy.data.writers import write_rosbag
+
+    ev = _ev(2500, 64, 48, 300_000)
+    depth = np.random.default_rng(0).integers(300, 4000, (3, 48, 64)).astype(np.uint16)
+    bag = write_rosbag(tmp_path / "idl", 2, ev, (64, 48), depth, np.array([0, 100_000, 200_000]),
+                       storage="mcap", schemas="idl")
+    (mcap,) = bag.glob("*.mcap")
+    raw = mcap.read_bytes()
+    assert b"ros2idl" in raw and b'#include "std_msgs/msg/Header.idl"' in raw and b"ros2msg" not in raw
+    rc, out, err = _run(capsys, "inspect", bag)
+    assert rc == 0, err
+    on = int(ev["p"].sum())
+    assert (out["events"], out["on"], out["off"]) == (2500, on, 2500 - on)
+    assert out["frames"] == 3 and out["shape"] == [3, 48, 64] and (out["min"], out["max"]) == (
+        int(depth.min()), int(depth.max()))
+
+
 def test_inspect_aedat2_header_and_random_bytes(capsys, tmp_path):
     p = tmp_path / "noise.aedat"
     p.write_bytes(b"#!AER-DAT2.0\r\n" + np.random.default_rng(5).integers(0, 256, 4096, dtype=np.uint8).tobytes())

@@ -5,6 +5,7 @@ import os
 import statistics
 import subprocess
 import sys
+from pathlib import Path
 
 import mlflow
 import pytest
@@ -217,6 +218,40 @@ def test_every_arm_logs_an_mlflow_model_that_loads_in_a_fresh_process(store, eve
         assert torch.equal(got[0], expected[0]) and torch.equal(got[1], expected[1]), result["run_id"]
 
 
+def test_the_safe_loader_rebuilds_a_run_and_never_runs_code_from_its_artifacts(store, event_and_depth, tmp_path):
+    """arms.load_model reads config.yaml (plain YAML) and model.pt (weights_only): the network it
+    gives equals the trained one, and a model.pt swapped for a pickle that calls os.system is
+    refused with nothing run."""
+    import pickle
+
+    from snnstudy import arms
+
+    uri = f"sqlite:///{store['root']}/mlflow.db"
+    ev, _ = event_and_depth
+    net = arms.load_model(f"runs:/{ev['run_id']}", uri)
+    ckpt = arms.load_checkpoint(ev["checkpoint"])
+    assert net.classes == ckpt["classes"]
+    assert all(torch.equal(a, b) for a, b in zip(net.state_dict().values(), ckpt["state_dict"].values(), strict=True))
+
+    marker = tmp_path / "ran"
+
+    class Evil:
+        def __reduce__(self):
+            return (os.system, (f"touch {marker}",))
+
+    c = MlflowClient(uri)
+    stored = Path(c.get_run(ev["run_id"]).info.artifact_uri.removeprefix("file://")) / "model.pt"
+    original = stored.read_bytes()
+    try:
+        with open(stored, "wb") as f:
+            pickle.dump({"arm": "event", "state_dict": Evil()}, f)
+        with pytest.raises(ValueError, match="cannot read checkpoint"):
+            arms.load_model(ev["run_id"], uri)
+    finally:
+        stored.write_bytes(original)
+    assert not marker.exists()
+
+
 def test_fusion_starts_from_the_arm_runs(store, event_and_depth, fused):
     ev, dp = event_and_depth
     c = MlflowClient(f"sqlite:///{store['root']}/mlflow.db")
@@ -312,7 +347,7 @@ def test_no_password_form_reaches_any_record(tmp_path, monkeypatch):
                                              f"tracking.artifact_root={tmp_path}/mlruns",
                                              "cache_dir=" + os.environ.get("SNNSTUDY_CACHE_DIR", str(tmp_path)),
                                              "tracking.experiment=secrets"]}
-    forms = [f"+secret.f{i}='{form}'" for i, form in enumerate(PASSWORD_FORMS)]
+    forms = [f"+notes.f{i}='{form}'" for i, form in enumerate(PASSWORD_FORMS)]
     monkeypatch.setattr(sys, "argv", ["snnstudy", *forms, "tracking.uri=" + PASSWORD_FORMS[2]])
     ok = _run(store, "ok", "arm=depth", *forms, f"tracking.run_name='{PASSWORD_FORMS[0]}'")
 
@@ -323,8 +358,8 @@ def test_no_password_form_reaches_any_record(tmp_path, monkeypatch):
         run(_cfg(store, "arm=depth"), output_dir=tmp_path / "bad", progress=False, on_epoch=fail)
     c = MlflowClient(f"sqlite:///{tmp_path}/mlflow.db")
     r = c.get_run(ok["run_id"])
-    assert r.data.params["secret.f0"] == "postgresql+psycopg2://u:***@127.0.0.1:1/db"
-    assert r.data.params["secret.f2"] == "postgresql://u@127.0.0.1:9/db?password=***"
+    assert r.data.params["notes.f0"] == "postgresql+psycopg2://u:***@127.0.0.1:1/db"
+    assert r.data.params["notes.f2"] == "postgresql://u@127.0.0.1:9/db?password=***"
     assert "password=***" in r.data.tags[records.COMMAND_TAG]
     failed = c.search_runs([r.info.experiment_id], "attributes.status = 'FAILED'")
     assert failed and failed[0].data.tags[records.ERROR_TAG].count("***") == len(PASSWORD_FORMS)
@@ -337,8 +372,8 @@ def test_command_line_run_names_overrides_prints_lines_and_masks_passwords(store
     """The whole command: Hydra's overrides in the run name, the summary on stdout, one plain
     line per epoch (stderr is a pipe here), and no password in stdout, stderr or any file."""
     root = store["root"]
-    args = ["train.lr=0.02", f"+note='{PASSWORD_FORMS[0]}'", *store["overrides"], "arm=depth", "train.epochs=2",
-            f"+libpq='{PASSWORD_FORMS[3]}'"]
+    args = ["train.lr=0.02", f"+notes.note='{PASSWORD_FORMS[0]}'", *store["overrides"], "arm=depth",
+            "train.epochs=2", f"+notes.libpq='{PASSWORD_FORMS[3]}'"]
     res = run_cli(args, tmp_path, {"PYTHONPATH": str(REPO)})
     assert res.returncode == 0, res.stderr[-3000:]
     both = res.stdout + res.stderr
@@ -349,7 +384,7 @@ def test_command_line_run_names_overrides_prints_lines_and_masks_passwords(store
     assert f"mlflow ui --backend-store-uri sqlite:///{root}/mlflow.db" in res.stdout
     run_id = next(line.split()[2] for line in res.stdout.splitlines() if "MLflow run:" in line)
     name = MlflowClient(f"sqlite:///{root}/mlflow.db").get_run(run_id).info.run_name
-    assert name.startswith("depth · synthetic · train.lr=0.02 note=postgresql+psycopg2://u:***@")
+    assert name.startswith("depth · synthetic · train.lr=0.02 notes.note=postgresql+psycopg2://u:***@")
     assert "tracking.uri" not in name and name.endswith("more)") and len(name) <= 120
     logs = list((tmp_path / "outputs").rglob("__main__.log"))
     assert logs and "done: test accuracy" in logs[0].read_text()

@@ -183,3 +183,30 @@ def test_lava_netx_reader_loads_pool_free_export(tmp_path):
         bias = torch.tensor(la["bias"], dtype=torch.float64).reshape(-1, mean.numel())  # (x, y, c) for conv
         assert la["bias_exp"] == 6 and bool(mean.abs().sum() > 0)
         assert torch.equal(bias, (-mean).expand_as(bias))
+
+
+def _dense_layer(path):
+    with h5py.File(path, "r") as f:
+        return next(k for k in f["layer"] if f["layer"][k]["type"][()][0] == b"dense")
+
+
+def test_a_net_file_declaring_a_huge_layer_is_refused_before_building_it(tmp_path):
+    """A few bytes can declare a dense layer of 60000 features (14 GB as floats): the declared
+    sizes must match the stored weight, and a weight declared but never stored is refused."""
+    path = netx.export(make_net(), tmp_path / "m.net")
+    layer = _dense_layer(path)
+    with h5py.File(path, "r+") as f:
+        g = f["layer"][layer]
+        del g["inFeatures"]
+        g["inFeatures"] = 60000
+    with pytest.raises(ValueError, match=rf"m.net: /layer/{layer} declares a dense of \(\d+, 60000\) but its weight"):
+        netx.load(path)
+    path = netx.export(make_net(), tmp_path / "n.net")
+    with h5py.File(path, "r+") as f:
+        g = f["layer"][layer]
+        del g["weight"], g["inFeatures"], g["outFeatures"]
+        g.create_dataset("weight", shape=(60000, 60000), dtype="float32", chunks=(100, 100))  # never written
+        g["inFeatures"], g["outFeatures"] = 60000, 60000
+    assert path.stat().st_size < 1_000_000
+    with pytest.raises(ValueError, match="n.net: .*weight declares"):
+        netx.load(path)

@@ -276,3 +276,19 @@ def test_snntorch_import_from_nir_without_delays_keeps_the_class_decision(traine
     out = run_snntorch(module, x)
     assert out.sum() > 100
     assert (predict(out) == ref).float().mean() >= 0.9
+
+
+def test_a_nir_file_declaring_a_huge_weight_is_refused_before_reading_it(tmp_path):
+    """A 28000 x 28000 weight declared in a small file (3 GB as floats): refused, naming the file,
+    before nir.read allocates it."""
+    import h5py
+
+    from snnstudy.model import nir as nir_model
+
+    path = tmp_path / "bomb.nir"
+    with h5py.File(path, "w") as f:
+        f.create_dataset("node/nodes/fc/weight", shape=(28000, 28000), dtype="float32", chunks=(100, 100))
+        f["node/nodes/fc/type"] = "Affine"
+    assert path.stat().st_size < 100_000
+    with pytest.raises(ValueError, match=r"bomb.nir: /node/nodes/fc/weight declares .* MiB"):
+        nir_model.load(path)

@@ -6,7 +6,7 @@ from pathlib import Path
 PKG = Path(__file__).resolve().parents[1] / "snnstudy"
 #: What snnstudy.data may import from the rest of the package: the shared leaves only.
 DATA_MAY_USE = {"snnstudy", "snnstudy.errors", "snnstudy.registry", "snnstudy.cbuild", "snnstudy.progress",
-                "snnstudy.records", "snnstudy.redact"}
+                "snnstudy.records", "snnstudy.redact", "snnstudy.hdf5", "snnstudy._shadow"}
 
 
 def _graph() -> dict[str, set[str]]:

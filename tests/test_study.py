@@ -7,6 +7,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import optuna
 import pytest
 from conftest import TINY_DATA
@@ -79,6 +80,7 @@ def _study_cmd(root, *extra, space=SPACE):
         sys.executable, "-m", "snnstudy", "+sweep=event_encoding", *TINY_DATA,
         f"tracking.uri=sqlite:///{root}/mlflow.db", f"cache_dir={root}/cache",
         "~sweep.params", f"+sweep.params={space}",  # replace the search space from the CLI
+        "sweep.confirm_seeds=1",  # one seed x 2 folds x 2 configs: the verdict's own test sets more
         *extra,
     ]
 
@@ -103,10 +105,12 @@ def test_two_workers_then_resume(tmp_path):
     parents = [r for r in runs if r.data.tags.get("snnstudy.kind") == "study"]
     children = [r for r in runs if r.data.tags.get("snnstudy.kind") == "trial"]
     trained = [t.number for t in trials if st.DUPLICATE_ATTR not in t.user_attrs]  # the others reuse a result
-    assert len(parents) == 1 and len(children) == len(trained) >= 1
+    pruned = {t.number for t in trials if t.state == TrialState.PRUNED}  # their fold 0 only
+    assert len(parents) == 1 and len(trained) >= 1
     parent = parents[0].info.run_id
     assert {r.data.tags["mlflow.parentRunId"] for r in children} == {parent}
-    assert sorted(int(r.data.tags["snnstudy.trial"]) for r in children) == trained
+    assert sorted((int(r.data.tags["snnstudy.trial"]), r.data.tags["snnstudy.fold"]) for r in children) == sorted(
+        (n, f) for n in trained for f in (["0"] if n in pruned else ["0", "1"]))  # one run per subject fold
     assert {r.data.tags["snnstudy.state"] for r in children} <= {"complete", "pruned"}
     assert all(r.data.tags["snnstudy.study"] == "event_encoding" for r in children)
     assert "trials.csv" in {a.path for a in c.list_artifacts(parent)}
@@ -126,7 +130,8 @@ def test_two_workers_then_resume(tmp_path):
     assert text.count("\n| ") >= 5 and "optimization_history.png" in text  # one row per trial
     assert (path.parent / "optimization_history.png").exists() and (path.parent / "confusion_best.png").exists()
     trained = [t for t in trials if st.DUPLICATE_ATTR not in t.user_attrs]
-    assert len([r for r in runs if r.data.tags.get("snnstudy.kind") == "trial"]) == len(trained)
+    assert len([r for r in runs if r.data.tags.get("snnstudy.kind") == "trial"]) == sum(
+        1 if t.state == TrialState.PRUNED else 2 for t in trained)
 
 
 def test_a_repeated_config_reuses_the_earlier_result(tmp_path):
@@ -143,7 +148,7 @@ def test_a_repeated_config_reuses_the_earlier_result(tmp_path):
     c = MlflowClient(f"sqlite:///{tmp_path}/mlflow.db")
     runs = c.search_runs([c.get_experiment_by_name("study-event_encoding").experiment_id],
                          "tags.`snnstudy.kind` = 'trial'")
-    assert [r.data.tags["snnstudy.trial"] for r in runs] == ["0"]
+    assert sorted((r.data.tags["snnstudy.trial"], r.data.tags["snnstudy.fold"]) for r in runs) == [("0", "0"), ("0", "1")]
     # another config (here: more epochs) is another fingerprint: it trains
     _run(_study_cmd(tmp_path, "sweep.n_trials=4", "train.epochs=3", space="{encoding.dt_ms: 'choice(10)'}"),
          tmp_path)
@@ -153,17 +158,27 @@ def test_a_repeated_config_reuses_the_earlier_result(tmp_path):
 
 
 def test_a_failing_trial_is_recorded_and_the_study_goes_on(tmp_path):
+    """An input of 4x4 is a valid size, but too small for the topology's pools: a point that fails
+    only in its trial (the space check refuses values bad on their own, see the next test)."""
     cmd = _study_cmd(tmp_path, "sweep.n_trials=3", "sweep.sampler=grid",
-                     space="{train.optimizer: 'choice(adam, rmsprop)', encoding.dt_ms: 'choice(10, 20)'}")
+                     space="{encoding.event.size: 'choice([32,32], [4,4])', encoding.dt_ms: 'choice(10, 20)'}")
     _run(cmd, tmp_path)
     trials = _trials(tmp_path)
     failed = [t for t in trials if t.state == TrialState.FAIL]
-    assert failed and all("rmsprop" in t.user_attrs["error"] for t in failed)
+    assert failed and all(t.params["encoding.event.size"] == "[4,4]" for t in failed)
     assert any(t.state == TrialState.COMPLETE for t in trials) and len(trials) == 3
-    # an unknown optimizer is a bad value: the trial stops before its MLflow run exists (a
-    # failure inside a run is recorded there: tests/test_job.py::test_a_failing_run_is_recorded_as_failed)
-    assert all("train.optimizer='rmsprop'" in t.user_attrs["error"] and st.RUN_ID_ATTR not in t.user_attrs
-               for t in failed)
+    # a bad value: the trial stops before its MLflow run exists (a failure inside a run is
+    # recorded there: tests/test_job.py::test_a_failing_run_is_recorded_as_failed)
+    assert all("topology.pool1=2: leaves a zero-size map" in t.user_attrs["error"] and st.RUN_ID_ATTR not in
+               t.user_attrs for t in failed)
+
+
+def test_a_space_value_refused_on_its_own_stops_the_study_before_any_trial(tmp_path):
+    res = subprocess.run(_study_cmd(tmp_path, "sweep.n_trials=3", space="{train.optimizer: 'choice(adam, rmsprop)'}"),
+                         cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 2 and not (tmp_path / "optuna.db").exists()
+    assert res.stderr.strip().splitlines()[-1] == ("error: sweep.params.train.optimizer='rmsprop': unknown optimizer; "
+                                                   "choose one of ['adam', 'adamw', 'sgd']")
 
 
 def test_killed_worker_loses_nothing(tmp_path):
@@ -194,6 +209,45 @@ def test_killed_worker_loses_nothing(tmp_path):
     assert len([t for t in trials if t.state == TrialState.COMPLETE]) == 3
     run = MlflowClient(f"sqlite:///{tmp_path}/mlflow.db").get_run(victim.user_attrs["mlflow_run_id"])
     assert run.info.status == "KILLED" and run.data.tags["snnstudy.state"] == "failed"
+
+
+def test_workers_of_a_killed_main_process_stop_and_start_nothing(tmp_path):
+    """SIGKILL the main process of a 2-worker study: its workers are told (parent-death signal),
+    fail and re-queue their trials, and exit; no trial starts after the kill."""
+    import datetime as dt
+
+    cmd = _study_cmd(tmp_path, "sweep.n_trials=8", "sweep.n_workers=2", "train.epochs=3", "sweep.pruner=none",
+                     "++sweep.oversubscribe=true")
+    proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    workers, deadline = set(), time.time() + 240
+    while len(workers) < 2 and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.5)
+        try:
+            workers = {int(t.user_attrs["worker"].rsplit(":", 1)[1]) for t in _trials(tmp_path)
+                       if t.state == TrialState.RUNNING and "mlflow_run_id" in t.user_attrs}  # training
+        except Exception:  # the study does not exist yet
+            continue
+    assert len(workers) == 2, "no two running trials seen"
+    killed_at = dt.datetime.now()
+    proc.kill()
+    proc.communicate(timeout=30)
+
+    def alive(pid):
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return False
+        return Path(f"/proc/{pid}").exists() and "zombie" not in Path(f"/proc/{pid}/status").read_text()
+
+    deadline = time.time() + 60
+    while any(alive(p) for p in workers) and time.time() < deadline:
+        time.sleep(0.5)
+    assert not any(alive(p) for p in workers), "a worker outlived its main process by 60 s"
+    trials = _trials(tmp_path)
+    assert not [t.number for t in trials if t.datetime_start and t.datetime_start > killed_at]
+    assert not [t.number for t in trials if t.state == TrialState.RUNNING]
+    waiting = [t for t in trials if t.state == TrialState.WAITING]  # their trials are queued to re-run
+    assert len(waiting) == 2 and sum(bool(t.user_attrs.get(BASELINE_ATTR)) for t in waiting) == 1
 
 
 @pytest.mark.skipif(not os.environ.get("SNNSTUDY_TEST_POSTGRES"),
@@ -232,7 +286,8 @@ def test_every_shipped_sweep_composes(name):
     st.check_sweep(resolved, int(cfg.train.epochs))
     metrics = [m for m, _ in st.objectives(resolved)]
     assert metrics[0].startswith("val/") and not any(m.startswith("test/") for m in metrics)  # selected on val
-    assert resolved["confirm_seeds"] >= 2 and resolved["max_epochs"] == cfg.train.epochs
+    assert resolved["confirm_seeds"] >= 3 and resolved["max_epochs"] == cfg.train.epochs
+    assert resolved["cv_folds"] is not None and resolved["confirm_top_k"] >= 1  # subject folds, like against like
     # multi-fidelity by default; Optuna cannot prune several objectives
     assert resolved["pruner"] == ("successive_halving" if len(resolved["objectives"]) == 1 else "none")
     # the default config is trial 0: it lies in every shipped space
@@ -294,52 +349,91 @@ def test_smoke_studies_are_their_own_studies():
     assert st.study_name(cfg, {"name": "depth_encoding", "study_name": "depth_encoding"}) == "depth_encoding"
 
 
-def test_baseline_confirmation_best_config_and_a_changed_space_is_refused(tmp_path):
-    """Trial 0 is the baseline; the best is re-trained with new seeds (confirm/* on the parent,
-    child runs tagged with their seed); best_config.yaml trains through --config-dir; a resume
-    with another search space stops, naming the difference."""
+def test_a_planted_difference_is_improved_like_against_like(tmp_path):
+    """Subject folds, confirmation and verdict end to end. The baseline (trial 0, the default
+    config) is planted to be useless: a threshold of 1000 never spikes, so it always answers the
+    first class. The other point of the grid learns. Both are re-trained with the same new seeds
+    on the same folds; the paired interval calls the difference "improved", and the parent run
+    carries the verdict. best_config.yaml is the winner's and trains through --config-dir; the
+    winner is registered; a resume with another search space stops, naming the difference."""
     from omegaconf import OmegaConf
 
-    res = _run(_study_cmd(tmp_path, "sweep.n_trials=2", "sweep.confirm_seeds=2", "sweep.register_model=best-event",
-                          space="{encoding.dt_ms: 'choice(10, 20)', encoding.event.accumulate: 'choice(binary, count)'}"),
+    res = _run(_study_cmd(tmp_path, "sweep.n_trials=3", "sweep.sampler=grid", "sweep.pruner=none",
+                          "sweep.confirm_seeds=2", "sweep.register_model=best-event", "neuron.threshold=1000",
+                          "data.trials=5", "train.epochs=3", space="{neuron.threshold: 'choice(1000, 1.25)'}"),
                tmp_path)
     trials = _trials(tmp_path)
-    assert trials[0].user_attrs[BASELINE_ATTR] is True
-    assert trials[0].params == {"encoding.dt_ms": 10, "encoding.event.accumulate": "binary"}
+    assert trials[0].user_attrs[BASELINE_ATTR] is True and trials[0].params == {"neuron.threshold": 1000}
     assert "selected on validation; test reported once" in res.stdout and "(baseline)" in res.stdout
     study = optuna.load_study(study_name="event_encoding", storage=f"sqlite:///{tmp_path}/optuna.db")
     assert study.metric_names == ["val/accuracy"]  # optuna-dashboard labels the objective
+    assert study.user_attrs["subject_folds"] == [[0], [1]]  # the training subjects; test subject 2 in none
     c = MlflowClient(f"sqlite:///{tmp_path}/mlflow.db")
     parent = c.get_run(study.user_attrs[PARENT_RUN_ATTR])
-    for key in ("confirm/val/accuracy_mean", "confirm/val/accuracy_std", "confirm/test/accuracy_mean",
-                "confirm/test/accuracy_std"):
-        assert key in parent.data.metrics
+    best = next(t for t in trials if t.params == {"neuron.threshold": 1.25} and st.DUPLICATE_ATTR not in t.user_attrs)
+
+    # every trial trained one run per fold; its value pools the folds' validation recordings
+    folds = c.search_runs([parent.info.experiment_id], f"tags.`snnstudy.kind` = 'trial' and tags.`snnstudy.trial` = "
+                                                       f"'{best.number}'")
+    assert sorted(r.data.tags["snnstudy.fold"] for r in folds) == ["0", "1"]
+    assert best.values[0] == pytest.approx(np.mean([r.data.metrics["val/accuracy"] for r in folds]))  # equal folds
+
+    # like against like: the baseline's confirmation runs have the best's seeds and folds
     runs = c.search_runs([parent.info.experiment_id], "tags.`snnstudy.kind` = 'confirm'")
-    assert sorted(r.data.tags["snnstudy.confirm"] for r in runs) == ["1", "2"]
-    mean = sum(r.data.metrics["val/accuracy"] for r in runs) / 2
-    assert abs(parent.data.metrics["confirm/val/accuracy_mean"] - mean) < 1e-9
-    for t in trials:  # each trial's value is the last val/accuracy of its child run
-        if "mlflow_run_id" in t.user_attrs and "duplicate_of" not in t.user_attrs:
-            hist = c.get_metric_history(t.user_attrs["mlflow_run_id"], "val/accuracy")
-            assert t.values[0] == hist[-1].value
-            assert "test/accuracy" in c.get_run(t.user_attrs["mlflow_run_id"]).data.metrics
-    (version,) = c.search_model_versions("name='best-event'")  # the confirmed best, registered
-    assert version.run_id in {r.info.run_id for r in runs}
+    design = {}
+    for r in runs:
+        design.setdefault(r.data.tags["snnstudy.trial"], set()).add((r.data.tags["snnstudy.confirm"],
+                                                                     r.data.tags["snnstudy.fold"]))
+    assert design == {"0": {("1", "0"), ("1", "1"), ("2", "0"), ("2", "1")}, str(best.number): design["0"]}
+    assert all(r.data.tags.get("snnstudy.baseline") == "true" for r in runs if r.data.tags["snnstudy.trial"] == "0")
+    assert all("predictions.csv" in {a.path for a in c.list_artifacts(r.info.run_id)} for r in runs)
+
+    # the verdict, on the parent
+    m, tags = parent.data.metrics, parent.data.tags
+    assert tags["snnstudy.verdict"] == "improved", tags.get("snnstudy.verdict.text")
+    assert m["verdict/val/ci_low"] > 0 and m["verdict/val/ci_low"] <= m["verdict/val/delta_mean"] <= m["verdict/val/ci_high"]
+    for key in ("verdict/test/delta_mean", "verdict/test/ci_low", "verdict/test/ci_high", "verdict/val/detectable",
+                "confirm/val/accuracy_mean", "confirm/baseline/val/accuracy_mean", "confirm/test/accuracy_std"):
+        assert key in m
+    assert m["confirm/baseline/val/accuracy_mean"] == pytest.approx(1 / 3)  # it never spikes: always class 0
+    assert m["verdict/val/delta_mean"] == pytest.approx(m["confirm/val/accuracy_mean"] - 1 / 3)
+    assert "bootstrap" in tags["snnstudy.verdict.method"]
+    summary = res.stdout[res.stdout.index("study event_encoding done"):]
+    assert summary.splitlines()[1].strip().startswith(f"verdict: trial {best.number} beats the baseline by +")
+
+    (version,) = c.search_model_versions("name='best-event'")  # the kept config, registered
+    assert version.run_id in {r.info.run_id for r in runs if r.data.tags["snnstudy.trial"] == str(best.number)}
     assert "MLflow run: " + parent.info.run_id in res.stdout and "mlflow ui" in res.stdout
-    best = Path(c.download_artifacts(parent.info.run_id, "best_config.yaml", str(tmp_path)))
-    loaded = OmegaConf.load(best)
-    best_trial = study.best_trial
-    assert loaded.encoding.dt_ms == best_trial.params["encoding.dt_ms"] and "sweep" not in loaded
-    shown = subprocess.run([sys.executable, "-m", "snnstudy", "--config-dir", str(best.parent), "--config-name",
+    path = Path(c.download_artifacts(parent.info.run_id, "best_config.yaml", str(tmp_path)))
+    loaded = OmegaConf.load(path)
+    assert loaded.neuron.threshold == 1.25 and "sweep" not in loaded
+    shown = subprocess.run([sys.executable, "-m", "snnstudy", "--config-dir", str(path.parent), "--config-name",
                             "best_config", "--cfg", "job"], cwd=tmp_path, capture_output=True, text=True, timeout=120)
     assert shown.returncode == 0, shown.stderr[-2000:]
-    assert f"dt_ms: {best_trial.params['encoding.dt_ms']}" in shown.stdout
+    assert "threshold: 1.25" in shown.stdout
 
-    changed = subprocess.run(_study_cmd(tmp_path, "sweep.n_trials=3", space="{encoding.dt_ms: 'choice(10, 30)'}"),
+    elsewhere = tmp_path / "elsewhere"  # +best_of=NAME trains the kept config by the study's name, from any folder
+    elsewhere.mkdir()
+    trained = subprocess.run([sys.executable, "-m", "snnstudy", "+best_of=event_encoding", "train.epochs=1",
+                              f"tracking.uri=sqlite:///{tmp_path}/mlflow.db", f"cache_dir={tmp_path}/cache"],
+                             cwd=elsewhere, capture_output=True, text=True, timeout=300)
+    assert trained.returncode == 0, trained.stderr[-2000:]
+    (run,) = c.search_runs([parent.info.experiment_id], "tags.`snnstudy.best_of` = 'event_encoding'")
+    assert run.data.tags["mlflow.runName"] == "best of event_encoding" and run.data.params["neuron.threshold"] == "1.25"
+    assert "run 'best of event_encoding' finished" in trained.stdout
+
+    from snnstudy.report import write_report
+
+    text = write_report("event_encoding", f"sqlite:///{tmp_path}/mlflow.db", tmp_path / "sweeps").read_text()
+    answer = text[text.index("## The answer"):]
+    assert answer.split("\n")[2].startswith("**Verdict: improved.** Trial")  # the verdict leads
+    assert "smallest difference this design detects" in answer and "| baseline (trial 0) | 1 | 0 |" in answer
+
+    changed = subprocess.run(_study_cmd(tmp_path, "sweep.n_trials=4", space="{neuron.threshold: 'choice(1000, 2)'}"),
                              cwd=tmp_path, capture_output=True, text=True, timeout=300)
     assert changed.returncode != 0
-    assert "encoding.dt_ms: choice(10, 20) -> choice(10, 30)" in changed.stdout + changed.stderr
-    assert len(_trials(tmp_path)) == 2
+    assert "neuron.threshold: choice(1000, 1.25) -> choice(1000, 2)" in changed.stdout + changed.stderr
+    assert len(_trials(tmp_path)) == 3
 
 
 @pytest.mark.parametrize("stop", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
@@ -385,6 +479,12 @@ def test_two_invocations_started_together_share_one_study(tmp_path):
     assert len(trials) == 4 and len({t.number for t in trials}) == 4
     assert len({tuple(sorted(t.params.items())) for t in trials}) >= 3
     assert sum(bool(t.user_attrs.get(BASELINE_ATTR)) for t in trials) == 1
+    c = MlflowClient(f"sqlite:///{tmp_path}/mlflow.db")
+    confirms = c.search_runs([c.get_experiment_by_name("study-event_encoding").experiment_id],
+                             "tags.`snnstudy.kind` = 'confirm'")
+    design = [(r.data.tags["snnstudy.trial"], r.data.tags["snnstudy.confirm"], r.data.tags["snnstudy.fold"])
+              for r in confirms]
+    assert design and len(design) == len(set(design))  # one set of confirmation runs: the other invocation reused it
 
 
 def test_the_readme_sweep_params_example_runs_in_smoke_form(tmp_path):
@@ -405,3 +505,18 @@ def test_the_readme_sweep_params_example_runs_in_smoke_form(tmp_path):
     assert [t.state for t in study.trials] == [TrialState.COMPLETE] * 2
     assert sorted(t.params["topology.dense"] for t in study.trials) == [128, 256]
     assert all(set(t.params) == {"topology.dense"} for t in study.trials)
+
+
+def test_an_interrupted_baseline_is_queued_again_even_before_it_drew_its_params():
+    """Stopped between ask and its first suggest (a kill just as it starts), the baseline would
+    otherwise be failed without a re-run, and the study would lose it for good."""
+    study = optuna.create_study()
+    study.enqueue_trial({"x": 1.0}, user_attrs={BASELINE_ATTR: True})
+    trial = study.ask()
+    assert trial.params == {}
+    st._requeue(study, trial)
+    (waiting,) = study.get_trials(states=(TrialState.WAITING,))
+    assert waiting.system_attrs["fixed_params"] == {"x": 1.0} and waiting.user_attrs[BASELINE_ATTR] is True
+    other = optuna.create_study()
+    st._requeue(other, other.ask())  # one that never drew a point: failed, nothing to re-run (it does not count)
+    assert [t.state for t in other.trials] == [TrialState.FAIL] and st.counted(other) == (0, 0)

@@ -6,6 +6,7 @@ defaults:
 
 train:
   epochs: 5
+  test_every: null             # test scored at a run's last epoch only: a pruned trial reads no test data
 tracking:
   experiment: study-accuracy_latency
 
@@ -22,10 +23,14 @@ sweep:
   min_epochs: 1                # the smallest budget a trial gets before the pruner may stop it
   max_epochs: ${train.epochs}  # the largest: every trial trains at most train.epochs
   reduction_factor: 3          # the best third of the trials at a rung go on to the next
-  confirm_seeds: 2             # re-train the best with this many new seeds (val and test mean ± std)
+  cv_folds: 2                  # training subjects cut into folds, one model per fold and trial, every
+                               # recording validated once (loso: a fold per subject; null: data.val_subjects)
+  confirm_seeds: 3             # the baseline and the best re-trained with these new seeds on every fold
+  confirm_top_k: 1             # best trials confirmed against the baseline (> 1: Bonferroni intervals)
   seed: 0
   storage: sqlite:///${hydra:runtime.cwd}/optuna.db
   n_workers: 1                 # worker processes on this machine
+  oversubscribe: false         # true: start n_workers even beyond the cores (else capped at them)
   register_model: null         # a name: register the confirmed best's MLflow model under it
   params:
     topology.conv1.channels: choice(4, 8, 16)

@@ -8,3 +8,4 @@ artifact_root: ${hydra:runtime.cwd}/mlruns
 experiment: snnstudy
 run_name: null
 log_model: true
+best_of: null                # set by +best_of=NAME (the study whose recommended config is trained)

@@ -16,3 +16,5 @@ loss:
   true_rate: 0.2             # SpikeRate target of the labelled class
   false_rate: 0.03           # ... and of the others
 latency_samples: 20          # test samples timed at batch 1 after training
+test_every: 1                # score the test split (for the record) every N epochs and at the last;
+                             # null: at the last only (studies: a pruned trial never reads test data)

@@ -13,7 +13,7 @@ from pathlib import Path
 from .faults import EmptySplitError, summary
 from .types import EVENT_DTYPE, Recording, Split
 
-__all__ = ["EVENT_DTYPE", "EmptySplitError", "Recording", "Split", "arm_data", "load_dataset"]
+__all__ = ["EVENT_DTYPE", "EmptySplitError", "Recording", "Split", "arm_data", "load_dataset", "training_subjects"]
 
 log = logging.getLogger(__name__)
 
@@ -37,6 +37,20 @@ def load_dataset(cfg: Mapping, cache_dir: str | Path, progress: bool = True) -> 
     if not split.train:
         raise _empty(source, split, cache_dir)
     return split
+
+
+def training_subjects(cfg: Mapping) -> list[int]:
+    """The training subjects of a data config (its test subjects excluded), from the source's
+    index: what ``sweep.cv_folds`` splits into folds."""
+    from .sources import configure, with_defaults
+
+    if not isinstance(cfg, dict):
+        from omegaconf import OmegaConf
+
+        cfg = OmegaConf.to_container(cfg, resolve=True)
+    cfg = _without_embedded_keys(cfg)
+    source = configure(cfg if cfg.get("name") in ("multi", "synthetic") else with_defaults(cfg))
+    return source.training_subjects()
 
 
 def _without_embedded_keys(cfg: dict) -> dict:

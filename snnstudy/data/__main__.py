@@ -19,6 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
+import snnstudy._shadow  # noqa: F401  (a folder named snnstudy hiding the package: one line)
+
 from .readers import EVENT_FORMATS, DataFormatError, read_event_file, sniff
 
 LIGHTS = ("fluorescent", "fluorescent_led", "lab", "led", "natural")
@@ -47,15 +49,17 @@ def _depth_stats(depth: np.ndarray) -> dict:
     }
 
 
-def inspect(path: str | Path, event_topic: str | None = None, depth_topic: str | None = None) -> dict:
+def inspect(path: str | Path, event_topic: str | None = None, depth_topic: str | None = None,
+            sensor_size: tuple[int, int] | None = None) -> dict:
     """One JSON-able summary of an event, depth or bag file."""
     path = Path(path)
     fmt = sniff(path)
     out: dict = {"path": str(path), "format": fmt}
     if fmt in EVENT_FORMATS:
-        ev, meta = read_event_file(path)
+        ev, meta = read_event_file(path, sensor_size)
         info = meta.info
         out.update(_event_stats(ev, meta.width, meta.height, len(meta.triggers)))
+        out["size_from"] = getattr(info, "size_from", "file header")
         if fmt.startswith("aedat"):
             out.update(packets=info.packets, skipped_packets={str(k): v for k, v in info.skipped_packets.items()})
         if fmt == "aedat4.0":
@@ -339,6 +343,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("path")
     p.add_argument("--event-topic")
     p.add_argument("--depth-topic")
+    p.add_argument("--sensor-size", metavar="W,H", help="the camera's width,height (checked against the events)")
     p = sub.add_parser("index", help="count the samples of a release (JSON)")
     p.add_argument("root")
     p.add_argument("--dataset", required=True, help="dvs_gesture | utd_mhad | utd_kinect2 | rosbag")
@@ -356,7 +361,10 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     try:
         if a.cmd == "inspect":
-            res = inspect(a.path, a.event_topic, a.depth_topic)
+            size = tuple(int(v) for v in a.sensor_size.split(",")) if a.sensor_size else None
+            if size is not None and (len(size) != 2 or min(size) < 1):
+                raise ValueError(f"--sensor-size {a.sensor_size}: give width,height, e.g. 128,128")
+            res = inspect(a.path, a.event_topic, a.depth_topic, size)
         elif a.cmd == "index":
             from .sources import index
 
@@ -374,8 +382,17 @@ def main(argv: list[str] | None = None) -> int:
         msg = f"{exc.filename}: {exc.strerror or exc}" if exc.filename is not None else str(exc)
         print(f"error: {msg}", file=sys.stderr)
         return 2
-    print(json.dumps(res, indent=1))
+    try:
+        print(json.dumps(res, indent=1), flush=True)
+    except BrokenPipeError:  # `inspect FILE | head`: the reader has what it wanted
+        _quiet_closed_stdout()
     return 0
+
+
+def _quiet_closed_stdout() -> None:
+    """Point stdout at /dev/null so the interpreter's final flush does not raise again."""
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, sys.stdout.fileno())
 
 
 if __name__ == "__main__":

@@ -48,6 +48,10 @@ class EmptySplitError(StopError, ValueError):
     """No training recordings are left: every file was skipped, or none has a usable label."""
 
 
+#: How many skipped files are logged one by one before the rest are only counted.
+SHOWN = 5
+
+
 class Skips:
     """The files a load leaves out, each as one line ``path: reason``, content or transient."""
 
@@ -68,15 +72,25 @@ class Skips:
         else:
             line = str(exc) if isinstance(exc, DataFormatError) else f"{path}: {_what(exc)}"
             self.content.append(line)
-        log.warning("skipping %s", line)
+        self._warn("skipping %s", line)
         return line
 
     def cached(self, path: str | Path, line: str):
         """A content skip remembered by the cache (the file has not changed since)."""
         if self.on_error == "fail":
             raise DataFormatError(path, line.removeprefix(f"{path}: "))
-        log.warning("skipping %s (as when it was cached)", line)
         self.content.append(line)
+        self._warn("skipping %s (as when it was cached)", line)
+
+    def _warn(self, fmt: str, line: str) -> None:
+        """The first few skips one line each; past them, one line says the rest are only counted
+        (a data root of 10,000 bad files must not print 10,000 lines; the run lists them all)."""
+        n = len(self.lines)
+        if n <= SHOWN:
+            log.warning(fmt, line)
+        elif n == SHOWN + 1:
+            log.warning("more files are skipped: counted, not shown one by one (the run's skipped_files.txt "
+                        "lists them all)")
 
     @property
     def lines(self) -> list[str]:

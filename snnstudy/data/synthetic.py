@@ -501,10 +501,11 @@ def _producer(cfg: SyntheticConfig, workers: int | None, progress: bool):
         jobs = _jobs(cfg)
         want = [(name, jobs[int(name)]) for name in todo]
         n_workers = max(1, min(workers or os.cpu_count() or 1, len(want)))
-        from tqdm.auto import tqdm
+        from snnstudy.progress import bar as progress_bar
 
         log.info("generating %d synthetic recordings with %d process(es)", len(want), n_workers)
-        with tqdm(total=len(want), desc="generating synthetic gestures", unit="rec", disable=not progress) as bar:
+        with progress_bar(total=len(want), desc="generating synthetic gestures", unit="rec", disable=not progress,
+                          lines=10) as bar:  # off a terminal: a line per 10%
             if n_workers > 1:
                 with mp.get_context("spawn").Pool(n_workers) as pool:
                     results = pool.imap(_generate_one, [job for _, job in want], chunksize=1)

@@ -127,6 +127,54 @@ def write_utd_mat(path: str | Path, depth: np.ndarray, variable: str = "d_depth"
     return path
 
 
+_IDL_BASE = {"bool": "boolean", "byte": "octet", "char": "uint8", "float32": "float", "float64": "double",
+             "int8": "int8", "uint8": "uint8", "int16": "int16", "uint16": "uint16", "int32": "int32",
+             "uint32": "uint32", "int64": "int64", "uint64": "uint64", "string": "string"}
+
+
+def _idl_type(node) -> tuple[str, str]:
+    """(IDL type, array suffix) of a rosbags field type."""
+    kind, detail = node
+    name = getattr(kind, "name", str(kind))
+    if name == "BASE":
+        return _IDL_BASE[detail[0]], ""
+    if name == "NAME":
+        return detail.replace("/", "::"), ""
+    inner, size = detail
+    t, _ = _idl_type(inner)
+    return (f"sequence<{t}>", "") if name == "SEQUENCE" else (t, f"[{size}]")
+
+
+def idl_schema(ts, msgtype: str) -> str:
+    """``msgtype`` and every type it uses as ROS 2 recorders store them in a bag: one IDL per
+    type, as rosidl_adapter generates it (comment header, ``#include`` lines, modules), each
+    after a ``IDL: <type>`` separator line."""
+    order, todo = [], [msgtype]
+    while todo:
+        t = todo.pop(0)
+        if t in order:
+            continue
+        order.append(t)
+        todo += [d[1] for _, d in ts.fielddefs[t][1] if getattr(d[0], "name", "") == "NAME"]
+        todo += [d[1][0][1] for _, d in ts.fielddefs[t][1]
+                 if getattr(d[0], "name", "") in ("ARRAY", "SEQUENCE") and getattr(d[1][0][0], "name", "") == "NAME"]
+    parts = []
+    for t in order:
+        pkg, _, name = t.split("/")
+        _, fields = ts.fielddefs[t]
+        deps = sorted({d[1] for _, d in fields if getattr(d[0], "name", "") == "NAME"})
+        lines = ["// generated from rosidl_adapter/resource/msg.idl.em", f"// with input from {t}.msg",
+                 "// generated code does not contain a copyright notice", ""]
+        lines += [f'#include "{d}.idl"' for d in deps] + ([""] if deps else [])
+        lines += [f"module {pkg} {{", "  module msg {", f"    struct {name} {{"]
+        for fname, node in fields:
+            typ, suffix = _idl_type(node)
+            lines += [f"      {typ} {fname}{suffix};", ""]
+        lines += ["    };", "  };", "};", ""]
+        parts.append("=" * 80 + f"\nIDL: {t}\n" + "\n".join(lines))
+    return "".join(parts)
+
+
 def write_rosbag(
     path: str | Path,
     version: int,
@@ -140,13 +188,15 @@ def write_rosbag(
     message_us: int = 10_000,
     storage: str = "sqlite3",
     event_msgtype: str = EVENT_ARRAY,
+    schemas: str = "msg",
 ) -> Path:
     """A ROS1 (``version=1``) or ROS2 (``version=2``) bag with Prophesee EventArray messages
     (one per ``message_us`` of events, stamped at its end) and 16UC1 depth Images.
 
     Times are ``t0_ns + t_us * 1000`` on the ROS clock. The message definitions are stored in
-    the bag, as real recorders do. ``event_msgtype`` may be ``dvs_msgs/msg/EventArray``, which
-    has the same fields.
+    the bag, as real recorders do: ``schemas="msg"`` as .msg text, ``"idl"`` (ROS 2) as the IDL
+    current ROS 2 distributions store. ``event_msgtype`` may be ``dvs_msgs/msg/EventArray``, which
+    has the same fields, or ``event_camera_msgs/msg/EventPacket`` (EVT 3.0 payloads).
     """
     path = Path(path)
     ros2 = version == 2
@@ -192,10 +242,16 @@ def write_rosbag(
     msgs.sort(key=lambda m: m[0])
     with writer:
         conns = {}
+        def connect(topic, msgtype):
+            if schemas == "idl" and ros2:
+                return writer.add_connection(topic, msgtype, msgdef=idl_schema(ts, msgtype),
+                                             rihs01=ts.hash_rihs01(msgtype))
+            return writer.add_connection(topic, msgtype, typestore=ts)
+
         if events is not None:
-            conns["ev"] = writer.add_connection(event_topic, event_msgtype, typestore=ts)
+            conns["ev"] = connect(event_topic, event_msgtype)
         if depth is not None:
-            conns["depth"] = writer.add_connection(depth_topic, IMAGE_TYPE, typestore=ts)
+            conns["depth"] = connect(depth_topic, IMAGE_TYPE)
         for stamp, kind, raw in msgs:
             writer.write(conns[kind], stamp, raw)
     return path

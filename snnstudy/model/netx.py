@@ -206,8 +206,32 @@ def _setup(block, g: h5py.Group, channels: int) -> None:
         block.delay.delay.data.copy_(d)
 
 
+#: The most a network file may declare in all (the paper's networks are a few MB).
+MAX_FILE_BYTES = 1 * 2**30
+
+
+def _check_declared(path, g: h5py.Group, kind: str) -> None:
+    """A conv's or dense layer's declared sizes are those of its weight (else a few bytes could
+    declare a layer of many GB)."""
+    shape = tuple(g["weight"].shape) if "weight" in g else None
+    if kind == "dense":
+        want = (int(_read(g, "outFeatures")), int(_read(g, "inFeatures")))
+    elif kind == "conv":
+        kh, kw = (int(v) for v in g["kernelSize"][()])
+        want = (int(_read(g, "outChannels")), int(_read(g, "inChannels")), kh, kw)
+    else:
+        return
+    if shape is None or tuple(shape[: len(want)]) != want or int(np.prod(shape)) != int(np.prod(want)):
+        raise ValueError(f"{path}: {g.name} declares a {kind} of {want} but its weight is {shape}")
+
+
 def load(path: str | Path) -> NetxNetwork:
-    """Rebuild the network of a netx ``.net`` file (as written by ``export`` or lava-dl) in eval mode."""
+    """Rebuild the network of a netx ``.net`` file (as written by ``export`` or lava-dl) in eval mode.
+    The file is untrusted: its datasets are bounded by what it stores, and each layer's declared
+    sizes must match its weights before the layer is built."""
+    from snnstudy.hdf5 import check_file
+
+    check_file(path, MAX_FILE_BYTES)
     with h5py.File(path, "r") as f:
         layers = f["layer"]
         groups = [layers[str(i)] for i in range(len(layers))]
@@ -226,6 +250,7 @@ def load(path: str | Path) -> NetxNetwork:
             params = _params(g)
             first_params = first_params or params
             norm = "bias" in g
+            _check_declared(path, g, kind)
             weight = torch.as_tensor(g["weight"][()], dtype=torch.float32) / WEIGHT_SCALE
             if kind == "pool":
                 k = int(g["kernelSize"][()][0])

@@ -501,11 +501,21 @@ def from_graph(graph: nir.NIRGraph, where: str = "NIR graph") -> SCNN:
     return net.eval()
 
 
+#: The most a NIR file may declare in all (the paper's networks are a few MB).
+MAX_FILE_BYTES = 1 * 2**30
+
+
 def load(path: str | Path) -> SCNN:
     """Rebuild the SCNN of a NIR file written by ``export`` (or any graph of the same layout)."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such NIR file")
+    from snnstudy.hdf5 import check_file
+
+    try:
+        check_file(path, MAX_FILE_BYTES)  # before nir.read allocates what the file declares
+    except OSError as exc:
+        raise ValueError(f"{path}: not a readable NIR file ({type(exc).__name__}: {exc})") from exc
     try:
         graph = nir.read(path)
     except Exception as exc:  # h5py / nir raise many types for a foreign or broken file

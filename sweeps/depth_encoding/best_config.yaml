@@ -1,4 +1,5 @@
-# Trial 10, the best trial of a snnstudy study, as a config. Train it with
+# The config a snnstudy study recommends: the baseline (the default config), kept: no configuration beat the baseline with confidence: best (trial 22) -2.2 points (95% CI -7.2 to +2.8) over 3 seeds x 2 folds (200 validation recordings); the baseline is kept
+# Train it with
 #   python -m snnstudy --config-dir <this folder> --config-name best_config
 data:
   name: synthetic
@@ -42,7 +43,7 @@ data:
   baseline_m: 0.06
   workers: null
 encoding:
-  dt_ms: 20
+  dt_ms: 10
   sample_ms: 1500
   event:
     name: binned
@@ -55,12 +56,12 @@ encoding:
     size:
     - 160
     - 120
-    transform: log
-    ordering: near_first
+    transform: linear
+    ordering: paper
     d_max: frame
     d_max_mm: 4000
     polarity: frame_difference
-    min_change_mm: 51
+    min_change_mm: 30
     window_ms: null
     timing: start
   cache_spikes: true
@@ -112,12 +113,14 @@ train:
     true_rate: 0.2
     false_rate: 0.03
   latency_samples: 20
+  test_every: null
 tracking:
   uri: sqlite:///${hydra:runtime.cwd}/mlflow.db
   artifact_root: ${hydra:runtime.cwd}/mlruns
   experiment: study-depth_encoding
   run_name: null
   log_model: true
+  best_of: null
 cache_dir: ${oc.env:SNNSTUDY_CACHE_DIR,'~/.cache/snnstudy'}
 hydra:
   run:

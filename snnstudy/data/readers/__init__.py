@@ -18,9 +18,16 @@ from snnstudy.registry import Registry
 
 from .errors import DataFormatError
 
-__all__ = ["DataFormatError", "EventMeta", "EVENT_FORMATS", "read_event_file", "sniff"]
+__all__ = ["DataFormatError", "EventMeta", "EVENT_FORMATS", "read_event_file", "require_regular", "sniff"]
 
 RAW_HEADER_BYTES = 1 << 16  # a Prophesee RAW header is a few hundred bytes; this bounds the sniff
+
+
+def require_regular(path: Path) -> None:
+    """Only regular files are opened: a FIFO, socket or device named like a recording would block
+    a read forever (or never end)."""
+    if path.exists() and not path.is_file() and not path.is_dir():
+        raise DataFormatError(path, "not a regular file (a FIFO, socket or device): not opened")
 
 
 def sniff(path: str | Path) -> str:
@@ -33,6 +40,7 @@ def sniff(path: str | Path) -> str:
         if (path / "metadata.yaml").exists() or any(p.suffix in (".mcap", ".db3") for p in path.iterdir()):
             return "rosbag2"
         raise DataFormatError(path, "a directory that is not a rosbag2 folder (no metadata.yaml, .mcap or .db3)")
+    require_regular(path)
     with open(path, "rb") as f:
         head = f.read(600)
         if head.startswith(b"% "):

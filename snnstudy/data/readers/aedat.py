@@ -99,12 +99,17 @@ def _read_aedat31(path: Path, buf, sensor_size, honour_valid, max_backstep_us) -
     header, pos = _read_header(path, buf)
     if not header or not header[-1].startswith("#!END-HEADER"):
         raise DataFormatError(path, "AEDAT 3.1 header has no #!END-HEADER line")
+    size_from = "given (the source's config)"
     if sensor_size is None:
         for line in header:
             if line.startswith("#Source"):
                 name = line.split(":", 1)[-1].strip().upper()
                 sensor_size = next((s for k, s in KNOWN_SENSORS.items() if name.startswith(k)), None)
-    info = AedatInfo(version="3.1", header=header, width=0, height=0)
+                size_from = f"header ({line.strip()})"
+        if sensor_size is None:
+            size_from = ("events: the largest coordinate + 1, a lower bound (the header names no known sensor; "
+                         "give the size, e.g. inspect --sensor-size 128,128)")
+    info = AedatInfo(version="3.1", header=header, width=0, height=0, size_from=size_from)
     chunks, overflows, starts = [], [], []  # starts: byte offset of each chunk's first event
     n = len(buf)
     while pos < n:
@@ -240,7 +245,8 @@ def _read_aedat2(path: Path, buf, sensor_size, max_backstep_us) -> tuple[np.ndar
     if not buf[:10].startswith(b"#!AER-DAT2"):
         raise DataFormatError(path, f"not an AEDAT 2.0 file (magic {buf[:12]!r})")
     header, pos = _read_header(path, buf)
-    info = AedatInfo(version="2.0", header=header, width=0, height=0)
+    info = AedatInfo(version="2.0", header=header, width=0, height=0,
+                     size_from="given (the source's config)" if sensor_size else "DVS128 (AEDAT 2.0's camera)")
     rest = (len(buf) - pos) % 8
     if rest:
         warnings.warn(f"{path}: {rest} trailing bytes (a truncated last event) ignored", stacklevel=2)

@@ -240,7 +240,8 @@ def _triggers(rec, stream: Stream | None) -> np.ndarray:
     rows = []
     if stream is not None:
         while (batch := rec.getNextTriggerBatch(stream.name)) is not None:
-            rows.extend((int(tr.timestamp), int(tr.type)) for tr in batch)
+            # the trigger type is an int enum (pybind11 up to 2.0) or an Enum (2.1+): its value either way
+            rows.extend((int(tr.timestamp), int(getattr(tr.type, "value", tr.type))) for tr in batch)
     return np.array(rows, DV_TRIGGER_DTYPE) if rows else np.zeros(0, DV_TRIGGER_DTYPE)
 
 

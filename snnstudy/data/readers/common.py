@@ -21,6 +21,7 @@ class AedatInfo:
     packets: int = 0
     skipped_packets: dict[int, int] = field(default_factory=dict)  # event type -> count
     truncated: bool = False
+    size_from: str = "file header"  # where width x height came from (inspect says so)
     # external / special events on the events' clock (AEDAT 2.0 DVS128 special events: p=1, id=0)
     triggers: np.ndarray = field(default_factory=lambda: np.zeros(0, TRIGGER_DTYPE))
 

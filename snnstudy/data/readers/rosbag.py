@@ -182,7 +182,8 @@ def _open(path: Path):
             reader = AnyReader(targets, default_typestore=typestore_with_event_msgs(fmt == "rosbag2"))
             if with_metadata:
                 reader.readers[0].storage = _directory_reader()(path)
-            reader.open()
+            with _idl_with_includes():
+                reader.open()
         except Exception as exc:  # rosbags raises its own error types for corrupt bags
             if transient(exc):
                 raise
@@ -191,6 +192,28 @@ def _open(path: Path):
             yield reader, fmt
         finally:
             reader.close()
+
+
+@contextmanager
+def _idl_with_includes():
+    """ROS 2 recorders store a connection's types as IDL (``ros2idl``): one IDL per type, each
+    with ``#include`` lines naming the others, which rosbags' IDL parser does not take. While a
+    bag opens, its IDL is read without those lines (the included types are the schema's other
+    IDLs, or else the standard and event-camera types we know)."""
+    import rosbags.highlevel.anyreader as anyreader
+
+    parse = anyreader.get_types_from_idl
+    known = typestore_with_event_msgs(True).fielddefs
+
+    def without_includes(text: str):
+        kept = "\n".join(line for line in text.splitlines() if not line.lstrip().startswith("#"))
+        return {**known, **parse(kept)}
+
+    anyreader.get_types_from_idl = without_includes
+    try:
+        yield
+    finally:
+        anyreader.get_types_from_idl = parse
 
 
 def list_topics(path: str | Path) -> dict[str, str]:

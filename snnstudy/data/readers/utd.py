@@ -67,7 +67,7 @@ def read_depth_mat(path: str | Path, variable: str | None = None) -> np.ndarray:
                 found = [n for n in names if n in f]
                 if not found:
                     raise DataFormatError(path, f"no variable {' or '.join(names)} (file has {sorted(f)})")
-                arr = f[found[0]][()]
+                arr = _bounded_read(path, f[found[0]])
         except OSError as exc:
             raise DataFormatError(path, f"corrupt MAT v7.3 (HDF5) file: {exc}") from exc
         if arr.ndim == 2:
@@ -78,6 +78,21 @@ def read_depth_mat(path: str | Path, variable: str | None = None) -> np.ndarray:
     if np.issubdtype(vol.dtype, np.floating):
         vol = np.clip(np.rint(np.nan_to_num(vol)), 0, 65535)
     return np.ascontiguousarray(vol, dtype=np.uint16)
+
+
+#: The most one recording may decode to: a file declaring more is refused before any allocation.
+MAX_SAMPLE_BYTES = 4 * 2**30
+
+
+def _bounded_read(path: Path, ds) -> np.ndarray:
+    """An HDF5 dataset read only when its declared size is plausible for the bytes it really holds."""
+    from snnstudy.hdf5 import check_dataset
+
+    try:
+        check_dataset(path, ds, MAX_SAMPLE_BYTES)
+    except ValueError as exc:
+        raise DataFormatError(path, str(exc).removeprefix(f"{path}: ")) from None
+    return ds[()]
 
 
 def _v5_names(path: Path) -> list[str]:

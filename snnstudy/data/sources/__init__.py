@@ -139,6 +139,13 @@ class Source:
     def present_modalities(self, recs: list[Recording]) -> tuple[str, ...]:
         return self.modalities
 
+    def training_subjects(self) -> list[int]:
+        """The subjects of the training part (never a test subject): what a study's subject folds
+        are cut from. Reads the index only, nothing is decoded."""
+        samples, _ = self.index(Skips(getattr(self.cfg, "on_error", "skip")))
+        test = set(getattr(self.cfg, "test_subjects", ()) or ())
+        return sorted({s.subject for s in samples if s.split == "train" and s.subject not in test})
+
     # ------------------------------------------------------------------ shared
 
     @classmethod
@@ -174,9 +181,17 @@ class Source:
         return self._split(pairs, classes, skips)
 
     def _decoded(self, samples: list[Sample], cache_dir, skips: Skips, progress: bool):
+        from ..readers import require_regular
+
         by_file: dict[Path, list[Sample]] = {}
         for s in samples:
             by_file.setdefault(s.path, []).append(s)
+        for path in list(by_file):
+            try:
+                require_regular(Path(path))
+            except DataFormatError as exc:
+                skips.add(path, exc)
+                del by_file[path]
         files = sorted(by_file)
         if cache_dir is None or not getattr(self.cfg, "cache", True):
             pairs = []
@@ -257,6 +272,9 @@ def require_root(cfg, name: str) -> Path:
                          f"variable)")
     root = Path(str(root)).expanduser()
     if not root.exists():
+        if root.is_symlink():
+            raise FileNotFoundError(f"data.root={root} is a symbolic link that leads nowhere (a loop, or its "
+                                    f"target {os.readlink(root)} is gone)")
         raise FileNotFoundError(f"data.root={root} does not exist")
     return root
 
@@ -288,9 +306,9 @@ def _order(rec: Recording) -> tuple[int, int, int]:
 def _bar(items, progress: bool, desc: str):
     if not progress:
         return items
-    from tqdm.auto import tqdm
+    from snnstudy.progress import bar
 
-    return tqdm(items, desc=desc, unit="file")
+    return bar(items, desc=desc, unit="file", lines=10)  # off a terminal: a line per 10%
 
 
 def _to_store(rec: Recording) -> Stored:

@@ -35,6 +35,11 @@ class Multi(Source):
     Config = MultiConfig
     renamed = {}
 
+    def training_subjects(self) -> list[int]:
+        raise ConfigError("sweep.cv_folds", "data.name=multi", "subject folds need one source (subject numbers "
+                                                               "differ between the combined ones); set sweep.cv_folds=null "
+                                                               "and validate on data.sources.N.val_subjects")
+
     def load(self, cache_dir, progress=False) -> Split:
         if not self.cfg.vocabulary:
             raise ConfigError("data.vocabulary", self.cfg.vocabulary, "core | extended is required to combine sources")

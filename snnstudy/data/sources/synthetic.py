@@ -42,6 +42,9 @@ class Synthetic(Source):
     Config = SynConfig
     renamed = {"event_size": "event_sensor_size", "depth_size": "depth_sensor_size"}
 
+    def training_subjects(self) -> list[int]:
+        return [s for s in range(self.cfg.n_subjects) if s not in set(self.cfg.test_subjects)]
+
     def load(self, cache_dir, progress=False) -> Split:
         sc = self.cfg.generator()
         recs = synthetic.recordings(sc, cache_dir, workers=self.cfg.workers, progress=progress)

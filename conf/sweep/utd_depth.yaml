@@ -1,0 +1,48 @@
+# @package _global_
+# The UTD-MHAD depth recipe (+experiment=utd_depth, its baseline) searched over its own knobs:
+#   python -m snnstudy +sweep=utd_depth data.root=DIR
+# DIR needs only the training subjects 1, 3, 5, 7: the study never reads a test subject. Each
+# trial trains one model per subject fold of those four and is scored on every recording of
+# them; the best is confirmed against the recipe with new seeds on the same folds, and the
+# verdict says whether it beats the recipe (sweeps/utd_depth_study/REPORT.md).
+defaults:
+  - /experiment: utd_depth
+
+data:
+  val_without_test: []         # the folds hold the validation subjects out
+train:
+  epochs: 30                   # the recipe's (= sweep.max_epochs); successive-halving rungs at 3, 9 and 27
+  test_every: null             # test scored at a run's last epoch only: a pruned trial reads no test data
+tracking:
+  experiment: study-utd_depth
+
+sweep:
+  name: utd_depth
+  objectives:
+    - {metric: val/accuracy, direction: maximize}
+  study_name: ${.name}
+  n_trials: 16                 # total over every run of this command (resume continues)
+  timeout_s: 1200              # no new trial starts after this many seconds (then: confirmation)
+  sampler: tpe
+  pruner: successive_halving
+  min_epochs: 3                # the smallest budget a trial gets before the pruner may stop it
+  max_epochs: ${train.epochs}
+  reduction_factor: 3
+  cv_folds: 2                  # subjects {1, 5} and {3, 7}: two models per trial, 431 recordings scored
+  confirm_seeds: 3
+  confirm_top_k: 1
+  seed: 0
+  storage: sqlite:///${hydra:runtime.cwd}/optuna.db
+  n_workers: 2
+  oversubscribe: false         # true: start n_workers even beyond the cores (else capped at them)
+  register_model: null
+  params:                      # the recipe's own value first in each list (the baseline, trial 0)
+    data.person_margin: choice(0.1, 0.05, 0.2)     # the crop's margin (each value decodes once)
+    encoding.dt_ms: choice(20, 10, 40)
+    train.lr: choice(0.005, 0.0025, 0.01)
+    encoding.augment.shift: choice(0.05, 0, 0.1)
+    encoding.augment.scale: choice(0.05, 0, 0.1)
+    encoding.augment.stretch: choice(0.1, 0, 0.2)
+    encoding.augment.drop: choice(0, 0.05)
+    topology.conv1.channels: choice(16, 24)
+    topology.dense: choice(512, 256)
