@@ -128,11 +128,11 @@ def _outcomes(c, record: dict) -> dict[str, dict[str, bool]]:
     return record["outcomes"]
 
 
-def confirm(study: optuna.Study, spec, seeds_n: int, top_k: int, seed0: int) -> dict | None:
+def confirm(study: optuna.Study, spec, seeds_n: int, top_k: int, seed0: int, run_many=None) -> dict | None:
     """Re-train the baseline and the ``top_k`` best trials with ``seeds_n`` new seeds on every
     fold (child runs tagged with trial, seed and fold; finished ones of a resumed study are
-    reused), decide the verdict on validation, and log it, the confirmed figures and the kept
-    config to the parent run."""
+    reused; ``run_many(fn, args, what)`` runs them elsewhere, as SLURM jobs), decide the verdict
+    on validation, and log it, the confirmed figures and the kept config to the parent run."""
     cands, base = candidates(study, top_k)
     c = tracking.client(spec.tracking["uri"])
     folds = spec.folds or [None]
@@ -171,7 +171,9 @@ def confirm(study: optuna.Study, spec, seeds_n: int, top_k: int, seed0: int) -> 
         log.info("study %s: confirming the baseline and trial(s) %s with seeds %s on %d fold(s): %d run(s)",
                  spec.study_name, [t.number for t in cands], seeds, len(folds), len(jobs))
     workers = min(len(jobs), int(spec.sweep.get("n_workers", 1)))
-    if workers > 1:
+    if run_many is not None and jobs:  # SLURM jobs (snnstudy.launch)
+        results = run_many(_confirm_one, [(*j[:5], spec.threads) for j in jobs], "confirmation")
+    elif workers > 1:
         from concurrent.futures import ProcessPoolExecutor
 
         jobs = [(*j[:5], spec.threads) for j in jobs]

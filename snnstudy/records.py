@@ -87,6 +87,9 @@ DUPLICATE_ATTR = "duplicate_of"  # the earlier trial whose result a repeated con
 BASELINE_ATTR = "baseline"
 INTERRUPTED_ATTR = "interrupted"  # a trial stopped by Ctrl-C / SIGTERM (re-queued, not counted)
 RETRY_OF_ATTR = "retry_of"  # the interrupted trial a queued trial re-runs
+SLURM_JOB_ATTR = "slurm_job"  # the SLURM task (ARRAY_TASK) that ran a trial (sweep.launcher=slurm)
+SLURM_JOBS_ATTR = "slurm_jobs"  # study: every SLURM task submitted for it, so a later invocation finds them
+SLURM_SUBMITTED_ATTR = "slurm_submitted_at"  # study: when its first jobs were submitted (epoch seconds)
 INVOCATIONS_ATTR = "invocations"  # study: how many study commands have started (seeds each one)
 SPACE_ATTR = "search_space"  # the study's stored search space, checked on resume
 OBJECTIVES_ATTR = "objectives"

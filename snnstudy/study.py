@@ -42,7 +42,7 @@ import optuna
 from optuna.trial import TrialState
 
 from snnstudy import confirm as confirmation
-from snnstudy import tracking, verdict
+from snnstudy import launch, tracking, verdict
 from snnstudy.compose import command_overrides, compose, fingerprint
 from snnstudy.errors import ConfigError, StopError, StorageError
 from snnstudy.records import (
@@ -63,6 +63,7 @@ from snnstudy.records import (
     PARENT_RUN_ATTR,
     RETRY_OF_ATTR,
     RUN_ID_ATTR,
+    SLURM_JOB_ATTR,
     SPACE_ATTR,
     STUDY_TAG,
     TEST_PREFIX,
@@ -117,10 +118,28 @@ def _random(space, seed):
 
 class _AskTellGrid(optuna.samplers.GridSampler):
     """Optuna's grid sampler calls ``study.stop()`` once the grid is used up, which only works
-    inside ``study.optimize``. Our ask/tell loop asks ``is_exhausted`` before each ask instead."""
+    inside ``study.optimize``. Our ask/tell loop asks ``is_exhausted`` before each ask instead.
+    With several workers, each shuffles the grid with the study's own seed (make_sampler), so a
+    grid id names the same point in all of them, and each takes the first point nobody has: a
+    point already queued with fixed params (the baseline) counts as taken."""
 
     def after_trial(self, study, trial, state, values) -> None:
         pass
+
+    def _get_unvisited_grid_ids(self, study) -> list[int]:
+        taken = set()
+        for t in study._storage.get_all_trials(study._study_id, deepcopy=False):
+            fixed = t.system_attrs.get("fixed_params")
+            if fixed and "grid_id" not in t.system_attrs:
+                taken.add(tuple(fixed.get(name) for name in self._param_names))
+        return [i for i in super()._get_unvisited_grid_ids(study) if tuple(self._all_grids[i]) not in taken]
+
+    def before_trial(self, study, trial) -> None:
+        if "grid_id" in trial.system_attrs or "fixed_params" in trial.system_attrs:
+            return  # a queued trial (the baseline, a re-run) keeps its own params
+        free = self._get_unvisited_grid_ids(study) or list(range(len(self._all_grids)))
+        study._storage.set_trial_system_attr(trial._trial_id, "search_space", self._search_space)
+        study._storage.set_trial_system_attr(trial._trial_id, "grid_id", min(free))
 
 
 @SAMPLERS.register("grid")
@@ -147,6 +166,8 @@ def sampler_seed(seed: int | None, invocation: int, worker: int) -> int | None:
 
 
 def make_sampler(sweep: Mapping, space: Mapping[str, Param], worker: int, invocation: int = 0):
+    if sweep["sampler"] == "grid":  # one order of the grid for every worker and invocation
+        return SAMPLERS.get("grid")(space, sweep.get("seed"))
     return SAMPLERS.get(sweep["sampler"])(space, sampler_seed(sweep.get("seed"), invocation, worker))
 
 
@@ -303,9 +324,30 @@ def baseline_point(space: Mapping[str, Param], base_overrides: Sequence[str]) ->
 # --------------------------------------------------------------------------------------------
 
 
-def make_storage(url: str, heartbeat_s: int = HEARTBEAT_S, grace_s: int = GRACE_S) -> optuna.storages.RDBStorage:
+def _pool() -> dict:
+    """No connection pool for a database server: a worker holds a connection only while it reads
+    or writes the study (milliseconds between trials and epochs), so 100 workers stay far below
+    PostgreSQL's default max_connections of 100. (Optuna opens two at once when it starts, so a
+    pool of one would deadlock it.)"""
+    from sqlalchemy.pool import NullPool
+
+    return {"poolclass": NullPool}
+
+
+def make_storage(url: str, heartbeat_s: int = HEARTBEAT_S, grace_s: int = GRACE_S) -> optuna.storages.BaseStorage:
+    """An RDB storage with heartbeats (sqlite, PostgreSQL, MySQL), or ``journal:///PATH``: Optuna's
+    journal file, safe for many processes on one host's local disk but without heartbeats (a
+    worker killed without a signal leaves its trial RUNNING)."""
+    if url.startswith("journal://"):
+        path = url[len("journal://"):]
+        if not path.startswith("/"):
+            raise ConfigError("sweep.storage", url, "journal:///ABSOLUTE/PATH.log (three slashes: a local file)")
+        from optuna.storages.journal import JournalFileBackend
+
+        return optuna.storages.JournalStorage(JournalFileBackend(path))
     return optuna.storages.RDBStorage(
         url,
+        engine_kwargs=None if url.startswith("sqlite") else _pool(),
         heartbeat_interval=int(heartbeat_s),
         grace_period=int(grace_s),
         heartbeat_stale_trial_callback=optuna.storages.RetryHeartbeatStaleTrialCallback(max_retry=2),
@@ -576,6 +618,8 @@ def worker_loop(spec: WorkerSpec) -> int:
             return done
         state, values = TrialState.COMPLETE, None
         trial.set_user_attr(WORKER_ATTR, tracking.process_label())
+        if spec.extra.get("slurm_job"):
+            trial.set_user_attr(SLURM_JOB_ATTR, spec.extra["slurm_job"])
         with _Heartbeat(storage, trial._trial_id, _beats(spec.sweep)[0]):
             try:
                 values = _run_trial(spec, space, study, trial)
@@ -736,7 +780,8 @@ def optimize(cfg) -> optuna.Study:
                                                            cfg.data.get("name") == "multi"):
         raise ConfigError("data.val_subjects", list(cfg.data.get("val_subjects") or []),
                           f"the objective {objs[0][0]} needs a validation split: name training subjects to hold out")
-    base = _base_overrides(cfg)
+    slurm = launch.check_launcher(sweep, str(cfg.tracking.uri))
+    base = _base_overrides(cfg) + (launch.job_overrides(slurm) if slurm else [])
     log.info("study %s: checking the search space (%d parameter(s), each option composed and validated)",
              name, len(space))
     validate_space(space, base)
@@ -748,7 +793,7 @@ def optimize(cfg) -> optuna.Study:
     before, _ = counted(study)
     n_workers = int(sweep["n_workers"])
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    if n_workers > cores and not sweep.get("oversubscribe"):
+    if n_workers > cores and not sweep.get("oversubscribe") and not slurm:
         log.warning("sweep.n_workers=%d on %d core(s): starting %d worker(s) (each trains with a model and its "
                     "data in memory; set sweep.oversubscribe=true to start them all)", n_workers, cores, cores)
         n_workers = sweep["n_workers"] = cores
@@ -758,6 +803,8 @@ def optimize(cfg) -> optuna.Study:
         log.info("study %s: %d subject folds %s: a trial trains one model per fold, validated on the fold's "
                  "subjects; the test subjects are in none", name, len(folds), folds)
     threads = None if cfg.train.get("num_threads") else max(1, (os.cpu_count() or 1) // n_workers)
+    if slurm:
+        threads = slurm.cpus_per_task
     spec = WorkerSpec(
         study_name=name, storage=sweep["storage"], params=flat_params(sweep["params"]),
         base_overrides=base, objectives=objs, n_trials=int(sweep["n_trials"]),
@@ -767,8 +814,12 @@ def optimize(cfg) -> optuna.Study:
     )
     c = tracking.client(tracking_cfg["uri"])
     _stop_on_signals()
+    cluster = launch.SlurmLauncher(slurm, out, name) if slurm else None
     try:
-        if n_workers <= 1:
+        if cluster is not None:
+            if not cluster.run(study, spec, n_workers):
+                return study  # sweep.slurm.wait=false: the jobs run on; the same command collects them
+        elif n_workers <= 1:
             worker_loop(spec)
         else:
             _run_workers(spec, n_workers)
@@ -777,7 +828,8 @@ def optimize(cfg) -> optuna.Study:
             # one invocation confirms; another that finishes meanwhile waits here and then reuses its runs
             with tracking.file_lock(lock.with_suffix(".confirm.lock")):
                 best = confirmation.confirm(study, spec, int(sweep.get("confirm_seeds") or 0),
-                                            int(sweep.get("confirm_top_k") or 1), int(cfg.train.seed))
+                                            int(sweep.get("confirm_top_k") or 1), int(cfg.train.seed),
+                                            run_many=cluster.map if cluster else None)
     except KeyboardInterrupt:
         _quiet_signals()
         _interrupted(study, spec, c)

@@ -520,3 +520,28 @@ def test_an_interrupted_baseline_is_queued_again_even_before_it_drew_its_params(
     other = optuna.create_study()
     st._requeue(other, other.ask())  # one that never drew a point: failed, nothing to re-run (it does not count)
     assert [t.state for t in other.trials] == [TrialState.FAIL] and st.counted(other) == (0, 0)
+
+
+def test_a_grid_shared_by_workers_tries_each_point_once_baseline_included():
+    """Each worker's grid sampler used to shuffle the grid with its own seed, so the same grid id
+    named different points in two workers (a SLURM study ran 2 of 4 points twice); and a grid id
+    could repeat the queued baseline's point."""
+    space = st.parse_space({"a": "choice(1, 2)", "b": "choice(10, 20)"})
+    sweep = {"sampler": "grid", "seed": 0}
+    study = optuna.create_study()
+    study.enqueue_trial({"a": 1, "b": 10}, user_attrs={BASELINE_ATTR: True})
+    samplers = [st.make_sampler(sweep, space, worker=w) for w in (0, 1)]
+    points = []
+    for i in range(4):
+        study.sampler = samplers[i % 2]
+        assert not study.sampler.is_exhausted(study)
+        t = study.ask()
+        points.append(tuple(int(p.suggest(t)) for p in space.values()))
+        if i % 2:  # a worker's trial still running while the other asks
+            study.tell(t, 0.0)
+        else:
+            running = t
+            continue
+        study.tell(running, 0.0)
+    assert sorted(points) == [(1, 10), (1, 20), (2, 10), (2, 20)]
+    assert all(s.is_exhausted(study) for s in samplers)

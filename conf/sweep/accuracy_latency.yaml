@@ -2,6 +2,7 @@
 # Two objectives: accuracy up, latency per sample down. The result is a Pareto front
 # (no pruning: Optuna prunes single-objective studies only).
 defaults:
+  - /sweep_base
   - override /arm: event
 
 train:
@@ -15,23 +16,10 @@ sweep:
   objectives:                  # selected on validation; a test/* objective is refused
     - {metric: val/accuracy, direction: maximize}
     - {metric: latency/sample_ms, direction: minimize}
-  study_name: ${.name}         # the Optuna study (and MLflow parent run) name
   n_trials: 12                 # total over every run of this command (resume continues)
   timeout_s: 2700              # no new trial starts after this many seconds
   sampler: nsga2               # tpe | random | grid | cmaes | nsga2
-  pruner: none                 # hyperband (successive halving over epochs) | median | none                # Optuna cannot prune several objectives
-  min_epochs: 1                # the smallest budget a trial gets before the pruner may stop it
-  max_epochs: ${train.epochs}  # the largest: every trial trains at most train.epochs
-  reduction_factor: 3          # the best third of the trials at a rung go on to the next
-  cv_folds: 2                  # training subjects cut into folds, one model per fold and trial, every
-                               # recording validated once (loso: a fold per subject; null: data.val_subjects)
-  confirm_seeds: 3             # the baseline and the best re-trained with these new seeds on every fold
-  confirm_top_k: 1             # best trials confirmed against the baseline (> 1: Bonferroni intervals)
-  seed: 0
-  storage: sqlite:///${hydra:runtime.cwd}/optuna.db
-  n_workers: 1                 # worker processes on this machine
-  oversubscribe: false         # true: start n_workers even beyond the cores (else capped at them)
-  register_model: null         # a name: register the confirmed best's MLflow model under it
+  pruner: none                 # Optuna cannot prune several objectives
   params:
     topology.conv1.channels: choice(4, 8, 16)
     topology.conv2.channels: choice(8, 16, 32)

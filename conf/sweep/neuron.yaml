@@ -2,6 +2,7 @@
 # CUBA LIF neuron and surrogate gradient around the paper's values (on the event arm, the
 # fastest to train).
 defaults:
+  - /sweep_base
   - override /arm: event
 
 train:
@@ -12,25 +13,8 @@ tracking:
 
 sweep:
   name: neuron
-  objectives:                  # selected on validation; a test/* objective is refused
-    - {metric: val/accuracy, direction: maximize}
-  study_name: ${.name}         # the Optuna study (and MLflow parent run) name
   n_trials: 12                 # total over every run of this command (resume continues)
   timeout_s: 2700              # no new trial starts after this many seconds
-  sampler: tpe                 # tpe | random | grid | cmaes | nsga2
-  pruner: successive_halving   # successive_halving | hyperband (both over epochs) | median | none
-  min_epochs: 1                # the smallest budget a trial gets before the pruner may stop it
-  max_epochs: ${train.epochs}  # the largest: every trial trains at most train.epochs
-  reduction_factor: 3          # the best third of the trials at a rung go on to the next
-  cv_folds: 2                  # training subjects cut into folds, one model per fold and trial, every
-                               # recording validated once (loso: a fold per subject; null: data.val_subjects)
-  confirm_seeds: 3             # the baseline and the best re-trained with these new seeds on every fold
-  confirm_top_k: 1             # best trials confirmed against the baseline (> 1: Bonferroni intervals)
-  seed: 0
-  storage: sqlite:///${hydra:runtime.cwd}/optuna.db
-  n_workers: 1                 # worker processes on this machine
-  oversubscribe: false         # true: start n_workers even beyond the cores (else capped at them)
-  register_model: null         # a name: register the confirmed best's MLflow model under it
   params:
     neuron.threshold: interval(0.5, 2.0)
     neuron.voltage_decay: interval(0.05, 0.6)

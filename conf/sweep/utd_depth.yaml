@@ -6,36 +6,24 @@
 # them; the best is confirmed against the recipe with new seeds on the same folds, and the
 # verdict says whether it beats the recipe (sweeps/utd_depth_study/REPORT.md).
 defaults:
+  - /sweep_base
   - /experiment: utd_depth
 
 data:
   val_without_test: []         # the folds hold the validation subjects out
 train:
-  epochs: 30                   # the recipe's (= sweep.max_epochs); successive-halving rungs at 3, 9 and 27
+  epochs: 30                   # the recipe's (= sweep.max_epochs); one successive-halving rung, at 10
   test_every: null             # test scored at a run's last epoch only: a pruned trial reads no test data
 tracking:
   experiment: study-utd_depth
 
 sweep:
   name: utd_depth
-  objectives:
-    - {metric: val/accuracy, direction: maximize}
-  study_name: ${.name}
-  n_trials: 16                 # total over every run of this command (resume continues)
-  timeout_s: 1200              # no new trial starts after this many seconds (then: confirmation)
-  sampler: tpe
-  pruner: successive_halving
-  min_epochs: 3                # the smallest budget a trial gets before the pruner may stop it
-  max_epochs: ${train.epochs}
-  reduction_factor: 3
-  cv_folds: 2                  # subjects {1, 5} and {3, 7}: two models per trial, 431 recordings scored
-  confirm_seeds: 3
-  confirm_top_k: 1
-  seed: 0
-  storage: sqlite:///${hydra:runtime.cwd}/optuna.db
+  n_trials: 14                 # total over every run of this command (resume continues)
+  timeout_s: 1500              # no new trial starts after 25 min; confirmation (12 runs) takes about as long
+  min_epochs: 10               # the pruner keeps the best third at epoch 10; those train all 30. (Rungs at
+                               # 3, 9 and 27 let only the baseline finish: 16 trials, 15 pruned, no verdict)
   n_workers: 2
-  oversubscribe: false         # true: start n_workers even beyond the cores (else capped at them)
-  register_model: null
   params:                      # the recipe's own value first in each list (the baseline, trial 0)
     data.person_margin: choice(0.1, 0.05, 0.2)     # the crop's margin (each value decodes once)
     encoding.dt_ms: choice(20, 10, 40)
