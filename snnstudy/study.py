@@ -44,7 +44,15 @@ from optuna.trial import TrialState
 from snnstudy import confirm as confirmation
 from snnstudy import launch, tracking, verdict
 from snnstudy.compose import command_overrides, compose, fingerprint
-from snnstudy.errors import ConfigError, StopError, StorageError
+from snnstudy.errors import (
+    ConfigError,
+    StopError,
+    StorageError,
+    StoreFault,
+    first_line,
+    root_cause_line,
+    store_fault,
+)
 from snnstudy.records import (
     ARM_TAG,
     BASELINE_ATTR,
@@ -598,6 +606,7 @@ def worker_loop(spec: WorkerSpec) -> int:
     start, done = time.monotonic(), 0
     parent = spec.extra.get("parent_pid")
     while True:
+        check_files(spec)
         if parent is not None and os.getppid() != parent:
             log.warning("the study's main process (pid %s) is gone: this worker starts no new trial", parent)
             return done
@@ -631,6 +640,11 @@ def worker_loop(spec: WorkerSpec) -> int:
                 log.info("trial %d interrupted: failed now, queued to re-run with its params", trial.number)
                 raise
             except Exception as exc:  # the study goes on; the error is kept with the trial
+                if store_fault(exc):  # not the trial's fault: it is queued again and the study stops
+                    _quiet_signals()
+                    with contextlib.suppress(Exception):
+                        _requeue(study, trial)
+                    raise StoreFault(fault_line(exc, spec)) from None
                 state = TrialState.FAIL
                 text = tracking.redact(f"{type(exc).__name__}: {exc}")
                 trial.set_user_attr(ERROR_ATTR, text[:4000])
@@ -638,6 +652,51 @@ def worker_loop(spec: WorkerSpec) -> int:
         study.tell(trial, values, state=state)
         log.info("trial %d %s %s", trial.number, state.name.lower(), values or "")
         done += 1
+
+
+#: A worker's exit status after a store fault: the main process stops the study instead of
+#: starting a replacement that would fail the same way.
+STORE_FAULT_STATUS = 3
+
+
+def fault_line(exc: BaseException, spec) -> str:
+    """One line naming the store a fault came from (its URL redacted) and what it said."""
+    if isinstance(exc, StoreFault):
+        return str(exc)
+    try:  # a deleted SQLite file says "attempt to write a readonly database": name the cause
+        check_files(spec)
+    except StoreFault as gone:
+        return str(gone)
+    kind = store_fault(exc)
+    where = {"optuna": f"the Optuna storage sweep.storage={tracking.redact(spec.storage)}",
+             "mlflow": f"the MLflow store tracking.uri={tracking.redact(spec.tracking['uri'])}",
+             "disk": f"the disk ({getattr(exc, 'filename', None) or spec.output_dir})"}.get(
+                 kind, f"a store of the study (sweep.storage={tracking.redact(spec.storage)}, "
+                       f"tracking.uri={tracking.redact(spec.tracking['uri'])})")
+    return (f"study {spec.study_name} stopped: {where} failed ({tracking.redact(root_cause_line(exc))[:300]}); "
+            "the running trials are queued again; fix the store and run the same command to resume")
+
+
+def check_files(spec) -> None:
+    """The SQLite files of the study's stores still exist. A deleted one reads as an empty store
+    through a new connection, while an open connection goes on writing into the deleted file:
+    both would end in "done" with the records lost."""
+    for key, url, what in (("sweep.storage", spec.storage, "Optuna storage"),
+                           ("tracking.uri", spec.tracking["uri"], "MLflow store")):
+        if url.startswith("sqlite:///") and not Path(url[len("sqlite:///"):]).exists():
+            raise StoreFault(f"study {spec.study_name} stopped: the {what} {key}={tracking.redact(url)} is gone (its "
+                             "file was deleted while the study ran); the records in it are lost")
+
+
+def check_storage(spec) -> None:
+    """The study's stores are still there and its storage still holds the study."""
+    check_files(spec)
+    url = spec.storage
+    try:
+        optuna.load_study(study_name=spec.study_name, storage=make_storage(url, *_beats(spec.sweep)))
+    except Exception as exc:
+        raise StoreFault(f"study {spec.study_name} stopped: the Optuna storage sweep.storage={tracking.redact(url)} "
+                         f"cannot be read ({tracking.redact(first_line(exc))[:300]})") from None
 
 
 def _die_with_parent(parent_pid: int) -> None:
@@ -654,14 +713,24 @@ def _die_with_parent(parent_pid: int) -> None:
         raise SystemExit(130)
 
 
-def _worker_main(spec: WorkerSpec) -> None:
-    """A spawned worker: a stop request ends it quietly with status 130 (no traceback)."""
+def _worker_main(spec: WorkerSpec, faults=None) -> None:
+    """A spawned worker: a stop request ends it quietly with status 130 (no traceback); a store
+    fault with one line (sent to the main process on ``faults``) and status 3."""
     _stop_on_signals()
     _die_with_parent(int(spec.extra.get("parent_pid", os.getppid())))
     try:
         worker_loop(spec)
     except KeyboardInterrupt:
         raise SystemExit(130) from None
+    except Exception as exc:
+        if not store_fault(exc):
+            raise
+        line = fault_line(exc, spec)
+        log.error("%s", line)
+        if faults is not None:
+            with contextlib.suppress(Exception):
+                faults.put(line)
+        raise SystemExit(STORE_FAULT_STATUS) from None
 
 
 # --------------------------------------------------------------------------------------------
@@ -823,6 +892,7 @@ def optimize(cfg) -> optuna.Study:
             worker_loop(spec)
         else:
             _run_workers(spec, n_workers)
+        check_storage(spec)
         best = None
         if _completed(study):
             # one invocation confirms; another that finishes meanwhile waits here and then reuses its runs
@@ -834,6 +904,12 @@ def optimize(cfg) -> optuna.Study:
         _quiet_signals()
         _interrupted(study, spec, c)
         raise SystemExit(130) from None
+    except Exception as exc:
+        if not store_fault(exc):
+            raise
+        _quiet_signals()
+        _stopped_on_fault(study, spec, c)
+        raise StoreFault(fault_line(exc, spec)) from None
     if sweep.get("register_model") and best and best.get("run_ids"):
         version = tracking.register_model(tracking_cfg["uri"], best["run_ids"][0], str(sweep["register_model"]))
         log.info("study %s: the confirmed best (run %s) is model %s version %s", name, best["run_ids"][0],
@@ -904,6 +980,21 @@ def _interrupted(study: optuna.Study, spec: WorkerSpec, c) -> None:
           f"Run the same command again to resume.", flush=True)
 
 
+def _stopped_on_fault(study: optuna.Study, spec: WorkerSpec, c) -> None:
+    """After a store fault: what can still be written is closed (the workers re-queued their own
+    trials); what cannot is left for the resume, quietly: the one line that follows says why."""
+    mine = {tracking.process_label(p) for p in spec.extra.get("pids", [])} | {tracking.process_label()}
+    with contextlib.suppress(Exception):
+        for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
+            if t.user_attrs.get(WORKER_ATTR) in mine:
+                _requeue(study, optuna.Trial(study, t._trial_id))
+    with contextlib.suppress(Exception):
+        for run_id in tracking.end_abandoned_runs(c, spec.parent_run_id, mine, "stopped by a store fault"):
+            log.info("MLflow run %s ended as KILLED", run_id)
+    with contextlib.suppress(Exception):
+        c.set_terminated(spec.parent_run_id, "FAILED")
+
+
 def _end_abandoned(c, spec: WorkerSpec, stopped: set[str], why: str) -> None:
     """The runs no trial points to yet (or whose own clean-up was cut short) are ended too."""
     try:
@@ -923,10 +1014,11 @@ def _run_workers(spec: WorkerSpec, n_workers: int) -> None:
     request is passed on to the workers, which fail and re-queue their trials themselves."""
     ctx = mp.get_context("spawn")
     pids: list[int] = spec.extra.setdefault("pids", [])
+    faults = ctx.Queue()
 
     def start(i):
         s = WorkerSpec(**{**spec.__dict__, "worker": i, "extra": {"parent_pid": os.getpid()}})
-        p = ctx.Process(target=_worker_main, args=(s,), name=f"snnstudy-worker-{i}")
+        p = ctx.Process(target=_worker_main, args=(s, faults), name=f"snnstudy-worker-{i}")
         p.start()
         pids.append(p.pid)
         return p
@@ -943,6 +1035,11 @@ def _run_workers(spec: WorkerSpec, n_workers: int) -> None:
                     continue
                 p.join()
                 del procs[i]
+                if p.exitcode == STORE_FAULT_STATUS:  # the others would meet the same fault: stop them
+                    line = "a worker stopped on a store fault"
+                    with contextlib.suppress(Exception):
+                        line = faults.get(timeout=5)
+                    raise StoreFault(line)
                 if p.exitcode != 0:
                     _end_abandoned(tracking.client(spec.tracking["uri"]), spec, {tracking.process_label(p.pid)},
                                    f"worker died (exit code {p.exitcode}); the trial is re-run")
@@ -950,7 +1047,7 @@ def _run_workers(spec: WorkerSpec, n_workers: int) -> None:
                     log.warning("worker %d died (exit code %s); starting a replacement", i, p.exitcode)
                     restarts += 1
                     procs[n_workers + restarts] = start(n_workers + restarts)
-    except KeyboardInterrupt:
+    except (KeyboardInterrupt, StoreFault):
         _quiet_signals()
         log.info("stopping %d worker(s)", len(procs))
         for p in procs.values():

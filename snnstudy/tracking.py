@@ -39,6 +39,9 @@ from snnstudy.redact import redact
 __all__ = ["ARM_TAG", "KIND_TAG", "STATE_TAG", "redact"]
 
 log = logging.getLogger(__name__)
+# MLflow's SQL store logs every database error with its full traceback before raising it; the
+# error reaches us, and a store fault ends the command with one line naming the store.
+logging.getLogger("mlflow.store.db.utils").setLevel(logging.CRITICAL)
 
 
 class TrackingError(StopError, RuntimeError):

@@ -152,3 +152,140 @@ def test_many_bad_files_are_counted_not_listed_line_by_line(tmp_path, caplog):
     lines = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
     assert len([m for m in lines if m.startswith("skipping ")]) == 5
     assert any("counted, not shown one by one" in m for m in lines) and len(lines) <= 8
+
+
+# --------------------------------------------------------------------------------------------
+# Store faults under a study: one line naming the store, the trial queued again, exit non-zero
+# --------------------------------------------------------------------------------------------
+
+
+def test_store_faults_are_told_apart_from_a_trials_own_errors():
+    import sqlite3
+
+    from snnstudy.data.readers.errors import DataFormatError
+    from snnstudy.errors import ConfigError, store_fault
+
+    def raised(exc, cause=None):
+        try:
+            try:
+                raise cause if cause is not None else exc
+            except BaseException as inner:
+                if cause is None:
+                    raise
+                raise exc from inner
+        except BaseException as caught:
+            return caught
+
+    import sqlalchemy.exc
+
+    assert store_fault(raised(OSError(28, "No space left on device"))) == "disk"
+    assert store_fault(raised(OSError(30, "Read-only file system"))) == "disk"
+    assert store_fault(raised(sqlalchemy.exc.OperationalError("INSERT", {}, sqlite3.OperationalError(
+        "no such table: trials")))) == "store"
+    assert store_fault(raised(RuntimeError("API request to http://h:5000/api/2.0/mlflow/runs/create failed with "
+                                           "exception ... Max retries exceeded"))) == "store"
+    assert store_fault(raised(ValueError("x"), sqlite3.DatabaseError("file is not a database"))) == "store"
+    for own in (ValueError("topology.pool1=2: leaves a zero-size map"), ConfigError("train.lr", -1, "> 0"),
+                DataFormatError("a.aedat", "truncated"), FileNotFoundError(2, "No such file", "a.mat"),
+                RuntimeError("loss is NaN")):
+        assert store_fault(raised(own)) is None, own
+
+
+def _study_cmd(root, *extra):
+    sys.path.insert(0, str(Path(__file__).parent))
+    from conftest import TINY_DATA
+
+    return [sys.executable, "-m", "snnstudy", "+sweep=event_encoding", *TINY_DATA, "train.epochs=3",
+            f"tracking.uri=sqlite:///{root}/mlflow.db", f"cache_dir={root}/cache", "~sweep.params",
+            "+sweep.params={encoding.dt_ms: 'choice(10, 20)', encoding.sample_ms: 'choice(200, 300)'}",
+            "sweep.confirm_seeds=1", "sweep.pruner=none", "sweep.n_trials=6", *extra]
+
+
+def _delete_mid_study(root, victim: Path, *extra):
+    """Start a study, delete ``victim`` once its first trial has finished, return the result."""
+    import optuna
+
+    proc = subprocess.Popen(_study_cmd(root, *extra), cwd=root, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    deadline = time.monotonic() + 300
+    while time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(1)
+        try:
+            study = optuna.load_study(study_name="event_encoding", storage=f"sqlite:///{root}/optuna.db")
+        except Exception:
+            continue
+        if any(t.state.is_finished() for t in study.trials):
+            break
+    assert proc.poll() is None, "the study ended before a trial finished"
+    victim.unlink()
+    out, err = proc.communicate(timeout=300)
+    return proc.returncode, out, err
+
+
+@pytest.mark.parametrize("store, key, workers", [("optuna.db", "sweep.storage", 1), ("mlflow.db", "tracking.uri", 1),
+                                                  ("optuna.db", "sweep.storage", 2)])
+def test_a_store_deleted_mid_study_stops_it_with_one_line_and_a_failure_status(tmp_path, store, key, workers):
+    """In the main process (1 worker) or in spawned workers (2), which stop the others."""
+    code, out, err = _delete_mid_study(tmp_path, tmp_path / store, f"sweep.n_workers={workers}")
+    last = err.strip().splitlines()[-1]
+    assert code == 1, (code, out[-1500:], err[-2500:])
+    assert last.startswith("error: study event_encoding stopped:") and f"{key}=sqlite:///" in last, last
+    assert "gone" in last or "no such table" in last, last  # the file checked, or a fresh connection's own words
+    assert "exceeding max length" not in last, last
+    assert " done " not in out and "Traceback" not in err, err[-2500:]
+
+
+def test_a_corrupt_study_storage_stops_at_once_with_one_line(tmp_path):
+    (tmp_path / "optuna.db").write_bytes(b"this is not a database" * 100)
+    t0 = time.monotonic()
+    res = subprocess.run(_study_cmd(tmp_path), cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert res.returncode == 1 and time.monotonic() - t0 < 60, res.stderr[-2000:]
+    last = res.stderr.strip().splitlines()[-1]
+    assert last.startswith("error: sweep.storage=sqlite:///") and "Traceback" not in res.stderr, res.stderr[-2000:]
+
+
+@pytest.mark.skipif(not shutil.which("runuser") or not list(Path("/usr/lib/postgresql").glob("*/bin/postgres")),
+                    reason="needs a PostgreSQL server binary (.ci/postgres.sh installs one) and runuser")
+def test_postgres_stopped_mid_study_ends_with_one_line_and_the_trial_is_rerun_on_resume(tmp_path):
+    import optuna
+
+    repo = Path(__file__).resolve().parents[1]
+    started = subprocess.run(["bash", str(repo / ".ci" / "postgres.sh")], capture_output=True, text=True, timeout=120)
+    url = started.stdout.strip()
+    if not url:
+        pytest.skip(f"no private PostgreSQL could be started: {started.stderr[-300:]}")
+    data = started.stderr.split("running in ", 1)[1].split()[0] + "/data"
+    pg_ctl = sorted(Path("/usr/lib/postgresql").glob("*/bin/pg_ctl"))[-1]
+
+    def server(action):  # restart: a stopped server starts again with its own options (port, socket)
+        extra = ["-m", "immediate"] if action == "stop" else ["-l", f"{data}/../server.log"]
+        subprocess.run(["runuser", "-u", "postgres", "--", str(pg_ctl), "-D", data, "-w", *extra, action],
+                       capture_output=True, timeout=60)
+
+    try:
+        cmd = _study_cmd(tmp_path, f"sweep.storage={url}")
+        proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        deadline = time.monotonic() + 300
+        while time.monotonic() < deadline and proc.poll() is None:
+            time.sleep(1)
+            try:
+                trials = optuna.load_study(study_name="event_encoding", storage=url).trials
+            except Exception:
+                continue
+            if any(t.state.is_finished() for t in trials) and any(t.state.name == "RUNNING" for t in trials):
+                break
+        server("stop")
+        out, err = proc.communicate(timeout=300)
+        last = err.strip().splitlines()[-1]
+        assert proc.returncode == 1 and last.startswith("error: study event_encoding stopped: the Optuna storage "
+                                                         "sweep.storage=postgresql+psycopg2://"), err[-2500:]
+        assert "Traceback" not in err and url.split(":")[2].split("@")[0] not in err  # no password either
+        server("restart")
+        res = subprocess.run([*cmd, "+sweep.grace_s=2", "+sweep.heartbeat_s=1"], cwd=tmp_path, capture_output=True,
+                             text=True, timeout=400)
+        assert res.returncode == 0, res.stderr[-2500:]
+        trials = optuna.load_study(study_name="event_encoding", storage=url).trials
+        assert not [t for t in trials if t.state.name == "RUNNING"]
+        assert sum(t.state.name in ("COMPLETE", "PRUNED") for t in trials) == 6  # nothing lost, none extra
+    finally:
+        server("stop")
