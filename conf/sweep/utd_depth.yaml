@@ -19,14 +19,15 @@ tracking:
 
 sweep:
   name: utd_depth
-  n_trials: 14                 # total over every run of this command (resume continues)
-  timeout_s: 1500              # no new trial starts after 25 min; confirmation (12 runs) takes about as long
+  n_trials: 12                 # total over every run of this command (resume continues)
+  timeout_s: 1200              # no new trial starts after 20 min; confirmation (12 runs of 30 epochs) takes
+                               # about 30 min on 2 cores
   min_epochs: 10               # the pruner keeps the best third at epoch 10; those train all 30. (Rungs at
                                # 3, 9 and 27 let only the baseline finish: 16 trials, 15 pruned, no verdict)
   n_workers: 2
   params:                      # the recipe's own value first in each list (the baseline, trial 0)
     data.person_margin: choice(0.1, 0.05, 0.2)     # the crop's margin (each value decodes once)
-    encoding.dt_ms: choice(20, 10, 40)
+    encoding.dt_ms: choice(20, 40)                  # (10 ms: twice the steps, twice the time: no room in 60 min)
     train.lr: choice(0.005, 0.0025, 0.01)
     encoding.augment.shift: choice(0.05, 0, 0.1)
     encoding.augment.scale: choice(0.05, 0, 0.1)
