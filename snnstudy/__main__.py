@@ -16,7 +16,7 @@ from omegaconf import DictConfig
 
 import snnstudy._shadow  # noqa: F401  (a folder named snnstudy hiding the package: one line)
 from snnstudy import CONF_DIR
-from snnstudy.errors import ConfigError, StopError, first_line
+from snnstudy.errors import ConfigError, StopError, disk_fault_line, first_line
 from snnstudy.redact import redact
 
 #: Exit status of a config that is not allowed (argparse's "usage error").
@@ -142,6 +142,11 @@ def _app(cfg: DictConfig) -> None:
         if _FULL_ERROR:
             raise
         _stop(exc)
+    except Exception as exc:  # a full or read-only disk is no bug of ours: one line naming the path
+        line = disk_fault_line(exc)
+        if line is None or _FULL_ERROR:
+            raise
+        _stop(StopError(line))
 
 
 def main() -> None:
@@ -160,6 +165,11 @@ def main() -> None:
         if _FULL_ERROR:
             raise
         _stop(exc)
+    except OSError as exc:  # Hydra's own output folder on a full or read-only disk
+        line = disk_fault_line(exc)
+        if line is None or _FULL_ERROR:
+            raise
+        _stop(StopError(line))
 
 
 if __name__ == "__main__":

@@ -166,15 +166,23 @@ def build_model(cfg: Mapping, input_shapes: Sequence[tuple[int, ...]], n_classes
 
 
 def save_checkpoint(path: Path, model: torch.nn.Module, arm: str, input_shapes, classes) -> Path:
-    torch.save(
-        {
-            "arm": str(arm),  # a plain str: weights_only loading refuses the schema's enum
-            "input_shapes": [list(s) for s in input_shapes],
-            "classes": list(classes),
-            "state_dict": model.state_dict(),
-        },
-        path,
-    )
+    try:
+        torch.save(
+            {
+                "arm": str(arm),  # a plain str: weights_only loading refuses the schema's enum
+                "input_shapes": [list(s) for s in input_shapes],
+                "classes": list(classes),
+                "state_dict": model.state_dict(),
+            },
+            path,
+        )
+    except RuntimeError as exc:  # torch says "iostream error" on a full disk: name the cause
+        import errno
+        import shutil
+
+        if shutil.disk_usage(Path(path).parent).free < 16 * 2**20:
+            raise OSError(errno.ENOSPC, "No space left on device", str(path)) from exc
+        raise
     return path
 
 

@@ -9,6 +9,7 @@ event and depth inputs line up channel for channel in the fusion network.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Protocol
 
 import numpy as np
@@ -322,6 +323,26 @@ def depth_to_spikes(
 # The whole gesture in the window, whatever its length (the person crop is a data step:
 # snnstudy.data.resize.person_box, data.person_crop).
 # --------------------------------------------------------------------------------------------
+
+
+#: ``encoding.sample_ms`` beyond this many times the longest recording is refused: nearly all of
+#: every input would be padding (memory and time for nothing).
+WINDOW_FACTOR = 4.0
+
+
+def check_window(sample_ms: float, durations_ms: Sequence[float], input_bytes: int) -> str | None:
+    """Refuse a window far longer than every recording, and return a warning for one that is
+    longer than all of them (what the padding costs), else None."""
+    longest = max(durations_ms, default=0.0)
+    if longest <= 0 or sample_ms <= longest:
+        return None
+    pad = 1.0 - longest / sample_ms
+    cost = f"{100 * pad:.0f}% of every input is padding ({input_bytes / 2**20:.1f} MiB of spikes per sample)"
+    if sample_ms > WINDOW_FACTOR * longest:
+        raise ConfigError("encoding.sample_ms", sample_ms, f"{sample_ms / longest:.0f}x the longest recording "
+                          f"({longest:.0f} ms): {cost}; at most {WINDOW_FACTOR:g}x ({WINDOW_FACTOR * longest:.0f} ms) "
+                          f"is allowed, and {longest:.0f} ms covers every recording")
+    return f"encoding.sample_ms={sample_ms:g} is longer than every recording (the longest is {longest:.0f} ms): {cost}"
 
 
 def resample_frames(n_frames: int, sample_ms: float, fps: float) -> np.ndarray:

@@ -84,3 +84,21 @@ def root_cause_line(exc: BaseException) -> str:
     if type(root).__module__.startswith("sqlalchemy") and getattr(root, "orig", None) is not None:
         text = first_line(root.orig)
     return text or first_line(exc)
+
+
+def disk_fault_line(exc: BaseException) -> str | None:
+    """One line for a full, read-only or failing disk anywhere in ``exc``'s chain, naming the path
+    (h5py puts it only in its message), else None."""
+    import re
+
+    for e in _chain(exc):
+        if isinstance(e, OSError) and e.errno in _DISK_ERRNOS:
+            path = e.filename or next(iter(re.findall(r"filename = '([^']+)'", str(e))), None)
+            what = {28: "no space left on the device", 30: "the file system is read-only",
+                    122: "the disk quota is exceeded", 5: "an input/output error on the device"}[e.errno]
+            return f"{what}: cannot write {path or 'a file'} (free space, or point cache_dir, tracking.uri or " \
+                   f"hydra.run.dir somewhere writable)"
+    if any("database or disk is full" in str(e) for e in _chain(exc)):
+        return ("no space left on the device: a SQLite store (tracking.uri or sweep.storage) cannot grow (free "
+                "space, or point the store somewhere with room)")
+    return None

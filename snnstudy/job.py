@@ -14,7 +14,7 @@ from torch.utils.data import DataLoader
 
 from snnstudy import arms, plots, records, tracking
 from snnstudy.data import arm_data, load_dataset
-from snnstudy.encoding import Augment
+from snnstudy.encoding import Augment, check_window
 from snnstudy.train import evaluate, fit, make_loss, measure_latency, pick_device, seed_everything
 from snnstudy.validate import validate
 
@@ -152,6 +152,13 @@ def run(cfg: DictConfig, output_dir: str | Path | None = None, progress: bool = 
     test_ds = arms.ArmDataset(split.test, encs, cache)
     val_ds = arms.ArmDataset(split.val, encs, cache) if split.val else None
     shapes = train_ds.input_shapes()
+    recordings = [*split.train, *split.val, *split.test]
+    stretched = arm == "depth" and cfg.encoding.get("depth", {}).get("timing", "start") != "start"  # no padding
+    too_long = None if stretched else check_window(float(cfg.encoding.sample_ms),
+                                                   [r.duration_us / 1e3 for r in recordings],
+                                                   sum(int(np.prod(s)) for s in shapes))
+    if too_long:
+        log.warning("%s", too_long)
     n_classes = len(split.classes)
     log.info("arm=%s: %d train / %d val / %d test recordings, %d classes, inputs %s on %s",
              arm, len(train_ds), len(split.val), len(test_ds), n_classes, shapes, device)

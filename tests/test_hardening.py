@@ -289,3 +289,65 @@ def test_postgres_stopped_mid_study_ends_with_one_line_and_the_trial_is_rerun_on
         assert sum(t.state.name in ("COMPLETE", "PRUNED") for t in trials) == 6  # nothing lost, none extra
     finally:
         server("stop")
+
+
+def test_a_window_far_beyond_every_recording_is_refused_before_training(tmp_path):
+    """encoding.sample_ms=60000 on 300 ms recordings once padded 99.5% of every input (12 GB)."""
+    sys.path.insert(0, str(Path(__file__).parent))
+    from conftest import TINY_DATA
+
+    from snnstudy.encoding import check_window
+    from snnstudy.errors import ConfigError
+
+    assert check_window(300, [300, 250], 10) is None
+    assert "longer than every recording" in check_window(600, [300, 250], 2**20)
+    with pytest.raises(ConfigError, match=r"encoding\.sample_ms.*200x the longest recording \(300 ms\).*100% of"):
+        check_window(60000, [300, 250], 2**20)
+    res = subprocess.run([sys.executable, "-m", "snnstudy", *TINY_DATA, "encoding.sample_ms=60000",
+                          f"tracking.uri=sqlite:///{tmp_path}/mlflow.db", f"cache_dir={tmp_path}/cache"],
+                         cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 2, res.stderr[-2000:]
+    assert res.stderr.strip().splitlines()[-1].startswith("error: encoding.sample_ms=60000.0: 200x the longest")
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A 3 MiB file system of its own (tmpfs), mounted read-write or read-only; skips without
+    the privilege to mount."""
+    mounts = []
+
+    def make(name, size="3m", read_only=False):
+        where = tmp_path / name
+        where.mkdir()
+        opts = f"size={size}" + (",ro" if read_only else "")
+        res = subprocess.run(["mount", "-t", "tmpfs", "-o", opts, "tmpfs", str(where)], capture_output=True, text=True)
+        if res.returncode != 0:
+            pytest.skip(f"cannot mount a small tmpfs here: {res.stderr.strip()[:200]}")
+        mounts.append(where)
+        return where
+
+    yield make
+    for where in mounts:
+        subprocess.run(["umount", "-l", str(where)], capture_output=True)
+
+
+@pytest.mark.parametrize("case", ["cache", "outputs", "read-only"])
+def test_a_full_or_read_only_disk_ends_with_one_line_naming_the_path(tmp_path, small_disk, case):
+    sys.path.insert(0, str(Path(__file__).parent))
+    from conftest import TINY_DATA
+
+    cwd, cache = tmp_path, tmp_path / "cache"
+    if case == "cache":
+        cache = small_disk("cache", size="1m")
+    else:
+        cwd = small_disk("work", read_only=case == "read-only")
+        cache.mkdir()
+    tracking = f"sqlite:///{tmp_path}/mlflow.db" if case == "cache" else f"sqlite:///{cwd}/mlflow.db"
+    res = subprocess.run([sys.executable, "-m", "snnstudy", *TINY_DATA, f"cache_dir={cache}",
+                          f"tracking.uri={tracking}"], cwd=cwd, capture_output=True, text=True, timeout=300)
+    last = res.stderr.strip().splitlines()[-1]
+    assert res.returncode == 1 and "Traceback" not in res.stderr, res.stderr[-3000:]
+    expect = {"cache": f"no space left on the device: cannot write {cache}/",
+              "outputs": "no space left on the device:",
+              "read-only": "error: the file system is read-only"}[case]
+    assert expect in last, last
