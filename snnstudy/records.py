@@ -44,6 +44,11 @@ LATENCY_EVENT_BACKEND_TAG = "snnstudy.latency.event_backend"
 # MLflow 3's UI shows an experiment as model training (not GenAI evaluations) with this tag.
 EXPERIMENT_KIND_TAG = "mlflow.experimentKind"
 EXPERIMENT_KIND_TRAINING = "custom_model_development"
+# A saved runs-table view (what the UI's "Share" stores): the links we print open the experiment
+# on it, with ?workflowType=machine_learning, since the UI's mode is a per-browser setting that
+# defaults to GenAI. Its value is JSON (see tracking.runs_view).
+VIEW_NAME = "snnstudy"
+VIEW_TAG = f"mlflow.sharedViewState.{VIEW_NAME}"
 
 # --- Metrics -----------------------------------------------------------------------------------
 TRAIN_LOSS, TRAIN_ACCURACY = "train/loss", "train/accuracy"

@@ -27,12 +27,18 @@ from snnstudy.records import (
     EXPERIMENT_KIND_TAG,
     EXPERIMENT_KIND_TRAINING,
     KIND_TAG,
+    LATENCY_EVENT_MS,
+    LATENCY_SAMPLE_MS,
     MACHINE_TAG,
     MODEL_ARTIFACT,
     PARENT_TAG,
     PROCESS_TAG,
     PRUNED_TAG,
     STATE_TAG,
+    TEST_ACCURACY,
+    VAL_ACCURACY,
+    VIEW_NAME,
+    VIEW_TAG,
 )
 from snnstudy.redact import redact
 
@@ -231,12 +237,24 @@ def experiment_id(c: MlflowClient, name: str, artifact_root: str | None) -> str:
                 location = Path(artifact_root).expanduser().resolve().as_uri()
             try:
                 return c.create_experiment(name, artifact_location=location,
-                                           tags={EXPERIMENT_KIND_TAG: EXPERIMENT_KIND_TRAINING})
+                                           tags={EXPERIMENT_KIND_TAG: EXPERIMENT_KIND_TRAINING, VIEW_TAG: runs_view()})
             except mlflow.exceptions.MlflowException:  # created by a process not using the lock
                 exp = c.get_experiment_by_name(name)
         if EXPERIMENT_KIND_TAG not in exp.tags:
             c.set_experiment_tag(exp.experiment_id, EXPERIMENT_KIND_TAG, EXPERIMENT_KIND_TRAINING)
+        if exp.tags.get(VIEW_TAG) != runs_view():
+            c.set_experiment_tag(exp.experiment_id, VIEW_TAG, runs_view())
         return exp.experiment_id
+
+
+def runs_view() -> str:
+    """The runs table of the printed links: accuracy and event-engine latency as columns, the
+    newest run first (column ids as the MLflow UI writes them: ``metrics.`NAME```)."""
+    import json
+
+    columns = [f"metrics.`{m}`" for m in (VAL_ACCURACY, TEST_ACCURACY, LATENCY_EVENT_MS, LATENCY_SAMPLE_MS)]
+    return json.dumps({"selectedColumns": columns, "columnOrder": columns, "orderByKey": "attributes.start_time",
+                       "orderByAsc": False}, separators=(",", ":"))
 
 
 def process_label(pid: int | None = None) -> str:
@@ -506,10 +524,22 @@ def ui_command(uri: str) -> str:
     return "mlflow ui --backend-store-uri " + shlex.quote(redact(uri))
 
 
+#: MLflow 3's UI opens in its GenAI mode unless the link asks for model training.
+_ML_VIEW = "workflowType=machine_learning"
+
+
+def _ui_base(uri: str) -> str:
+    return (redact(uri) if uri.startswith(("http://", "https://")) else "http://127.0.0.1:5000").rstrip("/")
+
+
 def run_url(uri: str, experiment: str, run_id: str) -> str:
-    """The run's page, on the tracking server or on ``mlflow ui``'s default address."""
-    base = redact(uri) if uri.startswith(("http://", "https://")) else "http://127.0.0.1:5000"
-    return f"{base.rstrip('/')}/#/experiments/{experiment}/runs/{run_id}"
+    """The run's page (Model-training view), on the tracking server or ``mlflow ui``'s default address."""
+    return f"{_ui_base(uri)}/#/experiments/{experiment}/runs/{run_id}?{_ML_VIEW}"
+
+
+def experiment_url(uri: str, experiment: str) -> str:
+    """The experiment's runs table with accuracy and latency columns (the saved view ``VIEW_NAME``)."""
+    return f"{_ui_base(uri)}/#/experiments/{experiment}/runs?viewStateShareKey={VIEW_NAME}&{_ML_VIEW}"
 
 
 def summary_lines(title: str, figures: Sequence[str], output_dir: str | Path | None, run_id: str,
@@ -523,6 +553,7 @@ def summary_lines(title: str, figures: Sequence[str], output_dir: str | Path | N
     lines.append(f"  view:       {ui_command(uri)}")
     if experiment:
         lines.append(f"              then {run_url(uri, experiment, run_id)}")
+        lines.append(f"              all runs: {experiment_url(uri, experiment)}")
     return [redact(line) for line in lines]
 
 

@@ -56,9 +56,10 @@ def test_summary_lines_name_the_folder_run_and_ui_command(tmp_path):
     assert lines[0] == "event run finished" and "test accuracy 50.0%" in text
     assert f"outputs:    {tmp_path.resolve()}" in text and "abc123" in text
     assert f"mlflow ui --backend-store-uri '{uri}'" in text  # quoted: the path has a space
-    assert "http://127.0.0.1:5000/#/experiments/4/runs/abc123" in text
+    assert "http://127.0.0.1:5000/#/experiments/4/runs/abc123?workflowType=machine_learning" in text
+    assert "http://127.0.0.1:5000/#/experiments/4/runs?viewStateShareKey=snnstudy&workflowType=machine_learning" in text
     server = tracking.summary_lines("t", [], None, "r", "http://127.0.0.1:5005", "2")
-    assert any("http://127.0.0.1:5005/#/experiments/2/runs/r" in line for line in server)
+    assert any("http://127.0.0.1:5005/#/experiments/2/runs/r?workflowType=machine_learning" in line for line in server)
     assert not any("outputs:" in line for line in server)
 
 
