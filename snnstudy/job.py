@@ -220,15 +220,15 @@ def run(cfg: DictConfig, output_dir: str | Path | None = None, progress: bool = 
             rec.log_model(model, train_ds[0][:-1], {k: v for k, v in flat.items() if k.startswith(MODEL_PAGE_PARAMS)})
             from snnstudy.model import netx
 
-            if netx.exportable(model):  # Lava netx HDF5 and NIR (fusion has neither form)
+            if netx.exportable(model):  # Lava netx HDF5 (one input stream: not the fusion network)
                 rec.log_artifact(netx.export(model, out / "model.net"))
-                from snnstudy import nir as nir_export
+            from snnstudy import nir as nir_export
 
-                why = nir_export.unsupported(model)  # e.g. a decay of 0: an infinite time constant
-                if why is None:
-                    rec.log_artifact(nir_export.export(model, out / records.NIR_ARTIFACT))
-                else:
-                    log.warning("no model.nir: %s", why)
+            why = nir_export.unsupported(model)  # e.g. a decay of 0: an infinite time constant
+            if why is None:  # NIR: every arm, the fusion network as one graph with two inputs
+                rec.log_artifact(nir_export.export(model, out / records.NIR_ARTIFACT))
+            else:
+                log.warning("no model.nir: %s", why)
 
         # The test split scores the final model; without one (a release's training half) validation does.
         # The last epoch evaluated the final model already: its labels and predictions are reused.

@@ -414,11 +414,11 @@ def log_model(c: MlflowClient, experiment: str, run_id: str, model, inputs: Sequ
 
     ``inputs``: one sample per network input, (C, H, W, T) spike counts; their ``example_window``
     (batch 1) is the input example, and the signature takes uint8 (N, C, H, W, T) with N and T
-    free and gives float spikes (N, classes, T). A network of several inputs (fusion) takes them
-    by name: the example is a dict of its ``forward`` argument names, ``model(**example)``.
+    free and gives float spikes (N, classes, T). The fusion network is logged behind one input
+    (``PackedInputs``: both streams flattened and concatenated, ``PackedInputs.pack``), since
+    MLflow's PyTorch pyfunc ``predict`` takes a single array.
     """
     import copy
-    import inspect
 
     import numpy as np
     import torch
@@ -432,14 +432,15 @@ def log_model(c: MlflowClient, experiment: str, run_id: str, model, inputs: Sequ
         net = copy.deepcopy(model).cpu()
     net.eval()
     xs = [x[None].to(torch.uint8) for x in example_window(inputs)]
+    if len(xs) > 1:
+        from snnstudy.model.network import PackedInputs
+
+        net, xs = PackedInputs(net), [PackedInputs.pack(*xs)]
     with torch.inference_mode():
         out = net(*xs)
-    names = list(inspect.signature(net.forward).parameters)[: len(xs)]
-    specs = [TensorSpec(np.dtype(np.uint8), (-1, *x.shape[1:-1], -1), name=name if len(xs) > 1 else None)
-             for x, name in zip(xs, names, strict=True)]
-    signature = ModelSignature(inputs=Schema(specs),
+    signature = ModelSignature(inputs=Schema([TensorSpec(np.dtype(np.uint8), (-1, *xs[0].shape[1:-1], -1))]),
                                outputs=Schema([TensorSpec(np.dtype(np.float32), (-1, out.shape[1], -1))]))
-    example = xs[0].numpy() if len(xs) == 1 else {n: x.numpy() for n, x in zip(names, xs, strict=True)}
+    example = xs[0].numpy()
     logged = c.create_logged_model(experiment, name=MODEL_ARTIFACT, source_run_id=run_id)
     quiet = _DropPickleWarning()
     pt_log = logging.getLogger("mlflow.pytorch")

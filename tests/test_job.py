@@ -19,6 +19,7 @@ from snnstudy import CONF_DIR, records, tracking
 from snnstudy.__main__ import error_line
 from snnstudy.errors import ConfigError
 from snnstudy.job import run
+from snnstudy.model.network import FusionSCNN, PackedInputs
 from snnstudy.train import OPTIMIZERS, NonFiniteLossError, fit
 
 
@@ -174,15 +175,13 @@ def test_every_arm_logs_an_mlflow_model_that_loads_in_a_fresh_process(store, eve
     uri = f"sqlite:///{store['root']}/mlflow.db"
     code = ("import sys, mlflow, torch\n"
             "mlflow.set_tracking_uri(sys.argv[1])\n"
-            "def call(net, x):\n"
-            "    return net(**x) if isinstance(x, dict) else net(x)\n"
             "for run_id, inp, out in zip(sys.argv[2::3], sys.argv[3::3], sys.argv[4::3]):\n"
             "    uri = f'runs:/{run_id}/model'\n"
             "    net = mlflow.pytorch.load_model(uri)\n"
-            "    ex = mlflow.models.Model.load(uri).load_input_example()\n"
-            "    ex = {k: torch.from_numpy(v) for k, v in ex.items()} if isinstance(ex, dict) else torch.from_numpy(ex)\n"
+            "    ex = torch.from_numpy(mlflow.models.Model.load(uri).load_input_example())\n"
             "    whole = torch.load(inp, weights_only=True)\n"
-            "    torch.save([call(net, ex), call(net, whole)], out)\n")
+            "    served = torch.from_numpy(mlflow.pyfunc.load_model(uri).predict(whole.numpy()))\n"
+            "    torch.save([net(ex), net(whole), served], out)\n")
     results = [*event_and_depth, fused]
     nets, args = [], []
     for i, (result, arm) in enumerate(zip(results, ("event", "depth", "fusion"), strict=True)):
@@ -193,7 +192,7 @@ def test_every_arm_logs_an_mlflow_model_that_loads_in_a_fresh_process(store, eve
         nets.append(net.eval())
         torch.manual_seed(i)
         whole = [(torch.rand(2, *s) < 0.3).to(torch.uint8) for s in shapes]  # two samples, all T steps
-        whole = {"x_event": whole[0], "x_depth": whole[1]} if arm == "fusion" else whole[0]
+        whole = PackedInputs.pack(*whole) if arm == "fusion" else whole[0]  # fusion: one array (pyfunc)
         torch.save(whole, tmp_path / f"in{i}.pt")
         args += [result["run_id"], str(tmp_path / f"in{i}.pt"), str(tmp_path / f"out{i}.pt")]
     res = subprocess.run([sys.executable, "-c", code, uri, *args], capture_output=True, text=True, timeout=600,
@@ -205,17 +204,17 @@ def test_every_arm_logs_an_mlflow_model_that_loads_in_a_fresh_process(store, eve
         info = mlflow.models.get_model_info(f"runs:/{result['run_id']}/model")
         ex = mlflow.models.Model.load(f"runs:/{result['run_id']}/model").load_input_example()
         whole = torch.load(tmp_path / f"in{i}.pt", weights_only=True)
-        if isinstance(whole, dict):
-            assert [s.name for s in info.signature.inputs.inputs] == ["x_event", "x_depth"]
-            expected = [net(**{k: torch.from_numpy(v) for k, v in ex.items()}), net(**whole)]
+        (spec,) = info.signature.inputs.inputs
+        assert spec.shape == (-1, *whole.shape[1:-1], -1) and str(spec.type) == "uint8"
+        if isinstance(net, FusionSCNN):
+            expected = [PackedInputs(net)(torch.from_numpy(ex)), PackedInputs(net)(whole)]
         else:
-            (spec,) = info.signature.inputs.inputs
-            assert spec.shape == (-1, *whole.shape[1:4], -1) and str(spec.type) == "uint8"
             expected = [net(torch.from_numpy(ex)), net(whole)]
         assert info.signature.outputs.inputs[0].shape == (-1, n_classes, -1)
         got = torch.load(tmp_path / f"out{i}.pt", weights_only=True)
         assert got[0].shape[-1] == tracking.EXAMPLE_STEPS and bool(expected[1].any())  # the check can fail
         assert torch.equal(got[0], expected[0]) and torch.equal(got[1], expected[1]), result["run_id"]
+        assert torch.equal(got[2], expected[1])  # mlflow.pyfunc's predict, the fusion network's too
 
 
 def test_the_safe_loader_rebuilds_a_run_and_never_runs_code_from_its_artifacts(store, event_and_depth, tmp_path):

@@ -156,10 +156,8 @@ def test_edited_parameters_and_bad_graphs_fail_clearly(tmp_path):
 
 
 def test_what_has_no_nir_form_is_refused():
-    ev = SCNN((2, 16, 16), 3, SMALL_TOPO)
-    dp = SCNN((1, 16, 16), 3, SMALL_TOPO)
-    with pytest.raises(TypeError, match="fusion network.*no NIR export"):
-        snir.to_graph(FusionSCNN(ev, dp, 3, hidden=8))
+    with pytest.raises(TypeError, match="no NIR form"):
+        snir.to_graph(nn.Linear(3, 3))
     with pytest.raises(ValueError, match="infinite NIR time constant"):
         snir.to_graph(SCNN((2, 16, 16), 3, SMALL_TOPO, CubaParams(voltage_decay=0.0)))
 
@@ -292,3 +290,77 @@ def test_a_nir_file_declaring_a_huge_weight_is_refused_before_reading_it(tmp_pat
     assert path.stat().st_size < 100_000
     with pytest.raises(ValueError, match=r"bomb.nir: /node/nodes/fc/weight declares .* MiB"):
         nir_model.load(path)
+
+
+# --- the fusion network: one graph, two inputs -----------------------------------------------
+
+
+def _run_dag(graph, inputs: dict[str, torch.Tensor]) -> torch.Tensor:
+    """A plain executor of a NIR graph with several inputs: per step, each node gets the sum of
+    its predecessors' outputs (NIR's semantics), through snnTorch's own module for each node."""
+    modules, preds = {}, {name: [] for name in graph.nodes}
+    for a, b in graph.edges:
+        preds[b].append(a)
+    for name, node in graph.nodes.items():
+        if isinstance(node, nir.Delay):
+            modules[name] = OneStepDelay(node)
+        elif isinstance(node, nir.Flatten):
+            modules[name] = nn.Flatten(1, -1)  # NIR shapes are unbatched
+        elif not isinstance(node, nir.Input | nir.Output):
+            modules[name] = import_nir._nir_to_snntorch_module(node, init_hidden=True)
+    order, seen = [], set()
+
+    def visit(n):
+        if n not in seen:
+            seen.add(n)
+            for p in preds[n]:
+                visit(p)
+            order.append(n)
+
+    visit("output")
+    outs = []
+    with torch.no_grad(), contextlib.redirect_stdout(io.StringIO()):
+        for t in range(next(iter(inputs.values())).shape[-1]):
+            vals = {}
+            for n in order:
+                if n in inputs:
+                    vals[n] = inputs[n][..., t].float()
+                    continue
+                x = sum(vals[p] for p in preds[n])
+                vals[n] = x if n == "output" else modules[n](x)
+                if isinstance(vals[n], tuple):
+                    vals[n] = vals[n][0]
+            outs.append(vals["output"])
+    return torch.stack(outs, -1)
+
+
+def test_the_fusion_network_exports_one_graph_with_two_inputs_and_the_same_spikes(tmp_path):
+    ev = trained_scnn(CubaParams(), in_shape=(2, 16, 16), seed=1)
+    dp = trained_scnn(CubaParams(), in_shape=(1, 16, 16), seed=2)
+    torch.manual_seed(3)
+    fusion = FusionSCNN(ev, dp, 3, hidden=16, weight_scale=8.0)
+    fusion.train()
+    x_ev, x_dp = spikes_in(4, 30, seed=4), spikes_in(4, 30, seed=5, shape=(1, 16, 16))
+    with torch.no_grad():
+        for _ in range(3):
+            fusion(x_ev, x_dp)
+    fusion.eval()
+    with torch.no_grad():
+        ref = fusion(x_ev, x_dp)
+    graph = snir.to_graph(fusion)
+    inputs = [n for n, node in graph.nodes.items() if isinstance(node, nir.Input)]
+    assert sorted(inputs) == ["depth_input", "event_input"]
+    assert {a for a, b in graph.edges if b == "dense1_lif"} == {"dense1_event", "dense1_depth"}
+    w = fusion.head.dense1.effective_weight().detach().numpy()
+    fe = fusion.event_feature_size
+    assert np.array_equal(graph.nodes["dense1_event"].weight, w[:, :fe])
+    assert np.array_equal(graph.nodes["dense1_depth"].weight, w[:, fe:])
+    # each extractor's chain is that SCNN's own export, node for node
+    single = snir.to_graph(ev)
+    for name, node in single.nodes.items():
+        if name.startswith(("input_pool", "conv", "pool")) and hasattr(node, "weight"):
+            assert np.array_equal(graph.nodes[f"event_{name}"].weight, node.weight), name
+    out = _run_dag(graph, {"event_input": x_ev, "depth_input": x_dp})
+    assert ref.sum() > 20 and torch.equal(out, ref), (ref.sum(), out.sum())
+    path = snir.export(fusion, tmp_path / "fusion.nir")  # and it writes and reads back as NIR
+    assert sorted(n for n, node in nir.read(path).nodes.items() if isinstance(node, nir.Input)) == sorted(inputs)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections import OrderedDict
 from collections.abc import Mapping
 
@@ -269,3 +270,25 @@ class FusionSCNN(nn.Module):
             self.event_features.eval()
             self.depth_features.eval()
         return self
+
+
+class PackedInputs(nn.Module):
+    """The fusion network behind one input array, ``(N, Fe + Fd, T)``: each stream's (C, H, W)
+    flattened, event first. MLflow's PyTorch pyfunc ``predict`` takes a single array (no dict of
+    inputs), so the logged fusion model is this wrapper; ``pack`` builds its input."""
+
+    def __init__(self, net: FusionSCNN) -> None:
+        super().__init__()
+        self.net = net
+        self.event_size = int(math.prod(net.event_in_shape))
+
+    @staticmethod
+    def pack(x_event: torch.Tensor, x_depth: torch.Tensor) -> torch.Tensor:
+        n, t = x_event.shape[0], x_event.shape[-1]
+        return torch.cat([x_event.reshape(n, -1, t), x_depth.reshape(n, -1, t)], dim=1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        n, t = x.shape[0], x.shape[-1]
+        x_event = x[:, : self.event_size].reshape(n, *self.net.event_in_shape, t)
+        x_depth = x[:, self.event_size :].reshape(n, *self.net.depth_in_shape, t)
+        return self.net(x_event, x_depth)

@@ -56,8 +56,9 @@ exact), and derives everything from the NIR fields for a graph without them.
 
 For consumers without a ``Delay`` node (snnTorch's ``import_from_nir``) ``without_delays`` drops
 the delays: every layer then sees its input one step earlier, so its output spikes differ (the
-class decision mostly agrees; see README "Interop"). The fusion network (two input streams) has
-no NIR export.
+class decision mostly agrees; see README "Interop"). The fusion network exports as one graph with
+two inputs (``event_input``, ``depth_input``): its head's first dense synapse is split into the two
+Affines of its event and depth columns, which NIR sums into the same CubaLIF.
 """
 
 from __future__ import annotations
@@ -138,29 +139,25 @@ def _delay_node(block, shape: tuple[int, ...], dt: float) -> nir.Delay:
     return nir.Delay(delay=steps * dt)
 
 
-def _single_stream_blocks(net: nn.Module) -> list[tuple[str, nn.Module]]:
-    if isinstance(net, FusionSCNN):
-        raise TypeError("the fusion network (two extractors, two input streams) has no NIR export; "
-                        "export the event and depth SCNNs it was built from")
-    if not all(hasattr(net, a) for a in ("features", "head", "in_shape")):
-        raise TypeError(f"{type(net).__name__} has no NIR form (need an SCNN: features, head, in_shape)")
-    return [*net.features.named_children(), *net.head.named_children()]
+def _stream(nodes: dict, blocks, in_shape, dt: float, dtype, prefix: str = "", split: dict | None = None):
+    """Add the nodes of one chain of blocks after the Input node ``prefix + "input"``; returns
+    (edges, the last node, the output shape, the neuron params). ``split``: {block name: [(node
+    suffix, weight columns, carries the bias)]} cuts a Dense synapse into Affines that feed the same
+    neuron (the fusion head's first dense: one part per extractor; NIR sums a node's inputs)."""
+    c, h, w = ([int(v) for v in in_shape] + [None, None])[:3]  # (C, H, W), or (F,) after a Flatten
 
+    def parts_of(name):
+        return (split or {}).get(name.removeprefix(prefix))
 
-def to_graph(net: nn.Module, dt: float = DEFAULT_DT) -> nir.NIRGraph:
-    """The NIR graph of a single-stream SCNN, with its inference (eval-mode) semantics."""
-    if not dt > 0:
-        raise ValueError(f"dt must be > 0 seconds, got {dt!r}")
-    blocks = _single_stream_blocks(net)
-    c, h, w = (int(v) for v in net.in_shape)
-    dtype = np.dtype(str(next(net.parameters()).dtype).removeprefix("torch."))  # the weights' float type
-    nodes: dict[str, nir.NIRNode] = {"input": nir.Input(input_type={"input": np.array([c, h, w])})}
-    chain = ["input"]
+    edges: list[tuple[str, str]] = []
+    tails = [f"{prefix}input"]
     params = None
     for name, block in blocks:
+        name = prefix + name
         if isinstance(block, Flatten):
             nodes[name] = nir.Flatten(input_type={"input": np.array([c, h, w])}, start_dim=0, end_dim=-1)
-            chain.append(name)
+            edges += [(t, name) for t in tails]
+            tails = [name]
             c, h, w = c * h * w, None, None
             continue
         params = params or block.neuron.params
@@ -171,32 +168,90 @@ def to_graph(net: nn.Module, dt: float = DEFAULT_DT) -> nir.NIRGraph:
             shape = (c, h, w)
             lif, bias = _neuron_node(block.neuron.params, shape, None, dt, name)
             weight = np.einsum("oi,hw->oihw", np.eye(c), np.full((k, k), block.pool_weight()))
-            synapse = nir.Conv2d(input_shape=in_hw, weight=weight.astype(dtype), stride=k, padding=0,
-                                 dilation=1, groups=1, bias=np.zeros(c, dtype=dtype))
+            synapses = {name: nir.Conv2d(input_shape=in_hw, weight=weight.astype(dtype), stride=k, padding=0,
+                                         dilation=1, groups=1, bias=np.zeros(c, dtype=dtype))}
         elif isinstance(block, Conv):
             k, pad = block.kernel, block.padding
             c, h, w = block.out_channels, h + 2 * pad - k + 1, w + 2 * pad - k + 1
             shape = (c, h, w)
             weight = _array(block.effective_weight())
             lif, bias = _neuron_node(block.neuron.params, shape, _offset(block), dt, name)
-            synapse = nir.Conv2d(input_shape=in_hw, weight=weight, stride=1, padding=pad, dilation=1, groups=1,
-                                 bias=_bias(bias, c, weight.dtype))
+            synapses = {name: nir.Conv2d(input_shape=in_hw, weight=weight, stride=1, padding=pad, dilation=1,
+                                         groups=1, bias=_bias(bias, c, weight.dtype))}
         elif isinstance(block, Dense):
             c = block.out_features
             shape = (c,)
             weight = _array(block.effective_weight())
             lif, bias = _neuron_node(block.neuron.params, shape, _offset(block), dt, name)
-            synapse = nir.Affine(weight=weight, bias=_bias(bias, c, weight.dtype))
+            parts = parts_of(name)
+            if parts:
+                synapses = {f"{name}_{suffix}": nir.Affine(weight=weight[:, cols],
+                                                           bias=_bias(bias if with_bias else None, c, weight.dtype))
+                            for suffix, cols, with_bias in parts}
+            else:
+                synapses = {name: nir.Affine(weight=weight, bias=_bias(bias, c, weight.dtype))}
         else:
             raise TypeError(f"{name}: cannot export block {type(block).__name__} to NIR")
-        nodes[name], nodes[f"{name}_lif"], nodes[f"{name}_delay"] = synapse, lif, _delay_node(block, shape, dt)
-        chain += [name, f"{name}_lif", f"{name}_delay"]
-    nodes["output"] = nir.Output(output_type={"output": np.array([c] if h is None else [c, h, w])})
-    chain.append("output")
-    meta = {"source": SOURCE, "dt": float(dt), "mode": params.mode if params else "float",
+        nodes.update(synapses)
+        nodes[f"{name}_lif"], nodes[f"{name}_delay"] = lif, _delay_node(block, shape, dt)
+        if not parts_of(name):  # a split synapse's parts are wired by the caller, one per input stream
+            edges += [(t, next(iter(synapses))) for t in tails]
+        edges += [(syn, f"{name}_lif") for syn in synapses] + [(f"{name}_lif", f"{name}_delay")]
+        tails = [f"{name}_delay"]
+    return edges, tails[0], (c,) if h is None else (c, h, w), params
+
+
+def _weight_dtype(net: nn.Module) -> np.dtype:
+    return np.dtype(str(next(net.parameters()).dtype).removeprefix("torch."))
+
+
+def _meta(params, dt: float, **extra) -> dict:
+    return {"source": SOURCE, "dt": float(dt), "mode": params.mode if params else "float",
             "tau_grad": float(params.tau_grad) if params else 0.0,
-            "scale_grad": float(params.scale_grad) if params else 0.0}
-    return nir.NIRGraph(nodes=nodes, edges=list(zip(chain[:-1], chain[1:], strict=True)), metadata=meta)
+            "scale_grad": float(params.scale_grad) if params else 0.0, **extra}
+
+
+def to_graph(net: nn.Module, dt: float = DEFAULT_DT) -> nir.NIRGraph:
+    """The NIR graph of an SCNN (one input) or of the fusion network (two inputs, ``event_input``
+    and ``depth_input``), with its inference (eval-mode) semantics."""
+    if not dt > 0:
+        raise ValueError(f"dt must be > 0 seconds, got {dt!r}")
+    if isinstance(net, FusionSCNN):
+        return _fusion_graph(net, dt)
+    if not all(hasattr(net, a) for a in ("features", "head", "in_shape")):
+        raise TypeError(f"{type(net).__name__} has no NIR form (need an SCNN: features, head, in_shape)")
+    c, h, w = (int(v) for v in net.in_shape)
+    nodes: dict[str, nir.NIRNode] = {"input": nir.Input(input_type={"input": np.array([c, h, w])})}
+    edges, last, shape, params = _stream(nodes, [*net.features.named_children(), *net.head.named_children()],
+                                         net.in_shape, dt, _weight_dtype(net))
+    nodes["output"] = nir.Output(output_type={"output": np.array(shape)})
+    return nir.NIRGraph(nodes=nodes, edges=[*edges, (last, "output")], metadata=_meta(params, dt))
+
+
+def _fusion_graph(net: FusionSCNN, dt: float) -> nir.NIRGraph:
+    """Each extractor's chain after its own Input (node names prefixed ``event_`` / ``depth_``);
+    the head's first dense synapse, whose input is the two feature vectors concatenated, becomes
+    two Affines (its event and depth columns; the norm offset's bias in the event one) into one
+    CubaLIF."""
+    nodes: dict[str, nir.NIRNode] = {}
+    edges, tails = [], []
+    for stream, features, shape in (("event", net.event_features, net.event_in_shape),
+                                    ("depth", net.depth_features, net.depth_in_shape)):
+        nodes[f"{stream}_input"] = nir.Input(input_type={"input": np.array([int(v) for v in shape])})
+        e, last, _, params = _stream(nodes, list(features.named_children()), shape, dt, _weight_dtype(net),
+                                     prefix=f"{stream}_")
+        edges += e
+        tails.append(last)
+    fe = net.event_feature_size
+    first = next(iter(net.head.named_children()))[0]
+    split = {first: [("event", slice(0, fe), True), ("depth", slice(fe, None), False)]}
+    e, last, shape, _ = _stream(nodes, list(net.head.named_children()), (net.feature_size,), dt,
+                                _weight_dtype(net), split=split)
+    edges += [(tail, f"{first}_{stream}") for tail, stream in zip(tails, ("event", "depth"), strict=True)] + e
+    nodes["output"] = nir.Output(output_type={"output": np.array(shape)})
+    edges.append((last, "output"))
+    return nir.NIRGraph(nodes=nodes, edges=edges, metadata=_meta(net.params, dt, inputs=["event_input",
+                                                                                      "depth_input"]))
 
 
 def unsupported(net: nn.Module) -> str | None:
