@@ -206,8 +206,11 @@ def run(cfg: DictConfig, output_dir: str | Path | None = None, progress: bool = 
             rec.log_text("\n".join(split.skipped), "skipped_files.txt")
             rec.set_tags({records.SKIPPED_TAG: str(len(split.skipped))})
 
+        last_step = [0]
+
         def epoch_done(epoch, metrics):
             rec.log_metrics(metrics, step=epoch)
+            last_step[0] = epoch
             if on_epoch is not None:
                 on_epoch(epoch, metrics)
 
@@ -253,6 +256,11 @@ def run(cfg: DictConfig, output_dir: str | Path | None = None, progress: bool = 
             **latency,
         }
         rec.log_metrics(latency, of_model=True)  # measured once: no epoch step
+        # the final accuracies on the model's page too: the last epoch's points again (same step
+        # and value, so the curves do not change), now linked to the logged model
+        final_acc = {k: v for k, v in summary.items() if k in (records.VAL_ACCURACY, records.TEST_ACCURACY)}
+        if rec.model_id and final_acc:
+            rec.log_metrics(final_acc, step=last_step[0], of_model=True)
         rec.set_tags(conditions)
         log.info("arm=%s done: %s accuracy %.1f%% (chance %.1f%%), %.1f ms per %.0f ms sample (x%.1f real time); run %s",
                  arm, scored, 100 * final["accuracy"], 100 / n_classes, summary[records.LATENCY_SAMPLE_MS], sample_ms,

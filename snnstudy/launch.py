@@ -182,19 +182,16 @@ def _executor(folder: Path, settings: SlurmSettings, name: str):
 
 def queued(job_ids: Sequence[str]) -> set[str]:
     """The tasks of these jobs that SLURM still holds (pending or running), one id per task."""
-    arrays = sorted({str(j).split("_")[0] for j in job_ids})
+    arrays = {str(j).split("_")[0] for j in job_ids}
     if not arrays:
         return set()
-    try:
-        out = subprocess.run(["squeue", "-h", "-r", "-o", "%i", "-j", ",".join(arrays)], capture_output=True,
-                             text=True, timeout=60)
+    try:  # the whole queue, filtered here: squeue -j fails on ids the controller has forgotten
+        out = subprocess.run(["squeue", "-h", "-r", "-o", "%i"], capture_output=True, text=True, timeout=60)
     except (OSError, subprocess.TimeoutExpired) as exc:
         raise StopError(f"squeue: cannot read the SLURM queue ({exc})") from None
     if out.returncode != 0:
-        if "Invalid job id" in out.stderr:  # every job has left the controller's memory
-            return set()
         raise StopError(f"squeue: cannot read the SLURM queue: {out.stderr.strip()[:300]}")
-    return {line.strip() for line in out.stdout.splitlines() if line.strip()}
+    return {j for j in (line.strip() for line in out.stdout.splitlines()) if j.split("_")[0] in arrays}
 
 
 def cancel(job_ids: Sequence[str]) -> None:

@@ -52,6 +52,12 @@ def test_the_printed_links_open_the_model_training_view_with_the_metrics(tmp_pat
                 time.sleep(0.5)
         run_page = _page_text(run_link.replace(":5000", f":{port}"))
         exp_page = _page_text(exp_link.replace(":5000", f":{port}"), screenshot=tmp_path / "runs.png")
+        from mlflow.tracking import MlflowClient
+
+        (model,) = MlflowClient(f"sqlite:///{tmp_path}/mlflow.db").search_logged_models(["1"])
+        assert {"val/accuracy", "test/accuracy", "latency/event_sample_ms"} <= {m.key for m in model.metrics}
+        model_page = _page_text(f"http://127.0.0.1:{port}/#/experiments/1/models/{model.model_id}?"
+                                "workflowType=machine_learning")
     finally:
         ui.terminate()
         ui.wait(30)
@@ -61,3 +67,4 @@ def test_the_printed_links_open_the_model_training_view_with_the_metrics(tmp_pat
     assert "Model metrics" in run_page and "latency/event_sample_ms" in run_page
     assert "shared view" in exp_page and "latency/event_sample_ms" in exp_page, exp_page[:3000]  # a column
     assert (tmp_path / "runs.png").stat().st_size > 10_000
+    assert "val/accuracy" in model_page and "test/accuracy" in model_page, model_page[:3000]  # the model's page
