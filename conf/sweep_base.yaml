@@ -16,6 +16,8 @@ seed: 0
 timeout_s: null              # no new trial starts after this many seconds (then: confirmation)
 storage: sqlite:///${hydra:runtime.cwd}/optuna.db   # postgresql+psycopg2://... or journal:///local/path.log
 n_workers: 1                 # worker processes (local) or SLURM jobs (slurm)
+heartbeat_s: 10              # a running trial's heartbeat; one silent for grace_s is failed and re-run
+grace_s: 30
 oversubscribe: false         # local: start n_workers even beyond the cores (else capped at them)
 register_model: null         # a name: register the confirmed best's MLflow model under it
 launcher: local              # local: worker processes here | slurm: SLURM jobs through submitit

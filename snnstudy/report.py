@@ -484,8 +484,8 @@ def _param(v) -> str:
 
 
 def write_report(name: str, tracking_uri: str, out_root: Path, storage: str | None = None,
-                 command: str | None = None) -> Path:
-
+                 command: str | None = None, folder: str | None = None) -> Path:
+    """Write OUT_ROOT/FOLDER/REPORT.md (FOLDER defaults to the study's or pipeline's name)."""
     rec = Records(tracking_uri)
     command = command or f"python -m snnstudy.report {name}"
     kind = KIND_TAG
@@ -495,7 +495,7 @@ def write_report(name: str, tracking_uri: str, out_root: Path, storage: str | No
         raise SystemExit(f"no study or pipeline named {name!r} in {tracking.redact(tracking_uri)} "
                          f"(run this where its mlflow.db is, or pass --tracking-uri)")
     newest = max(pipes + studies, key=lambda r: r.info.start_time)
-    out = out_root / name
+    out = out_root / (folder or name)
     if newest in pipes:
         return pipeline_report(rec, newest, out, command)
     return study_report(rec, newest, out, command, storage)
@@ -508,10 +508,12 @@ def main(argv: list[str] | None = None) -> int:
                     help="MLflow store (default: ./mlflow.db)")
     ap.add_argument("--storage", default=None, help="Optuna storage (default: the URL the study recorded)")
     ap.add_argument("--out", default="sweeps", type=Path, help="reports land in OUT/NAME/ (default: sweeps)")
+    ap.add_argument("--folder", default=None, help="the folder under OUT (default: NAME)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
     shown = ["python -m snnstudy.report", *(argv if argv is not None else sys.argv[1:])]
-    path = write_report(args.name, args.tracking_uri, args.out, args.storage, tracking.redact(" ".join(shown)))
+    path = write_report(args.name, args.tracking_uri, args.out, args.storage, tracking.redact(" ".join(shown)),
+                        args.folder)
     print(path)
     return 0
 

@@ -281,7 +281,7 @@ def test_postgres_stopped_mid_study_ends_with_one_line_and_the_trial_is_rerun_on
                                                          "sweep.storage=postgresql+psycopg2://"), err[-2500:]
         assert "Traceback" not in err and url.split(":")[2].split("@")[0] not in err  # no password either
         server("restart")
-        res = subprocess.run([*cmd, "+sweep.grace_s=2", "+sweep.heartbeat_s=1"], cwd=tmp_path, capture_output=True,
+        res = subprocess.run([*cmd, "sweep.grace_s=2", "sweep.heartbeat_s=1"], cwd=tmp_path, capture_output=True,
                              text=True, timeout=400)
         assert res.returncode == 0, res.stderr[-2500:]
         trials = optuna.load_study(study_name="event_encoding", storage=url).trials
