@@ -179,10 +179,11 @@ def _provenance(runs) -> list[str]:
 def _best_run_figures(rec: Records, run, out: Path, label: str, chosen_on: str = "") -> list[str]:
     lines = []
     cm, classes = rec.confusion(run.info.run_id)
-    if cm is not None:
-        name = _save(plots.confusion_figure(cm, classes, f"{label}, test"), out / "confusion_best.png")
+    if cm is not None:  # a run without test recordings (a release's training half) scored validation
+        split = "test" if TEST_ACCURACY in run.data.metrics else "validation"
+        name = _save(plots.confusion_figure(cm, classes, f"{label}, {split}"), out / "confusion_best.png")
         lines += [f"![confusion matrix of the best run]({name})", "",
-                  f"*Confusion matrix on the test split of the best run{chosen_on} ({label}, run "
+                  f"*Confusion matrix on the {split} split of the best run{chosen_on} ({label}, run "
                   f"`{run.info.run_id}`); counts in the cells, colour = fraction of the true class.*", ""]
     return lines
 
