@@ -150,13 +150,14 @@ def _parent(uri, name):
     return c, exp, [r for r in runs if r.data.tags.get("snnstudy.kind") == "study"][0]
 
 
-def _rate(study) -> tuple[float, float]:
-    """(seconds from the first submission or start to the first trial's start, trials per hour)."""
+def _rate(study, t0: float) -> tuple[float, float, float]:
+    """(seconds from the command's start to the jobs' submission (0 for local workers), and to
+    the first trial's start; trials per hour from the command's start to the last trial's end)."""
     trials = [t for t in study.trials if t.datetime_start and t.datetime_complete]
     first = min(t.datetime_start for t in trials).timestamp()
     last = max(t.datetime_complete for t in trials).timestamp()
-    t0 = study.user_attrs.get(SLURM_SUBMITTED_ATTR, first)
-    return first - t0, 3600 * len(trials) / max(1e-9, last - t0)
+    submitted = study.user_attrs.get(SLURM_SUBMITTED_ATTR, t0)
+    return submitted - t0, first - t0, 3600 * len(trials) / max(1e-9, last - t0)
 
 
 @needs_cluster
@@ -165,7 +166,7 @@ def test_a_job_array_study_collected_by_a_second_invocation(tmp_path, mlflow_ser
     # the grid: the 4 points of the space, each once; no pruner: every trial completes (a verdict)
     cmd = _cmd(tmp_path, "sweep.n_trials=4", "sweep.n_workers=2", "sweep.sampler=grid", "sweep.pruner=none",
                tracking=mlflow_server, name=name)
-    t0 = time.monotonic()
+    t0, started = time.monotonic(), time.time()
     first = _run([*cmd, "sweep.slurm.wait=false"], tmp_path)
     assert time.monotonic() - t0 < 120 and "not waiting" in first.stdout  # returned at once
     assert "submitted 2 SLURM job(s) as array" in first.stdout and "squeue -j" in first.stdout
@@ -183,17 +184,20 @@ def test_a_job_array_study_collected_by_a_second_invocation(tmp_path, mlflow_ser
     c, _, parent = _parent(mlflow_server, name)
     assert "verdict/val/delta_mean" in parent.data.metrics and "snnstudy.verdict" in parent.data.tags
     assert any(k.startswith("confirm/") for k in parent.data.metrics)
-    wait_s, per_hour = _rate(study)
+    submit_s, wait_s, per_hour = _rate(study, started)
     # the local launcher on the same machine and study, for the figures below
     local = f"{name}-local"
+    local_started = time.time()
     _run([*_cmd(tmp_path, "sweep.n_trials=4", "sweep.n_workers=2", "sweep.sampler=grid", "sweep.pruner=none",
                 tracking=f"sqlite:///{tmp_path}/local.db",
                 storage=f"sqlite:///{tmp_path}/local-optuna.db", name=local), "sweep.launcher=local"], tmp_path)
-    local_wait, local_per_hour = _rate(optuna.load_study(study_name=local, storage=f"sqlite:///{tmp_path}/local-optuna.db"))
-    with capsys.disabled():
-        print(f"\n[slurm launcher] submission to first trial {wait_s:.1f} s, {per_hour:.0f} trials/h; "
-              f"local launcher: start to first trial {local_wait:.1f} s, {local_per_hour:.0f} trials/h "
-              f"(4 tiny trials, 2 workers, this machine)")
+    _, local_wait, local_per_hour = _rate(optuna.load_study(study_name=local,
+                                                            storage=f"sqlite:///{tmp_path}/local-optuna.db"),
+                                          local_started)
+    with capsys.disabled():  # both from the command's start (2 workers, 4 tiny trials, this machine)
+        print(f"\n[launchers] slurm: submitted after {submit_s:.1f} s, first trial after {wait_s:.1f} s, "
+              f"{per_hour:.0f} trials/h; local: first trial after {local_wait:.1f} s, {local_per_hour:.0f} "
+              f"trials/h (command start to last trial end; confirmation not counted)")
 
 
 @needs_cluster
