@@ -160,6 +160,9 @@ def _stream(nodes: dict, blocks, in_shape, dt: float, dtype, prefix: str = "", s
             tails = [name]
             c, h, w = c * h * w, None, None
             continue
+        if not isinstance(getattr(block.neuron, "params", None), CubaParams):
+            raise TypeError(f"{name}: the neuron model {type(block.neuron).__name__} has no NIR form "
+                            "(NIR export maps CUBA LIF neurons)")
         params = params or block.neuron.params
         in_hw = (h, w)
         if isinstance(block, Pool):
