@@ -66,8 +66,12 @@ def test_run_is_recorded_with_metrics_params_and_artifacts(store, event_and_dept
     assert r.data.tags["snnstudy.arm"] == "event"
     assert r.data.params["train.epochs"] == "2" and r.data.params["neuron.threshold"] == "1.25"
     assert r.data.params["arm.name"] == "event"
-    for key in ("train/loss", "train/accuracy", "test/loss", "test/accuracy"):
+    for key in ("train/loss", "train/accuracy", "test/loss"):
         assert [m.step for m in c.get_metric_history(r.info.run_id, key)] == [1, 2]
+    # the final accuracy is the last epoch's point once more, linked to the logged model (its page
+    # lists it): same step and value, so the curve is unchanged
+    points = [(m.step, m.value) for m in c.get_metric_history(r.info.run_id, "test/accuracy")]
+    assert [s for s, _ in points] == [1, 2, 2] and points[1] == points[2]
     lat = r.data.metrics
     assert lat["latency/sample_ms"] > 0 and lat["latency/p95_sample_ms"] >= lat["latency/sample_ms"] * 0.5
     assert math.isclose(lat["latency/realtime_factor"], 300.0 / lat["latency/sample_ms"], rel_tol=1e-6)
