@@ -16,7 +16,6 @@ import dataclasses
 import logging
 import os
 import shutil
-import signal
 import subprocess
 import time
 import typing
@@ -138,25 +137,6 @@ def this_job() -> str:
     return f"{array}_{task}" if array and task else os.environ.get("SLURM_JOB_ID", "")
 
 
-def slurm_worker(spec) -> int:
-    """A job's body: the worker loop. SIGTERM (scancel, the time limit) and SIGUSR2 (submitit's
-    warning ``signal_delay_s`` before the limit, or a preemption) fail the running trial as
-    interrupted, queue it again with its params, and end the job."""
-    from snnstudy import study
-
-    logging.getLogger("submitit").setLevel(logging.ERROR)
-    spec.extra = {**spec.extra, "slurm_job": this_job()}
-    study._stop_on_signals()
-    signal.signal(signal.SIGUSR2, study._raise_interrupted)
-    try:
-        return study.worker_loop(spec)
-    except KeyboardInterrupt as exc:
-        why = exc.args[0] if exc.args else "a signal"
-        logging.getLogger("snnstudy.study").info("SLURM job %s stopped by %s; its trial is queued to re-run",
-                                                 spec.extra["slurm_job"], why)
-        return -1
-
-
 # --------------------------------------------------------------------------------------------
 # The main process
 # --------------------------------------------------------------------------------------------
@@ -201,27 +181,37 @@ def cancel(job_ids: Sequence[str]) -> None:
             subprocess.run(["scancel", *arrays], capture_output=True, timeout=60)
 
 
-def _requeue_lost(study, jobs: set[str]) -> int:
+def _requeue_lost(study, jobs: set[str], requeue: Callable) -> int:
     """Trials still RUNNING although the job that ran them is gone: failed and queued again."""
     import optuna
     from optuna.trial import TrialState
-
-    from snnstudy.study import _requeue
 
     n = 0
     for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
         if t.user_attrs.get(SLURM_JOB_ATTR) in jobs:
             with contextlib.suppress(Exception):
-                _requeue(study, optuna.Trial(study, t._trial_id))
+                requeue(study, optuna.Trial(study, t._trial_id))
                 n += 1
     return n
+
+
+@dataclasses.dataclass
+class Hooks:
+    """What the launcher needs of the study loop (given by ``snnstudy.study``, which imports this
+    module, not the other way round): the job's body, the trial count, the re-queue of an
+    interrupted trial, and the switch that makes a clean-up deaf to further stop requests."""
+
+    job: Callable  # job(spec): a module-level function, pickled by reference into each job
+    counted: Callable  # counted(study) -> (trials that count, trials running)
+    requeue: Callable  # requeue(study, trial)
+    quiet: Callable  # quiet()
 
 
 class SlurmLauncher:
     """Submits, watches and, on Ctrl-C, cancels the study's jobs."""
 
-    def __init__(self, settings: SlurmSettings, out_dir: str | Path, name: str):
-        self.settings, self.folder, self.name = settings, Path(out_dir) / "slurm", name
+    def __init__(self, settings: SlurmSettings, out_dir: str | Path, name: str, hooks: Hooks):
+        self.settings, self.folder, self.name, self.hooks = settings, Path(out_dir) / "slurm", name, hooks
 
     def _submit(self, study, spec, n: int) -> list:
         from dataclasses import replace
@@ -229,7 +219,7 @@ class SlurmLauncher:
         ex = _executor(self.folder, self.settings, f"snnstudy-{self.name}")
         specs = [replace(spec, worker=i, extra={}) for i in range(n)]
         t0 = time.time()
-        jobs = ex.map_array(slurm_worker, specs)
+        jobs = ex.map_array(self.hooks.job, specs)
         study.set_user_attr(SLURM_JOBS_ATTR, [*study.user_attrs.get(SLURM_JOBS_ATTR, []), *[j.job_id for j in jobs]])
         if SLURM_SUBMITTED_ATTR not in study.user_attrs:
             study.set_user_attr(SLURM_SUBMITTED_ATTR, t0)
@@ -249,11 +239,9 @@ class SlurmLauncher:
     def run(self, study, spec, n_workers: int) -> bool:
         """Submit (or find the jobs of an earlier invocation), then wait unless ``wait=false``.
         True when the workers are done and the study can be confirmed."""
-        from snnstudy.study import counted
-
         earlier = list(study.user_attrs.get(SLURM_JOBS_ATTR, []))
         alive = queued(earlier)
-        n, _ = counted(study)
+        n, _ = self.hooks.counted(study)
         if alive:
             print(f"study {self.name}: {len(alive)} SLURM job(s) of an earlier invocation still queued or "
                   f"running ({', '.join(sorted(alive))}): collecting them", flush=True)
@@ -271,7 +259,6 @@ class SlurmLauncher:
 
     def wait(self, study, spec, jobs: list[str], n_workers: int) -> None:
         from snnstudy import progress
-        from snnstudy.study import counted
 
         restarts = 0
         bar = progress.bar(total=spec.n_trials, desc=f"study {self.name} (SLURM)", unit="trial")
@@ -286,9 +273,9 @@ class SlurmLauncher:
                     shown = finished
                 gone = set(jobs) - alive
                 if gone:
-                    _requeue_lost(study, gone)
+                    _requeue_lost(study, gone, self.hooks.requeue)
                 if not alive:
-                    n, running = counted(study)
+                    n, running = self.hooks.counted(study)
                     if n < spec.n_trials and not running and restarts < 2 and not self._timed_out(study, spec):
                         restarts += 1
                         log.warning("study %s: every job ended with %d/%d trials; submitting %d again",
@@ -298,16 +285,14 @@ class SlurmLauncher:
                     break
                 time.sleep(self.settings.poll_s)
         except KeyboardInterrupt:
-            from snnstudy.study import _quiet_signals
-
-            _quiet_signals()
+            self.hooks.quiet()
             log.info("cancelling %d SLURM job(s): scancel %s", len(jobs),
                      " ".join(sorted({j.split('_')[0] for j in jobs})))
             cancel(jobs)
             deadline = time.monotonic() + 60  # the jobs re-queue their own trials on SIGTERM
             while queued(jobs) and time.monotonic() < deadline:
                 time.sleep(1)
-            _requeue_lost(study, set(jobs))
+            _requeue_lost(study, set(jobs), self.hooks.requeue)
             raise
         finally:
             bar.close()

@@ -713,6 +713,22 @@ def _die_with_parent(parent_pid: int) -> None:
         raise SystemExit(130)
 
 
+def slurm_job(spec: WorkerSpec) -> int:
+    """A SLURM job's body (``sweep.launcher=slurm``): the worker loop. SIGTERM (scancel, the time
+    limit) and SIGUSR2 (submitit's warning ``signal_delay_s`` before the limit, or a preemption)
+    fail the running trial as interrupted, queue it again with its params, and end the job."""
+    logging.getLogger("submitit").setLevel(logging.ERROR)
+    spec.extra = {**spec.extra, "slurm_job": launch.this_job()}
+    _stop_on_signals()
+    signal.signal(signal.SIGUSR2, _raise_interrupted)
+    try:
+        return worker_loop(spec)
+    except KeyboardInterrupt as exc:
+        why = exc.args[0] if exc.args else "a signal"
+        log.info("SLURM job %s stopped by %s; its trial is queued to re-run", spec.extra["slurm_job"], why)
+        return -1
+
+
 def _worker_main(spec: WorkerSpec, faults=None) -> None:
     """A spawned worker: a stop request ends it quietly with status 130 (no traceback); a store
     fault with one line (sent to the main process on ``faults``) and status 3."""
@@ -883,7 +899,8 @@ def optimize(cfg) -> optuna.Study:
     )
     c = tracking.client(tracking_cfg["uri"])
     _stop_on_signals()
-    cluster = launch.SlurmLauncher(slurm, out, name) if slurm else None
+    hooks = launch.Hooks(job=slurm_job, counted=counted, requeue=_requeue, quiet=_quiet_signals)
+    cluster = launch.SlurmLauncher(slurm, out, name, hooks) if slurm else None
     try:
         if cluster is not None:
             if not cluster.run(study, spec, n_workers):

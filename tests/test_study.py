@@ -364,6 +364,7 @@ def test_a_planted_difference_is_improved_like_against_like(tmp_path):
                tmp_path)
     trials = _trials(tmp_path)
     assert trials[0].user_attrs[BASELINE_ATTR] is True and trials[0].params == {"neuron.threshold": 1000}
+    assert len(trials) == 2  # the grid's two points: the baseline's point is not drawn again
     assert "selected on validation; test reported once" in res.stdout and "(baseline)" in res.stdout
     study = optuna.load_study(study_name="event_encoding", storage=f"sqlite:///{tmp_path}/optuna.db")
     assert study.metric_names == ["val/accuracy"]  # optuna-dashboard labels the objective
@@ -433,7 +434,7 @@ def test_a_planted_difference_is_improved_like_against_like(tmp_path):
                              cwd=tmp_path, capture_output=True, text=True, timeout=300)
     assert changed.returncode != 0
     assert "neuron.threshold: choice(1000, 1.25) -> choice(1000, 2)" in changed.stdout + changed.stderr
-    assert len(_trials(tmp_path)) == 3
+    assert len(_trials(tmp_path)) == 2  # the refused resume added none
 
 
 @pytest.mark.parametrize("stop", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
