@@ -34,6 +34,29 @@ def workdir(tmp_path, monkeypatch):
     return tmp_path
 
 
+def free_port() -> int:
+    """A TCP port on loopback that nothing listens on now (for a server a test starts)."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_for_health(url: str, attempts: int = 120) -> bool:
+    """Poll an MLflow server's ``/health`` until it answers 200 (about a minute at most)."""
+    import time
+    import urllib.request
+
+    for _ in range(attempts):
+        try:
+            if urllib.request.urlopen(f"{url}/health", timeout=2).status == 200:
+                return True
+        except OSError:
+            time.sleep(0.5)
+    return False
+
+
 def run_cli(args, cwd, env_extra=None, timeout=600):
     import subprocess
 

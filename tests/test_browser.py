@@ -5,14 +5,11 @@ import html
 import os
 import re
 import shutil
-import socket
 import subprocess
 import sys
-import time
-import urllib.request
 
 import pytest
-from conftest import TINY_DATA
+from conftest import TINY_DATA, free_port, wait_for_health
 
 BROWSER = os.environ.get("SNNSTUDY_TEST_BROWSER") or shutil.which("chromium")
 pytestmark = pytest.mark.skipif(not BROWSER, reason="needs Chromium (.ci/browser.sh installs Debian's; or set "
@@ -37,19 +34,12 @@ def test_the_printed_links_open_the_model_training_view_with_the_metrics(tmp_pat
     links = re.findall(r"(http://127\.0\.0\.1:5000/\S+)", res.stdout)
     run_link = next(u for u in links if "/runs/" in u)
     exp_link = next(u for u in links if "viewStateShareKey" in u)
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = free_port()
     ui = subprocess.Popen([sys.executable, "-m", "mlflow", "ui", "--backend-store-uri", f"sqlite:///{tmp_path}/mlflow.db",
                            "--port", str(port), "--workers", "1"], cwd=tmp_path, stdout=subprocess.DEVNULL,
                           stderr=subprocess.DEVNULL)
     try:
-        for _ in range(120):
-            try:
-                if urllib.request.urlopen(f"http://127.0.0.1:{port}/health", timeout=2).status == 200:
-                    break
-            except OSError:
-                time.sleep(0.5)
+        wait_for_health(f"http://127.0.0.1:{port}")
         run_page = _page_text(run_link.replace(":5000", f":{port}"))
         exp_page = _page_text(exp_link.replace(":5000", f":{port}"), screenshot=tmp_path / "runs.png")
         from mlflow.tracking import MlflowClient

@@ -4,7 +4,6 @@ scancel and time limits with no trial lost, and can be collected by a later invo
 
 import os
 import shutil
-import socket
 import subprocess
 import sys
 import time
@@ -12,7 +11,7 @@ from pathlib import Path
 
 import optuna
 import pytest
-from conftest import TINY_DATA
+from conftest import TINY_DATA, free_port, wait_for_health
 from mlflow.tracking import MlflowClient
 from optuna.trial import TrialState
 
@@ -107,24 +106,14 @@ def mlflow_server(tmp_path_factory):
     if not (CLUSTER and PG):
         pytest.skip("needs the SLURM cluster and PostgreSQL")
     root = tmp_path_factory.mktemp("mlflow-server")
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = free_port()
     log = open(root / "server.log", "w")
     proc = subprocess.Popen([sys.executable, "-m", "mlflow", "server", "--backend-store-uri",
                              f"sqlite:///{root}/mlflow.db", "--default-artifact-root", str(root / "artifacts"),
                              "--host", "127.0.0.1", "--port", str(port), "--workers", "1"],
                             stdout=log, stderr=subprocess.STDOUT)
     url = f"http://127.0.0.1:{port}"
-    import urllib.request
-
-    for _ in range(120):
-        try:
-            if urllib.request.urlopen(f"{url}/health", timeout=2).status == 200:
-                break
-        except OSError:
-            time.sleep(0.5)
-    else:
+    if not wait_for_health(url):
         proc.kill()
         pytest.fail(f"the MLflow server did not start: {(root / 'server.log').read_text()[-2000:]}")
     yield url
