@@ -14,6 +14,7 @@ sweep:
   name: event_encoding
   n_trials: 12                 # total over every run of this command (resume continues)
   timeout_s: 2700              # no new trial starts after this many seconds
+  n_workers: 2                 # worker processes on this machine (1 torch thread each on 2 cores)
   params:
     encoding.dt_ms: choice(5, 10, 20)
     encoding.event.size: choice([128,128], [64,64])

@@ -15,6 +15,7 @@ sweep:
   name: neuron
   n_trials: 12                 # total over every run of this command (resume continues)
   timeout_s: 2700              # no new trial starts after this many seconds
+  n_workers: 2                 # worker processes on this machine (1 torch thread each on 2 cores)
   params:
     neuron.threshold: interval(0.5, 2.0)
     neuron.voltage_decay: interval(0.05, 0.6)
