@@ -11,6 +11,12 @@ taken. With ``SNNSTUDY_REQUIRE_NATIVE=1`` it raises :class:`NativeBuildError` in
 it, so a broken kernel cannot hide behind a fallback and skipped tests). ``SNNSTUDY_NATIVE=0``
 chooses the fallbacks deliberately: no build, no warning, no error.
 
+Vector levels: a library can be built once per x86-64 level (:data:`ISA_LEVELS`), each with the
+whole library compiled for it; :func:`isa_level` picks the best one this CPU runs (from the
+kernel's CPU flags), or the one ``SNNSTUDY_ISA=baseline|avx2|avx512`` forces. Why whole
+libraries rather than ``target_clones``: OpenMP's outlined loop bodies and every inlined helper
+get the level too, and a forced level can be tested on a CPU that has more.
+
 Libraries are cached under ``$SNNSTUDY_CACHE_DIR/native``, keyed by the content of the sources
 (and the headers beside them), the compiler and the flags. Each is written to a temporary file
 that is then renamed into place, so concurrent first uses never see half a library, and ends
@@ -24,6 +30,7 @@ import ctypes
 import hashlib
 import logging
 import os
+import platform
 import subprocess
 import tempfile
 from collections.abc import Sequence
@@ -41,8 +48,81 @@ BUILD_TIMEOUT_S = 300
 _TRAILER = b"snnstudy-native-sha256:"  # then the 32-byte digest of everything before it
 
 
+#: x86-64 vector levels, lowest first: the compiler flags of each and the CPU flags it needs
+#: (as /proc/cpuinfo names them). avx2 is x86-64-v3 and avx512 x86-64-v4, spelled out so that
+#: older compilers take them.
+ISA_LEVELS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
+    "baseline": ((), ()),
+    "avx2": (("-mavx", "-mavx2", "-mfma", "-mbmi", "-mbmi2", "-mf16c", "-mlzcnt", "-mpopcnt", "-mmovbe"),
+             ("avx", "avx2", "fma", "bmi1", "bmi2", "f16c", "abm", "popcnt", "movbe")),
+    "avx512": (("-mavx", "-mavx2", "-mfma", "-mbmi", "-mbmi2", "-mf16c", "-mlzcnt", "-mpopcnt", "-mmovbe",
+                "-mavx512f", "-mavx512bw", "-mavx512vl", "-mavx512dq", "-mavx512cd"),
+               ("avx", "avx2", "fma", "bmi1", "bmi2", "f16c", "abm", "popcnt", "movbe",
+                "avx512f", "avx512bw", "avx512vl", "avx512dq", "avx512cd")),
+}
+ISA_ENV = "SNNSTUDY_ISA"
+
+
 class NativeBuildError(StopError, RuntimeError):
     """A native library that could not be built or loaded (raised under SNNSTUDY_REQUIRE_NATIVE=1)."""
+
+
+class IsaError(StopError, ValueError):
+    """SNNSTUDY_ISA names an unknown level, or one this CPU cannot run."""
+
+
+def _cpu_flags() -> set[str]:
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return set()
+    for line in text.splitlines():
+        if line.startswith("flags"):
+            return set(line.partition(":")[2].split())
+    return set()
+
+
+def cpu_model() -> str:
+    """The CPU's model name (/proc/cpuinfo), or what ``platform`` knows."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def cpu_isa_levels() -> list[str]:
+    """The levels this CPU runs, lowest first (only baseline off x86-64 Linux)."""
+
+    if platform.machine().lower() not in ("x86_64", "amd64"):
+        return ["baseline"]
+    flags = _cpu_flags()
+    return [name for name, (_, need) in ISA_LEVELS.items() if set(need) <= flags]
+
+
+def isa_level() -> str:
+    """The level to load: ``$SNNSTUDY_ISA`` if set (checked against the CPU), else the best one."""
+    have = cpu_isa_levels()
+    forced = os.environ.get(ISA_ENV, "").strip().lower()
+    if not forced:
+        return have[-1]
+    if forced not in ISA_LEVELS:
+        raise IsaError(f"{ISA_ENV}={forced!r} is not a vector level: use one of {', '.join(ISA_LEVELS)}")
+    if forced not in have:
+        raise IsaError(f"{ISA_ENV}={forced} needs CPU flags this CPU lacks "
+                       f"({', '.join(sorted(set(ISA_LEVELS[forced][1]) - _cpu_flags()))}); "
+                       f"it runs {', '.join(have)}")
+    return forced
+
+
+def isa_flags(level: str) -> tuple[str, ...]:
+    """The compiler flags of ``level``, plus ``-DSNN_ISA=<index>`` for the sources to see it."""
+
+    index = list(ISA_LEVELS).index(level)
+    machine = ISA_LEVELS[level][0] if platform.machine().lower() in ("x86_64", "amd64") else ()
+    return (*machine, f"-DSNN_ISA={index}")
 
 
 def cache_dir() -> Path:

@@ -54,11 +54,11 @@ def _latency(model, dataset, cfg: DictConfig, device: torch.device) -> tuple[dic
     warm-up): the dense float network on its device, and for an event or depth network the
     event-driven exact engine a deployment runs (``EventSCNN``, CPU); with the thread count and
     load average they ran under. Returns (metrics, tags, {artifact name: times in ms})."""
-    from snnstudy.model import SCNN, EventSCNN, as_exact
+    from snnstudy.model import SCNN, EventSCNN, as_exact, native
     from snnstudy.model.neuron_models import cuba_only
 
     n = int(cfg.train.latency_samples)
-    tags = {records.LATENCY_THREADS_TAG: str(torch.get_num_threads()),
+    tags = {records.LATENCY_THREADS_TAG: str(torch.get_num_threads()), records.ISA_TAG: native.isa(),
             records.LATENCY_LOAD_TAG: " ".join(f"{x:.2f}" for x in os.getloadavg())}
     dense = measure_latency(model, dataset, n, device)
     median = float(np.median(dense))
@@ -106,7 +106,8 @@ def _figures(summary: dict, n_classes: int, sample_ms: float, tags: dict) -> lis
     lat += (f" dense float {summary[records.LATENCY_SAMPLE_MS]:.1f} ms (p95 {summary[records.LATENCY_P95_MS]:.1f}, "
             f"x{summary[records.LATENCY_REALTIME]:.1f} real time)")
     lines.append(lat)
-    lines.append(f"  on {tags[records.LATENCY_THREADS_TAG]} threads, load average {tags[records.LATENCY_LOAD_TAG]}")
+    lines.append(f"  on {tags[records.LATENCY_THREADS_TAG]} threads, kernels {tags[records.ISA_TAG]}, "
+                 f"load average {tags[records.LATENCY_LOAD_TAG]}")
     return lines
 
 

@@ -39,6 +39,8 @@ RUN_NAME_TAG = "mlflow.runName"
 LATENCY_THREADS_TAG = "snnstudy.latency.threads"
 LATENCY_LOAD_TAG = "snnstudy.latency.loadavg"
 LATENCY_EVENT_BACKEND_TAG = "snnstudy.latency.event_backend"
+# The vector level of the C kernels the run used (baseline | avx2 | avx512, or none: pure torch).
+ISA_TAG = "snnstudy.isa"
 
 # --- MLflow experiment tags --------------------------------------------------------------------
 # MLflow 3's UI shows an experiment as model training (not GenAI evaluations) with this tag.

@@ -18,6 +18,7 @@ import mlflow
 from mlflow.entities import Metric, Param, RunStatus, RunTag
 from mlflow.tracking import MlflowClient
 
+from snnstudy.cbuild import cpu_model
 from snnstudy.errors import StopError, first_line
 from snnstudy.records import (
     ARM_TAG,
@@ -78,12 +79,7 @@ def provenance() -> dict[str, str]:
             commit += "-dirty" if dirty else ""
     except (OSError, subprocess.SubprocessError):
         pass
-    cpu = platform.processor() or platform.machine()
-    with contextlib.suppress(OSError):
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
+    cpu = cpu_model()
     gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else "none"
     return {
         COMMIT_TAG: commit,

@@ -62,10 +62,13 @@ def test_every_c_file_is_built_by_a_loader():
     assert C_FILES and set(C_FILES) == built
 
 
+@pytest.mark.parametrize("level", list(cbuild.ISA_LEVELS))
 @pytest.mark.parametrize("path", C_FILES, ids=lambda p: str(p.relative_to(PKG)))
-def test_c_file_compiles_with_wall_werror(path):
+def test_c_file_compiles_with_wall_werror(path, level):
+    """At every vector level, whether or not this CPU runs it (compiling needs no CPU support)."""
     _need_compiler()
-    cmd = [os.environ.get("CC", "cc"), "-Wall", "-Werror", "-fopenmp", "-fsyntax-only", str(path)]
+    cmd = [os.environ.get("CC", "cc"), "-Wall", "-Werror", "-fopenmp", "-fsyntax-only", *cbuild.isa_flags(level),
+           str(path)]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
 

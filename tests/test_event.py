@@ -134,7 +134,7 @@ def test_event_full_vector_rows_and_both_accumulator_widths(backend, narrow, top
 
 
 def test_event_engine_generic_update_path_matches(monkeypatch):
-    """SNNSTUDY_AVX512=0 forces the portable update loop; it gives the same spikes."""
+    """SNNSTUDY_ISA=baseline forces the portable loops (no AVX-512 intrinsics); the same spikes."""
     import subprocess
     import sys
 
@@ -153,7 +153,7 @@ def test_event_engine_generic_update_path_matches(monkeypatch):
             " 'weight_scale': 4.0}, CubaParams(threshold=0.6), dropout=0.0).eval();"
             "x = (torch.rand(2, 2, 24, 20, 30) < 0.2).to(torch.uint8);"
             "assert torch.equal(EventSCNN(net)(x), as_exact(net)(x)), 'mismatch (wide)'; print('ok')")
-    env = {**__import__("os").environ, "SNNSTUDY_AVX512": "0"}
+    env = {**__import__("os").environ, "SNNSTUDY_ISA": "baseline"}
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
     assert proc.returncode == 0 and "ok" in proc.stdout, proc.stderr[-2000:]
 

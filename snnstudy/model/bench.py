@@ -40,6 +40,8 @@ from collections import OrderedDict
 import torch
 import torch.nn.functional as F
 
+from snnstudy import cbuild
+
 PAPER_TOPOLOGY = {
     "input_pool": 4,
     "conv1": {"channels": 16, "kernel": 5},
@@ -253,14 +255,19 @@ def worker(spec: dict) -> dict:
     record["ms_per_sample"] = 1000 * statistics.median(times) / batch
     record["runs_ms_per_sample"] = [round(1000 * t / batch, 2) for t in times]
     record["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    if impl == "ours":
+        from snnstudy.model import native
+
+        record["isa"] = native.isa()
     if impl == "ours" and spec.get("rates"):
         record["layer_rates"] = _layer_rates(_build(mode, device, shape), x)
     return record
 
 
-def _run_sub(spec: dict) -> dict:
+def _run_sub(spec: dict, isa: str | None = None) -> dict:
     cmd = [sys.executable, "-m", "snnstudy.model.bench", "--worker", json.dumps(spec)]
-    proc = subprocess.run(cmd, capture_output=True, text=True, env=os.environ.copy())
+    env = {**os.environ, **({cbuild.ISA_ENV: isa} if isa else {})}
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
     if proc.returncode != 0:
         raise RuntimeError(f"bench worker {spec} failed:\n{proc.stderr[-4000:]}")
     return json.loads(proc.stdout.strip().splitlines()[-1])
@@ -320,6 +327,23 @@ def study_throughput(workers: int, trials: int, epochs: int, timeout_s: float) -
                        torch_threads_per_trial=threads, cpu_count=os.cpu_count())
 
 
+def _levels(text: str | None) -> list[str]:
+    """The vector levels to time: those named (each checked against this CPU), or the one loaded."""
+    have = cbuild.cpu_isa_levels()
+    if text is None:
+        try:
+            return [cbuild.isa_level()]
+        except cbuild.IsaError as e:
+            raise SystemExit(str(e)) from None
+    names = have if text.strip() == "all" else [v.strip() for v in text.split(",") if v.strip()]
+    for name in names:
+        if name not in cbuild.ISA_LEVELS:
+            raise SystemExit(f"--isa: unknown level {name!r} (choose from {', '.join(cbuild.ISA_LEVELS)} or all)")
+        if name not in have:
+            raise SystemExit(f"--isa: this CPU ({cbuild.cpu_model()}) cannot run {name}; it runs {', '.join(have)}")
+    return names
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m snnstudy.bench", description=__doc__.split("\n\n")[0])
     ap.add_argument("--device", default="cpu", help="cpu or cuda[:i]")
@@ -331,6 +355,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--density", type=float, default=0.02, help="input events per pixel per step")
     ap.add_argument("--no-ref", action="store_true", help="skip the plain-PyTorch reference")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    ap.add_argument("--isa", default=None,
+                    help="comma list of kernel vector levels to run (baseline,avx2,avx512), or 'all' that "
+                         "this CPU has (default: the best one, or $SNNSTUDY_ISA)")
     ap.add_argument("--study", action="store_true",
                     help="instead: study throughput (trained epochs per hour) for --study-workers")
     ap.add_argument("--study-workers", default="1,2", help="comma list of worker counts for --study")
@@ -357,6 +384,10 @@ def main(argv: list[str] | None = None) -> int:
     for m in modes or []:
         if m not in INFER_MODES:
             raise SystemExit(f"--modes: unknown mode {m!r} (choose from {INFER_MODES})")
+    levels = _levels(args.isa)
+    cpu = cbuild.cpu_model()
+    print(f"# CPU {cpu}; kernel vector levels it runs: {', '.join(cbuild.cpu_isa_levels())}; "
+          f"timing {', '.join(levels)}", file=sys.stderr, flush=True)
     for text in args.cases.split(","):
         case, batch, steps, shape = _parse_case(text)
         base = {"device": args.device, "case": case, "batch": batch, "T": steps, "density": args.density,
@@ -364,13 +395,13 @@ def main(argv: list[str] | None = None) -> int:
         ref = None
         if not args.no_ref:
             ref = _run_sub({**base, "impl": "ref", "mode": "float"})
-        for mode in (TRAIN_MODES if case == "train" else INFER_MODES):
+        for mode, level in ((m, lv) for m in (TRAIN_MODES if case == "train" else INFER_MODES) for lv in levels):
             if modes is not None and mode not in modes:
                 continue
             if mode == "event" and args.device != "cpu":
                 continue  # the event-driven engine is a CPU path
-            ours = _run_sub({**base, "impl": "ours", "mode": mode, "rates": mode != "event"})
-            line = OrderedDict(case=case, mode=mode, batch=batch, T=steps, in_shape=list(shape),
+            ours = _run_sub({**base, "impl": "ours", "mode": mode, "rates": mode != "event"}, level)
+            line = OrderedDict(case=case, mode=mode, isa=ours["isa"], batch=batch, T=steps, in_shape=list(shape),
                                ms_per_sample=round(ours["ms_per_sample"], 2),
                                ref_ms_per_sample=None if ref is None else round(ref["ms_per_sample"], 2),
                                ratio=None if ref is None else round(ours["ms_per_sample"] / ref["ms_per_sample"], 4),
@@ -379,7 +410,7 @@ def main(argv: list[str] | None = None) -> int:
                                device=args.device, density=args.density, repeats=args.repeats,
                                runs_ms_per_sample=ours["runs_ms_per_sample"],
                                ref_runs_ms_per_sample=None if ref is None else ref["runs_ms_per_sample"],
-                               threads=torch.get_num_threads() if not args.threads else args.threads)
+                               threads=torch.get_num_threads() if not args.threads else args.threads, cpu=cpu)
             if "layer_rates" in ours:
                 line["layer_rates"] = ours["layer_rates"]
             print(json.dumps(line), flush=True)

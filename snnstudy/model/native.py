@@ -32,19 +32,40 @@ _FLAGS = ("-O3", "-ffp-contract=off", "-fno-trapping-math", "-fopenmp")
 
 _LIB = None
 _TRIED = False
+_LEVEL: str | None = None
 
 
 def lib():
-    """The loaded kernel library, or None (SNNSTUDY_NATIVE=0, or it cannot be built: logged)."""
-    global _LIB, _TRIED
+    """The loaded kernel library, or None (SNNSTUDY_NATIVE=0, or it cannot be built: logged).
+
+    It is the build for the best vector level this CPU has, or the one ``SNNSTUDY_ISA`` forces
+    (:func:`snnstudy.cbuild.isa_level`); :func:`isa` names it."""
+    global _LIB, _TRIED, _LEVEL
     if _TRIED:
         return _LIB
-    handle = cbuild.load("snnstudy_native", SOURCES, _FLAGS, fallback="the pure-torch path")
+    level = cbuild.isa_level() if cbuild.enabled() else None
+    handle = load_level(level) if level is not None else None
     _TRIED = True  # not before: under SNNSTUDY_REQUIRE_NATIVE=1 every call raises again
     if handle is not None:
-        _declare(handle)
-        _LIB = handle
+        _LIB, _LEVEL = handle, level
     return _LIB
+
+
+def load_level(level: str):
+    """The kernel library built for the vector level ``level`` (None where it cannot be built)."""
+    handle = cbuild.load(f"snnstudy_native_{level}", SOURCES, _FLAGS + cbuild.isa_flags(level),
+                         fallback="the pure-torch path")
+    if handle is not None:
+        _declare(handle)
+        built = handle.snn_isa()
+        if built != list(cbuild.ISA_LEVELS).index(level):
+            raise cbuild.NativeBuildError(f"the {level} kernel library reports level {built}")
+    return handle
+
+
+def isa() -> str:
+    """The vector level of the loaded kernels, or ``none`` (the pure-torch path)."""
+    return _LEVEL if lib() is not None else "none"
 
 
 def _declare(h) -> None:
@@ -73,6 +94,8 @@ def _declare(h) -> None:
         getattr(h, f"conv_neuron_fwd_{suf}").argtypes = [p, p, i64, i64, i64, i64, i64, i64, i64, i64, i32, p, p, p,
                                                         p, i32, f64, f64, i64, i64, i32, i64, f64, i32, i64]
     h.snn_event_run.argtypes = [p, i64, p, i64, i64, i64, i64, p, i64]
+    h.snn_isa.argtypes = []
+    h.snn_isa.restype = i32
 
 
 class Layer(ctypes.Structure):

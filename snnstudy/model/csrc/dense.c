@@ -17,16 +17,22 @@ static inline void* snn_alloc(size_t bytes) { return aligned_alloc(64, (bytes + 
    neuron saves for backward) bypass the caches (non-temporal stores): no read of each fresh line
    before it is written, no eviction of what the next frames use. stream_fence() before other
    threads read them. Portable builds copy plainly. */
+int snn_isa(void) { return SNN_ISA; }
+
 #if defined(__GNUC__) && defined(__x86_64__)
 #include <immintrin.h>
-__attribute__((target("avx512f"))) static void stream_rows_avx512(float* restrict d, const float* restrict s,
+#ifdef SNN_AVX512
+static void stream_rows_avx512(float* restrict d, const float* restrict s,
                                                                    int64_t n) {
     int64_t i = 0;
     for (; i + 16 <= n; i += 16) _mm512_stream_ps(d + i, _mm512_loadu_ps(s + i));
     for (; i < n; ++i) d[i] = s[i];
 }
+#endif
 static void stream_copy_f32(float* restrict d, const float* restrict s, int64_t n) {
-    if (((uintptr_t)d & 63) == 0 && __builtin_cpu_supports("avx512f")) { stream_rows_avx512(d, s, n); return; }
+#ifdef SNN_AVX512
+    if (((uintptr_t)d & 63) == 0) { stream_rows_avx512(d, s, n); return; }
+#endif
     if (((uintptr_t)d & 15) != 0) { memcpy(d, s, n * sizeof(float)); return; }
     int64_t i = 0;
     for (; i + 4 <= n; i += 4) _mm_stream_ps(d + i, _mm_loadu_ps(s + i));
@@ -38,7 +44,8 @@ static inline void stream_fence(void) { _mm_sfence(); }
    16 rows of 16 steps widened to float, transposed in registers in 4 rounds of pairwise block
    swaps (round b exchanges bit b of the row and column indices), stored as 16 rows of 16
    outputs. Returns the steps and outputs covered (multiples of 16). */
-__attribute__((target("avx512f"))) static void pool_tiles_avx512(const uint16_t* restrict acc, int64_t J,
+#ifdef SNN_AVX512
+static void pool_tiles_avx512(const uint16_t* restrict acc, int64_t J,
         int64_t steps, float* restrict ob, int64_t M, float scale, int64_t* t_done, int64_t* j_done) {
     __m512i lo[4], hi[4];
     for (int r = 0; r < 4; ++r) {
@@ -73,10 +80,15 @@ __attribute__((target("avx512f"))) static void pool_tiles_avx512(const uint16_t*
     *t_done = T16;
     *j_done = J16;
 }
+#endif
 /* the tiles where the CPU has AVX-512 (*t_done, *j_done: what they covered; untouched: nothing) */
 static void pool_tiles_f32(const uint16_t* acc, int64_t J, int64_t steps, float* ob, int64_t M, float scale,
                            int64_t* t_done, int64_t* j_done) {
-    if (__builtin_cpu_supports("avx512f")) pool_tiles_avx512(acc, J, steps, ob, M, scale, t_done, j_done);
+#ifdef SNN_AVX512
+    pool_tiles_avx512(acc, J, steps, ob, M, scale, t_done, j_done);
+#else
+    (void)acc; (void)J; (void)steps; (void)ob; (void)M; (void)scale; (void)t_done; (void)j_done;
+#endif
 }
 #else
 static void stream_copy_f32(float* restrict d, const float* restrict s, int64_t n) {
@@ -241,7 +253,7 @@ static inline double trunc_f64(double x) { return trunc(x); }
 /* One step of a chunk of neurons; separate (cloned) functions so the vector ISA of the CPU is
    used: OpenMP's outlined loop bodies do not inherit target_clones. */
 #define DEFINE_FUSED_STEPS(T_, SUF)                                                            \
-SNN_CLONES static void fwd_float_step_##SUF(const T_* ut, const T_* restrict of,              \
+static void fwd_float_step_##SUF(const T_* ut, const T_* restrict of,              \
         const T_* restrict mk, T_* vt, T_* restrict st, T_* restrict fst, int64_t len,         \
         T_ aa, T_ th) {                                                                        \
     /* vt may be ut (in place): element i is read before it is written, no loop-carried deps */ \
@@ -265,7 +277,7 @@ SNN_CLONES static void fwd_float_step_##SUF(const T_* ut, const T_* restrict of,
    vectorizes where int64 multiplies and int64 <-> float conversions (AVX-512DQ) may not exist.  \
    qcur: u is the raw synaptic input z and the current is lava's trunc(4096 z) / 4096 (a current \
    decay of 1: the exact current pass, fused here). */                                        \
-SNN_CLONES static void fwd_exact_step_##SUF(const T_* ut, const T_* restrict of,              \
+static void fwd_exact_step_##SUF(const T_* ut, const T_* restrict of,              \
         const T_* restrict mk, T_* vt, T_* restrict st, double* restrict ist,                  \
         int64_t len, int64_t keep, int64_t ith, int qcur) {                                    \
     const double dk = (double)keep / 4096.0, dth = (double)ith;                                \
@@ -281,7 +293,7 @@ SNN_CLONES static void fwd_exact_step_##SUF(const T_* ut, const T_* restrict of,
 }                                                                                              \
 /* ot may be vt (the gradient overwrites the saved voltage in place): element i is read and    \
    then written, never another element, hence ivdep */                                        \
-SNN_CLONES static void bwd_step_##SUF(const T_* vt, const T_* restrict gt,                     \
+static void bwd_step_##SUF(const T_* vt, const T_* restrict gt,                     \
         const T_* restrict mk, T_* restrict acc, T_* ot, T_* restrict cs, int64_t len,          \
         T_ aa, T_ th, T_ ntau) {                                                               \
     if (!gt) {                                                                                 \
@@ -332,7 +344,7 @@ static int64_t pool_map(int64_t i0, int64_t len, int64_t pk, int64_t H, int64_t 
 DEFINE_FUSED_STEPS(T_, SUF)                                                                    \
 /* channels-last chunk of whole k-row groups: pacc[(g Wo + x / k) C + c] += tmp[((g k + dy) W    \
    + x) C + c], innermost over the contiguous channels so it vectorizes */                     \
-SNN_CLONES static void pool_sum_cl_##SUF(const T_* restrict tmp, double* restrict pacc, int64_t len, \
+static void pool_sum_cl_##SUF(const T_* restrict tmp, double* restrict pacc, int64_t len, \
         int64_t k, int64_t W, int64_t C) {                                                     \
     const int64_t Wo = W / k, groups = len / (k * W * C);                                      \
     for (int64_t g = 0; g < groups; ++g)                                                       \
@@ -345,7 +357,7 @@ SNN_CLONES static void pool_sum_cl_##SUF(const T_* restrict tmp, double* restric
 }                                                                                              \
 /* the reverse of pool_sum_cl: every neuron of whole k-row groups gets its window's gradient   \
    times pscale (rows past the last whole group: zero) */                                      \
-SNN_CLONES static void pool_spread_cl_##SUF(const T_* restrict gp, T_* restrict tmp, int64_t len, \
+static void pool_spread_cl_##SUF(const T_* restrict gp, T_* restrict tmp, int64_t len, \
         int64_t k, int64_t W, int64_t C, T_ pscale) {                                          \
     const int64_t Wo = W / k, groups = len / (k * W * C);                                      \
     for (int64_t g = 0; g < groups; ++g)                                                       \
@@ -359,7 +371,7 @@ SNN_CLONES static void pool_spread_cl_##SUF(const T_* restrict gp, T_* restrict 
 }                                                                                              \
 /* one step's (P, C) channels-last values to (C, P) channel-first (back = 0), or back (1); the   \
    destination is written in order (its source read with a stride: vector gathers) */         \
-SNN_CLONES static void transpose_cl_##SUF(const T_* restrict src, T_* restrict dst, int64_t P, int64_t C, int back) { \
+static void transpose_cl_##SUF(const T_* restrict src, T_* restrict dst, int64_t P, int64_t C, int back) { \
     if (back) for (int64_t p = 0; p < P; ++p) for (int64_t c = 0; c < C; ++c) dst[p * C + c] = src[c * P + p]; \
     else for (int64_t c = 0; c < C; ++c) for (int64_t p = 0; p < P; ++p) dst[c * P + p] = src[p * C + c]; \
 }                                                                                              \
@@ -490,7 +502,7 @@ DEFINE_FUSED_KERNELS(double, f64)
    + c, uint16: k*k*255 fits), then acc is written transposed, one contiguous run of Wo*C outputs
    per step. Vector adds of 16/32 lanes (the clones); acc (Wo*C*steps*2 bytes) stays in cache. */
 #define DEFINE_INPUT_POOL_ROW(T_, SUF)                                                         \
-SNN_CLONES static void input_pool_row_##SUF(const uint8_t* restrict x, T_* restrict out,        \
+static void input_pool_row_##SUF(const uint8_t* restrict x, T_* restrict out,        \
         uint16_t* restrict acc, int64_t b, int64_t oy, int64_t C, int64_t H, int64_t W,         \
         int64_t steps, int64_t k, T_ scale) {                                                  \
     const int64_t Ho = H / k, Wo = W / k, J = Wo * C, M = C * Ho * Wo;                         \
@@ -596,7 +608,7 @@ static inline void spike_axpy_##SUF(T_* restrict d, const T_* restrict s, T_ v, 
 }                                                                                              \
 /* the linear's output chunk [o0, o0 + SPIKE_OCHUNK) of a frame with nz inputs, kept in vector \
    registers: y = sum_j v_j wt[id_j][o0 ..] */                                                 \
-SNN_CLONES static void spike_linear_chunk_##SUF(const int32_t* restrict ids, const T_* restrict vals, \
+static void spike_linear_chunk_##SUF(const int32_t* restrict ids, const T_* restrict vals, \
         int64_t nz, const T_* restrict wt, T_* restrict y, int64_t O) {                        \
     vec_##SUF acc[SPIKE_OCHUNK / VLEN_##SUF];                                                  \
     _Pragma("GCC unroll 16")                                                                   \
@@ -612,7 +624,7 @@ SNN_CLONES static void spike_linear_chunk_##SUF(const int32_t* restrict ids, con
     for (int q = 0; q < SPIKE_OCHUNK / VLEN_##SUF; ++q) *(vec_##SUF*)(y + q * VLEN_##SUF) = acc[q]; \
 }                                                                                              \
 /* a frame block's rows for one output chunk of oc: forward (wgrad = 0) or weight gradient */  \
-SNN_CLONES static void spike_linear_block_##SUF(const int32_t* ids, const T_* vals,            \
+static void spike_linear_block_##SUF(const int32_t* ids, const T_* vals,            \
         const int64_t* nzs, int64_t nf, int64_t C, const T_* src, T_* dst, int64_t O, int64_t o0, \
         int64_t oc, int wgrad) {                                                               \
     for (int64_t f = 0; f < nf; ++f) {                                                         \
@@ -648,7 +660,7 @@ static inline int64_t spike_gather_ch_##SUF(const T_* restrict xf, int64_t C, in
     cstart[C] = nz;                                                                            \
     return nz;                                                                                 \
 }                                                                                              \
-SNN_CLONES static void spike_channel_sums_##SUF(const T_* restrict yf, int64_t npos, int64_t O, \
+static void spike_channel_sums_##SUF(const T_* restrict yf, int64_t npos, int64_t O, \
         int qsum, double* restrict sum) {                                                      \
     for (int64_t p = 0; p < npos; ++p) {                                                       \
         const T_* r = yf + p * O;                                                              \
@@ -659,7 +671,7 @@ SNN_CLONES static void spike_channel_sums_##SUF(const T_* restrict yf, int64_t n
 /* the conv of one frame into the padded frame buffer yp (output at rows/cols + k-1), whose      \
    interior the caller zeroed (it zeroes each row once it has read it; the border only collects   \
    taps that fall outside the output and is never read, so it is never cleared) */              \
-SNN_CLONES static void spike_conv_pad_frame_##SUF(const T_* restrict xf, const T_* restrict wt, \
+static void spike_conv_pad_frame_##SUF(const T_* restrict xf, const T_* restrict wt, \
         T_* restrict yp, int32_t* restrict pix, T_* restrict vals,                             \
         int64_t* restrict cstart, int64_t C, int64_t H, int64_t W, int64_t O, int64_t k,       \
         int64_t pad, int cl) {                                                                 \
@@ -675,7 +687,7 @@ SNN_CLONES static void spike_conv_pad_frame_##SUF(const T_* restrict xf, const T
         }                                                                                      \
 }                                                                                              \
 /* one frame of the conv into its output frame yf (Ho, Wo, O) */                              \
-SNN_CLONES static void spike_conv_fwd_frame_##SUF(const T_* restrict xf, const T_* restrict wt, \
+static void spike_conv_fwd_frame_##SUF(const T_* restrict xf, const T_* restrict wt, \
         T_* restrict yf, T_* restrict yp, int32_t* restrict pix, T_* restrict vals,            \
         int64_t* restrict cstart, int64_t C, int64_t H, int64_t W, int64_t O, int64_t k,       \
         int64_t pad, int cl) {                                                                 \
@@ -705,7 +717,7 @@ static inline __attribute__((always_inline)) void spike_wg_rows_##SUF(const int3
 }                                                                                              \
 /* gp: the padded gradient frame, whose border the caller zeroed once (it is never written); gf:  \
    the frame's gradient, copied into gp's interior, or NULL where the caller wrote it there */   \
-SNN_CLONES static void spike_conv_wgrad_frame_##SUF(const T_* restrict xf, const T_* restrict gf, \
+static void spike_conv_wgrad_frame_##SUF(const T_* restrict xf, const T_* restrict gf, \
         double* restrict tot, T_* restrict gp, int32_t* restrict pix, T_* restrict vals,        \
         int64_t* restrict cstart, int64_t C, int64_t H, int64_t W, int64_t O, int64_t k,       \
         int64_t pad, int cl, double* restrict xsum) {                                          \
@@ -879,7 +891,7 @@ DEFINE_SPIKE_SYNAPSE(double, f64)
    non-zero count, flags[1] whether every value is an integer, flags[2] whether every value is   \
    0 or 1; optional xsum[fin] (double, summed over the frames) and packed[F * fin] (x != 0 as     \
    uint8, what backward keeps of 0/1 spikes). */                                              \
-SNN_CLONES static void spike_stats_frame_##SUF(const T_* restrict xf, int64_t fin, double* restrict my, \
+static void spike_stats_frame_##SUF(const T_* restrict xf, int64_t fin, double* restrict my, \
         uint8_t* restrict q, int64_t* restrict nz, int64_t* restrict bad_int, int64_t* restrict bad_bin) { \
     int64_t n = 0, bi = 0, bb = 0;                                                             \
     for (int64_t i = 0; i < fin; ++i) {                                                        \

@@ -37,7 +37,7 @@ static inline void add_i16_16(int16_t* restrict a, const int16_t* restrict w, in
 }
 
 /* acc: int32_t*, or int16_t* when L->acc16 (then the inputs are spikes: cnt is NULL) */
-SNN_CLONES static void scatter_generic(const layer_t* L, void* restrict acc_, const int32_t* idx, const uint8_t* cnt, int64_t ne) {
+static void scatter_generic(const layer_t* L, void* restrict acc_, const int32_t* idx, const uint8_t* cnt, int64_t ne) {
     const int64_t oc = L->out_c, k = L->k, ow = L->out_w;
     const int32_t* map = L->map;
     int32_t* restrict acc = (int32_t*)acc_;
@@ -84,7 +84,7 @@ static inline int32_t rstz32(int32_t x, int32_t keep) {
 
 /* One pass over the layer (current, bias, voltage, threshold, reset) writing 0/1 fire bytes,
    then the spike list from the fire bytes, 8 at a time (zero words are skipped). */
-SNN_CLONES static int64_t update_generic(const layer_t* L, void* restrict acc_, int32_t* restrict u, int32_t* restrict v,
+static int64_t update_generic(const layer_t* L, void* restrict acc_, int32_t* restrict u, int32_t* restrict v,
                                  int32_t* restrict spk, uint8_t* restrict fire) {
     const int64_t n = layer_n(L);
     const int32_t kc = (int32_t)L->keep_c, kv = (int32_t)L->keep_v, th = (int32_t)L->theta;
@@ -130,9 +130,8 @@ SNN_CLONES static int64_t update_generic(const layer_t* L, void* restrict acc_, 
     return ns;
 }
 
-#if defined(__GNUC__) && defined(__x86_64__)
+#ifdef SNN_AVX512
 #include <immintrin.h>
-#define SNN_HAVE_AVX512 1
 #define AVX512 __attribute__((target("avx512f,avx512bw,avx512vl")))
 
 /* a[0:n] += c * w[0:n], int8 weights widened to int32 lanes (scalar tail) */
@@ -368,31 +367,17 @@ AVX512 static int64_t update_avx512(const layer_t* L, void* restrict acc_, int32
 }
 #endif
 
-static int use_avx512(void) {
-#ifdef SNN_HAVE_AVX512
-    static int have = -1;
-    if (have < 0) {  /* SNNSTUDY_AVX512=0 forces the generic paths (tests compare both) */
-        const char* env = getenv("SNNSTUDY_AVX512");
-        have = __builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512bw")
-               && __builtin_cpu_supports("avx512vl") && !(env && env[0] == '0') ? 1 : 0;
-    }
-    return have;
-#else
-    return 0;
-#endif
-}
-
 static void scatter(const layer_t* L, void* restrict acc, const int32_t* idx, const uint8_t* cnt, int64_t ne) {
-#ifdef SNN_HAVE_AVX512
-    if (use_avx512()) { scatter_avx512(L, acc, idx, cnt, ne); return; }
+#ifdef SNN_AVX512
+    scatter_avx512(L, acc, idx, cnt, ne); return;
 #endif
     scatter_generic(L, acc, idx, cnt, ne);
 }
 
 static int64_t update(const layer_t* L, void* restrict acc, int32_t* restrict u, int32_t* restrict v,
                       int32_t* restrict spk, uint8_t* restrict fire) {
-#ifdef SNN_HAVE_AVX512
-    if (use_avx512()) return update_avx512(L, acc, u, v, spk);
+#ifdef SNN_AVX512
+    (void)fire; return update_avx512(L, acc, u, v, spk);
 #endif
     return update_generic(L, acc, u, v, spk, fire);
 }
@@ -405,7 +390,7 @@ static int64_t update(const layer_t* L, void* restrict acc, int32_t* restrict u,
    sums[c][xo][steps] (sequential reads and adds), then every neuron of the row runs through time.
    Output rows [yo_lo, yo_hi) only (callers split the work on 64-neuron word boundaries, so no two
    threads write one word). Returns the number of spikes. */
-SNN_CLONES static int64_t layer0_generic(const layer_t* L, const uint8_t* x, int64_t steps, int64_t b, uint64_t* bits,
+static int64_t layer0_generic(const layer_t* L, const uint8_t* x, int64_t steps, int64_t b, uint64_t* bits,
                                        int64_t words, int64_t yo_lo, int64_t yo_hi) {
     const int64_t C = L->out_c, ow = L->out_w, k = L->k, H = L->in_h, W = L->in_w, n0 = layer_n(L);
     const int64_t row_n = ow * C;     /* outputs of one output row, consecutive neuron ids */
@@ -441,7 +426,7 @@ SNN_CLONES static int64_t layer0_generic(const layer_t* L, const uint8_t* x, int
     return count;
 }
 
-#ifdef SNN_HAVE_AVX512
+#ifdef SNN_AVX512
 /* rstz32 on 16 lanes; |x| < 2^19 (the usual case) needs one product: |x| keep < 2^31 */
 AVX512 static inline __m512i rstz_avx512(__m512i x, __m512i k) {
     const __m512i a = _mm512_abs_epi32(x);
@@ -551,8 +536,8 @@ AVX512 static int64_t layer0_avx512(const layer_t* L, const uint8_t* x, int64_t 
 
 static int64_t layer0_run(const layer_t* L, const uint8_t* x, int64_t steps, int64_t b, uint64_t* bits, int64_t words,
                           int64_t yo_lo, int64_t yo_hi) {
-#ifdef SNN_HAVE_AVX512
-    if (use_avx512()) return layer0_avx512(L, x, steps, b, bits, words, yo_lo, yo_hi);
+#ifdef SNN_AVX512
+    return layer0_avx512(L, x, steps, b, bits, words, yo_lo, yo_hi);
 #endif
     return layer0_generic(L, x, steps, b, bits, words, yo_lo, yo_hi);
 }

@@ -5,12 +5,21 @@
 
 #include <stdint.h>
 
-/* Hot loops are compiled for several vector ISAs and picked at load time (GCC on x86-64 Linux). */
-#if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__) && defined(__linux__)
-#define SNN_CLONES __attribute__((target_clones("avx512f", "avx2", "default")))
-#else
-#define SNN_CLONES
+/* The vector level this library was built for: native.py builds one library per level, with
+   the whole library compiled for it (-m flags), and loads the best one the CPU has
+   (SNNSTUDY_ISA forces one). 0: baseline x86-64 (SSE2) or any other CPU, 1: AVX2 + FMA
+   (x86-64-v3), 2: AVX-512 F/BW/VL/DQ/CD (x86-64-v4). Hand-written intrinsics are compiled
+   in only for their level, so a forced lower level never runs them. */
+#ifndef SNN_ISA
+#define SNN_ISA 0
 #endif
+#if defined(__GNUC__) && defined(__x86_64__) && SNN_ISA >= 2
+#define SNN_AVX512 1
+#endif
+#if defined(__GNUC__) && defined(__x86_64__) && SNN_ISA >= 1
+#define SNN_AVX2 1
+#endif
+int snn_isa(void);
 
 /* ---- dense path (dense.c); SUF f32 for float, f64 for double ---------------------------- */
 #define SNN_DECLARE_DENSE(T_, SUF)                                                              \
