@@ -70,9 +70,23 @@ def _latency(model, dataset, cfg: DictConfig, device: torch.device) -> tuple[dic
         event = measure_latency(engine, dataset, n, torch.device("cpu"))
         metrics[records.LATENCY_EVENT_MS] = float(np.median(event))
         metrics[records.LATENCY_EVENT_P95_MS] = float(np.percentile(event, 95))
+        ops = _synops(model, dataset, len(event))
+        metrics[records.LATENCY_EVENT_SYNOPS] = ops
+        if ops > 0:
+            metrics[records.LATENCY_EVENT_NS_PER_SYNOP] = 1e6 * metrics[records.LATENCY_EVENT_MS] / ops
         tags[records.LATENCY_EVENT_BACKEND_TAG] = engine.backend
         times[records.LATENCY_EVENT_ARTIFACT] = event
     return metrics, tags, times
+
+
+def _synops(model, dataset, n: int) -> float:
+    """Mean effective synaptic operations per sample of the event engine on the samples it was
+    timed on (the first ``n``)."""
+    from snnstudy.model import as_exact, synops
+
+    net = as_exact(model).cpu().eval()
+    counts = [synops.count(net, torch.as_tensor(dataset[i][0])[None]).total for i in range(n)]
+    return float(np.mean(counts)) if counts else 0.0
 
 
 #: The params a logged model's page shows: what it is and how it was trained.
@@ -102,7 +116,10 @@ def _figures(summary: dict, n_classes: int, sample_ms: float, tags: dict) -> lis
     lat = f"latency per {sample_ms:.0f} ms sample, batch 1:"
     if records.LATENCY_EVENT_MS in summary:
         lat += (f" event engine ({tags.get(records.LATENCY_EVENT_BACKEND_TAG)}) "
-                f"{summary[records.LATENCY_EVENT_MS]:.1f} ms (p95 {summary[records.LATENCY_EVENT_P95_MS]:.1f}),")
+                f"{summary[records.LATENCY_EVENT_MS]:.1f} ms (p95 {summary[records.LATENCY_EVENT_P95_MS]:.1f}"
+                + (f"; {summary[records.LATENCY_EVENT_SYNOPS] / 1e6:.1f} M synops, "
+                   f"{summary[records.LATENCY_EVENT_NS_PER_SYNOP]:.2f} ns each"
+                   if records.LATENCY_EVENT_NS_PER_SYNOP in summary else "") + "),")
     lat += (f" dense float {summary[records.LATENCY_SAMPLE_MS]:.1f} ms (p95 {summary[records.LATENCY_P95_MS]:.1f}, "
             f"x{summary[records.LATENCY_REALTIME]:.1f} real time)")
     lines.append(lat)

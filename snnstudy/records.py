@@ -63,6 +63,10 @@ LATENCY_REALTIME = "latency/realtime_factor"
 # The event-driven exact engine (snnstudy.model.event.EventSCNN) at batch 1: what a deployment runs.
 LATENCY_EVENT_MS = "latency/event_sample_ms"
 LATENCY_EVENT_P95_MS = "latency/event_p95_sample_ms"
+# What the event engine's latency is made of (snnstudy.model.synops): effective synaptic operations
+# per sample, counted as NeuroBench does, and the median latency per operation.
+LATENCY_EVENT_SYNOPS = "latency/event_synops"
+LATENCY_EVENT_NS_PER_SYNOP = "latency/event_ns_per_synop"
 BEST_PREFIX = "best/"
 CONFIRM_PREFIX = "confirm/"  # + val/accuracy_mean, ..._std, test/accuracy_mean, ..._std
 CONFIRM_BASELINE_PREFIX = "confirm/baseline/"  # the same figures of the baseline, same seeds and folds

@@ -11,14 +11,35 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def test_bench_command_prints_one_json_line_per_case():
-    cmd = [sys.executable, "-m", "snnstudy.bench", "--cases", "infer:1:20,infer:2:10", "--modes", "event",
-           "--no-ref", "--repeats", "1", "--warmup", "0", "--threads", "1"]
+    """With the vector level and CPU on every line, and synaptic operations on the event lines
+    (an event list is one sample: no batch-2 line for it)."""
+    from snnstudy import cbuild
+
+    cmd = [sys.executable, "-m", "snnstudy.bench", "--cases", "infer:1:20,infer:2:10", "--modes", "event,event_list",
+           "--no-ref", "--repeats", "1", "--warmup", "0", "--threads", "1", "--isa", "all"]
     proc = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO, env=os.environ.copy(), timeout=600)
     assert proc.returncode == 0, proc.stderr
     lines = [json.loads(line) for line in proc.stdout.splitlines()]
-    assert [(r["case"], r["mode"], r["batch"], r["T"]) for r in lines] == [("infer", "event", 1, 20),
-                                                                           ("infer", "event", 2, 10)]
-    assert all(r["ms_per_sample"] > 0 and r["ratio"] is None for r in lines)
+    levels = cbuild.cpu_isa_levels()
+    expected = ([("infer", m, lv, 1, 20) for m in ("event", "event_list") for lv in levels]
+                + [("infer", "event", lv, 2, 10) for lv in levels])
+    assert [(r["case"], r["mode"], r["isa"], r["batch"], r["T"]) for r in lines] == expected
+    assert all(r["ms_per_sample"] > 0 and r["ratio"] is None and r["cpu"] == cbuild.cpu_model() for r in lines)
+    for r in lines:
+        assert r["synops"] > 0 and abs(r["synops"] - sum(r["layer_synops"].values())) <= len(r["layer_synops"])
+        assert abs(r["ns_per_synop"] - 1e6 * r["ms_per_sample"] / r["synops"]) < 1e-2
+    assert lines[len(levels)]["events"] == round(2 * 128 * 128 * 20 * 0.02)
+    assert f"CPU {cbuild.cpu_model()}" in proc.stderr
+
+
+def test_bench_refuses_a_level_the_cpu_lacks():
+    from snnstudy import cbuild
+
+    missing = [lv for lv in cbuild.ISA_LEVELS if lv not in cbuild.cpu_isa_levels()]
+    name = missing[0] if missing else "avx9"
+    proc = subprocess.run([sys.executable, "-m", "snnstudy.bench", "--isa", name], capture_output=True, text=True,
+                          cwd=REPO, timeout=300)
+    assert proc.returncode != 0 and name in proc.stderr.strip().splitlines()[-1]
 
 
 def test_bench_rejects_an_unknown_mode():

@@ -198,3 +198,139 @@ def test_event_pipeline_rebalances_at_measured_rates():
     assert eng._ring[cut - 1] == EventSCNN.RING
     assert torch.equal(out, ref)
     assert torch.equal(torch.cat([eng(x[..., :17]), eng.feed(x[..., 17:])], -1), ref)
+
+
+def test_synops_count_every_nonzero_input_times_the_synapses_it_drives():
+    """Against a brute-force count: a conv's operations are, for every output neuron, the nonzero
+    inputs in its receptive field (a 'conv' of the input's nonzero mask with ones); a dense
+    layer's, out_features per nonzero input; a sum pool's, one per nonzero input in a window."""
+    import torch.nn.functional as F
+
+    from snnstudy.model import synops
+    from snnstudy.model.blocks import Pool
+
+    torch.manual_seed(4)
+    net = SCNN((2, 22, 18), 3, {"input_pool": 2, "conv1": {"channels": 5, "kernel": 3, "padding": 1}, "pool1": 2,
+                                "conv2": {"channels": 7, "kernel": 3}, "pool2": 1, "dense": 12, "weight_scale": 6.0},
+               CubaParams(threshold=0.5), dropout=0.0).eval()
+    x = ((torch.rand(2, 2, 22, 18, 25) < 0.3).to(torch.uint8) * torch.randint(1, 3, (2, 2, 22, 18, 25),
+                                                                            dtype=torch.uint8))
+    ops = synops.count(net, x)
+    exact = as_exact(net).eval()
+    expected, out = {}, x
+    with torch.no_grad():
+        for i, (name, block) in enumerate([*exact.features.named_children(), *exact.head.named_children()]):
+            if name == "flatten":
+                out = block(out)
+                continue
+            mask = (out != 0).to(torch.float64)
+            if name.startswith("conv"):
+                m = mask.permute(0, 4, 1, 2, 3).flatten(0, 1)  # (N T, C, H, W)
+                ones = torch.ones(block.out_channels, m.shape[1], block.kernel, block.kernel, dtype=torch.float64)
+                expected[name] = F.conv2d(m, ones, padding=block.padding).sum().item() / x.shape[0]
+            elif name.startswith("dense"):
+                expected[name] = block.out_features * mask.sum().item() / x.shape[0]
+            else:
+                k = block.kernel
+                h, w = mask.shape[2] // k * k, mask.shape[3] // k * k
+                expected[name] = mask[:, :, :h, :w].sum().item() / x.shape[0]
+            if i == 0 and isinstance(block, Pool):
+                out = block.activate(block.synapse_raw(out, torch.float32))
+            else:
+                out = block(out.to(torch.float32))
+    assert set(ops.layers) == set(expected) and all(v > 0 for v in expected.values())
+    for name, value in expected.items():
+        assert ops.layers[name] == pytest.approx(value), name
+    assert ops.total == pytest.approx(sum(expected.values()))
+    assert ops.input_events == pytest.approx(float(x.sum()) / 2)
+    engine = EventSCNN(net)
+    engine(x)
+    steps = x.shape[-1]
+    for (name, rate), spikes, layer in zip(ops.rates.items(), engine.spike_counts(), engine.layers, strict=True):
+        # the dense blocks delay their output by a step: the last step's spikes are not in it
+        assert 0.85 * spikes <= rate * layer.n_out * steps * x.shape[0] <= spikes, name
+
+
+def _event_list(n_in_shape, steps, dt_us, density, seed=0, sensor=None):
+    import numpy as np
+
+    from snnstudy.data.types import EVENT_DTYPE
+
+    c, h, w = n_in_shape
+    sw, sh = sensor or (w, h)
+    rng = np.random.default_rng(seed)
+    n = int(c * sh * sw * steps * density)
+    ev = np.empty(n, EVENT_DTYPE)
+    ev["x"], ev["y"] = rng.integers(0, sw, n), rng.integers(0, sh, n)
+    ev["t"] = np.sort(rng.integers(-dt_us, (steps + 2) * dt_us, n))  # some before and after the window
+    ev["p"] = rng.integers(0, 2, n)
+    return ev
+
+
+@pytest.mark.parametrize("accumulate", ["binary", "count"])
+@pytest.mark.parametrize("input_pool", [2, 1], ids=["pool-ahead", "csr"])
+@pytest.mark.parametrize("threads", [1, 2])
+def test_an_event_list_gives_the_dense_inputs_spikes(accumulate, input_pool, threads):
+    """EventSCNN.run_events bins (x, y, t, p) records on the fly (scaled from a larger sensor)
+    and gives exactly the spikes, and layer spike counts, of the dense tensor the encoder makes."""
+    import numpy as np
+
+    from snnstudy.encoding import events_to_spikes
+
+    torch.manual_seed(2)
+    net = SCNN((2, 24, 20), 4, {"input_pool": input_pool, "conv1": {"channels": 6, "kernel": 3, "padding": 1},
+                                "pool1": 2, "conv2": {"channels": 8, "kernel": 3}, "pool2": 1, "dense": 16,
+                                "weight_scale": 6.0}, CubaParams(threshold=0.5), dropout=0.0).eval()
+    steps, dt_us, sensor = 40, 500, (40, 48)
+    ev = _event_list((2, 24, 20), steps, dt_us, 0.15, sensor=sensor)
+    dense = events_to_spikes(ev, sensor, (20, 24), dt_us / 1000, steps * dt_us / 1000, 0, accumulate)
+    x = torch.from_numpy(np.minimum(dense, 255)).to(torch.uint8)[None]
+    engine = EventSCNN(net, threads=threads)
+    ref = engine(x)
+    ref_counts = engine.spike_counts()
+    out = engine.run_events(ev, steps, dt_us, sensor_size=sensor, accumulate=accumulate)
+    assert ref.sum() > 0 and torch.equal(out, ref)
+    assert engine.spike_counts() == ref_counts
+    shuffled = ev[np.random.default_rng(1).permutation(ev.size)]  # unsorted: sorted first
+    assert torch.equal(engine.run_events(shuffled, steps, dt_us, sensor_size=sensor, accumulate=accumulate), ref)
+    as_arrays = {"t_us": ev["t"], "x": ev["x"], "y": ev["y"], "p": ev["p"]}
+    assert torch.equal(engine.run_events(as_arrays, steps, dt_us, sensor_size=sensor, accumulate=accumulate), ref)
+    torch_engine = EventSCNN(net, backend="torch")
+    assert torch.equal(torch_engine.run_events(ev, steps, dt_us, sensor_size=sensor, accumulate=accumulate), ref)
+
+
+def test_event_packets_stream_like_one_list():
+    """feed_events carries the state: packets of a stream, each given its window, give the
+    spikes of the whole list at once."""
+    torch.manual_seed(3)
+    net = SCNN((2, 16, 16), 3, {"input_pool": 2, "conv1": {"channels": 4, "kernel": 3}, "pool1": 2,
+                                "conv2": {"channels": 8, "kernel": 3}, "pool2": 1, "dense": 12, "weight_scale": 6.0},
+               CubaParams(threshold=0.5), dropout=0.0).eval()
+    steps, dt_us = 60, 1000
+    ev = _event_list((2, 16, 16), steps, dt_us, 0.2, seed=4)
+    engine = EventSCNN(net)
+    whole = engine.run_events(ev, steps, dt_us)
+    engine.reset(1)
+    parts = []
+    for a in range(0, steps, 25):
+        n = min(25, steps - a)
+        lo, hi = a * dt_us, (a + n) * dt_us
+        packet = ev[(ev["t"] >= lo) & (ev["t"] < hi)]
+        parts.append(engine.feed_events(packet, n, dt_us, t0_us=lo))
+    assert whole.sum() > 0 and torch.equal(torch.cat(parts, dim=-1), whole)
+
+
+def test_a_bad_event_list_is_refused_in_one_line():
+    import numpy as np
+
+    torch.manual_seed(0)
+    net = SCNN((2, 16, 16), 3, SMALL_TOPO, CubaParams(threshold=0.5), dropout=0.0).eval()
+    engine = EventSCNN(net)
+    ev = _event_list((2, 16, 16), 10, 1000, 0.1)
+    ev["x"][3] = 16
+    with pytest.raises(ValueError, match=r"outside the sensor: x must be < 16"):
+        engine.run_events(ev, 10, 1000)
+    with pytest.raises(ValueError, match="lack field"):
+        engine.run_events({"x": np.zeros(3), "y": np.zeros(3), "p": np.zeros(3)}, 10, 1000)
+    with pytest.raises(ValueError, match="dt_us >= 1"):
+        engine.run_events(ev, 10, 0)

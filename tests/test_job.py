@@ -116,6 +116,10 @@ def test_latency_of_the_event_engine_and_its_conditions(store, event_and_depth):
         assert int(tags[records.LATENCY_THREADS_TAG]) == torch.get_num_threads()
         assert len(tags[records.LATENCY_LOAD_TAG].split()) == 3
         assert tags[records.LATENCY_EVENT_BACKEND_TAG] in ("native", "torch")
+        assert tags[records.ISA_TAG] in ("baseline", "avx2", "avx512", "none")
+        assert m[records.LATENCY_EVENT_SYNOPS] > 0
+        assert math.isclose(m[records.LATENCY_EVENT_NS_PER_SYNOP],
+                            1e6 * m[records.LATENCY_EVENT_MS] / m[records.LATENCY_EVENT_SYNOPS], rel_tol=1e-6)
         for key in (records.LATENCY_EVENT_MS, records.LATENCY_SAMPLE_MS, records.LATENCY_REALTIME):
             assert [h.step for h in c.get_metric_history(r.info.run_id, key)] == [0]  # once, no fake step
         times = mlflow.artifacts.load_text(f"{r.info.artifact_uri}/{records.LATENCY_EVENT_ARTIFACT}").split()

@@ -88,3 +88,35 @@ def test_stream_rejects_misuse():
         StreamingSCNN(net, engine="gpu")
     with pytest.raises(ValueError, match="event engine"):
         StreamingSCNN(as_exact(net), engine="dense")
+
+
+def test_event_packets_stream_the_dense_chunks_spikes():
+    """StreamingSCNN.feed_events: packets of (x, y, t, p) records, each the next chunk's steps,
+    give the spikes of the dense chunks of the same events, and each packet's latency."""
+    import numpy as np
+
+    from snnstudy.data.types import EVENT_DTYPE
+    from snnstudy.encoding import events_to_spikes
+    from snnstudy.model import SCNN, CubaParams
+    from snnstudy.model.stream import StreamingSCNN
+
+    torch.manual_seed(6)
+    net = SCNN((2, 16, 16), 3, {"input_pool": 2, "conv1": {"channels": 4, "kernel": 3}, "pool1": 2,
+                                "conv2": {"channels": 8, "kernel": 3}, "pool2": 1, "dense": 12, "weight_scale": 6.0},
+               CubaParams(mode="exact", threshold=0.5), dropout=0.0).eval()
+    steps, dt_ms = 48, 2.0
+    rng = np.random.default_rng(0)
+    n = 2 * 16 * 16 * steps // 5
+    ev = np.empty(n, EVENT_DTYPE)
+    ev["x"], ev["y"], ev["p"] = rng.integers(0, 16, n), rng.integers(0, 16, n), rng.integers(0, 2, n)
+    ev["t"] = np.sort(rng.integers(0, int(steps * dt_ms * 1000), n))
+    dense = torch.from_numpy(events_to_spikes(ev, (16, 16), (16, 16), dt_ms, steps * dt_ms)).to(torch.uint8)[None]
+    stream = StreamingSCNN(net, dt_ms=dt_ms)
+    ref = stream.run(dense, 16)
+    stream.reset(1)
+    outs = []
+    for a in range(0, steps, 16):
+        lo, hi = a * dt_ms * 1000, (a + 16) * dt_ms * 1000
+        outs.append(stream.feed_events(ev[(ev["t"] >= lo) & (ev["t"] < hi)], 16))
+    assert ref.sum() > 0 and torch.equal(torch.cat(outs, dim=-1), ref)
+    assert stream.latency_report()["chunks"] == 3

@@ -14,7 +14,12 @@ once (time folded into the batch), the CUBA neuron a per-step loop under autogra
 ``--repeats`` runs after ``--warmup`` runs.
 
 Modes: ``float`` and ``exact`` are the dense paths; ``event`` (inference only, CPU) is the
-event-driven engine ``snnstudy.model.event.EventSCNN``, which runs exact-mode numerics.
+event-driven engine ``snnstudy.model.event.EventSCNN``, which runs exact-mode numerics, on the
+dense input tensor; ``event_list`` (batch 1) the same engine given the sample as a camera
+delivers it, a time-sorted list of (x, y, t_us, p) events at the same density (1 ms steps),
+binned on the fly. Event lines give ``synops`` (effective synaptic operations per sample, as
+NeuroBench counts them: ``snnstudy.model.synops``) and ``ns_per_synop``. Every line names the
+kernels' vector level (``isa``, ``--isa``) and the CPU.
 
 Inputs are Bernoulli spike trains of ``--density`` events per pixel and step (DVS gestures at 1 ms
 bins are ~1-2 %); the layer spike rates are printed so silent-network artefacts are visible. A
@@ -59,7 +64,9 @@ N_CLASSES = 11
 DEFAULT_CASES = ["train:8:100", "train:8:500", "infer:8:500", "infer:1:2000",
                  "train:8:500:" + "x".join(str(v) for v in DEPTH_SHAPE)]
 TRAIN_MODES = ("float", "exact")
-INFER_MODES = ("float", "exact", "event")
+INFER_MODES = ("float", "exact", "event", "event_list")
+#: the event-list case's time step: T steps of 1 ms (T=2000: a 2 s sample)
+EVENT_LIST_DT_US = 1000
 
 
 # ---------------------------------------------------------------------------------------------
@@ -163,6 +170,22 @@ def _spikes(batch: int, steps: int, density: float, seed: int = 0, shape=IN_SHAP
     return x
 
 
+def _event_list(batch: int, steps: int, density: float, seed: int = 0, shape=IN_SHAPE):
+    """The events of one sample at the dense case's density, as a camera delivers them: (x, y,
+    t_us, p) records sorted by time, uniform over the sensor and the sample."""
+    import numpy as np
+
+    from snnstudy.data.types import EVENT_DTYPE
+
+    c, h, w = shape
+    rng = np.random.default_rng(seed)
+    n = int(round(c * h * w * steps * density))
+    ev = np.empty(n, EVENT_DTYPE)
+    ev["x"], ev["y"], ev["p"] = rng.integers(0, w, n), rng.integers(0, h, n), rng.integers(0, 2, n)
+    ev["t"] = np.sort(rng.integers(0, steps * EVENT_LIST_DT_US, n))
+    return ev
+
+
 def _build(mode: str, device: str, shape=IN_SHAPE):
     from snnstudy.model import SCNN, CubaParams
 
@@ -214,7 +237,7 @@ def worker(spec: dict) -> dict:
     mode = spec["mode"]
     shape = tuple(spec.get("in_shape") or IN_SHAPE)
     x_cpu = _spikes(batch, steps, spec["density"], shape=shape)
-    net = _build(mode, device, shape)
+    net = _build("event" if mode == "event_list" else mode, device, shape)
     record = {}
     if impl == "ref":
         from snnstudy.model.blocks import to_time_major
@@ -240,13 +263,19 @@ def worker(spec: dict) -> dict:
             opt.step()
     else:
         model.eval()
-        if impl == "ours" and mode == "event":
+        if impl == "ours" and mode in ("event", "event_list"):
             from snnstudy.model.event import EventSCNN
 
             engine = EventSCNN(net)
+            if mode == "event_list":
+                events = _event_list(batch, steps, spec["density"], shape=shape)
+                record["events"] = int(events.size)
 
-            def step():
-                engine(x)
+                def step():
+                    engine.run_events(events, steps, EVENT_LIST_DT_US)
+            else:
+                def step():
+                    engine(x)
         else:
             def step():
                 with torch.no_grad():
@@ -261,6 +290,20 @@ def worker(spec: dict) -> dict:
         record["isa"] = native.isa()
     if impl == "ours" and spec.get("rates"):
         record["layer_rates"] = _layer_rates(_build(mode, device, shape), x)
+    if impl == "ours" and mode in ("event", "event_list"):
+        from snnstudy.model import synops
+
+        if mode == "event_list":  # the operations of the list's own events (binned as the engine bins them)
+            from snnstudy.encoding import events_to_spikes
+
+            c, h, w = shape
+            x = torch.from_numpy(events_to_spikes(events, (w, h), (w, h), EVENT_LIST_DT_US / 1000,
+                                                  steps * EVENT_LIST_DT_US / 1000)).to(torch.uint8)[None]
+        ops = synops.count(net, x)
+        record["synops"] = round(ops.total)
+        record["ns_per_synop"] = round(1e6 * record["ms_per_sample"] / ops.total, 3) if ops.total else None
+        record["layer_synops"] = {k: round(v) for k, v in ops.layers.items()}
+        record["layer_rates"] = {k: round(v, 4) for k, v in ops.rates.items()}
     return record
 
 
@@ -398,8 +441,10 @@ def main(argv: list[str] | None = None) -> int:
         for mode, level in ((m, lv) for m in (TRAIN_MODES if case == "train" else INFER_MODES) for lv in levels):
             if modes is not None and mode not in modes:
                 continue
-            if mode == "event" and args.device != "cpu":
+            if mode.startswith("event") and args.device != "cpu":
                 continue  # the event-driven engine is a CPU path
+            if mode == "event_list" and batch != 1:
+                continue  # an event list is one sample
             ours = _run_sub({**base, "impl": "ours", "mode": mode, "rates": mode != "event"}, level)
             line = OrderedDict(case=case, mode=mode, isa=ours["isa"], batch=batch, T=steps, in_shape=list(shape),
                                ms_per_sample=round(ours["ms_per_sample"], 2),
@@ -411,8 +456,9 @@ def main(argv: list[str] | None = None) -> int:
                                runs_ms_per_sample=ours["runs_ms_per_sample"],
                                ref_runs_ms_per_sample=None if ref is None else ref["runs_ms_per_sample"],
                                threads=torch.get_num_threads() if not args.threads else args.threads, cpu=cpu)
-            if "layer_rates" in ours:
-                line["layer_rates"] = ours["layer_rates"]
+            for key in ("events", "synops", "ns_per_synop", "layer_synops", "layer_rates"):
+                if key in ours:
+                    line[key] = ours[key]
             print(json.dumps(line), flush=True)
     return 0
 

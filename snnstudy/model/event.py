@@ -331,6 +331,68 @@ class EventSCNN:
         self.steps_done += x.shape[-1]
         return out
 
+    def run_events(self, events, steps: int, dt_us: int, t0_us: int = 0, sensor_size=None,
+                   accumulate: str = "binary") -> torch.Tensor:
+        """One sample given as an event list, as a camera or a reader delivers it; see
+        :meth:`feed_events`. Returns spikes (1, n_classes, steps)."""
+        self.reset(1)
+        return self.feed_events(events, steps, dt_us, t0_us, sensor_size, accumulate)
+
+    def feed_events(self, events, steps: int, dt_us: int, t0_us: int = 0, sensor_size=None,
+                    accumulate: str = "binary") -> torch.Tensor:
+        """The next ``steps`` steps of one sample (state carried, like :meth:`feed`) from the
+        events with ``t0_us <= t < t0_us + steps * dt_us``: binned on the fly into the engine's
+        input, channel 1 for ``p > 0``, coordinates scaled from ``sensor_size`` (width, height;
+        default the input's) as the encoder does. ``binary`` keeps one spike per input and step,
+        ``count`` their counts. The spikes equal :meth:`feed` on the dense tensor
+        ``snnstudy.encoding.events_to_spikes`` makes of the same events.
+
+        ``events``: a structured array with fields x, y, t (microseconds), p (the readers'
+        ``EVENT_DTYPE``), or a mapping with ``x``, ``y``, ``t_us`` (or ``t``) and ``p`` arrays.
+        Sorted by time is fastest (unsorted lists are sorted first)."""
+        import numpy as np
+
+        steps, dt_us, t0_us = int(steps), int(dt_us), int(t0_us)
+        if steps < 0 or dt_us < 1:
+            raise ValueError(f"steps must be >= 0 and dt_us >= 1, got steps={steps}, dt_us={dt_us}")
+        if accumulate not in ("binary", "count"):
+            raise ValueError(f"accumulate must be binary or count, got {accumulate!r}")
+        if self.in_shape[0] != 2:
+            raise ValueError(f"an event list feeds a 2-channel (OFF, ON) input; this network takes {self.in_shape}")
+        if self.batch != 1:
+            if self.steps_done:
+                raise ValueError(f"an event list is one sample, but the stream holds {self.batch}; call reset")
+            self.reset(1)
+        records = _event_records(events)
+        sensor_w, sensor_h = (self.in_shape[2], self.in_shape[1]) if sensor_size is None else (int(v) for v in sensor_size)
+        if steps == 0:
+            return torch.zeros(1, self.n_classes, 0, dtype=torch.float32)
+        if self._lib is None:
+            from snnstudy.encoding import events_to_spikes
+
+            dense = events_to_spikes(records, (sensor_w, sensor_h), (self.in_shape[2], self.in_shape[1]),
+                                     dt_us / 1000.0, steps * dt_us / 1000.0, t0_us, accumulate)
+            x = torch.from_numpy(np.minimum(dense, 255)).to(torch.uint8)[None]
+            return self.feed(x[..., :steps])
+        out = torch.zeros(1, self.n_classes, steps, dtype=torch.float32)
+        for _ in range(2):  # once more, sorted, if the records are not in time order
+            from .native import EventList
+
+            lst = EventList(records.ctypes.data, records.size, records.dtype.itemsize,
+                            *(records.dtype.fields[f][1] for f in ("x", "y", "t", "p")),
+                            t0_us, dt_us, sensor_w, sensor_h, int(accumulate == "binary"))
+            used = self._lib.snn_event_run_list(ctypes.cast(self._structs, ctypes.c_void_p), len(self.layers),
+                                                ctypes.byref(lst), steps, self.steps_done, out.data_ptr(),
+                                                self.threads)
+            if used == -2:
+                raise ValueError(f"event coordinates outside the sensor: x must be < {sensor_w} and y < {sensor_h} "
+                                 f"(sensor_size (width, height) = ({sensor_w}, {sensor_h}))")
+            if used >= 0:
+                break
+            records = records[np.argsort(records["t"], kind="stable")]
+        self.steps_done += steps
+        return out
+
     def _run_native(self, x: torch.Tensor) -> torch.Tensor:
         n, steps = x.shape[0], x.shape[-1]
         out = torch.zeros(n, self.n_classes, steps, dtype=torch.float32)
@@ -361,6 +423,40 @@ class EventSCNN:
                 st["spikes"] = fire
                 st["count"] += fire.sum(dim=1)
         return out
+
+
+def _event_records(events):
+    """``events`` as a contiguous array of the readers' packed EVENT_DTYPE records (no copy if it is one)."""
+    import numpy as np
+
+    from snnstudy.data.types import EVENT_DTYPE
+
+    if isinstance(events, np.ndarray) and events.dtype == EVENT_DTYPE:
+        return np.ascontiguousarray(events.reshape(-1))
+    names = getattr(getattr(events, "dtype", None), "names", None)
+    if names is not None:
+        fields = {k: events[k] for k in ("x", "y", "t", "p") if k in names}
+    elif hasattr(events, "keys"):
+        fields = {k: events[k] for k in ("x", "y", "p") if k in events}
+        if "t_us" in events or "t" in events:
+            fields["t"] = events["t_us"] if "t_us" in events else events["t"]
+    else:
+        raise TypeError(f"events must be a structured array (x, y, t, p) or a mapping of arrays, got "
+                        f"{type(events).__name__}")
+    missing = [k for k in ("x", "y", "t", "p") if k not in fields]
+    if missing:
+        raise ValueError(f"events lack field(s) {', '.join(missing)} (need x, y, t or t_us, p)")
+    arrays = {k: np.asarray(v).reshape(-1) for k, v in fields.items()}
+    n = {v.size for v in arrays.values()}
+    if len(n) != 1:
+        raise ValueError(f"event fields differ in length: {({k: v.size for k, v in arrays.items()})}")
+    for k in ("x", "y"):
+        if arrays[k].size and arrays[k].min() < 0:
+            raise ValueError(f"event field {k} holds negative values")
+    out = np.empty(n.pop(), dtype=EVENT_DTYPE)
+    for k, v in arrays.items():
+        out[k] = v if k != "p" else (v > 0)
+    return out
 
 
 def _decode(layer: _Layer) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

@@ -94,6 +94,8 @@ def _declare(h) -> None:
         getattr(h, f"conv_neuron_fwd_{suf}").argtypes = [p, p, i64, i64, i64, i64, i64, i64, i64, i64, i32, p, p, p,
                                                         p, i32, f64, f64, i64, i64, i32, i64, f64, i32, i64]
     h.snn_event_run.argtypes = [p, i64, p, i64, i64, i64, i64, p, i64]
+    h.snn_event_run_list.argtypes = [p, i64, p, i64, i64, p, i64]
+    h.snn_event_run_list.restype = i64
     h.snn_isa.argtypes = []
     h.snn_isa.restype = i32
 
@@ -105,3 +107,10 @@ class Layer(ctypes.Structure):
         "type", "in_c", "in_h", "in_w", "out_c", "out_h", "out_w", "k", "pad", "keep_c", "keep_v", "theta",
         "stage", "in_cf", "ring", "pool_w", "acc16")] + [
         (name, ctypes.c_void_p) for name in ("w", "map", "bias", "acc", "u", "v", "spk", "nspk", "count")]
+
+
+class EventList(ctypes.Structure):
+    """Mirror of the C ``ev_list_t`` (``csrc/kernels.h``)."""
+
+    _fields_ = [("base", ctypes.c_void_p)] + [(name, ctypes.c_int64) for name in (
+        "n", "stride", "off_x", "off_y", "off_t", "off_p", "t0_us", "dt_us", "sensor_w", "sensor_h", "binary")]

@@ -19,6 +19,10 @@ Usage::
     for chunk in chunks:              # (N, C, H, W, t) pieces of a sample
         out = stream.feed(chunk)      # (N, n_classes, t) spikes
     stream.latency_report()           # per-chunk ms, p50/p95, real-time factor
+
+    stream.reset(1)                   # or packets of events (x, y, t_us, p), as a camera sends them:
+    for packet in packets:            # each one the next 50 steps (50 ms at dt_ms=1)
+        out = stream.feed_events(packet, steps=50)
 """
 
 from __future__ import annotations
@@ -108,6 +112,7 @@ class StreamingSCNN:
         self.steps_done = 0
         self.latencies_ms: list[float] = []
         self.chunk_steps: list[int] = []
+        self._t_next_us = 0
         if self._event is not None:
             self._event.reset(self.batch)
         self._states = [None if isinstance(b, Flatten) else _FloatNeuronState() for b in self._blocks]
@@ -132,6 +137,32 @@ class StreamingSCNN:
         self.latencies_ms.append(1000.0 * (time.perf_counter() - t0))
         self.chunk_steps.append(int(chunk.shape[-1]))
         self.steps_done += int(chunk.shape[-1])
+        return out
+
+    def feed_events(self, events, steps: int, t0_us: int | None = None, sensor_size=None,
+                    accumulate: str = "binary") -> torch.Tensor:
+        """Spikes (1, n_classes, steps) of the next ``steps`` steps of one sample from a packet of
+        events (x, y, t in microseconds, p: as a camera driver or a bag delivers them), binned on
+        the fly by the event engine at ``dt_ms``. The packet's window starts at ``t0_us`` (default:
+        where the last one ended, the first at 0); events outside it are not used. The latency of
+        this call, binning included, is recorded."""
+        if self._event is None:
+            raise ValueError("event packets run on the event engine (an exact-mode network, engine='event')")
+        dt_us = self.dt_ms * 1000.0
+        if dt_us != int(dt_us) or dt_us < 1:
+            raise ValueError(f"event packets need a whole number of microseconds per step, got dt_ms={self.dt_ms}")
+        if not self.steps_done:
+            self.reset(1)
+            self._t_next_us = 0
+        if self.batch != 1:
+            raise ValueError(f"event packets are one sample, but the stream holds {self.batch}; call reset")
+        start = self._t_next_us if t0_us is None else int(t0_us)
+        t0 = time.perf_counter()
+        out = self._event.feed_events(events, steps, int(dt_us), start, sensor_size, accumulate)
+        self.latencies_ms.append(1000.0 * (time.perf_counter() - t0))
+        self.chunk_steps.append(int(steps))
+        self.steps_done += int(steps)
+        self._t_next_us = start + int(steps) * int(dt_us)
         return out
 
     @torch.no_grad()

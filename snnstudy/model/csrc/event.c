@@ -130,8 +130,10 @@ static int64_t update_generic(const layer_t* L, void* restrict acc_, int32_t* re
     return ns;
 }
 
-#ifdef SNN_AVX512
+#ifdef SNN_AVX2
 #include <immintrin.h>
+#endif
+#ifdef SNN_AVX512
 #define AVX512 __attribute__((target("avx512f,avx512bw,avx512vl")))
 
 /* a[0:n] += c * w[0:n], int8 weights widened to int32 lanes (scalar tail) */
@@ -642,6 +644,100 @@ static void wait_until(volatile int64_t* counter, int64_t at_least) {
     }
 }
 
+/* ---- event lists in (a camera's or a reader's (x, y, t, p) records), no dense tensor -------- */
+
+/* The events of steps [0, steps) as (local step, raw input id (c H + y) W + x of the engine's
+   channel-first input, count): coordinates scaled x W' / W like the encoder, channel 1 for p > 0;
+   "binary" keeps one per input and step, otherwise counts saturate at 255 (the dense input's
+   uint8). Steps ascend (the records must be sorted by t: returns -1 if not; -2 for a coordinate
+   outside the sensor). */
+static int64_t map_events(const ev_list_t* ev, const layer_t* L0, int64_t steps, int32_t* st, int32_t* id,
+                          uint8_t* cnt) {
+    const int64_t H = L0->in_h, W = L0->in_w, n_in = L0->in_c * H * W;
+    int32_t* last = (int32_t*)malloc(n_in * sizeof(int32_t));
+    int64_t* at = (int64_t*)malloc(n_in * sizeof(int64_t));
+    for (int64_t i = 0; i < n_in; ++i) last[i] = -1;
+    int64_t ne = 0, t_prev = INT64_MIN;
+    for (int64_t j = 0; j < ev->n; ++j) {
+        const uint8_t* r = ev->base + j * ev->stride;
+        uint16_t x, y; int64_t t; uint8_t p;
+        memcpy(&x, r + ev->off_x, 2); memcpy(&y, r + ev->off_y, 2); memcpy(&t, r + ev->off_t, 8); p = r[ev->off_p];
+        if (t < t_prev) { ne = -1; break; }
+        t_prev = t;
+        if (x >= ev->sensor_w || y >= ev->sensor_h) { ne = -2; break; }
+        if (t < ev->t0_us) continue;
+        const int64_t s = (t - ev->t0_us) / ev->dt_us;
+        if (s >= steps) continue;  /* (not break: the rest is still checked for order) */
+        const int64_t i = ((int64_t)(p > 0) * H + (int64_t)y * H / ev->sensor_h) * W + (int64_t)x * W / ev->sensor_w;
+        if (last[i] == s) {
+            if (!ev->binary && cnt[at[i]] < 255) cnt[at[i]]++;
+            continue;
+        }
+        last[i] = (int32_t)s; at[i] = ne;
+        st[ne] = (int32_t)s; id[ne] = (int32_t)i; cnt[ne++] = 1;
+    }
+    free(last); free(at);
+    return ne;
+}
+
+/* The mapped events (steps ascending) -> the CSR by step that layer 0 steps on */
+static void events_csr(const int32_t* st, const int32_t* id, const uint8_t* cnt, int64_t ne, int64_t steps,
+                       csr_t* out) {
+    out->off = (int64_t*)calloc(steps + 1, sizeof(int64_t));
+    for (int64_t j = 0; j < ne; ++j) out->off[st[j] + 1]++;
+    for (int64_t t = 0; t < steps; ++t) out->off[t + 1] += out->off[t];
+    out->id = (int32_t*)malloc((ne ? ne : 1) * sizeof(int32_t));
+    out->cnt = (uint8_t*)malloc(ne ? ne : 1);
+    memcpy(out->id, id, ne * sizeof(int32_t));
+    memcpy(out->cnt, cnt, ne);
+}
+
+/* Layer 0 (a sum pool that runs ahead) from the mapped events: they are summed into its pool
+   time-major, sums[step][neuron], then all its neurons step through time (a vector loop over the
+   neurons of a step), their spikes packed into the bitmap that layer 1 reads. */
+static int64_t layer0_events(const layer_t* L, const int32_t* st, const int32_t* id, const uint8_t* cnt, int64_t ne,
+                             int64_t steps, int64_t b, uint64_t* bits, int64_t words) {
+    const int64_t C = L->out_c, k = L->k, H = L->in_h, W = L->in_w, oh = L->out_h, ow = L->out_w, n0 = layer_n(L);
+    const int32_t w0 = (int32_t)L->pool_w, kc = (int32_t)L->keep_c, kv = (int32_t)L->keep_v, th = (int32_t)L->theta;
+    uint16_t* sums = (uint16_t*)calloc(steps * n0, sizeof(uint16_t));
+    for (int64_t j = 0; j < ne; ++j) {
+        const int64_t i = id[j], c = i / (H * W), y = i / W % H, x = i % W, yo = y / k, xo = x / k;
+        if (yo < oh && xo < ow) sums[st[j] * n0 + (yo * ow + xo) * C + c] += cnt[j];
+    }
+    int32_t* restrict u = L->u + b * n0;
+    int32_t* restrict v = L->v + b * n0;
+    const int32_t* restrict bias = L->bias;
+    uint8_t* fire = (uint8_t*)calloc(words * 64, 1);
+    int64_t count = 0;
+    for (int64_t t = 0; t < steps; ++t) {
+        const uint16_t* restrict s = sums + t * n0;
+        for (int64_t i = 0; i < n0; ++i) {
+            const int32_t U = w0 * (int32_t)s[i] * 128 + (kc != 0 ? rstz32(u[i], kc) : 0);
+            if (kc != 0) u[i] = U;
+            const int32_t V = U - bias[i] + rstz32(v[i], kv);
+            const int32_t f = V > th;
+            v[i] = f ? 0 : V;
+            fire[i] = (uint8_t)f;
+        }
+        uint64_t* row = bits + t * words;
+        for (int64_t w = 0; w * 64 < n0; ++w) {
+            uint64_t word = 0;
+            for (int q = 0; q < 8; ++q) {
+                uint64_t m; memcpy(&m, fire + 64 * w + 8 * q, 8);
+#ifdef SNN_AVX2
+                word |= _pext_u64(m, 0x0101010101010101ULL) << (8 * q);
+#else
+                word |= ((m * 0x0102040810204080ULL) >> 56) << (8 * q);
+#endif
+            }
+            row[w] = word;
+            count += __builtin_popcountll(word);
+        }
+    }
+    free(fire); free(sums);
+    return count;
+}
+
 /* Whether layer 0 runs ahead of the others (layer0_run): a sum pool with stride = kernel on the
    raw channel-first input whose k*k inputs of 0..255 fit the uint16 sums. */
 int64_t snn_event_layer0_ahead(const layer_t* layers) {
@@ -659,10 +755,19 @@ static int64_t layer0_part(const layer_t* L, int64_t s, int64_t nt) {
     return yo;
 }
 
-/* x: [B][n_in][steps] uint8 counts, time-last (the model's (N, C, H, W, T) layout); t0: global
-   index of the first step; out: [B][K][steps] float, zeroed by the caller. */
-void snn_event_run(layer_t* layers, int64_t n_layers, const uint8_t* x, int64_t batch, int64_t steps,
-                   int64_t n_in, int64_t t0, float* out, int64_t nthreads) {
+/* mapped events (map_events) of a one-sample call */
+typedef struct { const int32_t* st; const int32_t* id; const uint8_t* cnt; int64_t n; } ev_mapped_t;
+
+/* layer 0's input of sample b, rows [r0, r1) of n_in: from the dense x, or (ev) the event list's
+   CSR for the first part and empty ones for the others */
+static void input_csr(const uint8_t* x, const ev_mapped_t* ev, int64_t b, int64_t n_in, int64_t steps, int64_t r0,
+                      int64_t r1, int first, csr_t* out) {
+    if (!ev) { build_csr(x + b * n_in * steps, steps, r0, r1, out); return; }
+    events_csr(ev->st, ev->id, ev->cnt, first ? ev->n : 0, steps, out);
+}
+
+static void event_run(layer_t* layers, int64_t n_layers, const uint8_t* x, const ev_mapped_t* ev, int64_t batch,
+                      int64_t steps, int64_t n_in, int64_t t0, float* out, int64_t nthreads) {
     const layer_t* last = &layers[n_layers - 1];
     const int64_t K = layer_n(last);
     int64_t nmax = 0, nstages = 1;
@@ -683,8 +788,9 @@ void snn_event_run(layer_t* layers, int64_t n_layers, const uint8_t* x, int64_t 
             csr_t in = {NULL, NULL, NULL};
             uint64_t* bits = ahead ? (uint64_t*)calloc(steps * words, sizeof(uint64_t)) : NULL;
             int64_t c0 = 0;
-            if (ahead) c0 = layer0_run(L0, x + b * n_in * steps, steps, b, bits, words, 0, oh0);
-            else build_csr(x + b * n_in * steps, steps, 0, n_in, &in);
+            if (ahead && ev) c0 = layer0_events(L0, ev->st, ev->id, ev->cnt, ev->n, steps, b, bits, words);
+            else if (ahead) c0 = layer0_run(L0, x + b * n_in * steps, steps, b, bits, words, 0, oh0);
+            else input_csr(x, ev, b, n_in, steps, 0, n_in, 1, &in);
             float* ob = out + b * K * steps;
             for (int64_t tl = 0; tl < steps; ++tl) {
                 const int64_t tg = t0 + tl;
@@ -715,13 +821,14 @@ void snn_event_run(layer_t* layers, int64_t n_layers, const uint8_t* x, int64_t 
         for (int64_t s = 0; s < nstages; ++s) done[s * 8] = 0;
         if (ahead) memset(bits, 0, steps * words * sizeof(uint64_t));
         int64_t c0 = 0;
+        if (ahead && ev) c0 = layer0_events(L0, ev->st, ev->id, ev->cnt, ev->n, steps, b, bits, words);
         _Pragma("omp parallel num_threads(nstages) reduction(+:c0)")
         {
             const int64_t s = omp_get_thread_num(), nt = omp_get_num_threads();
             uint8_t* fire = (uint8_t*)malloc(nmax + 8);
-            if (ahead) c0 += layer0_run(L0, x + b * n_in * steps, steps, b, bits, words,
-                                        layer0_part(L0, s, nt), layer0_part(L0, s + 1, nt));
-            else build_csr(x + b * n_in * steps, steps, n_in * s / nt, n_in * (s + 1) / nt, &parts[s]);
+            if (ahead && !ev) c0 += layer0_run(L0, x + b * n_in * steps, steps, b, bits, words,
+                                               layer0_part(L0, s, nt), layer0_part(L0, s + 1, nt));
+            else if (!ahead) input_csr(x, ev, b, n_in, steps, n_in * s / nt, n_in * (s + 1) / nt, s == 0, &parts[s]);
             _Pragma("omp barrier")
             if (nt == nstages) {
                 float* ob = out + b * K * steps;
@@ -751,4 +858,30 @@ void snn_event_run(layer_t* layers, int64_t n_layers, const uint8_t* x, int64_t 
         if (ahead) layer0_finish(L0, b, t0 + steps - 1, bits + (steps - 1) * words, words, c0);
     }
     free(parts); free(done); free(lo); free(hi); free(bits); free(ids);
+}
+
+/* x: [B][n_in][steps] uint8 counts, time-last (the model's (N, C, H, W, T) layout); t0: global
+   index of the first step; out: [B][K][steps] float, zeroed by the caller. */
+void snn_event_run(layer_t* layers, int64_t n_layers, const uint8_t* x, int64_t batch, int64_t steps,
+                   int64_t n_in, int64_t t0, float* out, int64_t nthreads) {
+    event_run(layers, n_layers, x, NULL, batch, steps, n_in, t0, out, nthreads);
+}
+
+/* One sample given as an event list (ev_list_t: packed records sorted by t), binned on the fly
+   into `steps` steps of dt_us from t0_us; the rest as snn_event_run. Returns the events used, or
+   (nothing run) -1 when the records are not sorted by time, -2 for one outside the sensor. */
+int64_t snn_event_run_list(layer_t* layers, int64_t n_layers, const ev_list_t* list, int64_t steps, int64_t t0,
+                           float* out, int64_t nthreads) {
+    const int64_t cap = list->n ? list->n : 1;
+    int32_t* st = (int32_t*)malloc(cap * sizeof(int32_t));
+    int32_t* id = (int32_t*)malloc(cap * sizeof(int32_t));
+    uint8_t* cnt = (uint8_t*)malloc(cap);
+    const int64_t ne = map_events(list, &layers[0], steps, st, id, cnt);
+    if (ne >= 0) {
+        const ev_mapped_t ev = {st, id, cnt, ne};
+        const layer_t* L0 = &layers[0];
+        event_run(layers, n_layers, NULL, &ev, 1, steps, L0->in_c * L0->in_h * L0->in_w, t0, out, nthreads);
+    }
+    free(st); free(id); free(cnt);
+    return ne;
 }

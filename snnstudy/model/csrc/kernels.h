@@ -94,6 +94,17 @@ typedef struct {
 } layer_t;
 
 
+/* An event list: n packed records of x (u16), y (u16), t (i64, microseconds), p (u8) at the
+   given byte offsets (snnstudy.data.types.EVENT_DTYPE; unaligned: read with memcpy), binned into
+   steps of dt_us from t0_us, coordinates scaled from the sensor's size to the input's. */
+typedef struct {
+    const uint8_t* base;
+    int64_t n, stride, off_x, off_y, off_t, off_p;
+    int64_t t0_us, dt_us, sensor_w, sensor_h, binary;
+} ev_list_t;
+
+int64_t snn_event_run_list(layer_t* layers, int64_t n_layers, const ev_list_t* list, int64_t steps, int64_t t0,
+                           float* out, int64_t nthreads);
 int64_t snn_event_layer0_ahead(const layer_t* layers);
 void snn_event_run(layer_t* layers, int64_t n_layers, const uint8_t* x, int64_t batch, int64_t steps,
                    int64_t n_in, int64_t t0, float* out, int64_t nthreads);
