@@ -165,13 +165,32 @@ def build_model(cfg: Mapping, input_shapes: Sequence[tuple[int, ...]], n_classes
     return scnn(shape)
 
 
-def save_checkpoint(path: Path, model: torch.nn.Module, arm: str, input_shapes, classes) -> Path:
+def save_checkpoint(path: Path, model: torch.nn.Module, arm: str, input_shapes, classes,
+                    cfg: Mapping | None = None) -> Path:
+    """The trained weights with what it takes to run them on their own: the arm, input shapes,
+    classes, and (from ``cfg``) the encoding's time step and sample length, the neuron and the
+    topology, so that streaming and NIR export use the run's real time step. Plain types only
+    (loaded with ``weights_only=True``)."""
+    extra = {}
+    if cfg is not None:
+        from omegaconf import OmegaConf
+
+        def plain(node):
+            return OmegaConf.to_container(node, resolve=True) if not isinstance(node, dict) else dict(node)
+
+        extra = {
+            "encoding": {"dt_ms": float(cfg["encoding"]["dt_ms"]), "sample_ms": float(cfg["encoding"]["sample_ms"]),
+                         "sensor_sizes": [[int(s[2]), int(s[1])] for s in input_shapes]},  # (width, height)
+            "neuron": _plain_values(plain(cfg["neuron"])),
+            "topology": _plain_values(plain(cfg["topology"])),
+        }
     try:
         torch.save(
             {
                 "arm": str(arm),  # a plain str: weights_only loading refuses the schema's enum
                 "input_shapes": [list(s) for s in input_shapes],
                 "classes": list(classes),
+                **extra,
                 "state_dict": model.state_dict(),
             },
             path,
@@ -214,6 +233,51 @@ def load_model(run: str, tracking_uri: str | None = None) -> torch.nn.Module:
     model.load_state_dict(ckpt["state_dict"])
     model.classes = list(ckpt["classes"])
     return model.eval()
+
+
+def _plain_values(d):
+    """Enum members (the schema's choices) as their names: weights_only loading takes plain types."""
+    import enum
+
+    if isinstance(d, dict):
+        return {str(k): _plain_values(v) for k, v in d.items()}
+    if isinstance(d, list | tuple):
+        return [_plain_values(v) for v in d]
+    return d.name if isinstance(d, enum.Enum) else d
+
+
+def model_from_checkpoint(path: str | Path) -> torch.nn.Module:
+    """The network of a checkpoint on its own (no run config): eval mode, with ``classes`` and
+    ``encoding`` (``dt_ms``, ``sample_ms``) attributes. Checkpoints from before the encoding was
+    stored are refused in one line."""
+    ckpt = load_checkpoint(path)
+    from snnstudy.data.readers import DataFormatError
+
+    if not all(k in ckpt for k in ("encoding", "neuron", "topology")):
+        raise DataFormatError(Path(path), "written before checkpoints kept their encoding, neuron and topology: "
+                                          "load it with arms.load_model(run) instead")
+    cfg = {"arm": {"name": ckpt["arm"]}, "neuron": ckpt["neuron"], "topology": ckpt["topology"]}
+    model = build_model(cfg, [tuple(s) for s in ckpt["input_shapes"]], len(ckpt["classes"]))
+    model.load_state_dict(ckpt["state_dict"])
+    model.classes = list(ckpt["classes"])
+    model.encoding = dict(ckpt["encoding"])
+    return model.eval()
+
+
+def streaming_from_checkpoint(path: str | Path, engine: str | None = None, threads: int | None = None):
+    """A StreamingSCNN of a checkpoint's network at the time step it was trained with."""
+    from snnstudy.model.stream import StreamingSCNN
+
+    model = model_from_checkpoint(path)
+    return StreamingSCNN(model, engine=engine, dt_ms=model.encoding["dt_ms"], threads=threads)
+
+
+def nir_from_checkpoint(path: str | Path, out: str | Path) -> Path:
+    """The checkpoint's network as a NIR graph whose dt is the run's time step."""
+    from snnstudy import nir as nir_export
+
+    model = model_from_checkpoint(path)
+    return nir_export.export(model, out, dt=model.encoding["dt_ms"] / 1000.0)
 
 
 def load_checkpoint(path: str | Path) -> dict:

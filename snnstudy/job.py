@@ -234,7 +234,7 @@ def run(cfg: DictConfig, output_dir: str | Path | None = None, progress: bool = 
 
         history = fit(model, train_loader, test_loader, cfg.train, device, on_epoch=epoch_done,
                       progress=progress, val_loader=val_loader)
-        ckpt = arms.save_checkpoint(out / "model.pt", model, arm, shapes, split.classes)
+        ckpt = arms.save_checkpoint(out / "model.pt", model, arm, shapes, split.classes, cfg)
         if cfg.tracking.log_model:
             rec.log_artifact(ckpt)
             flat = tracking.flatten(resolved)
@@ -247,7 +247,8 @@ def run(cfg: DictConfig, output_dir: str | Path | None = None, progress: bool = 
 
             why = nir_export.unsupported(model)  # e.g. a decay of 0: an infinite time constant
             if why is None:  # NIR: every arm, the fusion network as one graph with two inputs
-                rec.log_artifact(nir_export.export(model, out / records.NIR_ARTIFACT))
+                rec.log_artifact(nir_export.export(model, out / records.NIR_ARTIFACT,  # at the run's time step
+                                                   dt=float(cfg.encoding.dt_ms) / 1000.0))
             else:
                 log.warning("no model.nir: %s", why)
 

@@ -397,3 +397,35 @@ def test_command_line_run_names_overrides_prints_lines_and_masks_passwords(store
     assert logs and "done: test accuracy" in logs[0].read_text()
     assert _files_with(tmp_path) == [] and _files_with(root / "mlruns") == []
     assert b"s3cret" not in (root / "mlflow.db").read_bytes()
+
+
+def test_a_checkpoint_knows_its_time_step_for_streaming_and_nir(store, tmp_path):
+    """A dt_ms=20 run's checkpoint rebuilds its network on its own, streams at 20 ms a step and
+    exports NIR with dt = 0.02 s (the run's own model.nir too); its stream equals one pass."""
+    import nir
+
+    from snnstudy import arms
+
+    res = _run(store, "dt20", "arm=event", "train.epochs=1", "encoding.dt_ms=20", "neuron.threshold=0.5")
+    ckpt = arms.load_checkpoint(res["checkpoint"])
+    assert ckpt["encoding"]["dt_ms"] == 20.0 and ckpt["neuron"]["name"] == "cuba"
+    assert ckpt["encoding"]["sensor_sizes"] == [[ckpt["input_shapes"][0][2], ckpt["input_shapes"][0][1]]]
+    model = arms.model_from_checkpoint(res["checkpoint"])
+    for key, value in model.state_dict().items():
+        assert torch.equal(value, ckpt["state_dict"][key]), key
+    stream = arms.streaming_from_checkpoint(res["checkpoint"], engine="dense")
+    assert stream.dt_ms == 20.0
+    shape = ckpt["input_shapes"][0]
+    x = (torch.rand(1, *shape[:3], shape[3], generator=torch.Generator().manual_seed(0)) < 0.3).float()
+    with torch.no_grad():
+        assert torch.equal(stream.run(x, 4), model(x))
+    assert stream.latency_report()["realtime_factor"] > 0
+    graph = nir.read(arms.nir_from_checkpoint(res["checkpoint"], tmp_path / "m.nir"))
+    assert graph.metadata["dt"] == pytest.approx(0.02)
+    c = MlflowClient(f"sqlite:///{store['root']}/mlflow.db")
+    logged = nir.read(c.download_artifacts(res["run_id"], "model.nir", str(tmp_path / "logged")))
+    assert logged.metadata["dt"] == pytest.approx(0.02)
+    old = {k: v for k, v in ckpt.items() if k not in ("encoding", "neuron", "topology")}
+    torch.save(old, tmp_path / "old.pt")
+    with pytest.raises(Exception, match="before checkpoints kept their encoding"):
+        arms.model_from_checkpoint(tmp_path / "old.pt")
