@@ -102,9 +102,7 @@ def _finished(c, spec) -> dict[tuple[str, int, int], dict]:
     """Confirmation runs that already finished (a resumed study): (trial tag, seed, fold) -> record."""
     exp = tracking.experiment_id(c, spec.tracking["experiment"], spec.tracking.get("artifact_root"))
     done = {}
-    flt = (f"tags.`mlflow.parentRunId` = '{spec.parent_run_id}' and tags.`{KIND_TAG}` = 'confirm' and "
-           "attributes.status = 'FINISHED'")
-    for r in c.search_runs([exp], filter_string=flt, max_results=5000):
+    for r in tracking.child_runs(c, [exp], spec.parent_run_id, tags={KIND_TAG: "confirm"}):
         tags = r.data.tags
         if CONFIRM_TAG in tags and TRIAL_TAG in tags:
             done[(tags[TRIAL_TAG], int(tags[CONFIRM_TAG]), int(tags.get(FOLD_TAG, 0)))] = {
@@ -267,8 +265,14 @@ def best_config_yaml(base_overrides: Sequence[str], params: Sequence[str], why: 
         cfg["tracking"][key] = defaults["tracking"][key]
     cfg["hydra"] = {"run": {"dir": "outputs/${now:%Y-%m-%d}/${now:%H-%M-%S}"}, "job": {"chdir": False},
                     "output_subdir": None}
+    # where the data lies is this machine's business: the file names no path, the command sets it
+    data = cfg.get("data") or {}
+    roots = [d for d in [data, *(data.get("sources") or [])] if isinstance(d, dict) and d.get("root")]
+    for d in roots:
+        d["root"] = None
     head = (f"# The config a snnstudy study recommends: {why}\n" if why else "# The config a snnstudy study recommends.\n")
-    head += "# Train it with\n#   python -m snnstudy --config-dir <this folder> --config-name best_config\n"
+    head += ("# Train it with\n#   python -m snnstudy --config-dir <this folder> --config-name best_config"
+             + (" data.root=DIR" if roots else "") + "\n")
     return head + tracking.redact(OmegaConf.to_yaml(OmegaConf.create(cfg)))
 
 

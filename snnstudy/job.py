@@ -208,7 +208,7 @@ def run(cfg: DictConfig, output_dir: str | Path | None = None, progress: bool = 
     val_loader = DataLoader(val_ds, batch_size=bs, shuffle=False) if val_ds is not None else None
 
     resolved = OmegaConf.to_container(cfg, resolve=True)
-    (out / "config.yaml").write_text(tracking.redact(OmegaConf.to_yaml(resolved)))
+    (out / records.CONFIG_ARTIFACT).write_text(tracking.redact(OmegaConf.to_yaml(resolved)))
     tags = {records.ARM_TAG: arm, records.KIND_TAG: "run", records.DATA_TAG: _data_label(data_cfg),
             records.CLASSES_TAG: str(n_classes), **tracking.provenance(), **init_tags, **(extra_tags or {})}
     if cfg.tracking.get("best_of"):
@@ -218,10 +218,10 @@ def run(cfg: DictConfig, output_dir: str | Path | None = None, progress: bool = 
                       parent_run_id=parent_run_id) as rec:
         if on_start is not None:
             on_start(rec.run_id)
-        rec.log_artifact(out / "config.yaml")
-        rec.log_text("\n".join(split.classes), "classes.txt")
+        rec.log_artifact(out / records.CONFIG_ARTIFACT)
+        rec.log_text("\n".join(split.classes), records.CLASSES_ARTIFACT)
         if split.skipped:
-            rec.log_text("\n".join(split.skipped), "skipped_files.txt")
+            rec.log_text("\n".join(split.skipped), records.SKIPPED_ARTIFACT)
             rec.set_tags({records.SKIPPED_TAG: str(len(split.skipped))})
 
         last_step = [0]
@@ -234,7 +234,7 @@ def run(cfg: DictConfig, output_dir: str | Path | None = None, progress: bool = 
 
         history = fit(model, train_loader, test_loader, cfg.train, device, on_epoch=epoch_done,
                       progress=progress, val_loader=val_loader)
-        ckpt = arms.save_checkpoint(out / "model.pt", model, arm, shapes, split.classes, cfg)
+        ckpt = arms.save_checkpoint(out / records.CHECKPOINT_ARTIFACT, model, arm, shapes, split.classes, cfg)
         if cfg.tracking.log_model:
             rec.log_artifact(ckpt)
             flat = tracking.flatten(resolved)
@@ -242,7 +242,7 @@ def run(cfg: DictConfig, output_dir: str | Path | None = None, progress: bool = 
             from snnstudy.model import netx
 
             if netx.exportable(model):  # Lava netx HDF5 (one input stream: not the fusion network)
-                rec.log_artifact(netx.export(model, out / "model.net"))
+                rec.log_artifact(netx.export(model, out / records.NETX_ARTIFACT))
             from snnstudy import nir as nir_export
 
             why = nir_export.unsupported(model)  # e.g. a decay of 0: an infinite time constant
@@ -257,9 +257,9 @@ def run(cfg: DictConfig, output_dir: str | Path | None = None, progress: bool = 
         scored, scored_ds, scored_loader = ("test", test_ds, test_loader) if test_loader else ("val", val_ds, val_loader)
         final = history.last.get(scored) or evaluate(model, scored_loader, make_loss(cfg.train), device)
         cm = plots.confusion_matrix(final["y_true"], final["y_pred"], n_classes)
-        rec.log_figure(plots.confusion_figure(cm, split.classes, f"{arm} arm, {scored}"), "confusion_matrix.png")
-        rec.log_figure(plots.accuracy_figure(history, n_classes, f"{arm} arm"), "accuracy.png")
-        rec.log_text("\n".join(",".join(map(str, row)) for row in cm), "confusion_matrix.csv")
+        rec.log_figure(plots.confusion_figure(cm, split.classes, f"{arm} arm, {scored}"), records.CONFUSION_PNG)
+        rec.log_figure(plots.accuracy_figure(history, n_classes, f"{arm} arm"), records.ACCURACY_PNG)
+        rec.log_text("\n".join(",".join(map(str, row)) for row in cm), records.CONFUSION_CSV)
 
         predictions = _predictions(history.last, {"val": split.val, "test": split.test})
         if predictions:

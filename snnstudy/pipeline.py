@@ -73,9 +73,8 @@ def find_parent(c, experiment_id: str, name: str, fp: str | None = None):
 
 def arm_runs(c, experiment_id: str, parent_id: str) -> dict[tuple[int, str], object]:
     """Finished arm runs of one pipeline, by (seed, arm); the newest wins."""
-    flt = f"tags.`mlflow.parentRunId` = '{parent_id}' and attributes.status = 'FINISHED'"
     done = {}
-    for r in c.search_runs([experiment_id], flt, order_by=["attributes.start_time ASC"], max_results=5000):
+    for r in tracking.child_runs(c, [experiment_id], parent_id):
         done[(int(r.data.tags[SEED_TAG]), r.data.tags[ARM_TAG])] = r
     return done
 

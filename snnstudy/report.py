@@ -19,16 +19,17 @@ from pathlib import Path
 import numpy as np
 
 from snnstudy import plots, tracking
-from snnstudy.arms import ARMS
 from snnstudy.records import (
     ARM_TAG,
     BASELINE_ATTR,
     BASELINE_TAG,
     BEST_CONFIG_ARTIFACT,
+    CLASSES_ARTIFACT,
     CLASSES_TAG,
     COMMAND_TAG,
     COMMIT_TAG,
     CONFIRM_TAG,
+    CONFUSION_CSV,
     DATA_TAG,
     DUPLICATE_ATTR,
     FOLD_TAG,
@@ -58,6 +59,7 @@ from snnstudy.records import (
     trial_label,
     verdict_metric,
 )
+from snnstudy.schema import ArmName
 
 log = logging.getLogger(__name__)
 os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")  # one bar per figure is noise
@@ -115,7 +117,7 @@ class Records:
         return self._texts[run_id, name]
 
     def confusion(self, run_id: str):
-        cm, classes = self.text(run_id, "confusion_matrix.csv"), self.text(run_id, "classes.txt")
+        cm, classes = self.text(run_id, CONFUSION_CSV), self.text(run_id, CLASSES_ARTIFACT)
         if cm is None:
             return None, None
         m = np.asarray([[int(v) for v in row.split(",")] for row in cm.strip().splitlines()])
@@ -199,9 +201,8 @@ def _sample_ms(run) -> float:
 
 def pipeline_report(rec: Records, parent, out: Path, command: str) -> Path:
     name = parent.data.tags[PIPELINE_TAG]
-    children = rec.find(f"tags.`mlflow.parentRunId` = '{parent.info.run_id}' and attributes.status = 'FINISHED'",
-                        order="ASC")
-    runs: dict[str, dict[str, object]] = {a: {} for a in ARMS}
+    children = rec.find(tracking.child_filter(parent.info.run_id), order="ASC")
+    runs: dict[str, dict[str, object]] = {str(a): {} for a in ArmName}
     for r in children:  # the newest finished run per (arm, seed)
         runs.setdefault(r.data.tags[ARM_TAG], {})[r.data.tags.get(SEED_TAG, "0")] = r
     runs = {a: list(rs.values()) for a, rs in runs.items() if rs}
@@ -209,7 +210,7 @@ def pipeline_report(rec: Records, parent, out: Path, command: str) -> Path:
         raise SystemExit(f"pipeline {name!r} (run {parent.info.run_id}) has no finished arm runs yet")
     all_runs = [r for rs in runs.values() for r in rs]
     n_classes = int(all_runs[0].data.tags.get(CLASSES_TAG) or 0) or len(
-        (rec.text(all_runs[0].info.run_id, "classes.txt") or "x").split())
+        (rec.text(all_runs[0].info.run_id, CLASSES_ARTIFACT) or "x").split())
     vocab = all_runs[0].data.params.get("data.vocabulary", "")
     data_name = all_runs[0].data.params.get("data.name", "")
     paper_set = vocab if vocab in ("core", "extended") else None
@@ -245,7 +246,7 @@ def pipeline_report(rec: Records, parent, out: Path, command: str) -> Path:
                 "on different data; both of the paper's gesture sets are shown."), "",
              "| arm | runs | our train | our val | our test | paper core train | paper core test "
              "| paper extended train | paper extended test |", "|---|---|---|---|---|---|---|---|---|"]
-    for arm in ARMS:
+    for arm in map(str, ArmName):
         if arm not in runs:
             continue
         rs = runs[arm]

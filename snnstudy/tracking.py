@@ -22,6 +22,7 @@ from snnstudy.cbuild import cpu_model
 from snnstudy.errors import StopError, first_line
 from snnstudy.records import (
     ARM_TAG,
+    CHECKPOINT_ARTIFACT,
     COMMAND_TAG,
     COMMIT_TAG,
     ERROR_TAG,
@@ -222,6 +223,23 @@ def client(uri: str) -> MlflowClient:
     return MlflowClient(tracking_uri=uri)
 
 
+def child_filter(parent_id: str, status: str | None = "FINISHED", tags: Mapping[str, str] | None = None) -> str:
+    """The MLflow search filter for the runs of one parent run: of ``status`` (None: any) and
+    with these tag values. The one place that query is written."""
+    parts = [f"tags.`{PARENT_TAG}` = '{parent_id}'"]
+    parts += [f"tags.`{k}` = '{v}'" for k, v in (tags or {}).items()]
+    if status is not None:
+        parts.append(f"attributes.status = '{status}'")
+    return " and ".join(parts)
+
+
+def child_runs(c: MlflowClient, experiment_ids: Sequence[str], parent_id: str, status: str | None = "FINISHED",
+               tags: Mapping[str, str] | None = None, order: str = "ASC") -> list:
+    """The runs of one parent run (see :func:`child_filter`), oldest first unless ``order="DESC"``."""
+    return c.search_runs(list(experiment_ids), child_filter(parent_id, status, tags),
+                         order_by=[f"attributes.start_time {order}"], max_results=5000)
+
+
 def experiment_id(c: MlflowClient, name: str, artifact_root: str | None) -> str:
     """The id of experiment ``name``, created (under the store's lock) if missing; both new and
     older experiments are marked as model training, which MLflow 3's UI opens on the runs."""
@@ -280,8 +298,7 @@ def end_abandoned_runs(c: MlflowClient, parent_run_id: str, stopped: set[str], w
     clean-up. Returns the ended run ids."""
     exp = c.get_run(parent_run_id).info.experiment_id
     ended = []
-    for r in c.search_runs([exp], filter_string=f"tags.`{PARENT_TAG}` = '{parent_run_id}' and "
-                                                "attributes.status = 'RUNNING'"):
+    for r in child_runs(c, [exp], parent_run_id, status="RUNNING"):
         label = r.data.tags.get(PROCESS_TAG)
         if label is None or not _gone(label, stopped):
             continue
@@ -584,7 +601,7 @@ def resolve_checkpoint(spec: str, arm: str, tracking: Mapping) -> tuple[Path, st
         ) from exc
     dest = tempfile.mkdtemp(prefix=f"snnstudy-{arm}-")
     try:
-        path = mlflow.artifacts.download_artifacts(run_id=spec, artifact_path="model.pt", dst_path=dest,
+        path = mlflow.artifacts.download_artifacts(run_id=spec, artifact_path=CHECKPOINT_ARTIFACT, dst_path=dest,
                                                    tracking_uri=tracking["uri"])
     except Exception as exc:
         raise ValueError(f"arm.init.{arm}: run {spec} has no model.pt artifact ({exc})") from exc

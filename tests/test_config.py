@@ -1,8 +1,10 @@
 """The Hydra config tree composes for every option, its schemas type every value, and bad values
 fail clearly, before any data is loaded or any record made."""
 
+import os
 import re
 import shlex
+from pathlib import Path
 
 import pytest
 import torch
@@ -364,3 +366,18 @@ def test_every_subpackage_is_packaged():
     listed = set(tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
     found = {".".join(p.parent.relative_to(REPO).parts) for p in (REPO / "snnstudy").rglob("__init__.py")}
     assert found <= listed, f"add to pyproject.toml packages: {sorted(found - listed)}"
+
+
+def test_a_committed_best_config_names_no_data_path_and_asks_for_one(tmp_path):
+    """sweeps/utd_depth_study/best_config.yaml holds no machine's path: without data.root=DIR the
+    command stops with one line naming the key (exit 2), before any data is read."""
+    import subprocess
+    import sys
+
+    repo = Path(__file__).resolve().parents[1]
+    assert "/work/" not in (repo / "sweeps/utd_depth_study/best_config.yaml").read_text()
+    proc = subprocess.run([sys.executable, "-m", "snnstudy", "--config-dir", str(repo / "sweeps/utd_depth_study"),
+                           "--config-name", "best_config", f"cache_dir={tmp_path}"], capture_output=True, text=True,
+                          cwd=tmp_path, timeout=300, env={**os.environ, "SNNSTUDY_UTD_MHAD_ROOT": ""})
+    lines = proc.stderr.strip().splitlines()
+    assert proc.returncode == 2 and len(lines) == 1 and lines[0].startswith("error: data.root="), proc.stderr[-2000:]

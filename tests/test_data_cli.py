@@ -387,7 +387,7 @@ def test_index_real_utd_and_bad_dataset(capsys):
 def test_missing_root_is_clear(tmp_path, monkeypatch):
     monkeypatch.delenv("SNNSTUDY_DVS_GESTURE_ROOT", raising=False)
     cfg = OmegaConf.to_container(OmegaConf.load(src.CONF_DIR / "data" / "dvs_gesture.yaml"), resolve=True)
-    with pytest.raises(ValueError, match="data.root must point at the dvs_gesture release"):
+    with pytest.raises(ValueError, match="must point at the dvs_gesture release"):
         load_dataset(cfg, tmp_path)
     with pytest.raises(FileNotFoundError, match="does not exist"):
         load_dataset({**cfg, "root": str(tmp_path / "nope")}, tmp_path)

@@ -79,3 +79,25 @@ def test_data_imports_nothing_above_it():
 
 def test_reports_are_drawn_from_the_records_alone():
     assert not {"snnstudy.study", "snnstudy.pipeline", "snnstudy.job"} & _graph()["snnstudy.report"]
+
+
+def test_report_imports_no_torch():
+    """Writing a report reads records only: no torch, model or data (a subprocess: a clean import)."""
+    import subprocess
+    import sys
+
+    code = "import sys, snnstudy.report; print(sorted(m for m in ('torch', 'snnstudy.arms', 'snnstudy.model') if m in sys.modules))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0 and out.stdout.strip() == "[]", out.stdout + out.stderr
+
+
+def test_every_artifact_name_in_records_is_used():
+    """Record names live in snnstudy.records and are written through it (not as literals)."""
+    import re
+
+    from snnstudy import records
+
+    names = [n for n in dir(records) if re.fullmatch(r"[A-Z_]+_(ARTIFACT|PNG|CSV)", n)]
+    code = "\n".join(f.read_text() for f in PKG.rglob("*.py") if f.name != "records.py")
+    unused = [n for n in names if not re.search(rf"\b{n}\b", code)]
+    assert names and unused == []

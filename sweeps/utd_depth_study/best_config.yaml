@@ -1,9 +1,9 @@
 # The config a snnstudy study recommends: the baseline (the default config), kept: no configuration beat the baseline with confidence: best (trial 9) -0.2 points (95% CI -4.2 to +3.9) over 3 seeds x 2 folds (431 validation recordings); the baseline is kept
 # Train it with
-#   python -m snnstudy --config-dir <this folder> --config-name best_config
+#   python -m snnstudy --config-dir <this folder> --config-name best_config data.root=DIR
 data:
   name: utd_mhad
-  root: /work/shared/data/utd_mhad_train
+  root: null
   variable: d_depth
   test_subjects:
   - 2

@@ -268,8 +268,8 @@ class Source:
 def require_root(cfg, name: str) -> Path:
     root = cfg.root
     if root in (None, "", "???", "null"):
-        raise ValueError(f"data.root must point at the {name} release you downloaded (or set its SNNSTUDY_*_ROOT "
-                         f"variable)")
+        raise ConfigError("data.root", root, f"must point at the {name} release you downloaded: add data.root=DIR "
+                                             "(or set its SNNSTUDY_*_ROOT variable)")
     root = Path(str(root)).expanduser()
     if not root.exists():
         if root.is_symlink():
