@@ -21,7 +21,7 @@ grace_s: 30
 oversubscribe: false         # local: start n_workers even beyond the cores (else capped at them)
 register_model: null         # a name: register the confirmed best's MLflow model under it
 launcher: local              # local: worker processes here | slurm: SLURM jobs through submitit
-slurm:                       # sweep.launcher=slurm only (README: Running on a cluster)
+slurm:                       # sweep.launcher=slurm only (docs/cluster.md)
   partition: null            # null: the cluster's default partition
   time_min: 60               # each job's time limit; SLURM warns it signal_delay_s before
   signal_delay_s: 90         # the worker re-queues its trial and ends on that warning

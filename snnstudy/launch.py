@@ -33,7 +33,7 @@ LAUNCHERS = ("local", "slurm")
 
 @dataclasses.dataclass
 class SlurmSettings:
-    """``sweep.slurm.*``: what each job asks SLURM for (README: Running on a cluster)."""
+    """``sweep.slurm.*``: what each job asks SLURM for (docs/cluster.md)."""
 
     partition: str | None = None
     time_min: int = 60

@@ -335,10 +335,10 @@ def test_printed_config_and_errors_are_redacted(tmp_path, args):
 
 
 def _readme_commands() -> list[list[str]]:
-    """Every ``python -m snnstudy ...`` in the README's code blocks, as its overrides (flags
-    such as ``--cfg job`` dropped; placeholders ``<...>`` and ``[...]`` given a value), but for
-    those that train a config a report writes."""
-    text = (REPO / "README.md").read_text()
+    """Every ``python -m snnstudy ...`` in the code blocks of the README and of every docs/*.md
+    page, as its overrides (flags such as ``--cfg job`` dropped; placeholders ``<...>`` and
+    ``[...]`` given a value), but for those that train a config a report writes."""
+    text = "\n".join(p.read_text() for p in [REPO / "README.md", *sorted((REPO / "docs").glob("*.md"))])
     commands = []
     for block in re.findall(r"```bash\n(.*?)```", text, re.S):
         for line in block.replace("\\\n", " ").splitlines():
@@ -348,6 +348,23 @@ def _readme_commands() -> list[list[str]]:
                 continue  # another module, or a config a report or a study's store holds (best_config.yaml)
             commands.append([w for w in words[3:] if not w.startswith("-") and w != "job"])
     return commands
+
+
+def _docs_pages() -> list[Path]:
+    return sorted((REPO / "docs").glob("*.md"))
+
+
+def test_readme_is_a_short_guide():
+    """The README is the user guide; reference, method and benchmark figures live in docs/."""
+    lines = (REPO / "README.md").read_text().splitlines()
+    assert len(lines) < 350, f"README.md has {len(lines)} lines: move reference text to a docs/ page"
+
+
+def test_every_docs_page_is_linked_from_the_readme():
+    text = (REPO / "README.md").read_text()
+    assert _docs_pages()
+    unlinked = [p.name for p in _docs_pages() if f"](docs/{p.name})" not in text]
+    assert not unlinked, f"link these from README.md's Documentation list: {unlinked}"
 
 
 def test_readme_has_the_sweep_params_example():

@@ -56,7 +56,7 @@ exact), and derives everything from the NIR fields for a graph without them.
 
 For consumers without a ``Delay`` node (snnTorch's ``import_from_nir``) ``without_delays`` drops
 the delays: every layer then sees its input one step earlier, so its output spikes differ (the
-class decision mostly agrees; see README "Interop"). The fusion network exports as one graph with
+class decision mostly agrees; see docs/interop.md). The fusion network exports as one graph with
 two inputs (``event_input``, ``depth_input``): its head's first dense synapse is split into the two
 Affines of its event and depth columns, which NIR sums into the same CubaLIF.
 """
