@@ -1,4 +1,5 @@
-# Trial 0, the best trial of a snnstudy study, as a config. Train it with
+# The config a snnstudy study recommends: the baseline (the default config): the baseline stayed best: no trial other than the default config completed; the baseline is kept
+# Train it with
 #   python -m snnstudy --config-dir <this folder> --config-name best_config
 data:
   name: synthetic
@@ -103,7 +104,7 @@ train:
   weight_decay: 0.0
   schedule: cosine
   grad_clip: null
-  epochs: 6
+  epochs: 10
   batch_size: 8
   seed: 0
   device: auto
@@ -112,12 +113,14 @@ train:
     true_rate: 0.2
     false_rate: 0.03
   latency_samples: 20
+  test_every: null
 tracking:
   uri: sqlite:///${hydra:runtime.cwd}/mlflow.db
   artifact_root: ${hydra:runtime.cwd}/mlruns
   experiment: study-neuron
   run_name: null
   log_model: true
+  best_of: null
 cache_dir: ${oc.env:SNNSTUDY_CACHE_DIR,'~/.cache/snnstudy'}
 hydra:
   run:
