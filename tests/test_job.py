@@ -2,6 +2,7 @@
 
 import math
 import os
+import re
 import statistics
 import subprocess
 import sys
@@ -170,7 +171,8 @@ def test_a_run_ends_with_its_summary(store, capsys):
     c = MlflowClient(f"sqlite:///{store['root']}/mlflow.db")
     assert c.get_run(result["run_id"]).info.run_name == "my event try"
     assert "event run 'my event try' finished" in out and "test accuracy" in out
-    assert "event engine (" in out and "dense float" in out and "threads, load average" in out
+    assert "event engine (" in out and "dense float" in out and "M synops" in out
+    assert re.search(r"threads, kernels (baseline|avx2|avx512|none), load average", out), out
     assert str((store["root"] / "summary").resolve()) in out and result["run_id"] in out
     assert f"mlflow ui --backend-store-uri sqlite:///{store['root']}/mlflow.db" in out
 

@@ -81,6 +81,8 @@ def _study_cmd(root, *extra, space=SPACE):
         f"tracking.uri=sqlite:///{root}/mlflow.db", f"cache_dir={root}/cache",
         "~sweep.params", f"+sweep.params={space}",  # replace the search space from the CLI
         "sweep.confirm_seeds=1",  # one seed x 2 folds x 2 configs: the verdict's own test sets more
+        # one worker unless a test asks for more (the shipped sweep runs two)
+        *([] if any(e.startswith("sweep.n_workers=") for e in extra) else ["sweep.n_workers=1"]),
         *extra,
     ]
 
@@ -496,7 +498,9 @@ def test_the_readme_sweep_params_example_runs_in_smoke_form(tmp_path):
     sys.path.insert(0, str(Path(__file__).parent))
     from test_config import _readme_commands
 
-    (example,) = [c for c in _readme_commands() if any(w.startswith("+sweep.params=") for w in c)]
+    examples = [c for c in _readme_commands() if any(w.startswith("+sweep.params=") for w in c)]
+    example = examples[0]  # the README's (docs/studies.md repeats it)
+    assert all(e == example for e in examples)
     cmd = [sys.executable, "-m", "snnstudy", *example, "+debug=smoke", *TINY_DATA, "train.epochs=1",
            "sweep.n_trials=3", "sweep.confirm_seeds=0", "sweep.sampler=grid", "sweep.pruner=none",
            f"tracking.uri=sqlite:///{tmp_path}/mlflow.db", f"cache_dir={tmp_path}/cache"]
