@@ -647,36 +647,43 @@ static void wait_until(volatile int64_t* counter, int64_t at_least) {
 /* ---- event lists in (a camera's or a reader's (x, y, t, p) records), no dense tensor -------- */
 
 /* The events of steps [0, steps) as (local step, raw input id (c H + y) W + x of the engine's
-   channel-first input, count): coordinates scaled x W' / W like the encoder, channel 1 for p > 0;
-   "binary" keeps one per input and step, otherwise counts saturate at 255 (the dense input's
-   uint8). Steps ascend (the records must be sorted by t: returns -1 if not; -2 for a coordinate
-   outside the sensor). */
+   channel-first input, count) and, where layer 0 is a sum pool, the id of the pool neuron the
+   input feeds (pid; -1 past the last window): coordinates scaled x W' / W like the encoder (by
+   lookup tables: no division per event), channel 1 for p > 0; "binary" keeps one per input and
+   step, otherwise counts saturate at 255 (the dense input's uint8). Steps ascend (the records
+   must be sorted by t: returns -1 if not; -2 for a coordinate outside the sensor). */
 static int64_t map_events(const ev_list_t* ev, const layer_t* L0, int64_t steps, int32_t* st, int32_t* id,
-                          uint8_t* cnt) {
-    const int64_t H = L0->in_h, W = L0->in_w, n_in = L0->in_c * H * W;
+                          int32_t* pid, uint8_t* cnt) {
+    const int64_t H = L0->in_h, W = L0->in_w, n_in = L0->in_c * H * W, sw = ev->sensor_w, sh = ev->sensor_h;
+    const int64_t k = L0->type == 0 ? L0->k : 1, ow = L0->out_w, oh = L0->out_h, C = L0->out_c;
     int32_t* last = (int32_t*)malloc(n_in * sizeof(int32_t));
     int64_t* at = (int64_t*)malloc(n_in * sizeof(int64_t));
+    int32_t* xr = (int32_t*)malloc(2 * (sw + sh) * sizeof(int32_t));  /* raw column, row; pool column, row */
+    int32_t *yr = xr + sw, *xo = yr + sh, *yo = xo + sw;
+    for (int64_t x = 0; x < sw; ++x) { xr[x] = (int32_t)(x * W / sw); xo[x] = xr[x] / k < ow ? (int32_t)(xr[x] / k) : -1; }
+    for (int64_t y = 0; y < sh; ++y) { yr[y] = (int32_t)(y * H / sh); yo[y] = yr[y] / k < oh ? (int32_t)(yr[y] / k) : -1; }
     for (int64_t i = 0; i < n_in; ++i) last[i] = -1;
-    int64_t ne = 0, t_prev = INT64_MIN;
+    int64_t ne = 0, t_prev = INT64_MIN, s = 0, next = ev->t0_us + ev->dt_us;  /* step s covers [next - dt, next) */
     for (int64_t j = 0; j < ev->n; ++j) {
         const uint8_t* r = ev->base + j * ev->stride;
         uint16_t x, y; int64_t t; uint8_t p;
         memcpy(&x, r + ev->off_x, 2); memcpy(&y, r + ev->off_y, 2); memcpy(&t, r + ev->off_t, 8); p = r[ev->off_p];
         if (t < t_prev) { ne = -1; break; }
         t_prev = t;
-        if (x >= ev->sensor_w || y >= ev->sensor_h) { ne = -2; break; }
+        if (x >= sw || y >= sh) { ne = -2; break; }
         if (t < ev->t0_us) continue;
-        const int64_t s = (t - ev->t0_us) / ev->dt_us;
+        while (t >= next && s < steps) { ++s; next += ev->dt_us; }
         if (s >= steps) continue;  /* (not break: the rest is still checked for order) */
-        const int64_t i = ((int64_t)(p > 0) * H + (int64_t)y * H / ev->sensor_h) * W + (int64_t)x * W / ev->sensor_w;
+        const int64_t c = p > 0, i = (c * H + yr[y]) * W + xr[x];
         if (last[i] == s) {
             if (!ev->binary && cnt[at[i]] < 255) cnt[at[i]]++;
             continue;
         }
         last[i] = (int32_t)s; at[i] = ne;
-        st[ne] = (int32_t)s; id[ne] = (int32_t)i; cnt[ne++] = 1;
+        st[ne] = (int32_t)s; id[ne] = (int32_t)i; cnt[ne] = 1;
+        pid[ne++] = xo[x] < 0 || yo[y] < 0 ? -1 : (int32_t)(((int64_t)yo[y] * ow + xo[x]) * C + c);
     }
-    free(last); free(at);
+    free(last); free(at); free(xr);
     return ne;
 }
 
@@ -692,26 +699,28 @@ static void events_csr(const int32_t* st, const int32_t* id, const uint8_t* cnt,
     memcpy(out->cnt, cnt, ne);
 }
 
-/* Layer 0 (a sum pool that runs ahead) from the mapped events: they are summed into its pool
-   time-major, sums[step][neuron], then all its neurons step through time (a vector loop over the
-   neurons of a step), their spikes packed into the bitmap that layer 1 reads. */
-static int64_t layer0_events(const layer_t* L, const int32_t* st, const int32_t* id, const uint8_t* cnt, int64_t ne,
-                             int64_t steps, int64_t b, uint64_t* bits, int64_t words) {
-    const int64_t C = L->out_c, k = L->k, H = L->in_h, W = L->in_w, oh = L->out_h, ow = L->out_w, n0 = layer_n(L);
+/* Layer 0 (a sum pool that runs ahead) from the mapped events, its neurons [i_lo, i_hi) only
+   (i_lo on a 64-neuron word boundary: callers split the work so that no two threads write one
+   word): the events are summed into its pool time-major, sums[step][neuron], then those
+   neurons step through time (a vector loop over the neurons of a step), their spikes packed
+   into the bitmap that layer 1 reads. Returns the number of spikes. */
+static int64_t layer0_events(const layer_t* L, const int32_t* st, const int32_t* pid, const uint8_t* cnt, int64_t ne,
+                             int64_t steps, int64_t b, uint64_t* bits, int64_t words, int64_t i_lo, int64_t i_hi) {
+    const int64_t n0 = layer_n(L), m = i_hi - i_lo;
+    if (m <= 0) return 0;
     const int32_t w0 = (int32_t)L->pool_w, kc = (int32_t)L->keep_c, kv = (int32_t)L->keep_v, th = (int32_t)L->theta;
-    uint16_t* sums = (uint16_t*)calloc(steps * n0, sizeof(uint16_t));
-    for (int64_t j = 0; j < ne; ++j) {
-        const int64_t i = id[j], c = i / (H * W), y = i / W % H, x = i % W, yo = y / k, xo = x / k;
-        if (yo < oh && xo < ow) sums[st[j] * n0 + (yo * ow + xo) * C + c] += cnt[j];
-    }
-    int32_t* restrict u = L->u + b * n0;
-    int32_t* restrict v = L->v + b * n0;
-    const int32_t* restrict bias = L->bias;
-    uint8_t* fire = (uint8_t*)calloc(words * 64, 1);
+    uint16_t* sums = (uint16_t*)calloc(steps * m, sizeof(uint16_t));
+    for (int64_t j = 0; j < ne; ++j)
+        if (pid[j] >= i_lo && pid[j] < i_hi) sums[st[j] * m + pid[j] - i_lo] += cnt[j];
+    int32_t* restrict u = L->u + b * n0 + i_lo;
+    int32_t* restrict v = L->v + b * n0 + i_lo;
+    const int32_t* restrict bias = L->bias + i_lo;
+    const int64_t wlo = i_lo / 64, whi = (i_hi + 63) / 64;
+    uint8_t* fire = (uint8_t*)calloc((whi - wlo) * 64, 1);
     int64_t count = 0;
     for (int64_t t = 0; t < steps; ++t) {
-        const uint16_t* restrict s = sums + t * n0;
-        for (int64_t i = 0; i < n0; ++i) {
+        const uint16_t* restrict s = sums + t * m;
+        for (int64_t i = 0; i < m; ++i) {
             const int32_t U = w0 * (int32_t)s[i] * 128 + (kc != 0 ? rstz32(u[i], kc) : 0);
             if (kc != 0) u[i] = U;
             const int32_t V = U - bias[i] + rstz32(v[i], kv);
@@ -720,14 +729,14 @@ static int64_t layer0_events(const layer_t* L, const int32_t* st, const int32_t*
             fire[i] = (uint8_t)f;
         }
         uint64_t* row = bits + t * words;
-        for (int64_t w = 0; w * 64 < n0; ++w) {
+        for (int64_t w = wlo; w < whi; ++w) {
             uint64_t word = 0;
             for (int q = 0; q < 8; ++q) {
-                uint64_t m; memcpy(&m, fire + 64 * w + 8 * q, 8);
+                uint64_t mbits; memcpy(&mbits, fire + 64 * (w - wlo) + 8 * q, 8);
 #ifdef SNN_AVX2
-                word |= _pext_u64(m, 0x0101010101010101ULL) << (8 * q);
+                word |= _pext_u64(mbits, 0x0101010101010101ULL) << (8 * q);
 #else
-                word |= ((m * 0x0102040810204080ULL) >> 56) << (8 * q);
+                word |= ((mbits * 0x0102040810204080ULL) >> 56) << (8 * q);
 #endif
             }
             row[w] = word;
@@ -756,7 +765,7 @@ static int64_t layer0_part(const layer_t* L, int64_t s, int64_t nt) {
 }
 
 /* mapped events (map_events) of a one-sample call */
-typedef struct { const int32_t* st; const int32_t* id; const uint8_t* cnt; int64_t n; } ev_mapped_t;
+typedef struct { const int32_t* st; const int32_t* id; const int32_t* pid; const uint8_t* cnt; int64_t n; } ev_mapped_t;
 
 /* layer 0's input of sample b, rows [r0, r1) of n_in: from the dense x, or (ev) the event list's
    CSR for the first part and empty ones for the others */
@@ -788,7 +797,7 @@ static void event_run(layer_t* layers, int64_t n_layers, const uint8_t* x, const
             csr_t in = {NULL, NULL, NULL};
             uint64_t* bits = ahead ? (uint64_t*)calloc(steps * words, sizeof(uint64_t)) : NULL;
             int64_t c0 = 0;
-            if (ahead && ev) c0 = layer0_events(L0, ev->st, ev->id, ev->cnt, ev->n, steps, b, bits, words);
+            if (ahead && ev) c0 = layer0_events(L0, ev->st, ev->pid, ev->cnt, ev->n, steps, b, bits, words, 0, n0);
             else if (ahead) c0 = layer0_run(L0, x + b * n_in * steps, steps, b, bits, words, 0, oh0);
             else input_csr(x, ev, b, n_in, steps, 0, n_in, 1, &in);
             float* ob = out + b * K * steps;
@@ -821,13 +830,15 @@ static void event_run(layer_t* layers, int64_t n_layers, const uint8_t* x, const
         for (int64_t s = 0; s < nstages; ++s) done[s * 8] = 0;
         if (ahead) memset(bits, 0, steps * words * sizeof(uint64_t));
         int64_t c0 = 0;
-        if (ahead && ev) c0 = layer0_events(L0, ev->st, ev->id, ev->cnt, ev->n, steps, b, bits, words);
         _Pragma("omp parallel num_threads(nstages) reduction(+:c0)")
         {
             const int64_t s = omp_get_thread_num(), nt = omp_get_num_threads();
             uint8_t* fire = (uint8_t*)malloc(nmax + 8);
-            if (ahead && !ev) c0 += layer0_run(L0, x + b * n_in * steps, steps, b, bits, words,
-                                               layer0_part(L0, s, nt), layer0_part(L0, s + 1, nt));
+            const int64_t row_n = L0->out_w * L0->out_c;
+            if (ahead && ev) c0 += layer0_events(L0, ev->st, ev->pid, ev->cnt, ev->n, steps, b, bits, words,
+                                                 layer0_part(L0, s, nt) * row_n, layer0_part(L0, s + 1, nt) * row_n);
+            else if (ahead) c0 += layer0_run(L0, x + b * n_in * steps, steps, b, bits, words,
+                                             layer0_part(L0, s, nt), layer0_part(L0, s + 1, nt));
             else if (!ahead) input_csr(x, ev, b, n_in, steps, n_in * s / nt, n_in * (s + 1) / nt, s == 0, &parts[s]);
             _Pragma("omp barrier")
             if (nt == nstages) {
@@ -874,11 +885,12 @@ int64_t snn_event_run_list(layer_t* layers, int64_t n_layers, const ev_list_t* l
                            float* out, int64_t nthreads) {
     const int64_t cap = list->n ? list->n : 1;
     int32_t* st = (int32_t*)malloc(cap * sizeof(int32_t));
-    int32_t* id = (int32_t*)malloc(cap * sizeof(int32_t));
+    int32_t* id = (int32_t*)malloc(2 * cap * sizeof(int32_t));
+    int32_t* pid = id + cap;
     uint8_t* cnt = (uint8_t*)malloc(cap);
-    const int64_t ne = map_events(list, &layers[0], steps, st, id, cnt);
+    const int64_t ne = map_events(list, &layers[0], steps, st, id, pid, cnt);
     if (ne >= 0) {
-        const ev_mapped_t ev = {st, id, cnt, ne};
+        const ev_mapped_t ev = {st, id, pid, cnt, ne};
         const layer_t* L0 = &layers[0];
         event_run(layers, n_layers, NULL, &ev, 1, steps, L0->in_c * L0->in_h * L0->in_w, t0, out, nthreads);
     }
