@@ -15,7 +15,8 @@ confirm_top_k: 1             # best trials confirmed against the baseline (> 1: 
 seed: 0
 timeout_s: null              # no new trial starts after this many seconds (then: confirmation)
 storage: sqlite:///${hydra:runtime.cwd}/optuna.db   # postgresql+psycopg2://... or journal:///local/path.log
-n_workers: 1                 # worker processes (local) or SLURM jobs (slurm)
+n_workers: 2                 # worker processes (local; capped at the cores) or SLURM jobs (slurm); 2 x 1
+                             # thread beat 1 x 2 threads by 34% (python -m snnstudy.bench --study, docs/core.md)
 heartbeat_s: 10              # a running trial's heartbeat; one silent for grace_s is failed and re-run
 grace_s: 30
 oversubscribe: false         # local: start n_workers even beyond the cores (else capped at them)
