@@ -503,6 +503,7 @@ def test_the_readme_sweep_params_example_runs_in_smoke_form(tmp_path):
     assert all(e == example for e in examples)
     cmd = [sys.executable, "-m", "snnstudy", *example, "+debug=smoke", *TINY_DATA, "train.epochs=1",
            "sweep.n_trials=3", "sweep.confirm_seeds=0", "sweep.sampler=grid", "sweep.pruner=none",
+           "sweep.n_workers=1",  # one worker asks for the third point (two may both run before the grid is seen full)
            f"tracking.uri=sqlite:///{tmp_path}/mlflow.db", f"cache_dir={tmp_path}/cache"]
     res = _run(cmd, tmp_path)
     assert "the grid's 2 points are all tried" in res.stdout + res.stderr
