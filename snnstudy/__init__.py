@@ -21,3 +21,6 @@ CONF_DIR = _find_conf()
 from snnstudy import schema as _schema  # noqa: E402
 
 _schema.register()
+# the built-in plugins' configs (next to their code) store themselves when they register
+from snnstudy import encoding as _encoding  # noqa: E402, F401
+from snnstudy.model import neuron_models as _neuron_models  # noqa: E402, F401

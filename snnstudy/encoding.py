@@ -10,6 +10,7 @@ event and depth inputs line up channel for channel in the fusion network.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
@@ -17,8 +18,8 @@ import numpy as np
 from snnstudy.data.resize import downsample_depth
 from snnstudy.data.types import EVENT_DTYPE
 from snnstudy.errors import ConfigError
-from snnstudy.registry import Registry
-from snnstudy.schema import Accumulate, DMax, Ordering, Polarity, Timing, Transform
+from snnstudy.registry import PluginConfig, Registry
+from snnstudy.schema import Accumulate, DMax, Number, Ordering, Polarity, Timing, Transform
 
 __all__ = [
     "EVENT_DTYPE",
@@ -450,10 +451,51 @@ ENCODERS: dict[str, Registry] = {
 
 def make_encoder(encoding, modality: str) -> Encoder:
     """The encoder that ``encoding.<modality>.name`` names, built (and so checked) from the config."""
-    return ENCODERS[modality].get(str(encoding[modality]["name"])).from_config(encoding)
+    cls, _ = encoder_options(encoding, modality)  # the config's checks, before the encoder's own
+    return cls.from_config(encoding)
 
 
-@ENCODERS["event"].register("binned")
+def encoder_options(encoding, modality: str):
+    """The encoder class ``encoding.<modality>.name`` names (``.module`` imported first) and its
+    part of the config, typed and range-checked by the encoder's config dataclass."""
+    return ENCODERS[modality].options(encoding[modality], f"encoding.{modality}")
+
+
+@dataclass
+class EventBinnedConfig(PluginConfig):
+    """``encoding.event`` of the binned encoder (its Hydra schema too)."""
+
+    size: list[int] = "???"  # type: ignore[assignment]  # (width, height) the network sees
+    accumulate: Accumulate = "???"  # type: ignore[assignment]
+
+    def __post_init__(self):
+        _check_size("encoding.event.size", self.size)
+
+
+@dataclass
+class DepthTTFSConfig(PluginConfig):
+    """``encoding.depth`` of the TTFS encoder (its Hydra schema too)."""
+
+    size: list[int] = "???"  # type: ignore[assignment]
+    transform: Transform = "???"  # type: ignore[assignment]
+    ordering: Ordering = "???"  # type: ignore[assignment]
+    d_max: DMax = "???"  # type: ignore[assignment]
+    d_max_mm: Number = "???"  # type: ignore[assignment]
+    polarity: Polarity = "???"  # type: ignore[assignment]
+    min_change_mm: Number = "???"  # type: ignore[assignment]
+    window_ms: Number | None = "???"  # type: ignore[assignment]
+    timing: Timing = "???"  # type: ignore[assignment]
+
+    def __post_init__(self):
+        _check_size("encoding.depth.size", self.size)
+        _check_positive("encoding.depth.d_max_mm", self.d_max_mm)
+        if not (np.isfinite(self.min_change_mm) and self.min_change_mm >= 0):
+            raise ConfigError("encoding.depth.min_change_mm", self.min_change_mm, "must be a finite number >= 0")
+        if self.window_ms is not None:
+            _check_positive("encoding.depth.window_ms", self.window_ms)
+
+
+@ENCODERS["event"].register("binned", config=EventBinnedConfig)
 class EventEncoder:
     """Recording -> event spike tensor (2, H, W, T): events binned onto the time grid."""
 
@@ -477,7 +519,7 @@ class EventEncoder:
                                 accumulate=self.accumulate)
 
 
-@ENCODERS["depth"].register("ttfs")
+@ENCODERS["depth"].register("ttfs", config=DepthTTFSConfig)
 class DepthEncoder:
     """Recording -> depth TTFS spike tensor (C, H, W, T), from the ``encoding`` config."""
 

@@ -114,27 +114,6 @@ class TrainSchema:
 
 
 @dataclass
-class EventBinnedSchema:
-    name: str = MISSING  # a name in snnstudy.encoding.ENCODERS["event"]
-    size: list[int] = MISSING
-    accumulate: Accumulate = MISSING
-
-
-@dataclass
-class DepthTTFSSchema:
-    name: str = MISSING  # a name in snnstudy.encoding.ENCODERS["depth"]
-    size: list[int] = MISSING
-    transform: Transform = MISSING
-    ordering: Ordering = MISSING
-    d_max: DMax = MISSING
-    d_max_mm: Number = MISSING
-    polarity: Polarity = MISSING
-    min_change_mm: Number = MISSING
-    window_ms: Number | None = MISSING
-    timing: Timing = MISSING
-
-
-@dataclass
 class AugmentSchema:
     """Training-only random changes of the encoded spikes (0 = off): each a largest fraction."""
 
@@ -157,19 +136,6 @@ class EncodingSchema:
     cache_spikes: bool = MISSING  # keep deterministic encodings (bit-packed) instead of re-encoding every epoch
     cache_spikes_mib: Number = 1024  # at most this much memory for them, all of a run's splits together
     augment: AugmentSchema = field(default_factory=AugmentSchema)
-
-
-@dataclass
-class CubaSchema:
-    name: str = MISSING  # a name in snnstudy.model.neuron_models.NEURONS
-    threshold: Number = MISSING
-    current_decay: Number = MISSING
-    voltage_decay: Number = MISSING
-    tau_grad: Number = MISSING
-    scale_grad: Number = MISSING
-    dropout: Number = MISSING
-    mode: NeuronMode = MISSING
-    norm: Norm = MISSING
 
 
 @dataclass
@@ -236,7 +202,7 @@ RENAMED = {
 #: The schemas, stored in Hydra's ConfigStore under their class names (at the root, so
 #: ``--help`` lists them with no group). A yaml option names its own in its defaults list,
 #: e.g. ``- /TrainSchema@_here_``.
-SCHEMAS = (TrainSchema, EncodingSchema, EventBinnedSchema, DepthTTFSSchema, CubaSchema, TopologySchema, ArmSchema,
+SCHEMAS = (TrainSchema, EncodingSchema, TopologySchema, ArmSchema,
            FusionArmSchema, TrackingSchema, DebugSchema)
 
 

@@ -75,11 +75,15 @@ def test_every_option_composes_validates_and_resolves(group, option):
 
 @pytest.mark.parametrize("group", sorted(TYPED))
 def test_typed_groups_name_their_schema(group):
-    """Every option of a typed group starts from its schema, so no option escapes the types."""
+    """Every option of a typed group starts from its schema (snnstudy/schema.py, or a plugin's config
+    next to its code), so no option escapes the types."""
+    import dataclasses
+
     for path in sorted((CONF_DIR / group).glob("*.yaml")):
         cfg = _compose([f"{'' if group in IN_DEFAULTS else '+'}{group}={path.stem}"])
         node = OmegaConf.select(cfg, group.replace("/", "."))
-        assert OmegaConf.get_type(node).__module__ == "snnstudy.schema", path
+        schema = OmegaConf.get_type(node)
+        assert dataclasses.is_dataclass(schema) and schema.__module__.startswith("snnstudy."), path
 
 
 def _sweep_points(name: str) -> list[list[str]]:

@@ -1,5 +1,6 @@
 """Extension points: a neuron model or an encoder is one class plus one yaml (here both live in
-the tests: tests/conf is put on Hydra's search path, nothing under snnstudy/ or conf/ changes);
+the tests: tests/toy_plugins.py and tests/conf, put on Hydra's search path; nothing under snnstudy/
+or conf/ changes); plugins load from outside the package by ``module:`` or ``module:name``;
 optimizers, schedules and the loss are built by one factory each."""
 
 from pathlib import Path
@@ -8,57 +9,22 @@ import numpy as np
 import pytest
 import torch
 from torch.utils.data import DataLoader, TensorDataset
+from toy_plugins import (  # a user's own module: importing registers them
+    LeakyIntegrateAndFire,
+    RateEventEncoder,
+)
 
 from snnstudy import arms
 from snnstudy.compose import compose
-from snnstudy.encoding import ENCODERS, DepthEncoder, EventEncoder, make_encoder
+from snnstudy.encoding import DepthEncoder, EventEncoder, make_encoder
 from snnstudy.errors import ConfigError
 from snnstudy.model import CubaLIF, CubaParams
 from snnstudy.model.blocks import Neuron
-from snnstudy.model.neuron_models import NEURONS, SteppedNeuron, neuron_params
+from snnstudy.model.neuron_models import NEURONS, neuron_params
 from snnstudy.train import OPTIMIZERS, SCHEDULES, fit, make_loss, make_optimizer, make_schedule
 from snnstudy.validate import validate
 
 TEST_CONF = Path(__file__).parent / "conf"
-
-
-# --- the one class of each plugin ----------------------------------------------------------------
-
-
-@NEURONS.register("toy_if")
-class LeakyIntegrateAndFire(SteppedNeuron):
-    """Leaky integrate-and-fire, reset to 0, a sigmoid surrogate gradient: not CUBA in any way."""
-
-    def reset(self, z0):
-        return torch.zeros_like(z0)
-
-    def step(self, v, z):
-        v = float(self.options["decay"]) * v + z
-        x = v - float(self.options["threshold"])
-        soft = torch.sigmoid(4.0 * x)
-        s = (x >= 0).to(v.dtype) + soft - soft.detach()  # forward: a spike; backward: sigmoid'
-        return s, v * (1.0 - s.detach())
-
-
-@ENCODERS["event"].register("toy_rate")
-class RateEventEncoder:
-    """Each pixel's event count over the sample, repeated as a constant input on every step."""
-
-    def __init__(self, size, dt_ms, sample_ms):
-        self.size = tuple(int(v) for v in size)
-        self.steps = int(round(float(sample_ms) / float(dt_ms)))
-
-    @classmethod
-    def from_config(cls, enc):
-        return cls(enc["event"]["size"], enc["dt_ms"], enc["sample_ms"])
-
-    def __call__(self, rec):
-        w, h = self.size
-        counts = np.zeros((2, h, w), np.float32)
-        ev = rec.events
-        np.add.at(counts, ((ev["p"] > 0).astype(int), ev["y"] * h // rec.event_size[1],
-                           ev["x"] * w // rec.event_size[0]), 1.0)
-        return np.repeat(counts[..., None], self.steps, axis=-1)
 
 
 def _compose(*overrides):
@@ -167,7 +133,7 @@ def test_every_optimizer_is_built_from_config(name):
 
 
 def test_schedules_and_loss_come_from_config():
-    assert set(OPTIMIZERS.names()) == {"adam", "adamw", "sgd"} and set(SCHEDULES.names()) == {"cosine", "none"}
+    assert {"adam", "adamw", "sgd"} <= set(OPTIMIZERS.names()) and set(SCHEDULES.names()) == {"cosine", "none"}
     opt = make_optimizer([torch.nn.Parameter(torch.ones(1))], {"optimizer": "sgd", "lr": 1.0})
     assert make_schedule(opt, "none", 5) is None and make_schedule(opt, None, 5) is None
     sched = make_schedule(opt, "cosine", 4)
@@ -199,3 +165,62 @@ def test_a_job_runs_with_the_second_neuron_model(tmp_path):
     run_ = MlflowClient(f"sqlite:///{tmp_path}/mlflow.db").get_run(result["run_id"])
     assert run_.info.status == "FINISHED" and run_.data.params["neuron.name"] == "toy_if"
     assert not (tmp_path / "out" / "model.net").exists()
+
+
+# --- one mechanism: typed plugin configs, and plugins loaded from outside the package ---------------
+
+
+def test_a_plugins_typed_config_checks_its_keys_types_and_ranges():
+    params = neuron_params(_compose("neuron=toy_if", "neuron.decay=0.5").neuron)
+    assert params.options["decay"] == 0.5 and params.options["threshold"] == 1.0
+    for override, key in [("neuron.decay=1.5", "neuron.decay"), ("neuron.decay=fast", "neuron.decay"),
+                          ("+neuron.leak=1", "neuron.leak"), ("neuron.dropout=1", "neuron.dropout")]:
+        with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
+            validate(_compose("neuron=toy_if", override))
+    with pytest.raises(ConfigError, match=r"neuron\.voltage_decay.*\[0, 1\]"):  # the built-in one, the same way
+        neuron_params(_compose("neuron.voltage_decay=2").neuron)
+
+
+def test_every_registry_loads_a_plugin_by_module():
+    from snnstudy.study import make_sampler, parse_space
+
+    w = torch.nn.Parameter(torch.ones(2))
+    opt = make_optimizer([w], {"optimizer": "toy_plugins:sign_sgd", "lr": 0.5})
+    assert type(opt) is torch.optim.SGD and opt.param_groups[0]["momentum"] == 0.0
+    space = parse_space({"train.lr": "interval(0.001, 0.1)"})
+    sampler = make_sampler({"sampler": "toy_plugins:toy_random", "seed": 3}, space, worker=0)
+    assert type(sampler).__name__ == "RandomSampler"
+    with pytest.raises(ConfigError, match=r"train\.optimizer='no_such_pkg\.mod'.*cannot import"):
+        make_optimizer([w], {"optimizer": "no_such_pkg.mod:lion", "lr": 0.5})
+    with pytest.raises(ConfigError, match=r"neuron\.module='no_such_pkg'.*cannot import"):
+        validate(_compose("neuron=toy_if", "neuron.module=no_such_pkg"))
+    with pytest.raises(ConfigError, match=r"encoding\.event\.name='toy_rate_2'"):
+        validate(_compose("encoding/event=toy_rate", "encoding.event.name=toy_rate_2", *TINY_TOPOLOGY))
+
+
+def test_the_command_line_runs_plugins_from_a_users_module(tmp_path):
+    """``python -m snnstudy --config-dir`` with a neuron, an encoder and an optimizer that only a
+    module outside the package defines (on PYTHONPATH, named by ``module:`` and ``module:name``)."""
+    import os
+    import subprocess
+    import sys
+
+    from conftest import TINY_DATA
+    from mlflow.tracking import MlflowClient
+
+    here = Path(__file__).parent
+    env = {**os.environ, "PYTHONPATH": str(here)}
+    cmd = [sys.executable, "-m", "snnstudy", "--config-dir", str(TEST_CONF), *TINY_DATA, "neuron=toy_if",
+           "encoding/event=toy_rate", *TINY_TOPOLOGY, "train.optimizer=toy_plugins:sign_sgd", "train.epochs=1",
+           f"tracking.uri=sqlite:///{tmp_path}/mlflow.db", f"tracking.artifact_root={tmp_path}/mlruns",
+           "tracking.experiment=plugins", f"cache_dir={tmp_path}/cache", f"hydra.run.dir={tmp_path}/out"]
+    res = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-2000:]
+    c = MlflowClient(f"sqlite:///{tmp_path}/mlflow.db")
+    (run,) = c.search_runs([c.get_experiment_by_name("plugins").experiment_id])
+    params = run.data.params
+    assert (params["neuron.name"], params["encoding.event.name"], params["train.optimizer"]) == \
+        ("toy_if", "toy_rate", "toy_plugins:sign_sgd")
+    bad = subprocess.run([*cmd[:-1], "neuron.module=toy_plugins_missing", f"hydra.run.dir={tmp_path}/out2"],
+                         cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
+    assert bad.returncode == 2 and "neuron.module" in bad.stderr and "Traceback" not in bad.stderr, bad.stderr

@@ -86,7 +86,7 @@ def test_report_imports_no_torch():
     import subprocess
     import sys
 
-    code = "import sys, snnstudy.report; print(sorted(m for m in ('torch', 'snnstudy.arms', 'snnstudy.model') if m in sys.modules))"
+    code = "import sys, snnstudy.report; print(sorted(m for m in ('torch', 'snnstudy.arms', 'snnstudy.model.network') if m in sys.modules))"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0 and out.stdout.strip() == "[]", out.stdout + out.stderr
 

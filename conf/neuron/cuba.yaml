@@ -1,6 +1,6 @@
 # CUBA LIF neuron (SLAYER semantics), the paper's values.
 defaults:
-  - /CubaSchema@_here_   # types and fixed choices (snnstudy/schema.py)
+  - /CubaConfig@_here_   # types, choices and ranges (snnstudy/model/neuron_models.py)
   - _self_
 
 name: cuba                   # snnstudy.model.neuron_models.NEURONS

@@ -9,12 +9,11 @@ import os as _os
 # at allocation time; an explicit setting in the environment wins).
 _os.environ.setdefault("THP_MEM_ALLOC_ENABLE", "1")
 
-from .blocks import Conv, Dense, Flatten, Pool, SpikeDropout
-from .event import EventSCNN, as_exact
-from .loss import SpikeRate, predict
-from .network import SCNN, FusionSCNN
-from .neuron import CubaLIF, CubaParams
-from .stream import StreamingSCNN
+# Loaded on first use (PEP 562): ``snnstudy.model.neuron_models`` (the neuron group's schemas)
+# is imported when the config composes, which must not import torch.
+_LAZY = {"Conv": "blocks", "Dense": "blocks", "Flatten": "blocks", "Pool": "blocks", "SpikeDropout": "blocks",
+         "EventSCNN": "event", "as_exact": "event", "SpikeRate": "loss", "predict": "loss", "SCNN": "network",
+         "FusionSCNN": "network", "CubaLIF": "neuron", "CubaParams": "neuron", "StreamingSCNN": "stream"}
 
 __all__ = [
     "CubaParams",
@@ -32,3 +31,11 @@ __all__ = [
     "StreamingSCNN",
     "as_exact",
 ]
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(f"{__name__}.{_LAZY[name]}"), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

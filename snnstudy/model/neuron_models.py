@@ -1,10 +1,13 @@
 """Neuron models by name: the ``neuron`` config picks one (``neuron.name``) from ``NEURONS``.
 
+Light on purpose (no torch at import): the models' typed configs are the ``neuron`` group's
+Hydra schemas, stored when ``snnstudy`` is imported.
+
 A registered model turns its config into params (the blocks' ``NeuronParams``: a ``mode`` and
 a ``layer(num_channels, norm)`` that makes one block's ``Neuron``). CUBA LIF is built in; a
 second model is one class plus one yaml, e.g.::
 
-    @NEURONS.register("leaky")
+    @NEURONS.register("leaky", config=LeakyConfig)   # LeakyConfig(NeuronConfig): threshold, decay
     class Leaky(SteppedNeuron):
         def reset(self, z0):                   # the state before the first step
             return torch.zeros_like(z0)
@@ -14,8 +17,9 @@ second model is one class plus one yaml, e.g.::
             s = spike_fn(v - self.options["threshold"])
             return s, v * (1 - s)
 
-    # conf/neuron/leaky.yaml
+    # conf/neuron/leaky.yaml (or in a --config-dir of your own)
     name: leaky
+    module: my_pkg.leaky    # when the class is defined outside the package
     threshold: 1.0
     decay: 0.7
     dropout: 0.1
@@ -25,124 +29,103 @@ second model is one class plus one yaml, e.g.::
 
 from __future__ import annotations
 
-from abc import ABC, abstractmethod
 from collections.abc import Mapping
-from dataclasses import dataclass, field
-from typing import Any, Protocol
-
-import torch
-from torch import nn
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Protocol
 
 from snnstudy.errors import ConfigError
-from snnstudy.registry import Registry
-from snnstudy.schema import check_range
+from snnstudy.registry import PluginConfig, Registry
+from snnstudy.schema import NeuronMode, Norm, Number
 
-from .blocks import Neuron, NeuronParams, delay_shift
-from .neuron import MODES, WEIGHT_SCALE, CubaLIF, CubaParams
+if TYPE_CHECKING:
+    from .blocks import NeuronParams
 
 
 class NeuronModel(Protocol):
-    """A registered neuron model: makes its params from the ``neuron`` config (and checks it)."""
+    """A registered neuron model: makes its params from the ``neuron`` config (its typed config
+    when it registered one, else the node)."""
 
-    def from_config(self, cfg: Mapping) -> NeuronParams: ...
+    def from_config(self, cfg: Any) -> NeuronParams: ...
+
+
+@dataclass
+class NeuronConfig(PluginConfig):
+    """What every neuron model's config has: the arm reads these for every block."""
+
+    dropout: Number = "???"  # type: ignore[assignment]
+    norm: Norm = "???"  # type: ignore[assignment]
+    mode: NeuronMode = "???"  # type: ignore[assignment]
+
+    def __post_init__(self):
+        if not 0 <= self.dropout < 1:
+            raise ConfigError("neuron.dropout", self.dropout, "must be a finite number in [0, 1)")
 
 
 NEURONS: Registry[NeuronModel] = Registry("neuron model", "neuron.name")
 
 
+def neuron_config(cfg: Mapping) -> tuple[NeuronModel, Any]:
+    """The model ``neuron.name`` names (``cuba`` when unnamed; ``neuron.module`` imported first)
+    and its checked config."""
+    return NEURONS.options(cfg, "neuron", name=cfg.get("name") or "cuba")
+
+
 def neuron_params(cfg: Mapping) -> NeuronParams:
-    """The params of the model ``neuron.name`` names (``cuba`` when unnamed), from the config:
-    the one place a ``neuron`` config becomes params."""
-    return NEURONS.get(str(cfg.get("name") or "cuba")).from_config(cfg)
+    """The params of the model ``neuron.name`` names, from the config: the one place a ``neuron``
+    config becomes params."""
+    model, options = neuron_config(cfg)
+    return model.from_config(options)
 
 
-def cuba_only(net: nn.Module) -> bool:
-    """Whether every neuron of ``net`` is CUBA LIF: what the exact engines and exporters (the
-    event-driven engine, Lava netx, NIR) can run or write; other models train and infer densely."""
-    return all(isinstance(m.neuron, CubaLIF) for m in net.modules() if isinstance(getattr(m, "neuron", None), nn.Module))
+def _in(key: str, value: float, low: float, high: float | None = None, low_open: bool = False) -> None:
+    ok = value > low if low_open else value >= low
+    if not (ok and (high is None or value <= high)):
+        bounds = f"> {low:g}" if high is None and low_open else f"in [{low:g}, {high:g}]"
+        raise ConfigError(f"neuron.{key}", value, f"must be a finite number {bounds}")
 
 
-@NEURONS.register("cuba")
+@dataclass
+class CubaConfig(NeuronConfig):
+    """SLAYER's CUBA LIF: its schema, and its ranges."""
+
+    threshold: Number = "???"  # type: ignore[assignment]
+    current_decay: Number = "???"  # type: ignore[assignment]
+    voltage_decay: Number = "???"  # type: ignore[assignment]
+    tau_grad: Number = "???"  # type: ignore[assignment]
+    scale_grad: Number = "???"  # type: ignore[assignment]
+
+    def __post_init__(self):
+        super().__post_init__()
+        from .neuron import WEIGHT_SCALE  # (torch: building a model needs it anyway)
+
+        _in("threshold", self.threshold, 0, low_open=True)
+        _in("current_decay", self.current_decay, 0, 1)
+        _in("voltage_decay", self.voltage_decay, 0, 1)
+        _in("tau_grad", self.tau_grad, 0, low_open=True)
+        _in("scale_grad", self.scale_grad, 0, low_open=True)
+        if self.mode == "exact" and int(self.threshold * WEIGHT_SCALE) <= 0:
+            raise ConfigError("neuron.threshold", self.threshold,
+                              f"must be >= 1/{WEIGHT_SCALE} with neuron.mode=exact (lava's weight grid)")
+
+
+@NEURONS.register("cuba", config=CubaConfig)
 class Cuba:
     """SLAYER's CUBA LIF (snnstudy.model.neuron.CubaLIF), float or lava-exact numerics."""
 
     @staticmethod
-    def from_config(cfg: Mapping) -> CubaParams:
-        check_range(cfg, "threshold", "neuron", 0, low_open=True)
-        check_range(cfg, "current_decay", "neuron", 0, 1)
-        check_range(cfg, "voltage_decay", "neuron", 0, 1)
-        check_range(cfg, "tau_grad", "neuron", 0, low_open=True)
-        check_range(cfg, "scale_grad", "neuron", 0, low_open=True)
-        mode = str(cfg.get("mode", "float"))
-        if mode not in MODES:
-            raise ConfigError("neuron.mode", mode, f"choose one of {list(MODES)}")
-        if mode == "exact" and int(float(cfg["threshold"]) * WEIGHT_SCALE) <= 0:
-            raise ConfigError("neuron.threshold", cfg["threshold"],
-                              f"must be >= 1/{WEIGHT_SCALE} with neuron.mode=exact (lava's weight grid)")
-        return CubaParams(threshold=float(cfg["threshold"]), current_decay=float(cfg["current_decay"]),
-                          voltage_decay=float(cfg["voltage_decay"]), tau_grad=float(cfg["tau_grad"]),
-                          scale_grad=float(cfg["scale_grad"]), mode=mode)
+    def from_config(cfg: CubaConfig):
+        from .neuron import CubaParams
+
+        return CubaParams(threshold=float(cfg.threshold), current_decay=float(cfg.current_decay),
+                          voltage_decay=float(cfg.voltage_decay), tau_grad=float(cfg.tau_grad),
+                          scale_grad=float(cfg.scale_grad), mode=str(cfg.mode))
 
 
-class SteppedNeuron(nn.Module, ABC):
-    """Base of a neuron model written one time step at a time.
+def __getattr__(name: str):
+    """``SteppedNeuron``, ``StepParams`` and ``cuba_only`` (snnstudy.model.stepped, which needs
+    torch) are found here too, where a plugin author looks for them."""
+    if name in ("SteppedNeuron", "StepParams", "cuba_only"):
+        from . import stepped
 
-    ``reset(z0)`` gives the state before the first step (``z0``: the synaptic input of step 0,
-    for its shape), ``step(state, z_t)`` returns ``(spikes_t, next state)`` and must be
-    differentiable (a surrogate gradient) for the network to train. This class runs the loop
-    over time, the dropout mask and the output delay. Float numerics only, no norm, no fused
-    pool; ``self.options`` holds the model's ``neuron`` config.
-    """
-
-    mode = "float"
-
-    def __init__(self, options: Mapping, num_channels: int | None = None, norm: bool = False) -> None:
-        super().__init__()
-        if norm:
-            raise ConfigError("neuron.norm", "mean_only", f"the {type(self).__name__} neuron model has no norm; "
-                                                          f"set neuron.norm=none")
-        self.options = dict(options)
-        self.num_channels = num_channels
-
-    @classmethod
-    def from_config(cls, cfg: Mapping) -> StepParams:
-        if str(cfg.get("mode", "float")) != "float":
-            raise ConfigError("neuron.mode", str(cfg["mode"]), f"the {cls.__name__} neuron model runs float only")
-        return StepParams(cls, {k: cfg[k] for k in cfg})
-
-    @abstractmethod
-    def reset(self, z0: torch.Tensor) -> Any:
-        """The state before the first time step."""
-
-    @abstractmethod
-    def step(self, state: Any, z: torch.Tensor) -> tuple[torch.Tensor, Any]:
-        """One time step: the spikes for synaptic input ``z`` and the next state."""
-
-    def forward(self, z: torch.Tensor, delay: bool = False, mask: torch.Tensor | None = None,
-                pool: tuple[int, float] | None = None, consume: bool = False) -> torch.Tensor:
-        if pool is not None:
-            raise ValueError(f"{type(self).__name__} has no fused pool (fusable() is False)")
-        state = self.reset(z[..., 0])
-        spikes = []
-        for t in range(z.shape[-1]):
-            s, state = self.step(state, z[..., t])
-            spikes.append(s)
-        out = torch.stack(spikes, dim=-1)
-        if mask is not None:
-            out = out * mask.to(out.dtype).unsqueeze(-1)
-        return delay_shift(out) if delay else out
-
-    def fusable(self, z: torch.Tensor, pool_kernel: int = 0) -> bool:
-        return False
-
-
-@dataclass(frozen=True)
-class StepParams:
-    """A SteppedNeuron model's params: its class and its config; one layer per block."""
-
-    model: type[SteppedNeuron]
-    options: Mapping = field(default_factory=dict)
-    mode: str = "float"
-
-    def layer(self, num_channels: int | None = None, norm: bool = False) -> Neuron:
-        return self.model(self.options, num_channels, norm)
+        return getattr(stepped, name)
+    raise AttributeError(name)

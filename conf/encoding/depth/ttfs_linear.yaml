@@ -1,6 +1,6 @@
 # Depth -> time-to-first-spike inside each frame's window, the paper's t_s = (1 - d/d_max) / fps.
 defaults:
-  - /DepthTTFSSchema@_here_
+  - /DepthTTFSConfig@_here_
   - _self_
 
 name: ttfs                   # snnstudy.encoding.ENCODERS["depth"]

@@ -1,6 +1,6 @@
 # Events binned onto the simulation grid: (2 [OFF, ON], H, W, T).
 defaults:
-  - /EventBinnedSchema@_here_
+  - /EventBinnedConfig@_here_
   - _self_
 
 name: binned                 # snnstudy.encoding.ENCODERS["event"]

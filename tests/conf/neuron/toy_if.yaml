@@ -1,5 +1,6 @@
-# A neuron model added from the tests: this file plus one class (tests/test_extension_points.py).
+# A neuron model added from outside the package: this file plus one class (tests/toy_plugins.py).
 name: toy_if
+module: toy_plugins          # imported first (on the path: tests/ under pytest, PYTHONPATH otherwise)
 threshold: 1.0
 decay: 0.8                   # fraction of the voltage kept per step
 dropout: 0.0
