@@ -17,7 +17,7 @@ from optuna.trial import TrialState
 from snnstudy import CONF_DIR
 from snnstudy import study as st
 from snnstudy.errors import ConfigError
-from snnstudy.records import BASELINE_ATTR, PARENT_RUN_ATTR
+from snnstudy.records import BASELINE_ATTR, DUPLICATE_ATTR, FINGERPRINT_ATTR, PARENT_RUN_ATTR, RUN_ID_ATTR
 
 
 def _sample(param, n=60):
@@ -106,7 +106,7 @@ def test_two_workers_then_resume(tmp_path):
     runs = c.search_runs([exp.experiment_id])
     parents = [r for r in runs if r.data.tags.get("snnstudy.kind") == "study"]
     children = [r for r in runs if r.data.tags.get("snnstudy.kind") == "trial"]
-    trained = [t.number for t in trials if st.DUPLICATE_ATTR not in t.user_attrs]  # the others reuse a result
+    trained = [t.number for t in trials if DUPLICATE_ATTR not in t.user_attrs]  # the others reuse a result
     pruned = {t.number for t in trials if t.state == TrialState.PRUNED}  # their fold 0 only
     assert len(parents) == 1 and len(trained) >= 1
     parent = parents[0].info.run_id
@@ -131,7 +131,7 @@ def test_two_workers_then_resume(tmp_path):
     assert "# Study `event_encoding`" in text and "trials: 4" in text and "## Best trial" in text
     assert text.count("\n| ") >= 5 and "optimization_history.png" in text  # one row per trial
     assert (path.parent / "optimization_history.png").exists() and (path.parent / "confusion_best.png").exists()
-    trained = [t for t in trials if st.DUPLICATE_ATTR not in t.user_attrs]
+    trained = [t for t in trials if DUPLICATE_ATTR not in t.user_attrs]
     assert len([r for r in runs if r.data.tags.get("snnstudy.kind") == "trial"]) == sum(
         1 if t.state == TrialState.PRUNED else 2 for t in trained)
 
@@ -142,10 +142,10 @@ def test_a_repeated_config_reuses_the_earlier_result(tmp_path):
     res = _run(_study_cmd(tmp_path, "sweep.n_trials=3", space="{encoding.dt_ms: 'choice(10)'}"), tmp_path)
     trials = _trials(tmp_path)
     assert [t.state for t in trials] == [TrialState.COMPLETE] * 3
-    assert st.DUPLICATE_ATTR not in trials[0].user_attrs
-    assert [t.user_attrs[st.DUPLICATE_ATTR] for t in trials[1:]] == [0, 0]
+    assert DUPLICATE_ATTR not in trials[0].user_attrs
+    assert [t.user_attrs[DUPLICATE_ATTR] for t in trials[1:]] == [0, 0]
     assert trials[1].values == trials[2].values == trials[0].values
-    assert len({t.user_attrs[st.FINGERPRINT_ATTR] for t in trials}) == 1
+    assert len({t.user_attrs[FINGERPRINT_ATTR] for t in trials}) == 1
     assert "(= trial 0, not re-run)" in res.stdout
     c = MlflowClient(f"sqlite:///{tmp_path}/mlflow.db")
     runs = c.search_runs([c.get_experiment_by_name("study-event_encoding").experiment_id],
@@ -155,8 +155,8 @@ def test_a_repeated_config_reuses_the_earlier_result(tmp_path):
     _run(_study_cmd(tmp_path, "sweep.n_trials=4", "train.epochs=3", space="{encoding.dt_ms: 'choice(10)'}"),
          tmp_path)
     last = _trials(tmp_path)[3]
-    assert st.DUPLICATE_ATTR not in last.user_attrs and last.user_attrs[st.FINGERPRINT_ATTR] != \
-        trials[0].user_attrs[st.FINGERPRINT_ATTR]
+    assert DUPLICATE_ATTR not in last.user_attrs and last.user_attrs[FINGERPRINT_ATTR] != \
+        trials[0].user_attrs[FINGERPRINT_ATTR]
 
 
 def test_a_failing_trial_is_recorded_and_the_study_goes_on(tmp_path):
@@ -171,7 +171,7 @@ def test_a_failing_trial_is_recorded_and_the_study_goes_on(tmp_path):
     assert any(t.state == TrialState.COMPLETE for t in trials) and len(trials) == 3
     # a bad value: the trial stops before its MLflow run exists (a failure inside a run is
     # recorded there: tests/test_job.py::test_a_failing_run_is_recorded_as_failed)
-    assert all("topology.pool1=2: leaves a zero-size map" in t.user_attrs["error"] and st.RUN_ID_ATTR not in
+    assert all("topology.pool1=2: leaves a zero-size map" in t.user_attrs["error"] and RUN_ID_ATTR not in
                t.user_attrs for t in failed)
 
 
@@ -373,7 +373,7 @@ def test_a_planted_difference_is_improved_like_against_like(tmp_path):
     assert study.user_attrs["subject_folds"] == [[0], [1]]  # the training subjects; test subject 2 in none
     c = MlflowClient(f"sqlite:///{tmp_path}/mlflow.db")
     parent = c.get_run(study.user_attrs[PARENT_RUN_ATTR])
-    best = next(t for t in trials if t.params == {"neuron.threshold": 1.25} and st.DUPLICATE_ATTR not in t.user_attrs)
+    best = next(t for t in trials if t.params == {"neuron.threshold": 1.25} and DUPLICATE_ATTR not in t.user_attrs)
 
     # every trial trained one run per fold; its value pools the folds' validation recordings
     folds = c.search_runs([parent.info.experiment_id], f"tags.`snnstudy.kind` = 'trial' and tags.`snnstudy.trial` = "
