@@ -1,5 +1,5 @@
-"""Fused CPU kernels, in C: ``csrc/dense.c`` and ``csrc/event.c`` (interface: ``csrc/kernels.h``),
-compiled on first use by :mod:`snnstudy.cbuild` and loaded via ctypes.
+"""Fused CPU kernels, in C: the ``csrc/*.c`` files of :data:`SOURCES` (interface: ``csrc/kernels.h``),
+compiled together into one library on first use by :mod:`snnstudy.cbuild` and loaded via ctypes.
 
 Why C and not a torch extension: it needs no torch headers, no compiler at install time, and no
 new dependency. Where no compiler is found, the build fails (logged; an error under
@@ -9,14 +9,18 @@ back to their pure-torch paths, which compute the same values (tests check both)
 The kernels take raw pointers to contiguous tensors, and every OpenMP one the thread count to
 use (torch's, ``torch.get_num_threads()``, which a study's workers set to cores // workers):
 
-* ``float_voltage_fwd``, ``exact_*_fwd``, ``scan``, ``neuron_fwd`` / ``neuron_bwd``: the neuron
-  time recurrences of the dense path, one call per layer instead of several torch ops per time
-  step; memory is (N, T, M) time-major, samples run in parallel (OpenMP).
-* ``input_pool``: the sum pool on the raw uint8 input.
-* ``spike_stats``, ``spike_conv_*`` / ``spike_linear_*``: synapses (forward and weight gradient)
-  that skip the zero inputs, for spike trains after the first spiking layer; ``conv_neuron_*``:
-  such a conv fused with the neuron (and sum pool) after it.
-* ``snn_event_run``: the event-driven exact-mode network (see ``snnstudy.model.event``).
+* ``float_voltage_fwd``, ``exact_*_fwd``, ``scan``, ``neuron_fwd`` / ``neuron_bwd`` (``neuron.c``):
+  the neuron time recurrences of the dense path, one call per layer instead of several torch ops
+  per time step; memory is (N, T, M) time-major, samples run in parallel (OpenMP).
+* ``input_pool`` (``pool.c``): the sum pool on the raw uint8 input.
+* ``spike_stats`` (``spike_stats.c``), ``spike_conv_*`` (``conv.c``) / ``spike_linear_*``
+  (``linear.c``): synapses (forward and weight gradient) that skip the zero inputs, for spike
+  trains after the first spiking layer; ``conv_neuron_*`` (``conv.c``): such a conv fused with the
+  neuron (and sum pool) after it.
+* ``snn_event_run`` / ``snn_event_run_list``: the event-driven exact-mode network (see
+  ``snnstudy.model.event``), in ``event_layers.c`` (one layer's step), ``event_layer0.c`` (the
+  input pool run ahead), ``event_run.c`` (samples and pipeline stages) and ``event_list.c``
+  (event-list input).
 """
 
 from __future__ import annotations
@@ -26,7 +30,11 @@ from pathlib import Path
 
 from snnstudy import cbuild
 
-SOURCES = tuple(Path(__file__).with_name("csrc") / name for name in ("dense.c", "event.c"))
+#: every C file of the library (each compiles on its own; the cache key covers them all and the
+#: headers beside them)
+SOURCES = tuple(Path(__file__).with_name("csrc") / name for name in (
+    "isa.c", "neuron.c", "pool.c", "spike_stats.c", "conv.c", "linear.c",
+    "event_layers.c", "event_layer0.c", "event_run.c", "event_list.c"))
 #: -ffp-contract=off keeps float results identical to the torch fallback (no fused multiply-add).
 _FLAGS = ("-O3", "-ffp-contract=off", "-fno-trapping-math", "-fopenmp")
 

@@ -1,5 +1,7 @@
-/* The C interface of snnstudy.model's kernels (dense.c, event.c), loaded with ctypes by
-   snnstudy/model/native.py: its argtypes and its Layer structure mirror this header. */
+/* The C interface of snnstudy.model's kernels (the dense path: neuron.c, pool.c, conv.c, linear.c,
+   spike_stats.c; the event engine: event_*.c; isa.c), loaded with ctypes by
+   snnstudy/model/native.py: its argtypes and its Layer structure mirror this header. Declarations
+   shared only between the C files are in dense.h, neuron_step.h and event.h. */
 #ifndef SNNSTUDY_KERNELS_H
 #define SNNSTUDY_KERNELS_H
 
@@ -21,7 +23,7 @@
 #endif
 int snn_isa(void);
 
-/* ---- dense path (dense.c); SUF f32 for float, f64 for double ---------------------------- */
+/* ---- dense path (neuron.c, pool.c, conv.c, linear.c, spike_stats.c); SUF f32 for float, f64 for double */
 #define SNN_DECLARE_DENSE(T_, SUF)                                                              \
 void float_voltage_fwd_##SUF(const T_* u, T_* v, T_* s, int64_t n, int64_t steps, int64_t m,    \
                              double a, double theta, int delay, int64_t nthreads);               \
@@ -68,7 +70,7 @@ void conv_neuron_bwd_wgrad_##SUF(const T_* x, const uint8_t* xq, const T_* v, co
 SNN_DECLARE_DENSE(float, f32)
 SNN_DECLARE_DENSE(double, f64)
 
-/* ---- event-driven exact-mode network (event.c) ------------------------------------------- */
+/* ---- event-driven exact-mode network (event_*.c, see event.h) ---------------------------- */
 /* One layer: its shape, lava-exact parameters, weights and the states that persist between
    calls (the caller allocates them and zeroes them to reset). */
 typedef struct {

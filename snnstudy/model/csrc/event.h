@@ -1,0 +1,87 @@
+/* The event-driven exact-mode network of snnstudy.model.event.
+
+   Integer lava-exact CUBA numerics (int32 states in 1/4096, lava's own width). Only active
+   inputs touch their fan-out (scatter of int8 weight rows); every neuron of a layer is updated
+   each step. All blocks emit with lava's 1-step delay, so within one step the layers are
+   independent: layer l at step t reads layer l-1's spike list of step t-1, kept in a ring of
+   `ring` slots indexed by the global step. States and rings persist across calls (streaming);
+   the caller zeroes them to reset.
+   A first layer that is a sum pool on the raw input runs ahead: for all of the call's steps, before
+   the others (ev_layer0_run), its spikes kept as a bitmap that layer 1 reads.
+   Batch >= threads: samples run in parallel. Fewer samples than threads: the layers are split
+   into contiguous stages, one thread each, pipelined through the rings (a stage waits only when
+   its input is not produced yet or its output ring is full: no per-step barrier).
+
+   This header is internal to the engine's files (event_layers.c: one layer's step,
+   event_layer0.c: layer 0 run ahead, event_run.c: the run over samples and stages,
+   event_list.c: event-list input): shared helpers and types, and the functions one file calls
+   in another, hidden (not exported from the library; its ctypes interface is kernels.h). */
+#ifndef SNNSTUDY_EVENT_H
+#define SNNSTUDY_EVENT_H
+
+#include <stdlib.h>
+#include <string.h>
+
+#include "kernels.h"
+
+#ifdef SNN_AVX2
+#include <immintrin.h>
+#endif
+#ifdef SNN_AVX512
+#define AVX512 __attribute__((target("avx512f,avx512bw,avx512vl")))
+#endif
+#define SNN_INTERNAL __attribute__((visibility("hidden")))
+
+static inline int64_t layer_n(const layer_t* L) { return L->out_h * L->out_w * L->out_c; }
+static inline int32_t* spk_slot(const layer_t* L, int64_t b, int64_t slot) {
+    return L->spk + (b * L->ring + slot) * layer_n(L);
+}
+
+/* rstz(x * keep) = sign(x) (|x| keep >> 12) in int32 without a 64-bit product: with
+   |x| = 4096 h + l, |x| keep >> 12 = h keep + (l keep >> 12) exactly, and neither term overflows
+   (h < 2^19, keep <= 4096). Pure 32-bit lanes, so it vectorizes at full width. */
+static inline int32_t rstz32(int32_t x, int32_t keep) {
+    const int32_t a = x < 0 ? -x : x;
+    const int32_t r = (a >> 12) * keep + (((a & 4095) * keep) >> 12);
+    return x < 0 ? -r : r;
+}
+
+/* the ids of the bits set in one bitmap row (ascending) */
+static inline int64_t bits_to_ids(const uint64_t* row, int64_t words, int32_t* ids) {
+    int64_t ns = 0;
+    for (int64_t w = 0; w < words; ++w)
+        for (uint64_t m = row[w]; m; m &= m - 1) ids[ns++] = (int32_t)(64 * w + __builtin_ctzll(m));
+    return ns;
+}
+
+/* input events of one sample in CSR by local step: ids [off[t], off[t+1]) */
+typedef struct { int64_t* off; int32_t* id; uint8_t* cnt; } csr_t;
+
+/* mapped events (map_events) of a one-sample call */
+typedef struct { const int32_t* st; const int32_t* id; const int32_t* pid; const uint8_t* cnt; int64_t n; } ev_mapped_t;
+
+/* event_layers.c: one layer's step, split in the scatter of its input spikes (idx[ne], with counts
+   cnt or NULL for spikes) and the update of all its neurons, which writes its spike list to spk
+   (fire: scratch of n + 8 bytes for the portable loop) and returns the spike count */
+SNN_INTERNAL void ev_scatter(const layer_t* L, void* restrict acc, const int32_t* idx, const uint8_t* cnt,
+                             int64_t ne);
+SNN_INTERNAL int64_t ev_update(const layer_t* L, void* restrict acc, int32_t* restrict u, int32_t* restrict v,
+                               int32_t* restrict spk, uint8_t* restrict fire);
+
+/* event_layer0.c: layer 0 run ahead, from the dense input (output rows [yo_lo, yo_hi)) or from
+   mapped events (neurons [i_lo, i_hi)), into the bitmap bits[steps][words]; after the call its
+   last spike list into its ring; the rows of part s of nt */
+SNN_INTERNAL int64_t ev_layer0_run(const layer_t* L, const uint8_t* x, int64_t steps, int64_t b, uint64_t* bits,
+                                   int64_t words, int64_t yo_lo, int64_t yo_hi);
+SNN_INTERNAL int64_t ev_layer0_events(const layer_t* L, const int32_t* st, const int32_t* pid, const uint8_t* cnt,
+                                      int64_t ne, int64_t steps, int64_t b, uint64_t* bits, int64_t words,
+                                      int64_t i_lo, int64_t i_hi);
+SNN_INTERNAL void ev_layer0_finish(layer_t* L, int64_t b, int64_t tg_last, const uint64_t* last_row, int64_t words,
+                                   int64_t count);
+SNN_INTERNAL int64_t ev_layer0_part(const layer_t* L, int64_t s, int64_t nt);
+
+/* event_run.c: the network over a batch, from the dense x or (ev, one sample) mapped events */
+SNN_INTERNAL void ev_run(layer_t* layers, int64_t n_layers, const uint8_t* x, const ev_mapped_t* ev, int64_t batch,
+                         int64_t steps, int64_t n_in, int64_t t0, float* out, int64_t nthreads);
+
+#endif
