@@ -13,7 +13,7 @@ _os.environ.setdefault("THP_MEM_ALLOC_ENABLE", "1")
 # is imported when the config composes, which must not import torch.
 _LAZY = {"Conv": "blocks", "Dense": "blocks", "Flatten": "blocks", "Pool": "blocks", "SpikeDropout": "blocks",
          "EventSCNN": "event", "as_exact": "event", "SpikeRate": "loss", "predict": "loss", "SCNN": "network",
-         "FusionSCNN": "network", "CubaLIF": "neuron", "CubaParams": "neuron", "StreamingSCNN": "stream"}
+         "FusionSCNN": "network", "CubaLIF": "neuron.cuba", "CubaParams": "neuron.cuba", "StreamingSCNN": "stream"}
 
 __all__ = [
     "CubaParams",

@@ -17,10 +17,14 @@ from typing import Protocol, runtime_checkable
 import torch
 import torch.nn.functional as F
 from torch import nn
-from torch.autograd.function import once_differentiable
 
 from . import buffers
-from .neuron import MAX_DELAY, STATE_SCALE, CubaLIF, CubaParams, NormLink, quantize_8bit, saved_once
+from .neuron import MAX_DELAY, CubaLIF, NormLink, quantize_8bit
+from .ops.common import dtype_suffix
+from .ops.conv import SpikeConv, SpikeConvNeuron, frames_layout, tap_sums
+from .ops.delay import shift
+from .ops.dense import SpikeLinear
+from .ops.pool import SumPool
 
 
 @runtime_checkable
@@ -142,41 +146,7 @@ class AxonalDelay(nn.Module):
         return self.delay.detach().clamp(0, MAX_DELAY).floor().long()
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return _Shift.apply(x, self.delay, self.integer_delay())
-
-
-def shift_channels(x: torch.Tensor, delays: torch.Tensor) -> torch.Tensor:
-    """``out[:, c, ..., t] = x[:, c, ..., t - delays[c]]`` (zeros before), one pass per distinct delay."""
-    out = torch.zeros_like(x)
-    steps = x.shape[-1]
-    for d in torch.unique(delays).tolist():
-        sel = (delays == d).nonzero().flatten()
-        if d >= steps:
-            continue
-        src = x.index_select(1, sel)
-        out.index_copy_(1, sel, torch.cat([torch.zeros_like(src[..., :d]), src[..., : steps - d]], -1)
-                        if d else src)
-    return out
-
-
-class _Shift(torch.autograd.Function):
-    @staticmethod
-    def forward(ctx, x, delay, d):
-        out = shift_channels(x, d)
-        ctx.delay_dtype = delay.dtype
-        ctx.save_for_backward(out, d)
-        return out
-
-    @staticmethod
-    def backward(ctx, g):
-        out, d = ctx.saved_tensors
-        steps = g.shape[-1]
-        # adjoint of the shift: g_x[t] = g[t + d]
-        gx = torch.flip(shift_channels(torch.flip(g, [-1]), d), [-1])
-        slope = out - F.pad(out[..., :-1], (1, 0))
-        dims = [0, *range(2, g.dim())]
-        g_delay = -(g * slope).sum(dim=dims) if steps > 1 else torch.zeros(d.shape, dtype=g.dtype)
-        return gx, g_delay.to(ctx.delay_dtype), None
+        return shift(x, self.delay, self.integer_delay())
 
 
 class SpikingBlock(nn.Module):
@@ -257,37 +227,18 @@ class _WeightedBlock(SpikingBlock):
         return quantize_8bit(self.weight) if self.exact else self.weight
 
 
-class SumPool(torch.autograd.Function):
-    """``scale * sum`` over k x k windows (stride k) of (N*T, C, H, W). Unlike ``avg_pool2d``
-    under autograd it saves nothing: the backward is the gradient spread back over each window."""
-
-    @staticmethod
-    def forward(ctx, x: torch.Tensor, k: int, scale: float) -> torch.Tensor:
-        ctx.k, ctx.scale, ctx.in_hw = k, scale, x.shape[-2:]
-        # divisor_override=1 turns avg_pool into an exact sum (no 1/k^2 rounding).
-        y = F.avg_pool2d(x, k, stride=k, divisor_override=1)
-        return y.mul_(scale) if scale != 1.0 else y
-
-    @staticmethod
-    @once_differentiable
-    def backward(ctx, g: torch.Tensor):
-        k, (h, w) = ctx.k, ctx.in_hw
-        if ctx.scale != 1.0:
-            g = g * ctx.scale
-        nt, c, ho, wo = g.shape
-        gx = g[:, :, :, None, :, None].expand(nt, c, ho, k, wo, k).reshape(nt, c, ho * k, wo * k)
-        if ho * k != h or wo * k != w:
-            gx = F.pad(gx, (0, w - wo * k, 0, h - ho * k))
-        return gx, None, None
-
+# -- which synapse kernel runs: zero-skipping (snnstudy.model.ops) or torch's dense op ---------
+# (module globals read at call time, so that tests can force either path here)
 
 #: Synapses skip zero inputs (C kernels) where at most this fraction of the inputs is non-zero;
 #: above it the dense BLAS/oneDNN op is faster (measured on the bench network, 1 and 2 threads).
 SPARSE_MAX_RATE = 0.25
+#: inputs at least this large are kept as uint8 for backward where they are 0/1 spikes
+PACK_MIN_BYTES = 1 << 20
 
 
 class _Scan:
-    """What one pass over a synapse's input found (see spike_stats in dense.c)."""
+    """What one pass over a synapse's input found (see spike_stats.c)."""
 
     def __init__(self, lib, integral: bool, xsum: torch.Tensor | None, packed: torch.Tensor | None) -> None:
         self.lib, self.integral, self.xsum, self.packed = lib, integral, xsum, packed
@@ -312,205 +263,14 @@ def _spike_scan(x: torch.Tensor, w: torch.Tensor, frame: int = 0, sums: bool = F
     packed = torch.empty(flat.numel(), dtype=torch.uint8) \
         if grad and flat.numel() * flat.element_size() >= PACK_MIN_BYTES else None
     flags = torch.zeros(3, dtype=torch.int64)
-    getattr(lib, f"spike_stats_{_sfx(x)}")(flat.data_ptr(), flat.numel() // frame, frame,
-                                            None if xsum is None else xsum.data_ptr(),
-                                            None if packed is None else packed.data_ptr(), flags.data_ptr(),
-                                            torch.get_num_threads())
+    getattr(lib, f"spike_stats_{dtype_suffix(x)}")(flat.data_ptr(), flat.numel() // frame, frame,
+                                                   None if xsum is None else xsum.data_ptr(),
+                                                   None if packed is None else packed.data_ptr(), flags.data_ptr(),
+                                                   torch.get_num_threads())
     nonzero, integral, binary = flags.tolist()
     if nonzero > SPARSE_MAX_RATE * x.numel():
         return None
     return _Scan(lib, bool(integral), xsum, packed if binary else None)
-
-
-def _frames_layout(x: torch.Tensor) -> int | None:
-    """x (F, C, H, W): 1 if each frame is channels-last (H, W, C) in memory, 0 if (C, H, W), None
-    if the frames are not dense and back to back (then the kernel cannot read it)."""
-    f, c, h, w = x.shape
-    if x.stride(0) != c * h * w and f > 1:
-        return None
-    if x[0].is_contiguous():
-        return 0
-    if x[0].permute(1, 2, 0).is_contiguous():
-        return 1
-    return None
-
-
-class SpikeConv(torch.autograd.Function):
-    """Stride-1 conv2d of mostly-zero frames (F, C, H, W) whose forward and weight gradient loop
-    over the non-zero inputs only (C kernels); the input gradient is the dense one. Output and
-    its gradient are channels-last, like oneDNN's convolution on channels-last input."""
-
-    @staticmethod
-    def forward(ctx, x, w, padding: int, lib, cl: int, link: NormLink | None = None, packed=None):
-        f, c, h, wd = x.shape
-        o, _, k, _ = w.shape
-        ho, wo = h + 2 * padding - k + 1, wd + 2 * padding - k + 1
-        wt = w.detach().flip(3).permute(1, 2, 3, 0).contiguous()
-        y = x.new_empty((f, ho, wo, o))
-        csum = None if link is None else torch.zeros(o, dtype=torch.float64)
-        getattr(lib, f"spike_conv_fwd_{_sfx(x)}")(x.data_ptr(), wt.data_ptr(), y.data_ptr(), f, c, h, wd, o, k,
-                                                   padding, cl, None if csum is None else csum.data_ptr(),
-                                                   int(link is not None and link.quantized), torch.get_num_threads())
-        if link is not None:
-            link.channel_sum, link.count, link.grad_offset = csum, f * ho * wo, None
-        ctx.padding, ctx.lib, ctx.cl, ctx.link = padding, lib, cl, link
-        kept, ctx.xmeta = _keep_spikes(x, packed)
-        ctx.save_for_backward(kept, w)
-        return y.permute(0, 3, 1, 2)
-
-    @staticmethod
-    @once_differentiable
-    def backward(ctx, g):
-        x, w = ctx.saved_tensors
-        gl = g.permute(0, 2, 3, 1)
-        if not gl.is_contiguous():
-            gl = gl.contiguous()
-        # the neuron may have left its batch mean's gradient (per output channel) to us
-        m = None if ctx.link is None else ctx.link.grad_offset
-        if ctx.link is not None:
-            ctx.link.grad_offset = None
-        gx, gw = _spike_conv_grads(ctx.lib, x, ctx.xmeta, w, gl, ctx.padding, ctx.cl, m, ctx.needs_input_grad[:2])
-        return gx, gw, None, None, None, None, None
-
-
-#: inputs at least this large are kept as uint8 for backward where they are 0/1 spikes
-PACK_MIN_BYTES = 1 << 20
-
-
-def _keep_spikes(x: torch.Tensor, packed: torch.Tensor | None):
-    """What a synapse saves of its input x for backward: its uint8 copy where _spike_scan made
-    one (0/1 spikes: a quarter of the memory), else x itself; and the copy's (shape, strides,
-    dtype), or None."""
-    if packed is None:
-        return x, None
-    return packed, (tuple(x.shape), tuple(x.stride()), x.dtype)
-
-
-def _spike_conv_grads(lib, x, xmeta, w, gl, pad: int, cl: int, m, needs):
-    """Input and weight gradients of the zero-skipping conv for the output gradient gl (F, Ho,
-    Wo, O) contiguous, minus ``m`` (per output channel, or None): the true output gradient is
-    gl - m, and both gradients are linear in it, so m comes off the small results instead.
-    x: the saved input, or with ``xmeta`` its uint8 copy (see _keep_spikes)."""
-    f, c, h, wd = x.shape if xmeta is None else xmeta[0]
-    o, _, k, _ = w.shape
-    ho, wo = h + 2 * pad - k + 1, wd + 2 * pad - k + 1
-    gx = gw = None
-    if needs[0]:  # the input gradient reads only the input's layout: an untouched buffer will do
-        like = x if xmeta is None else torch.empty_strided(xmeta[0], xmeta[1], dtype=xmeta[2])
-        gx = torch.ops.aten.convolution_backward(gl.permute(0, 3, 1, 2), like, w, None, [1, 1], [pad] * 2,
-                                                 [1, 1], False, [0, 0], 1, [True, False, False])[0]
-        if m is not None:  # minus conv_transpose(m): the same (C, H, W) for every frame
-            ones = m.to(w.dtype).view(1, o, 1, 1).expand(1, o, ho, wo)
-            # in gx's own memory layout (channels-last): a broadcast across layouts is 3x slower
-            gx.sub_(torch.empty_like(gx[:1]).copy_(F.conv_transpose2d(ones, w.detach(), padding=pad)))
-    if needs[1]:
-        dwt = w.new_empty((c, k, k, o))
-        xsum = None if m is None else torch.empty((c, h, wd), dtype=torch.float64)  # x over the frames
-        getattr(lib, f"spike_conv_wgrad_{_sfx(w)}")(None if xmeta else x.data_ptr(), gl.data_ptr(), dwt.data_ptr(),
-                                                     f, c, h, wd, o, k, pad, cl,
-                                                     None if xsum is None else xsum.data_ptr(),
-                                                     x.data_ptr() if xmeta else None, torch.get_num_threads())
-        gw = dwt.permute(3, 0, 1, 2).flip(3)
-        if m is not None:  # minus m[o] times each tap's input sum over the outputs it reaches
-            gw = gw - (m.double().view(o, 1, 1, 1) * _tap_sums(xsum, pad, ho, wo).unsqueeze(0)).to(gw.dtype)
-    return gx, gw
-
-
-def _tap_sums(xsum: torch.Tensor, pad: int, ho: int, wo: int) -> torch.Tensor:
-    """(C, k, k): for each weight tap, the sum of the inputs (x summed over frames, (C, H, W)) it
-    multiplies over all output positions."""
-    xp = F.pad(xsum, (pad, pad, pad, pad))
-    return F.conv2d(xp.unsqueeze(1), xp.new_ones((1, 1, ho, wo)))[:, 0]
-
-
-class SpikeConvNeuron(torch.autograd.Function):
-    """The zero-skipping conv and the CUBA neuron after it (and the neuron's sum pool) in one C
-    pass per sample and step: the synaptic input z is never stored (see conv_neuron_fwd in
-    dense.c). Backward: the fused neuron backward on the saved voltage (in place), the norm's
-    gradient left to the conv's gradients (see _spike_conv_grads). Returns the spikes, or their
-    pooled sums, time-last (N, O, Ho', Wo', T) with time-major channels-last memory."""
-
-    @staticmethod
-    def forward(ctx, x, w, params, padding: int, cl: int, n: int, offset, inside, mask, norm_grad: bool,
-                pool, lib, packed=None, graph: bool = True):
-        f, c, h, wd = x.shape
-        o, _, k, _ = w.shape
-        steps = f // n
-        ho, wo = h + 2 * padding - k + 1, wd + 2 * padding - k + 1
-        pk, pscale = (0, 1.0) if pool is None else (int(pool[0]), float(pool[1]))
-        wt = w.detach().flip(3).permute(1, 2, 3, 0).contiguous()
-        # the voltage is saved for backward only: without a graph it is not even written
-        v = buffers.empty((n, steps, ho, wo, o), x.dtype) if graph else None
-        st = buffers.empty((n, steps, ho // pk, wo // pk, o) if pk else (n, steps, ho, wo, o), x.dtype)
-        off = None if offset is None else offset.to(x.dtype).contiguous()
-        mk = None if mask is None else mask.to(x.dtype).contiguous()
-        getattr(lib, f"conv_neuron_fwd_{_sfx(x)}")(
-            x.data_ptr(), wt.data_ptr(), n, steps, c, h, wd, o, k, padding, cl,
-            None if off is None else off.data_ptr(), None if mk is None else mk.data_ptr(),
-            None if v is None else v.data_ptr(), st.data_ptr(),
-            int(params.exact), float(params.retain_voltage), float(params.spike_threshold),
-            STATE_SCALE - params.voltage_decay_int, params.threshold_int, 1, pk, pscale, int(params.exact),
-            torch.get_num_threads())
-        ctx.params, ctx.padding, ctx.cl, ctx.lib, ctx.norm_grad = params, padding, cl, lib, bool(norm_grad)
-        ctx.pool, ctx.shape, ctx.has_mask, ctx.has_inside = (pk, pscale), (ho, wo, o), mk is not None, inside is not None
-        ins = None if inside is None else inside.to(x.dtype).contiguous()
-        kept, ctx.xmeta = _keep_spikes(x, packed)
-        if v is None:
-            return st.permute(0, 4, 2, 3, 1)
-        ctx.save_for_backward(kept, w, v, *([mk] if mk is not None else []), *([ins] if ins is not None else []))
-        ctx.consumed = False
-        return st.permute(0, 4, 2, 3, 1)
-
-    @staticmethod
-    @once_differentiable
-    def backward(ctx, grad_out):
-        x, w, v, mk, ins = saved_once(ctx, "SpikeConvNeuron", 3)
-        p: CubaParams = ctx.params
-        n, steps = v.shape[:2]
-        ho, wo, o = ctx.shape
-        pk, pscale = ctx.pool
-        gs = grad_out.permute(0, 4, 2, 3, 1)
-        if not gs.is_contiguous():
-            gs = gs.contiguous()
-        sub = v.new_empty(o) if ctx.norm_grad else None
-        if not ctx.needs_input_grad[0]:  # the weight gradient alone: from each gradient frame as it is made
-            return SpikeConvNeuron._weight_grad_only(ctx, x, w, v, gs, mk, ins, sub)
-        getattr(ctx.lib, f"neuron_bwd_{_sfx(v)}")(
-            v.data_ptr(), gs.data_ptr(), None if mk is None else mk.data_ptr(), v.data_ptr(), n, steps, ho * wo * o,
-            1, o, float(p.retain_voltage), float(p.spike_threshold), float(p.surrogate_tau),
-            float(p.surrogate_scale / (2 * p.surrogate_tau)), 1, int(ctx.norm_grad),
-            None if ins is None else ins.data_ptr(), pk, ho, wo, pscale, 1,
-            None if sub is None else sub.data_ptr(), 0, torch.get_num_threads())
-        gl = v.view(n * steps, ho, wo, o)
-        gx, gw = _spike_conv_grads(ctx.lib, x, ctx.xmeta, w, gl, ctx.padding, ctx.cl, sub, ctx.needs_input_grad[:2])
-        return gx, gw, None, None, None, None, None, None, None, None, None, None, None, None
-
-    @staticmethod
-    def _weight_grad_only(ctx, x, w, v, gs, mk, ins, sub):
-        """conv_neuron_bwd_wgrad (dense.c): the neuron's backward and the weight gradient in one
-        pass per sample; no gradient tensor of the neuron's size is stored."""
-        p: CubaParams = ctx.params
-        n, steps = v.shape[:2]
-        ho, wo, o = ctx.shape
-        f, c, h, wd = x.shape if ctx.xmeta is None else ctx.xmeta[0]
-        k, pad = w.shape[2], ctx.padding
-        pk, pscale = ctx.pool
-        packed = ctx.xmeta is not None
-        dwt = w.new_empty((c, k, k, o))
-        xsum = torch.empty((c, h, wd), dtype=torch.float64) if sub is not None else None
-        if ctx.needs_input_grad[1]:
-            getattr(ctx.lib, f"conv_neuron_bwd_wgrad_{_sfx(v)}")(
-                None if packed else x.data_ptr(), x.data_ptr() if packed else None, v.data_ptr(), gs.data_ptr(),
-                None if mk is None else mk.data_ptr(), dwt.data_ptr(), None if xsum is None else xsum.data_ptr(),
-                None if sub is None else sub.data_ptr(), None if ins is None else ins.data_ptr(), n, steps, c, h, wd,
-                o, k, pad, ctx.cl, float(p.retain_voltage), float(p.spike_threshold), float(p.surrogate_tau),
-                float(p.surrogate_scale / (2 * p.surrogate_tau)), pk, pscale, torch.get_num_threads())
-        gw = None
-        if ctx.needs_input_grad[1]:
-            gw = dwt.permute(3, 0, 1, 2).flip(3)
-            if sub is not None:  # the batch mean's gradient, off the weight gradient (see _spike_conv_grads)
-                gw = gw - (sub.double().view(o, 1, 1, 1) * _tap_sums(xsum, pad, ho, wo).unsqueeze(0)).to(gw.dtype)
-        return None, gw, None, None, None, None, None, None, None, None, None, None, None, None
 
 
 def conv_neuron(block: Conv, x: torch.Tensor, pool: Pool | None, drop_mask: torch.Tensor | None = None):
@@ -523,7 +283,7 @@ def conv_neuron(block: Conv, x: torch.Tensor, pool: Pool | None, drop_mask: torc
         return None
     w = block.effective_weight()
     xf = _as_float(fold_time(x), w.dtype)
-    cl = _frames_layout(xf)
+    cl = frames_layout(xf)
     n = x.shape[0]
     f, c, h, wd = xf.shape
     o, k, pad = block.out_channels, block.kernel, block.padding
@@ -541,7 +301,7 @@ def conv_neuron(block: Conv, x: torch.Tensor, pool: Pool | None, drop_mask: torc
         # the frame sums in x's memory order, as (C, H, W)
         xsum = scan.xsum.view(h, wd, c).permute(2, 0, 1) if cl else scan.xsum.view(c, h, wd)
         with torch.no_grad():  # sum_o z = sum over taps of w times the inputs that tap reaches
-            taps = _tap_sums(xsum, pad, ho, wo)
+            taps = tap_sums(xsum, pad, ho, wo)
             mu = ((w.detach().double() * taps.unsqueeze(0)).sum(dim=(1, 2, 3)) / (f * ho * wo)).to(w.dtype)
     offset, inside, norm_grad = neuron.norm_terms(mu, w.dtype)
     shape_like = xf.new_zeros(()).expand(n, o, ho, wo, 1)  # what the dropout mask is drawn for
@@ -554,50 +314,10 @@ def conv_neuron(block: Conv, x: torch.Tensor, pool: Pool | None, drop_mask: torc
                                  scan.packed, graph)
 
 
-class SpikeLinear(torch.autograd.Function):
-    """``x @ w.T`` for mostly-zero rows x (F, C) (C contiguous): forward and weight gradient loop
-    over the non-zero inputs (C kernels); the input gradient is the dense ``g @ w``."""
-
-    @staticmethod
-    def forward(ctx, x, w, lib, packed=None):
-        f, c = x.shape
-        o = w.shape[0]
-        wt = w.detach().t().contiguous()
-        y = x.new_empty((f, o))
-        getattr(lib, f"spike_linear_fwd_{_sfx(x)}")(x.data_ptr(), wt.data_ptr(), y.data_ptr(), f, c, o,
-                                                     torch.get_num_threads())
-        ctx.lib = lib
-        kept, ctx.xmeta = _keep_spikes(x, packed)
-        ctx.save_for_backward(kept, w)
-        return y
-
-    @staticmethod
-    @once_differentiable
-    def backward(ctx, g):
-        x, w = ctx.saved_tensors
-        f, c = x.shape if ctx.xmeta is None else ctx.xmeta[0]
-        o = w.shape[0]
-        g = g.contiguous()
-        gx = g @ w if ctx.needs_input_grad[0] else None
-        gw = None
-        if ctx.needs_input_grad[1]:
-            dwt = w.new_empty((c, o))
-            packed = ctx.xmeta is not None
-            getattr(ctx.lib, f"spike_linear_wgrad_{_sfx(w)}")(None if packed else x.data_ptr(), g.data_ptr(),
-                                                               dwt.data_ptr(), f, c, o, x.data_ptr() if packed else None,
-                                                               torch.get_num_threads())
-            gw = dwt.t().contiguous()  # a transposed gradient slows every op after it (clamp, Adam)
-        return gx, gw, None, None
-
-
-def _sfx(x: torch.Tensor) -> str:
-    return "f32" if x.dtype == torch.float32 else "f64"
-
-
 def conv_synapse(x: torch.Tensor, w: torch.Tensor, padding: int, link: NormLink | None = None) -> torch.Tensor:
     """conv2d (stride 1, no bias) of frames x (F, C, H, W): zero-skipping where x is sparse (then
     ``link``, if given, is filled, see NormLink)."""
-    cl = _frames_layout(x)
+    cl = frames_layout(x)
     scan = None if cl is None else _spike_scan(x, w)
     if scan is None:
         return F.conv2d(x, w, padding=padding)

@@ -35,7 +35,8 @@ from torch import nn
 
 from .blocks import Flatten, to_time_major
 from .event import EventSCNN
-from .neuron import SpikingVoltage, _native_for
+from .neuron import SpikingVoltage
+from .ops.common import native_for as _native_for
 
 
 def _carry_in(x0: torch.Tensor, state: torch.Tensor, a: float, lib) -> torch.Tensor:
