@@ -80,7 +80,7 @@ def test_a_stop_while_a_run_is_created_ends_that_run(tmp_path, monkeypatch):
     def interrupted(*args):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(tracking, "log_params", interrupted)
+    monkeypatch.setattr(tracking.runs, "log_params", interrupted)  # where Run looks it up
     with pytest.raises(KeyboardInterrupt):
         tracking.Run(cfg, {}, {"a": "1"})
     c = tracking.client(cfg["uri"])
