@@ -99,6 +99,34 @@ def _read_aedat31(path: Path, buf, sensor_size, honour_valid, max_backstep_us) -
     header, pos = _read_header(path, buf)
     if not header or not header[-1].startswith("#!END-HEADER"):
         raise DataFormatError(path, "AEDAT 3.1 header has no #!END-HEADER line")
+    sensor_size, size_from = _sensor_size_31(header, sensor_size)
+    info = AedatInfo(version="3.1", header=header, width=0, height=0, size_from=size_from)
+    chunks, overflows, starts = _polarity_packets(path, buf, pos, info)
+    ev, valid, suspect = _decode_polarity(chunks, overflows, honour_valid, max_backstep_us, sensor_size)
+    kept = None
+    if valid is not None:
+        kept = np.flatnonzero(valid)
+        ev = ev[valid]
+    counts = np.array([num for _, num in overflows], np.int64)
+    first = np.cumsum(counts) - counts  # index of each chunk's first event
+
+    def offset(i: int) -> int:
+        j = int(kept[i]) if kept is not None else i
+        c = int(np.searchsorted(first, j, side="right")) - 1
+        return starts[c] + 8 * (j - int(first[c]))
+
+    if suspect:
+        _check(path, ev, sensor_size, max_backstep_us, offset)
+    if sensor_size is not None:
+        info.width, info.height = (int(v) for v in sensor_size)
+    else:
+        _set_size(path, ev, info, None)
+    return ev, info
+
+
+def _sensor_size_31(header: list[str], sensor_size):
+    """(sensor size, where it came from): the one given, else the camera a ``#Source`` line
+    names (the last such line), else None: the events' extent, which is only a lower bound."""
     size_from = "given (the source's config)"
     if sensor_size is None:
         for line in header:
@@ -109,12 +137,20 @@ def _read_aedat31(path: Path, buf, sensor_size, honour_valid, max_backstep_us) -
         if sensor_size is None:
             size_from = ("events: the largest coordinate + 1, a lower bound (the header names no known sensor; "
                          "give the size, e.g. inspect --sensor-size 128,128)")
-    info = AedatInfo(version="3.1", header=header, width=0, height=0, size_from=size_from)
-    chunks, overflows, starts = [], [], []  # starts: byte offset of each chunk's first event
+    return sensor_size, size_from
+
+
+def _polarity_packets(path: Path, buf, pos: int, info: AedatInfo):
+    """Walk the packets from ``pos``: the polarity packets' words (two ``<u4`` per event), their
+    (timestamp overflow, event count) and the byte offset of their first event. Other packet
+    types are counted in ``info`` and skipped by their declared size; a truncated tail is read
+    as far as it goes, with a warning."""
+    chunks, overflows, starts = [], [], []
     n = len(buf)
     while pos < n:
         if n - pos < PACKET_HEADER.itemsize:
-            warnings.warn(f"{path}: {n - pos} trailing bytes after the last packet ignored", stacklevel=2)
+            # stacklevel 3: past this helper and _read_aedat31, to read_aedat31's line
+            warnings.warn(f"{path}: {n - pos} trailing bytes after the last packet ignored", stacklevel=3)
             info.truncated = True
             break
         h = np.frombuffer(buf, PACKET_HEADER, 1, pos)[0]
@@ -130,7 +166,7 @@ def _read_aedat31(path: Path, buf, sensor_size, honour_valid, max_backstep_us) -
             have = (n - start) // size
             warnings.warn(
                 f"{path}: last packet truncated ({have} of {cap} events present); reading what is there",
-                stacklevel=2,
+                stacklevel=3,
             )
             info.truncated = True
             num = min(num, have)
@@ -146,8 +182,16 @@ def _read_aedat31(path: Path, buf, sensor_size, honour_valid, max_backstep_us) -
         else:
             info.skipped_packets[etype] = info.skipped_packets.get(etype, 0) + 1
         pos = stop
-    # Decode packet by packet straight into the output: each packet's words stay in cache, and
-    # so does the plausibility check (maxima, steps back); only a suspect file is searched again.
+    return chunks, overflows, starts
+
+
+def _decode_polarity(chunks, overflows, honour_valid: bool, max_backstep_us: int, sensor_size):
+    """Events of the polarity packets, their valid bits (None unless ``honour_valid``), and
+    whether the cheap per-packet test finds them suspect (so :func:`_check` must search them).
+
+    Decoded packet by packet straight into the output: each packet's words stay in cache, and
+    so does the plausibility check (maxima, steps back); only a suspect file is searched again.
+    """
     ev = np.empty(sum(len(c) for c in chunks) // 2, EVENT_DTYPE)
     valid = np.empty(len(ev), bool) if honour_valid else None
     at, xmax, ymax, suspect, last = 0, 0, 0, False, None
@@ -170,25 +214,7 @@ def _read_aedat31(path: Path, buf, sensor_size, honour_valid, max_backstep_us) -
         at += num
     if sensor_size is not None:
         suspect |= xmax >= int(sensor_size[0]) or ymax >= int(sensor_size[1])
-    kept = None
-    if valid is not None:
-        kept = np.flatnonzero(valid)
-        ev = ev[valid]
-    counts = np.array([num for _, num in overflows], np.int64)
-    first = np.cumsum(counts) - counts  # index of each chunk's first event
-
-    def offset(i: int) -> int:
-        j = int(kept[i]) if kept is not None else i
-        c = int(np.searchsorted(first, j, side="right")) - 1
-        return starts[c] + 8 * (j - int(first[c]))
-
-    if suspect:
-        _check(path, ev, sensor_size, max_backstep_us, offset)
-    if sensor_size is not None:
-        info.width, info.height = (int(v) for v in sensor_size)
-    else:
-        _set_size(path, ev, info, None)
-    return ev, info
+    return ev, valid, suspect
 
 
 def _check(path, ev, sensor_size, max_backstep_us, offset) -> None:

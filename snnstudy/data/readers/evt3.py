@@ -92,13 +92,55 @@ class Evt3Decoder:
         return ev[:m], trig, idx[:m]
 
     def _decode(self, w: np.ndarray):
+        """The numpy path, one chunk: CD events, triggers and CD word positions; the state moves on.
+
+        The C decoder must give the same, bit for bit (the tests compare them): keep the two in step.
+        """
         n = len(w)
         at = self.words
         self.words += n
         if n == 0:
             return np.zeros(0, EVENT_DTYPE), np.zeros(0, TRIGGER_DTYPE), np.zeros(0, np.int64)
         typ = w >> 12
-        # --- time: a full time for every TIME_LOW / TIME_HIGH word, then ranked onto events
+        is_t, tv = self._times(w, typ)
+        is_y, yv = self._rows(w, typ)
+        # running counts of time words (low 16 bits) and row words (high 16 bits) in one pass:
+        # numpy's cumsum is a scalar loop, so one is cheaper than two (CHUNK < 2**16)
+        ranks = is_y.astype(np.int32)
+        ranks <<= 16
+        ranks += is_t
+
+        np.cumsum(ranks, out=ranks)
+
+        def state(i):  # (time, row) in force at word positions i
+            r = ranks[i]
+            return tv[r & 0xFFFF], yv[r >> 16]
+
+        # --- single CD events (ADDR_X), the bulk of most streams
+        xi = np.flatnonzero(typ == ADDR_X)
+        (tx, yx), wx = state(xi), w[xi]
+        ok = (tx >= 0) & (yx >= 0)
+        if not ok.all():
+            xi, tx, yx, wx = xi[ok], tx[ok], yx[ok], wx[ok]
+        is_bv = (typ >= VECT_BASE_X) & (typ <= VECT_8)
+        if is_bv.any():
+            ev, idx = self._with_vectors(w, typ, is_bv, state, xi, tx, yx, wx)
+        else:
+            ev = np.empty(len(xi), EVENT_DTYPE)
+            ev["x"], ev["y"], ev["t"], ev["p"] = wx & 0x7FF, yx, tx, (wx >> 11) & 1
+            idx = xi.astype(np.int64)
+        idx += at
+        # --- external triggers
+        ti = np.flatnonzero(typ == EXT_TRIGGER)
+        tt, wt = state(ti)[0], w[ti]
+        okt = tt >= 0
+        trig = np.empty(np.count_nonzero(okt), TRIGGER_DTYPE)
+        trig["t"], trig["p"], trig["id"] = tt[okt], wt[okt] & 1, (wt[okt] >> 8) & 0xF
+        return ev, trig, idx
+
+    def _times(self, w: np.ndarray, typ: np.ndarray):
+        """Which words are TIME_LOW / TIME_HIGH, and ``tv``: ``tv[r]`` is the full time after the
+        r-th of them (``tv[0]``: the time carried in). Moves the time state to the chunk's end."""
         is_t = (typ == TIME_LOW) | (typ == TIME_HIGH)
         tw = w[np.flatnonzero(is_t)]
         th = tw >= (TIME_HIGH << 12)  # the time words are 0x6... or 0x8...
@@ -118,76 +160,54 @@ class Evt3Decoder:
         tv[1:] = hbase[np.cumsum(th)] + tp  # a TIME_LOW adds its low bits to the last TIME_HIGH
         tv[1 + hpos] = hbase[1:]  # a TIME_HIGH itself: low bits 0
         self.t = int(tv[-1])
-        # --- row
+        return is_t, tv
+
+    def _rows(self, w: np.ndarray, typ: np.ndarray):
+        """Which words are ADDR_Y, and ``yv``: ``yv[r]`` is the row after the r-th of them
+        (``yv[0]``: the row carried in). Moves the row state to the chunk's end."""
         is_y = typ == ADDR_Y
         yv = np.empty(np.count_nonzero(is_y) + 1, np.int32)
         yv[0] = self.y
         yv[1:] = w[np.flatnonzero(is_y)] & 0x7FF
         self.y = int(yv[-1])
-        # running counts of time words (low 16 bits) and row words (high 16 bits) in one pass:
-        # numpy's cumsum is a scalar loop, so one is cheaper than two (CHUNK < 2**16)
-        ranks = is_y.astype(np.int32)
-        ranks <<= 16
-        ranks += is_t
+        return is_y, yv
 
-        np.cumsum(ranks, out=ranks)
-
-        def state(i):  # (time, row) in force at word positions i
-            r = ranks[i]
-            return tv[r & 0xFFFF], yv[r >> 16]
-
-        # --- single CD events (ADDR_X), the bulk of most streams
-        xi = np.flatnonzero(typ == ADDR_X)
-        (tx, yx), wx = state(xi), w[xi]
-        ok = (tx >= 0) & (yx >= 0)
-        if not ok.all():
-            xi, tx, yx, wx = xi[ok], tx[ok], yx[ok], wx[ok]
-        # --- vector events: 12 / 8 bit masks from a running base column
-        is_bv = (typ >= VECT_BASE_X) & (typ <= VECT_8)
-        if is_bv.any():
-            bv = np.flatnonzero(is_bv)
-            st, wb = typ[bv], w[bv]
-            isb = st == VECT_BASE_X
-            inc = np.where(st == VECT_12, 12, np.where(st == VECT_8, 8, 0))
-            cum = np.cumsum(inc)
-            seg = np.cumsum(isb)  # 0: the base carried from the previous buffer
-            segbase = np.concatenate(([self.base_x], wb[isb] & 0x7FF)).astype(np.int64)
-            segpol = np.concatenate(([self.vpol], (wb[isb] >> 11) & 1)).astype(np.uint8)
-            segcum = np.concatenate(([0], cum[isb]))
-            col0 = segbase[seg] + (cum - inc) - segcum[seg]
-            last = seg[-1]
-            self.base_x = int(segbase[last] + cum[-1] - segcum[last])
-            self.vpol = int(segpol[last])
-            vm = ~isb
-            vi, col0, vpol = bv[vm], col0[vm], segpol[seg[vm]]
-            tv_, yv_ = state(vi)
-            mask = np.where(st[vm] == VECT_12, wb[vm] & 0xFFF, wb[vm] & 0xFF)
-            mask[(tv_ < 0) | (yv_ < 0)] = 0
-            rows, bits = np.nonzero((mask[:, None] >> _BITS) & 1)
-            vwi = vi[rows]
-            nx, nv = len(xi), len(vwi)
-            px = np.arange(nx) + np.searchsorted(vwi, xi)  # merge in stream order
-            pv = np.arange(nv) + np.searchsorted(xi, vwi)
-            ev = np.empty(nx + nv, EVENT_DTYPE)
-            for name, a, b, dt in (("x", wx & 0x7FF, col0[rows] + bits, np.uint16), ("y", yx, yv_[rows], np.uint16),
-                                   ("t", tx, tv_[rows], np.int64), ("p", (wx >> 11) & 1, vpol[rows], np.uint8)):
-                col = np.empty(nx + nv, dt)  # scatter into a plain array, then one strided copy
-                col[px], col[pv] = a, b
-                ev[name] = col
-            idx = np.empty(nx + nv, np.int64)
-            idx[px], idx[pv] = xi, vwi
-        else:
-            ev = np.empty(len(xi), EVENT_DTYPE)
-            ev["x"], ev["y"], ev["t"], ev["p"] = wx & 0x7FF, yx, tx, (wx >> 11) & 1
-            idx = xi.astype(np.int64)
-        idx += at
-        # --- external triggers
-        ti = np.flatnonzero(typ == EXT_TRIGGER)
-        tt, wt = state(ti)[0], w[ti]
-        okt = tt >= 0
-        trig = np.empty(np.count_nonzero(okt), TRIGGER_DTYPE)
-        trig["t"], trig["p"], trig["id"] = tt[okt], wt[okt] & 1, (wt[okt] >> 8) & 0xF
-        return ev, trig, idx
+    def _with_vectors(self, w, typ, is_bv, state, xi, tx, yx, wx):
+        """The vector events (12 / 8 bit masks from a running base column) merged in stream order
+        with the single ones (``xi``, ``tx``, ``yx``, ``wx``): the events and their word positions.
+        Moves the base column and vector polarity to the chunk's end."""
+        bv = np.flatnonzero(is_bv)
+        st, wb = typ[bv], w[bv]
+        isb = st == VECT_BASE_X
+        inc = np.where(st == VECT_12, 12, np.where(st == VECT_8, 8, 0))
+        cum = np.cumsum(inc)
+        seg = np.cumsum(isb)  # 0: the base carried from the previous buffer
+        segbase = np.concatenate(([self.base_x], wb[isb] & 0x7FF)).astype(np.int64)
+        segpol = np.concatenate(([self.vpol], (wb[isb] >> 11) & 1)).astype(np.uint8)
+        segcum = np.concatenate(([0], cum[isb]))
+        col0 = segbase[seg] + (cum - inc) - segcum[seg]
+        last = seg[-1]
+        self.base_x = int(segbase[last] + cum[-1] - segcum[last])
+        self.vpol = int(segpol[last])
+        vm = ~isb
+        vi, col0, vpol = bv[vm], col0[vm], segpol[seg[vm]]
+        tv_, yv_ = state(vi)
+        mask = np.where(st[vm] == VECT_12, wb[vm] & 0xFFF, wb[vm] & 0xFF)
+        mask[(tv_ < 0) | (yv_ < 0)] = 0
+        rows, bits = np.nonzero((mask[:, None] >> _BITS) & 1)
+        vwi = vi[rows]
+        nx, nv = len(xi), len(vwi)
+        px = np.arange(nx) + np.searchsorted(vwi, xi)  # merge in stream order
+        pv = np.arange(nv) + np.searchsorted(xi, vwi)
+        ev = np.empty(nx + nv, EVENT_DTYPE)
+        for name, a, b, dt in (("x", wx & 0x7FF, col0[rows] + bits, np.uint16), ("y", yx, yv_[rows], np.uint16),
+                               ("t", tx, tv_[rows], np.int64), ("p", (wx >> 11) & 1, vpol[rows], np.uint8)):
+            col = np.empty(nx + nv, dt)  # scatter into a plain array, then one strided copy
+            col[px], col[pv] = a, b
+            ev[name] = col
+        idx = np.empty(nx + nv, np.int64)
+        idx[px], idx[pv] = xi, vwi
+        return ev, idx
 
 
 def encode_evt3(events: np.ndarray, triggers: np.ndarray | None = None, compact: bool = False) -> bytes:
