@@ -16,25 +16,96 @@ from snnstudy.encoding import make_encoder
 from snnstudy.errors import ConfigError, first_line
 from snnstudy.model import SCNN, FusionSCNN
 from snnstudy.model.neuron_models import neuron_params
+from snnstudy.records import INIT_TAG_PREFIX
 from snnstudy.schema import ArmName
 
 log = logging.getLogger(__name__)
 
 #: The arms, as the config schema types ``arm.name``.
 ARMS = tuple(str(a) for a in ArmName)
-MODALITIES = {"event": ("event",), "depth": ("depth",), "fusion": ("event", "depth")}
 
 
-def modalities(arm: str) -> tuple[str, ...]:
-    if arm not in MODALITIES:
-        raise ConfigError("arm.name", str(arm), f"choose one of {list(ARMS)}")
-    return MODALITIES[str(arm)]
+class Arm:
+    """One arm: the inputs it sees (in the order its network takes them), its network, and how
+    that network starts. The event and depth arms are one modality each; see ``FusionArm``."""
+
+    #: arms whose trained runs this one starts from (a pipeline runs them first)
+    needs: tuple[str, ...] = ()
+
+    def __init__(self, name: str, modalities: tuple[str, ...]):
+        self.name, self.modalities = name, modalities
+
+    def build(self, cfg: Mapping, input_shapes: Sequence[tuple[int, ...]], n_classes: int) -> torch.nn.Module:
+        (shape,) = input_shapes
+        return _scnn(cfg, shape, n_classes)
+
+    def initialise(self, model: torch.nn.Module, cfg: Mapping, classes: Sequence[str], resolve) -> dict[str, str]:
+        """Start ``model`` where the config says (``resolve(spec, arm, tracking)`` finds a
+        checkpoint); the tags that say where it started. A single-modality arm starts fresh."""
+        return {}
+
+    def pipeline_overrides(self, done: Mapping[str, str]) -> list[str]:
+        """A pipeline step's overrides, given the run ids of the arms it needs (``done``)."""
+        return []
+
+    def pads_window(self, encoding: Mapping) -> bool:
+        """Whether its recordings sit in the sample window as they are (so a window shorter than
+        they are cuts them): not for depth frames spread over the window."""
+        return self.name != "depth" or encoding.get("depth", {}).get("timing", "start") == "start"
 
 
-def encoders(encoding: Mapping, arm: str) -> list:
+class FusionArm(Arm):
+    """Both modalities: the two feature extractors of the single arms, joined by a dense head;
+    the extractors start from trained event and depth runs (``arm.init``), frozen or not."""
+
+    needs = ("event", "depth")
+
+    def build(self, cfg, input_shapes, n_classes):
+        ev, dp = (_scnn(cfg, s, n_classes) for s in input_shapes)
+        params, dropout, norm = _neurons(cfg["neuron"])
+        return FusionSCNN(ev, dp, n_classes, hidden=int(cfg["topology"]["dense"]), params=params, dropout=dropout,
+                          norm=norm)
+
+    def initialise(self, model, cfg, classes, resolve):
+        init, tags = cfg["arm"]["init"], {}
+        if init["source"] not in ("arms", "scratch"):
+            raise ConfigError("arm.init.source", init["source"], "choose arms or scratch")
+        if init["source"] == "arms":
+            where = {**cfg["tracking"], "experiment": init["experiment"] or cfg["tracking"]["experiment"]}
+            ckpts = {}
+            for m in self.needs:
+                if init[m] is None:
+                    raise ConfigError(f"arm.init.{m}", None, "name a run id, a model.pt or latest "
+                                                             "(or set arm.init.source=scratch)")
+                path, source = resolve(init[m], m, where)
+                ckpts[m] = load_checkpoint(path)
+                tags[INIT_TAG_PREFIX + m] = source
+            init_fusion(model, ckpts["event"], ckpts["depth"], classes)
+        model.freeze_extractors(bool(cfg["arm"]["freeze_extractors"]))
+        return tags
+
+    def pipeline_overrides(self, done):
+        return ["arm.init.source=arms", *(f"arm.init.{m}={done[m]}" for m in self.needs)]
+
+
+_ARMS: dict[str, Arm] = {"event": Arm("event", ("event",)), "depth": Arm("depth", ("depth",)),
+                         "fusion": FusionArm("fusion", ("event", "depth"))}
+
+
+def arm(name: str) -> Arm:
+    if str(name) not in _ARMS:
+        raise ConfigError("arm.name", str(name), f"choose one of {list(ARMS)}")
+    return _ARMS[str(name)]
+
+
+def modalities(name: str) -> tuple[str, ...]:
+    return arm(name).modalities
+
+
+def encoders(encoding: Mapping, arm_name: str) -> list:
     """One encoder per input of the arm, in the order the network takes them, each the one its
     ``encoding.<modality>.name`` names."""
-    return [make_encoder(encoding, m) for m in modalities(arm)]
+    return [make_encoder(encoding, m) for m in modalities(arm_name)]
 
 
 class SpikeCache:
@@ -149,20 +220,18 @@ def _norm(neuron: Mapping) -> bool:
     return neuron["norm"] == "mean_only"
 
 
+def _neurons(neuron: Mapping):
+    return neuron_params(neuron), float(neuron["dropout"]), _norm(neuron)
+
+
+def _scnn(cfg: Mapping, shape, n_classes: int) -> SCNN:
+    params, dropout, norm = _neurons(cfg["neuron"])
+    return SCNN(tuple(shape[:3]), n_classes, cfg["topology"], params, dropout=dropout, norm=norm)
+
+
 def build_model(cfg: Mapping, input_shapes: Sequence[tuple[int, ...]], n_classes: int) -> torch.nn.Module:
     """The arm's network, sized from its input shapes (C, H, W, T)."""
-    arm, neuron, topo = str(cfg["arm"]["name"]), cfg["neuron"], cfg["topology"]
-    params, dropout, norm = neuron_params(neuron), float(neuron["dropout"]), _norm(neuron)
-
-    def scnn(shape):
-        return SCNN(tuple(shape[:3]), n_classes, topo, params, dropout=dropout, norm=norm)
-
-    if arm == "fusion":
-        ev, dp = (scnn(s) for s in input_shapes)
-        return FusionSCNN(ev, dp, n_classes, hidden=int(topo["dense"]), params=params, dropout=dropout,
-                          norm=norm)
-    (shape,) = input_shapes
-    return scnn(shape)
+    return arm(cfg["arm"]["name"]).build(cfg, input_shapes, n_classes)
 
 
 def save_checkpoint(path: Path, model: torch.nn.Module, arm: str, input_shapes, classes,
@@ -297,10 +366,10 @@ def init_fusion(model: FusionSCNN, event_ckpt: dict, depth_ckpt: dict, classes: 
     """Start the fusion extractors from trained single-modality arms."""
     for name, ckpt in (("event", event_ckpt), ("depth", depth_ckpt)):
         if ckpt["arm"] != name:
-            raise ValueError(f"arm.init.{name}: the checkpoint is of the {ckpt['arm']!r} arm, not {name!r}")
+            raise ConfigError(f"arm.init.{name}", ckpt["arm"], f"names a checkpoint of the {ckpt['arm']} arm, "
+                                                              f"not of the {name} arm")
         if list(ckpt["classes"]) != list(classes):
-            raise ValueError(
-                f"arm.init.{name}: trained on classes {ckpt['classes']}, but this run has {list(classes)}"
-            )
+            raise ConfigError(f"arm.init.{name}", list(ckpt["classes"]),
+                              f"was trained on these classes, but this run has {list(classes)}")
     model.load_extractors(event_ckpt["state_dict"], depth_ckpt["state_dict"])
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 import os
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -13,8 +14,10 @@ from omegaconf import DictConfig, OmegaConf
 from torch.utils.data import DataLoader
 
 from snnstudy import arms, plots, records, tracking
-from snnstudy.data import arm_data, load_dataset
+from snnstudy.data import Split, arm_data, data_label, load_dataset
 from snnstudy.encoding import Augment, check_window
+from snnstudy.errors import ConfigError
+from snnstudy.exporters import ExportContext, export_all
 from snnstudy.train import evaluate, fit, make_loss, measure_latency, pick_device, seed_everything
 from snnstudy.validate import validate
 
@@ -30,13 +33,6 @@ def _output_dir(cfg: DictConfig) -> Path:
         out = Path(cfg.get("output_dir") or Path.cwd() / "outputs" / time.strftime("%Y-%m-%d/%H-%M-%S"))
         out.mkdir(parents=True, exist_ok=True)
         return out
-
-
-def _data_label(data: DictConfig) -> str:
-    if data.name == "multi":
-        names = "+".join(str(s.name) for s in data.sources)
-        return f"{names} ({data.vocabulary})"
-    return str(data.name) + (f" ({data.vocabulary})" if data.get("vocabulary") else "")
 
 
 def _task_overrides() -> list[str]:
@@ -128,10 +124,156 @@ def _figures(summary: dict, n_classes: int, sample_ms: float, tags: dict) -> lis
     return lines
 
 
+@dataclass
+class _Data:
+    """A run's data, encoded for its arm: the split, the datasets and their loaders."""
+
+    cfg: DictConfig  # the arm's data config
+    split: Split
+    train: arms.ArmDataset
+    val: arms.ArmDataset | None
+    test: arms.ArmDataset
+    loaders: dict[str, DataLoader | None]
+    shapes: list[tuple[int, ...]]
+
+    @property
+    def n_classes(self) -> int:
+        return len(self.split.classes)
+
+    def scored(self) -> tuple[str, arms.ArmDataset, DataLoader]:
+        """The test split scores the final model; without one (a release's training half) validation does."""
+        if self.loaders["test"] is not None:
+            return "test", self.test, self.loaders["test"]
+        return "val", self.val, self.loaders["val"]
+
+
+def _check_split(split: Split, arm: arms.Arm, data_cfg) -> None:
+    if split.skipped:
+        log.warning("data: %d file(s) skipped (listed in the run's skipped_files.txt), e.g. %s",
+                    len(split.skipped), split.skipped[0])
+    missing = set(arm.modalities) - set(split.modalities)
+    if missing:
+        raise ConfigError("arm.name", arm.name, f"needs {sorted(missing)} data, which data={data_cfg.name} does not have")
+    if not split.test and not split.val:
+        raise ConfigError("data.val_subjects", [], f"data.root={data_cfg.get('root')} has no test recordings: "
+                                                   f"nothing to score; name a training subject here")
+    if not split.test:
+        print(f"data: no test recordings (the test subjects {list(data_cfg.get('test_subjects') or [])} are "
+              f"missing under data.root={data_cfg.get('root')}): scoring validation subjects "
+              f"{sorted({r.subject for r in split.val})} only, no test accuracy", flush=True)
+
+
+def load_data(cfg: DictConfig, arm: arms.Arm, progress: bool = True) -> _Data:
+    """Step 1: the arm's recordings, split, encoded (through the spike cache) and batched."""
+    data_cfg = arm_data(cfg.data, arm.name)
+    split = load_dataset(data_cfg, cfg.cache_dir, progress=progress)
+    _check_split(split, arm, data_cfg)
+    encs = arms.encoders(cfg.encoding, arm.name)
+    cache = (arms.shared_spike_cache(cfg.encoding.get("cache_spikes_mib", 1024), _spike_context(cfg, data_cfg))
+             if cfg.encoding.get("cache_spikes", False) else None)
+    seed, bs = int(cfg.train.seed), int(cfg.train.batch_size)
+    train = arms.ArmDataset(split.train, encs, cache, Augment.from_config(cfg.encoding), seed)
+    test = arms.ArmDataset(split.test, encs, cache)
+    val = arms.ArmDataset(split.val, encs, cache) if split.val else None
+    loaders = {"train": DataLoader(train, batch_size=bs, shuffle=True, generator=torch.Generator().manual_seed(seed)),
+               "test": DataLoader(test, batch_size=bs, shuffle=False) if len(test) else None,
+               "val": DataLoader(val, batch_size=bs, shuffle=False) if val is not None else None}
+    data = _Data(data_cfg, split, train, val, test, loaders, train.input_shapes())
+    if arm.pads_window(cfg.encoding):
+        recordings = [*split.train, *split.val, *split.test]
+        too_long = check_window(float(cfg.encoding.sample_ms), [r.duration_us / 1e3 for r in recordings],
+                                sum(int(np.prod(s)) for s in data.shapes))
+        if too_long:
+            log.warning("%s", too_long)
+    return data
+
+
+def build(cfg: DictConfig, arm: arms.Arm, data: _Data, device: torch.device) -> tuple[torch.nn.Module, dict]:
+    """Step 2: the arm's network, started where the config says; with the tags that say where."""
+    model = arm.build(cfg, data.shapes, data.n_classes)
+    tags = arm.initialise(model, cfg, data.split.classes, tracking.resolve_checkpoint)
+    return model.to(device), tags
+
+
+def _train(rec, model, cfg: DictConfig, data: _Data, device, on_epoch, progress: bool):
+    """Step 3: train, every epoch's metrics recorded (``on_epoch`` may prune); the history and the
+    last step logged."""
+    last_step = [0]
+
+    def epoch_done(epoch, metrics):
+        rec.log_metrics(metrics, step=epoch)
+        last_step[0] = epoch
+        if on_epoch is not None:
+            on_epoch(epoch, metrics)
+
+    history = fit(model, data.loaders["train"], data.loaders["test"], cfg.train, device, on_epoch=epoch_done,
+                  progress=progress, val_loader=data.loaders["val"])
+    return history, last_step[0]
+
+
+def export(rec, model, cfg: DictConfig, out: Path, sample_inputs, flat: dict) -> dict[str, str]:
+    """Step 4: the model in every format that can hold it (snnstudy.exporters); the others, with why."""
+    page = {k: v for k, v in flat.items() if k.startswith(MODEL_PAGE_PARAMS)}
+    ctx = ExportContext(out, float(cfg.encoding.dt_ms) / 1000.0, sample_inputs, page)
+    return export_all(rec, model, ctx)
+
+
+def _score(rec, model, history, cfg: DictConfig, data: _Data, device, arm: str, last_step: int):
+    """Step 5: the final model scored (confusion, predictions) and timed; the run's summary figures."""
+    scored, scored_ds, scored_loader = data.scored()
+    # The last epoch evaluated the final model already: its labels and predictions are reused.
+    final = history.last.get(scored) or evaluate(model, scored_loader, make_loss(cfg.train), device)
+    cm = plots.confusion_matrix(final["y_true"], final["y_pred"], data.n_classes)
+    rec.log_figure(plots.confusion_figure(cm, data.split.classes, f"{arm} arm, {scored}"), records.CONFUSION_PNG)
+    rec.log_figure(plots.accuracy_figure(history, data.n_classes, f"{arm} arm"), records.ACCURACY_PNG)
+    rec.log_text("\n".join(",".join(map(str, row)) for row in cm), records.CONFUSION_CSV)
+    predictions = _predictions(history.last, {"val": data.split.val, "test": data.split.test})
+    if predictions:
+        rec.log_text(predictions_csv(predictions), records.PREDICTIONS_CSV)
+
+    latency, conditions, times = _latency(model, scored_ds, cfg, device)
+    for artifact, values in times.items():
+        rec.log_text("\n".join(f"{t:.4f}" for t in values), artifact)
+    summary = {
+        **{k: history[-1][k] for k in (records.VAL_ACCURACY, records.VAL_LOSS) if k in history[-1]},
+        **({records.TEST_ACCURACY: final["accuracy"], records.TEST_LOSS: final["loss"]} if scored == "test" else {}),
+        **latency,
+    }
+    rec.log_metrics(latency, of_model=True)  # measured once: no epoch step
+    # the final accuracies on the model's page too: the last epoch's points again (same step
+    # and value, so the curves do not change), now linked to the logged model
+    final_acc = {k: v for k, v in summary.items() if k in (records.VAL_ACCURACY, records.TEST_ACCURACY)}
+    if rec.model_id and final_acc:
+        rec.log_metrics(final_acc, step=last_step, of_model=True)
+    rec.set_tags(conditions)
+    log.info("arm=%s done: %s accuracy %.1f%% (chance %.1f%%), %.1f ms per %.0f ms sample (x%.1f real time); run %s",
+             arm, scored, 100 * final["accuracy"], 100 / data.n_classes, summary[records.LATENCY_SAMPLE_MS],
+             float(cfg.encoding.sample_ms), summary[records.LATENCY_REALTIME], rec.run_id)
+    return summary, conditions, predictions
+
+
+def _setup(cfg: DictConfig) -> torch.device:
+    seed_everything(int(cfg.train.seed))
+    if cfg.train.get("num_threads"):
+        torch.set_num_threads(int(cfg.train.num_threads))
+    device = pick_device(cfg.train.device)
+    tracking.client(cfg.tracking.uri)  # a store out of reach stops the run before the data loads
+    return device
+
+
+def _tags(cfg: DictConfig, arm: str, data: _Data, init_tags: dict, extra_tags: dict | None) -> dict:
+    tags = {records.ARM_TAG: arm, records.KIND_TAG: "run", records.DATA_TAG: data_label(data.cfg),
+            records.CLASSES_TAG: str(data.n_classes), **tracking.provenance(), **init_tags, **(extra_tags or {})}
+    if cfg.tracking.get("best_of"):
+        tags[records.BEST_OF_TAG] = str(cfg.tracking.best_of)
+    return tags
+
+
 def run(cfg: DictConfig, output_dir: str | Path | None = None, progress: bool = True,
         on_epoch=None, parent_run_id: str | None = None, extra_tags: dict | None = None,
         on_start=None, run_name: str | None = None) -> dict:
-    """Train and record one arm; returns the final metrics (and the MLflow run id).
+    """Train and record one arm: data -> network -> train and record -> export -> score. Returns
+    the final metrics (and the MLflow run id).
 
     ``on_epoch(epoch, metrics)`` may raise ``tracking.StoppedEarly`` to prune the run;
     ``on_start(run_id)`` learns the MLflow run id as soon as it exists. A run of its own (no
@@ -140,154 +282,37 @@ def run(cfg: DictConfig, output_dir: str | Path | None = None, progress: bool = 
     validate(cfg)  # every value, before any data is loaded or record made
     out = Path(output_dir) if output_dir else _output_dir(cfg)
     out.mkdir(parents=True, exist_ok=True)
-    arm = cfg.arm.name
-    arms.modalities(arm)  # fail fast on an unknown arm
-    seed_everything(int(cfg.train.seed))
-    if cfg.train.get("num_threads"):
-        torch.set_num_threads(int(cfg.train.num_threads))
-    device = pick_device(cfg.train.device)
-    tracking.client(cfg.tracking.uri)  # a store out of reach stops the run before the data loads
-
-    data_cfg = arm_data(cfg.data, arm)
-    split = load_dataset(data_cfg, cfg.cache_dir, progress=progress)
-    if split.skipped:
-        log.warning("data: %d file(s) skipped (listed in the run's skipped_files.txt), e.g. %s",
-                    len(split.skipped), split.skipped[0])
-    missing = set(arms.modalities(arm)) - set(split.modalities)
-    if missing:
-        raise ValueError(f"arm={arm} needs {sorted(missing)} data, which data={data_cfg.name} does not have")
-    if not split.test and not split.val:
-        raise ValueError(f"data.root={data_cfg.get('root')}: no test recordings and data.val_subjects=[]: "
-                         f"nothing to score; name a training subject in data.val_subjects")
-    if not split.test:
-        print(f"data: no test recordings (the test subjects {list(data_cfg.get('test_subjects') or [])} are "
-              f"missing under data.root={data_cfg.get('root')}): scoring validation subjects "
-              f"{sorted({r.subject for r in split.val})} only, no test accuracy", flush=True)
-    encs = arms.encoders(cfg.encoding, arm)
-    cache = (arms.shared_spike_cache(cfg.encoding.get("cache_spikes_mib", 1024), _spike_context(cfg, data_cfg))
-             if cfg.encoding.get("cache_spikes", False) else None)
-    train_ds = arms.ArmDataset(split.train, encs, cache, Augment.from_config(cfg.encoding), int(cfg.train.seed))
-    test_ds = arms.ArmDataset(split.test, encs, cache)
-    val_ds = arms.ArmDataset(split.val, encs, cache) if split.val else None
-    shapes = train_ds.input_shapes()
-    recordings = [*split.train, *split.val, *split.test]
-    stretched = arm == "depth" and cfg.encoding.get("depth", {}).get("timing", "start") != "start"  # no padding
-    too_long = None if stretched else check_window(float(cfg.encoding.sample_ms),
-                                                   [r.duration_us / 1e3 for r in recordings],
-                                                   sum(int(np.prod(s)) for s in shapes))
-    if too_long:
-        log.warning("%s", too_long)
-    n_classes = len(split.classes)
-    log.info("arm=%s: %d train / %d val / %d test recordings, %d classes, inputs %s on %s",
-             arm, len(train_ds), len(split.val), len(test_ds), n_classes, shapes, device)
-
-    model = arms.build_model(cfg, shapes, n_classes)
-    init_tags = {}
-    if arm == "fusion":
-        init = cfg.arm.init
-        if init.source not in ("arms", "scratch"):
-            raise ValueError(f"arm.init.source={init.source!r}: choose arms or scratch")
-        if init.source == "arms":
-            where = {**cfg.tracking, "experiment": init.experiment or cfg.tracking.experiment}
-            ckpts = {}
-            for m in ("event", "depth"):
-                if init[m] is None:
-                    raise ValueError(f"arm.init.{m} is null: name a run id, a model.pt or latest "
-                                     f"(or set arm.init.source=scratch)")
-                path, source = tracking.resolve_checkpoint(init[m], m, where)
-                ckpts[m] = arms.load_checkpoint(path)
-                init_tags[records.INIT_TAG_PREFIX + m] = source
-            arms.init_fusion(model, ckpts["event"], ckpts["depth"], split.classes)
-        model.freeze_extractors(bool(cfg.arm.freeze_extractors))
-    model.to(device)
-
-    gen = torch.Generator().manual_seed(int(cfg.train.seed))
-    bs = int(cfg.train.batch_size)
-    train_loader = DataLoader(train_ds, batch_size=bs, shuffle=True, generator=gen)
-    test_loader = DataLoader(test_ds, batch_size=bs, shuffle=False) if len(test_ds) else None
-    val_loader = DataLoader(val_ds, batch_size=bs, shuffle=False) if val_ds is not None else None
+    arm = arms.arm(cfg.arm.name)
+    device = _setup(cfg)
+    data = load_data(cfg, arm, progress)
+    log.info("arm=%s: %d train / %d val / %d test recordings, %d classes, inputs %s on %s", arm.name,
+             len(data.train), len(data.split.val), len(data.test), data.n_classes, data.shapes, device)
+    model, init_tags = build(cfg, arm, data, device)
 
     resolved = OmegaConf.to_container(cfg, resolve=True)
     (out / records.CONFIG_ARTIFACT).write_text(tracking.redact(OmegaConf.to_yaml(resolved)))
-    tags = {records.ARM_TAG: arm, records.KIND_TAG: "run", records.DATA_TAG: _data_label(data_cfg),
-            records.CLASSES_TAG: str(n_classes), **tracking.provenance(), **init_tags, **(extra_tags or {})}
-    if cfg.tracking.get("best_of"):
-        tags[records.BEST_OF_TAG] = str(cfg.tracking.best_of)
-    name = run_name or cfg.tracking.run_name or tracking.run_name(arm, _data_label(data_cfg), _task_overrides())
-    with tracking.Run(cfg.tracking, tags, tracking.flatten(resolved), run_name=name,
-                      parent_run_id=parent_run_id) as rec:
+    name = run_name or cfg.tracking.run_name or tracking.run_name(arm.name, data_label(data.cfg), _task_overrides())
+    with tracking.Run(cfg.tracking, _tags(cfg, arm.name, data, init_tags, extra_tags), tracking.flatten(resolved),
+                      run_name=name, parent_run_id=parent_run_id) as rec:
         if on_start is not None:
             on_start(rec.run_id)
         rec.log_artifact(out / records.CONFIG_ARTIFACT)
-        rec.log_text("\n".join(split.classes), records.CLASSES_ARTIFACT)
-        if split.skipped:
-            rec.log_text("\n".join(split.skipped), records.SKIPPED_ARTIFACT)
-            rec.set_tags({records.SKIPPED_TAG: str(len(split.skipped))})
-
-        last_step = [0]
-
-        def epoch_done(epoch, metrics):
-            rec.log_metrics(metrics, step=epoch)
-            last_step[0] = epoch
-            if on_epoch is not None:
-                on_epoch(epoch, metrics)
-
-        history = fit(model, train_loader, test_loader, cfg.train, device, on_epoch=epoch_done,
-                      progress=progress, val_loader=val_loader)
-        ckpt = arms.save_checkpoint(out / records.CHECKPOINT_ARTIFACT, model, arm, shapes, split.classes, cfg)
+        rec.log_text("\n".join(data.split.classes), records.CLASSES_ARTIFACT)
+        if data.split.skipped:
+            rec.log_text("\n".join(data.split.skipped), records.SKIPPED_ARTIFACT)
+            rec.set_tags({records.SKIPPED_TAG: str(len(data.split.skipped))})
+        history, last_step = _train(rec, model, cfg, data, device, on_epoch, progress)
+        ckpt = arms.save_checkpoint(out / records.CHECKPOINT_ARTIFACT, model, arm.name, data.shapes,
+                                    data.split.classes, cfg)
         if cfg.tracking.log_model:
             rec.log_artifact(ckpt)
-            flat = tracking.flatten(resolved)
-            rec.log_model(model, train_ds[0][:-1], {k: v for k, v in flat.items() if k.startswith(MODEL_PAGE_PARAMS)})
-            from snnstudy.model import netx
-
-            if netx.exportable(model):  # Lava netx HDF5 (one input stream: not the fusion network)
-                rec.log_artifact(netx.export(model, out / records.NETX_ARTIFACT))
-            from snnstudy import nir as nir_export
-
-            why = nir_export.unsupported(model)  # e.g. a decay of 0: an infinite time constant
-            if why is None:  # NIR: every arm, the fusion network as one graph with two inputs
-                rec.log_artifact(nir_export.export(model, out / records.NIR_ARTIFACT,  # at the run's time step
-                                                   dt=float(cfg.encoding.dt_ms) / 1000.0))
-            else:
-                log.warning("no model.nir: %s", why)
-
-        # The test split scores the final model; without one (a release's training half) validation does.
-        # The last epoch evaluated the final model already: its labels and predictions are reused.
-        scored, scored_ds, scored_loader = ("test", test_ds, test_loader) if test_loader else ("val", val_ds, val_loader)
-        final = history.last.get(scored) or evaluate(model, scored_loader, make_loss(cfg.train), device)
-        cm = plots.confusion_matrix(final["y_true"], final["y_pred"], n_classes)
-        rec.log_figure(plots.confusion_figure(cm, split.classes, f"{arm} arm, {scored}"), records.CONFUSION_PNG)
-        rec.log_figure(plots.accuracy_figure(history, n_classes, f"{arm} arm"), records.ACCURACY_PNG)
-        rec.log_text("\n".join(",".join(map(str, row)) for row in cm), records.CONFUSION_CSV)
-
-        predictions = _predictions(history.last, {"val": split.val, "test": split.test})
-        if predictions:
-            rec.log_text(predictions_csv(predictions), records.PREDICTIONS_CSV)
-
-        latency, conditions, times = _latency(model, scored_ds, cfg, device)
-        for artifact, values in times.items():
-            rec.log_text("\n".join(f"{t:.4f}" for t in values), artifact)
-        sample_ms = float(cfg.encoding.sample_ms)
-        summary = {
-            **{k: history[-1][k] for k in (records.VAL_ACCURACY, records.VAL_LOSS) if k in history[-1]},
-            **({records.TEST_ACCURACY: final["accuracy"], records.TEST_LOSS: final["loss"]} if scored == "test" else {}),
-            **latency,
-        }
-        rec.log_metrics(latency, of_model=True)  # measured once: no epoch step
-        # the final accuracies on the model's page too: the last epoch's points again (same step
-        # and value, so the curves do not change), now linked to the logged model
-        final_acc = {k: v for k, v in summary.items() if k in (records.VAL_ACCURACY, records.TEST_ACCURACY)}
-        if rec.model_id and final_acc:
-            rec.log_metrics(final_acc, step=last_step[0], of_model=True)
-        rec.set_tags(conditions)
-        log.info("arm=%s done: %s accuracy %.1f%% (chance %.1f%%), %.1f ms per %.0f ms sample (x%.1f real time); run %s",
-                 arm, scored, 100 * final["accuracy"], 100 / n_classes, summary[records.LATENCY_SAMPLE_MS], sample_ms,
-                 summary[records.LATENCY_REALTIME], rec.run_id)
+            export(rec, model, cfg, out, data.train[0][:-1], tracking.flatten(resolved))
+        summary, conditions, predictions = _score(rec, model, history, cfg, data, device, arm.name, last_step)
     if parent_run_id is None:
-        title = f"{arm} run {rec.run_name!r} finished"
-        print("\n".join(tracking.summary_lines(title, _figures(summary, n_classes, sample_ms, conditions), out,
-                                               rec.run_id, cfg.tracking.uri, rec.experiment_id)), flush=True)
+        title = f"{arm.name} run {rec.run_name!r} finished"
+        figures = _figures(summary, data.n_classes, float(cfg.encoding.sample_ms), conditions)
+        print("\n".join(tracking.summary_lines(title, figures, out, rec.run_id, cfg.tracking.uri, rec.experiment_id)),
+              flush=True)
     return {**summary, "run_id": rec.run_id, "history": history, "checkpoint": str(ckpt), "predictions": predictions}
 
 

@@ -18,8 +18,10 @@ from omegaconf import DictConfig, OmegaConf
 
 from snnstudy import tracking
 from snnstudy.arms import ARMS
+from snnstudy.arms import arm as arm_kind
 from snnstudy.compose import command_overrides, compose
 from snnstudy.compose import fingerprint as compose_fingerprint
+from snnstudy.errors import ConfigError
 from snnstudy.records import (
     ARM_TAG,
     COMMAND_TAG,
@@ -47,19 +49,21 @@ def fingerprint(cfg: DictConfig) -> str:
 
 
 def _check(p: Mapping) -> list[str]:
-    arms = [str(a) for a in p["arms"]]
-    unknown = [a for a in arms if a not in ARMS]
-    if unknown or not arms:
-        raise ValueError(f"pipeline.arms={arms}: each must be one of {list(ARMS)}")
-    if "fusion" in arms and not {"event", "depth"} <= set(arms[: arms.index("fusion")]):
-        raise ValueError("pipeline.arms: fusion starts from the event and depth arms, so both must come before it")
-    for a in arms:
+    names = [str(a) for a in p["arms"]]
+    if not names:
+        raise ConfigError("pipeline.arms", names, f"name one or more of {list(ARMS)}")
+    for i, name in enumerate(names):
+        missing = [n for n in arm_kind(name).needs if n not in names[:i]]  # an unknown arm: a ConfigError
+        if missing:
+            raise ConfigError("pipeline.arms", names, f"{name} starts from the {' and '.join(missing)} arm(s), "
+                                                      f"so they must come before it")
+    for a in names:
         if a not in p["epochs"] or int(p["epochs"][a]) < 1:
-            raise ValueError(f"pipeline.epochs.{a}: give a number of epochs >= 1")
+            raise ConfigError(f"pipeline.epochs.{a}", p["epochs"].get(a), "give a number of epochs >= 1")
     seeds = list(p["seeds"])
     if not seeds or len(set(seeds)) != len(seeds):
-        raise ValueError(f"pipeline.seeds={seeds}: give distinct seeds")
-    return arms
+        raise ConfigError("pipeline.seeds", seeds, "give distinct seeds")
+    return names
 
 
 def find_parent(c, experiment_id: str, name: str, fp: str | None = None):
@@ -124,10 +128,9 @@ def run_pipeline(cfg: DictConfig) -> dict:
                     log.info("pipeline %s: seed %d %s arm already finished (run %s)", name, seed, arm,
                              done[(seed, arm)].info.run_id)
                     continue
-                overrides = [*base, f"arm={arm}", f"train.epochs={int(p['epochs'][arm])}", f"train.seed={seed}"]
-                if arm == "fusion":
-                    overrides += ["arm.init.source=arms", f"arm.init.event={done[(seed, 'event')].info.run_id}",
-                                  f"arm.init.depth={done[(seed, 'depth')].info.run_id}"]
+                overrides = [*base, f"arm={arm}", f"train.epochs={int(p['epochs'][arm])}", f"train.seed={seed}",
+                             *arm_kind(arm).pipeline_overrides({n: done[(seed, n)].info.run_id
+                                                                for n in arm_kind(arm).needs})]
                 log.info("pipeline %s: seed %d, %s arm, %s epochs", name, seed, arm, p["epochs"][arm])
                 run(compose(overrides), output_dir=out_root / f"seed{seed}-{arm}", parent_run_id=parent_id,
                     extra_tags={PIPELINE_TAG: name, SEED_TAG: str(seed)}, run_name=f"{name}-{arm}-seed{seed}")

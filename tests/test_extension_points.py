@@ -199,28 +199,53 @@ def test_every_registry_loads_a_plugin_by_module():
 
 
 def test_the_command_line_runs_plugins_from_a_users_module(tmp_path):
-    """``python -m snnstudy --config-dir`` with a neuron, an encoder and an optimizer that only a
-    module outside the package defines (on PYTHONPATH, named by ``module:`` and ``module:name``)."""
+    """``python -m snnstudy --config-dir`` runs a study whose neuron, event encoder, optimizer and
+    sampler only a module outside the package defines (on PYTHONPATH, named by ``module:`` and
+    ``module:name``): its workers load them too, and every trial trains with them."""
     import os
     import subprocess
     import sys
 
+    import optuna
     from conftest import TINY_DATA
     from mlflow.tracking import MlflowClient
 
     here = Path(__file__).parent
     env = {**os.environ, "PYTHONPATH": str(here)}
-    cmd = [sys.executable, "-m", "snnstudy", "--config-dir", str(TEST_CONF), *TINY_DATA, "neuron=toy_if",
-           "encoding/event=toy_rate", *TINY_TOPOLOGY, "train.optimizer=toy_plugins:sign_sgd", "train.epochs=1",
+    cmd = [sys.executable, "-m", "snnstudy", "--config-dir", str(TEST_CONF), "+sweep=event_encoding", *TINY_DATA,
+           "neuron=toy_if", "encoding/event=toy_rate", *TINY_TOPOLOGY, "train.optimizer=toy_plugins:sign_sgd",
+           "train.epochs=1", "~sweep.params", "+sweep.params={train.lr: 'choice(0.01, 0.02)'}",
+           "sweep.sampler=toy_plugins:toy_random", "sweep.n_trials=2", "sweep.n_workers=1", "sweep.pruner=none",
+           "sweep.cv_folds=null", "sweep.confirm_seeds=0", "sweep.study_name=plugins",
            f"tracking.uri=sqlite:///{tmp_path}/mlflow.db", f"tracking.artifact_root={tmp_path}/mlruns",
-           "tracking.experiment=plugins", f"cache_dir={tmp_path}/cache", f"hydra.run.dir={tmp_path}/out"]
+           "tracking.experiment=plugins", f"cache_dir={tmp_path}/cache"]
     res = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-2000:]
+    study = optuna.load_study(study_name="plugins", storage=f"sqlite:///{tmp_path}/optuna.db")
+    assert [t.state.name for t in study.trials] == ["COMPLETE", "COMPLETE"]
     c = MlflowClient(f"sqlite:///{tmp_path}/mlflow.db")
-    (run,) = c.search_runs([c.get_experiment_by_name("plugins").experiment_id])
-    params = run.data.params
-    assert (params["neuron.name"], params["encoding.event.name"], params["train.optimizer"]) == \
-        ("toy_if", "toy_rate", "toy_plugins:sign_sgd")
-    bad = subprocess.run([*cmd[:-1], "neuron.module=toy_plugins_missing", f"hydra.run.dir={tmp_path}/out2"],
+    runs = c.search_runs([c.get_experiment_by_name("plugins").experiment_id], "tags.`snnstudy.kind` = 'trial'")
+    assert len(runs) == 2
+    for run in runs:
+        p = run.data.params
+        assert (p["neuron.name"], p["encoding.event.name"], p["train.optimizer"], p["sweep.sampler"]) == \
+            ("toy_if", "toy_rate", "toy_plugins:sign_sgd", "toy_plugins:toy_random")
+    bad = subprocess.run([*cmd, "neuron.module=toy_plugins_missing", "sweep.study_name=plugins2"],
                          cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
     assert bad.returncode == 2 and "neuron.module" in bad.stderr and "Traceback" not in bad.stderr, bad.stderr
+
+
+def test_exporters_declare_what_they_can_hold():
+    """Each format says why it cannot hold a network: netx takes one input of CUBA neurons, NIR
+    every CUBA arm (the fusion network as one graph), the MLflow model anything."""
+    from snnstudy.exporters import EXPORTERS
+
+    def held(model):
+        return {n for n in EXPORTERS if EXPORTERS.get(n)().unsupported(model) is None}
+
+    shape = (2, 8, 8, 5)
+    cuba = arms.build_model(_compose(*TINY_TOPOLOGY), [shape], 2)
+    fusion = arms.build_model(_compose("arm=fusion", *TINY_TOPOLOGY), [shape, shape], 2)
+    toy = arms.build_model(_compose("neuron=toy_if", *TINY_TOPOLOGY), [shape], 2)
+    assert (held(cuba), held(fusion), held(toy)) == ({"mlflow", "netx", "nir"}, {"mlflow", "nir"}, {"mlflow"})
+    assert "fusion" in EXPORTERS.get("netx")().unsupported(fusion)

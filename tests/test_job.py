@@ -21,6 +21,7 @@ from snnstudy.__main__ import error_line
 from snnstudy.errors import ConfigError
 from snnstudy.job import run
 from snnstudy.model.network import FusionSCNN, PackedInputs
+from snnstudy.registry import Plugin
 from snnstudy.train import OPTIMIZERS, NonFiniteLossError, fit
 
 
@@ -282,7 +283,7 @@ def test_fusion_latest_and_bad_sources(store, event_and_depth):
     assert tags["snnstudy.init.depth"] == dp["run_id"]
     with pytest.raises(ValueError, match="arm.init.event"):
         _run(store, "fusion-bad", "arm=fusion", "arm.init.event=nope", "arm.init.depth=latest")
-    with pytest.raises(ValueError, match="arm.init.depth is null.*scratch"):
+    with pytest.raises(ConfigError, match=r"arm\.init\.depth=None: name a run id.*scratch"):
         _run(store, "fusion-half", "arm=fusion", "arm.init.depth=null")
     scratch = _run(store, "fusion-scratch", "arm=fusion", "arm.init.source=scratch", "arm.init.depth=null")
     tags = MlflowClient(f"sqlite:///{store['root']}/mlflow.db").get_run(scratch["run_id"]).data.tags
@@ -290,7 +291,7 @@ def test_fusion_latest_and_bad_sources(store, event_and_depth):
     with pytest.raises(ConfigCompositionException) as info:  # the schema's choices, at compose time
         _run(store, "fusion-typo", "arm=fusion", "arm.init.source=both")
     assert error_line(info.value).startswith("arm.init.source: Invalid value 'both'")
-    with pytest.raises(ValueError, match="depth.*not 'event'|not 'depth'"):
+    with pytest.raises(ConfigError, match=r"arm\.init\.event='depth': names a checkpoint of the depth arm"):
         _run(store, "fusion-swap", "arm=fusion", f"arm.init.event={dp['run_id']}", f"arm.init.depth={ev['run_id']}")
 
 
@@ -298,7 +299,7 @@ def test_a_failing_run_is_recorded_as_failed(store, monkeypatch):
     def rmsprop(params, cfg):  # a registered optimizer (the config is valid) that fails in training
         raise ValueError("rmsprop: the optimizer failed")
 
-    monkeypatch.setitem(OPTIMIZERS._items, "rmsprop", rmsprop)
+    monkeypatch.setitem(OPTIMIZERS._items, "rmsprop", Plugin("rmsprop", rmsprop, None))
     with pytest.raises(ValueError):
         _run(store, "bad-lr", "arm=event", "train.optimizer=rmsprop")
     c = MlflowClient(f"sqlite:///{store['root']}/mlflow.db")

@@ -56,7 +56,9 @@ def _need(case: str, key: str) -> np.ndarray:
 def _params() -> CubaParams:
     """The oracle's neuron, through the one builder a ``neuron`` config goes through."""
     try:
-        return neuron_params({"name": "cuba", **META["neuron"], "mode": "exact"})
+        cuba = {k: META["neuron"][k] for k in ("threshold", "current_decay", "voltage_decay", "tau_grad", "scale_grad")}
+        # the block's own settings (dropout, norm) are not the neuron's params; lava's requires_grad is no config
+        return neuron_params({"name": "cuba", **cuba, "mode": "exact", "dropout": 0.0, "norm": "none"})
     except KeyError as exc:
         raise KeyError(f"{PATH}: README['neuron'] lacks {exc}") from exc
 

@@ -35,10 +35,11 @@ def test_paper_config_states_the_papers_values():
 
 def test_missing_downloads_are_named(tmp_path):
     res = run_cli(["+experiment=paper", f"cache_dir={tmp_path}/cache"], tmp_path, {"SNNSTUDY_DATA_ROOT": ""})
-    assert res.returncode != 0 and "data.root is not set" in res.stderr and "DvsGesture" in res.stderr
+    assert res.returncode == 2 and "error: data.root=None: data=" in res.stderr and "DvsGesture" in res.stderr
+    assert "Traceback" not in res.stderr  # one line
     (tmp_path / "DvsGesture").mkdir()
     res = run_cli(["+experiment=paper", f"data.root={tmp_path}"], tmp_path)
-    assert res.returncode != 0 and f"missing {tmp_path}/bags/" in res.stderr
+    assert res.returncode == 2 and f"missing {tmp_path}/bags/" in res.stderr and "Traceback" not in res.stderr
     assert not (tmp_path / "mlflow.db").exists()  # nothing started
 
 
@@ -130,3 +131,20 @@ def test_fingerprint_separates_recipes_not_seeds_or_places():
     assert fingerprint(_paper("data=synthetic", "pipeline.seeds=[0,1,2]", "tracking.experiment=x")) == base
     assert fingerprint(_paper("data=synthetic", "train.lr=0.02")) != base
     assert fingerprint(_paper("data=synthetic", "pipeline.epochs.fusion=3")) != base
+
+
+def test_the_pipeline_settings_are_checked_before_any_run():
+    """Each a one-line ConfigError naming the key: an unknown arm, an arm before those it starts
+    from, an arm without epochs, seeds given twice."""
+    from snnstudy.errors import ConfigError
+    from snnstudy.pipeline import _check
+
+    good = {"arms": ["event", "depth", "fusion"], "epochs": {"event": 1, "depth": 1, "fusion": 1}, "seeds": [0, 1]}
+    assert _check(good) == ["event", "depth", "fusion"]
+    for change, key in [({"arms": ["event", "audio"]}, r"arm\.name='audio'"),
+                        ({"arms": ["event", "fusion", "depth"]}, r"pipeline\.arms=.*fusion starts from the depth"),
+                        ({"arms": []}, r"pipeline\.arms=\[\]"),
+                        ({"epochs": {"event": 1, "depth": 0, "fusion": 1}}, r"pipeline\.epochs\.depth=0"),
+                        ({"seeds": [3, 3]}, r"pipeline\.seeds=\[3, 3\]")]:
+        with pytest.raises(ConfigError, match=key):
+            _check({**good, **change})

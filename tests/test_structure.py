@@ -29,8 +29,9 @@ def _graph() -> dict[str, set[str]]:
             for t in targets:
                 while t and t not in mods:
                     t = t.rsplit(".", 1)[0] if "." in t else ""
-                parent_or_child = t.startswith(m + ".") or m.startswith(t + ".")
-                if t and t != m and not parent_or_child:
+                # a module may import the package it lives in; a package's imports of its own
+                # modules are edges (a cycle through a package's re-exports is still a cycle)
+                if t and t != m and not m.startswith(t + "."):
                     edges[m].add(t)
     return edges
 
@@ -78,7 +79,9 @@ def test_data_imports_nothing_above_it():
 
 
 def test_reports_are_drawn_from_the_records_alone():
-    assert not {"snnstudy.study", "snnstudy.pipeline", "snnstudy.job"} & _graph()["snnstudy.report"]
+    g = _graph()
+    for m in [m for m in g if m == "snnstudy.report" or m.startswith("snnstudy.report_")]:
+        assert not {"snnstudy.study", "snnstudy.pipeline", "snnstudy.job", "snnstudy.arms"} & g[m], m
 
 
 def test_report_imports_no_torch():
@@ -101,3 +104,30 @@ def test_every_artifact_name_in_records_is_used():
     code = "\n".join(f.read_text() for f in PKG.rglob("*.py") if f.name != "records.py")
     unused = [n for n in names if not re.search(rf"\b{n}\b", code)]
     assert names and unused == []
+
+
+#: Modules of snnstudy/ over 500 lines, each with the reason it stays (none today).
+LONG_MODULES: dict[str, str] = {}
+#: Functions over 80 lines ("module:function"), each with the reason it stays (none today). C
+#: kernels are not counted: a kernel's loop nest reads best whole.
+LONG_FUNCTIONS: dict[str, str] = {}
+MAX_MODULE_LINES, MAX_FUNCTION_LINES = 500, 80
+
+
+def test_modules_and_functions_stay_short():
+    """A module owns one thing and a function does one step: long ones are split, or listed
+    above with their reason (and a listed one that got short is taken off the list)."""
+    long_modules, long_functions = {}, {}
+    for f in sorted(PKG.rglob("*.py")):
+        name = str(f.relative_to(PKG.parent))
+        text = f.read_text()
+        if len(text.splitlines()) > MAX_MODULE_LINES:
+            long_modules[name] = len(text.splitlines())
+        for node in ast.walk(ast.parse(text)):
+            if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
+                length = node.end_lineno - node.lineno + 1
+                if length > MAX_FUNCTION_LINES:
+                    long_functions[f"{name}:{node.name}"] = length
+    assert {m: n for m, n in long_modules.items() if m not in LONG_MODULES} == {}
+    assert {fn: n for fn, n in long_functions.items() if fn not in LONG_FUNCTIONS} == {}
+    assert set(LONG_MODULES) <= set(long_modules) and set(LONG_FUNCTIONS) <= set(long_functions)

@@ -10,10 +10,13 @@ import logging
 from collections.abc import Mapping
 from pathlib import Path
 
+from snnstudy.errors import ConfigError
+
 from .faults import EmptySplitError, summary
 from .types import EVENT_DTYPE, Recording, Split
 
-__all__ = ["EVENT_DTYPE", "EmptySplitError", "Recording", "Split", "arm_data", "load_dataset", "training_subjects"]
+__all__ = ["EVENT_DTYPE", "EmptySplitError", "Recording", "Split", "arm_data", "data_label", "load_dataset",
+           "training_subjects", "val_key", "validates"]
 
 log = logging.getLogger(__name__)
 
@@ -32,7 +35,7 @@ def load_dataset(cfg: Mapping, cache_dir: str | Path, progress: bool = True) -> 
         cfg = OmegaConf.to_container(cfg, resolve=True)
     cache_dir = Path(cache_dir).expanduser()
     cfg = _without_embedded_keys(cfg)
-    source = configure(cfg if cfg.get("name") in ("multi", "synthetic") else with_defaults(cfg))
+    source = configure(cfg if _standalone(cfg) else with_defaults(cfg))
     split = source.load(cache_dir, progress)
     if not split.train:
         raise _empty(source, split, cache_dir)
@@ -49,8 +52,34 @@ def training_subjects(cfg: Mapping) -> list[int]:
 
         cfg = OmegaConf.to_container(cfg, resolve=True)
     cfg = _without_embedded_keys(cfg)
-    source = configure(cfg if cfg.get("name") in ("multi", "synthetic") else with_defaults(cfg))
+    source = configure(cfg if _standalone(cfg) else with_defaults(cfg))
     return source.training_subjects()
+
+
+def _standalone(cfg: Mapping) -> bool:
+    from .sources import find
+
+    return cfg.get("name") is None or find(cfg.get("name"), cfg.get("module")).standalone
+
+
+def data_label(cfg: Mapping) -> str:
+    """How runs name a data config (their data tag), as its source says."""
+    from .sources import find
+
+    return find(cfg.get("name"), cfg.get("module")).label(cfg)
+
+
+def validates(cfg: Mapping) -> bool:
+    """Whether a data config holds training subjects out for validation, as its source says
+    (``data=paper`` holds one config per arm: ask ``arm_data`` first)."""
+    from .sources import find
+
+    return cfg.get("name") != "per_arm" and find(cfg.get("name"), cfg.get("module")).validates(cfg)
+
+
+def val_key(data, arm: str) -> str:
+    """The key that holds a study's validation fold out, for this data config and arm."""
+    return f"data.{arm}.val_subjects" if data.get("name") == "per_arm" else "data.val_subjects"
 
 
 def _without_embedded_keys(cfg: dict) -> dict:
@@ -61,7 +90,7 @@ def _without_embedded_keys(cfg: dict) -> dict:
 
     from .sources import find
 
-    if cfg.get("name") in (None, "synthetic", "multi"):
+    if _standalone(cfg):
         return cfg
     embedded = {f.name for f in dataclasses.fields(find("synthetic").Config)}
     own = {f.name for f in dataclasses.fields(find(cfg.get("name"), cfg.get("module")).Config)}
@@ -90,20 +119,21 @@ def arm_data(data, arm: str):
     ``root``; it is checked here so a missing download is named before anything is decoded."""
     if data.name != "per_arm":
         return data
+    label = data.get("label", "per_arm")
     if arm not in data:
-        raise ValueError(f"data={data.get('label', 'per_arm')} has no data for arm={arm} (has "
-                         f"{[k for k in ('event', 'depth', 'fusion') if k in data]})")
+        raise ConfigError("arm.name", arm, f"data={label} has no data for this arm (it has "
+                                           f"{[k for k in ('event', 'depth', 'fusion') if k in data]})")
     layout = dict(data.layout)
-    where = "\n".join(f"  <root>/{folder}/  {what}" for folder, what in layout.items())
+    where = "; ".join(f"<root>/{folder}/: {what}" for folder, what in layout.items())
     if not data.root:
-        raise ValueError(f"data.root is not set. data={data.get('label', 'per_arm')} reads the paper's datasets; "
-                         f"download them and put them in one folder as\n{where}\nthen pass data.root=<that "
-                         f"folder> (or set SNNSTUDY_DATA_ROOT). To run the recipe on the embedded dataset "
-                         f"instead: data=synthetic")
+        raise ConfigError("data.root", None, f"data={label} reads the paper's datasets: download them into one "
+                                             f"folder ({where}) and pass data.root=DIR (or set SNNSTUDY_DATA_ROOT); "
+                                             f"to run the recipe on the embedded dataset instead: data=synthetic")
     root = Path(str(data.root)).expanduser()
     needed = [str(f) for f in data.get("needs", {}).get(arm, layout)]
     missing = [f for f in needed if not (root / f).exists()]
     if missing:
-        raise FileNotFoundError(f"data.root={root}: missing {', '.join(f'{root / f}/' for f in missing)} for "
-                                f"arm={arm}. Download:\n" + "\n".join(f"  <root>/{f}/  {layout[f]}" for f in missing))
+        raise ConfigError("data.root", str(root), f"missing {', '.join(f'{root / f}/' for f in missing)} for "
+                                                  f"arm={arm}; download: " + "; ".join(f"<root>/{f}/: {layout[f]}"
+                                                                                      for f in missing))
     return data[arm]

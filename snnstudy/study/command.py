@@ -8,6 +8,7 @@ import multiprocessing as mp
 import os
 import signal
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import optuna
@@ -15,6 +16,7 @@ from optuna.trial import TrialState
 
 from snnstudy import confirm as confirmation
 from snnstudy import launch, tracking
+from snnstudy.data import validates
 from snnstudy.errors import (
     ConfigError,
     StopError,
@@ -37,23 +39,33 @@ from .workers import WorkerSpec, _close_orphans, _requeue, _worker_main, slurm_j
 log = logging.getLogger(__name__)
 
 
-def optimize(cfg) -> optuna.Study:
-    """`python -m snnstudy +sweep=NAME`: create or resume the study, run its workers, confirm the
-    best, save it as a config and report."""
-    from hydra.core.hydra_config import HydraConfig
+@dataclass
+class _Plan:
+    """A study's settings, checked before any trial starts."""
+
+    sweep: dict
+    name: str
+    objectives: list
+    space: dict
+    folds: list | None
+    fold_key: str
+    slurm: object
+    base: list[str]
+
+
+def _plan(cfg) -> _Plan:
+    """Every check of the sweep and its space, each option composed and validated."""
     from omegaconf import OmegaConf
 
     sweep = OmegaConf.to_container(cfg.sweep, resolve=True)
-    epochs = int(cfg.train.epochs)
-    check_sweep(sweep, epochs)
+    check_sweep(sweep, int(cfg.train.epochs))
     name = study_name(cfg, sweep)
     objs = objectives(sweep)
     space = parse_space(sweep.get("params") or {})
     if not space:
         raise ConfigError("sweep.params", {}, f"sweep {name} searches nothing; name at least one key")
     folds, fold_key = study_folds(cfg, sweep)
-    if any(m.startswith("val/") for m, _ in objs) and not (folds or cfg.data.get("val_subjects") or
-                                                           cfg.data.get("name") == "multi"):
+    if any(m.startswith("val/") for m, _ in objs) and not (folds or validates(cfg.data)):
         raise ConfigError("data.val_subjects", list(cfg.data.get("val_subjects") or []),
                           f"the objective {objs[0][0]} needs a validation split: name training subjects to hold out")
     slurm = launch.check_launcher(sweep, str(cfg.tracking.uri))
@@ -61,53 +73,57 @@ def optimize(cfg) -> optuna.Study:
     log.info("study %s: checking the search space (%d parameter(s), each option composed and validated)",
              name, len(space))
     validate_space(space, base)
-    tracking_cfg = OmegaConf.to_container(cfg.tracking, resolve=True)
-    lock = _lock_path(cfg, name)
-    with tracking.file_lock(lock):
-        study, parent, invocation = _open_study(name, sweep, space, objs, base, cfg, tracking_cfg, folds)
-    out = Path(HydraConfig.get().runtime.output_dir)
-    before, _ = counted(study)
-    n_workers = int(sweep["n_workers"])
+    return _Plan(sweep, name, objs, space, folds, fold_key, slurm, base)
+
+
+def _n_workers(plan: _Plan) -> int:
+    n_workers = int(plan.sweep["n_workers"])
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    if n_workers > cores and not sweep.get("oversubscribe") and not slurm:
+    if n_workers > cores and not plan.sweep.get("oversubscribe") and not plan.slurm:
         log.warning("sweep.n_workers=%d on %d core(s): starting %d worker(s) (each trains with a model and its "
                     "data in memory; set sweep.oversubscribe=true to start them all)", n_workers, cores, cores)
-        n_workers = sweep["n_workers"] = cores
-    log.info("study %s: %d/%d trials so far, storage %s, %d worker(s); MLflow parent run %s",
-             name, before, sweep["n_trials"], tracking.redact(sweep["storage"]), n_workers, parent)
-    if folds:
-        log.info("study %s: %d subject folds %s: a trial trains one model per fold, validated on the fold's "
-                 "subjects; the test subjects are in none", name, len(folds), folds)
+        n_workers = plan.sweep["n_workers"] = cores
+    return n_workers
+
+
+def _spec(cfg, plan: _Plan, parent: str, invocation: int, out: Path, lock: Path, tracking_cfg: dict,
+          n_workers: int) -> WorkerSpec:
     threads = None if cfg.train.get("num_threads") else max(1, (os.cpu_count() or 1) // n_workers)
-    if slurm:
-        threads = slurm.cpus_per_task
-    spec = WorkerSpec(
-        study_name=name, storage=sweep["storage"], params=flat_params(sweep["params"]),
-        base_overrides=base, objectives=objs, n_trials=int(sweep["n_trials"]),
-        timeout_s=sweep.get("timeout_s"), sweep=sweep, epochs=epochs, parent_run_id=parent,
+    if plan.slurm:
+        threads = plan.slurm.cpus_per_task
+    sweep = plan.sweep
+    return WorkerSpec(
+        study_name=plan.name, storage=sweep["storage"], params=flat_params(sweep["params"]),
+        base_overrides=plan.base, objectives=plan.objectives, n_trials=int(sweep["n_trials"]),
+        timeout_s=sweep.get("timeout_s"), sweep=sweep, epochs=int(cfg.train.epochs), parent_run_id=parent,
         tracking=tracking_cfg, output_dir=str(out), lock_path=str(lock), invocation=invocation, threads=threads,
-        folds=folds, fold_key=fold_key,
+        folds=plan.folds, fold_key=plan.fold_key,
     )
-    c = tracking.client(tracking_cfg["uri"])
+
+
+def _search_and_confirm(study, spec: WorkerSpec, plan: _Plan, cfg, out: Path, lock: Path, n_workers: int, c):
+    """The workers (here or as SLURM jobs) until the study is done, then the confirmation; None
+    when the jobs run on without us (``sweep.slurm.wait=false``). Ctrl-C and store faults end
+    with every running trial queued again."""
     _stop_on_signals()
     hooks = launch.Hooks(job=slurm_job, counted=counted, requeue=_requeue, quiet=_quiet_signals)
-    cluster = launch.SlurmLauncher(slurm, out, name, hooks) if slurm else None
+    cluster = launch.SlurmLauncher(plan.slurm, out, plan.name, hooks) if plan.slurm else None
     try:
         if cluster is not None:
             if not cluster.run(study, spec, n_workers):
-                return study  # sweep.slurm.wait=false: the jobs run on; the same command collects them
+                return None, False  # sweep.slurm.wait=false: the jobs run on; the same command collects them
         elif n_workers <= 1:
             worker_loop(spec)
         else:
             _run_workers(spec, n_workers)
         check_storage(spec)
-        best = None
-        if _completed(study):
-            # one invocation confirms; another that finishes meanwhile waits here and then reuses its runs
-            with tracking.file_lock(lock.with_suffix(".confirm.lock")):
-                best = confirmation.confirm(study, spec, int(sweep.get("confirm_seeds") or 0),
-                                            int(sweep.get("confirm_top_k") or 1), int(cfg.train.seed),
-                                            run_many=cluster.map if cluster else None)
+        if not _completed(study):
+            return None, True
+        # one invocation confirms; another that finishes meanwhile waits here and then reuses its runs
+        with tracking.file_lock(lock.with_suffix(".confirm.lock")):
+            return confirmation.confirm(study, spec, int(plan.sweep.get("confirm_seeds") or 0),
+                                        int(plan.sweep.get("confirm_top_k") or 1), int(cfg.train.seed),
+                                        run_many=cluster.map if cluster else None), True
     except KeyboardInterrupt:
         _quiet_signals()
         _interrupted(study, spec, c)
@@ -118,20 +134,52 @@ def optimize(cfg) -> optuna.Study:
         _quiet_signals()
         _stopped_on_fault(study, spec, c)
         raise StoreFault(fault_line(exc, spec)) from None
+
+
+def _finish(study, plan: _Plan, best, parent: str, tracking_cfg: dict, out: Path, c) -> None:
+    """The confirmed best registered (when asked), the parent run ended, the report and summary."""
+    name, sweep = plan.name, plan.sweep
     if sweep.get("register_model") and best and best.get("run_ids"):
         version = tracking.register_model(tracking_cfg["uri"], best["run_ids"][0], str(sweep["register_model"]))
         log.info("study %s: the confirmed best (run %s) is model %s version %s", name, best["run_ids"][0],
                  sweep["register_model"], version)
     _stop_if_all_failed(study, c, parent)
     c.set_terminated(parent, "FINISHED")
-    report(study, parent, tracking_cfg, objs, best)
+    report(study, parent, tracking_cfg, plan.objectives, best)
     figures = [f"verdict: {best['text']}"] if best else ["verdict: none (no trial completed)"]
-    figures.append(f"trials: {len(study.trials)}" + (f", each on {len(folds)} subject folds" if folds else ""))
+    figures.append(f"trials: {len(study.trials)}" + (f", each on {len(plan.folds)} subject folds" if plan.folds else ""))
     if best and best["metrics"]:
         figures += _confirmed_lines(best)
     exp = tracking.experiment_id(c, tracking_cfg["experiment"], tracking_cfg.get("artifact_root"))
     print("\n".join(tracking.summary_lines(f"study {name} done (selected on validation; test reported once)",
                                            figures, out, parent, tracking_cfg["uri"], exp)))
+
+
+def optimize(cfg) -> optuna.Study:
+    """`python -m snnstudy +sweep=NAME`: check everything, create or resume the study, run its
+    workers, confirm the best against the baseline, save it as a config and report."""
+    from hydra.core.hydra_config import HydraConfig
+    from omegaconf import OmegaConf
+
+    plan = _plan(cfg)
+    tracking_cfg = OmegaConf.to_container(cfg.tracking, resolve=True)
+    lock = _lock_path(cfg, plan.name)
+    with tracking.file_lock(lock):
+        study, parent, invocation = _open_study(plan.name, plan.sweep, plan.space, plan.objectives, plan.base, cfg,
+                                                tracking_cfg, plan.folds)
+    out = Path(HydraConfig.get().runtime.output_dir)
+    before, _ = counted(study)
+    n_workers = _n_workers(plan)
+    log.info("study %s: %d/%d trials so far, storage %s, %d worker(s); MLflow parent run %s",
+             plan.name, before, plan.sweep["n_trials"], tracking.redact(plan.sweep["storage"]), n_workers, parent)
+    if plan.folds:
+        log.info("study %s: %d subject folds %s: a trial trains one model per fold, validated on the fold's "
+                 "subjects; the test subjects are in none", plan.name, len(plan.folds), plan.folds)
+    spec = _spec(cfg, plan, parent, invocation, out, lock, tracking_cfg, n_workers)
+    c = tracking.client(tracking_cfg["uri"])
+    best, waited = _search_and_confirm(study, spec, plan, cfg, out, lock, n_workers, c)
+    if waited:
+        _finish(study, plan, best, parent, tracking_cfg, out, c)
     return study
 
 

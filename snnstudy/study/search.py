@@ -185,10 +185,9 @@ def study_folds(cfg, sweep: Mapping) -> tuple[list[list[int]] | None, str]:
     """(the subject folds of ``sweep.cv_folds``, the key that holds a fold out), or (None, key)
     for the configured validation split. The data source names the training subjects; the test
     subjects are never among them."""
-    from snnstudy.data import arm_data, training_subjects
+    from snnstudy.data import arm_data, training_subjects, val_key
 
-    per_arm = cfg.data.get("name") == "per_arm"
-    key = f"data.{cfg.arm.name}.val_subjects" if per_arm else "data.val_subjects"
+    key = val_key(cfg.data, str(cfg.arm.name))
     k = sweep.get("cv_folds")
     if k is None:
         return None, key

@@ -114,6 +114,19 @@ class Source:
     # old key -> new key, still accepted for one release with a warning
     renamed: ClassVar[dict[str, str]] = {"window_ms": "clip_ms"}
     cache_version: ClassVar[int] = 1  # bump when decode() changes its output
+    #: Its config is whole as given: no conf/data/<name>.yaml merged under a partial one, and the
+    #: embedded dataset's keys (set by +debug=smoke) are not dropped from it (synthetic, multi).
+    standalone: ClassVar[bool] = False
+
+    @classmethod
+    def label(cls, cfg: Mapping) -> str:
+        """How runs name this data (their data tag)."""
+        return str(cfg.get("name")) + (f" ({cfg['vocabulary']})" if cfg.get("vocabulary") else "")
+
+    @classmethod
+    def validates(cls, cfg: Mapping) -> bool:
+        """Whether the config holds training subjects out for validation (a val/* objective needs it)."""
+        return bool(cfg.get("val_subjects"))
 
     def __init_subclass__(cls, **kwargs):
         super().__init_subclass__(**kwargs)

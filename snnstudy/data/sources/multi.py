@@ -31,6 +31,15 @@ class MultiConfig:
 
 class Multi(Source):
     name = "multi"
+    standalone = True
+
+    @classmethod
+    def label(cls, cfg):
+        return "+".join(str(s["name"]) for s in cfg["sources"]) + f" ({cfg.get('vocabulary')})"
+
+    @classmethod
+    def validates(cls, cfg):
+        return True  # each source holds out its own (data.sources.N.val_subjects)
     modalities = ("event", "depth")
     Config = MultiConfig
     renamed = {}

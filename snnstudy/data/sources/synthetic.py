@@ -38,6 +38,7 @@ class SynConfig(synthetic.SyntheticConfig):
 
 class Synthetic(Source):
     name = "synthetic"
+    standalone = True
     modalities = ("event", "depth")
     Config = SynConfig
     renamed = {"event_size": "event_sensor_size", "depth_size": "depth_sensor_size"}
