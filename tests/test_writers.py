@@ -191,3 +191,16 @@ def test_prophesee_event_buffer_fast_path_matches_rosbags():
     assert np.array_equal(got[["x", "y", "p"]], ev[["x", "y", "p"]]) and np.array_equal(ns, ev["t"] * 1000)
     assert stamp == 12 * 10**9 + 345
     assert _event_buffer_raw_ros1(b"\0" * 10) is None
+
+
+@pytest.mark.parametrize("version", [1, 2])
+def test_write_rosbag_writes_evt3_packets(tmp_path, version):
+    """``event_msgtype=event_camera_msgs/msg/EventPacket`` writes EVT 3.0 payloads (it once wrote
+    EventArray bytes under that type, which no reader could read)."""
+    ev = _events(3000, 640, 480, t_max=300_000)
+    path = write_rosbag(tmp_path / f"p{version}{'' if version == 2 else '.bag'}", version, ev, (640, 480),
+                        event_msgtype="event_camera_msgs/msg/EventPacket", event_topic="/event_camera/events")
+    bag = read_bag(path)
+    assert bag.topics == {"/event_camera/events": "event_camera_msgs/msg/EventPacket"}
+    assert np.array_equal(bag.events[["x", "y", "p"]], ev[["x", "y", "p"]])
+    assert np.array_equal(bag.events["t"], ev["t"] - ev["t"][0])

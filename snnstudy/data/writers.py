@@ -15,6 +15,8 @@ from .readers.prophesee import encode_evt2
 from .readers.rosbag import IMAGE_TYPE, event_array_bytes, typestore_with_event_msgs
 
 EVENT_ARRAY = "prophesee_event_msgs/msg/EventArray"
+#: Message types whose payload is EVT 3.0 bytes (event_camera_msgs, and its old name)
+EVT3_PACKETS = ("event_camera_msgs/msg/EventPacket", "event_array_msgs/msg/EventArray")
 
 
 def write_aedat31(
@@ -222,7 +224,11 @@ def write_rosbag(
             if b <= a:
                 continue
             stamp = int(ns[b - 1])
-            msgs.append((stamp, "ev", event_array_bytes(events[a:b], ns[a:b], stamp, *event_size, cdr=ros2, seq=k)))
+            if event_msgtype in EVT3_PACKETS:
+                raw = _evt3_packet(ts, event_msgtype, events[a:b], stamp, event_size, ros2, k)
+            else:
+                raw = event_array_bytes(events[a:b], ns[a:b], stamp, *event_size, cdr=ros2, seq=k)
+            msgs.append((stamp, "ev", raw))
     if depth is not None:
         img_cls = ts.types[IMAGE_TYPE]
         hdr_cls, time_cls = ts.types["std_msgs/msg/Header"], ts.types["builtin_interfaces/msg/Time"]
@@ -255,6 +261,20 @@ def write_rosbag(
         for stamp, kind, raw in msgs:
             writer.write(conns[kind], stamp, raw)
     return path
+
+
+def _evt3_packet(ts, msgtype: str, chunk: np.ndarray, stamp: int, size: tuple[int, int], ros2: bool,
+                 seq: int) -> bytes:
+    """One EventPacket-style message: the chunk's events as EVT 3.0 words on the sensor clock
+    (the event times), stamped on the ROS clock."""
+    cls, hdr, tm = ts.types[msgtype], ts.types["std_msgs/msg/Header"], ts.types["builtin_interfaces/msg/Time"]
+    sec, nsec = divmod(stamp, 1_000_000_000)
+    hkw = {"stamp": tm(sec=sec, nanosec=nsec), "frame_id": "camera"}
+    if not ros2:
+        hkw["seq"] = seq
+    msg = cls(header=hdr(**hkw), height=size[1], width=size[0], seq=seq, time_base=0, encoding="evt3",
+              is_bigendian=False, events=np.frombuffer(encode_evt3(chunk), np.uint8))
+    return bytes(ts.serialize_cdr(msg, msgtype) if ros2 else ts.serialize_ros1(msg, msgtype))
 
 
 def write_raw(
