@@ -306,6 +306,9 @@ def test_a_test_objective_is_refused_with_the_reason():
     with pytest.raises(ConfigError, match="choose one of"):
         st.check_sweep({"n_trials": 2, "n_workers": 1, "sampler": "annealing", "pruner": "none",
                         "objectives": [{"metric": "val/accuracy"}]}, 2)
+    with pytest.raises(ConfigError, match=r"sweep\.n_trails=2: unknown key"):  # a typo would be ignored
+        st.check_sweep({"n_trails": 2, "n_workers": 1, "sampler": "tpe", "pruner": "none",
+                        "objectives": [{"metric": "val/accuracy"}]}, 2)
 
 
 def test_baseline_point_is_the_default_config_and_none_outside_the_space():

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import optuna
@@ -16,7 +18,7 @@ from snnstudy.errors import (
 from snnstudy.records import (
     TEST_PREFIX,
 )
-from snnstudy.registry import Registry
+from snnstudy.registry import Registry, typed_config
 from snnstudy.space import Param, default_point, format_value
 
 log = logging.getLogger(__name__)
@@ -149,8 +151,41 @@ def objectives(sweep: Mapping) -> list[tuple[str, str]]:
     return out
 
 
+@dataclass
+class SweepConfig:
+    """Every key of the ``sweep`` node (conf/sweep_base.yaml holds the defaults, conf/sweep/NAME.yaml
+    a study's own): a key not here is refused, since a misspelt one would be ignored. The values'
+    ranges are checked by ``check_sweep``, which knows ``train.epochs`` too."""
+
+    name: Any = None
+    params: Any = None  # the search space: {config key: choice(...) | interval(...) | ...}
+    n_trials: Any = None
+    objectives: Any = None
+    study_name: Any = None
+    sampler: Any = None
+    pruner: Any = None
+    pruner_startup_trials: Any = None
+    min_epochs: Any = None
+    max_epochs: Any = None
+    reduction_factor: Any = None
+    cv_folds: Any = None
+    confirm_seeds: Any = None
+    confirm_top_k: Any = None
+    seed: Any = None
+    timeout_s: Any = None
+    storage: Any = None
+    n_workers: Any = None
+    heartbeat_s: Any = None
+    grace_s: Any = None
+    oversubscribe: Any = None
+    register_model: Any = None
+    launcher: Any = None
+    slurm: Any = None
+
+
 def check_sweep(sweep: Mapping, epochs: int) -> None:
     """Every study setting checked before any study, run or data exists."""
+    typed_config(SweepConfig, sweep, "sweep", "a study")
 
     def integer(key, low, allow_none=False):
         v = sweep.get(key)
