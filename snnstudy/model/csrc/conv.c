@@ -37,6 +37,14 @@ static void stream_copy_f64(double* restrict d, const double* restrict s, int64_
     memcpy(d, s, n * sizeof(double));
 }
 
+/* vectors of a weight-gradient run summed per pass over a channel's spikes: all 32 zmm, or 8
+   of the 16 ymm (with the broadcast value and a load) */
+#ifdef SNN_AVX512
+#define WG_BLOCK 16
+#else
+#define WG_BLOCK 8
+#endif
+
 #define DEFINE_SPIKE_CONV(T_, SUF)                                                             \
 /* Conv frames run on a zero-padded copy of the output (gradient) frame, (Ho + 2(k-1)) x         \
    (Wo + 2(k-1)) x O: every spike's taps are then k runs of k*O values at fixed offsets, with   \
@@ -97,15 +105,15 @@ static void spike_conv_fwd_frame_##SUF(const T_* restrict xf, const T_* restrict
     }                                                                                          \
 }                                                                                              \
 /* the weight gradient's k*O values of (c, ky) summed over channel c's spikes; NV vectors kept \
-   in registers (NV is a constant where this is inlined) */                                    \
+   in registers (NV is a constant where this is inlined); pix holds each spike's offset into the \
+   padded gradient frame gp, which already points at the tap row */                            \
 static inline __attribute__((always_inline)) void spike_wg_rows_##SUF(const int32_t* restrict pix, \
-        const T_* restrict vals, int64_t j0, int64_t j1, const T_* restrict gp, int64_t W,       \
-        int64_t Wp, int64_t O, int64_t off, int64_t cpad, double* restrict tot, const int NV) { \
+        const T_* restrict vals, int64_t j0, int64_t j1, const T_* restrict gp,                 \
+        double* restrict tot, const int NV) {                                                  \
     vec_##SUF acc[16];                                                                         \
     for (int q = 0; q < NV; ++q) acc[q] = (vec_##SUF){0};                                      \
     for (int64_t j = j0; j < j1; ++j) {                                                        \
-        const int64_t iy = pix[j] / W, ix = pix[j] % W;                                        \
-        const T_* s = gp + ((iy + off) * Wp + ix + cpad) * O;                                   \
+        const T_* s = gp + pix[j];                                                             \
         const vec_##SUF vv = vals[j] + (vec_##SUF){0};                                         \
         for (int q = 0; q < NV; ++q) acc[q] += vv * *(const vec_##SUF*)(s + q * VLEN_##SUF);   \
     }                                                                                          \
@@ -124,37 +132,48 @@ static void spike_conv_wgrad_frame_##SUF(const T_* restrict xf, const T_* restri
     if (xsum)                                                                                  \
         for (int64_t c = 0; c < C; ++c)                                                        \
             for (int64_t j = cstart[c]; j < cstart[c + 1]; ++j) xsum[c * H * W + pix[j]] += (double)vals[j]; \
+    /* each spike's pixel as its offset in the padded frame (tap row 0): one division per spike, \
+       not one per spike and tap row */                                                       \
+    for (int64_t j = 0; j < cstart[C]; ++j)                                                    \
+        pix[j] = (int32_t)(((pix[j] / W) * Wp + pix[j] % W + pad) * O);                       \
     if (gf)                                                                                    \
         for (int64_t oy = 0; oy < Ho; ++oy)                                                    \
             memcpy(gp + ((oy + k - 1) * Wp + k - 1) * O, gf + oy * Wo * O, Wo * O * sizeof(T_)); \
-    const int nv = run % VLEN_##SUF == 0 && run / VLEN_##SUF <= 16 ? (int)(run / VLEN_##SUF) : 0; \
+    const int nv = run % VLEN_##SUF == 0 ? (int)(run / VLEN_##SUF) : 0;                        \
     for (int64_t c = 0; c < C; ++c)                                                            \
         for (int64_t ky = 0; ky < k; ++ky) {                                                   \
             /* padded row of a spike at iy for tap row ky: iy + pad - ky + k - 1 */            \
             const int64_t off = pad + k - 1 - ky, j0 = cstart[c], j1 = cstart[c + 1];          \
             double* t = tot + (c * k + ky) * run;                                              \
-            const T_* g0 = gp;                                                                 \
-            switch (nv) {                                                                      \
-            case 1: spike_wg_rows_##SUF(pix, vals, j0, j1, g0, W, Wp, O, off, pad, t, 1); break; \
-            case 2: spike_wg_rows_##SUF(pix, vals, j0, j1, g0, W, Wp, O, off, pad, t, 2); break;    \
-            case 3: spike_wg_rows_##SUF(pix, vals, j0, j1, g0, W, Wp, O, off, pad, t, 3); break;    \
-            case 4: spike_wg_rows_##SUF(pix, vals, j0, j1, g0, W, Wp, O, off, pad, t, 4); break;    \
-            case 5: spike_wg_rows_##SUF(pix, vals, j0, j1, g0, W, Wp, O, off, pad, t, 5); break;    \
-            case 6: spike_wg_rows_##SUF(pix, vals, j0, j1, g0, W, Wp, O, off, pad, t, 6); break;    \
-            case 8: spike_wg_rows_##SUF(pix, vals, j0, j1, g0, W, Wp, O, off, pad, t, 8); break;    \
-            case 9: spike_wg_rows_##SUF(pix, vals, j0, j1, g0, W, Wp, O, off, pad, t, 9); break;    \
-            case 10: spike_wg_rows_##SUF(pix, vals, j0, j1, g0, W, Wp, O, off, pad, t, 10); break;  \
-            case 12: spike_wg_rows_##SUF(pix, vals, j0, j1, g0, W, Wp, O, off, pad, t, 12); break;  \
-            case 14: spike_wg_rows_##SUF(pix, vals, j0, j1, g0, W, Wp, O, off, pad, t, 14); break;  \
-            case 15: spike_wg_rows_##SUF(pix, vals, j0, j1, g0, W, Wp, O, off, pad, t, 15); break;  \
-            case 16: spike_wg_rows_##SUF(pix, vals, j0, j1, g0, W, Wp, O, off, pad, t, 16); break;  \
-            default:                                                                           \
-                for (int64_t j = j0; j < j1; ++j) {                                            \
-                    const int64_t iy = pix[j] / W, ix = pix[j] % W;                            \
-                    const T_* src = gp + ((iy + off) * Wp + ix + pad) * O;                     \
-                    for (int64_t i = 0; i < run; ++i) t[i] += (double)(vals[j] * src[i]);      \
+            const T_* g0 = gp + off * Wp * O;                                                  \
+            /* the run in blocks of at most WG_BLOCK vectors, whose sums stay in registers */  \
+            for (int q0 = 0; q0 < nv; q0 += WG_BLOCK) {                                        \
+                const T_* gq = g0 + q0 * VLEN_##SUF;                                           \
+                double* tq = t + q0 * VLEN_##SUF;                                              \
+                switch (nv - q0 < WG_BLOCK ? nv - q0 : WG_BLOCK) {                             \
+                case 1: spike_wg_rows_##SUF(pix, vals, j0, j1, gq, tq, 1); break;              \
+                case 2: spike_wg_rows_##SUF(pix, vals, j0, j1, gq, tq, 2); break;              \
+                case 3: spike_wg_rows_##SUF(pix, vals, j0, j1, gq, tq, 3); break;              \
+                case 4: spike_wg_rows_##SUF(pix, vals, j0, j1, gq, tq, 4); break;              \
+                case 5: spike_wg_rows_##SUF(pix, vals, j0, j1, gq, tq, 5); break;              \
+                case 6: spike_wg_rows_##SUF(pix, vals, j0, j1, gq, tq, 6); break;              \
+                case 7: spike_wg_rows_##SUF(pix, vals, j0, j1, gq, tq, 7); break;              \
+                case 8: spike_wg_rows_##SUF(pix, vals, j0, j1, gq, tq, 8); break;              \
+                case 9: spike_wg_rows_##SUF(pix, vals, j0, j1, gq, tq, 9); break;              \
+                case 10: spike_wg_rows_##SUF(pix, vals, j0, j1, gq, tq, 10); break;            \
+                case 11: spike_wg_rows_##SUF(pix, vals, j0, j1, gq, tq, 11); break;            \
+                case 12: spike_wg_rows_##SUF(pix, vals, j0, j1, gq, tq, 12); break;            \
+                case 13: spike_wg_rows_##SUF(pix, vals, j0, j1, gq, tq, 13); break;            \
+                case 14: spike_wg_rows_##SUF(pix, vals, j0, j1, gq, tq, 14); break;            \
+                case 15: spike_wg_rows_##SUF(pix, vals, j0, j1, gq, tq, 15); break;            \
+                case 16: spike_wg_rows_##SUF(pix, vals, j0, j1, gq, tq, 16); break;            \
                 }                                                                              \
             }                                                                                  \
+            if (nv == 0)  /* a run that is no whole number of vectors */                    \
+                for (int64_t j = j0; j < j1; ++j) {                                            \
+                    const T_* src = g0 + pix[j];                                               \
+                    for (int64_t i = 0; i < run; ++i) t[i] += (double)(vals[j] * src[i]);      \
+                }                                                                              \
         }                                                                                      \
 }                                                                                              \
 /* csum (optional, [O]): the output's sums per channel over all frames and positions, taken  \

@@ -29,12 +29,23 @@ static inline double trunc_f64(double x) { return trunc(x); }
    as wt[C][k][k][O] with kx reversed (wt[c][ky][k-1-kx][o] = w[o][c][ky][kx]), so the taps of
    one input row land on one contiguous run of outputs. */
 
-/* GCC vector types (any ISA: zmm in the avx512f clone, 2 ymm in avx2, xmm otherwise); plain
-   loops here were unrolled-and-jammed into scalar code. aligned(...) allows unaligned access. */
+/* GCC vector types, one register wide where the level has them: a zmm in the avx512 build, a
+   ymm in the avx2 one (a 64-byte vector there took 2 ymm, and the accumulators of a synapse's
+   run no longer fit the 16 registers: the weight gradient spilled them every spike), and 4 xmm
+   in the baseline build. Plain loops here were unrolled-and-jammed into scalar code.
+   aligned(...) allows unaligned access. Each output's sum is taken in the same order whatever
+   the width. */
+#if defined(SNN_AVX2) && !defined(SNN_AVX512)
+typedef float vec_f32 __attribute__((vector_size(32), aligned(4)));
+typedef double vec_f64 __attribute__((vector_size(32), aligned(8)));
+#define VLEN_f32 8
+#define VLEN_f64 4
+#else
 typedef float vec_f32 __attribute__((vector_size(64), aligned(4)));
 typedef double vec_f64 __attribute__((vector_size(64), aligned(8)));
 #define VLEN_f32 16
 #define VLEN_f64 8
+#endif
 
 #define DEFINE_SPIKE_PRIMITIVES(T_, SUF)                                                       \
 static inline void spike_unpack_##SUF(const uint8_t* restrict q, T_* restrict x, int64_t len) { \

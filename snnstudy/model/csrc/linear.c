@@ -2,7 +2,9 @@
    spike synapses in dense.h. Blocks of frames run in parallel with OpenMP. */
 #include "dense.h"
 
-#define SPIKE_OCHUNK 128
+/* outputs per chunk: 8 vectors of sums kept in registers (128 floats in a zmm build, 64 in a
+   ymm one, where 128 took all 16 registers and spilled) */
+#define SPIKE_OCHUNK (8 * VLEN_f32)
 #define SPIKE_FBLOCK 64
 
 #define DEFINE_SPIKE_LINEAR(T_, SUF)                                                           \
