@@ -180,7 +180,8 @@ def test_a_space_value_refused_on_its_own_stops_the_study_before_any_trial(tmp_p
                          cwd=tmp_path, capture_output=True, text=True, timeout=300)
     assert res.returncode == 2 and not (tmp_path / "optuna.db").exists()
     assert res.stderr.strip().splitlines()[-1] == ("error: sweep.params.train.optimizer='rmsprop': unknown optimizer; "
-                                                   "choose one of ['adam', 'adamw', 'sgd']")
+                                                   "choose one of ['adam', 'adamw', 'sgd'] (or load one from outside the package as "
+                                                   "my_pkg.my_module:rmsprop)")
 
 
 def test_killed_worker_loses_nothing(tmp_path):
