@@ -216,35 +216,9 @@ def write_rosbag(
         writer = Writer(path)
     msgs = []  # (time ns, kind, payload)
     if events is not None:
-        t = events["t"].astype(np.int64)
-        ns = t0_ns + t * 1000
-        bins = t // message_us
-        cuts = np.flatnonzero(np.diff(bins)) + 1
-        for k, (a, b) in enumerate(zip(np.r_[0, cuts], np.r_[cuts, len(t)], strict=True)):
-            if b <= a:
-                continue
-            stamp = int(ns[b - 1])
-            if event_msgtype in EVT3_PACKETS:
-                raw = _evt3_packet(ts, event_msgtype, events[a:b], stamp, event_size, ros2, k)
-            else:
-                raw = event_array_bytes(events[a:b], ns[a:b], stamp, *event_size, cdr=ros2, seq=k)
-            msgs.append((stamp, "ev", raw))
+        msgs += _event_messages(ts, events, event_size, t0_ns, message_us, event_msgtype, ros2)
     if depth is not None:
-        img_cls = ts.types[IMAGE_TYPE]
-        hdr_cls, time_cls = ts.types["std_msgs/msg/Header"], ts.types["builtin_interfaces/msg/Time"]
-        f, h, w = depth.shape
-        for i in range(f):
-            stamp = t0_ns + int(depth_t_us[i]) * 1000
-            sec, nsec = divmod(stamp, 1_000_000_000)
-            hkw = {"stamp": time_cls(sec=sec, nanosec=nsec), "frame_id": "camera_depth_optical_frame"}
-            if not ros2:
-                hkw["seq"] = i
-            msg = img_cls(
-                header=hdr_cls(**hkw), height=h, width=w, encoding="16UC1", is_bigendian=0, step=2 * w,
-                data=np.ascontiguousarray(depth[i], "<u2").view(np.uint8).reshape(-1),
-            )
-            raw = ts.serialize_cdr(msg, IMAGE_TYPE) if ros2 else ts.serialize_ros1(msg, IMAGE_TYPE)
-            msgs.append((stamp, "depth", bytes(raw)))
+        msgs += _depth_messages(ts, depth, depth_t_us, t0_ns, ros2)
     msgs.sort(key=lambda m: m[0])
     with writer:
         conns = {}
@@ -261,6 +235,46 @@ def write_rosbag(
         for stamp, kind, raw in msgs:
             writer.write(conns[kind], stamp, raw)
     return path
+
+
+def _event_messages(ts, events, event_size, t0_ns: int, message_us: int, msgtype: str, ros2: bool) -> list:
+    """(stamp ns, "ev", payload): one message per ``message_us`` of events, stamped at its end."""
+    msgs = []
+    t = events["t"].astype(np.int64)
+    ns = t0_ns + t * 1000
+    bins = t // message_us
+    cuts = np.flatnonzero(np.diff(bins)) + 1
+    for k, (a, b) in enumerate(zip(np.r_[0, cuts], np.r_[cuts, len(t)], strict=True)):
+        if b <= a:
+            continue
+        stamp = int(ns[b - 1])
+        if msgtype in EVT3_PACKETS:
+            raw = _evt3_packet(ts, msgtype, events[a:b], stamp, event_size, ros2, k)
+        else:
+            raw = event_array_bytes(events[a:b], ns[a:b], stamp, *event_size, cdr=ros2, seq=k)
+        msgs.append((stamp, "ev", raw))
+    return msgs
+
+
+def _depth_messages(ts, depth, depth_t_us, t0_ns: int, ros2: bool) -> list:
+    """(stamp ns, "depth", payload): one 16UC1 Image per frame."""
+    msgs = []
+    img_cls = ts.types[IMAGE_TYPE]
+    hdr_cls, time_cls = ts.types["std_msgs/msg/Header"], ts.types["builtin_interfaces/msg/Time"]
+    f, h, w = depth.shape
+    for i in range(f):
+        stamp = t0_ns + int(depth_t_us[i]) * 1000
+        sec, nsec = divmod(stamp, 1_000_000_000)
+        hkw = {"stamp": time_cls(sec=sec, nanosec=nsec), "frame_id": "camera_depth_optical_frame"}
+        if not ros2:
+            hkw["seq"] = i
+        msg = img_cls(
+            header=hdr_cls(**hkw), height=h, width=w, encoding="16UC1", is_bigendian=0, step=2 * w,
+            data=np.ascontiguousarray(depth[i], "<u2").view(np.uint8).reshape(-1),
+        )
+        raw = ts.serialize_cdr(msg, IMAGE_TYPE) if ros2 else ts.serialize_ros1(msg, IMAGE_TYPE)
+        msgs.append((stamp, "depth", bytes(raw)))
+    return msgs
 
 
 def _evt3_packet(ts, msgtype: str, chunk: np.ndarray, stamp: int, size: tuple[int, int], ros2: bool,
