@@ -190,7 +190,7 @@ def test_event_pipeline_rebalances_at_measured_rates():
     assert torch.equal(eng(x), ref)
     rates = eng.measured_rates()
     assert rates[0] == EventSCNN.DEFAULT_RATE and all(0 < r < 1 for r in rates[1:])
-    costs = [layer.cost(rate) for layer, rate in zip(eng.layers, rates, strict=True)]
+    costs = [layer.cost(rate, eng._isa()) for layer, rate in zip(eng.layers, rates, strict=True)]
     best = min(max(sum(costs[:j]), sum(costs[j:])) for j in range(1, len(costs)))
     out = eng(x)  # resets: re-balanced
     cut = eng._stage.index(1)
@@ -275,6 +275,7 @@ def test_an_event_list_gives_the_dense_inputs_spikes(accumulate, input_pool, thr
     and gives exactly the spikes, and layer spike counts, of the dense tensor the encoder makes."""
     import numpy as np
 
+    from snnstudy.data.types import EVENT_DTYPE
     from snnstudy.encoding import events_to_spikes
 
     torch.manual_seed(2)
@@ -293,6 +294,11 @@ def test_an_event_list_gives_the_dense_inputs_spikes(accumulate, input_pool, thr
     assert engine.spike_counts() == ref_counts
     shuffled = ev[np.random.default_rng(1).permutation(ev.size)]  # unsorted: sorted first
     assert torch.equal(engine.run_events(shuffled, steps, dt_us, sensor_size=sensor, accumulate=accumulate), ref)
+    for layout in (np.dtype(EVENT_DTYPE.descr, align=True), np.dtype([("t", "<i8"), ("p", "u1"), ("y", "<u2"), ("x", "<u2")])):
+        other = np.empty(ev.size, layout)  # read in place at its own offsets (not the packed layout's)
+        for k in ("x", "y", "t", "p"):
+            other[k] = ev[k]
+        assert torch.equal(engine.run_events(other, steps, dt_us, sensor_size=sensor, accumulate=accumulate), ref)
     as_arrays = {"t_us": ev["t"], "x": ev["x"], "y": ev["y"], "p": ev["p"]}
     assert torch.equal(engine.run_events(as_arrays, steps, dt_us, sensor_size=sensor, accumulate=accumulate), ref)
     torch_engine = EventSCNN(net, backend="torch")

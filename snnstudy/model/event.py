@@ -95,6 +95,13 @@ class EventSCNN:
             self._tables = [_fan_table(layer) for layer in self.layers]
         self._assign_owners()
 
+    def _isa(self) -> str:
+        if self._lib is None:
+            return "none"
+        from . import native
+
+        return native.isa()
+
     @property
     def backend(self) -> str:
         return "native" if self._lib is not None else "torch"
@@ -105,7 +112,8 @@ class EventSCNN:
         ``DEFAULT_RATE``); the last layer of a stage feeds the next stage through a ring of
         ``RING`` spike lists, every other layer through 2."""
         rates = rates or [self.DEFAULT_RATE] * len(self.layers)
-        costs = [layer.cost(rate) for layer, rate in zip(self.layers, rates, strict=True)]
+        isa = self._isa()
+        costs = [layer.cost(rate, isa) for layer, rate in zip(self.layers, rates, strict=True)]
         n, k = len(costs), min(self.threads, len(costs))
         best: dict = {}
 
@@ -314,12 +322,14 @@ class EventSCNN:
 
 
 def _event_records(events):
-    """``events`` as a contiguous array of the readers' packed EVENT_DTYPE records (no copy if it is one)."""
+    """``events`` as a contiguous array of records whose x, y, t, p have the readers' types
+    (EVENT_DTYPE's; any field order, offsets or padding): no copy if it is one."""
     import numpy as np
 
     from snnstudy.data.types import EVENT_DTYPE
 
-    if isinstance(events, np.ndarray) and events.dtype == EVENT_DTYPE:
+    if isinstance(events, np.ndarray) and events.dtype.names is not None and all(
+            k in events.dtype.names and events.dtype.fields[k][0] == EVENT_DTYPE.fields[k][0] for k in ("x", "y", "t", "p")):
         return np.ascontiguousarray(events.reshape(-1))
     names = getattr(getattr(events, "dtype", None), "names", None)
     if names is not None:

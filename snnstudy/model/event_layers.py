@@ -55,18 +55,26 @@ class _Layer:
         ``snn_event_layer0_ahead``): a sum pool on the raw input whose k*k counts fit uint16."""
         return self.kind == "pool" and self.in_cf and self.k * self.k * 255 <= 65535
 
-    def cost(self, in_rate: float) -> float:
-        """Rough work per step, in 512-bit vector operations (weights fitted to the C kernel's
-        timings), to balance the pipeline stages: every neuron's update (about 3 per 16 neurons)
-        and the scatter of input spikes at rate ``in_rate`` (a conv spike adds k tap rows of
-        32-lane vectors, a pool spike one value, a dense spike its row, summed in registers at
-        about half the cost). A layer run ahead costs nothing per step."""
+    def cost(self, in_rate: float, isa: str = "avx512") -> float:
+        """Rough work per step, proportional to the C kernel's time at vector level ``isa`` (fitted
+        to its timings; the baseline level taken as avx2), to balance the pipeline stages: every
+        neuron's update, and the scatter of input spikes at rate ``in_rate`` (a conv spike adds k
+        tap rows of int16 vectors, a pool spike one value, a dense spike its row, summed in
+        registers). A layer run ahead costs nothing per step."""
         if self.ahead:
             return 0.0
+        neuron, pool, conv_vector, dense_vector, lanes16, lanes32 = _STEP_CYCLES.get(isa, _STEP_CYCLES["avx2"])
         oc = self.out_shape[0]
-        per_spike = {"pool": 1.0, "conv": self.k * math.ceil(self.k * oc / 32),
-                     "dense": 0.45 * math.ceil(oc / 32)}[self.kind]
-        return 0.2 * self.n_out + in_rate * self.n_in * per_spike
+        per_spike = {"pool": pool, "conv": conv_vector * self.k * math.ceil(self.k * oc / lanes16),
+                     "dense": dense_vector * math.ceil(oc / lanes32)}[self.kind]
+        return neuron * self.n_out + in_rate * self.n_in * per_spike
+
+
+#: The C kernel's time by vector level: per neuron update, per pool input spike, per vector of a
+#: conv tap row, per vector of a dense row; then the lanes of its int16 and int32 vectors. avx2:
+#: CPU cycles, timed per layer on a 2 s sample of the bench's network (AMD EPYC, Zen 2); avx512:
+#: 512-bit vector operations, as first fitted on an Intel Xeon (only the ratios matter).
+_STEP_CYCLES = {"avx2": (0.82, 3.4, 1.8, 0.7, 16, 8), "avx512": (0.2, 1.0, 1.0, 0.45, 32, 32)}
 
 
 def _q32(w: torch.Tensor) -> torch.Tensor:

@@ -34,7 +34,7 @@ from snnstudy import cbuild
 #: headers beside them)
 SOURCES = tuple(Path(__file__).with_name("csrc") / name for name in (
     "isa.c", "neuron.c", "pool.c", "spike_stats.c", "conv.c", "linear.c",
-    "event_layers.c", "event_layer0.c", "event_run.c", "event_list.c"))
+    "event_layers.c", "event_avx2.c", "event_layer0.c", "event_run.c", "event_list.c"))
 #: -ffp-contract=off keeps float results identical to the torch fallback (no fused multiply-add).
 _FLAGS = ("-O3", "-ffp-contract=off", "-fno-trapping-math", "-fopenmp")
 

@@ -7,14 +7,15 @@
    `ring` slots indexed by the global step. States and rings persist across calls (streaming);
    the caller zeroes them to reset.
    A first layer that is a sum pool on the raw input runs ahead: for all of the call's steps, before
-   the others (ev_layer0_run), its spikes kept as a bitmap that layer 1 reads.
+   the others (ev_layer0_run from the dense input, ev_layer0_list from an event list), its spikes
+   kept as a bitmap that layer 1 reads.
    Batch >= threads: samples run in parallel. Fewer samples than threads: the layers are split
    into contiguous stages, one thread each, pipelined through the rings (a stage waits only when
    its input is not produced yet or its output ring is full: no per-step barrier).
 
    This header is internal to the engine's files (event_layers.c: one layer's step,
    event_layer0.c: layer 0 run ahead, event_run.c: the run over samples and stages,
-   event_list.c: event-list input): shared helpers and types, and the functions one file calls
+   event_list.c: event-list input; event_avx2.c: the avx2 level's kernels): shared helpers and types, and the functions one file calls
    in another, hidden (not exported from the library; its ctypes interface is kernels.h). */
 #ifndef SNNSTUDY_EVENT_H
 #define SNNSTUDY_EVENT_H
@@ -54,11 +55,26 @@ static inline int64_t bits_to_ids(const uint64_t* row, int64_t words, int32_t* i
     return ns;
 }
 
+/* one neuron's update (the portable arithmetic; the vector paths' tails): whether it fired */
+static inline int ev_update_one(const layer_t* L, void* acc_, int32_t* u, int32_t* v, int64_t i) {
+    int32_t A;
+    if (L->acc16) { A = ((int16_t*)acc_)[i]; ((int16_t*)acc_)[i] = 0; }
+    else { A = ((int32_t*)acc_)[i]; ((int32_t*)acc_)[i] = 0; }
+    const int32_t kc = (int32_t)L->keep_c;
+    const int32_t U = A * 128 + (kc != 0 ? rstz32(u[i], kc) : 0);
+    if (kc != 0) u[i] = U;
+    const int32_t V = U - L->bias[i] + rstz32(v[i], (int32_t)L->keep_v);
+    const int s = V > (int32_t)L->theta;
+    v[i] = s ? 0 : V;
+    return s;
+}
+
 /* input events of one sample in CSR by local step: ids [off[t], off[t+1]) */
 typedef struct { int64_t* off; int32_t* id; uint8_t* cnt; } csr_t;
 
-/* mapped events (map_events) of a one-sample call */
-typedef struct { const int32_t* st; const int32_t* id; const int32_t* pid; const uint8_t* cnt; int64_t n; } ev_mapped_t;
+/* an event-list sample (event_list.c): the list itself, which a layer 0 that runs ahead reads, or
+   its records mapped to (local step, input id, count), steps ascending, for one that does not */
+typedef struct { const ev_list_t* list; const int32_t* st; const int32_t* id; const uint8_t* cnt; int64_t n; } ev_input_t;
 
 /* event_layers.c: one layer's step, split in the scatter of its input spikes (idx[ne], with counts
    cnt or NULL for spikes) and the update of all its neurons, which writes its spike list to spk
@@ -68,20 +84,33 @@ SNN_INTERNAL void ev_scatter(const layer_t* L, void* restrict acc, const int32_t
 SNN_INTERNAL int64_t ev_update(const layer_t* L, void* restrict acc, int32_t* restrict u, int32_t* restrict v,
                                int32_t* restrict spk, uint8_t* restrict fire);
 
-/* event_layer0.c: layer 0 run ahead, from the dense input (output rows [yo_lo, yo_hi)) or from
-   mapped events (neurons [i_lo, i_hi)), into the bitmap bits[steps][words]; after the call its
-   last spike list into its ring; the rows of part s of nt */
+/* event_layers.c: the portable scatter (every level's fallback); event_avx2.c: the avx2 level's
+   scatter and update (the update without the fire scratch) */
+SNN_INTERNAL void ev_scatter_portable(const layer_t* L, void* restrict acc, const int32_t* idx, const uint8_t* cnt,
+                                      int64_t ne);
+#ifdef SNN_AVX2
+SNN_INTERNAL void ev_scatter_avx2(const layer_t* L, void* restrict acc, const int32_t* idx, const uint8_t* cnt,
+                                  int64_t ne);
+SNN_INTERNAL int64_t ev_update_avx2(const layer_t* L, void* restrict acc, int32_t* restrict u, int32_t* restrict v,
+                                    int32_t* restrict spk);
+#endif
+
+/* event_layer0.c: layer 0 run ahead from the dense input (output rows [yo_lo, yo_hi)) into the
+   bitmap bits[steps][words]; the steps [t_lo, t_hi) of neurons [i_lo, i_hi) given their input
+   sums; after the call its last spike list into its ring; the rows of part s of nt.
+   event_list.c: layer 0 run ahead from an event list (output rows [yo_lo, yo_hi)) */
 SNN_INTERNAL int64_t ev_layer0_run(const layer_t* L, const uint8_t* x, int64_t steps, int64_t b, uint64_t* bits,
                                    int64_t words, int64_t yo_lo, int64_t yo_hi);
-SNN_INTERNAL int64_t ev_layer0_events(const layer_t* L, const int32_t* st, const int32_t* pid, const uint8_t* cnt,
-                                      int64_t ne, int64_t steps, int64_t b, uint64_t* bits, int64_t words,
-                                      int64_t i_lo, int64_t i_hi);
+SNN_INTERNAL int64_t ev_layer0_steps(const layer_t* L, const uint16_t* sums, int64_t t_lo, int64_t t_hi, int64_t b,
+                                     uint64_t* bits, int64_t words, int64_t i_lo, int64_t i_hi, uint8_t* fire);
 SNN_INTERNAL void ev_layer0_finish(layer_t* L, int64_t b, int64_t tg_last, const uint64_t* last_row, int64_t words,
                                    int64_t count);
 SNN_INTERNAL int64_t ev_layer0_part(const layer_t* L, int64_t s, int64_t nt);
+SNN_INTERNAL int64_t ev_layer0_list(const layer_t* L, const ev_list_t* ev, int64_t steps, int64_t b, uint64_t* bits,
+                                    int64_t words, int64_t yo_lo, int64_t yo_hi);
 
-/* event_run.c: the network over a batch, from the dense x or (ev, one sample) mapped events */
-SNN_INTERNAL void ev_run(layer_t* layers, int64_t n_layers, const uint8_t* x, const ev_mapped_t* ev, int64_t batch,
+/* event_run.c: the network over a batch, from the dense x or (ev, one sample) an event list */
+SNN_INTERNAL void ev_run(layer_t* layers, int64_t n_layers, const uint8_t* x, const ev_input_t* ev, int64_t batch,
                          int64_t steps, int64_t n_in, int64_t t0, float* out, int64_t nthreads);
 
 #endif

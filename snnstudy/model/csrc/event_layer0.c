@@ -171,27 +171,22 @@ void ev_layer0_finish(layer_t* L, int64_t b, int64_t tg_last, const uint64_t* la
     L->count[b] += count;
 }
 
-/* Layer 0 (a sum pool that runs ahead) from the mapped events, its neurons [i_lo, i_hi) only
-   (i_lo on a 64-neuron word boundary: callers split the work so that no two threads write one
-   word): the events are summed into its pool time-major, sums[step][neuron], then those
-   neurons step through time (a vector loop over the neurons of a step), their spikes packed
-   into the bitmap that layer 1 reads. Returns the number of spikes. */
-int64_t ev_layer0_events(const layer_t* L, const int32_t* st, const int32_t* pid, const uint8_t* cnt, int64_t ne,
-                         int64_t steps, int64_t b, uint64_t* bits, int64_t words, int64_t i_lo, int64_t i_hi) {
+/* Neurons [i_lo, i_hi) of layer 0 (i_lo on a 64-neuron word boundary: callers split the work so
+   that no two threads write one word) through steps [t_lo, t_hi), their input sums in
+   sums[t - t_lo][i - i_lo]: a vector loop over the neurons of a step, their spikes packed into
+   the bitmap rows bits[t] that layer 1 reads. fire: scratch of (i_hi - i_lo) bytes rounded up to
+   whole words, zeroed. Returns the number of spikes. */
+int64_t ev_layer0_steps(const layer_t* L, const uint16_t* sums, int64_t t_lo, int64_t t_hi, int64_t b,
+                        uint64_t* bits, int64_t words, int64_t i_lo, int64_t i_hi, uint8_t* fire) {
     const int64_t n0 = layer_n(L), m = i_hi - i_lo;
-    if (m <= 0) return 0;
     const int32_t w0 = (int32_t)L->pool_w, kc = (int32_t)L->keep_c, kv = (int32_t)L->keep_v, th = (int32_t)L->theta;
-    uint16_t* sums = (uint16_t*)calloc(steps * m, sizeof(uint16_t));
-    for (int64_t j = 0; j < ne; ++j)
-        if (pid[j] >= i_lo && pid[j] < i_hi) sums[st[j] * m + pid[j] - i_lo] += cnt[j];
     int32_t* restrict u = L->u + b * n0 + i_lo;
     int32_t* restrict v = L->v + b * n0 + i_lo;
     const int32_t* restrict bias = L->bias + i_lo;
     const int64_t wlo = i_lo / 64, whi = (i_hi + 63) / 64;
-    uint8_t* fire = (uint8_t*)calloc((whi - wlo) * 64, 1);
     int64_t count = 0;
-    for (int64_t t = 0; t < steps; ++t) {
-        const uint16_t* restrict s = sums + t * m;
+    for (int64_t t = t_lo; t < t_hi; ++t) {
+        const uint16_t* restrict s = sums + (t - t_lo) * m;
         for (int64_t i = 0; i < m; ++i) {
             const int32_t U = w0 * (int32_t)s[i] * 128 + (kc != 0 ? rstz32(u[i], kc) : 0);
             if (kc != 0) u[i] = U;
@@ -203,19 +198,20 @@ int64_t ev_layer0_events(const layer_t* L, const int32_t* st, const int32_t* pid
         uint64_t* row = bits + t * words;
         for (int64_t w = wlo; w < whi; ++w) {
             uint64_t word = 0;
+#ifdef SNN_AVX2  /* the 0/1 bytes' low bit moved to the top, 32 at a time (not pext: microcoded on AMD Zen 1-2) */
+            for (int q = 0; q < 2; ++q)
+                word |= (uint64_t)(uint32_t)_mm256_movemask_epi8(_mm256_slli_epi16(
+                    _mm256_loadu_si256((const __m256i*)(fire + 64 * (w - wlo) + 32 * q)), 7)) << (32 * q);
+#else
             for (int q = 0; q < 8; ++q) {
                 uint64_t mbits; memcpy(&mbits, fire + 64 * (w - wlo) + 8 * q, 8);
-#ifdef SNN_AVX2
-                word |= _pext_u64(mbits, 0x0101010101010101ULL) << (8 * q);
-#else
                 word |= ((mbits * 0x0102040810204080ULL) >> 56) << (8 * q);
-#endif
             }
+#endif
             row[w] = word;
             count += __builtin_popcountll(word);
         }
     }
-    free(fire); free(sums);
     return count;
 }
 

@@ -1,7 +1,7 @@
 /* One step of one layer of the event engine (event.h): the scatter of its input spikes' weight
    rows into the synaptic input, and the update of every neuron (current, bias, voltage,
    threshold, reset) that writes the layer's spike list. Portable loops, and AVX-512 ones
-   compiled in only for that level. */
+   compiled in only for that level (the AVX2 ones are in event_avx2.c). */
 #include "event.h"
 
 static inline void add_i8(int32_t* restrict a, const int8_t* restrict w, int64_t n, int32_t c) {
@@ -18,7 +18,7 @@ static inline void add_i16_16(int16_t* restrict a, const int16_t* restrict w, in
 }
 
 /* acc: int32_t*, or int16_t* when L->acc16 (then the inputs are spikes: cnt is NULL) */
-static void scatter_generic(const layer_t* L, void* restrict acc_, const int32_t* idx, const uint8_t* cnt, int64_t ne) {
+void ev_scatter_portable(const layer_t* L, void* restrict acc_, const int32_t* idx, const uint8_t* cnt, int64_t ne) {
     const int64_t oc = L->out_c, k = L->k, ow = L->out_w;
     const int32_t* map = L->map;
     int32_t* restrict acc = (int32_t*)acc_;
@@ -252,14 +252,14 @@ AVX512 static void scatter_avx512(const layer_t* L, void* restrict acc_, const i
     const int32_t* map = L->map;
     int32_t* restrict acc = (int32_t*)acc_;
     int16_t* restrict a16 = (int16_t*)acc_;
-    if (L->type == 0) { scatter_generic(L, acc_, idx, cnt, ne); return; }
+    if (L->type == 0) { ev_scatter_portable(L, acc_, idx, cnt, ne); return; }
     if (L->type == 1 && L->acc16) {
         switch ((k * oc + 31) / 32) {
         case 1: conv16_1(L, a16, idx, ne); return;
         case 2: conv16_2(L, a16, idx, ne); return;
         case 3: conv16_3(L, a16, idx, ne); return;
         case 4: conv16_4(L, a16, idx, ne); return;
-        default: scatter_generic(L, acc_, idx, cnt, ne); return;
+        default: ev_scatter_portable(L, acc_, idx, cnt, ne); return;
         }
     }
     if (L->type == 2 && !cnt) { dense_avx512(L, acc_, idx, ne); return; }
@@ -339,14 +339,18 @@ AVX512 static int64_t update_avx512(const layer_t* L, void* restrict acc_, int32
 void ev_scatter(const layer_t* L, void* restrict acc, const int32_t* idx, const uint8_t* cnt, int64_t ne) {
 #ifdef SNN_AVX512
     scatter_avx512(L, acc, idx, cnt, ne); return;
+#elif defined(SNN_AVX2)
+    ev_scatter_avx2(L, acc, idx, cnt, ne); return;
 #endif
-    scatter_generic(L, acc, idx, cnt, ne);
+    ev_scatter_portable(L, acc, idx, cnt, ne);
 }
 
 int64_t ev_update(const layer_t* L, void* restrict acc, int32_t* restrict u, int32_t* restrict v,
                   int32_t* restrict spk, uint8_t* restrict fire) {
 #ifdef SNN_AVX512
     (void)fire; return update_avx512(L, acc, u, v, spk);
+#elif defined(SNN_AVX2)
+    (void)fire; return ev_update_avx2(L, acc, u, v, spk);
 #endif
     return update_generic(L, acc, u, v, spk, fire);
 }

@@ -61,7 +61,7 @@ static void events_csr(const int32_t* st, const int32_t* id, const uint8_t* cnt,
 
 /* layer 0's input of sample b, rows [r0, r1) of n_in: from the dense x, or (ev) the event list's
    CSR for the first part and empty ones for the others */
-static void input_csr(const uint8_t* x, const ev_mapped_t* ev, int64_t b, int64_t n_in, int64_t steps, int64_t r0,
+static void input_csr(const uint8_t* x, const ev_input_t* ev, int64_t b, int64_t n_in, int64_t steps, int64_t r0,
                       int64_t r1, int first, csr_t* out) {
     if (!ev) { build_csr(x + b * n_in * steps, steps, r0, r1, out); return; }
     events_csr(ev->st, ev->id, ev->cnt, first ? ev->n : 0, steps, out);
@@ -107,7 +107,7 @@ static void wait_until(volatile int64_t* counter, int64_t at_least) {
     }
 }
 
-void ev_run(layer_t* layers, int64_t n_layers, const uint8_t* x, const ev_mapped_t* ev, int64_t batch,
+void ev_run(layer_t* layers, int64_t n_layers, const uint8_t* x, const ev_input_t* ev, int64_t batch,
             int64_t steps, int64_t n_in, int64_t t0, float* out, int64_t nthreads) {
     const layer_t* last = &layers[n_layers - 1];
     const int64_t K = layer_n(last);
@@ -129,7 +129,7 @@ void ev_run(layer_t* layers, int64_t n_layers, const uint8_t* x, const ev_mapped
             csr_t in = {NULL, NULL, NULL};
             uint64_t* bits = ahead ? (uint64_t*)calloc(steps * words, sizeof(uint64_t)) : NULL;
             int64_t c0 = 0;
-            if (ahead && ev) c0 = ev_layer0_events(L0, ev->st, ev->pid, ev->cnt, ev->n, steps, b, bits, words, 0, n0);
+            if (ahead && ev) c0 = ev_layer0_list(L0, ev->list, steps, b, bits, words, 0, oh0);
             else if (ahead) c0 = ev_layer0_run(L0, x + b * n_in * steps, steps, b, bits, words, 0, oh0);
             else input_csr(x, ev, b, n_in, steps, 0, n_in, 1, &in);
             float* ob = out + b * K * steps;
@@ -166,10 +166,9 @@ void ev_run(layer_t* layers, int64_t n_layers, const uint8_t* x, const ev_mapped
         {
             const int64_t s = omp_get_thread_num(), nt = omp_get_num_threads();
             uint8_t* fire = (uint8_t*)malloc(nmax + 8);
-            const int64_t row_n = L0->out_w * L0->out_c;
-            if (ahead && ev) c0 += ev_layer0_events(L0, ev->st, ev->pid, ev->cnt, ev->n, steps, b, bits, words,
-                                                    ev_layer0_part(L0, s, nt) * row_n,
-                                                    ev_layer0_part(L0, s + 1, nt) * row_n);
+            /* an event list is read by one thread: two, each reading the whole list for its rows,
+               contend for memory and take longer (AMD EPYC, 2 cores: 19 ms each against 10) */
+            if (ahead && ev) c0 += s == 0 ? ev_layer0_list(L0, ev->list, steps, b, bits, words, 0, oh0) : 0;
             else if (ahead) c0 += ev_layer0_run(L0, x + b * n_in * steps, steps, b, bits, words,
                                                 ev_layer0_part(L0, s, nt), ev_layer0_part(L0, s + 1, nt));
             else if (!ahead) input_csr(x, ev, b, n_in, steps, n_in * s / nt, n_in * (s + 1) / nt, s == 0, &parts[s]);

@@ -87,7 +87,8 @@ typedef struct {
                                         contiguous run of outputs); dense: [in][out] */
     const int32_t* map;              /* input id -> pool: output neuron or -1; conv: 4 int32 (acc
                                         offset and weight offset of its first tap row, rows, row length) */
-    const int32_t* bias;             /* [n] subtracted from U (1/4096 units), per neuron */
+    const int32_t* bias;             /* [n] subtracted from U (1/4096 units), per neuron: one per
+                                        channel, so bias[i] = bias[i % out_c] (channel-last) */
     int32_t* acc;                    /* [B][n] synaptic input, 1/32 units, channel-last (int16 if acc16) */
     int32_t* u; int32_t* v;          /* [B][n] states (v post-reset) */
     int32_t* spk;                    /* [B][ring][n] spike lists by step */
