@@ -98,16 +98,22 @@ SNN_INTERNAL int64_t ev_update_avx2(const layer_t* L, void* restrict acc, int32_
 /* event_layer0.c: layer 0 run ahead from the dense input (output rows [yo_lo, yo_hi)) into the
    bitmap bits[steps][words]; the steps [t_lo, t_hi) of neurons [i_lo, i_hi) given their input
    sums; after the call its last spike list into its ring; the rows of part s of nt.
-   event_list.c: layer 0 run ahead from an event list (output rows [yo_lo, yo_hi)) */
+   event_list.c: layer 0 run ahead from an event list, by part `part` of `nparts` threads (all of
+   them in one parallel region: it synchronizes them) sharing the sums `shared` (NULL: one part,
+   its own) */
 SNN_INTERNAL int64_t ev_layer0_run(const layer_t* L, const uint8_t* x, int64_t steps, int64_t b, uint64_t* bits,
                                    int64_t words, int64_t yo_lo, int64_t yo_hi);
-SNN_INTERNAL int64_t ev_layer0_steps(const layer_t* L, const uint16_t* sums, int64_t t_lo, int64_t t_hi, int64_t b,
-                                     uint64_t* bits, int64_t words, int64_t i_lo, int64_t i_hi, uint8_t* fire);
+SNN_INTERNAL int64_t ev_layer0_steps(const layer_t* L, const uint16_t* sums, int64_t stride, int64_t t_lo,
+                                     int64_t t_hi, int64_t b, uint64_t* bits, int64_t words, int64_t i_lo,
+                                     int64_t i_hi, uint8_t* fire);
 SNN_INTERNAL void ev_layer0_finish(layer_t* L, int64_t b, int64_t tg_last, const uint64_t* last_row, int64_t words,
                                    int64_t count);
 SNN_INTERNAL int64_t ev_layer0_part(const layer_t* L, int64_t s, int64_t nt);
 SNN_INTERNAL int64_t ev_layer0_list(const layer_t* L, const ev_list_t* ev, int64_t steps, int64_t b, uint64_t* bits,
-                                    int64_t words, int64_t yo_lo, int64_t yo_hi);
+                                    int64_t words, int64_t part, int64_t nparts, uint16_t* shared);
+/* steps a chunk of ev_layer0_list bins at a time; its shared sums hold EV_LIST_SUMS(n0) values */
+#define EV_LIST_CHUNK 32
+#define EV_LIST_SUMS(n0) (EV_LIST_CHUNK * (n0) + 64)
 
 /* event_run.c: the network over a batch, from the dense x or (ev, one sample) an event list */
 SNN_INTERNAL void ev_run(layer_t* layers, int64_t n_layers, const uint8_t* x, const ev_input_t* ev, int64_t batch,

@@ -173,11 +173,11 @@ void ev_layer0_finish(layer_t* L, int64_t b, int64_t tg_last, const uint64_t* la
 
 /* Neurons [i_lo, i_hi) of layer 0 (i_lo on a 64-neuron word boundary: callers split the work so
    that no two threads write one word) through steps [t_lo, t_hi), their input sums in
-   sums[t - t_lo][i - i_lo]: a vector loop over the neurons of a step, their spikes packed into
-   the bitmap rows bits[t] that layer 1 reads. fire: scratch of (i_hi - i_lo) bytes rounded up to
-   whole words, zeroed. Returns the number of spikes. */
-int64_t ev_layer0_steps(const layer_t* L, const uint16_t* sums, int64_t t_lo, int64_t t_hi, int64_t b,
-                        uint64_t* bits, int64_t words, int64_t i_lo, int64_t i_hi, uint8_t* fire) {
+   sums[(t - t_lo) stride + i - i_lo]: a vector loop over the neurons of a step, their spikes
+   packed into the bitmap rows bits[t] that layer 1 reads. fire: scratch of (i_hi - i_lo) bytes
+   rounded up to whole words, zeroed. Returns the number of spikes. */
+int64_t ev_layer0_steps(const layer_t* L, const uint16_t* sums, int64_t stride, int64_t t_lo, int64_t t_hi,
+                        int64_t b, uint64_t* bits, int64_t words, int64_t i_lo, int64_t i_hi, uint8_t* fire) {
     const int64_t n0 = layer_n(L), m = i_hi - i_lo;
     const int32_t w0 = (int32_t)L->pool_w, kc = (int32_t)L->keep_c, kv = (int32_t)L->keep_v, th = (int32_t)L->theta;
     int32_t* restrict u = L->u + b * n0 + i_lo;
@@ -186,7 +186,7 @@ int64_t ev_layer0_steps(const layer_t* L, const uint16_t* sums, int64_t t_lo, in
     const int64_t wlo = i_lo / 64, whi = (i_hi + 63) / 64;
     int64_t count = 0;
     for (int64_t t = t_lo; t < t_hi; ++t) {
-        const uint16_t* restrict s = sums + (t - t_lo) * m;
+        const uint16_t* restrict s = sums + (t - t_lo) * stride;
         for (int64_t i = 0; i < m; ++i) {
             const int32_t U = w0 * (int32_t)s[i] * 128 + (kc != 0 ? rstz32(u[i], kc) : 0);
             if (kc != 0) u[i] = U;

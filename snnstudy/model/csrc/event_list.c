@@ -96,46 +96,46 @@ static int64_t map_events(const ev_list_t* ev, const layer_t* L0, int64_t steps,
     return ne;
 }
 
-/* What binning one part of layer 0 reads (ev_layer0_list): per sensor column and row, the raw
-   input's offset and the pool neuron's offset within the part (pool_x + pool_y + channel; a row
-   of another part or a column or row past the last window gives an offset outside [0, m)) */
+/* What binning layer 0's records reads (ev_layer0_list): per sensor column and row, the raw
+   input's offset and the pool neuron's (pool_x + pool_y + channel; a column or row past the last
+   window gives an offset outside [0, n)) */
 typedef struct {
     const int32_t *raw_x, *raw_y;
     const int64_t *pool_x, *pool_y;
-    int64_t raw_c, m;                /* raw offset of channel 1; the part's neurons */
+    int64_t raw_c, n;                /* raw offset of channel 1; layer 0's neurons */
     uint64_t* seen;                  /* inputs with a record in the current step (bitmap) */
     int64_t seen_words;
     uint8_t* cin;                    /* each seen input's count (count mode), or NULL */
-} part_t;
+} bins_t;
 
-/* The records of steps [c_lo, c_hi) from *j on, summed into sums[step - c_lo][neuron] (the
-   cursor *j, *s, *next carried to the next chunk), the record layout passed in so that the
-   packed EVENT_DTYPE gets a copy with constant offsets. Without a branch on whether a record is
-   the part's (with two parts, half of them at random: a mispredicted branch each): one that is
-   not is summed into one of 64 spare slots past the chunk and not marked seen. */
+/* The records of steps [*s, s_end) from *j on (the cursor *j, *s, *next: the first record, its
+   step and the step's end), summed into sums[(step - row0) n + neuron]; the record layout
+   passed in, so that the packed EVENT_DTYPE gets a copy with constant offsets. A record outside
+   every window (its offset out of range: no branch on it) is summed into one of 64 spare slots
+   and not marked seen. */
 static inline __attribute__((always_inline)) void bin_records(
         const uint8_t* base, int64_t n, int64_t stride, int64_t ox, int64_t oy, int64_t ot, int64_t op,
-        int64_t dt, int64_t steps, int64_t c_lo, int64_t c_hi, const part_t* P, uint16_t* restrict sums,
-        int64_t spare, int64_t* j_, int64_t* s_, int64_t* next_) {
+        int64_t dt, int64_t row0, int64_t s_end, const bins_t* B, uint16_t* restrict sums, int64_t spare,
+        int64_t* j_, int64_t* s_, int64_t* next_) {
     int64_t j = *j_, s = *s_, next = *next_;
-    const int64_t m = P->m;
-    uint64_t* restrict seen = P->seen;
-    uint8_t* restrict cin = P->cin;
+    const int64_t m = B->n;
+    uint64_t* restrict seen = B->seen;
+    uint8_t* restrict cin = B->cin;
     for (; j < n; ++j) {
         const uint8_t* r = base + j * stride;
         int64_t t; uint16_t x, y;
         memcpy(&t, r + ot, 8);
         if (t >= next) {
-            while (t >= next && s < steps) { ++s; next += dt; }
-            memset(seen, 0, P->seen_words * sizeof(uint64_t));
+            while (t >= next && s < s_end) { ++s; next += dt; }
+            memset(seen, 0, B->seen_words * sizeof(uint64_t));
         }
-        if (s >= c_hi) break;  /* a later chunk's record (or past the last step) */
+        if (s >= s_end) break;  /* a later part's record */
         memcpy(&x, r + ox, 2); memcpy(&y, r + oy, 2);
-        const int64_t c = r[op] > 0, pid = P->pool_y[y] + P->pool_x[x] + c, i = c * P->raw_c + P->raw_y[y] + P->raw_x[x];
+        const int64_t c = r[op] > 0, pid = B->pool_y[y] + B->pool_x[x] + c, i = c * B->raw_c + B->raw_y[y] + B->raw_x[x];
         const int keep = (uint64_t)pid < (uint64_t)m;
         const uint64_t bit = (uint64_t)keep << (i & 63), dup = seen[i >> 6] & bit;
         seen[i >> 6] |= bit;
-        uint16_t* sum = sums + (keep ? (s - c_lo) * m + pid : spare + (j & 63));
+        uint16_t* sum = sums + (keep ? (s - row0) * m + pid : spare + (j & 63));
         if (!cin) { *sum = (uint16_t)(*sum + !dup); continue; }
         if (dup) {
             const int add = cin[i] < 255;
@@ -149,45 +149,62 @@ static inline __attribute__((always_inline)) void bin_records(
     *j_ = j; *s_ = s; *next_ = next;
 }
 
-/* Layer 0 (a sum pool that runs ahead) straight from the list, its output rows [yo_lo, yo_hi)
-   only (a part of ev_layer0_part): a chunk of steps at a time, the records of those rows are
-   summed into sums[step][neuron] (a few dozen KiB, in L2), then the rows' neurons step through
-   the chunk (ev_layer0_steps). A part reads the whole list and keeps its rows' records. No mapped
-   copy of the list is made: its fresh pages cost more than the reading. Returns the spikes. */
-int64_t ev_layer0_list(const layer_t* L, const ev_list_t* ev, int64_t steps, int64_t b, uint64_t* bits,
-                       int64_t words, int64_t yo_lo, int64_t yo_hi) {
-    enum { CHUNK = 32 };
-    const ev_list_t e = *ev;
+/* The tables of bins_t; free with free_bins */
+static bins_t make_bins(const ev_list_t* e, const layer_t* L) {
     const int64_t H = L->in_h, W = L->in_w, n_in = L->in_c * H * W, C = L->out_c, ow = L->out_w;
-    const int64_t i_lo = yo_lo * ow * C, m = (yo_hi - yo_lo) * ow * C, far = (int64_t)1 << 40;
-    if (m <= 0) return 0;
-    int32_t* xr = scale_tables(&e, L);
-    const int32_t *yr = xr + e.sensor_w, *xo = yr + e.sensor_h, *yo = xo + e.sensor_w;
-    int32_t* raw_y = (int32_t*)malloc(e.sensor_h * sizeof(int32_t));
-    int64_t* pool = (int64_t*)malloc((e.sensor_w + e.sensor_h) * sizeof(int64_t));
-    for (int64_t y = 0; y < e.sensor_h; ++y) {
+    const int64_t far = (int64_t)1 << 40, seen_words = (n_in + 63) / 64;
+    int32_t* xr = scale_tables(e, L);
+    const int32_t *yr = xr + e->sensor_w, *xo = yr + e->sensor_h, *yo = xo + e->sensor_w;
+    int32_t* raw_y = (int32_t*)malloc(e->sensor_h * sizeof(int32_t));
+    int64_t* pool = (int64_t*)malloc((e->sensor_w + e->sensor_h) * sizeof(int64_t));
+    for (int64_t y = 0; y < e->sensor_h; ++y) {
         raw_y[y] = (int32_t)(yr[y] * W);
-        pool[e.sensor_w + y] = yo[y] >= yo_lo && yo[y] < yo_hi ? yo[y] * ow * C - i_lo : -far;
+        pool[e->sensor_w + y] = yo[y] >= 0 ? yo[y] * ow * C : -far;
     }
-    for (int64_t x = 0; x < e.sensor_w; ++x) pool[x] = xo[x] >= 0 ? xo[x] * C : -far;
-    const int64_t seen_words = (n_in + 63) / 64;
-    const part_t P = {xr, raw_y, pool, pool + e.sensor_w, H * W, m,
+    for (int64_t x = 0; x < e->sensor_w; ++x) pool[x] = xo[x] >= 0 ? xo[x] * C : -far;
+    const bins_t B = {xr, raw_y, pool, pool + e->sensor_w, H * W, layer_n(L),
                       (uint64_t*)calloc(seen_words, sizeof(uint64_t)), seen_words,
-                      e.binary ? NULL : (uint8_t*)malloc(n_in)};
-    const int64_t spare = CHUNK * m;
-    uint16_t* sums = (uint16_t*)malloc((spare + 64) * sizeof(uint16_t));
-    uint8_t* fire = (uint8_t*)calloc((m + 63) / 64 * 64, 1);
+                      e->binary ? NULL : (uint8_t*)malloc(n_in)};
+    return B;
+}
+
+static void free_bins(bins_t* B) {
+    free((void*)B->raw_x); free((void*)B->raw_y); free((void*)B->pool_x); free(B->seen); free(B->cin);
+}
+
+/* Layer 0 (a sum pool that runs ahead) straight from the list, a chunk of steps at a time, by
+   `nparts` threads: each bins the records of its share of the chunk's steps into the shared
+   sums[step][neuron] (a few dozen KiB, in L2; a step's records are one thread's, so one input's
+   records of a step meet in one seen bitmap), then, past a barrier, steps the neurons of its
+   rows (ev_layer0_part) through the chunk. No mapped copy of the list is made: its fresh pages
+   cost more than the reading. Returns the part's spikes. */
+int64_t ev_layer0_list(const layer_t* L, const ev_list_t* ev, int64_t steps, int64_t b, uint64_t* bits,
+                       int64_t words, int64_t part, int64_t nparts, uint16_t* shared) {
+    const ev_list_t e = *ev;
+    const int64_t n0 = layer_n(L), row_n = L->out_w * L->out_c, spare = EV_LIST_CHUNK * n0;
+    const int64_t i_lo = ev_layer0_part(L, part, nparts) * row_n, i_hi = ev_layer0_part(L, part + 1, nparts) * row_n;
+    bins_t B = make_bins(&e, L);
+    uint16_t* sums = shared ? shared : (uint16_t*)malloc(EV_LIST_SUMS(n0) * sizeof(uint16_t));
+    uint8_t* fire = (uint8_t*)calloc((i_hi - i_lo + 63) / 64 * 64 + 64, 1);
     const int packed = e.stride == 13 && e.off_x == 0 && e.off_y == 2 && e.off_t == 4 && e.off_p == 12;
-    int64_t j = lower_bound(&e, e.t0_us), s = 0, next = e.t0_us + e.dt_us, count = 0;
-    for (int64_t c_lo = 0; c_lo < steps; c_lo += CHUNK) {
-        const int64_t c_hi = c_lo + CHUNK < steps ? c_lo + CHUNK : steps;
-        memset(sums, 0, (c_hi - c_lo) * m * sizeof(uint16_t));
-        if (packed) bin_records(e.base, e.n, 13, 0, 2, 4, 12, e.dt_us, steps, c_lo, c_hi, &P, sums, spare, &j, &s, &next);
-        else bin_records(e.base, e.n, e.stride, e.off_x, e.off_y, e.off_t, e.off_p, e.dt_us, steps, c_lo, c_hi, &P,
-                         sums, spare, &j, &s, &next);
-        count += ev_layer0_steps(L, sums, c_lo, c_hi, b, bits, words, i_lo, i_lo + m, fire);
+    int64_t count = 0;
+    for (int64_t c_lo = 0; c_lo < steps; c_lo += EV_LIST_CHUNK) {
+        const int64_t c_hi = c_lo + EV_LIST_CHUNK < steps ? c_lo + EV_LIST_CHUNK : steps;
+        const int64_t b_lo = c_lo + (c_hi - c_lo) * part / nparts, b_hi = c_lo + (c_hi - c_lo) * (part + 1) / nparts;
+        memset(sums + (b_lo - c_lo) * n0, 0, (b_hi - b_lo) * n0 * sizeof(uint16_t));
+        if (b_hi > b_lo) {
+            int64_t j = lower_bound(&e, e.t0_us + b_lo * e.dt_us), s = b_lo, next = e.t0_us + (b_lo + 1) * e.dt_us;
+            memset(B.seen, 0, B.seen_words * sizeof(uint64_t));
+            if (packed) bin_records(e.base, e.n, 13, 0, 2, 4, 12, e.dt_us, c_lo, b_hi, &B, sums, spare, &j, &s, &next);
+            else bin_records(e.base, e.n, e.stride, e.off_x, e.off_y, e.off_t, e.off_p, e.dt_us, c_lo, b_hi, &B, sums,
+                             spare, &j, &s, &next);
+        }
+        if (nparts > 1) { _Pragma("omp barrier") }
+        if (i_hi > i_lo) count += ev_layer0_steps(L, sums + i_lo, n0, c_lo, c_hi, b, bits, words, i_lo, i_hi, fire);
+        if (nparts > 1) { _Pragma("omp barrier") }  /* before the next chunk's sums overwrite these */
     }
-    free(P.seen); free(P.cin); free(sums); free(fire); free(xr); free(raw_y); free(pool);
+    if (!shared) free(sums);
+    free(fire); free_bins(&B);
     return count;
 }
 

@@ -129,7 +129,7 @@ void ev_run(layer_t* layers, int64_t n_layers, const uint8_t* x, const ev_input_
             csr_t in = {NULL, NULL, NULL};
             uint64_t* bits = ahead ? (uint64_t*)calloc(steps * words, sizeof(uint64_t)) : NULL;
             int64_t c0 = 0;
-            if (ahead && ev) c0 = ev_layer0_list(L0, ev->list, steps, b, bits, words, 0, oh0);
+            if (ahead && ev) c0 = ev_layer0_list(L0, ev->list, steps, b, bits, words, 0, 1, NULL);
             else if (ahead) c0 = ev_layer0_run(L0, x + b * n_in * steps, steps, b, bits, words, 0, oh0);
             else input_csr(x, ev, b, n_in, steps, 0, n_in, 1, &in);
             float* ob = out + b * K * steps;
@@ -157,6 +157,7 @@ void ev_run(layer_t* layers, int64_t n_layers, const uint8_t* x, const ev_input_
         if (l > hi[s]) hi[s] = l;
     }
     uint64_t* bits = ahead ? (uint64_t*)malloc(steps * words * sizeof(uint64_t)) : NULL;
+    uint16_t* l0sums = ahead && ev ? (uint16_t*)malloc(EV_LIST_SUMS(n0) * sizeof(uint16_t)) : NULL;
     int32_t* ids = (int32_t*)malloc(n0 * sizeof(int32_t));  /* used by layer 1's stage only */
     for (int64_t b = 0; b < batch; ++b) {
         for (int64_t s = 0; s < nstages; ++s) done[s * 8] = 0;
@@ -166,9 +167,7 @@ void ev_run(layer_t* layers, int64_t n_layers, const uint8_t* x, const ev_input_
         {
             const int64_t s = omp_get_thread_num(), nt = omp_get_num_threads();
             uint8_t* fire = (uint8_t*)malloc(nmax + 8);
-            /* an event list is read by one thread: two, each reading the whole list for its rows,
-               contend for memory and take longer (AMD EPYC, 2 cores: 19 ms each against 10) */
-            if (ahead && ev) c0 += s == 0 ? ev_layer0_list(L0, ev->list, steps, b, bits, words, 0, oh0) : 0;
+            if (ahead && ev) c0 += ev_layer0_list(L0, ev->list, steps, b, bits, words, s, nt, l0sums);
             else if (ahead) c0 += ev_layer0_run(L0, x + b * n_in * steps, steps, b, bits, words,
                                                 ev_layer0_part(L0, s, nt), ev_layer0_part(L0, s + 1, nt));
             else if (!ahead) input_csr(x, ev, b, n_in, steps, n_in * s / nt, n_in * (s + 1) / nt, s == 0, &parts[s]);
@@ -200,7 +199,7 @@ void ev_run(layer_t* layers, int64_t n_layers, const uint8_t* x, const ev_input_
         }
         if (ahead) ev_layer0_finish(L0, b, t0 + steps - 1, bits + (steps - 1) * words, words, c0);
     }
-    free(parts); free(done); free(lo); free(hi); free(bits); free(ids);
+    free(parts); free(done); free(lo); free(hi); free(bits); free(l0sums); free(ids);
 }
 
 /* x: [B][n_in][steps] uint8 counts, time-last (the model's (N, C, H, W, T) layout); t0: global
