@@ -34,45 +34,80 @@ static inline __m256i rstz_avx2(__m256i x, __m256i keep) {
     return _mm256_sign_epi32(r, x);  /* r is 0 where x is */
 }
 
-/* 8 neurons per vector; the fire lanes' ids looked up from their mask and stored whole, the list
-   end moved by the popcount (the store stays inside the slot: ns <= i). The bias repeats every
-   out_c neurons (channel-last): read from its first out_c entries when out_c is whole vectors,
-   which stay in L1 where the full [n] array would not. */
+/* 8 neurons [i, i + 8) with bias vector `b`: their update, the fire lanes' ids looked up from
+   their mask and stored whole, the list end moved by the popcount (the store stays inside the
+   slot: ns <= i). Returns the new list end. */
+static inline __attribute__((always_inline)) int64_t update8(
+        int narrow, int kc_on, int16_t* restrict a16, int32_t* restrict acc, int32_t* restrict u, int32_t* restrict v,
+        int32_t* restrict spk, int64_t i, __m256i b, __m256i vkc, __m256i vkv, __m256i th, int64_t ns) {
+    __m256i A;
+    if (narrow) {
+        A = _mm256_cvtepi16_epi32(_mm_loadu_si128((const __m128i*)(a16 + i)));
+        _mm_storeu_si128((__m128i*)(a16 + i), _mm_setzero_si128());
+    } else {
+        A = _mm256_loadu_si256((const __m256i*)(acc + i));
+        _mm256_storeu_si256((__m256i*)(acc + i), _mm256_setzero_si256());
+    }
+    __m256i U = _mm256_slli_epi32(A, 7);
+    if (kc_on) {
+        U = _mm256_add_epi32(U, rstz_avx2(_mm256_loadu_si256((const __m256i*)(u + i)), vkc));
+        _mm256_storeu_si256((__m256i*)(u + i), U);
+    }
+    const __m256i V = _mm256_add_epi32(_mm256_sub_epi32(U, b), rstz_avx2(_mm256_loadu_si256((const __m256i*)(v + i)), vkv));
+    const __m256i fire = _mm256_cmpgt_epi32(V, th);
+    _mm256_storeu_si256((__m256i*)(v + i), _mm256_andnot_si256(fire, V));
+    const int m = _mm256_movemask_ps(_mm256_castsi256_ps(fire));
+    const __m256i ids = _mm256_add_epi32(_mm256_cvtepu8_epi32(_mm_cvtsi64_si128((long long)lane_ids[m])),
+                                         _mm256_set1_epi32((int32_t)i));
+    _mm256_storeu_si256((__m256i*)(spk + ns), ids);
+    return ns + __builtin_popcount((unsigned)m);
+}
+
+/* Neurons from *i_ on, 8 per vector: with nb > 0 the bias repeats every nb vectors (out_c = 8 nb,
+   channel-last) and stays in registers, the loop unrolled by nb; with nb = 0 it is read per
+   neuron. narrow, kc_on and nb are constants where this is inlined. */
+static inline __attribute__((always_inline)) int64_t update_run(
+        int narrow, int kc_on, int nb, const layer_t* L, void* restrict acc_, int32_t* restrict u,
+        int32_t* restrict v, int32_t* restrict spk, int64_t* i_, int64_t ns) {
+    const int64_t n = layer_n(L);
+    int16_t* a16 = (int16_t*)acc_;
+    int32_t* acc = (int32_t*)acc_;
+    const __m256i vkc = _mm256_set1_epi32((int32_t)L->keep_c), vkv = _mm256_set1_epi32((int32_t)L->keep_v);
+    const __m256i th = _mm256_set1_epi32((int32_t)L->theta);
+    int64_t i = *i_;
+    if (nb > 0) {
+        __m256i bv[4];
+        for (int q = 0; q < nb; ++q) bv[q] = _mm256_loadu_si256((const __m256i*)(L->bias + 8 * q));
+        for (; i + 8 * nb <= n; i += 8 * nb)
+            for (int q = 0; q < nb; ++q)
+                ns = update8(narrow, kc_on, a16, acc, u, v, spk, i + 8 * q, bv[q], vkc, vkv, th, ns);
+    }
+    for (; i + 8 <= n; i += 8)
+        ns = update8(narrow, kc_on, a16, acc, u, v, spk, i, _mm256_loadu_si256((const __m256i*)(L->bias + i)),
+                     vkc, vkv, th, ns);
+    *i_ = i;
+    return ns;
+}
+
+/* The layer's update. A conv or pool layer's bias is one per channel, repeated (channel-last):
+   with 8, 16 or 32 channels, in registers (the common exact-mode case, int16 accumulators and no
+   current memory, specialized); the last neurons past whole vectors by the portable step. */
 int64_t ev_update_avx2(const layer_t* L, void* restrict acc_, int32_t* restrict u, int32_t* restrict v,
                        int32_t* restrict spk) {
-    const int64_t n = layer_n(L);
-    const int32_t kc = (int32_t)L->keep_c;
-    const int32_t* restrict bias = L->bias;
-    int32_t* restrict acc = (int32_t*)acc_;
-    int16_t* restrict a16 = (int16_t*)acc_;
-    const int narrow = L->acc16 != 0;
-    const __m256i vkc = _mm256_set1_epi32(kc), vkv = _mm256_set1_epi32((int32_t)L->keep_v);
-    const __m256i th = _mm256_set1_epi32((int32_t)L->theta), zero = _mm256_setzero_si256();
-    const int64_t period = L->out_c % 8 == 0 ? L->out_c : n;
-    int64_t ns = 0, i = 0, bi = 0;
-    for (; i + 8 <= n; i += 8, bi = bi + 8 == period ? 0 : bi + 8) {
-        __m256i A;
-        if (narrow) {
-            A = _mm256_cvtepi16_epi32(_mm_loadu_si128((const __m128i*)(a16 + i)));
-            _mm_storeu_si128((__m128i*)(a16 + i), _mm_setzero_si128());
-        } else {
-            A = _mm256_loadu_si256((const __m256i*)(acc + i));
-            _mm256_storeu_si256((__m256i*)(acc + i), zero);
+    const int64_t n = layer_n(L), oc = L->out_c;
+    const int nb = oc == 8 ? 1 : oc == 16 ? 2 : oc == 32 ? 4 : 0;
+    int64_t i = 0, ns = 0;
+    if (L->acc16 && L->keep_c == 0) {
+        switch (nb) {
+        case 1: ns = update_run(1, 0, 1, L, acc_, u, v, spk, &i, 0); break;
+        case 2: ns = update_run(1, 0, 2, L, acc_, u, v, spk, &i, 0); break;
+        case 4: ns = update_run(1, 0, 4, L, acc_, u, v, spk, &i, 0); break;
+        default: ns = update_run(1, 0, 0, L, acc_, u, v, spk, &i, 0);
         }
-        __m256i U = _mm256_slli_epi32(A, 7);
-        if (kc != 0) {
-            U = _mm256_add_epi32(U, rstz_avx2(_mm256_loadu_si256((const __m256i*)(u + i)), vkc));
-            _mm256_storeu_si256((__m256i*)(u + i), U);
-        }
-        const __m256i V = _mm256_add_epi32(_mm256_sub_epi32(U, _mm256_loadu_si256((const __m256i*)(bias + bi))),
-                                           rstz_avx2(_mm256_loadu_si256((const __m256i*)(v + i)), vkv));
-        const __m256i fire = _mm256_cmpgt_epi32(V, th);
-        _mm256_storeu_si256((__m256i*)(v + i), _mm256_andnot_si256(fire, V));
-        const int m = _mm256_movemask_ps(_mm256_castsi256_ps(fire));
-        const __m256i ids = _mm256_add_epi32(_mm256_cvtepu8_epi32(_mm_cvtsi64_si128((long long)lane_ids[m])),
-                                             _mm256_set1_epi32((int32_t)i));
-        _mm256_storeu_si256((__m256i*)(spk + ns), ids);
-        ns += __builtin_popcount((unsigned)m);
+    } else if (L->acc16) {
+        ns = update_run(1, 1, 0, L, acc_, u, v, spk, &i, 0);
+    } else {
+        ns = L->keep_c == 0 ? update_run(0, 0, 0, L, acc_, u, v, spk, &i, 0) : update_run(0, 1, 0, L, acc_, u, v, spk, &i, 0);
     }
     for (; i < n; ++i)
         if (ev_update_one(L, acc_, u, v, i)) spk[ns++] = (int32_t)i;
