@@ -35,11 +35,11 @@ static inline __m256i rstz_avx2(__m256i x, __m256i keep) {
 }
 
 /* 8 neurons [i, i + 8) with bias vector `b`: their update, the fire lanes' ids looked up from
-   their mask and stored whole, the list end moved by the popcount (the store stays inside the
-   slot: ns <= i). Returns the new list end. */
+   their mask (plus `base`, i in every lane) and stored whole, the list end moved by the
+   popcount (the store stays inside the slot: ns <= i). Returns the new list end. */
 static inline __attribute__((always_inline)) int64_t update8(
         int narrow, int kc_on, int16_t* restrict a16, int32_t* restrict acc, int32_t* restrict u, int32_t* restrict v,
-        int32_t* restrict spk, int64_t i, __m256i b, __m256i vkc, __m256i vkv, __m256i th, int64_t ns) {
+        int32_t* restrict spk, int64_t i, __m256i base, __m256i b, __m256i vkc, __m256i vkv, __m256i th, int64_t ns) {
     __m256i A;
     if (narrow) {
         A = _mm256_cvtepi16_epi32(_mm_loadu_si128((const __m128i*)(a16 + i)));
@@ -57,8 +57,7 @@ static inline __attribute__((always_inline)) int64_t update8(
     const __m256i fire = _mm256_cmpgt_epi32(V, th);
     _mm256_storeu_si256((__m256i*)(v + i), _mm256_andnot_si256(fire, V));
     const int m = _mm256_movemask_ps(_mm256_castsi256_ps(fire));
-    const __m256i ids = _mm256_add_epi32(_mm256_cvtepu8_epi32(_mm_cvtsi64_si128((long long)lane_ids[m])),
-                                         _mm256_set1_epi32((int32_t)i));
+    const __m256i ids = _mm256_add_epi32(_mm256_cvtepu8_epi32(_mm_loadl_epi64((const __m128i*)(lane_ids + m))), base);
     _mm256_storeu_si256((__m256i*)(spk + ns), ids);
     return ns + __builtin_popcount((unsigned)m);
 }
@@ -74,16 +73,20 @@ static inline __attribute__((always_inline)) int64_t update_run(
     int32_t* acc = (int32_t*)acc_;
     const __m256i vkc = _mm256_set1_epi32((int32_t)L->keep_c), vkv = _mm256_set1_epi32((int32_t)L->keep_v);
     const __m256i th = _mm256_set1_epi32((int32_t)L->theta);
+    const __m256i eight = _mm256_set1_epi32(8);
     int64_t i = *i_;
+    __m256i base = _mm256_set1_epi32((int32_t)i);
     if (nb > 0) {
         __m256i bv[4];
         for (int q = 0; q < nb; ++q) bv[q] = _mm256_loadu_si256((const __m256i*)(L->bias + 8 * q));
         for (; i + 8 * nb <= n; i += 8 * nb)
-            for (int q = 0; q < nb; ++q)
-                ns = update8(narrow, kc_on, a16, acc, u, v, spk, i + 8 * q, bv[q], vkc, vkv, th, ns);
+            for (int q = 0; q < nb; ++q) {
+                ns = update8(narrow, kc_on, a16, acc, u, v, spk, i + 8 * q, base, bv[q], vkc, vkv, th, ns);
+                base = _mm256_add_epi32(base, eight);
+            }
     }
-    for (; i + 8 <= n; i += 8)
-        ns = update8(narrow, kc_on, a16, acc, u, v, spk, i, _mm256_loadu_si256((const __m256i*)(L->bias + i)),
+    for (; i + 8 <= n; i += 8, base = _mm256_add_epi32(base, eight))
+        ns = update8(narrow, kc_on, a16, acc, u, v, spk, i, base, _mm256_loadu_si256((const __m256i*)(L->bias + i)),
                      vkc, vkv, th, ns);
     *i_ = i;
     return ns;
