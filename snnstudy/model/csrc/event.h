@@ -111,9 +111,10 @@ SNN_INTERNAL void ev_layer0_finish(layer_t* L, int64_t b, int64_t tg_last, const
 SNN_INTERNAL int64_t ev_layer0_part(const layer_t* L, int64_t s, int64_t nt);
 SNN_INTERNAL int64_t ev_layer0_list(const layer_t* L, const ev_list_t* ev, int64_t steps, int64_t b, uint64_t* bits,
                                     int64_t words, int64_t part, int64_t nparts, uint16_t* shared);
-/* steps a chunk of ev_layer0_list bins at a time; its shared sums hold EV_LIST_SUMS(n0) values */
+/* steps a chunk of ev_layer0_list bins at a time; its shared sums hold EV_LIST_SUMS(n0, nparts)
+   values (the chunk's, then 64 spare slots per part) */
 #define EV_LIST_CHUNK 32
-#define EV_LIST_SUMS(n0) (EV_LIST_CHUNK * (n0) + 64)
+#define EV_LIST_SUMS(n0, nparts) (EV_LIST_CHUNK * (n0) + 64 * (nparts))
 
 /* event_run.c: the network over a batch, from the dense x or (ev, one sample) an event list */
 SNN_INTERNAL void ev_run(layer_t* layers, int64_t n_layers, const uint8_t* x, const ev_input_t* ev, int64_t batch,

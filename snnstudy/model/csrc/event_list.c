@@ -111,8 +111,8 @@ typedef struct {
 /* The records of steps [*s, s_end) from *j on (the cursor *j, *s, *next: the first record, its
    step and the step's end), summed into sums[(step - row0) n + neuron]; the record layout
    passed in, so that the packed EVENT_DTYPE gets a copy with constant offsets. A record outside
-   every window (its offset out of range: no branch on it) is summed into one of 64 spare slots
-   and not marked seen. */
+   every window (its offset out of range: no branch on it) is summed into one of the part's 64
+   spare slots from `spare` on and not marked seen. */
 static inline __attribute__((always_inline)) void bin_records(
         const uint8_t* base, int64_t n, int64_t stride, int64_t ox, int64_t oy, int64_t ot, int64_t op,
         int64_t dt, int64_t row0, int64_t s_end, const bins_t* B, uint16_t* restrict sums, int64_t spare,
@@ -181,10 +181,10 @@ static void free_bins(bins_t* B) {
 int64_t ev_layer0_list(const layer_t* L, const ev_list_t* ev, int64_t steps, int64_t b, uint64_t* bits,
                        int64_t words, int64_t part, int64_t nparts, uint16_t* shared) {
     const ev_list_t e = *ev;
-    const int64_t n0 = layer_n(L), row_n = L->out_w * L->out_c, spare = EV_LIST_CHUNK * n0;
+    const int64_t n0 = layer_n(L), row_n = L->out_w * L->out_c, spare = EV_LIST_CHUNK * n0 + 64 * part;
     const int64_t i_lo = ev_layer0_part(L, part, nparts) * row_n, i_hi = ev_layer0_part(L, part + 1, nparts) * row_n;
     bins_t B = make_bins(&e, L);
-    uint16_t* sums = shared ? shared : (uint16_t*)malloc(EV_LIST_SUMS(n0) * sizeof(uint16_t));
+    uint16_t* sums = shared ? shared : (uint16_t*)malloc(EV_LIST_SUMS(n0, 1) * sizeof(uint16_t));
     uint8_t* fire = (uint8_t*)calloc((i_hi - i_lo + 63) / 64 * 64 + 64, 1);
     const int packed = e.stride == 13 && e.off_x == 0 && e.off_y == 2 && e.off_t == 4 && e.off_p == 12;
     int64_t count = 0;

@@ -157,7 +157,7 @@ void ev_run(layer_t* layers, int64_t n_layers, const uint8_t* x, const ev_input_
         if (l > hi[s]) hi[s] = l;
     }
     uint64_t* bits = ahead ? (uint64_t*)malloc(steps * words * sizeof(uint64_t)) : NULL;
-    uint16_t* l0sums = ahead && ev ? (uint16_t*)malloc(EV_LIST_SUMS(n0) * sizeof(uint16_t)) : NULL;
+    uint16_t* l0sums = ahead && ev ? (uint16_t*)malloc(EV_LIST_SUMS(n0, nstages) * sizeof(uint16_t)) : NULL;
     int32_t* ids = (int32_t*)malloc(n0 * sizeof(int32_t));  /* used by layer 1's stage only */
     for (int64_t b = 0; b < batch; ++b) {
         for (int64_t s = 0; s < nstages; ++s) done[s * 8] = 0;
