@@ -15,9 +15,9 @@ static inline uint16_t rec_u16(const ev_list_t* e, int64_t j, int64_t off) {
     uint16_t v; memcpy(&v, record(e, j) + off, 2); return v;
 }
 
-/* The first record of a list, or -1 / -2 (not sorted by t / outside the sensor) with its index:
-   each thread scans a part, the earliest fault wins (a record out of order before one out of
-   the sensor, as a reader meets them). Returns 0 or the fault. */
+/* Whether the records are sorted by t and inside the sensor: 0, or the fault of the first bad
+   one (-1 out of time order, -2 outside the sensor; a record's order is checked first). Each
+   thread scans a part and the earliest fault wins. */
 static int64_t check_list(const ev_list_t* ev, int64_t nthreads) {
     const ev_list_t e = *ev;
     int64_t first = e.n, code = 0;
