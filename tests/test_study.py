@@ -555,3 +555,42 @@ def test_a_grid_shared_by_workers_tries_each_point_once_baseline_included():
         study.tell(running, 0.0)
     assert sorted(points) == [(1, 10), (1, 20), (2, 10), (2, 20)]
     assert all(s.is_exhausted(study) for s in samplers)
+
+
+def test_a_worker_stopped_inside_a_runs_creation_ends_that_run(tmp_path, monkeypatch):
+    """scancel (SIGTERM) can land after the tracking server made a trial's run but before its
+    reply came back: no clean-up of that run follows, and a SLURM task on another node has nobody
+    else to end it (a CI run once found such a run still RUNNING). The worker ends its own runs
+    still RUNNING before it exits, and leaves another process's alone."""
+    from snnstudy import tracking
+    from snnstudy.records import PARENT_TAG, PROCESS_TAG
+    from snnstudy.study import workers
+
+    uri, storage = f"sqlite:///{tmp_path}/mlflow.db", f"sqlite:///{tmp_path}/optuna.db"
+    c = MlflowClient(uri)
+    exp = c.create_experiment("stopped")
+    parent = c.create_run(exp).info.run_id
+    other = c.create_run(exp, tags={PARENT_TAG: parent, PROCESS_TAG: tracking.process_label(os.getppid())})
+    optuna.create_study(study_name="s", storage=storage)
+    made = []
+
+    def stopped_inside_creation(spec, space, study, trial):
+        for p in space.values():
+            p.suggest(trial)
+        made.append(c.create_run(exp, tags={PARENT_TAG: parent, PROCESS_TAG: tracking.process_label()}).info.run_id)
+        raise KeyboardInterrupt  # the reply of create_run never reached the caller
+
+    monkeypatch.setattr(workers, "_run_trial", stopped_inside_creation)
+    spec = workers.WorkerSpec(study_name="s", storage=storage, params={"a": "choice(1, 2)"}, base_overrides=[],
+                              objectives=[("val/accuracy", "maximize")], n_trials=1, timeout_s=None,
+                              sweep={"sampler": "random", "pruner": "none", "seed": 0}, epochs=1,
+                              parent_run_id=parent, tracking={"uri": uri}, output_dir=str(tmp_path),
+                              lock_path=str(tmp_path / "lock"))
+    with pytest.raises(KeyboardInterrupt):
+        workers.worker_loop(spec)
+    assert c.get_run(made[0]).info.status == "KILLED"
+    assert c.get_run(other.info.run_id).info.status == "RUNNING"  # a live process's run is its own to end
+    trials = optuna.load_study(study_name="s", storage=storage).trials
+    cut, queued = trials  # and the trial is failed and queued to re-run with its point
+    assert cut.state == TrialState.FAIL and queued.state == TrialState.WAITING
+    assert queued.system_attrs["fixed_params"] == cut.params and cut.params

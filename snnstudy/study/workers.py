@@ -82,6 +82,19 @@ class WorkerSpec:
     extra: dict = field(default_factory=dict)
 
 
+def _end_own_runs(spec: WorkerSpec) -> None:
+    """A stop can land inside a run's creation (the server made the run, the reply never came
+    back), where the run's own clean-up cannot follow; nor can anyone else's, when this worker is
+    a SLURM task on another node. So its runs still RUNNING are ended before it exits."""
+    try:
+        for run_id in tracking.end_abandoned_runs(tracking.client(spec.tracking["uri"]), spec.parent_run_id,
+                                                  {tracking.process_label()}, "stopped while its run was "
+                                                  "being created or ended; the trial is re-run"):
+            log.info("MLflow run %s was left running by this stopped worker: ended as KILLED", run_id)
+    except Exception as exc:  # the store is unreachable: the trial itself is already queued again
+        log.warning("could not close this worker's MLflow runs: %s", tracking.redact(exc))
+
+
 def _close_orphans(study: optuna.Study, tracking_cfg: Mapping) -> None:
     """Mark the MLflow runs of trials whose worker died (failed by heartbeat) as KILLED."""
     c = None
@@ -233,6 +246,7 @@ def worker_loop(spec: WorkerSpec) -> int:
                 _quiet_signals()
                 _requeue(study, trial)
                 log.info("trial %d interrupted: failed now, queued to re-run with its params", trial.number)
+                _end_own_runs(spec)
                 raise
             except Exception as exc:  # the study goes on; the error is kept with the trial
                 if store_fault(exc):  # not the trial's fault: it is queued again and the study stops
