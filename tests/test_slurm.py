@@ -228,10 +228,11 @@ def test_scancel_of_one_task_requeues_its_trial(tmp_path, mlflow_server):
 @needs_cluster
 def test_a_job_at_its_time_limit_requeues_its_trial(tmp_path, mlflow_server):
     name = f"limit{os.getpid()}"
-    # one long trial (200 epochs) in a 2-minute job warned 30 s ahead. SLURM may warn up to 60 s
-    # early, so the warning comes 30 to 90 s in, after the trial started (a 1-minute job could be
-    # warned at once, before the worker asked for its trial, which then stays WAITING)
-    cmd = _cmd(tmp_path, "sweep.n_trials=1", "sweep.n_workers=1", "train.epochs=200", "sweep.pruner=none",
+    # one long trial in a 2-minute job warned 30 s ahead. SLURM may warn up to 60 s early, so the
+    # warning comes 30 to 90 s in, after the trial started (a 1-minute job could be warned at once,
+    # before the worker asked for its trial, which then stays WAITING). 200 epochs once finished
+    # inside 90 s on a fast CI machine: 20000 take 30 minutes at the 0.09 s an epoch measured here
+    cmd = _cmd(tmp_path, "sweep.n_trials=1", "sweep.n_workers=1", "train.epochs=20000", "sweep.pruner=none",
                "sweep.slurm.time_min=2", "sweep.slurm.signal_delay_s=30", "sweep.slurm.wait=false",
                tracking=mlflow_server, name=name)
     res = _run(cmd, tmp_path)

@@ -557,6 +557,28 @@ def test_a_grid_shared_by_workers_tries_each_point_once_baseline_included():
     assert all(s.is_exhausted(study) for s in samplers)
 
 
+def test_a_trial_whose_worker_died_before_its_first_beat_is_failed_and_rerun(tmp_path):
+    """CI once hung 400 s: the store went down between a trial's ask and its first heartbeat, and
+    Optuna never fails a RUNNING trial without one, so the resumed study waited on it for ever."""
+    from snnstudy.study.storage import fail_stale
+
+    url = f"sqlite:///{tmp_path}/o.db"
+    study = optuna.create_study(study_name="s", storage=st.make_storage(url, 1, 1))
+    orphan = study.ask({"x": optuna.distributions.FloatDistribution(0, 1)})  # no beat: its worker "died"
+    optuna.storages.fail_stale_trials(study)
+    time.sleep(2.2)
+    optuna.storages.fail_stale_trials(study)
+    assert study.trials[orphan.number].state == TrialState.RUNNING  # Optuna alone: waits for ever
+    fail_stale(study)  # gives it the beat its worker never sent
+    assert study.trials[orphan.number].state == TrialState.RUNNING  # a live worker's trial is not failed at once
+    time.sleep(2.2)
+    fail_stale(study)
+    trials = study.trials
+    assert trials[orphan.number].state == TrialState.FAIL
+    assert [t.state for t in trials[orphan.number + 1:]] == [TrialState.WAITING]  # its re-run, same params
+    assert trials[-1].params == orphan.params or trials[-1].system_attrs.get("fixed_params") == orphan.params
+
+
 def test_a_worker_stopped_inside_a_runs_creation_ends_that_run(tmp_path, monkeypatch):
     """scancel (SIGTERM) can land after the tracking server made a trial's run but before its
     reply came back: no clean-up of that run follows, and a SLURM task on another node has nobody

@@ -65,6 +65,35 @@ def make_storage(url: str, heartbeat_s: int = HEARTBEAT_S, grace_s: int = GRACE_
     )
 
 
+def fail_stale(study: optuna.Study) -> None:
+    """Optuna's ``fail_stale_trials``, for the trials that never beat as well.
+
+    Optuna only fails a RUNNING trial whose last beat is older than the grace period, and a trial
+    with no beat at all never: a worker that died between ask and its first beat (SIGKILL, a lost
+    node, the store going down at that moment) left the study waiting on it for ever. Such a trial
+    is given one beat here on its worker's behalf: if the worker lives, its own beats follow; if
+    not, the trial goes stale one grace period later like any other (and is re-run)."""
+    backend = getattr(study._storage, "_backend", study._storage)  # load_study wraps it in a cache
+    if isinstance(backend, optuna.storages.RDBStorage) and backend.heartbeat_interval:
+        for trial_id in _never_beaten(backend, study._study_id):
+            backend.record_heartbeat(trial_id)
+    optuna.storages.fail_stale_trials(study)
+
+
+def _never_beaten(storage: optuna.storages.RDBStorage, study_id: int) -> list[int]:
+    """The study's RUNNING trials without a heartbeat row (Optuna's own tables: no public call)."""
+    from optuna.storages._rdb import models
+
+    beats = models.TrialHeartbeatModel
+    with contextlib.closing(storage.scoped_session()) as session:
+        rows = (session.query(models.TrialModel.trial_id)
+                .outerjoin(beats, beats.trial_id == models.TrialModel.trial_id)
+                .filter(models.TrialModel.study_id == study_id, models.TrialModel.state == TrialState.RUNNING,
+                        beats.trial_heartbeat_id.is_(None))
+                .all())
+    return [trial_id for (trial_id,) in rows]
+
+
 def counted(study: optuna.Study) -> tuple[int, int]:
     """(trials that count towards n_trials, trials still running).
 

@@ -43,7 +43,16 @@ from snnstudy.space import Param, parse_space
 
 from .search import _NOT_FINGERPRINTED, make_pruner, make_sampler
 from .signals import _die_with_parent, _quiet_signals, _raise_interrupted, _stop_on_signals
-from .storage import STORE_FAULT_STATUS, _beats, _Heartbeat, check_files, counted, fault_line, make_storage
+from .storage import (
+    STORE_FAULT_STATUS,
+    _beats,
+    _Heartbeat,
+    check_files,
+    counted,
+    fail_stale,
+    fault_line,
+    make_storage,
+)
 
 log = logging.getLogger(__name__)
 
@@ -219,7 +228,7 @@ def worker_loop(spec: WorkerSpec) -> int:
             log.warning("the study's main process (pid %s) is gone: this worker starts no new trial", parent)
             return done
         with tracking.file_lock(spec.lock_path):
-            optuna.storages.fail_stale_trials(study)
+            fail_stale(study)
             n, running = counted(study)
             timed_out = spec.timeout_s is not None and time.monotonic() - start > spec.timeout_s
             used_up = (isinstance(study.sampler, optuna.samplers.GridSampler) and study.sampler.is_exhausted(study)
