@@ -55,6 +55,11 @@ static inline int64_t bits_to_ids(const uint64_t* row, int64_t words, int32_t* i
     return ns;
 }
 
+/* a[0:n] += w[0:n] in int16 lanes (a conv tap row into int16 accumulators) */
+static inline void ev_add_i16(int16_t* restrict a, const int16_t* restrict w, int64_t n) {
+    for (int64_t o = 0; o < n; ++o) a[o] = (int16_t)(a[o] + w[o]);
+}
+
 /* one neuron's update (the portable arithmetic; the vector paths' tails): whether it fired */
 static inline int ev_update_one(const layer_t* L, void* acc_, int32_t* u, int32_t* v, int64_t i) {
     int32_t A;

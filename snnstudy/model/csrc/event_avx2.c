@@ -117,11 +117,6 @@ int64_t ev_update_avx2(const layer_t* L, void* restrict acc_, int32_t* restrict 
     return ns;
 }
 
-/* a[0:n] += w[0:n] in int16 lanes */
-static inline void add_i16(int16_t* restrict a, const int16_t* restrict w, int64_t n) {
-    for (int64_t o = 0; o < n; ++o) a[o] = (int16_t)(a[o] + w[o]);
-}
-
 /* Conv into int16 lanes whose full tap row (k out_c outputs) is NV vectors of 16 and a scalar
    rest: the interior inputs (all k columns inside) run a body fixed at compile time per row;
    border inputs take the general row. */
@@ -136,7 +131,7 @@ static void conv16_##NV(const layer_t* L, int16_t* restrict a16, const int32_t* 
         int16_t* a = a16 + m[0];                                                                \
         const int16_t* w = wt + m[1];                                                           \
         if (len != wstep) {                                                                     \
-            for (int64_t r = 0; r < rows; ++r, a -= astep, w += wstep) add_i16(a, w, len);      \
+            for (int64_t r = 0; r < rows; ++r, a -= astep, w += wstep) ev_add_i16(a, w, len);      \
             continue;                                                                           \
         }                                                                                       \
         for (int64_t r = 0; r < rows; ++r, a -= astep, w += wstep) {                            \
@@ -144,7 +139,7 @@ static void conv16_##NV(const layer_t* L, int16_t* restrict a16, const int32_t* 
                 _mm256_storeu_si256((__m256i*)(a + 16 * q), _mm256_add_epi16(                   \
                     _mm256_loadu_si256((const __m256i*)(a + 16 * q)),                           \
                     _mm256_loadu_si256((const __m256i*)(w + 16 * q))));                         \
-            if (wstep > 16 * NV) add_i16(a + 16 * NV, w + 16 * NV, wstep - 16 * NV);            \
+            if (wstep > 16 * NV) ev_add_i16(a + 16 * NV, w + 16 * NV, wstep - 16 * NV);            \
         }                                                                                       \
     }                                                                                           \
 }

@@ -13,9 +13,6 @@ static inline void add_i8_16(int16_t* restrict a, const int8_t* restrict w, int6
     for (int64_t o = 0; o < n; ++o) a[o] = (int16_t)(a[o] + w[o]);
 }
 
-static inline void add_i16_16(int16_t* restrict a, const int16_t* restrict w, int64_t n) {
-    for (int64_t o = 0; o < n; ++o) a[o] = (int16_t)(a[o] + w[o]);
-}
 
 /* acc: int32_t*, or int16_t* when L->acc16 (then the inputs are spikes: cnt is NULL) */
 void ev_scatter_portable(const layer_t* L, void* restrict acc_, const int32_t* idx, const uint8_t* cnt, int64_t ne) {
@@ -48,7 +45,7 @@ void ev_scatter_portable(const layer_t* L, void* restrict acc_, const int32_t* i
         const int64_t at = m[0], wo = m[1], rows = m[2], len = m[3];
         const int32_t c = cnt ? (int32_t)cnt[j] : 1;
         for (int64_t r = 0; r < rows; ++r) {
-            if (narrow) add_i16_16(a16 + at - r * astep, (const int16_t*)L->w + wo + r * wstep, len);
+            if (narrow) ev_add_i16(a16 + at - r * astep, (const int16_t*)L->w + wo + r * wstep, len);
             else add_i8(acc + at - r * astep, (const int8_t*)L->w + wo + r * wstep, len, c);
         }
     }
@@ -322,16 +319,8 @@ AVX512 static int64_t update_avx512(const layer_t* L, void* restrict acc_, int32
         ids = _mm512_add_epi32(ids, sixteen);
     }
 #undef RSTZ
-    for (; i < n; ++i) {  /* tail: the generic arithmetic */
-        int32_t A;
-        if (narrow) { A = a16[i]; a16[i] = 0; } else { A = acc[i]; acc[i] = 0; }
-        const int32_t U = A * 128 + (kc != 0 ? rstz32(u[i], kc) : 0);
-        if (kc != 0) u[i] = U;
-        const int32_t V = U - bias[i] + rstz32(v[i], kv);
-        const int32_t s = V > (int32_t)L->theta;
-        v[i] = s ? 0 : V;
-        if (s) spk[ns++] = (int32_t)i;
-    }
+    for (; i < n; ++i)  /* tail: the portable arithmetic */
+        if (ev_update_one(L, acc_, u, v, i)) spk[ns++] = (int32_t)i;
     return ns;
 }
 #endif
