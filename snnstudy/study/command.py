@@ -34,7 +34,15 @@ from .search import check_sweep, objectives, study_folds, validate_space
 from .signals import _quiet_signals, _stop_on_signals
 from .storage import STORE_FAULT_STATUS, check_storage, counted, fault_line
 from .summary import _completed, _confirmed_lines, report
-from .workers import WorkerSpec, _close_orphans, _requeue, _worker_main, slurm_job, worker_loop
+from .workers import (
+    WorkerSpec,
+    _close_orphans,
+    _end_abandoned,
+    _requeue,
+    _worker_main,
+    slurm_job,
+    worker_loop,
+)
 
 log = logging.getLogger(__name__)
 
@@ -232,15 +240,6 @@ def _stopped_on_fault(study: optuna.Study, spec: WorkerSpec, c) -> None:
             log.info("MLflow run %s ended as KILLED", run_id)
     with contextlib.suppress(Exception):
         c.set_terminated(spec.parent_run_id, "FAILED")
-
-
-def _end_abandoned(c, spec: WorkerSpec, stopped: set[str], why: str) -> None:
-    """The runs no trial points to yet (or whose own clean-up was cut short) are ended too."""
-    try:
-        for run_id in tracking.end_abandoned_runs(c, spec.parent_run_id, stopped, why):
-            log.info("MLflow run %s was left running by a stopped process: ended as KILLED", run_id)
-    except Exception as exc:  # the store is unreachable: say so, the trials themselves are safe
-        log.warning("could not close the abandoned MLflow runs: %s", tracking.redact(exc))
 
 
 #: Seconds a worker gets to close its own trial after a stop request. A worker busy inside a long

@@ -91,17 +91,13 @@ class WorkerSpec:
     extra: dict = field(default_factory=dict)
 
 
-def _end_own_runs(spec: WorkerSpec) -> None:
-    """A stop can land inside a run's creation (the server made the run, the reply never came
-    back), where the run's own clean-up cannot follow; nor can anyone else's, when this worker is
-    a SLURM task on another node. So its runs still RUNNING are ended before it exits."""
+def _end_abandoned(c, spec: WorkerSpec, stopped: set[str], why: str) -> None:
+    """The runs no trial points to yet (or whose own clean-up was cut short) are ended too."""
     try:
-        for run_id in tracking.end_abandoned_runs(tracking.client(spec.tracking["uri"]), spec.parent_run_id,
-                                                  {tracking.process_label()}, "stopped while its run was "
-                                                  "being created or ended; the trial is re-run"):
-            log.info("MLflow run %s was left running by this stopped worker: ended as KILLED", run_id)
-    except Exception as exc:  # the store is unreachable: the trial itself is already queued again
-        log.warning("could not close this worker's MLflow runs: %s", tracking.redact(exc))
+        for run_id in tracking.end_abandoned_runs(c, spec.parent_run_id, stopped, why):
+            log.info("MLflow run %s was left running by a stopped process: ended as KILLED", run_id)
+    except Exception as exc:  # the store is unreachable: say so, the trials themselves are safe
+        log.warning("could not close the abandoned MLflow runs: %s", tracking.redact(exc))
 
 
 def _close_orphans(study: optuna.Study, tracking_cfg: Mapping) -> None:
@@ -255,7 +251,12 @@ def worker_loop(spec: WorkerSpec) -> int:
                 _quiet_signals()
                 _requeue(study, trial)
                 log.info("trial %d interrupted: failed now, queued to re-run with its params", trial.number)
-                _end_own_runs(spec)
+                # a stop can land inside a run's creation (the server made it, its reply never came
+                # back), where the run's own clean-up cannot follow; nor can anyone else's for a
+                # SLURM task on another node: this worker ends its runs still RUNNING itself
+                with contextlib.suppress(Exception):
+                    _end_abandoned(tracking.client(spec.tracking["uri"]), spec, {tracking.process_label()},
+                                   "stopped while its run was being created or ended; the trial is re-run")
                 raise
             except Exception as exc:  # the study goes on; the error is kept with the trial
                 if store_fault(exc):  # not the trial's fault: it is queued again and the study stops
