@@ -89,6 +89,9 @@ def run_features(features: nn.Sequential, x: torch.Tensor, dtype: torch.dtype) -
         if isinstance(block, Conv) and isinstance(nxt, Pool) and nxt.delay is None:
             pooled = conv_neuron(block, out, nxt)  # conv, neuron and pool sums in one pass
             if pooled is not None:
+                # the conv kept what its backward needs (uint8): its float input goes before the
+                # pool's neuron allocates (at b8 T=500 that is the forward's peak)
+                out = None
                 # before a Flatten the spikes are written channel-first: its reshape is then a view
                 flat = i + 2 < len(blocks) and isinstance(blocks[i + 2], Flatten)
                 out = nxt.activate(pooled, consume=True, channels_first=flat)
