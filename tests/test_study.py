@@ -233,7 +233,11 @@ def test_workers_of_a_killed_main_process_stop_and_start_nothing(tmp_path):
     assert len(workers) == 2, "no two running trials seen"
     killed_at = dt.datetime.now()
     proc.kill()
-    proc.communicate(timeout=30)
+    t_kill = time.monotonic()
+    # the workers hold its pipes: they close when the workers exit (this once took over 30 s on a
+    # loaded machine, so the limit is the one stated below, checked by the clock)
+    proc.communicate(timeout=120)
+    assert time.monotonic() - t_kill < 60, "a worker outlived its main process by 60 s"
 
     def alive(pid):
         try:
