@@ -61,8 +61,9 @@ class FusionArm(Arm):
     needs = ("event", "depth")
 
     def build(self, cfg, input_shapes, n_classes):
-        ev, dp = (_scnn(cfg, s, n_classes) for s in input_shapes)
-        params, dropout, norm = _neurons(cfg["neuron"])
+        neurons = _neurons(cfg["neuron"])  # resolved once: the extractors and the head share them
+        ev, dp = (_scnn(cfg, s, n_classes, neurons) for s in input_shapes)
+        params, dropout, norm = neurons
         return FusionSCNN(ev, dp, n_classes, hidden=int(cfg["topology"]["dense"]), params=params, dropout=dropout,
                           norm=norm)
 
@@ -224,8 +225,8 @@ def _neurons(neuron: Mapping):
     return neuron_params(neuron), float(neuron["dropout"]), _norm(neuron)
 
 
-def _scnn(cfg: Mapping, shape, n_classes: int) -> SCNN:
-    params, dropout, norm = _neurons(cfg["neuron"])
+def _scnn(cfg: Mapping, shape, n_classes: int, neurons=None) -> SCNN:
+    params, dropout, norm = neurons or _neurons(cfg["neuron"])
     return SCNN(tuple(shape[:3]), n_classes, cfg["topology"], params, dropout=dropout, norm=norm)
 
 

@@ -51,7 +51,6 @@ def validate(cfg: Mapping) -> None:
     _train(cfg["train"])
     _encoding(cfg["encoding"])
     _topology(cfg["topology"])
-    check_range(cfg["neuron"], "dropout", "neuron", 0, 1, high_open=True)
 
     from snnstudy.encoding import make_encoder
 
