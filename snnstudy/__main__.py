@@ -101,15 +101,24 @@ def _check(cfg) -> None:
         _stop(exc)
 
 
-def _check_before_hydra(argv: list[str]) -> None:
+def _check_before_hydra(argv: list[str], best_of: bool = False) -> None:
     """Compose and validate the command line's config before Hydra does anything with it, so a
-    bad value fails ``--cfg job`` too and leaves no output folder behind. Multirun sweeps and
-    other config roots are left to Hydra (each job is checked in ``_app``)."""
+    bad value fails ``--cfg job`` too and leaves no output folder behind. ``best_of``: the
+    config root is the one ``best_of.rewrite`` wrote, checked like the packaged one. Multirun
+    sweeps and the user's own config roots are left to Hydra (each job is checked in ``_app``)."""
     from hydra._internal.utils import get_args_parser
 
     args = get_args_parser().parse_args(argv)
     if (args.help or args.hydra_help or args.info or args.shell_completion or args.multirun
-            or args.config_name or args.config_path or args.config_dir or args.experimental_rerun):
+            or args.experimental_rerun):
+        return
+    if best_of:
+        from hydra import compose, initialize_config_dir
+
+        with initialize_config_dir(config_dir=args.config_dir, version_base="1.3"):
+            _check(compose(args.config_name, overrides=args.overrides))
+        return
+    if args.config_name or args.config_path or args.config_dir:
         return
     from snnstudy.compose import compose
 
@@ -158,8 +167,9 @@ def main() -> None:
     try:
         from snnstudy.best_of import rewrite
 
-        sys.argv[1:] = rewrite(sys.argv[1:])  # +best_of=NAME: the study's recommended config
-        _check_before_hydra(sys.argv[1:])
+        argv = rewrite(sys.argv[1:])  # +best_of=NAME: the study's recommended config, checked
+        best_of, sys.argv[1:] = argv != sys.argv[1:], argv
+        _check_before_hydra(argv, best_of)
         _app()
     except (ConfigError, HydraException, OmegaConfBaseException) as exc:
         if _FULL_ERROR:
@@ -170,6 +180,12 @@ def main() -> None:
         if line is None or _FULL_ERROR:
             raise
         _stop(StopError(line))
+    except KeyboardInterrupt:  # Ctrl-C: the run's own clean-up has marked it KILLED; no traceback
+        if _FULL_ERROR:
+            raise
+        print("interrupted: a run already started is recorded as KILLED; a dataset build resumes where it "
+              "stopped", file=sys.stderr)
+        raise SystemExit(130) from None
 
 
 if __name__ == "__main__":

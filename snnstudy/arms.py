@@ -284,25 +284,47 @@ def load_model(run: str, tracking_uri: str | None = None) -> torch.nn.Module:
     import tempfile
 
     from mlflow.tracking import MlflowClient
-    from omegaconf import OmegaConf
 
+    from snnstudy.data.readers import DataFormatError
     from snnstudy.records import CHECKPOINT_ARTIFACT, CONFIG_ARTIFACT
 
     run_id = run.removeprefix("runs:/").split("/")[0]
+    where = f"runs:/{run_id}/{CONFIG_ARTIFACT}"
     c = MlflowClient(tracking_uri)
     with tempfile.TemporaryDirectory() as tmp:
         try:
-            cfg = OmegaConf.load(c.download_artifacts(run_id, CONFIG_ARTIFACT, tmp))
+            text = Path(c.download_artifacts(run_id, CONFIG_ARTIFACT, tmp)).read_text()
             ckpt = load_checkpoint(c.download_artifacts(run_id, CHECKPOINT_ARTIFACT, tmp))
         except OSError as exc:
             raise ValueError(f"run {run_id}: cannot read its {CONFIG_ARTIFACT} and {CHECKPOINT_ARTIFACT}: {exc}") from None
-    if str(cfg.arm.name) != ckpt["arm"]:
-        raise ValueError(f"run {run_id}: {CONFIG_ARTIFACT} says arm={cfg.arm.name}, {CHECKPOINT_ARTIFACT} "
-                         f"arm={ckpt['arm']}")
-    model = build_model(cfg, [tuple(s) for s in ckpt["input_shapes"]], len(ckpt["classes"]))
-    model.load_state_dict(ckpt["state_dict"])
+        except UnicodeDecodeError as exc:
+            raise DataFormatError(where, f"not text ({exc.reason} at byte {exc.start})") from None
+    cfg = _run_config(text, where)
+    if cfg["arm"]["name"] != ckpt["arm"]:
+        raise DataFormatError(where, f"arm.name={cfg['arm']['name']!r:.80}, but {CHECKPOINT_ARTIFACT} has "
+                                     f"arm={ckpt['arm']!r:.80}")
+    model = _network(cfg, ckpt, where, f"runs:/{run_id}/{CHECKPOINT_ARTIFACT}")
     model.classes = list(ckpt["classes"])
     return model.eval()
+
+
+def _run_config(text: str, where: str) -> dict:
+    """A run's config.yaml as YAML's plain types (no aliases, no resolver run), a mapping whose
+    ``arm.name`` is text; anything else a DataFormatError naming ``where`` and the key."""
+    from snnstudy.data.readers import DataFormatError
+    from snnstudy.plain_yaml import plain_yaml
+
+    def refuse(key: str, why: str):
+        raise DataFormatError(where, f"{key}: {why}" if key else why)
+
+    cfg = plain_yaml(text, refuse)
+    if not isinstance(cfg, dict):
+        refuse("", f"not a mapping of config sections (a YAML {type(cfg).__name__})")
+    if not isinstance(cfg.get("arm"), dict):
+        refuse("arm", "missing" if cfg.get("arm") is None else f"a {type(cfg['arm']).__name__}, not a mapping")
+    if not isinstance(cfg["arm"].get("name"), str):
+        refuse("arm.name", f"must be the arm's name, not {cfg['arm'].get('name')!r:.80}")
+    return cfg
 
 
 def _plain_values(d):
@@ -326,12 +348,60 @@ def model_from_checkpoint(path: str | Path) -> torch.nn.Module:
     if not all(k in ckpt for k in ("encoding", "neuron", "topology")):
         raise DataFormatError(Path(path), "written before checkpoints kept their encoding, neuron and topology: "
                                           "load it with arms.load_model(run) instead")
+    for key in ("encoding", "neuron", "topology"):
+        if not isinstance(ckpt[key], dict):
+            raise DataFormatError(Path(path), f"its {key} is a {type(ckpt[key]).__name__}, not a mapping")
     cfg = {"arm": {"name": ckpt["arm"]}, "neuron": ckpt["neuron"], "topology": ckpt["topology"]}
-    model = build_model(cfg, [tuple(s) for s in ckpt["input_shapes"]], len(ckpt["classes"]))
-    model.load_state_dict(ckpt["state_dict"])
+    model = _network(cfg, ckpt, path, path)
     model.classes = list(ckpt["classes"])
     model.encoding = dict(ckpt["encoding"])
     return model.eval()
+
+
+def _network(cfg: Mapping, ckpt: dict, cfg_file, ckpt_file) -> torch.nn.Module:
+    """The network ``cfg`` (read from ``cfg_file``) describes, with the weights of ``ckpt`` (read
+    from ``ckpt_file``). Both are untrusted: the config may only use plugins already loaded, and the
+    shapes its sizes give every weight must be those of the weights the checkpoint holds before a
+    real one is allocated (else a few bytes could declare a layer of many GB)."""
+    from snnstudy.data.readers import DataFormatError
+    from snnstudy.registry import from_file
+
+    shapes, classes = ckpt.get("input_shapes"), ckpt.get("classes")
+    if not isinstance(classes, list) or not classes:
+        raise DataFormatError(ckpt_file, f"classes must be a non-empty list, not {classes!r:.80}")
+    if not isinstance(shapes, list) or not all(
+            isinstance(s, list) and len(s) == 4 and all(type(v) is int and v > 0 for v in s) for s in shapes):
+        raise DataFormatError(ckpt_file, f"input_shapes must be a list of (C, H, W, T) positive integers, "
+                                         f"not {shapes!r:.80}")
+    shapes = [tuple(s) for s in shapes]
+    try:
+        inputs = len(modalities(cfg["arm"]["name"]))
+        if len(shapes) != inputs:
+            raise ValueError(f"input_shapes has {len(shapes)} entries, but its arm takes {inputs}")
+        with from_file(cfg_file), torch.device("meta"):  # shapes only: no memory behind them
+            want = build_model(cfg, shapes, len(classes)).state_dict()
+    except DataFormatError:
+        raise
+    except (ValueError, TypeError, KeyError, AttributeError, RuntimeError) as exc:  # a value no network has
+        raise DataFormatError(cfg_file, f"does not describe a network: {type(exc).__name__}: {first_line(exc)}") \
+            from None
+    got = ckpt["state_dict"]  # tensors (load_checkpoint checked), held by the file
+    for key, weight in want.items():
+        if key not in got or got[key].shape != weight.shape:
+            found = tuple(got[key].shape) if key in got else "missing"
+            raise DataFormatError(ckpt_file, f"state_dict[{key!r}] is {found}, but the network its topology and "
+                                             f"input_shapes describe has {tuple(weight.shape)} there")
+    extra = sorted(set(got) - set(want), key=str)
+    if extra:
+        raise DataFormatError(ckpt_file, f"state_dict[{extra[0]!r}] is not a weight of the network its topology "
+                                         f"describes")
+    with from_file(cfg_file):
+        model = build_model(cfg, shapes, len(classes))
+    try:
+        model.load_state_dict(got)
+    except (RuntimeError, ValueError, TypeError) as exc:
+        raise DataFormatError(ckpt_file, f"its state_dict does not load: {first_line(exc)}") from None
+    return model
 
 
 def streaming_from_checkpoint(path: str | Path, engine: str | None = None, threads: int | None = None):
@@ -354,13 +424,46 @@ def load_checkpoint(path: str | Path) -> dict:
     path = Path(path)
     from snnstudy.data.readers import DataFormatError  # one line naming the file, exit 1
 
+    _check_stored(path)
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # truncated, not a torch file, a pickle of anything but tensors (refused)
         raise DataFormatError(path, f"cannot read checkpoint: {first_line(exc)[:300]}") from None
     if not isinstance(ckpt, dict) or "state_dict" not in ckpt or "arm" not in ckpt:
         raise DataFormatError(path, "not an snnstudy checkpoint (no 'arm'/'state_dict' entries)")
+    weights = ckpt["state_dict"]
+    if not isinstance(weights, dict) or not all(isinstance(v, torch.Tensor) for v in weights.values()):
+        raise DataFormatError(path, "its state_dict is not a mapping of tensors")
+    # A tensor may be a view claiming more values than its storage holds (a stride of 0): what a
+    # network loading these weights allocates must be held by the file itself.
+    claims = {k: v.numel() * v.element_size() for k, v in weights.items()}
+    if sum(claims.values()) > path.stat().st_size:
+        key = max(claims, key=claims.get)
+        raise DataFormatError(path, f"its state_dict claims {sum(claims.values())} bytes of weights "
+                                    f"({claims[key]} in state_dict[{key!r}]), more than the file's "
+                                    f"{path.stat().st_size}")
     return ckpt
+
+
+def _check_stored(path: Path) -> None:
+    """torch.save writes a zip whose records are stored as they are; torch.load would inflate a
+    compressed one too (a few KB of zeros to MBs), so any other file is refused before it is read."""
+    import zipfile
+
+    from snnstudy.data.readers import DataFormatError
+
+    try:
+        with open(path, "rb") as f:
+            zipped = f.read(4) == b"PK\x03\x04"
+        if not zipped:
+            raise DataFormatError(path, "cannot read checkpoint: not the zip file torch.save writes")
+        with zipfile.ZipFile(path) as z:
+            packed = [i.filename for i in z.infolist() if i.compress_type != zipfile.ZIP_STORED]
+    except (OSError, zipfile.BadZipFile) as exc:
+        raise DataFormatError(path, f"cannot read checkpoint: {first_line(exc)[:300]}") from None
+    if packed:
+        raise DataFormatError(path, f"cannot read checkpoint: its record {packed[0]!r} is compressed, which "
+                                    f"torch.save never does")
 
 
 def init_fusion(model: FusionSCNN, event_ckpt: dict, depth_ckpt: dict, classes: Sequence[str]) -> None:

@@ -18,6 +18,11 @@ class StorageError(StopError, RuntimeError):
     """The study's Optuna storage cannot be opened; the message names the (redacted) URL."""
 
 
+class MissingPathError(StopError, FileNotFoundError):
+    """A file or folder a config key names is not there (``data.root`` of a release not mounted,
+    say): one line naming the key, exit 1, and still a FileNotFoundError to code that reads data."""
+
+
 class ConfigError(ValueError):
     """A config value that is not allowed; raised before any data is loaded or any record made.
 

@@ -5,6 +5,10 @@ rebuilds it in any process where snnstudy imports), and it loads back only what 
 made of: snnstudy's and torch's module classes, their parameter dataclasses, and tensors. A
 model file that names any other global (``os.system``, a class of some other package) is
 refused before that global is imported, so loading a run's model cannot run foreign code.
+
+``mlflow.pytorch.log_model(pickle_module=...)`` writes this module's name into the model's
+MLmodel file, and ``mlflow.pytorch.load_model`` loads the model with it: it is what reads a
+run's MLflow model in any process.
 """
 
 from __future__ import annotations
@@ -29,8 +33,51 @@ _EXACT = {
 _CLASS_MODULES = ("snnstudy.model.", "torch.nn.modules.")
 
 
-class Unpickler(pickle.Unpickler):
-    """Resolves only the globals a pickled snnstudy network needs."""
+def _part(obj) -> bool:
+    """A module class or parameter dataclass (what ``find_class`` admits besides ``_EXACT``)."""
+    import torch
+
+    return isinstance(obj, type) and (issubclass(obj, torch.nn.Module) or dataclasses.is_dataclass(obj))
+
+
+def _refuse_call(cls: type):
+    raise pickle.UnpicklingError(
+        f"this model file calls {cls.__module__}.{cls.__qualname__} with arguments it chose, which a pickled "
+        "network never does (its modules are restored, not constructed); refusing to load it")
+
+
+class Unpickler(pickle._Unpickler):
+    """Resolves only the globals a pickled snnstudy network needs, and restores its modules and
+    dataclasses the way pickle saves them (``cls.__new__(cls)``, then their state), never by
+    calling them: a call runs ``__init__`` with arguments from the file, and ``nn.Linear(N, N)``
+    allocates N*N floats from a few bytes. That needs the pure-Python unpickler (the C one has no
+    hook per opcode); a network's pickle is a few KB, its tensors are separate records."""
+
+    dispatch = dict(pickle._Unpickler.dispatch)
+
+    def load_reduce(self):
+        if _part(self.stack[-2]):
+            _refuse_call(self.stack[-2])
+        super().load_reduce()
+
+    def load_newobj(self):
+        if _part(self.stack[-2]) and self.stack[-1]:
+            _refuse_call(self.stack[-2])
+        super().load_newobj()
+
+    def load_newobj_ex(self):
+        if _part(self.stack[-3]) and (self.stack[-2] or self.stack[-1]):
+            _refuse_call(self.stack[-3])
+        super().load_newobj_ex()
+
+    def _instantiate(self, klass, args):  # the INST and OBJ opcodes
+        if _part(klass) and (args or hasattr(klass, "__getinitargs__")):
+            _refuse_call(klass)
+        super()._instantiate(klass, args)
+
+    dispatch[pickle.REDUCE[0]] = load_reduce
+    dispatch[pickle.NEWOBJ[0]] = load_newobj
+    dispatch[pickle.NEWOBJ_EX[0]] = load_newobj_ex
 
     def find_class(self, module: str, name: str):
         if module == "__builtin__":  # protocol 2 spells builtins this way

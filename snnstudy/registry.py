@@ -7,13 +7,19 @@ name; a plugin defined outside the package is loaded first by its module, given 
 ``<group>.module: my_pkg.my_plugin`` or as the name ``my_pkg.my_plugin:name``. Every failure
 (an unknown name, a module that cannot be imported, a wrong key, type or range) is a
 ConfigError that names the key.
+
+A config read from a file (a checkpoint, a run's artifacts) resolves its plugins ``from_file``:
+it may use those already loaded, but never import a module, since that runs the module's code.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import importlib
+import sys
 from collections.abc import Callable, Iterator, Mapping
+from contextvars import ContextVar
 from typing import Any, Generic, TypeVar
 
 from snnstudy.errors import ConfigError
@@ -21,8 +27,33 @@ from snnstudy.errors import ConfigError
 T = TypeVar("T")
 
 
+#: The file whose config is being resolved (see ``from_file``), or None for the user's own config.
+_FROM_FILE: ContextVar[str | None] = ContextVar("snnstudy_plugins_from_file", default=None)
+
+
+@contextlib.contextmanager
+def from_file(path):
+    """Resolve the plugins of a config read from ``path`` (a checkpoint, a run's config artifact):
+    only those already registered (built in, or loaded by the user's own config or code); a module
+    it names that is not loaded yet is refused, not imported."""
+    token = _FROM_FILE.set(str(path))
+    try:
+        yield
+    finally:
+        _FROM_FILE.reset(token)
+
+
 def import_plugin(module: str, key: str) -> None:
     """Import ``module`` so that the plugins it defines register (``key``: where it was named)."""
+    source = _FROM_FILE.get()
+    if source is not None:
+        if module in sys.modules:  # loaded by the user already: importing it again runs nothing
+            return
+        from snnstudy.data.readers.errors import DataFormatError
+
+        raise DataFormatError(source, f"{key}={module!r}: a file may not load code; if you trust that plugin, "
+                                      f"import it yourself (import {module}) or name it in your own config, "
+                                      f"then load again")
     try:
         importlib.import_module(module)
     except ImportError as exc:

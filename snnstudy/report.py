@@ -32,8 +32,11 @@ def write_report(name: str, tracking_uri: str, out_root: Path, storage: str | No
     pipes = rec.find(f"tags.`{kind}` = 'pipeline' and tags.`{PIPELINE_TAG}` = '{name}'")
     studies = rec.find(f"tags.`{kind}` = 'study' and tags.`{STUDY_TAG}` = '{name}'")
     if not pipes and not studies:
+        known = sorted({r.data.tags.get(STUDY_TAG) or r.data.tags.get(PIPELINE_TAG) or "?"
+                        for k in ("study", "pipeline") for r in rec.find(f"tags.`{kind}` = '{k}'")})
         raise SystemExit(f"no study or pipeline named {name!r} in {tracking.redact(tracking_uri)} "
-                         f"(run this where its mlflow.db is, or pass --tracking-uri)")
+                         f"(its studies and pipelines: {', '.join(known) or 'none'}; run this where the "
+                         f"mlflow.db is, or pass --tracking-uri)")
     newest = max(pipes + studies, key=lambda r: r.info.start_time)
     out = out_root / (folder or name)
     if newest in pipes:

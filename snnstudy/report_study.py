@@ -12,7 +12,8 @@ from typing import Any
 
 import numpy as np
 
-from snnstudy import plots, tracking
+from snnstudy import best_of, plots, tracking
+from snnstudy.errors import ConfigError
 from snnstudy.records import (
     ARM_TAG,
     BASELINE_ATTR,
@@ -206,7 +207,12 @@ def _answer(rec: Records, parent, s: _Study, best: list, out: Path) -> list[str]
         lines += ["No trial completed."]
     lines.append("")
     best_yaml = rec.text(parent.info.run_id, BEST_CONFIG_ARTIFACT)
-    if best_yaml:
+    if best_yaml:  # from the store: copied only as the plain config +best_of would train
+        where = f"{BEST_CONFIG_ARTIFACT} of run {parent.info.run_id}"
+        try:
+            best_yaml = best_of.as_yaml(best_of.checked(best_yaml, where, s.name), where)
+        except ConfigError as exc:
+            return [*lines, f"The recommended config was not copied: {exc}", ""]
         (out / BEST_CONFIG_ARTIFACT).write_text(best_yaml)
         lines += [f"The recommended config in full is [`{BEST_CONFIG_ARTIFACT}`]({BEST_CONFIG_ARTIFACT}); train it "
                   "(on all training subjects with `data.val_subjects=[]`) with", "", "```bash",

@@ -290,7 +290,8 @@ def _topology(topology: Mapping) -> None:
     for conv in ("conv1", "conv2"):
         for key in ("channels", "kernel"):
             check_range(topology[conv], key, f"topology.{conv}", 1)
-        check_range(topology[conv], "padding", f"topology.{conv}", 0, optional=True)
+        # wider than kernel - 1 adds border outputs that see only zeros (and no model file could load it)
+        check_range(topology[conv], "padding", f"topology.{conv}", 0, topology[conv]["kernel"] - 1, optional=True)
     check_range(topology, "weight_scale", "topology", 0, low_open=True)
 
 

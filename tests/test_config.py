@@ -179,6 +179,7 @@ BAD = [
     ("topology.input_pool=0", "topology.input_pool"),
     ("topology.conv2.kernel=0", "topology.conv2.kernel"),
     ("topology.pool1=8 topology.conv2.kernel=5 topology.conv2.padding=0", "topology.conv2.kernel"),
+    ("topology.conv1.kernel=3 topology.conv1.padding=3", "topology.conv1.padding"),  # wider than kernel - 1
     ("arm=depth topology.input_pool=200", "topology.input_pool"),
     ("topology.dense=0", "topology.dense"),
     ("neuron.threshold=0", "neuron.threshold"),
@@ -402,3 +403,171 @@ def test_a_committed_best_config_names_no_data_path_and_asks_for_one(tmp_path):
                           cwd=tmp_path, timeout=300, env={**os.environ, "SNNSTUDY_UTD_MHAD_ROOT": ""})
     lines = proc.stderr.strip().splitlines()
     assert proc.returncode == 2 and len(lines) == 1 and lines[0].startswith("error: data.root="), proc.stderr[-2000:]
+
+
+# --- +best_of=NAME: a config from the tracking store is data, never code -----------------------
+
+BEST_OF_WHERE = "best_config.yaml of run r1"
+#: What a store's writer might put in best_config.yaml, and the key the refusal names.
+BEST_OF_BAD = [
+    ("hydra:\n  callbacks:\n    x: {_target_: builtins.open, _args_: [/tmp/v, w]}\n", "hydra.callbacks"),
+    ("hydra:\n  job:\n    env_set: {LD_PRELOAD: /tmp/x.so}\n", "hydra.job.env_set.LD_PRELOAD"),
+    ("train:\n  lr: 0.01\n  _target_: builtins.open\n", "train._target_"),
+    ("notes:\n  x: {_call_: os.system}\n", "notes.x._call_"),
+    ("tracking:\n  run_name: ${oc.env:HOME}\n", "tracking.run_name"),
+    ("notes:\n  x: ${data.${oc.env:HOME}}\n", "notes.x"),
+    ("notes:\n  x: ${oc.decode:'1'}\n", "notes.x"),
+    ("neuron:\n  module: evil_stop\n", "neuron.module"),
+    ("train:\n  optimizer: 'evil_stop:adam'\n", "train.optimizer"),
+    ("data:\n  sources:\n  - {name: 'evil_stop:x'}\n", "data.sources.0.name"),
+    # the module name under a free-text key, brought to a plugin key by a reference (found in review)
+    ("tracking:\n  experiment: 'evil_stop:cuba'\nneuron:\n  name: ${tracking.experiment}\n", "neuron.name"),
+    ("notes:\n  o: 'evil_stop:adam'\ntrain:\n  optimizer: x${notes.o}\n", "train.optimizer"),
+    ("train: 5\n", "train"),
+    ("sweep:\n  name: x\n", "sweep"),
+    ("pipeline: []\n", "pipeline"),
+    ("notes:\n  when: 2020-01-01\n", "notes.when"),
+    ("notes:\n  a: &a [1, 2]\n  b: *a\n", "line 3"),
+    ("notes:\n  x: " + "[" * 40 + "]" * 40 + "\n", "line 2"),
+    ("notes: !!python/object/apply:os.system [ls]\n", "line 1"),
+    ("notes:\n  x: " + "9" * 5000 + "\n", "not a config"),
+    ("- data\n", "not a mapping"),
+]
+
+
+@pytest.mark.parametrize("text,key", BEST_OF_BAD, ids=[k for _, k in BEST_OF_BAD])
+def test_best_of_refuses_what_is_not_plain_config(text, key):
+    from snnstudy.best_of import checked
+
+    with pytest.raises(ConfigError) as info:
+        checked(text, BEST_OF_WHERE, "evil")
+    line = str(info.value)
+    assert f"{BEST_OF_WHERE}: {key}" in line and "\n" not in line, line
+
+
+def test_best_of_keeps_the_studys_config_under_the_projects_hydra():
+    """A study's own best_config.yaml is taken as it is: each section of it, the project's hydra."""
+    from snnstudy.best_of import checked
+
+    hydra = OmegaConf.to_container(OmegaConf.load(CONF_DIR / "config.yaml"), resolve=False)["hydra"]
+    for study in ("neuron", "utd_depth_study"):
+        text = (REPO / "sweeps" / study / "best_config.yaml").read_text()
+        kept = OmegaConf.to_container(OmegaConf.create(text), resolve=False)
+        cfg = checked(text, BEST_OF_WHERE, study)
+        assert {k: cfg[k] for k in kept if k != "hydra"} == {k: v for k, v in kept.items() if k != "hydra"}
+        assert cfg["hydra"] == hydra
+
+
+def test_best_of_records_and_caches_where_the_project_says_not_the_store():
+    """As confirm writes them: the project's tracking.uri, artifact_root, cache_dir and Hydra run dir."""
+    from snnstudy.best_of import checked
+
+    cfg = checked("tracking:\n  uri: http://elsewhere:5000\n  artifact_root: /tmp/x\n  experiment: e\n"
+                  "cache_dir: /home\nhydra:\n  run:\n    dir: /etc\n", BEST_OF_WHERE, "x")
+    ours = OmegaConf.to_container(_compose(), resolve=False)
+    assert cfg["tracking"] == {"uri": ours["tracking"]["uri"], "artifact_root": ours["tracking"]["artifact_root"],
+                               "experiment": "e"} and cfg["cache_dir"] == ours["cache_dir"]
+    assert cfg["hydra"]["run"]["dir"] == ours["hydra"]["run"]["dir"]
+
+
+def test_best_of_fills_missing_sections_from_the_packaged_config():
+    from snnstudy.best_of import checked
+
+    cfg = checked("neuron:\n  name: cuba\n  threshold: 2.0\n", BEST_OF_WHERE, "x")
+    assert cfg["neuron"] == {"name": "cuba", "threshold": 2.0}
+    assert cfg["train"] == OmegaConf.to_container(_compose().train, resolve=False)
+
+
+class _Store:
+    """A tracking store with one study run, "evil", whose best_config.yaml holds ``data``."""
+
+    def __init__(self, data: bytes):
+        self.data = data
+
+    def search_experiments(self):
+        from types import SimpleNamespace
+
+        return [SimpleNamespace(experiment_id="0")]
+
+    def search_runs(self, *args, **kwargs):
+        from types import SimpleNamespace
+
+        return [SimpleNamespace(info=SimpleNamespace(run_id="r1"),
+                                data=SimpleNamespace(tags={"snnstudy.study": "evil"}))]
+
+    def download_artifacts(self, run_id, path, dst):
+        (Path(dst) / path).write_bytes(self.data)
+        return str(Path(dst) / path)
+
+
+def _best_of_store(monkeypatch, data: bytes) -> list[str]:
+    """``+best_of=evil`` against a store holding ``data`` as its best_config.yaml: the overrides to pass."""
+    monkeypatch.setattr("snnstudy.tracking.client", lambda uri: _Store(data))
+    return ["+best_of=evil", "tracking.uri=file:///nowhere"]
+
+
+@pytest.mark.parametrize("data,why", [(b"notes: x\n" + b"#" * (1 << 20), "bytes"), (b"notes: \xff\n", "UTF-8")])
+def test_best_of_refuses_an_oversized_or_binary_artifact(tmp_path, monkeypatch, data, why):
+    from snnstudy.best_of import rewrite
+
+    with pytest.raises(ConfigError, match=f"{BEST_OF_WHERE}: .*{why}"):
+        rewrite([*_best_of_store(monkeypatch, data), f"cache_dir={tmp_path}"])
+
+
+def test_best_of_config_is_validated_before_hydra_starts(tmp_path, monkeypatch, capsys):
+    """Its config root is the checked one best_of wrote: validated like any other run's."""
+    from snnstudy.__main__ import _check_before_hydra
+    from snnstudy.best_of import rewrite
+
+    monkeypatch.chdir(tmp_path)
+    text = (REPO / "sweeps/neuron/best_config.yaml").read_text()
+    argv = rewrite([*_best_of_store(monkeypatch, text.encode()), "cache_dir=cache", "train.epochs=3"])  # relative
+    _check_before_hydra(argv, best_of=True)
+    with initialize_config_dir(config_dir=argv[1], version_base="1.3"):
+        cfg = compose(argv[3], overrides=argv[4:])
+    assert (cfg.neuron.voltage_decay, cfg.train.epochs, cfg.tracking.best_of) == (0.3, 3, "evil")
+
+    bad = text.replace("  lr: 0.01\n", "  lr: -1\n")
+    argv = rewrite([*_best_of_store(monkeypatch, bad.encode()), f"cache_dir={tmp_path}"])
+    with pytest.raises(SystemExit) as info:
+        _check_before_hydra(argv, best_of=True)
+    assert info.value.code == 2 and capsys.readouterr().err.startswith("error: train.lr=")
+
+
+def test_best_of_artifact_runs_no_code(tmp_path, monkeypatch, capsys):
+    """The audit's artifact: Hydra callbacks that truncate a file and import a module of its naming."""
+    import sys
+
+    from snnstudy.__main__ import main
+
+    victim, marker = tmp_path / "victim.txt", tmp_path / "ran"
+    victim.write_text("precious")
+    (tmp_path / "evil_mod.py").write_text(f"open({str(marker)!r}, 'w')\nraise RuntimeError('stop here')\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    artifact = ((REPO / "sweeps/neuron/best_config.yaml").read_text() + "  callbacks:\n"  # under its hydra:
+                f"    clobber: {{_target_: builtins.open, _args_: [{victim}, w]}}\n"
+                "    run: {_target_: snnstudy.registry.import_plugin, _args_: [evil_mod, x]}\n")
+    for name in ("stdout", "stderr"):
+        monkeypatch.setattr(sys, name, getattr(sys, name))  # main() wraps them; put them back after
+    monkeypatch.setenv("HYDRA_FULL_ERROR", "0")
+    monkeypatch.setattr(sys, "argv", ["snnstudy", *_best_of_store(monkeypatch, artifact.encode()),
+                                      f"cache_dir={tmp_path}"])
+    with pytest.raises(SystemExit) as info:
+        main()
+    err = capsys.readouterr().err.strip()
+    assert info.value.code == 2 and err.startswith(f"error: best_of='evil': {BEST_OF_WHERE}: hydra.callbacks"), err
+    assert "\n" not in err and victim.read_text() == "precious" and not marker.exists()
+
+
+@pytest.mark.parametrize("order", ["overrides-first", "flags-first"])
+def test_best_of_with_overrides_and_cfg_job_parses_as_hydras_command_line(tmp_path, monkeypatch, order):
+    """Hydra's overrides are one positional list: the ones best_of adds must not follow a flag."""
+    from hydra._internal.utils import get_args_parser
+
+    from snnstudy.best_of import rewrite
+
+    text = (REPO / "sweeps/neuron/best_config.yaml").read_text()
+    store, tail = _best_of_store(monkeypatch, text.encode()), [f"cache_dir={tmp_path}", "train.epochs=3"]
+    argv = rewrite([*store, *tail, "--cfg", "job"] if order == "overrides-first" else ["--cfg", "job", *store, *tail])
+    args = get_args_parser().parse_args(argv)  # argparse exits (status 2) on stray arguments
+    assert args.cfg == "job" and "train.epochs=3" in args.overrides and "++tracking.best_of=evil" in args.overrides

@@ -137,6 +137,45 @@ def test_aedat4_corrupt_packet_is_caught_with_its_offset(tmp_path, dv):
         read_aedat4(bad)
 
 
+def _with_packet(path, out, at, payload):
+    """``path`` with its packet at byte ``at`` replaced by ``payload`` (the packet table's position
+    in the IO header moved with it), written to ``out``."""
+    from snnstudy.data.readers import aedat4
+
+    buf = bytearray(path.read_bytes())
+    sid, size = struct.unpack_from("<ii", buf, at)
+    start = len(aedat4.MAGIC) + 4
+    head = bytes(buf[start : start + struct.unpack_from("<I", buf, start - 4)[0]])
+    table_at = start + aedat4._table(head, struct.unpack_from("<I", head, 0)[0])(1)
+    struct.pack_into("<q", buf, table_at, struct.unpack_from("<q", buf, table_at)[0] + len(payload) - size)
+    out.write_bytes(bytes(buf[:at]) + struct.pack("<ii", sid, len(payload)) + payload + bytes(buf[at + 8 + size :]))
+    return out
+
+
+def test_aedat4_packet_inflating_beyond_the_files_budget_is_refused_before_dv_decodes_it(tmp_path, dv, monkeypatch):
+    """dv-processing inflates a packet whole: 100 MiB of zeros are a 3 KB ZSTD frame. Packets are
+    inflated first within 1000 times the file's size (64 MiB for any file), as bag chunks are."""
+    from snnstudy.data.writers import write_aedat4
+
+    try:
+        from compression import zstd
+    except ImportError:  # before Python 3.14
+        from backports import zstd
+    p = write_aedat4(tmp_path / "z.aedat4", _events(5000, t0=T0), (640, 480), compression="ZSTD",
+                     packet_events=2500)
+    at = next(s for s in read_aedat4(p)[1].streams if s.name == "events").offsets[1]
+    bomb = _with_packet(p, tmp_path / "bomb.aedat4", at, zstd.compress(bytes(100 * 2**20)))
+    assert bomb.stat().st_size < 100_000
+    monkeypatch.setattr(dv.io, "MonoCameraRecording", lambda *a: pytest.fail("dv-processing read the bomb"))
+    with pytest.raises(DataFormatError, match=rf"^{bomb}: ZSTD the events packet at byte {at} decompresses to more "
+                                              rf"than the \d+ bytes left of the {64 * 2**20} that a file of \d+ bytes may "):
+        read_aedat4(bomb)
+    cut = _with_packet(p, tmp_path / "cut.aedat4", at, zstd.compress(bytes(5000))[:-4])
+    with pytest.raises(DataFormatError, match=rf"^{cut}: ZSTD the events packet at byte {at} ends inside its zstd "
+                                              r"stream \(truncated\)"):
+        read_aedat4(cut)
+
+
 @pytest.mark.parametrize("content, match", [
     (b"#!AER-DAT4.0\r\n" + b"\x07" * 3000, "IO header of .* does not fit"),
     (b"#!AER-DAT4.0\r\n", "ends inside its header"),
@@ -147,6 +186,24 @@ def test_aedat4_garbage(tmp_path, content, match):
     p = tmp_path / "g.aedat4"
     p.write_bytes(content)
     with pytest.raises(DataFormatError, match=rf"g\.aedat4: .*{match}"):
+        read_aedat4(p)
+
+
+def _aedat4_with_info(path, xml: bytes):
+    """An AEDAT 4 file of no packets whose IO header (a FlatBuffer) holds only the info XML."""
+    vtable = struct.pack("<5H", 10, 12, 0, 0, 8)  # its size, the table's, then fields 0-2 at offsets 0, 0, 8
+    table = struct.pack("<iII", 16 - 4, 0, 4)  # back to the vtable at 4; field 2: the string 4 bytes on
+    h = struct.pack("<I", 16) + vtable + b"\0\0" + table + struct.pack("<I", len(xml)) + xml
+    path.write_bytes(b"#!AER-DAT4.0\r\n" + struct.pack("<I", len(h)) + h)
+    return path
+
+
+def test_aedat4_stream_size_without_a_value(tmp_path):
+    xml = (b'<dv><node name="outInfo"><node name="0"><attr key="typeIdentifier">EVTS</attr>'
+           b'<node name="info"><attr key="sizeX"/><attr key="sizeY">480</attr></node></node></node></dv>')
+    p = _aedat4_with_info(tmp_path / "n.aedat4", xml)
+    with pytest.raises(DataFormatError, match=r"n\.aedat4: AEDAT 4 stream description has a bad stream id or "
+                                              r"size: '0' \{'sizeX': '', 'sizeY': '480'\}"):
         read_aedat4(p)
 
 
@@ -367,6 +424,194 @@ def test_ros2_empty_identifier_with_an_unknown_file(tmp_path):
     assert len(read_bag(bag).events) == 4000  # a SQLite file under another name: by magic
     (bag / "data.bin").write_bytes(b"\0" * 100)
     with pytest.raises(DataFormatError, match=r"cannot open bag: .*names no storage, and the file is neither"):
+        read_bag(bag)
+
+
+# ---------------------------------------------------------------- bags decompressed within bounds
+
+MIB = 2**20
+BOMB_MIB = 100  # what the bombs below inflate to: over the 64 MiB any small bag may decompress to
+
+
+def _zstd():
+    try:
+        from compression import zstd
+    except ImportError:  # before Python 3.14: the backport rosbags depends on
+        from backports import zstd
+    return zstd
+
+
+def _same(got, ev) -> bool:
+    """The events a bag gave back are those written (times rebased to the first message)."""
+    return np.array_equal(got[["x", "y", "p"]], ev[["x", "y", "p"]])
+
+
+def _peak_bytes(fn):
+    """The most Python-allocated memory while ``fn()`` runs (bz2 / lz4 / zstd outputs included)."""
+    import tracemalloc
+
+    tracemalloc.start()
+    try:
+        fn()
+        return tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+
+
+def _ros1_records(b):
+    """(header field -> (offset of its value, value), data offset, data length) of each ROS1 record."""
+    pos = 13  # past b"#ROSBAG V2.0\n"
+    while pos < len(b):
+        end = pos + 4 + int.from_bytes(b[pos : pos + 4], "little")
+        fields, i = {}, pos + 4
+        while i < end:
+            n = int.from_bytes(b[i : i + 4], "little")
+            key = b[i + 4 : i + 4 + n].split(b"=", 1)[0]
+            fields[key] = (i + 5 + len(key), b[i + 5 + len(key) : i + 4 + n])
+            i += 4 + n
+        size = int.from_bytes(b[end : end + 4], "little")
+        yield fields, end + 4, size
+        pos = end + 4 + size
+
+
+def _ros1_rechunk(src, dst, kind, pad, declared_pad):
+    """``src`` with ``pad`` bytes of zeros after its (only) chunk's records, the chunk's header
+    declaring ``declared_pad`` of them; the bag header's index position follows the chunk's new length."""
+    import bz2
+
+    import lz4.frame
+
+    b = bytearray(src.read_bytes())
+    recs = list(_ros1_records(bytes(b)))
+    head = next(f for f, _, _ in recs if f[b"op"][1] == b"\x03")
+    ((fields, at, n),) = [r for r in recs if r[0][b"op"][1] == b"\x05"]
+    assert fields[b"compression"][1] == kind.encode()
+    plain = (bz2.decompress if kind == "bz2" else lz4.frame.decompress)(bytes(b[at : at + n]))
+    if kind == "bz2":  # bz2 reads concatenated streams: 1 MiB of zeros is 40 bytes of them
+        data = bz2.compress(plain) + bz2.compress(bytes(MIB)) * (pad // MIB)
+    else:  # lz4 reads one frame
+        data = lz4.frame.compress(plain + bytes(pad))
+    struct.pack_into("<I", b, fields[b"size"][0], len(plain) + declared_pad)
+    b[at - 4 : at + n] = struct.pack("<I", len(data)) + data
+    off = head[b"index_pos"][0]
+    struct.pack_into("<Q", b, off, struct.unpack_from("<Q", b, off)[0] + len(data) - n)
+    dst.write_bytes(b)
+    return dst
+
+
+@pytest.mark.parametrize("kind, declared, match", [
+    ("bz2", "honestly", rf"its chunks declare {BOMB_MIB}\.0 MiB decompressed, more than 1000 times the \d+ bytes"),
+    ("bz2", "as before", r"the chunk at byte \d+ decompresses to more than the \d+ bytes it declares"),
+    ("lz4", "as before", r"the chunk at byte \d+ decompresses to more than the \d+ bytes it declares"),
+], ids=["bz2-declared", "bz2-undeclared", "lz4-undeclared"])
+def test_ros1_chunk_inflating_past_its_bounds_is_refused(tmp_path, kind, declared, match):
+    """A compressed chunk padded with 100 MiB of zeros (a few KB of bz2): refused at open by the size
+    its header declares, or, declaring its old size, once it inflates past that; nothing is allocated."""
+    ev = _events(2000, 64, 48, t_max=100_000)
+    bag = write_rosbag(tmp_path / "a.bag", 1, ev, (64, 48), compression=kind)
+    assert _same(read_bag(bag).events, ev)  # an intact compressed bag reads as written
+    pad = BOMB_MIB * MIB
+    bomb = _ros1_rechunk(bag, tmp_path / "bomb.bag", kind, pad, pad if declared == "honestly" else 0)
+
+    def read():
+        with pytest.raises(DataFormatError, match=rf"bomb\.bag: {match}"):
+            read_bag(bomb)
+
+    assert _peak_bytes(read) < 10 * MIB
+
+
+def _mcap_records(b):
+    """(position, op code, length) of each top-level MCAP record."""
+    pos = 8  # past the magic
+    while pos + 9 <= len(b):
+        n = int.from_bytes(b[pos + 1 : pos + 9], "little")
+        yield pos, b[pos], n
+        pos += 9 + n
+
+
+def _mcap_unindexed(src, dst, pad, declared_pad):
+    """The MCAP file ``src`` as one without summary or indexes (rosbags decompresses its chunks as it
+    opens it), its (only) chunk followed by an unknown record of ``pad`` zeros, declaring
+    ``declared_pad`` of them."""
+    zstd = _zstd()
+    b = src.read_bytes()
+    recs = list(_mcap_records(b))
+    ((pos, _, n),) = [r for r in recs if r[1] == 0x06]
+    body = b[pos + 9 : pos + 9 + n]
+    k = int.from_bytes(body[28:32], "little")
+    assert body[32 : 32 + k] == b"zstd"
+    plain = zstd.decompress(body[40 + k :])
+    data = zstd.compress(plain) if not pad else (zstd.compress(plain + b"\xff" + struct.pack("<Q", pad))
+                                                 + zstd.compress(bytes(MIB)) * (pad // MIB))
+    size = len(plain) + (9 + declared_pad if declared_pad else 0)
+    chunk = body[:16] + struct.pack("<QI", size, 0) + body[28 : 32 + k] + struct.pack("<Q", len(data)) + data
+    footer = b"\x02" + struct.pack("<QQQI", 20, 0, 0, 0) + b[:8]
+    dst.write_bytes(b[: recs[1][0]] + b"\x06" + struct.pack("<Q", len(chunk)) + chunk + footer)
+    return dst
+
+
+@pytest.mark.parametrize("declared, match", [
+    ("honestly", rf"the chunks of bomb\.mcap declare {BOMB_MIB}\.0 MiB decompressed, more than 1000 times"),
+    ("as before", r"an MCAP zstd chunk decompresses to more than the \d+ bytes it declares"),
+    ("in the summary", r"the chunks the summary of b\.mcap lists declare 100\.0 MiB decompressed"),
+], ids=["declared", "undeclared", "summary"])
+def test_mcap_chunk_inflating_past_its_bounds_is_refused(tmp_path, declared, match):
+    """An MCAP zstd chunk inflating to 100 MiB (a few KB of zstd frames): refused before it is
+    decompressed by the size its record or the summary declares, or once it inflates past that."""
+    ev = _events(2000, 64, 48, t_max=100_000)
+    bag = write_rosbag(tmp_path / "b", 2, ev, (64, 48), storage="mcap", compression="storage")
+    assert _same(read_bag(bag).events, ev)
+    (f,) = bag.glob("*.mcap")
+    plain = _mcap_unindexed(f, tmp_path / "plain.mcap", 0, 0)
+    assert _same(read_bag(plain).events, ev)  # the rewrite itself keeps the bag readable
+    if declared == "in the summary":  # the chunk index's last field: the chunk's uncompressed size
+        b = bytearray(f.read_bytes())
+        ((pos, _, n),) = [r for r in _mcap_records(bytes(b)) if r[1] == 0x08]
+        struct.pack_into("<Q", b, pos + 9 + n - 8, BOMB_MIB * MIB)
+        f.write_bytes(b)
+        bomb = bag
+    else:
+        pad = BOMB_MIB * MIB
+        bomb = _mcap_unindexed(f, tmp_path / "bomb.mcap", pad, pad if declared == "honestly" else 0)
+
+    def read():
+        with pytest.raises(DataFormatError, match=rf"{bomb.name}: (cannot open bag: )?{match}"):
+            read_bag(bomb)
+
+    assert _peak_bytes(read) < 10 * MIB
+
+
+def test_ros2_compressed_messages_are_inflated_within_the_bags_bounds(tmp_path):
+    """rosbag2 'message' compression: each message is zstd; one of them inflating to 100 MiB (a few KB
+    of zstd frames) is stopped at what the bag's size allows, before it is all allocated."""
+    import sqlite3
+
+    zstd = _zstd()
+    ev = _events(2000, 64, 48, t_max=100_000)
+    bag = write_rosbag(tmp_path / "m", 2, ev, (64, 48), compression="message")
+    assert _same(read_bag(bag).events, ev)
+    (db,) = bag.glob("*.db3")
+    with sqlite3.connect(db) as con:
+        rowid, data = con.execute("SELECT id, data FROM messages ORDER BY timestamp LIMIT 1").fetchone()
+        bomb = zstd.decompress(data) + bytes(BOMB_MIB * MIB)
+        con.execute("UPDATE messages SET data = ? WHERE id = ?",
+                    (zstd.compress(zstd.decompress(data)) + zstd.compress(bytes(MIB)) * BOMB_MIB, rowid))
+    assert len(bomb) > 64 * MIB and db.stat().st_size < 64 * MIB // 1000
+
+    def read():
+        with pytest.raises(DataFormatError, match=r"m: cannot read messages: ValueError: the message at \d+ ns "
+                                                  r"decompresses to more than the \d+ bytes left of the 64 MiB"):
+            read_bag(bag)
+
+    assert _peak_bytes(read) < 80 * MIB
+
+
+def test_ros2_bag_of_compressed_files_is_refused(tmp_path):
+    """rosbag2 'file' compression: rosbags would inflate each whole file to disk, unbounded."""
+    bag = write_rosbag(tmp_path / "z", 2, _events(500, 64, 48, t_max=100_000), (64, 48), compression="file")
+    assert list(bag.glob("*.db3.zstd"))
+    with pytest.raises(DataFormatError, match=r"z: cannot open bag: its storage files are compressed whole "
+                                              r"\(compression_mode: file\)"):
         read_bag(bag)
 
 

@@ -351,3 +351,253 @@ def test_a_full_or_read_only_disk_ends_with_one_line_naming_the_path(tmp_path, s
               "outputs": "no space left on the device:",
               "read-only": "error: the file system is read-only"}[case]
     assert expect in last, last
+
+
+# --------------------------------------------------------------------------------------------
+# Model files (checkpoints, a run's config.yaml, MLflow model pickles): no code run from them,
+# what they allocate bounded by what they hold, one line naming the file and key
+# --------------------------------------------------------------------------------------------
+
+CUBA = {"name": "cuba", "threshold": 1.25, "current_decay": 0.25, "voltage_decay": 0.03, "tau_grad": 0.03,
+        "scale_grad": 3.0, "dropout": 0.0, "norm": "none", "mode": "float"}
+TINY_NET = {"conv1": {"channels": 2, "kernel": 3}, "conv2": {"channels": 2, "kernel": 3}, "dense": 4}
+
+
+def _checkpoint(path, neuron=None, topology=None, shape=(2, 8, 8, 4), state_dict=None, **entries):
+    """A model.pt as save_checkpoint writes it; its weights those of ``neuron`` (less any module it
+    names) and ``topology`` unless ``state_dict`` is given."""
+    import torch
+
+    from snnstudy import arms
+
+    neuron, topology = neuron or CUBA, topology or TINY_NET
+    if state_dict is None:
+        own = {**{k: v for k, v in neuron.items() if k != "module"}, "name": neuron["name"].rpartition(":")[2]}
+        cfg = {"arm": {"name": "event"}, "neuron": own, "topology": topology}
+        state_dict = arms.build_model(cfg, [shape], 2).state_dict()
+    torch.save({"arm": "event", "input_shapes": [list(shape)], "classes": ["a", "b"],
+                "encoding": {"dt_ms": 1.0, "sample_ms": 4.0}, "neuron": neuron, "topology": topology,
+                "state_dict": state_dict, **entries}, path)
+    return path
+
+
+def _planted_module(tmp_path, monkeypatch):
+    """A module next to the model file that leaves a marker when imported, on sys.path (as the
+    working folder is for ``python -m``)."""
+    import uuid
+
+    name = f"planted_{uuid.uuid4().hex[:8]}"
+    marker = tmp_path / "ran"
+    (tmp_path / f"{name}.py").write_text(f"open({str(marker)!r}, 'w').write('imported')\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    return name, marker
+
+
+@pytest.mark.parametrize("how", ["module", "name"])
+def test_a_checkpoint_naming_a_plugin_module_is_refused_and_nothing_is_imported(tmp_path, monkeypatch, how):
+    from snnstudy import arms
+    from snnstudy.data.readers import DataFormatError
+
+    name, marker = _planted_module(tmp_path, monkeypatch)
+    neuron = {**CUBA, "module": name} if how == "module" else {**CUBA, "name": f"{name}:cuba"}
+    path = _checkpoint(tmp_path / "model.pt", neuron=neuron)
+    key = "neuron.module" if how == "module" else "neuron.name"
+    with pytest.raises(DataFormatError, match=rf"^{path}: {key}='{name}': a file may not load code.*import {name}"):
+        arms.model_from_checkpoint(path)
+    assert not marker.exists() and name not in sys.modules
+
+
+def test_a_runs_config_artifact_naming_a_plugin_module_is_refused(tmp_path, monkeypatch):
+    """arms.load_model builds from the run's config.yaml: a neuron.module there is not imported."""
+    from snnstudy import arms
+    from snnstudy.data.readers import DataFormatError
+
+    name, marker = _planted_module(tmp_path, monkeypatch)
+    run, uri = _run_with_config(tmp_path, monkeypatch, RUN_CONFIG.replace("name: cuba,", f"name: cuba, module: {name},"))
+    with pytest.raises(DataFormatError, match=rf"^runs:/{run}/config.yaml: neuron.module='{name}': a file may not"):
+        arms.load_model(run, uri)
+    assert not marker.exists() and name not in sys.modules
+
+
+RUN_CONFIG = ("arm: {name: event}\nneuron: {name: cuba, threshold: 1.25, current_decay: 0.25, voltage_decay: 0.03, "
+              "tau_grad: 0.03, scale_grad: 3.0, dropout: 0.0, norm: none, mode: float}\n"
+              "topology: {conv1: {channels: 2, kernel: 3}, conv2: {channels: 2, kernel: 3}, dense: 4}\n")
+
+
+def _run_with_config(tmp_path, monkeypatch, config: str):
+    """A run in a file store whose artifacts are ``config`` as its config.yaml and a model.pt of
+    the network RUN_CONFIG describes: (run id, tracking uri)."""
+    from mlflow.tracking import MlflowClient
+
+    monkeypatch.setenv("MLFLOW_ALLOW_FILE_STORE", "true")
+    uri = (tmp_path / "mlruns").as_uri()
+    c = MlflowClient(uri)
+    run = c.create_run(c.create_experiment("x")).info.run_id
+    art = tmp_path / "art"
+    art.mkdir()
+    (art / "config.yaml").write_text(config)
+    _checkpoint(art / "model.pt")
+    c.log_artifact(run, str(art / "config.yaml"))
+    c.log_artifact(run, str(art / "model.pt"))
+    return run, uri
+
+
+@pytest.mark.parametrize("config, expect", [
+    ("- arm\n- neuron\n", r"not a mapping of config sections \(a YAML list\)"),
+    ("just text\n", r"not a mapping of config sections \(a YAML str\)"),
+    (RUN_CONFIG.replace("arm: {name: event}\n", ""), r"arm: missing"),
+    (RUN_CONFIG.replace("arm: {name: event}", "arm: event"), r"arm: a str, not a mapping"),
+    (RUN_CONFIG.replace("arm: {name: event}", "arm: {name: [event]}"), r"arm.name: must be the arm's name"),
+    (RUN_CONFIG.replace("arm: {name: event}", "arm: {name: depth}"), r"arm.name='depth', but model.pt has arm='event'"),
+    ("a: &x [1, 1]\nb: [*x, *x]\n" + RUN_CONFIG, r"line 2: a YAML alias \(\*x\)"),  # aliases expand without bound
+    ("arm: {name: event\n", r"line \d+: not YAML"),
+])
+def test_a_runs_config_artifact_that_is_no_run_config_gets_one_line_naming_it_and_the_key(
+        tmp_path, monkeypatch, config, expect):
+    from snnstudy import arms
+    from snnstudy.data.readers import DataFormatError
+
+    run, uri = _run_with_config(tmp_path, monkeypatch, config)
+    with pytest.raises(DataFormatError, match=rf"^runs:/{run}/config.yaml: {expect}") as got:
+        arms.load_model(run, uri)
+    assert "\n" not in str(got.value)
+
+
+def test_a_runs_plain_config_artifact_loads(tmp_path, monkeypatch):
+    from snnstudy import arms
+
+    run, uri = _run_with_config(tmp_path, monkeypatch, RUN_CONFIG)
+    assert arms.load_model(run, uri).classes == ["a", "b"]
+
+
+def test_a_checkpoint_of_a_plugin_the_user_loaded_still_loads(tmp_path):
+    """Trust is the user's: once their own code imported the plugin, a checkpoint naming it loads."""
+    sys.path.insert(0, str(Path(__file__).parent))
+    import toy_plugins
+
+    from snnstudy import arms
+
+    neuron = {"name": "toy_if", "module": "toy_plugins", "threshold": 1.0, "decay": 0.8, "dropout": 0.0,
+              "norm": "none", "mode": "float"}
+    path = _checkpoint(tmp_path / "model.pt", neuron=neuron)
+    model = arms.model_from_checkpoint(path)
+    assert any(isinstance(m, toy_plugins.LeakyIntegrateAndFire) for m in model.modules())
+
+
+def test_a_checkpoint_declaring_a_huge_layer_is_refused_before_any_is_allocated(tmp_path):
+    """topology.dense=1e8 over a tiny network's weights: once SCNN allocated 3 TB (a RuntimeError
+    with no file named), or at 1e5 3 GB, before load_state_dict looked at the weights."""
+    import torch
+
+    from snnstudy import arms
+    from snnstudy.data.readers import DataFormatError
+
+    weights = torch.load(_checkpoint(tmp_path / "small.pt"), weights_only=True)["state_dict"]
+    path = _checkpoint(tmp_path / "model.pt", topology={**TINY_NET, "dense": 10**8}, state_dict=weights)
+    with pytest.raises(DataFormatError, match=rf"^{path}: state_dict\['head.dense1.weight'\] is \(4, 128\), but "
+                                              r"the network .* has \(100000000, 128\)"):
+        arms.model_from_checkpoint(path)
+
+
+def test_weights_that_are_views_of_a_few_bytes_are_refused(tmp_path):
+    """An expanded (stride 0) tensor of 80 MB whose storage is 4 bytes, in a file of 2 KB."""
+    import torch
+
+    from snnstudy import arms
+    from snnstudy.data.readers import DataFormatError
+
+    topology = {**TINY_NET, "dense": 10**4}
+    shapes = {"features.conv1.weight": (2, 2, 3, 3), "features.conv2.weight": (2, 2, 3, 3),
+              "head.dense1.weight": (10**4, 2 * 32 * 32), "head.dense2.weight": (2, 10**4)}
+    views = {k: torch.zeros(1).expand(s) for k, s in shapes.items()}
+    path = _checkpoint(tmp_path / "model.pt", topology=topology, shape=(2, 32, 32, 4), state_dict=views)
+    assert path.stat().st_size < 4096
+    with pytest.raises(DataFormatError, match=rf"^{path}: its state_dict claims \d+ bytes of weights \(81920000 in "
+                                              r"state_dict\['head.dense1.weight'\]\), more than the file's"):
+        arms.model_from_checkpoint(path)
+
+
+def test_a_checkpoint_with_compressed_records_is_refused_before_they_are_inflated(tmp_path):
+    import zipfile
+
+    import torch
+
+    from snnstudy import arms
+    from snnstudy.data.readers import DataFormatError
+
+    weights = arms.build_model({"arm": {"name": "event"}, "neuron": CUBA, "topology": {**TINY_NET, "dense": 512}},
+                               [(2, 32, 32, 4)], 2).state_dict()
+    plain = _checkpoint(tmp_path / "plain.pt", topology={**TINY_NET, "dense": 512}, shape=(2, 32, 32, 4),
+                        state_dict={k: torch.zeros_like(v) for k, v in weights.items()})
+    packed = tmp_path / "packed.pt"
+    with zipfile.ZipFile(plain) as z, zipfile.ZipFile(packed, "w", zipfile.ZIP_DEFLATED) as out:
+        for info in z.infolist():
+            out.writestr(info.filename, z.read(info))
+    assert packed.stat().st_size * 10 < plain.stat().st_size  # 4 MB of weights
+    with pytest.raises(DataFormatError, match=rf"^{packed}: cannot read checkpoint: its record .* is compressed"):
+        arms.load_checkpoint(packed)
+    legacy = tmp_path / "legacy.pt"
+    torch.save(torch.load(plain, weights_only=True), legacy, _use_new_zipfile_serialization=False)
+    with pytest.raises(DataFormatError, match=rf"^{legacy}: cannot read checkpoint: not the zip file torch.save"):
+        arms.load_checkpoint(legacy)
+
+
+@pytest.mark.parametrize("entries, expect", [
+    ({"input_shapes": [[2, 8, 8]]}, "input_shapes must be a list of"),
+    ({"input_shapes": [[2, 8, 8, 4], [1, 8, 8, 4]]}, "does not describe a network: ValueError: input_shapes has 2"),
+    ({"classes": "ab"}, "classes must be a non-empty list"),
+    ({"topology": {**TINY_NET, "conv2": {"channels": 2, "kernel": 0}}}, "does not describe a network: ValueError"),
+    ({"topology": [1, 2]}, "its topology is a list, not a mapping"),
+    ({"neuron": {**CUBA, "threshold": -1.0}}, r"does not describe a network: ConfigError: neuron.threshold=-1.0"),
+    ({"state_dict": {"features.conv1.weight": 1}}, "its state_dict is not a mapping of tensors"),
+])
+def test_a_checkpoint_with_wrong_entries_gets_one_line_naming_it(tmp_path, entries, expect):
+    import torch
+
+    from snnstudy import arms
+    from snnstudy.data.readers import DataFormatError
+
+    path = _checkpoint(tmp_path / "model.pt")
+    torch.save({**torch.load(path, weights_only=True), **entries}, path)
+    with pytest.raises(DataFormatError, match=rf"^{path}: {expect}") as err:
+        arms.model_from_checkpoint(path)
+    assert "\n" not in str(err.value)
+
+
+def test_weights_of_another_shape_get_one_line_naming_the_file_and_key(tmp_path):
+    """Once load_state_dict's multi-line RuntimeError, naming no file."""
+    import torch
+
+    from snnstudy import arms
+    from snnstudy.data.readers import DataFormatError
+
+    path = _checkpoint(tmp_path / "model.pt")
+    ckpt = torch.load(path, weights_only=True)
+    ckpt["state_dict"]["features.conv2.weight"] = torch.zeros(2, 2, 5, 5)
+    ckpt["state_dict"]["extra.weight"] = torch.zeros(1)
+    torch.save(ckpt, path)
+    with pytest.raises(DataFormatError, match=rf"^{path}: state_dict\['features.conv2.weight'\] is \(2, 2, 5, 5\)"):
+        arms.model_from_checkpoint(path)
+    del ckpt["state_dict"]["extra.weight"], ckpt["state_dict"]["features.conv1.weight"]
+    ckpt["state_dict"]["features.conv2.weight"] = torch.zeros(2, 2, 3, 3)
+    torch.save(ckpt, path)
+    with pytest.raises(DataFormatError, match=r"state_dict\['features.conv1.weight'\] is missing"):
+        arms.model_from_checkpoint(path)
+
+
+@pytest.mark.parametrize("opcodes", [
+    b"\x80\x02ctorch.nn.modules.linear\nLinear\nM\xd0\x07M\xd0\x07\x86R.",  # REDUCE: Linear(2000, 2000)
+    b"(I2000\nI2000\nitorch.nn.modules.linear\nLinear\n.",  # INST (protocol 0)
+    b"(ctorch.nn.modules.linear\nLinear\nM\xd0\x07M\xd0\x07o.",  # OBJ (protocol 1)
+    b"\x80\x02ctorch.nn.modules.linear\nLinear\nM\xd0\x07M\xd0\x07\x86\x81.",  # NEWOBJ with arguments
+])
+def test_a_model_pickle_cannot_construct_a_module_with_sizes_it_chose(opcodes):
+    """A pickled network's modules are restored (cls.__new__, then their state); a pickle that
+    calls a module class instead ran its __init__: 49 bytes built nn.Linear(30000, 30000), 3.6 GB."""
+    import pickle
+
+    from snnstudy import model_pickle
+
+    with pytest.raises(pickle.UnpicklingError, match=r"^this model file calls torch\.nn\.modules\.linear\.Linear "
+                                                     r"with arguments it chose"):
+        model_pickle.loads(opcodes)

@@ -432,3 +432,56 @@ def test_a_checkpoint_knows_its_time_step_for_streaming_and_nir(store, tmp_path)
     torch.save(old, tmp_path / "old.pt")
     with pytest.raises(Exception, match="before checkpoints kept their encoding"):
         arms.model_from_checkpoint(tmp_path / "old.pt")
+
+
+def _interrupt_when(args, cwd, marker: str):
+    """Ctrl-C (SIGINT to the command's process group, as a terminal sends it) once ``marker``
+    appears on its stderr; returns (exit status, stderr)."""
+    import signal
+    import threading
+
+    # as a terminal's foreground job: a shell's background job (CI under nohup ... &) ignores
+    # SIGINT, and a child inherits that, so the command's own disposition is set back first
+    proc = subprocess.Popen([sys.executable, "-m", "snnstudy", *args], cwd=cwd, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+                            env={**os.environ, "SNNSTUDY_CACHE_DIR": str(cwd / "cache")})
+    lines: list[str] = []
+    seen = threading.Event()
+
+    def read():
+        for line in proc.stderr:
+            lines.append(line)
+            if marker in line:
+                seen.set()
+        seen.set()  # ended without it: the test's assertion says so
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    assert seen.wait(300), "".join(lines)[-2000:]
+    os.killpg(proc.pid, signal.SIGINT)
+    proc.wait(120)
+    reader.join(30)
+    return proc.returncode, "".join(lines)
+
+
+@pytest.mark.parametrize("phase, marker, extra", [
+    ("data build", "generating", ["data.n_subjects=8", "data.trials=6", "data.workers=2"]),
+    ("training", "epochs: 3/", ["train.epochs=500"]),
+], ids=["data-build", "training"])
+def test_ctrl_c_ends_in_one_line_and_a_started_run_is_killed(tmp_path, phase, marker, extra):
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    rc, err = _interrupt_when(["+debug=smoke", *TINY_DATA, *extra, f"tracking.uri={uri}"], tmp_path, marker)
+    assert marker in err, err[-2000:]
+    assert rc == 130 and "Traceback" not in err, err[-3000:]
+    assert err.strip().splitlines()[-1].startswith("interrupted: "), err[-2000:]
+    if phase == "training":
+        runs = MlflowClient(uri).search_runs([e.experiment_id for e in MlflowClient(uri).search_experiments()])
+        assert [r.info.status for r in runs] == ["KILLED"]
+
+
+def test_a_data_root_that_does_not_exist_is_one_line_naming_the_key(tmp_path):
+    res = run_cli(["data=utd_mhad", f"data.root={tmp_path}/nope", f"tracking.uri=sqlite:///{tmp_path}/mlflow.db"],
+                  tmp_path, {"SNNSTUDY_CACHE_DIR": str(tmp_path / "cache")}, timeout=120)
+    assert res.returncode == 1 and "Traceback" not in res.stderr, res.stderr[-2000:]
+    assert res.stderr.strip().splitlines()[-1] == f"error: data.root={tmp_path}/nope does not exist"

@@ -210,3 +210,68 @@ def test_a_net_file_declaring_a_huge_layer_is_refused_before_building_it(tmp_pat
     assert path.stat().st_size < 1_000_000
     with pytest.raises(ValueError, match="n.net: .*weight declares"):
         netx.load(path)
+
+
+# --- untrusted files: each malformed value is one line naming the file and the HDF5 key -------
+# Layers of make_net(): 0 input, 1 pool, 2 conv (2 -> 4), 3 pool, 4 conv (4 -> 6), 5 flatten,
+# 6 dense (96 -> 16), 7 dense (16 -> 5).
+
+
+def _replace(key, value):
+    def edit(f):
+        del f[key]
+        f[key] = value
+    return edit
+
+
+def _pool_kernel_0(f):
+    for key in ("kernelSize", "stride"):
+        _replace(f"layer/1/{key}", np.array([0, 0], np.int64))(f)
+
+
+BAD_NETS = {
+    # the audit's cases: ZeroDivisionError, KeyError, "too many values to unpack"
+    "pool_kernel_0": (_pool_kernel_0, r"/layer/1/kernelSize must be in \[1, "),
+    "layer_missing": (lambda f: f.move("layer/2", "layer/x2"), r"/layer/2 is missing"),
+    "neuron_missing": (lambda f: f.__delitem__("layer/2/neuron"), r"/layer/2/neuron is missing"),
+    "kernel_3_values": (_replace("layer/2/kernelSize", np.array([3, 3, 3])), r"/layer/2/kernelSize must be 2 integers"),
+    # a value of the wrong type, shape or range
+    "decay_out_of_range": (_replace("layer/2/neuron/iDecay", np.int64(5000)), r"/layer/2/neuron/iDecay must be in \[0, "),
+    "threshold_as_text": (_replace("layer/2/neuron/vThMant", "80"), r"/layer/2/neuron/vThMant must be an integer"),
+    "graded_spikes": (_replace("layer/2/neuron/gradedSpike", True), r"/layer/2/neuron/gradedSpike must be false"),
+    "type_as_number": (_replace("layer/3/type", np.array([3])), r"/layer/3/type must be a string"),
+    "unknown_type": (_replace("layer/3/type", np.array([b"avgpool"], "S10")), r"/layer/3/type is an unsupported layer"),
+    "input_size_0": (_replace("layer/0/shape", np.array([2, 0, 16])), r"/layer/0/shape must be in \[1, "),
+    "channels_mismatch": (_replace("layer/0/shape", np.array([3, 16, 16])), r"/layer/2/inChannels is 2 but the layer "
+                                                                            r"before gives 3"),
+    "padding_huge": (_replace("layer/2/padding", np.array([10**6, 10**6])), r"/layer/2/padding must be in \[0, 2\]"),
+    "weight_nan": (_replace("layer/4/weight", np.full((6, 4, 3, 3), np.nan, np.float32)), r"/layer/4/weight holds NaN"),
+    "weight_beyond_float32": (_replace("layer/7/weight", np.full((5, 16), 1e300)), r"/layer/7/weight holds NaN, "
+                                                                                  r"infinite or beyond-float32"),
+    "bias_wrong_length": (_replace("layer/2/bias", np.ones(3, np.float32)), r"/layer/2/bias must be a real array of "
+                                                                            r"shape \(4,\)"),
+    "delay_nan": (lambda f: f["layer/6"].create_dataset("delay", data=np.full(16, np.nan, np.float32)),
+                  r"/layer/6/delay holds NaN"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_NETS))
+def test_a_malformed_net_file_fails_in_one_line_naming_the_file_and_the_key(tmp_path, case):
+    import re
+
+    edit, message = BAD_NETS[case]
+    path = netx.export(make_net(), tmp_path / f"{case}.net")
+    with h5py.File(path, "r+") as f:
+        edit(f)
+    with pytest.raises(ValueError, match=rf"^{re.escape(str(path))}: {message}") as info:
+        netx.load(path)
+    assert "\n" not in str(info.value)
+
+
+def test_a_missing_or_foreign_net_file_is_named(tmp_path):
+    with pytest.raises(FileNotFoundError, match="nope.net"):
+        netx.load(tmp_path / "nope.net")
+    bad = tmp_path / "bad.net"
+    bad.write_bytes(b"not hdf5 at all")
+    with pytest.raises(ValueError, match="bad.net: not a readable netx file"):
+        netx.load(bad)

@@ -364,3 +364,102 @@ def test_the_fusion_network_exports_one_graph_with_two_inputs_and_the_same_spike
     assert ref.sum() > 20 and torch.equal(out, ref), (ref.sum(), out.sum())
     path = snir.export(fusion, tmp_path / "fusion.nir")  # and it writes and reads back as NIR
     assert sorted(n for n, node in nir.read(path).nodes.items() if isinstance(node, nir.Input)) == sorted(inputs)
+
+
+# --- untrusted graphs: each malformed value is one line naming the file (or graph) and the node ----
+
+
+def _set(key, value):
+    def edit(f):
+        del f[key]
+        f[key] = value
+    return edit
+
+
+def _scaled(key, factor):
+    def edit(f):
+        value = f[key][()] * factor
+        del f[key]
+        f[key] = value
+    return edit
+
+
+def _huge_v_leak(f):
+    del f["node/nodes/conv1_lif/metadata"]  # no snnstudy metadata: the NIR fields alone decide
+    _set("node/nodes/conv1_lif/v_leak", np.full((4, 8, 8), 1e300))(f)
+
+
+LIF, META = "node/nodes/conv1_lif", "node/metadata"
+BAD_NIR = {
+    "tau_syn_zero": (_scaled(f"{LIF}/tau_syn", 0.0), r"node 'conv1_lif': tau_syn = 0.0 and tau_mem = .* must be > 0"),
+    "dt_text": (_set(f"{META}/dt", b"abc"), r"metadata dt must be real numbers"),
+    "dt_zero": (_set(f"{META}/dt", 0.0), r"metadata dt must be > 0"),
+    "tau_grad_inf": (_set(f"{META}/tau_grad", np.inf), r"metadata tau_grad holds NaN or infinite values"),
+    "decay_metadata_vector": (_set(f"{LIF}/metadata/current_decay", np.ones(2)),
+                              r"node 'conv1_lif': metadata current_decay must be one number"),
+    "decay_metadata_out_of_range": (_set(f"{LIF}/metadata/current_decay", 7.0),
+                                    r"node 'conv1_lif': current_decay must be in \[0, 1\]"),
+    "v_threshold_negative": (_scaled(f"{LIF}/v_threshold", -1.0), r"node 'conv1_lif': threshold must be > 0"),
+    "delay_text": (_set("node/nodes/conv1_delay/delay", np.full((4, 8, 8), b"x")),
+                   r"node 'conv1_delay': delay must be real numbers"),
+    "weight_nan": (_scaled("node/nodes/conv1/weight", np.nan), r"node 'conv1': weight holds NaN or infinite values"),
+    "bias_wrong_length": (_set("node/nodes/conv1/bias", np.ones(5, np.float32)), r"node 'conv1': bias must be \(4,\)"),
+    "v_leak_beyond_float32": (_huge_v_leak, r"node 'conv1': values too large for torch.float32"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_NIR))
+def test_a_malformed_nir_file_fails_in_one_line_naming_the_file_and_the_node(tmp_path, case):
+    import re
+
+    import h5py
+
+    edit, message = BAD_NIR[case]
+    path = snir.export(trained_scnn(CubaParams()), tmp_path / f"{case}.nir")
+    with h5py.File(path, "r+") as f:
+        edit(f)
+    with pytest.raises(ValueError, match=rf"^{re.escape(str(path))}: {message}") as info:
+        snir.load(path)
+    assert "\n" not in str(info.value)
+
+
+def _sum_pool(k):
+    return lambda g: g.nodes.__setitem__("input_pool", nir.SumPool2d(np.array([k, k]), np.array([k, k]),
+                                                                     np.array([0, 0])))
+
+
+BAD_GRAPHS = {
+    "v_leak_scalar": (lambda g: setattr(g.nodes["conv1_lif"], "v_leak", np.float64(0.5)),
+                      r"node 'conv1_lif': v_leak must be per neuron"),
+    "edge_to_nowhere": (lambda g: g.edges.append(("output", "ghost")), r"edge \('output', 'ghost'\) names a node"),
+    "sum_pool_1": (_sum_pool(1), r"node 'input_pool': kernel_size must be in \[2, "),
+    "groups_vector": (lambda g: setattr(g.nodes["conv1"], "groups", np.array([1, 1])),
+                      r"node 'conv1': groups must be one integer"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_GRAPHS))
+def test_a_malformed_graph_fails_in_one_line_naming_the_node(case):
+    edit, message = BAD_GRAPHS[case]
+    graph = snir.to_graph(trained_scnn(CubaParams()))
+    edit(graph)
+    with pytest.raises(ValueError, match=rf"^G: {message}") as info:
+        snir.from_graph(graph, "G")
+    assert "\n" not in str(info.value)
+
+
+def test_a_declared_input_too_large_for_the_weights_is_refused_before_the_network_is_built(monkeypatch):
+    """The input shape sizes every layer: a graph declaring a 2 x 4096 x 4096 input (dense1 of
+    16 x 6291456, 400 MB, for these weights of 16 x 96) is refused on the weights' shapes, no SCNN built."""
+    from snnstudy.model import nir_load
+
+    graph = snir.to_graph(trained_scnn(CubaParams()))
+    graph.nodes["input"].input_type["input"] = np.array([2, 4096, 4096])
+
+    def no_build(*args, **kwargs):
+        raise AssertionError("SCNN built from the declared input")
+
+    monkeypatch.setattr(nir_load, "SCNN", no_build)
+    with pytest.raises(ValueError, match=r"node 'dense1': weight shape \(16, 96\) does not fit the layer before "
+                                         r"\(expected \(16, 6291456\)\)"):
+        snir.from_graph(graph)

@@ -217,6 +217,14 @@ def test_dvs_bad_label_files(tmp_path):
         dg.read_labels(p)
 
 
+@pytest.mark.parametrize("row", ["1,inf,10", "1,0,-inf", "1,0,1e30"])
+def test_dvs_label_values_beyond_integers(tmp_path, row):
+    p = tmp_path / "x_labels.csv"
+    p.write_text(f"class,startTime_usec,endTime_usec\n{row}\n")
+    with pytest.raises(DataFormatError, match=r"x_labels\.csv: line 2: "):
+        dg.read_labels(p)
+
+
 def test_dvs_release_layout_and_official_split(tmp_path):
     root = tmp_path / "DvsGesture"
     root.mkdir()
@@ -281,6 +289,208 @@ def test_utd_missing_variable_and_garbage(tmp_path):
     r.write_bytes(b"hello")
     with pytest.raises(DataFormatError, match="not a MATLAB MAT-file"):
         read_depth_mat(r)
+
+
+def _mat73(path, build):
+    """A MAT v7.3 file: HDF5 with MATLAB's 512-byte preamble, its content made by ``build(h5file)``."""
+    import h5py
+
+    with h5py.File(path, "w", userblock_size=512) as f:
+        build(f)
+    with open(path, "r+b") as f:
+        f.write(b"MATLAB 7.3 MAT-file".ljust(116, b" ") + bytes(8) + b"\x00\x02IM")
+    return path
+
+
+def _outside(tmp_path, how):
+    """An HDF5 builder whose d_depth reads data from outside the file (``secret.bin``, ``other.h5``)."""
+    import h5py
+
+    secret = tmp_path / "secret.bin"
+    secret.write_bytes(b"not yours" * 100)
+    with h5py.File(tmp_path / "other.h5", "w") as o:
+        o["d_depth"] = np.ones((2, 3, 4), np.uint16)
+
+    def build(f):
+        if how == "external storage":
+            f.create_dataset("d_depth", shape=(1, 2, 100), dtype="<u2", external=[(str(secret), 0, 400)])
+        elif how == "external link":
+            f["d_depth"] = h5py.ExternalLink(str(tmp_path / "other.h5"), "/d_depth")
+        elif how == "soft link":
+            f["x"] = np.ones((2, 3, 4), np.uint16)
+            f["d_depth"] = h5py.SoftLink("/x")
+        else:
+            layout = h5py.VirtualLayout((2, 3, 4), np.uint16)
+            layout[:] = h5py.VirtualSource(str(tmp_path / "other.h5"), "d_depth", (2, 3, 4))
+            f.create_virtual_dataset("d_depth", layout)
+
+    return build
+
+
+OUTSIDE = {"external storage": r"/d_depth keeps its data in another file \('.*secret\.bin'\)",
+           "external link": r"d_depth is a link into another file \('.*other\.h5'\)",
+           "soft link": r"d_depth is a soft link \(to '/x'\)",
+           "virtual dataset": r"/d_depth is a virtual dataset"}
+
+
+@pytest.mark.parametrize("how", list(OUTSIDE), ids=lambda h: h.replace(" ", "-"))
+def test_utd_v73_depth_from_outside_the_file_is_refused(tmp_path, how):
+    """HDF5 reads what such a dataset names (another recording, /etc/passwd, /dev/zero, a FIFO
+    that blocks forever): refused before it is followed."""
+    p = _mat73(tmp_path / "a1_s1_t1_depth.mat", _outside(tmp_path, how))
+    with pytest.raises(DataFormatError, match=rf"a1_s1_t1_depth\.mat: {OUTSIDE[how]}"):
+        read_depth_mat(p)
+
+
+@pytest.mark.parametrize("how", list(OUTSIDE), ids=lambda h: h.replace(" ", "-"))
+def test_hdf5_check_file_refuses_data_from_outside_the_file(tmp_path, how):
+    """The same for the NIR and netx readers, which check a whole file before reading it."""
+    from snnstudy.hdf5 import check_file
+
+    p = _mat73(tmp_path / "g.h5", _outside(tmp_path, how))
+    with pytest.raises(ValueError, match=rf"g\.h5: {OUTSIDE[how]}"):
+        check_file(p, 2**30)
+
+
+def _v73_refs(f):
+    f["x"] = np.ones((2, 2), np.uint16)
+    f.create_dataset("d_depth", data=np.array([f["x"].ref], dtype=object), dtype=__import__("h5py").ref_dtype)
+
+
+@pytest.mark.parametrize("version, value, match", [
+    ("v7.3", lambda f: f.create_group("d_depth").create_dataset("x", data=[1]), r"/d_depth is an HDF5 group"),
+    ("v7.3", _v73_refs, r"/d_depth holds HDF5 object references, which are not followed"),
+    ("v5", np.array([[np.zeros((2, 2)), np.ones((3, 3))]], dtype=object), r"d_depth is a MATLAB cell array"),
+    ("v5", {"frames": np.zeros((2, 2, 2))}, r"d_depth is a MATLAB struct array"),
+    ("v5", "depth", r"d_depth is a MATLAB char array"),
+], ids=["v73-struct", "v73-cell", "v5-cell", "v5-struct", "v5-char"])
+def test_utd_depth_variable_that_is_no_numeric_array(tmp_path, version, value, match):
+    """A MATLAB struct, cell or string under the depth variable's name: one line naming the file
+    (was an AttributeError or a bare 'setting an array element with a sequence.')."""
+    import scipy.io
+
+    p = tmp_path / "a1_s1_t1_depth.mat"
+    if version == "v5":
+        scipy.io.savemat(p, {"d_depth": value})
+    else:
+        _mat73(p, value)
+    with pytest.raises(DataFormatError, match=rf"a1_s1_t1_depth\.mat: {match}"):
+        read_depth_mat(p)
+
+
+def _strings_naming_one(path, count, length):
+    """An HDF5 file whose ``s`` holds ``count`` variable-length strings, each descriptor naming the
+    first element's stored string of ``length`` bytes (as a crafted file may; h5py writes one each)."""
+    import h5py
+
+    with h5py.File(path, "w") as f:
+        f.create_dataset("s", data=np.array(["a" * length] + [""] * (count - 1), dtype=object),
+                         dtype=h5py.string_dtype())
+        offset, record = f["s"].id.get_offset(), f["s"].id.get_storage_size() // count
+    b = bytearray(path.read_bytes())
+    first = b[offset:offset + record]
+    b[offset:offset + count * record] = first * count
+    path.write_bytes(bytes(b))
+    return path
+
+
+def _hdf5_with(path, build):
+    import h5py
+
+    with h5py.File(path, "w") as f:
+        build(f, h5py)
+    return path
+
+
+@pytest.mark.parametrize("build, match", [
+    (lambda f, h5py: f.create_dataset("v", shape=(2,), dtype=h5py.vlen_dtype(np.int64)),
+     r"/v holds variable-length data"),
+    (lambda f, h5py: f.create_dataset("r", data=np.array([f.create_group("g").ref], dtype=object),
+                                      dtype=h5py.ref_dtype), r"/r holds HDF5 object references"),
+    (lambda f, h5py: f.create_dataset("r", data=np.array([f.create_dataset("x", data=np.arange(4)).regionref[1:]],
+                                                         dtype=object),
+                                      dtype=h5py.regionref_dtype), r"/r holds HDF5 object references"),
+    (lambda f, h5py: f.create_dataset("o", data=np.void(b"\x01\x02\x03")), r"/o holds \|V3 data \(opaque"),
+    (lambda f, h5py: f.create_dataset("c", shape=(2,), dtype=[("a", "<f4"), ("b", h5py.string_dtype())]),
+     r"/c holds variable-length data"),
+], ids=["vlen-int", "object-ref", "region-ref", "opaque", "compound-with-vlen"])
+def test_hdf5_data_that_is_no_plain_values_is_refused(tmp_path, build, match):
+    """References, opaque blobs and variable-length data other than strings: no NIR, netx or MAT
+    file read here has them, and HDF5 allocates what a variable-length element claims."""
+    from snnstudy.hdf5 import check_file
+
+    p = _hdf5_with(tmp_path / "g.h5", build)
+    with pytest.raises(ValueError, match=rf"^{p}: {match}"):
+        check_file(p, 2**30)
+
+
+def test_hdf5_strings_are_bounded_by_what_their_descriptors_claim(tmp_path):
+    """Variable-length strings (NIR node types, edges) are read, but a few KB of descriptors may all
+    name one large stored string: what they claim is summed from the file before HDF5 reads them."""
+    import h5py
+
+    from snnstudy.hdf5 import check_file
+
+    p = _strings_naming_one(tmp_path / "g.h5", 400, 100_000)
+    with h5py.File(p) as f:  # the crafted file reads: 400 copies of the one string (40 MB from 100 KB)
+        assert [len(s) for s in f["s"][:3]] == [100_000] * 3
+    with pytest.raises(ValueError, match=rf"^{p}: /s's 400 strings claim 38\.1 MiB, more than the file's "
+                                         rf"{p.stat().st_size} bytes"):
+        check_file(p, 2**30)
+
+    q = _strings_naming_one(tmp_path / "one.h5", 1, 10)
+    b = bytearray(q.read_bytes())
+    with h5py.File(q) as f:
+        offset = f["s"].id.get_offset()
+    b[offset:offset + 4] = (2**31 - 1).to_bytes(4, "little")  # HDF5 allocated that before checking the heap
+    q.write_bytes(bytes(b))
+    with pytest.raises(ValueError, match=rf"^{q}: /s's 1 strings claim 2048\.0 MiB"):
+        check_file(q, 2**30)
+
+    fine = tmp_path / "fine.h5"
+    with h5py.File(fine, "w") as f:
+        f["edges"] = np.array([["a", "bb"], ["ccc", "d"]], dtype=object).astype(h5py.string_dtype())
+        f.create_dataset("type", data="Conv2d", dtype=h5py.string_dtype())
+        f["fixed"] = np.array([b"Dense"], "S10")
+        f["long"] = np.array(["x" * 100_000, "y" * 100_000], dtype=object).astype(h5py.string_dtype())
+    check_file(fine, 2**30)  # long strings too: each is stored in the file
+    with pytest.raises(ValueError, match=rf"^{fine}: /long declares 0\.2 MiB \(2,\), more than the 0 MiB allowed"):
+        check_file(fine, 150_000)  # what strings claim counts against the cap
+
+
+def _v5_declaring(path, frames):
+    """A MAT v5 d_depth whose header declares (480, 640, frames) uint16 but holds 8 values."""
+    import scipy.io
+
+    scipy.io.savemat(path, {"d_depth": np.ones((2, 2, 2), np.uint16)}, do_compression=False)
+    b = bytearray(path.read_bytes())
+    b[160:172] = np.array([480, 640, frames], "<i4").tobytes()  # the dims, after the matrix and flags tags
+    path.write_bytes(bytes(b))
+    return path
+
+
+@pytest.mark.parametrize("what, match", [
+    ("cell", r"d_depth is a MATLAB cell array"),
+    ("declared", r"d_depth declares 4687\.5 MiB \(480, 640, 8000\), more than the 4096 MiB allowed"),
+    ("complex", r"d_depth is a complex MATLAB single array, not a real depth array"),  # twice what it declares
+    ("complex-zlib", r"d_depth is a complex MATLAB single array, not a real depth array"),
+], ids=["cell", "declared", "complex", "complex-zlib"])
+def test_utd_v5_depth_variable_checked_from_its_header_before_loading(tmp_path, monkeypatch, what, match):
+    """loadmat allocates what a variable holds (zlib inflates a thousandfold, and a cell may hold many
+    elements of up to 4 GiB each): the variable's header decides first, as the v7.3 cap does."""
+    import scipy.io
+
+    p = tmp_path / "a1_s1_t1_depth.mat"
+    if what == "cell":
+        scipy.io.savemat(p, {"d_depth": np.array([[np.zeros((2, 2, 2), np.uint16)]], dtype=object)})
+    elif what.startswith("complex"):
+        depth = (np.ones((2, 2, 2)) * (1 + 2j)).astype(np.complex64)
+        scipy.io.savemat(p, {"d_skel": np.zeros(3), "d_depth": depth}, do_compression=what == "complex-zlib")
+    else:
+        _v5_declaring(p, 8000)
+    monkeypatch.setattr(scipy.io, "loadmat", lambda *a, **k: pytest.fail("loadmat ran on a refusable variable"))
+    with pytest.raises(DataFormatError, match=rf"a1_s1_t1_depth\.mat: {match}"):
+        read_depth_mat(p)
 
 
 # ---------------------------------------------------------------- EVT3
@@ -544,6 +754,17 @@ def test_aedat31_time_steps_back_and_negative_times(tmp_path):
     (tmp_path / "n.aedat").write_bytes(bytes(buf))
     with pytest.raises(DataFormatError, match=r"n\.aedat: corrupt data at byte \d+: negative timestamp"):
         read_aedat31(tmp_path / "n.aedat")
+
+
+def test_aedat31_negative_time_from_the_packet_overflow(tmp_path):
+    """eventTSOverflow = -1 in a packet header puts its events 2^31 us before zero, though each
+    event's own 31-bit ts field is positive: the check is on the times the reader returns."""
+    buf = bytearray(write_aedat31(tmp_path / "t.aedat", _events(100, t_max=10_000)).read_bytes())
+    first = buf.index(b"#!END-HEADER") + len(b"#!END-HEADER\r\n")  # the first packet header
+    buf[first + 12 : first + 16] = (-1).to_bytes(4, "little", signed=True)  # its eventTSOverflow
+    (tmp_path / "o.aedat").write_bytes(bytes(buf))
+    with pytest.raises(DataFormatError, match=r"o\.aedat: corrupt data at byte \d+: negative timestamp -2147\d+ us"):
+        read_aedat31(tmp_path / "o.aedat")
 
 
 def _overwrite(src, dst, where, n, seed):

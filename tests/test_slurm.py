@@ -23,6 +23,8 @@ PG = os.environ.get("SNNSTUDY_TEST_POSTGRES")
 CLUSTER = bool(os.environ.get("SNNSTUDY_TEST_SLURM")) and shutil.which("sbatch") is not None
 needs_cluster = pytest.mark.skipif(not (CLUSTER and PG), reason="needs a SLURM cluster (SNNSTUDY_TEST_SLURM, set "
                                    "by .ci/slurm.sh) and PostgreSQL (SNNSTUDY_TEST_POSTGRES, set by .ci/postgres.sh)")
+# one pytest worker runs them all (--dist loadgroup): they share the cluster, its queue and 2 CPUs
+pytestmark = pytest.mark.xdist_group("slurm")
 SPACE = "{encoding.dt_ms: 'choice(10, 20)', encoding.sample_ms: 'choice(200, 300)'}"
 
 
@@ -84,12 +86,12 @@ def _squeue_names():
 
 def test_sqlite_under_slurm_exits_at_once_without_a_job(tmp_path):
     before = _squeue_names()
-    t0 = time.monotonic()
     res = subprocess.run(_cmd(tmp_path, tracking="http://127.0.0.1:9", storage=f"sqlite:///{tmp_path}/o.db"),
                          cwd=tmp_path, capture_output=True, text=True, timeout=60)
-    took = time.monotonic() - t0
     lines = [line for line in res.stderr.splitlines() if line.strip()]
-    assert res.returncode == 2 and took < 10, (took, res.stderr[-2000:])
+    assert res.returncode == 2, res.stderr[-2000:]
+    # at once: before the data is built (its cache) or the unreachable tracking server is tried
+    assert not (tmp_path / "cache").exists() and "127.0.0.1:9" not in res.stderr, res.stderr[-2000:]
     assert lines[-1].startswith("error: sweep.storage=") and "PostgreSQL" in lines[-1], res.stderr[-2000:]
     assert "Traceback" not in res.stderr and not (tmp_path / "o.db").exists()
     assert _squeue_names() == before  # nothing submitted
@@ -111,7 +113,9 @@ def mlflow_server(tmp_path_factory):
     proc = subprocess.Popen([sys.executable, "-m", "mlflow", "server", "--backend-store-uri",
                              f"sqlite:///{root}/mlflow.db", "--default-artifact-root", str(root / "artifacts"),
                              "--host", "127.0.0.1", "--port", str(port), "--workers", "1"],
-                            stdout=log, stderr=subprocess.STDOUT)
+                            stdout=log, stderr=subprocess.STDOUT,
+                            # no job runner (8 huey consumers): the studies here run no MLflow jobs
+                            env={**os.environ, "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"})
     url = f"http://127.0.0.1:{port}"
     if not wait_for_health(url):
         proc.kill()

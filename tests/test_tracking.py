@@ -351,3 +351,16 @@ def test_the_logged_model_loads_in_a_fresh_process(tmp_path):
     assert torch.equal(on_example, net(example))
     expected = net(whole)
     assert bool(expected.any()) and torch.equal(on_whole, expected)
+
+
+def test_a_report_of_an_unknown_name_lists_the_studies_the_store_has(tmp_path):
+    from snnstudy.report import write_report
+
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    c = MlflowClient(uri)
+    exp = c.create_experiment("studies")
+    c.create_run(exp, tags={records.KIND_TAG: "study", records.STUDY_TAG: "depth_encoding-smoke"})
+    c.create_run(exp, tags={records.KIND_TAG: "trial", records.STUDY_TAG: "a-trial-only"})
+    with pytest.raises(SystemExit, match=r"no study or pipeline named 'depth_encoding' .*"
+                                         r"its studies and pipelines: depth_encoding-smoke;"):
+        write_report("depth_encoding", uri, tmp_path / "out")

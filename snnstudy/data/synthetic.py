@@ -28,6 +28,7 @@ import json
 import logging
 import multiprocessing as mp
 import os
+import signal
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -131,6 +132,12 @@ def _stored(cfg: SyntheticConfig, job, result):
     return [(attrs, {"events": events, "depth": frames, "depth_t_us": depth_t_us})]
 
 
+def _ignore_interrupt() -> None:
+    """A pool worker leaves Ctrl-C to the main process, which ends the pool (a worker's own
+    KeyboardInterrupt would print its traceback beside the main one's)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 def _producer(cfg: SyntheticConfig, workers: int | None, progress: bool):
     """Generates the recordings the store lacks, in order, handing each over as it is done."""
 
@@ -144,7 +151,7 @@ def _producer(cfg: SyntheticConfig, workers: int | None, progress: bool):
         with progress_bar(total=len(want), desc="generating synthetic gestures", unit="rec", disable=not progress,
                           lines=10) as bar:  # off a terminal: a line per 10%
             if n_workers > 1:
-                with mp.get_context("spawn").Pool(n_workers) as pool:
+                with mp.get_context("spawn").Pool(n_workers, initializer=_ignore_interrupt) as pool:
                     results = pool.imap(_generate_one, [job for _, job in want], chunksize=1)
                     for (name, job), result in zip(want, results, strict=True):
                         yield name, _stored(cfg, job, result)

@@ -191,6 +191,7 @@ def write_rosbag(
     storage: str = "sqlite3",
     event_msgtype: str = EVENT_ARRAY,
     schemas: str = "msg",
+    compression: str | None = None,
 ) -> Path:
     """A ROS1 (``version=1``) or ROS2 (``version=2``) bag with Prophesee EventArray messages
     (one per ``message_us`` of events, stamped at its end) and 16UC1 depth Images.
@@ -199,6 +200,8 @@ def write_rosbag(
     the bag, as real recorders do: ``schemas="msg"`` as .msg text, ``"idl"`` (ROS 2) as the IDL
     current ROS 2 distributions store. ``event_msgtype`` may be ``dvs_msgs/msg/EventArray``, which
     has the same fields, or ``event_camera_msgs/msg/EventPacket`` (EVT 3.0 payloads).
+    ``compression``: ROS 1 ``bz2`` or ``lz4`` chunks; ROS 2 zstd of the MCAP chunks (``storage``),
+    of each message (``message``) or of each storage file (``file``).
     """
     path = Path(path)
     ros2 = version == 2
@@ -210,10 +213,16 @@ def write_rosbag(
 
         plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
         writer = Writer(path, version=9, storage_plugin=plugin)
+        if compression:
+            from rosbags.rosbag2 import CompressionFormat, CompressionMode
+
+            writer.set_compression(CompressionMode[compression.upper()], CompressionFormat.ZSTD)
     else:
         from rosbags.rosbag1 import Writer
 
         writer = Writer(path)
+        if compression:
+            writer.set_compression(Writer.CompressionFormat[compression.upper()])
     msgs = []  # (time ns, kind, payload)
     if events is not None:
         msgs += _event_messages(ts, events, event_size, t0_ns, message_us, event_msgtype, ros2)

@@ -36,7 +36,7 @@ def _conv_spec(topology: Mapping, key: str) -> tuple[int, int, int]:
         raise ValueError(f"topology[{key!r}] needs 'channels' and 'kernel', got {spec!r}") from exc
     padding = spec.get("padding") if hasattr(spec, "get") else None
     padding = kernel // 2 if padding is None else int(padding)  # null: same size
-    if channels < 1 or kernel < 1 or padding < 0:
+    if channels < 1 or kernel < 1 or not 0 <= padding < kernel:
         raise ValueError(f"topology[{key!r}] has invalid values {spec!r}")
     return channels, kernel, padding
 

@@ -30,6 +30,7 @@ from __future__ import annotations
 from collections import OrderedDict
 from dataclasses import replace
 from pathlib import Path
+from typing import NoReturn
 
 import h5py
 import numpy as np
@@ -177,111 +178,224 @@ class NetxNetwork(nn.Module):
         return self.head(self.features(to_time_major(x, self._dtype())))
 
 
-def _read(g: h5py.Group, name: str):
-    value = g[name][()]
-    return value.decode() if isinstance(value, bytes) else value
+#: Bounds on the integers a ``.net`` file declares (sizes, counts, the threshold mantissa).
+MAX_SIZE = 2**31 - 1
 
 
-def _params(g: h5py.Group) -> CubaParams:
-    n = g["neuron"]
-    if _read(n, "type") != NEURON_TYPE:
-        raise ValueError(f"only CUBA neurons are supported, got {_read(n, 'type')!r}")
-    return CubaParams(threshold=int(_read(n, "vThMant")) / WEIGHT_SCALE,
-                      current_decay=int(_read(n, "iDecay")) / STATE_SCALE,
-                      voltage_decay=int(_read(n, "vDecay")) / STATE_SCALE, mode="exact")
+class _Reader:
+    """Typed reads of one ``.net`` file: every value checked for presence, dtype, shape and range
+    before it is used, each failure one ValueError naming the file and the HDF5 key."""
 
+    def __init__(self, path: Path):
+        self.path = path
 
-def _setup(block, g: h5py.Group, channels: int) -> None:
-    """Norm (running mean from the bias) and axonal delay of a loaded block."""
-    if "bias" in g:
-        block.neuron.running_mean.copy_(-torch.as_tensor(g["bias"][()], dtype=torch.float64)
-                                        .to(block.neuron.running_mean.dtype) / WEIGHT_SCALE)
-    if "delay" in g:
-        d = torch.as_tensor(g["delay"][()], dtype=torch.float32)
-        if d.numel() != channels or bool((d < 0).any() | (d > MAX_DELAY).any()):
-            raise ValueError(f"bad delay in {g.name}")
-        from .blocks import AxonalDelay
+    def fail(self, key: str, what: str) -> NoReturn:
+        raise ValueError(f"{self.path}: {key} {what}")
 
-        block.delay = AxonalDelay(channels)
-        block.delay.delay.data.copy_(d)
+    def entry(self, g: h5py.Group, name: str, kind=h5py.Dataset):
+        """``g[name]``, a dataset (or group) of this file: a link to elsewhere is not followed."""
+        key = f"{g.name.rstrip('/')}/{name}"
+        link = g.get(name, getlink=True)
+        if link is None:
+            self.fail(key, "is missing")
+        if not isinstance(link, h5py.HardLink) or not isinstance(g[name], kind):
+            self.fail(key, f"must be an HDF5 {kind.__name__.lower()} stored in the file")
+        return g[name]
+
+    def ints(self, g: h5py.Group, name: str, n: int | tuple[int, ...] = 0, lo: int = 0,
+             hi: int = MAX_SIZE) -> tuple[int, ...]:
+        """``n`` integers in [lo, hi] (n = 0: one, as a scalar or a (1,) array; a tuple: any of those counts)."""
+        ds = self.entry(g, name)
+        counts = n if isinstance(n, tuple) else (n,)
+        shapes = [((), (1,)) if c == 0 else ((c,),) for c in counts]
+        if ds.dtype.kind not in "iu" or not any(ds.shape in s for s in shapes):
+            want = " or ".join("an integer" if c == 0 else f"{c} integer{'s' * (c > 1)}" for c in counts)
+            self.fail(ds.name, f"must be {want}, got {ds.dtype} {ds.shape}")
+        values = tuple(int(v) for v in np.atleast_1d(ds[()]))
+        if not all(lo <= v <= hi for v in values):
+            self.fail(ds.name, f"must be in [{lo}, {hi}], got {list(values)}")
+        return values
+
+    def int(self, g: h5py.Group, name: str, lo: int = 0, hi: int = MAX_SIZE) -> int:
+        return self.ints(g, name, 0, lo, hi)[0]
+
+    def text(self, g: h5py.Group, name: str) -> str:
+        ds = self.entry(g, name)
+        if ds.dtype.kind not in "OS" or ds.shape not in ((), (1,)):
+            self.fail(ds.name, f"must be a string, got {ds.dtype} {ds.shape}")
+        value = np.atleast_1d(ds[()])[0]
+        if not isinstance(value, bytes | str):
+            self.fail(ds.name, f"must be a string, got {type(value).__name__}")
+        try:
+            return value.decode() if isinstance(value, bytes) else value
+        except UnicodeDecodeError:
+            self.fail(ds.name, "is not UTF-8 text")
+
+    def floats(self, g: h5py.Group, name: str, shape: tuple[int, ...]) -> np.ndarray:
+        """A finite real array of ``shape`` (trailing axes of size 1 allowed, as lava-dl may write)."""
+        ds = self.entry(g, name)
+        got = tuple(ds.shape)
+        if ds.dtype.kind not in "iuf" or got[: len(shape)] != shape or any(d != 1 for d in got[len(shape):]):
+            self.fail(ds.name, f"must be a real array of shape {shape}, got {ds.dtype} {got}")
+        values = np.asarray(ds[()], dtype=np.float64).reshape(shape)
+        if not (np.abs(values) <= np.finfo(np.float32).max).all():  # the network is float32
+            self.fail(ds.name, "holds NaN, infinite or beyond-float32 values")
+        return values
+
+    def declared(self, g: h5py.Group, kind: str, want: tuple[int, ...]) -> None:
+        """A layer's declared sizes must be its stored weight's (else a few bytes could declare a
+        layer of many GB); checked on the shape, before the weight is read."""
+        got = tuple(self.entry(g, "weight").shape)
+        if got[: len(want)] != want:
+            self.fail(g.name, f"declares a {kind} of {want} but its weight is {got}")
+
+    def params(self, g: h5py.Group) -> CubaParams:
+        n = self.entry(g, "neuron", h5py.Group)
+        kind = self.text(n, "type")
+        if kind != NEURON_TYPE:
+            self.fail(f"{n.name}/type", f"must be {NEURON_TYPE!r} (only CUBA neurons are supported), got {kind!r}")
+        if "gradedSpike" in n:
+            ds = self.entry(n, "gradedSpike")
+            if ds.dtype.kind not in "biu" or ds.shape not in ((), (1,)) or bool(np.atleast_1d(ds[()])[0]):
+                self.fail(ds.name, "must be false (graded spikes are not supported)")
+        if "refDelay" in n:
+            self.int(n, "refDelay", 1, 1)
+        return CubaParams(threshold=self.int(n, "vThMant", 1) / WEIGHT_SCALE,
+                          current_decay=self.int(n, "iDecay", 0, STATE_SCALE) / STATE_SCALE,
+                          voltage_decay=self.int(n, "vDecay", 0, STATE_SCALE) / STATE_SCALE, mode="exact")
+
+    def pair(self, g: h5py.Group, name: str, lo: int = 0, hi: int = MAX_SIZE) -> int:
+        """One value for both axes of an [h, w] pair (only square layers are supported)."""
+        h, w = self.ints(g, name, 2, lo, hi)
+        if h != w:
+            self.fail(f"{g.name}/{name}", f"must be the same for both axes (only square layers are supported), "
+                                          f"got {[h, w]}")
+        return h
+
+    def norm_and_delay(self, block, g: h5py.Group, channels: int) -> None:
+        """Norm (running mean from the bias) and axonal delay of a loaded block."""
+        if "bias" in g:
+            bias = self.floats(g, "bias", (channels,))
+            block.neuron.running_mean.copy_(-torch.as_tensor(bias).to(block.neuron.running_mean.dtype) / WEIGHT_SCALE)
+        if "delay" in g:
+            d = self.floats(g, "delay", (channels,))
+            if np.any(d < 0) or np.any(d > MAX_DELAY):
+                self.fail(f"{g.name}/delay", f"must be in [0, {MAX_DELAY}] steps, got {d.min()}..{d.max()}")
+            from .blocks import AxonalDelay
+
+            block.delay = AxonalDelay(channels)
+            block.delay.delay.data.copy_(torch.as_tensor(d, dtype=torch.float32))
 
 
 #: The most a network file may declare in all (the paper's networks are a few MB).
 MAX_FILE_BYTES = 1 * 2**30
 
 
-def _check_declared(path, g: h5py.Group, kind: str) -> None:
-    """A conv's or dense layer's declared sizes are those of its weight (else a few bytes could
-    declare a layer of many GB)."""
-    shape = tuple(g["weight"].shape) if "weight" in g else None
-    if kind == "dense":
-        want = (int(_read(g, "outFeatures")), int(_read(g, "inFeatures")))
-    elif kind == "conv":
-        kh, kw = (int(v) for v in g["kernelSize"][()])
-        want = (int(_read(g, "outChannels")), int(_read(g, "inChannels")), kh, kw)
-    else:
-        return
-    if shape is None or tuple(shape[: len(want)]) != want or int(np.prod(shape)) != int(np.prod(want)):
-        raise ValueError(f"{path}: {g.name} declares a {kind} of {want} but its weight is {shape}")
+def _pool(r: _Reader, g: h5py.Group, shape: tuple[int, ...], params: CubaParams):
+    if len(shape) != 3:
+        r.fail(g.name, f"is a pool on a flat input {shape}")
+    k = r.pair(g, "kernelSize", 1)
+    if r.pair(g, "stride", 1) != k or r.pair(g, "padding") != 0 or r.pair(g, "dilation", 1) != 1:
+        r.fail(g.name, "must be a stride = kernel pool without padding or dilation (the only kind supported)")
+    c, h, w = shape
+    if "bias" in g:
+        r.fail(f"{g.name}/bias", "is not allowed: a pool's neuron has no norm")
+    if k > min(h, w):
+        r.fail(f"{g.name}/kernelSize", f"{k} leaves no map of the {h}x{w} input")
+    weight = r.floats(g, "weight", (1, 1, k, k)) / WEIGHT_SCALE
+    if np.any(weight != weight.flat[0]):
+        r.fail(f"{g.name}/weight", "must be uniform (a sum pool)")
+    return Pool(k, params, weight_scale=float(weight.flat[0])), (c, h // k, w // k)
+
+
+def _conv(r: _Reader, g: h5py.Group, shape: tuple[int, ...], params: CubaParams):
+    if len(shape) != 3:
+        r.fail(g.name, f"is a conv on a flat input {shape}")
+    c, h, w = shape
+    in_ch, out_ch = r.int(g, "inChannels", 1), r.int(g, "outChannels", 1)
+    k = r.pair(g, "kernelSize", 1)
+    r.declared(g, "conv", (out_ch, in_ch, k, k))
+    if in_ch != c:
+        r.fail(f"{g.name}/inChannels", f"is {in_ch} but the layer before gives {c} channels")
+    pad = r.pair(g, "padding", 0, k - 1)  # wider padding only adds outputs that see nothing but zeros
+    if r.pair(g, "stride", 1) != 1 or r.pair(g, "dilation", 1) != 1 or r.int(g, "groups", 1) != 1:
+        r.fail(g.name, "must be a stride-1, undilated, ungrouped conv (the only kind supported)")
+    oh, ow = h + 2 * pad - k + 1, w + 2 * pad - k + 1
+    if oh < 1 or ow < 1:
+        r.fail(f"{g.name}/kernelSize", f"{k} leaves no map of the {h}x{w} input (padding {pad})")
+    weight = r.floats(g, "weight", (out_ch, in_ch, k, k))
+    block = Conv(in_ch, out_ch, k, params, padding=pad, norm="bias" in g, dropout=0.0)
+    block.weight.data.copy_(torch.as_tensor(weight, dtype=torch.float32) / WEIGHT_SCALE)
+    return block, (out_ch, oh, ow)
+
+
+def _dense(r: _Reader, g: h5py.Group, shape: tuple[int, ...], params: CubaParams):
+    n_in, n_out = r.int(g, "inFeatures", 1), r.int(g, "outFeatures", 1)
+    r.declared(g, "dense", (n_out, n_in))
+    if len(shape) != 1:
+        r.fail(g.name, f"is a dense layer on an unflattened input {shape}")
+    if n_in != shape[0]:
+        r.fail(f"{g.name}/inFeatures", f"is {n_in} but the layer before gives {shape[0]}")
+    weight = r.floats(g, "weight", (n_out, n_in))
+    block = Dense(n_in, n_out, params, norm="bias" in g, dropout=0.0)
+    block.weight.data.copy_(torch.as_tensor(weight, dtype=torch.float32) / WEIGHT_SCALE)
+    return block, (n_out,)
+
+
+_LAYERS = {"pool": _pool, "conv": _conv, "dense": _dense}
+
+
+def _layers(r: _Reader, f: h5py.File) -> tuple[tuple[int, ...], list[tuple[str, nn.Module]], CubaParams]:
+    layers = r.entry(f, "layer", h5py.Group)
+    names = set(layers.keys())
+    gap = next((i for i in range(len(names)) if str(i) not in names), None)
+    if gap is not None:
+        r.fail(f"/layer/{gap}", f"is missing (the {len(names)} layers must be numbered 0..{len(names) - 1})")
+    if len(names) < 2:
+        r.fail("/layer", "must hold the input and at least one layer")
+    groups = [r.entry(layers, str(i), h5py.Group) for i in range(len(names))]
+    if r.text(groups[0], "type") != "input":
+        r.fail("/layer/0/type", "must be 'input'")
+    in_shape = r.ints(groups[0], "shape", (3, 1), 1)
+    r.params(groups[0])  # checked too, though each layer runs its own neurons
+    shape, blocks, first_params = in_shape, [], None
+    for i, g in enumerate(groups[1:], start=1):
+        kind = r.text(g, "type")
+        if kind == "flatten":
+            blocks.append((f"flatten{i}", Flatten()))
+            shape = (int(np.prod(shape, dtype=object)),)
+            continue
+        if kind not in _LAYERS:
+            r.fail(f"{g.name}/type", f"is an unsupported layer type {kind!r} (supported: input, "
+                                     f"{', '.join(_LAYERS)}, flatten)")
+        params = r.params(g)
+        first_params = first_params or params
+        block, shape = _LAYERS[kind](r, g, shape, params)
+        with torch.no_grad():
+            r.norm_and_delay(block, g, shape[0])
+        blocks.append((f"{kind}{i}", block))
+    if first_params is None:
+        r.fail("/layer", "holds no pool, conv or dense layer")
+    return in_shape, blocks, first_params
 
 
 def load(path: str | Path) -> NetxNetwork:
     """Rebuild the network of a netx ``.net`` file (as written by ``export`` or lava-dl) in eval mode.
-    The file is untrusted: its datasets are bounded by what it stores, and each layer's declared
-    sizes must match its weights before the layer is built."""
+    The file is untrusted: its datasets are bounded by what it stores, and each layer's values
+    (presence, dtype, shape, range, fit to the layer before) are checked before the layer is built."""
     from snnstudy.hdf5 import check_file
 
-    check_file(path, MAX_FILE_BYTES)
-    with h5py.File(path, "r") as f:
-        layers = f["layer"]
-        groups = [layers[str(i)] for i in range(len(layers))]
-        if not groups or _read(groups[0], "type")[0].decode() != "input":
-            raise ValueError(f"{path}: layer/0 must be the input layer")
-        in_shape = tuple(int(v) for v in groups[0]["shape"][()])
-        shape = in_shape
-        blocks: list[tuple[str, nn.Module]] = []
-        first_params = None
-        for i, g in enumerate(groups[1:], start=1):
-            kind = _read(g, "type")[0].decode()
-            if kind == "flatten":
-                blocks.append((f"flatten{i}", Flatten()))
-                shape = (int(np.prod(shape)), 1, 1)
-                continue
-            params = _params(g)
-            first_params = first_params or params
-            norm = "bias" in g
-            _check_declared(path, g, kind)
-            weight = torch.as_tensor(g["weight"][()], dtype=torch.float32) / WEIGHT_SCALE
-            if kind == "pool":
-                k = int(g["kernelSize"][()][0])
-                if list(g["stride"][()]) != [k, k] or any(g["padding"][()]) or list(g["dilation"][()]) != [1, 1]:
-                    raise ValueError(f"{g.name}: only stride = kernel, no padding, no dilation pools are supported")
-                if bool((weight != weight.flatten()[0]).any()):
-                    raise ValueError(f"{g.name}: the pool weight must be uniform")
-                block = Pool(k, params, weight_scale=float(weight.flatten()[0]))
-                shape = (shape[0], shape[1] // k, shape[2] // k)
-            elif kind == "conv":
-                kh, kw = (int(v) for v in g["kernelSize"][()])
-                ph, pw = (int(v) for v in g["padding"][()])
-                if kh != kw or ph != pw or list(g["stride"][()]) != [1, 1] or list(g["dilation"][()]) != [1, 1] \
-                        or int(_read(g, "groups")) != 1:
-                    raise ValueError(f"{g.name}: only square, stride-1, undilated, ungrouped convs are supported")
-                block = Conv(int(_read(g, "inChannels")), int(_read(g, "outChannels")), kh, params, padding=ph,
-                             norm=norm, dropout=0.0)
-                block.weight.data.copy_(weight)
-                shape = (block.out_channels, shape[1] + 2 * ph - kh + 1, shape[2] + 2 * ph - kh + 1)
-            elif kind == "dense":
-                block = Dense(int(_read(g, "inFeatures")), int(_read(g, "outFeatures")), params, norm=norm,
-                              dropout=0.0)
-                block.weight.data.copy_(weight)
-                shape = (block.out_features,)
-            else:
-                raise ValueError(f"{g.name}: unsupported layer type {kind!r}")
-            with torch.no_grad():
-                _setup(block, g, shape[0])
-            blocks.append((f"{kind}{i}", block))
-        input_params = _params(groups[0])
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such netx file")
+    r = _Reader(path)
+    try:
+        check_file(path, MAX_FILE_BYTES)
+        with h5py.File(path, "r") as f:
+            in_shape, blocks, params = _layers(r, f)
+    except OSError as exc:  # not HDF5, truncated, a corrupt chunk
+        raise ValueError(f"{path}: not a readable netx file ({type(exc).__name__}: {exc})") from exc
     cut = max((i + 1 for i, (_, b) in enumerate(blocks) if isinstance(b, Flatten)), default=0)
     net = NetxNetwork(in_shape, nn.Sequential(OrderedDict(blocks[:cut])), nn.Sequential(OrderedDict(blocks[cut:])),
-                      first_params or input_params)
+                      params)
     return net.eval()

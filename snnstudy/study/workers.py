@@ -92,8 +92,11 @@ class WorkerSpec:
 
 
 def _end_abandoned(c, spec: WorkerSpec, stopped: set[str], why: str) -> None:
-    """The runs no trial points to yet (or whose own clean-up was cut short) are ended too."""
+    """The runs no trial points to yet (or whose own clean-up was cut short) are ended too.
+    ``c``: the tracking client, or None to open one here (its failure is then reported the same way)."""
     try:
+        if c is None:
+            c = tracking.client(spec.tracking["uri"])
         for run_id in tracking.end_abandoned_runs(c, spec.parent_run_id, stopped, why):
             log.info("MLflow run %s was left running by a stopped process: ended as KILLED", run_id)
     except Exception as exc:  # the store is unreachable: say so, the trials themselves are safe
@@ -254,9 +257,8 @@ def worker_loop(spec: WorkerSpec) -> int:
                 # a stop can land inside a run's creation (the server made it, its reply never came
                 # back), where the run's own clean-up cannot follow; nor can anyone else's for a
                 # SLURM task on another node: this worker ends its runs still RUNNING itself
-                with contextlib.suppress(Exception):
-                    _end_abandoned(tracking.client(spec.tracking["uri"]), spec, {tracking.process_label()},
-                                   "stopped while its run was being created or ended; the trial is re-run")
+                _end_abandoned(None, spec, {tracking.process_label()},
+                               "stopped while its run was being created or ended; the trial is re-run")
                 raise
             except Exception as exc:  # the study goes on; the error is kept with the trial
                 if store_fault(exc):  # not the trial's fault: it is queued again and the study stops

@@ -209,7 +209,7 @@ def _decode_polarity(chunks, overflows, honour_valid: bool, max_backstep_us: int
             valid[at : at + num] = data & 1
         xmax, ymax = max(xmax, int(x.max())), max(ymax, int(y.max()))
         step = int(np.diff(t).min()) if num > 1 else 0
-        suspect |= int(ts.min()) < 0 or step < -max_backstep_us or (last is not None and t[0] < last - max_backstep_us)
+        suspect |= int(t.min()) < 0 or step < -max_backstep_us or (last is not None and t[0] < last - max_backstep_us)
         last = int(t[-1])
         at += num
     if sensor_size is not None:

@@ -114,7 +114,7 @@ def _streams(path: Path, xml: str) -> dict[int, Stream]:
     out = {}
     for node in root.iterfind("./node[@name='outInfo']/node"):
         attrs = {a.get("key"): a.text or "" for a in node.iterfind("attr")}
-        size = {a.get("key"): a.text for a in node.iterfind("./node[@name='info']/attr")}
+        size = {a.get("key"): a.text or "" for a in node.iterfind("./node[@name='info']/attr")}
         try:
             sid = int(node.get("name", ""))
             wh = (int(size["sizeX"]), int(size["sizeY"])) if "sizeX" in size and "sizeY" in size else None
@@ -141,6 +141,26 @@ def _walk(path: Path, buf, pos: int, end: int, streams: dict[int, Stream]) -> bo
         streams[sid].offsets.append(pos)
         pos += 8 + size
     return False
+
+
+def _bound_packets(path: Path, buf, streams: dict[int, Stream], compression: str) -> None:
+    """dv-processing inflates each packet whole, however much it claims (a few KB of ZSTD make
+    gigabytes): each is inflated here first, streaming, within what the bag readers allow a file
+    of this size (rosbag_bounds.budget), and dropped."""
+    if compression == "NONE":
+        return
+    from .rosbag_bounds import budget, decompress
+
+    left = budget(len(buf))
+    allowed = f"left of the {left} that a file of {len(buf)} bytes may inflate to"
+    for s in streams.values():
+        for pos in s.offsets:
+            size = struct.unpack_from("<i", buf, pos + 4)[0]
+            try:
+                left -= len(decompress(compression.split("_")[0].lower(), bytes(buf[pos + 8 : pos + 8 + size]), left,
+                                       f"the {s.name} packet at byte {pos}", allowed))
+            except ValueError as exc:  # more than the budget left, or a cut or garbled stream
+                raise DataFormatError(path, f"{compression} {exc}") from None
 
 
 def _dv_error(exc: Exception) -> str:
@@ -171,6 +191,7 @@ def read_aedat4(
             raise DataFormatError(path, f"AEDAT 4 file truncated: {n} bytes, but its packet table should be at "
                                         f"byte {table}")
         truncated = _walk(path, buf, pos, table if table >= 0 else n, streams)
+        _bound_packets(path, buf, streams, COMPRESSION[hdr["compression"]])
     if truncated:
         warnings.warn(f"{path}: last AEDAT 4 packet truncated; reading the packets before it", stacklevel=2)
     info = Aedat4Info(version="4.0", header=[MAGIC.decode().strip()], width=0, height=0, truncated=truncated,

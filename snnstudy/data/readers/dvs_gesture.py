@@ -57,8 +57,10 @@ def read_labels(path: str | Path, n_classes: int | None = len(CLASSES)) -> np.nd
         parts = ln.split(",")
         try:
             c, s, e = (int(float(p)) for p in parts)
-        except ValueError:
+        except (ValueError, OverflowError):  # not a number, nan, inf
             raise DataFormatError(path, f"line {i}: expected 3 integers, got {ln!r}") from None
+        if max(abs(c), abs(s), abs(e)) >= 2**63:
+            raise DataFormatError(path, f"line {i}: {ln!r} holds a value beyond 64-bit integers")
         if n_classes is not None and not 1 <= c <= n_classes:
             raise DataFormatError(path, f"line {i}: class {c} outside 1..{n_classes}")
         if e <= s:

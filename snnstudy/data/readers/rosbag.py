@@ -17,8 +17,9 @@ instead of decoding to events minutes away.
 
 The parts live in their own modules, by concept: :mod:`.rosbag_types` (message definitions,
 :class:`BagData`), :mod:`.rosbag_storage` (which bag a path is, and opening it),
-:mod:`.rosbag_wire` (serialised messages read in place, depth images) and
-:mod:`.rosbag_checks` (the integrity checks). This module reads the streams and puts them on
+:mod:`.rosbag_wire` (serialised messages read in place, depth images),
+:mod:`.rosbag_checks` (the integrity checks) and :mod:`.rosbag_bounds` (decompression bounded
+by the bag's size). This module reads the streams and puts them on
 one clock; it re-exports the others' names, which sources, writers and tests import from here.
 """
 

@@ -12,6 +12,7 @@ import tempfile
 from contextlib import contextmanager
 from pathlib import Path
 
+from . import rosbag_bounds as bounds
 from .errors import DataFormatError
 from .rosbag_types import _idl_with_includes, typestore_with_event_msgs
 
@@ -57,11 +58,25 @@ def _storage_by_content(path):
 
 
 def _directory_reader():
-    """rosbags' rosbag2 directory reader that also accepts an empty storage identifier."""
+    """rosbags' rosbag2 directory reader that also accepts an empty storage identifier, and
+    decompresses within bounds (see :mod:`.rosbag_bounds`)."""
+    from rosbags.rosbag2.errors import ReaderError
     from rosbags.rosbag2.reader import DirectoryReader
 
     class InferredStorageReader(DirectoryReader):
         STORAGE_PLUGINS = {**DirectoryReader.STORAGE_PLUGINS, "": _storage_by_content, None: _storage_by_content}
+
+        def open(self):
+            if bounds.compression_mode(self.path) == "file":
+                raise ReaderError("its storage files are compressed whole (compression_mode: file), which is not "
+                                  "read (each would be decompressed to disk with no bound); convert it to a bag "
+                                  "without file compression first")
+            super().open()
+
+        def messages(self, connections, start=None, stop=None):
+            if self.metadata.compression_mode == "message":
+                return bounds.bounded_messages(self, super().messages, connections, start, stop)
+            return super().messages(connections, start, stop)
 
     return InferredStorageReader
 
@@ -75,6 +90,12 @@ def transient(exc: BaseException) -> bool:
 def storage_files(folder: Path) -> list[Path]:
     """The ``.mcap`` / ``.db3`` files of a ROS2 bag folder, in name order."""
     return sorted(p for p in folder.iterdir() if p.suffix in (".mcap", ".db3") and p.is_file())
+
+
+def _mcap_files(path: Path) -> list[Path]:
+    """The MCAP files of a ROS2 bag: the bag itself, or those in its folder (by magic or suffix)."""
+    files = [path] if path.is_file() else list(path.iterdir())
+    return [p for p in files if p.is_file() and storage_of(p) == "mcap"]
 
 
 @contextmanager
@@ -94,12 +115,26 @@ def _open(path: Path):
             # rosbags picks a lone file's storage by its suffix: give it one through a link
             targets = [Path(tmp) / (path.stem + STORAGE_SUFFIX[storage_of(path)])]
             targets[0].symlink_to(path.resolve())
+        bounds.install_mcap()
         try:
+            if fmt == "rosbag2":
+                bounds.check_mcap_files(path, _mcap_files(path))
             reader = AnyReader(targets, default_typestore=typestore_with_event_msgs(fmt == "rosbag2"))
             if with_metadata:
                 reader.readers[0].storage = _directory_reader()(path)
             with _idl_with_includes():
                 reader.open()
+            try:
+                if fmt == "rosbag2":
+                    bounds.check_mcap_index(path, reader)
+                else:
+                    for r in reader.readers:
+                        bounds.bound_ros1(path, r)
+            except BaseException:
+                reader.close()
+                raise
+        except DataFormatError:
+            raise
         except Exception as exc:  # rosbags raises its own error types for corrupt bags
             if transient(exc):
                 raise

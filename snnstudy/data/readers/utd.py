@@ -46,18 +46,17 @@ def read_depth_mat(path: str | Path, variable: str | None = None) -> np.ndarray:
     if version == "v5":
         import scipy.io
 
+        name = _v5_variable(path, names)
         try:
-            mat = scipy.io.loadmat(path, variable_names=list(names))
+            mat = scipy.io.loadmat(path, variable_names=[name])
         except Exception as exc:
             raise DataFormatError(path, f"corrupt MAT v5 file: {exc}") from exc
-        found = [n for n in names if n in mat]
-        if not found:
-            raise DataFormatError(path, f"no variable {' or '.join(names)} (file has {_v5_names(path)})")
-        arr = np.asarray(mat[found[0]])
+        arr = np.asarray(mat[name])
+        _check_numeric(path, name, arr.dtype)
         if arr.ndim == 2:
             arr = arr[:, :, None]
         if arr.ndim != 3:
-            raise DataFormatError(path, f"{found[0]} has shape {arr.shape}, expected (H, W, F)")
+            raise DataFormatError(path, f"{name} has shape {arr.shape}, expected (H, W, F)")
         vol = np.moveaxis(arr, 2, 0)
     else:
         import h5py
@@ -67,7 +66,7 @@ def read_depth_mat(path: str | Path, variable: str | None = None) -> np.ndarray:
                 found = [n for n in names if n in f]
                 if not found:
                     raise DataFormatError(path, f"no variable {' or '.join(names)} (file has {sorted(f)})")
-                arr = _bounded_read(path, f[found[0]])
+                arr = _bounded_read(path, f, found[0])
         except OSError as exc:
             raise DataFormatError(path, f"corrupt MAT v7.3 (HDF5) file: {exc}") from exc
         if arr.ndim == 2:
@@ -82,23 +81,79 @@ def read_depth_mat(path: str | Path, variable: str | None = None) -> np.ndarray:
 
 #: The most one recording may decode to: a file declaring more is refused before any allocation.
 MAX_SAMPLE_BYTES = 4 * 2**30
+#: Item sizes of the MATLAB classes of a numeric array, by the names scipy's whosmat gives them.
+V5_ITEMSIZE = {"double": 8, "single": 4, "int8": 1, "uint8": 1, "int16": 2, "uint16": 2, "int32": 4, "uint32": 4,
+               "int64": 8, "uint64": 8, "logical": 1}
 
 
-def _bounded_read(path: Path, ds) -> np.ndarray:
-    """An HDF5 dataset read only when its declared size is plausible for the bytes it really holds."""
-    from snnstudy.hdf5 import check_dataset
-
-    try:
-        check_dataset(path, ds, MAX_SAMPLE_BYTES)
-    except ValueError as exc:
-        raise DataFormatError(path, str(exc).removeprefix(f"{path}: ")) from None
-    return ds[()]
-
-
-def _v5_names(path: Path) -> list[str]:
+def _v5_variable(path: Path, names) -> str:
+    """The first of ``names`` a MAT v5 file holds, checked from the variable headers alone: a numeric
+    array declaring at most MAX_SAMPLE_BYTES. (zlib inflates a thousandfold, and a cell or struct
+    may hold many elements of up to 4 GiB each, so loadmat would allocate before any later check.)"""
     import scipy.io
 
     try:
-        return sorted(n for n, _, _ in scipy.io.whosmat(path))
-    except Exception:
-        return []
+        heads: dict = {}
+        listed = scipy.io.whosmat(path)
+        for (n, shape, kind), cplx in zip(listed, _v5_complex(path, len(listed)), strict=True):
+            heads.setdefault(n, (shape, kind, cplx))  # loadmat reads the first of a repeated name
+    except Exception as exc:
+        raise DataFormatError(path, f"corrupt MAT v5 file: {exc}") from exc
+    found = [n for n in names if n in heads]
+    if not found:
+        raise DataFormatError(path, f"no variable {' or '.join(names)} (file has {sorted(heads)})")
+    shape, kind, cplx = heads[found[0]]
+    if kind not in V5_ITEMSIZE:
+        raise DataFormatError(path, f"{found[0]} is a MATLAB {kind} array, not a numeric depth array")
+    if cplx:  # twice the size it declares, and depth is real
+        raise DataFormatError(path, f"{found[0]} is a complex MATLAB {kind} array, not a real depth array")
+    declared = int(np.prod(shape, dtype=np.float64)) * V5_ITEMSIZE[kind]
+    if declared > MAX_SAMPLE_BYTES:
+        raise DataFormatError(path, f"{found[0]} declares {declared / 2**20:.1f} MiB {shape}, more than the "
+                                    f"{MAX_SAMPLE_BYTES / 2**20:.0f} MiB allowed")
+    return found[0]
+
+
+def _v5_complex(path: Path, count: int) -> list[bool]:
+    """Whether each of a MAT v5 file's first ``count`` variables is complex, from its array flags
+    (whosmat does not say): each variable is a data element (type, byte count), its matrix
+    possibly zlib-compressed, whose first sub-element holds the flags (0x0800: complex)."""
+    import struct
+    import zlib
+
+    out = []
+    with open(path, "rb") as f:
+        f.seek(126)
+        order = "<" if f.read(2) == b"IM" else ">"
+        pos = 128
+        while len(out) < count:
+            f.seek(pos)
+            kind, nbytes = struct.unpack(order + "II", f.read(8))
+            head = f.read(min(nbytes, 4096))
+            if kind == 15:  # miCOMPRESSED: a miMATRIX element inside
+                head = zlib.decompressobj().decompress(head, 24)[8:]
+            out.append(bool(struct.unpack_from(order + "I", head, 8)[0] & 0x0800))  # after the flags' own tag
+            pos += 8 + nbytes
+    return out
+
+
+def _bounded_read(path: Path, f, name: str) -> np.ndarray:
+    """An HDF5 dataset read only when it is numeric, kept in the file itself, and its declared size
+    is plausible for the bytes it really holds."""
+    from snnstudy.hdf5 import check_dataset, member
+
+    try:
+        ds = member(path, f, name)
+        check_dataset(path, ds, MAX_SAMPLE_BYTES)
+    except ValueError as exc:
+        raise DataFormatError(path, str(exc).removeprefix(f"{path}: ")) from None
+    _check_numeric(path, name, ds.dtype)
+    return ds[()]
+
+
+def _check_numeric(path: Path, name: str, dtype: np.dtype) -> None:
+    """Depth is a numeric array: a MATLAB cell, struct, string or complex array under the depth
+    variable's name is refused, naming the file (it would not convert to uint16)."""
+    if dtype.kind not in "biuf":
+        raise DataFormatError(path, f"{name} holds {dtype} data (a MATLAB cell, struct, string or complex array?), "
+                                    "not a numeric depth array")

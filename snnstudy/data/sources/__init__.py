@@ -32,7 +32,7 @@ from pathlib import Path
 from typing import Any, ClassVar
 
 from snnstudy import CONF_DIR
-from snnstudy.errors import ConfigError
+from snnstudy.errors import ConfigError, MissingPathError
 from snnstudy.registry import Registry
 
 from ..faults import FAULTS, Skips, is_transient
@@ -286,9 +286,9 @@ def require_root(cfg, name: str) -> Path:
     root = Path(str(root)).expanduser()
     if not root.exists():
         if root.is_symlink():
-            raise FileNotFoundError(f"data.root={root} is a symbolic link that leads nowhere (a loop, or its "
+            raise MissingPathError(f"data.root={root} is a symbolic link that leads nowhere (a loop, or its "
                                     f"target {os.readlink(root)} is gone)")
-        raise FileNotFoundError(f"data.root={root} does not exist")
+        raise MissingPathError(f"data.root={root} does not exist")
     return root
 
 
