@@ -34,6 +34,7 @@ from snnstudy.records import (
     PREDICTIONS_CSV,
     STUDY_TAG,
     TRIAL_TAG,
+    VAL_ACCURACY,
     VERDICT_METHOD_TAG,
     VERDICT_TAG,
     VERDICT_TEXT_TAG,
@@ -171,14 +172,8 @@ def confirm(study: optuna.Study, spec, seeds_n: int, top_k: int, seed0: int, run
     workers = min(len(jobs), int(spec.sweep.get("n_workers", 1)))
     if run_many is not None and jobs:  # SLURM jobs (snnstudy.launch)
         results = run_many(_confirm_one, [(*j[:5], spec.threads) for j in jobs], "confirmation")
-    elif workers > 1:
-        from concurrent.futures import ProcessPoolExecutor
-
-        jobs = [(*j[:5], spec.threads) for j in jobs]
-        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
-            results = list(pool.map(_confirm_one, jobs))
     else:
-        results = [_confirm_one(j) for j in jobs]
+        results = _run_confirmations(spec, jobs, workers)
     for key, res in zip(keys, results, strict=True):
         done[key] = {"metrics": {**{m: v for m, v in res["history"][-1].items() if "/" in m},
                                  **{m: v for m, v in res.items() if "/" in m}},
@@ -186,6 +181,37 @@ def confirm(study: optuna.Study, spec, seeds_n: int, top_k: int, seed0: int, run
                      "outcomes": {split: {k: y == p for k, y, p in items}
                                   for split, items in res["predictions"].items()}}
     return _decide(c, spec, study, configs, seeds, folds, done)
+
+
+def _run_confirmations(spec, jobs: list[tuple], workers: int) -> list[dict]:
+    """The confirmation runs, here or in ``workers`` processes, in the order of ``jobs``; a
+    progress line (or bar) after each one that ends, with its validation accuracy."""
+    from snnstudy.progress import bar
+
+    if not jobs:
+        return []
+    results: list[dict | None] = [None] * len(jobs)
+    progress = bar(desc=f"study {spec.study_name}: confirmation", total=len(jobs), unit="run")
+
+    def done(i: int, res: dict) -> None:
+        results[i] = res
+        acc = next((h[VAL_ACCURACY] for h in reversed(res.get("history", [])) if VAL_ACCURACY in h), None)
+        who = jobs[i][4].removeprefix(f"{spec.study_name} ")  # the bar names the study
+        progress.set_postfix(last=who + (f" val/accuracy {acc:.3f}" if acc is not None else ""))
+        progress.update()
+
+    with progress:
+        if workers > 1:
+            from concurrent.futures import ProcessPoolExecutor, as_completed
+
+            with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+                futures = {pool.submit(_confirm_one, (*j[:5], spec.threads)): i for i, j in enumerate(jobs)}
+                for future in as_completed(futures):
+                    done(futures[future], future.result())
+        else:
+            for i, j in enumerate(jobs):
+                done(i, _confirm_one(j))
+    return results
 
 
 def _pooled(c, done, tag, seeds, folds, split) -> tuple[dict, list[float]]:

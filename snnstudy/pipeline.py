@@ -141,6 +141,10 @@ def run_pipeline(cfg: DictConfig) -> dict:
     summary = summarise(c, exp, parent_id, arms, seeds)
     c.set_terminated(parent_id, "FINISHED")
     print(format_summary(name, summary))
+    print("\n".join(tracking.summary_lines(
+        f"pipeline {name} done ({len(seeds)} seed(s) x {', '.join(arms)})",
+        [f"report:  python -m snnstudy.report {name}   (REPORT.md and figures, from these records)"],
+        out_root, parent_id, tr["uri"], exp)), flush=True)
     return summary
 
 

@@ -25,7 +25,8 @@ def interactive(stream=None) -> bool:
 
 class Lines:
     """tqdm's loop interface (iterate, ``update``, ``set_postfix``, ``close``) written as plain
-    lines: ``desc: n/total unit, T s in all (t s/unit), key=value ...`` after each counted step."""
+    lines: ``desc: n/total unit, T s in all (t s/unit), about R s left, key=value ...`` after each
+    counted step (the time left is the mean so far times the steps still to come)."""
 
     def __init__(self, iterable: Iterable | None = None, desc: str = "", total: int | None = None,
                  unit: str = "it", leave: bool = True, disable: bool = False, lines: int | None = None,
@@ -73,6 +74,8 @@ class Lines:
         elapsed = time.perf_counter() - self.start
         parts = [f"{self.desc}: {count} {self.unit}",
                  f"{elapsed:.1f} s in all" + (f" ({elapsed / self.n:.1f} s/{self.unit})" if self.n else "")]
+        if self.n and self.total is not None and self.n < self.total:
+            parts.append(f"about {_duration(elapsed / self.n * (self.total - self.n))} left")
         if self.postfix:
             parts.append(" ".join(f"{k}={v}" for k, v in self.postfix.items()))
         return ", ".join(parts)
@@ -81,6 +84,14 @@ class Lines:
         self._printed = self.n
         if not self.silent:
             print(self.line(), file=self.stream, flush=True)
+
+
+def _duration(seconds: float) -> str:
+    if seconds < 90:
+        return f"{seconds:.0f} s"
+    if seconds < 5400:
+        return f"{seconds / 60:.0f} min"
+    return f"{seconds / 3600:.1f} h"
 
 
 def bar(iterable: Iterable | None = None, desc: str = "", total: int | None = None, unit: str = "it",

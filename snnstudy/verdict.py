@@ -143,5 +143,5 @@ def sentence(trial: int, comp: Comparison, folds: int, baseline_best: bool = Fal
         return f"trial {trial} beats the baseline by {comp.points()} {design}"
     if comp.outcome == WORSE:
         return f"trial {trial} is worse than the baseline: {comp.points()} {design}; the baseline is kept"
-    return (f"no configuration beat the baseline with confidence: best (trial {trial}) {comp.points()} {design}; "
-            "the baseline is kept")
+    return (f"no configuration beat the baseline with confidence: trial {trial} (the best besides the baseline) "
+            f"{comp.points()} {design}; the baseline is kept")

@@ -83,3 +83,17 @@ def trained_scnn(params, topo=None, in_shape=(2, 16, 16), seed=0):
         for _ in range(3):
             net((torch.rand(4, *in_shape, 30) < 0.15).to(torch.uint8))
     return net.eval()
+
+
+def expect_one_line_error_after_edit(path, edit, load, message: str) -> None:
+    """Edit the HDF5 file at ``path`` in place with ``edit(h5file)``, then check that ``load(path)``
+    fails with one line that starts with the path and matches ``message`` (a regex)."""
+    import re
+
+    import h5py
+
+    with h5py.File(path, "r+") as f:
+        edit(f)
+    with pytest.raises(ValueError, match=rf"^{re.escape(str(path))}: {message}") as info:
+        load(path)
+    assert "\n" not in str(info.value)

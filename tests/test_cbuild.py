@@ -225,6 +225,8 @@ def test_an_installed_package_finds_its_c_sources(tmp_path):
               "paths = [*native.SOURCES, *_native.SOURCES]\n"
               "assert all(p.is_file() and p.is_relative_to(sys.argv[1]) for p in paths), paths\n"
               "assert native.lib() is not None and _native.lib() is not None\n"
+              "from snnstudy.data import sources\n"  # the vocabulary tables ship too
+              "assert sources.VOCAB_DIR.is_relative_to(sys.argv[1]) and sources.vocabulary('core')\n"
               "print(snnstudy.__file__)")
     env = {**os.environ, "PYTHONPATH": str(target), "SNNSTUDY_REQUIRE_NATIVE": "1"}
     env.pop("SNNSTUDY_NATIVE", None)

@@ -244,6 +244,9 @@ def test_help_lists_the_groups(tmp_path):
     assert res.returncode == 0, res.stderr
     for g in IN_DEFAULTS | {"debug"}:
         assert f"{g}:" in res.stdout
+    groups = res.stdout.split("== Configuration groups ==")[1].split("== Config ==")[0]
+    listed = {line.split(":")[0] for line in groups.splitlines()[2:] if ":" in line}
+    assert listed and not any(g.startswith("_") for g in listed), listed  # only groups a user can choose
 
 
 def test_unknown_key_fails_clearly(tmp_path):

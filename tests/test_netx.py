@@ -7,7 +7,7 @@ import h5py
 import numpy as np
 import pytest
 import torch
-from conftest import SMALL_TOPO, trained_scnn
+from conftest import SMALL_TOPO, expect_one_line_error_after_edit, trained_scnn
 
 from snnstudy.model import CubaParams, FusionSCNN, netx
 from snnstudy.model.blocks import quantize_8bit
@@ -257,15 +257,8 @@ BAD_NETS = {
 
 @pytest.mark.parametrize("case", sorted(BAD_NETS))
 def test_a_malformed_net_file_fails_in_one_line_naming_the_file_and_the_key(tmp_path, case):
-    import re
-
     edit, message = BAD_NETS[case]
-    path = netx.export(make_net(), tmp_path / f"{case}.net")
-    with h5py.File(path, "r+") as f:
-        edit(f)
-    with pytest.raises(ValueError, match=rf"^{re.escape(str(path))}: {message}") as info:
-        netx.load(path)
-    assert "\n" not in str(info.value)
+    expect_one_line_error_after_edit(netx.export(make_net(), tmp_path / f"{case}.net"), edit, netx.load, message)
 
 
 def test_a_missing_or_foreign_net_file_is_named(tmp_path):

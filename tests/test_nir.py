@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import snntorch
 import torch
-from conftest import SMALL_TOPO, trained_scnn
+from conftest import SMALL_TOPO, expect_one_line_error_after_edit, trained_scnn
 from snntorch import import_nir
 from torch import nn
 
@@ -410,17 +410,9 @@ BAD_NIR = {
 
 @pytest.mark.parametrize("case", sorted(BAD_NIR))
 def test_a_malformed_nir_file_fails_in_one_line_naming_the_file_and_the_node(tmp_path, case):
-    import re
-
-    import h5py
-
     edit, message = BAD_NIR[case]
     path = snir.export(trained_scnn(CubaParams()), tmp_path / f"{case}.nir")
-    with h5py.File(path, "r+") as f:
-        edit(f)
-    with pytest.raises(ValueError, match=rf"^{re.escape(str(path))}: {message}") as info:
-        snir.load(path)
-    assert "\n" not in str(info.value)
+    expect_one_line_error_after_edit(path, edit, snir.load, message)
 
 
 def _sum_pool(k):

@@ -66,6 +66,9 @@ def test_pipeline_links_resumes_and_repeats_seeds(tmp_path):
     assert fusion["snnstudy.init.event"] == by_arm["event"].info.run_id
     assert fusion["snnstudy.init.depth"] == by_arm["depth"].info.run_id
     assert "snnstudy.commit" in fusion and "snnstudy.machine" in fusion
+    ending = res.stdout[res.stdout.index("pipeline paper done (1 seed(s) x event, depth, fusion)"):]
+    assert f"MLflow run: {parent}" in ending and "outputs:    " in ending and "mlflow ui" in ending
+    assert "python -m snnstudy.report paper" in ending
 
     # interrupted: the fusion run never finished -> the same command trains only fusion again
     c.set_terminated(by_arm["fusion"].info.run_id, "FAILED")

@@ -208,7 +208,7 @@ def test_combined_sources_keep_their_own_validation(tmp_path):
 # ---------------------------------------------------------------- bad files
 
 
-def test_a_transient_fault_is_reported_not_cached_and_retried(tmp_path, monkeypatch):
+def test_a_transient_fault_is_reported_not_cached_and_retried(tmp_path, monkeypatch, caplog):
     cfg = _events_release(tmp_path)
     real = dvs_source.read_aedat
     calls = []
@@ -229,8 +229,13 @@ def test_a_transient_fault_is_reported_not_cached_and_retried(tmp_path, monkeypa
     assert any("user02_fluorescent.aedat" in s and "Input/output error" in s for s in first.skipped)
     monkeypatch.setattr(dvs_source, "read_aedat", lambda path, **kw: (calls.append(Path(path).name), real(path, **kw))[1])
     calls.clear()
-    again = load_dataset(cfg, tmp_path / "c", progress=False)
+    caplog.clear()
+    with caplog.at_level(logging.INFO, logger="snnstudy"):
+        again = load_dataset(cfg, tmp_path / "c", progress=False)
     assert again.skipped == [] and sorted(calls) == ["user01_fluorescent_led.aedat", "user02_fluorescent.aedat"]
+    n_files = len(list(Path(cfg["root"]).glob("*.aedat")))
+    assert "decoding 2 file(s) of dvs_gesture into" in caplog.text  # the resumed build says what it reuses
+    assert f"({n_files - 2} of {n_files} already there, from an earlier build)" in caplog.text
     assert len(again.train) + len(again.test) == len(first.train) + len(first.test) + 2 * len(CLASSES)
 
 

@@ -1,6 +1,7 @@
 """Studies: the sweep grammar, validation, workers, resume, failures, killed workers."""
 
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -98,7 +99,7 @@ def _trials(root):
 
 
 def test_two_workers_then_resume(tmp_path):
-    _run(_study_cmd(tmp_path, "sweep.n_trials=3", "sweep.n_workers=2"), tmp_path)
+    first = _run(_study_cmd(tmp_path, "sweep.n_trials=3", "sweep.n_workers=2"), tmp_path)
     trials = _trials(tmp_path)
     assert len(trials) == 3 and all(t.state in (TrialState.COMPLETE, TrialState.PRUNED) for t in trials)
     c = MlflowClient(f"sqlite:///{tmp_path}/mlflow.db")
@@ -116,6 +117,7 @@ def test_two_workers_then_resume(tmp_path):
     assert {r.data.tags["snnstudy.state"] for r in children} <= {"complete", "pruned"}
     assert all(r.data.tags["snnstudy.study"] == "event_encoding" for r in children)
     assert "trials.csv" in {a.path for a in c.list_artifacts(parent)}
+    assert "search's best (its own run, before confirmation): trial " in first.stdout
 
     res = _run(_study_cmd(tmp_path, "sweep.n_trials=4"), tmp_path)
     trials = _trials(tmp_path)
@@ -409,6 +411,10 @@ def test_a_planted_difference_is_improved_like_against_like(tmp_path):
     assert m["confirm/baseline/val/accuracy_mean"] == pytest.approx(1 / 3)  # it never spikes: always class 0
     assert m["verdict/val/delta_mean"] == pytest.approx(m["confirm/val/accuracy_mean"] - 1 / 3)
     assert "bootstrap" in tags["snnstudy.verdict.method"]
+    ended = [line for line in res.stderr.splitlines() if "event_encoding: confirmation: " in line]
+    assert len(ended) == len(runs) == 8, res.stderr[-3000:]  # a line as each confirmation run ends
+    assert ended[-1].split("confirmation: ")[1].startswith("8/8 run") and "left" in ended[0] and "left" not in ended[-1]
+    assert all(re.search(r"last=(baseline|#\d+) seed \d fold \d val/accuracy \d\.\d{3}$", e) for e in ended)
     summary = res.stdout[res.stdout.index("study event_encoding done"):]
     assert summary.splitlines()[1].strip().startswith(f"verdict: trial {best.number} beats the baseline by +")
 

@@ -222,6 +222,7 @@ def test_progress_lines_when_not_a_terminal():
     assert "\r" not in out.getvalue() and len(lines) == 3
     assert lines[0].startswith("epochs: 1/3 epoch, ") and lines[0].endswith("loss=0.1000")
     assert lines[2].startswith("epochs: 3/3 epoch")
+    assert ", about " in lines[0] and lines[0].count(" left") == 1 and " left" not in lines[2]
     capped = io.StringIO()
     for _ in progress.bar(range(100), desc="decoding", unit="file", lines=10, stream=capped):
         pass
@@ -236,6 +237,18 @@ def test_progress_lines_when_not_a_terminal():
     for _ in progress.bar(range(3), desc="x", disable=True, stream=silent):
         pass
     assert silent.getvalue() == ""
+
+
+def test_progress_lines_time_left_is_the_mean_so_far_times_the_steps_to_come(monkeypatch):
+    clock = iter([0.0, 30.0, 60.0, 3600.0])
+    monkeypatch.setattr(progress.time, "perf_counter", lambda: next(clock))
+    out = io.StringIO()
+    b = progress.bar(desc="decoding", total=100, unit="file", stream=out)
+    b.update(10)  # 30 s for 10 files: 270 s for the other 90
+    b.update(10)  # 60 s for 20: 240 s
+    b.update(79)  # 3600 s for 99: 36 s
+    assert [line.split("about ")[1] for line in out.getvalue().splitlines()] == ["4 min left", "4 min left",
+                                                                                 "36 s left"]
 
 
 def test_progress_bar_on_a_terminal():

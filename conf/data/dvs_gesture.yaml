@@ -10,6 +10,6 @@ clip_ms: null               # keep only the first clip_ms of each sample (null =
 window_ms: null             # deprecated name of clip_ms (accepted with a warning for one release)
 crop: null                  # [x0, y0, width, height] before the encoder's resize
 resize: null                # [width, height]: scale down to this (e.g. the network input) before caching
-vocabulary: null            # null = own classes | core | extended (conf/_vocabulary)
+vocabulary: null            # null = own classes | core | extended (snnstudy/data/vocabulary)
 on_error: skip              # skip (and list in the run record) | fail
 cache: true                 # HDF5 cache of decoded samples under cache_dir/decoded

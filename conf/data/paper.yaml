@@ -5,7 +5,7 @@
 name: per_arm
 label: paper
 root: ${oc.env:SNNSTUDY_DATA_ROOT,null}   # one folder holding the four downloads (layout below)
-vocabulary: core             # core | extended (conf/_vocabulary/sets.yaml)
+vocabulary: core             # core | extended (snnstudy/data/vocabulary/sets.yaml)
 on_error: skip               # skip unreadable files (listed in each run) | fail
 layout:                      # folder under root: what to download into it
   DvsGesture: "IBM DVS128 Gesture (https://research.ibm.com/interactive/dvsgesture/), DvsGesture.tar.gz unpacked: user*_*.aedat + _labels.csv"

@@ -12,6 +12,7 @@ from optuna.trial import TrialState
 
 from snnstudy import tracking
 from snnstudy.records import (
+    BASELINE_ATTR,
     BEST_PREFIX,
     DUPLICATE_ATTR,
     TRIALS_CSV,
@@ -80,7 +81,9 @@ def report(study: optuna.Study, parent: str, tracking_cfg: Mapping, objs, best: 
         for line in _confirmed_lines(best) if best["metrics"] else []:
             print(f"  {line}")
     for t in _best_trials(study):
-        print(f"best: trial {t.number} values {t.values} params {t.params}")
+        who = " (the baseline)" if t.user_attrs.get(BASELINE_ATTR) else ""
+        print(f"search's best (its own run, before confirmation): trial {t.number}{who} values {t.values} "
+              f"params {t.params}")
     c = tracking.client(tracking_cfg["uri"])
     with tempfile.TemporaryDirectory() as tmp:
         csv = Path(tmp) / TRIALS_CSV

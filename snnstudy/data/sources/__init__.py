@@ -46,7 +46,8 @@ __all__ = ["CONF_DIR", "DataFormatError", "ReleaseConfig", "SOURCES", "Source", 
 
 log = logging.getLogger(__name__)
 
-VOCAB_DIR = CONF_DIR / "_vocabulary"
+# data tables, not a Hydra group (they are read here, never composed)
+VOCAB_DIR = Path(__file__).resolve().parent.parent / "vocabulary"
 
 
 # ------------------------------------------------------------------------------------------
@@ -71,7 +72,7 @@ class ReleaseConfig(SourceConfig):
     clip_ms: float | None = None  # keep the first clip_ms of each sample (null = all)
     crop: list[int] | None = None  # [x0, y0, width, height]
     resize: Any = None  # [w, h] or {event: [w, h], depth: [w, h]}: scale down to it before caching
-    vocabulary: str | None = None  # null = own classes | core | extended (conf/_vocabulary)
+    vocabulary: str | None = None  # null = own classes | core | extended (snnstudy/data/vocabulary)
     on_error: str = "skip"
     cache: bool = True
 
@@ -222,7 +223,9 @@ class Source:
 
         def produce(todo: list[str]):
             paths = [p for p in files if names[p] in set(todo)]
-            log.info("decoding %d file(s) of %s into %s", len(paths), self.name, store.path)
+            cached = len(files) - len(paths)
+            log.info("decoding %d file(s) of %s into %s%s", len(paths), self.name, store.path,
+                     f" ({cached} of {len(files)} already there, from an earlier build)" if cached else "")
             for path in _bar(paths, progress, f"decoding {self.name}"):
                 try:
                     recs = self.decode(path, by_file[path])
