@@ -71,3 +71,25 @@ def test_bench_study_mode_counts_trained_epochs_and_threads():
     assert (line["case"], line["workers"], line["trials"], line["epochs"]) == ("study", 1, 1, 1)
     assert line["torch_threads_per_trial"] == [max(1, (os.cpu_count() or 1))]
     assert line["epochs_per_hour"] > 0
+
+
+def test_the_cases_of_a_comparison_are_timed_in_turn():
+    """Run k of every worker process before run k + 1 of any (a ratio compares runs taken side by
+    side, not minutes apart), each process with its own peak RSS; a worker that fails is named."""
+    import pytest
+
+    from snnstudy.model import bench
+
+    base = {"device": "cpu", "case": "infer", "batch": 1, "T": 10, "density": 0.02, "warmup": 0, "repeats": 3,
+            "threads": 1, "in_shape": [2, 16, 16]}
+    specs = [({**base, "impl": "ref", "mode": "float"}, None), ({**base, "impl": "ours", "mode": "event"}, None),
+             ({**base, "impl": "ours", "mode": "float", "rates": True}, None)]
+    records = bench._lockstep(specs, repeats=3)
+    starts = [r["run_starts"] for r in records]
+    assert all(len(s) == 3 for s in starts) and [len(r["runs_ms_per_sample"]) for r in records] == [3, 3, 3]
+    order = sorted((t, i, k) for i, s in enumerate(starts) for k, t in enumerate(s))
+    assert [(i, k) for _, i, k in order] == [(i, k) for k in range(3) for i in range(3)]
+    assert records[1]["synops"] > 0 and "layer_rates" in records[2] and "isa" in records[1]
+    assert all(r["peak_rss_mib"] > 0 for r in records)
+    with pytest.raises(RuntimeError, match="(?s)bench worker .*'density': 'dense'.* failed .*TypeError"):
+        bench._lockstep([specs[0], ({**base, "impl": "ours", "mode": "float", "density": "dense"}, None)], repeats=1)

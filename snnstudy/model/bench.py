@@ -11,7 +11,8 @@ peak (``ru_maxrss``), not the largest case so far. Prints one JSON line per case
 The reference is what a careful plain-PyTorch user writes: synapses applied to all time steps at
 once (time folded into the batch), the CUBA neuron a per-step loop under autograd. Ratios
 (ours / reference) are the figures to trust on a noisy shared machine; both sides are medians of
-``--repeats`` runs after ``--warmup`` runs.
+``--repeats`` runs after ``--warmup`` runs, and the processes of one case take their timed runs in
+turn (``_lockstep``), so both sides of a ratio see the same slow spells.
 
 Modes: ``float`` and ``exact`` are the dense paths; ``event`` (inference only, CPU) is the
 event-driven engine ``snnstudy.model.event.EventSCNN``, which runs exact-mode numerics, on the
@@ -231,6 +232,12 @@ def _layer_rates(net, x) -> dict:
 
 def worker(spec: dict) -> dict:
     """Run one measurement in this process; returns the JSON record."""
+    step, finish = _prepare(spec)
+    return finish(_timed(step, spec["warmup"], spec["repeats"], spec["device"]))
+
+
+def _prepare(spec: dict):
+    """(one timed iteration, times -> the JSON record) of the measurement ``spec``."""
     torch.set_num_threads(spec["threads"]) if spec.get("threads") else None
     device, case, impl = spec["device"], spec["case"], spec["impl"]
     batch, steps = spec["batch"], spec["T"]
@@ -248,6 +255,7 @@ def worker(spec: dict) -> dict:
         model = net
         x = x_cpu.to(device)
     label = torch.arange(batch, device=device) % N_CLASSES
+    events = None
     if case == "train":
         from snnstudy.model import SpikeRate
 
@@ -280,7 +288,12 @@ def worker(spec: dict) -> dict:
             def step():
                 with torch.no_grad():
                     model(x)
-    times = _timed(step, spec["warmup"], spec["repeats"], device)
+    return step, lambda times: _finish(spec, record, times, net, x, events)
+
+
+def _finish(spec: dict, record: dict, times: list[float], net, x, events) -> dict:
+    device, batch, steps, mode, impl = spec["device"], spec["batch"], spec["T"], spec["mode"], spec["impl"]
+    shape = tuple(spec.get("in_shape") or IN_SHAPE)
     record["ms_per_sample"] = 1000 * statistics.median(times) / batch
     record["runs_ms_per_sample"] = [round(1000 * t / batch, 2) for t in times]
     record["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
@@ -307,13 +320,82 @@ def worker(spec: dict) -> dict:
     return record
 
 
-def _run_sub(spec: dict, isa: str | None = None) -> dict:
-    cmd = [sys.executable, "-m", "snnstudy.model.bench", "--worker", json.dumps(spec)]
-    env = {**os.environ, **({cbuild.ISA_ENV: isa} if isa else {})}
-    proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
-    if proc.returncode != 0:
-        raise RuntimeError(f"bench worker {spec} failed:\n{proc.stderr[-4000:]}")
-    return json.loads(proc.stdout.strip().splitlines()[-1])
+#: a run shorter than this (s) is preceded by an untimed one in lockstep: after the other
+#: processes' runs its caches are cold and the cores may have idled down, which costs a 15 ms
+#: event-engine run a third of its time but a 250 ms training step almost nothing
+REWARM_BELOW_S = 0.5
+
+
+def lockstep_worker(spec: dict, stdin=None, stdout=None) -> None:
+    """One measurement in this process, timed when told: after the warm-up it prints ``ready``;
+    then each ``go`` line on stdin runs one timed iteration and prints its start (CLOCK_MONOTONIC,
+    the same clock in every process) and seconds; ``end`` prints the JSON record."""
+    stdin, stdout = stdin or sys.stdin, stdout or sys.stdout
+    step, finish = _prepare(spec)
+    (last,) = _timed(step, max(0, spec["warmup"] - 1), 1, spec["device"])  # the warm-up
+    print("ready", file=stdout, flush=True)
+    times = []
+    for line in stdin:
+        if line.strip() == "end":
+            break
+        if last < REWARM_BELOW_S:  # the other processes' runs evicted its caches and let the cores idle
+            _timed(step, 0, 1, spec["device"])
+        start = time.monotonic()
+        (last,) = _timed(step, 0, 1, spec["device"])
+        times.append(last)
+        print(json.dumps([start, last]), file=stdout, flush=True)
+    print(json.dumps(finish(times)), file=stdout, flush=True)
+
+
+def _lockstep(specs: list[tuple[dict, str | None]], repeats: int) -> list[dict]:
+    """Each (spec, vector level) measured in a process of its own (so that each has its own peak
+    RSS), their timed runs taken in turn: run k of every process before run k + 1 of any. A ratio
+    of two of them then compares runs minutes (not tens of minutes) apart, so a slow spell on a
+    shared machine hits both. Each record gets the runs' starts (``run_starts``, monotonic s)."""
+    import tempfile
+
+    procs = []
+    try:
+        for spec, isa in specs:
+            err = tempfile.TemporaryFile("w+")
+            env = {**os.environ, **({cbuild.ISA_ENV: isa} if isa else {})}
+            cmd = [sys.executable, "-m", "snnstudy.model.bench", "--lockstep", json.dumps(spec)]
+            procs.append((subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=err, text=True,
+                                           env=env), err, spec))
+        starts: list[list[float]] = [[] for _ in procs]
+        times: list[list[float]] = [[] for _ in procs]
+        for proc, err, spec in procs:  # they set up and warm up side by side, untimed
+            _expect(proc, err, spec, "ready")
+        for _ in range(repeats):
+            for i, (proc, err, spec) in enumerate(procs):
+                proc.stdin.write("go\n")
+                proc.stdin.flush()
+                start, t = json.loads(_expect(proc, err, spec))
+                starts[i].append(start)
+                times[i].append(t)
+        records = []
+        for i, (proc, err, spec) in enumerate(procs):
+            proc.stdin.write("end\n")
+            proc.stdin.flush()
+            records.append({**json.loads(_expect(proc, err, spec)), "run_starts": starts[i]})
+            proc.wait(timeout=60)
+        return records
+    finally:
+        for proc, err, _ in procs:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+            err.close()
+
+
+def _expect(proc, err, spec: dict, want: str | None = None) -> str:
+    line = proc.stdout.readline()
+    if not line or (want is not None and line.strip() != want):
+        proc.kill()
+        proc.wait()
+        err.seek(0)
+        raise RuntimeError(f"bench worker {spec} failed (exit {proc.returncode}):\n{err.read()[-4000:]}")
+    return line
 
 
 def _parse_case(text: str) -> tuple[str, int, int, tuple[int, int, int]]:
@@ -393,7 +475,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cases", default=",".join(DEFAULT_CASES),
                     help="comma list of train|infer:BATCH:T[:CxHxW] (input shape; default 2x128x128)")
     ap.add_argument("--modes", default=None, help="comma list of float,exact,event (default: all that apply)")
-    ap.add_argument("--repeats", type=int, default=3, help="timed runs per case (median reported)")
+    # 5: on a shared 2-core machine one run in three or four can take 1.5x (seen on AMD EPYC),
+    # which moves a median of 3 but not of 5
+    ap.add_argument("--repeats", type=int, default=5, help="timed runs per case (median reported)")
     ap.add_argument("--warmup", type=int, default=1)
     ap.add_argument("--density", type=float, default=0.02, help="input events per pixel per step")
     ap.add_argument("--no-ref", action="store_true", help="skip the plain-PyTorch reference")
@@ -407,9 +491,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--study-trials", type=int, default=4, help="trials per --study run")
     ap.add_argument("--study-epochs", type=int, default=2, help="epochs per trial in --study")
     ap.add_argument("--worker", help=argparse.SUPPRESS)
+    ap.add_argument("--lockstep", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.worker:
         print(json.dumps(worker(json.loads(args.worker))))
+        return 0
+    if args.lockstep:
+        lockstep_worker(json.loads(args.lockstep))
         return 0
     if args.study:
         try:
@@ -435,9 +523,7 @@ def main(argv: list[str] | None = None) -> int:
         case, batch, steps, shape = _parse_case(text)
         base = {"device": args.device, "case": case, "batch": batch, "T": steps, "density": args.density,
                 "warmup": args.warmup, "repeats": args.repeats, "threads": args.threads, "in_shape": list(shape)}
-        ref = None
-        if not args.no_ref:
-            ref = _run_sub({**base, "impl": "ref", "mode": "float"})
+        runs = []
         for mode, level in ((m, lv) for m in (TRAIN_MODES if case == "train" else INFER_MODES) for lv in levels):
             if modes is not None and mode not in modes:
                 continue
@@ -445,7 +531,13 @@ def main(argv: list[str] | None = None) -> int:
                 continue  # the event-driven engine is a CPU path
             if mode == "event_list" and batch != 1:
                 continue  # an event list is one sample
-            ours = _run_sub({**base, "impl": "ours", "mode": mode, "rates": mode != "event"}, level)
+            runs.append(({**base, "impl": "ours", "mode": mode, "rates": mode != "event"}, level))
+        if not args.no_ref:
+            runs.insert(0, ({**base, "impl": "ref", "mode": "float"}, None))
+        records = _lockstep(runs, args.repeats)
+        ref = None if args.no_ref else records.pop(0)
+        for (spec, _), ours in zip(runs[0 if args.no_ref else 1:], records, strict=True):
+            mode = spec["mode"]
             line = OrderedDict(case=case, mode=mode, isa=ours["isa"], batch=batch, T=steps, in_shape=list(shape),
                                ms_per_sample=round(ours["ms_per_sample"], 2),
                                ref_ms_per_sample=None if ref is None else round(ref["ms_per_sample"], 2),
