@@ -288,6 +288,11 @@ AVX512 static int64_t update_avx512(const layer_t* L, void* restrict acc_, int32
     const __m512i small = _mm512_set1_epi32((1 << 19) - 1);
     __m512i ids = _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
     int64_t ns = 0, i = 0;
+    /* channel-last: bias[i] = bias[i % out_c], so when out_c is a multiple of 16 the vector at i
+       is the one at i % out_c, read from the first out_c values (cache-resident) instead of a
+       stream as long as the layer */
+    const int64_t bwrap = L->out_c % 16 == 0 ? L->out_c : 0;
+    int64_t bo = 0;
     /* rstz32 on 16 lanes; |x| < 2^19 (the usual case) needs one product: |x| keep < 2^31 */
 #define RSTZ(x, k) ({ const __m512i a_ = _mm512_abs_epi32(x);                                              \
         const __m512i r_ = _mm512_cmpgt_epi32_mask(a_, small)                                                \
@@ -310,8 +315,10 @@ AVX512 static int64_t update_avx512(const layer_t* L, void* restrict acc_, int32
             _mm512_storeu_si512(u + i, U);
             Vin = U;
         } else Vin = A;
-        const __m512i V = _mm512_add_epi32(_mm512_sub_epi32(Vin, _mm512_loadu_si512(bias + i)),
+        const __m512i V = _mm512_add_epi32(_mm512_sub_epi32(Vin, _mm512_loadu_si512(bias + (bwrap ? bo : i))),
                                            RSTZ(_mm512_loadu_si512(v + i), vkv));
+        bo += 16;
+        if (bo == bwrap) bo = 0;
         const __mmask16 fire = _mm512_cmpgt_epi32_mask(V, th);
         _mm512_storeu_si512(v + i, _mm512_mask_mov_epi32(V, fire, zero));
         _mm512_storeu_si512(spk + ns, _mm512_maskz_compress_epi32(fire, ids));
