@@ -88,7 +88,7 @@ def test_the_cases_of_a_comparison_are_timed_in_turn():
     starts = [r["run_starts"] for r in records]
     assert all(len(s) == 3 for s in starts) and [len(r["runs_ms_per_sample"]) for r in records] == [3, 3, 3]
     order = sorted((t, i, k) for i, s in enumerate(starts) for k, t in enumerate(s))
-    assert [(i, k) for _, i, k in order] == [(i, k) for k in range(3) for i in range(3)]
+    assert [(i, k) for _, i, k in order] == [((k + j) % 3, k) for k in range(3) for j in range(3)]  # rotated rounds
     assert records[1]["synops"] > 0 and "layer_rates" in records[2] and "isa" in records[1]
     assert all(r["peak_rss_mib"] > 0 for r in records)
     with pytest.raises(RuntimeError, match="(?s)bench worker .*'density': 'dense'.* failed .*TypeError"):

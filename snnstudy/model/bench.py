@@ -349,8 +349,9 @@ def lockstep_worker(spec: dict, stdin=None, stdout=None) -> None:
 
 def _lockstep(specs: list[tuple[dict, str | None]], repeats: int) -> list[dict]:
     """Each (spec, vector level) measured in a process of its own (so that each has its own peak
-    RSS), their timed runs taken in turn: run k of every process before run k + 1 of any. A ratio
-    of two of them then compares runs minutes (not tens of minutes) apart, so a slow spell on a
+    RSS), their timed runs taken in turn: run k of every process before run k + 1 of any, round k
+    starting at process k (mod their number), so that none always runs right after the same other.
+    A ratio of two of them then compares runs seconds (not minutes) apart, so a slow spell on a
     shared machine hits both. Each record gets the runs' starts (``run_starts``, monotonic s)."""
     import tempfile
 
@@ -366,8 +367,9 @@ def _lockstep(specs: list[tuple[dict, str | None]], repeats: int) -> list[dict]:
         times: list[list[float]] = [[] for _ in procs]
         for proc, err, spec in procs:  # they set up and warm up side by side, untimed
             _expect(proc, err, spec, "ready")
-        for _ in range(repeats):
-            for i, (proc, err, spec) in enumerate(procs):
+        for k in range(repeats):
+            for i in [(k + j) % len(procs) for j in range(len(procs))]:  # each round starts one further on
+                proc, err, spec = procs[i]
                 proc.stdin.write("go\n")
                 proc.stdin.flush()
                 start, t = json.loads(_expect(proc, err, spec))
