@@ -178,19 +178,9 @@ def test_a_job_array_study_collected_by_a_second_invocation(tmp_path, mlflow_ser
     assert "verdict/val/delta_mean" in parent.data.metrics and "snnstudy.verdict" in parent.data.tags
     assert any(k.startswith("confirm/") for k in parent.data.metrics)
     submit_s, wait_s, per_hour = _rate(study, started)
-    # the local launcher on the same machine and study, for the figures below
-    local = f"{name}-local"
-    local_started = time.time()
-    _run([*_cmd(tmp_path, "sweep.n_trials=4", "sweep.n_workers=2", "sweep.sampler=grid", "sweep.pruner=none",
-                tracking=f"sqlite:///{tmp_path}/local.db",
-                storage=f"sqlite:///{tmp_path}/local-optuna.db", name=local), "sweep.launcher=local"], tmp_path)
-    _, local_wait, local_per_hour = _rate(optuna.load_study(study_name=local,
-                                                            storage=f"sqlite:///{tmp_path}/local-optuna.db"),
-                                          local_started)
-    with capsys.disabled():  # both from the command's start (2 workers, 4 tiny trials, this machine)
+    with capsys.disabled():  # from the command's start (2 workers, 4 tiny trials, this machine)
         print(f"\n[launchers] slurm: submitted after {submit_s:.1f} s, first trial after {wait_s:.1f} s, "
-              f"{per_hour:.0f} trials/h; local: first trial after {local_wait:.1f} s, {local_per_hour:.0f} "
-              f"trials/h (command start to last trial end; confirmation not counted)")
+              f"{per_hour:.0f} trials/h (command start to last trial end; confirmation not counted)")
 
 
 @needs_cluster
