@@ -206,8 +206,12 @@ def _run_confirmations(spec, jobs: list[tuple], workers: int) -> list[dict]:
 
             with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
                 futures = {pool.submit(_confirm_one, (*j[:5], spec.threads)): i for i, j in enumerate(jobs)}
-                for future in as_completed(futures):
-                    done(futures[future], future.result())
+                try:
+                    for future in as_completed(futures):
+                        done(futures[future], future.result())
+                except BaseException:  # a failed run: the ones not started yet are not started
+                    pool.shutdown(wait=True, cancel_futures=True)
+                    raise
         else:
             for i, j in enumerate(jobs):
                 done(i, _confirm_one(j))

@@ -143,9 +143,19 @@ def run_pipeline(cfg: DictConfig) -> dict:
     print(format_summary(name, summary))
     print("\n".join(tracking.summary_lines(
         f"pipeline {name} done ({len(seeds)} seed(s) x {', '.join(arms)})",
-        [f"report:  python -m snnstudy.report {name}   (REPORT.md and figures, from these records)"],
+        [f"report:  {_report_command(name, tr['uri'])}   (REPORT.md and figures, from these records)"],
         out_root, parent_id, tr["uri"], exp)), flush=True)
     return summary
+
+
+def _report_command(name: str, uri: str) -> str:
+    """The report's command line; it names the records unless they are where it looks first."""
+    import shlex
+
+    cmd = f"python -m snnstudy.report {shlex.quote(name)}"
+    if uri != f"sqlite:///{Path.cwd()}/mlflow.db":
+        cmd += f" --tracking-uri {shlex.quote(tracking.redact(uri))}"
+    return cmd
 
 
 def summarise(c, experiment_id: str, parent_id: str, arms, seeds) -> dict:

@@ -93,3 +93,20 @@ def test_the_cases_of_a_comparison_are_timed_in_turn():
     assert all(r["peak_rss_mib"] > 0 for r in records)
     with pytest.raises(RuntimeError, match="(?s)bench worker .*'density': 'dense'.* failed .*TypeError"):
         bench._lockstep([specs[0], ({**base, "impl": "ours", "mode": "float", "density": "dense"}, None)], repeats=1)
+
+
+def test_a_ratio_is_ours_over_the_reference_of_the_same_rounds():
+    import pytest
+
+    cmd = [sys.executable, "-m", "snnstudy.bench", "--cases", "infer:1:10:2x16x16", "--modes", "float,event",
+           "--repeats", "2", "--warmup", "0", "--threads", "1"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO, env=os.environ.copy(), timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    lines = [json.loads(line) for line in proc.stdout.splitlines()]
+    assert [r["mode"] for r in lines] == ["float", "event"]
+    ref = lines[0]["ref_ms_per_sample"]
+    assert ref > 0 and all(r["ref_ms_per_sample"] == ref and len(r["ref_runs_ms_per_sample"]) == 2 for r in lines)
+    for r in lines:  # the reference's figure is not one of ours
+        assert len(r["runs_ms_per_sample"]) == 2  # the printed figures are rounded to 0.01 ms
+        assert r["ratio"] == pytest.approx(r["ms_per_sample"] / ref, rel=0.01, abs=0.01 / ref)
+        assert r["ms_per_sample"] != ref and r["peak_rss_mib"] != r["ref_peak_rss_mib"]

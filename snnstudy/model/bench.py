@@ -199,11 +199,11 @@ def _timed(fn, warmup: int, repeats: int, device: str) -> list[float]:
     times = []
     for i in range(warmup + repeats):
         if device.startswith("cuda"):
-            torch.cuda.synchronize()
+            torch.cuda.synchronize(device)  # the device measured, not the current one
         t0 = time.perf_counter()
         fn()
         if device.startswith("cuda"):
-            torch.cuda.synchronize()
+            torch.cuda.synchronize(device)
         if i >= warmup:
             times.append(time.perf_counter() - t0)
     return times
@@ -228,12 +228,6 @@ def _layer_rates(net, x) -> dict:
             if hasattr(mod, "neuron"):
                 rates[name] = round(out.float().mean().item(), 4)
     return rates
-
-
-def worker(spec: dict) -> dict:
-    """Run one measurement in this process; returns the JSON record."""
-    step, finish = _prepare(spec)
-    return finish(_timed(step, spec["warmup"], spec["repeats"], spec["device"]))
 
 
 def _prepare(spec: dict):
@@ -332,7 +326,8 @@ def lockstep_worker(spec: dict, stdin=None, stdout=None) -> None:
     the same clock in every process) and seconds; ``end`` prints the JSON record."""
     stdin, stdout = stdin or sys.stdin, stdout or sys.stdout
     step, finish = _prepare(spec)
-    (last,) = _timed(step, max(0, spec["warmup"] - 1), 1, spec["device"])  # the warm-up
+    warm = _timed(step, 0, int(spec["warmup"]), spec["device"])  # side by side with the others': untimed
+    last = warm[-1] if warm else 0.0  # none: the first round re-warms (see REWARM_BELOW_S)
     print("ready", file=stdout, flush=True)
     times = []
     for line in stdin:
@@ -352,13 +347,15 @@ def _lockstep(specs: list[tuple[dict, str | None]], repeats: int) -> list[dict]:
     RSS), their timed runs taken in turn: run k of every process before run k + 1 of any, round k
     starting at process k (mod their number), so that none always runs right after the same other.
     A ratio of two of them then compares runs seconds (not minutes) apart, so a slow spell on a
-    shared machine hits both. Each record gets the runs' starts (``run_starts``, monotonic s)."""
+    shared machine hits both. All of a case's processes are alive together, so its memory is their
+    sum (the default train case: the reference's ~3.2 GB and ~1.2 GB per mode and level). Each
+    record gets the runs' starts (``run_starts``, monotonic s)."""
     import tempfile
 
     procs = []
     try:
         for spec, isa in specs:
-            err = tempfile.TemporaryFile("w+")
+            err = tempfile.TemporaryFile("w+", errors="replace")
             env = {**os.environ, **({cbuild.ISA_ENV: isa} if isa else {})}
             cmd = [sys.executable, "-m", "snnstudy.model.bench", "--lockstep", json.dumps(spec)]
             procs.append((subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=err, text=True,
@@ -370,16 +367,14 @@ def _lockstep(specs: list[tuple[dict, str | None]], repeats: int) -> list[dict]:
         for k in range(repeats):
             for i in [(k + j) % len(procs) for j in range(len(procs))]:  # each round starts one further on
                 proc, err, spec = procs[i]
-                proc.stdin.write("go\n")
-                proc.stdin.flush()
-                start, t = json.loads(_expect(proc, err, spec))
+                _send(proc, err, spec, "go")
+                start, t = _expect(proc, err, spec, parse=True)
                 starts[i].append(start)
                 times[i].append(t)
         records = []
         for i, (proc, err, spec) in enumerate(procs):
-            proc.stdin.write("end\n")
-            proc.stdin.flush()
-            records.append({**json.loads(_expect(proc, err, spec)), "run_starts": starts[i]})
+            _send(proc, err, spec, "end")
+            records.append({**_expect(proc, err, spec, parse=True), "run_starts": starts[i]})
             proc.wait(timeout=60)
         return records
     finally:
@@ -390,13 +385,33 @@ def _lockstep(specs: list[tuple[dict, str | None]], repeats: int) -> list[dict]:
             err.close()
 
 
-def _expect(proc, err, spec: dict, want: str | None = None) -> str:
+def _fail(proc, err, spec: dict, why: str):
+    proc.kill()
+    proc.wait()
+    err.seek(0)
+    raise RuntimeError(f"bench worker {spec} failed ({why}; exit {proc.returncode}):\n{err.read()[-4000:]}")
+
+
+def _send(proc, err, spec: dict, word: str) -> None:
+    try:
+        proc.stdin.write(word + "\n")
+        proc.stdin.flush()
+    except OSError:  # it died: a broken pipe
+        _fail(proc, err, spec, f"it was gone when told {word!r}")
+
+
+def _expect(proc, err, spec: dict, want: str | None = None, parse: bool = False):
+    """The worker's next line (``want`` exactly, or JSON when ``parse``)."""
     line = proc.stdout.readline()
-    if not line or (want is not None and line.strip() != want):
-        proc.kill()
-        proc.wait()
-        err.seek(0)
-        raise RuntimeError(f"bench worker {spec} failed (exit {proc.returncode}):\n{err.read()[-4000:]}")
+    if not line:
+        _fail(proc, err, spec, "it ended without answering")
+    if want is not None and line.strip() != want:
+        _fail(proc, err, spec, f"it said {line.strip()[:200]!r}, not {want!r}")
+    if parse:
+        try:
+            return json.loads(line)
+        except ValueError:
+            _fail(proc, err, spec, f"it said {line.strip()[:200]!r}, not a JSON line")
     return line
 
 
@@ -492,12 +507,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--study-workers", default="1,2", help="comma list of worker counts for --study")
     ap.add_argument("--study-trials", type=int, default=4, help="trials per --study run")
     ap.add_argument("--study-epochs", type=int, default=2, help="epochs per trial in --study")
-    ap.add_argument("--worker", help=argparse.SUPPRESS)
     ap.add_argument("--lockstep", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
-    if args.worker:
-        print(json.dumps(worker(json.loads(args.worker))))
-        return 0
     if args.lockstep:
         lockstep_worker(json.loads(args.lockstep))
         return 0
