@@ -78,13 +78,17 @@ def test_the_cases_of_a_comparison_are_timed_in_turn():
     side, not minutes apart), each process with its own peak RSS; a worker that fails is named."""
     import pytest
 
-    from snnstudy.model import bench
+    from snnstudy.model import lockstep
 
     base = {"device": "cpu", "case": "infer", "batch": 1, "T": 10, "density": 0.02, "warmup": 0, "repeats": 3,
             "threads": 1, "in_shape": [2, 16, 16]}
     specs = [({**base, "impl": "ref", "mode": "float"}, None), ({**base, "impl": "ours", "mode": "event"}, None),
              ({**base, "impl": "ours", "mode": "float", "rates": True}, None)]
-    records = bench._lockstep(specs, repeats=3)
+    def run(specs, repeats):
+        return lockstep.run([(["-m", "snnstudy.model.bench", "--lockstep", json.dumps(spec)], {}, spec)
+                             for spec, _ in specs], repeats)
+
+    records = run(specs, repeats=3)
     starts = [r["run_starts"] for r in records]
     assert all(len(s) == 3 for s in starts) and [len(r["runs_ms_per_sample"]) for r in records] == [3, 3, 3]
     order = sorted((t, i, k) for i, s in enumerate(starts) for k, t in enumerate(s))
@@ -92,7 +96,7 @@ def test_the_cases_of_a_comparison_are_timed_in_turn():
     assert records[1]["synops"] > 0 and "layer_rates" in records[2] and "isa" in records[1]
     assert all(r["peak_rss_mib"] > 0 for r in records)
     with pytest.raises(RuntimeError, match="(?s)bench worker .*'density': 'dense'.* failed .*TypeError"):
-        bench._lockstep([specs[0], ({**base, "impl": "ours", "mode": "float", "density": "dense"}, None)], repeats=1)
+        run([specs[0], ({**base, "impl": "ours", "mode": "float", "density": "dense"}, None)], repeats=1)
 
 
 def test_a_ratio_is_ours_over_the_reference_of_the_same_rounds():

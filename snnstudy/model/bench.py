@@ -12,7 +12,7 @@ The reference is what a careful plain-PyTorch user writes: synapses applied to a
 once (time folded into the batch), the CUBA neuron a per-step loop under autograd. Ratios
 (ours / reference) are the figures to trust on a noisy shared machine; both sides are medians of
 ``--repeats`` runs after ``--warmup`` runs, and the processes of one case take their timed runs in
-turn (``_lockstep``), so both sides of a ratio see the same slow spells.
+turn (``snnstudy.model.lockstep``), so both sides of a ratio see the same slow spells.
 
 Modes: ``float`` and ``exact`` are the dense paths; ``event`` (inference only, CPU) is the
 event-driven engine ``snnstudy.model.event.EventSCNN``, which runs exact-mode numerics, on the
@@ -47,6 +47,7 @@ import torch
 import torch.nn.functional as F
 
 from snnstudy import cbuild
+from snnstudy.model import lockstep
 
 PAPER_TOPOLOGY = {
     "input_pool": 4,
@@ -314,107 +315,6 @@ def _finish(spec: dict, record: dict, times: list[float], net, x, events) -> dic
     return record
 
 
-#: a run shorter than this (s) is preceded by an untimed one in lockstep: after the other
-#: processes' runs its caches are cold and the cores may have idled down, which costs a 15 ms
-#: event-engine run a third of its time but a 250 ms training step almost nothing
-REWARM_BELOW_S = 0.5
-
-
-def lockstep_worker(spec: dict, stdin=None, stdout=None) -> None:
-    """One measurement in this process, timed when told: after the warm-up it prints ``ready``;
-    then each ``go`` line on stdin runs one timed iteration and prints its start (CLOCK_MONOTONIC,
-    the same clock in every process) and seconds; ``end`` prints the JSON record."""
-    stdin, stdout = stdin or sys.stdin, stdout or sys.stdout
-    step, finish = _prepare(spec)
-    warm = _timed(step, 0, int(spec["warmup"]), spec["device"])  # side by side with the others': untimed
-    last = warm[-1] if warm else 0.0  # none: the first round re-warms (see REWARM_BELOW_S)
-    print("ready", file=stdout, flush=True)
-    times = []
-    for line in stdin:
-        if line.strip() == "end":
-            break
-        if last < REWARM_BELOW_S:  # the other processes' runs evicted its caches and let the cores idle
-            _timed(step, 0, 1, spec["device"])
-        start = time.monotonic()
-        (last,) = _timed(step, 0, 1, spec["device"])
-        times.append(last)
-        print(json.dumps([start, last]), file=stdout, flush=True)
-    print(json.dumps(finish(times)), file=stdout, flush=True)
-
-
-def _lockstep(specs: list[tuple[dict, str | None]], repeats: int) -> list[dict]:
-    """Each (spec, vector level) measured in a process of its own (so that each has its own peak
-    RSS), their timed runs taken in turn: run k of every process before run k + 1 of any, round k
-    starting at process k (mod their number), so that none always runs right after the same other.
-    A ratio of two of them then compares runs seconds (not minutes) apart, so a slow spell on a
-    shared machine hits both. All of a case's processes are alive together, so its memory is their
-    sum (the default train case: the reference's ~3.2 GB and ~1.2 GB per mode and level). Each
-    record gets the runs' starts (``run_starts``, monotonic s)."""
-    import tempfile
-
-    procs = []
-    try:
-        for spec, isa in specs:
-            err = tempfile.TemporaryFile("w+", errors="replace")
-            env = {**os.environ, **({cbuild.ISA_ENV: isa} if isa else {})}
-            cmd = [sys.executable, "-m", "snnstudy.model.bench", "--lockstep", json.dumps(spec)]
-            procs.append((subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=err, text=True,
-                                           env=env), err, spec))
-        starts: list[list[float]] = [[] for _ in procs]
-        times: list[list[float]] = [[] for _ in procs]
-        for proc, err, spec in procs:  # they set up and warm up side by side, untimed
-            _expect(proc, err, spec, "ready")
-        for k in range(repeats):
-            for i in [(k + j) % len(procs) for j in range(len(procs))]:  # each round starts one further on
-                proc, err, spec = procs[i]
-                _send(proc, err, spec, "go")
-                start, t = _expect(proc, err, spec, parse=True)
-                starts[i].append(start)
-                times[i].append(t)
-        records = []
-        for i, (proc, err, spec) in enumerate(procs):
-            _send(proc, err, spec, "end")
-            records.append({**_expect(proc, err, spec, parse=True), "run_starts": starts[i]})
-            proc.wait(timeout=60)
-        return records
-    finally:
-        for proc, err, _ in procs:
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait()
-            err.close()
-
-
-def _fail(proc, err, spec: dict, why: str):
-    proc.kill()
-    proc.wait()
-    err.seek(0)
-    raise RuntimeError(f"bench worker {spec} failed ({why}; exit {proc.returncode}):\n{err.read()[-4000:]}")
-
-
-def _send(proc, err, spec: dict, word: str) -> None:
-    try:
-        proc.stdin.write(word + "\n")
-        proc.stdin.flush()
-    except OSError:  # it died: a broken pipe
-        _fail(proc, err, spec, f"it was gone when told {word!r}")
-
-
-def _expect(proc, err, spec: dict, want: str | None = None, parse: bool = False):
-    """The worker's next line (``want`` exactly, or JSON when ``parse``)."""
-    line = proc.stdout.readline()
-    if not line:
-        _fail(proc, err, spec, "it ended without answering")
-    if want is not None and line.strip() != want:
-        _fail(proc, err, spec, f"it said {line.strip()[:200]!r}, not {want!r}")
-    if parse:
-        try:
-            return json.loads(line)
-        except ValueError:
-            _fail(proc, err, spec, f"it said {line.strip()[:200]!r}, not a JSON line")
-    return line
-
-
 def _parse_case(text: str) -> tuple[str, int, int, tuple[int, int, int]]:
     try:
         case, batch, steps, *rest = text.split(":")
@@ -486,6 +386,46 @@ def _levels(text: str | None) -> list[str]:
     return names
 
 
+def _case_lines(args, text: str, modes, levels: list[str], cpu: str) -> list[dict]:
+    """The printed lines of one ``--cases`` entry: its measurements timed in turn (with the
+    reference first, unless ``--no-ref``), then one line per mode and level."""
+    case, batch, steps, shape = _parse_case(text)
+    lines = []
+    base = {"device": args.device, "case": case, "batch": batch, "T": steps, "density": args.density,
+            "warmup": args.warmup, "repeats": args.repeats, "threads": args.threads, "in_shape": list(shape)}
+    runs = []
+    for mode, level in ((m, lv) for m in (TRAIN_MODES if case == "train" else INFER_MODES) for lv in levels):
+        if modes is not None and mode not in modes:
+            continue
+        if mode.startswith("event") and args.device != "cpu":
+            continue  # the event-driven engine is a CPU path
+        if mode == "event_list" and batch != 1:
+            continue  # an event list is one sample
+        runs.append(({**base, "impl": "ours", "mode": mode, "rates": mode != "event"}, level))
+    if not args.no_ref:
+        runs.insert(0, ({**base, "impl": "ref", "mode": "float"}, None))
+    records = lockstep.run([(["-m", "snnstudy.model.bench", "--lockstep", json.dumps(spec)],
+                             {cbuild.ISA_ENV: level} if level else {}, spec) for spec, level in runs], args.repeats)
+    ref = None if args.no_ref else records.pop(0)
+    for (spec, _), ours in zip(runs[0 if args.no_ref else 1:], records, strict=True):
+        mode = spec["mode"]
+        line = OrderedDict(case=case, mode=mode, isa=ours["isa"], batch=batch, T=steps, in_shape=list(shape),
+                           ms_per_sample=round(ours["ms_per_sample"], 2),
+                           ref_ms_per_sample=None if ref is None else round(ref["ms_per_sample"], 2),
+                           ratio=None if ref is None else round(ours["ms_per_sample"] / ref["ms_per_sample"], 4),
+                           peak_rss_mib=round(ours["peak_rss_mib"], 1),
+                           ref_peak_rss_mib=None if ref is None else round(ref["peak_rss_mib"], 1),
+                           device=args.device, density=args.density, repeats=args.repeats,
+                           runs_ms_per_sample=ours["runs_ms_per_sample"],
+                           ref_runs_ms_per_sample=None if ref is None else ref["runs_ms_per_sample"],
+                           threads=torch.get_num_threads() if not args.threads else args.threads, cpu=cpu)
+        for key in ("events", "synops", "ns_per_synop", "layer_synops", "layer_rates"):
+            if key in ours:
+                line[key] = ours[key]
+        lines.append(line)
+    return lines
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m snnstudy.bench", description=__doc__.split("\n\n")[0])
     ap.add_argument("--device", default="cpu", help="cpu or cuda[:i]")
@@ -510,7 +450,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--lockstep", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.lockstep:
-        lockstep_worker(json.loads(args.lockstep))
+        spec = json.loads(args.lockstep)
+        step, finish = _prepare(spec)
+        lockstep.serve(lambda n: _timed(step, 0, n, spec["device"]), int(spec["warmup"]), finish)
         return 0
     if args.study:
         try:
@@ -533,37 +475,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"# CPU {cpu}; kernel vector levels it runs: {', '.join(cbuild.cpu_isa_levels())}; "
           f"timing {', '.join(levels)}", file=sys.stderr, flush=True)
     for text in args.cases.split(","):
-        case, batch, steps, shape = _parse_case(text)
-        base = {"device": args.device, "case": case, "batch": batch, "T": steps, "density": args.density,
-                "warmup": args.warmup, "repeats": args.repeats, "threads": args.threads, "in_shape": list(shape)}
-        runs = []
-        for mode, level in ((m, lv) for m in (TRAIN_MODES if case == "train" else INFER_MODES) for lv in levels):
-            if modes is not None and mode not in modes:
-                continue
-            if mode.startswith("event") and args.device != "cpu":
-                continue  # the event-driven engine is a CPU path
-            if mode == "event_list" and batch != 1:
-                continue  # an event list is one sample
-            runs.append(({**base, "impl": "ours", "mode": mode, "rates": mode != "event"}, level))
-        if not args.no_ref:
-            runs.insert(0, ({**base, "impl": "ref", "mode": "float"}, None))
-        records = _lockstep(runs, args.repeats)
-        ref = None if args.no_ref else records.pop(0)
-        for (spec, _), ours in zip(runs[0 if args.no_ref else 1:], records, strict=True):
-            mode = spec["mode"]
-            line = OrderedDict(case=case, mode=mode, isa=ours["isa"], batch=batch, T=steps, in_shape=list(shape),
-                               ms_per_sample=round(ours["ms_per_sample"], 2),
-                               ref_ms_per_sample=None if ref is None else round(ref["ms_per_sample"], 2),
-                               ratio=None if ref is None else round(ours["ms_per_sample"] / ref["ms_per_sample"], 4),
-                               peak_rss_mib=round(ours["peak_rss_mib"], 1),
-                               ref_peak_rss_mib=None if ref is None else round(ref["peak_rss_mib"], 1),
-                               device=args.device, density=args.density, repeats=args.repeats,
-                               runs_ms_per_sample=ours["runs_ms_per_sample"],
-                               ref_runs_ms_per_sample=None if ref is None else ref["runs_ms_per_sample"],
-                               threads=torch.get_num_threads() if not args.threads else args.threads, cpu=cpu)
-            for key in ("events", "synops", "ns_per_synop", "layer_synops", "layer_rates"):
-                if key in ours:
-                    line[key] = ours[key]
+        for line in _case_lines(args, text, modes, levels, cpu):
             print(json.dumps(line), flush=True)
     return 0
 
