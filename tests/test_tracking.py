@@ -249,6 +249,7 @@ def test_progress_lines_time_left_is_the_mean_so_far_times_the_steps_to_come(mon
     b.update(79)  # 3600 s for 99: 36 s
     assert [line.split("about ")[1] for line in out.getvalue().splitlines()] == ["4 min left", "4 min left",
                                                                                  "36 s left"]
+    assert progress._duration(0.2) == "under 1 s" and progress._duration(7200) == "2.0 h"
 
 
 def test_progress_bar_on_a_terminal():
