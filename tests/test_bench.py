@@ -55,6 +55,9 @@ def test_bench_case_names_its_input_shape():
     assert proc.returncode == 0, proc.stderr
     (line,) = [json.loads(line) for line in proc.stdout.splitlines()]
     assert (line["case"], line["in_shape"], line["T"]) == ("train", [1, 20, 24], 6)
+    idle = subprocess.run([*cmd[:4], "train:1:6:1x20x24", "--modes", "event", *cmd[7:]], capture_output=True,
+                          text=True, cwd=REPO, timeout=300)  # training has no event mode: nothing is timed
+    assert idle.returncode == 0 and idle.stdout == "" and "none of the modes asked for applies" in idle.stderr
     bad = subprocess.run([sys.executable, "-m", "snnstudy.bench", "--cases", "train:1:6:1x20"],
                          capture_output=True, text=True, cwd=REPO, timeout=300)
     assert bad.returncode != 0 and "train:1:6:1x20" in bad.stderr

@@ -402,6 +402,9 @@ def _case_lines(args, text: str, modes, levels: list[str], cpu: str) -> list[dic
         if mode == "event_list" and batch != 1:
             continue  # an event list is one sample
         runs.append(({**base, "impl": "ours", "mode": mode, "rates": mode != "event"}, level))
+    if not runs:  # the reference alone would be timed for nothing
+        print(f"# {text}: none of the modes asked for applies here", file=sys.stderr, flush=True)
+        return []
     if not args.no_ref:
         runs.insert(0, ({**base, "impl": "ref", "mode": "float"}, None))
     records = lockstep.run([(["-m", "snnstudy.model.bench", "--lockstep", json.dumps(spec)],

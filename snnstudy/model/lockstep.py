@@ -55,8 +55,13 @@ def run(workers: list[tuple[list[str], dict, object]], repeats: int) -> list[dic
     try:
         for args, env, label in workers:
             err = tempfile.TemporaryFile("w+", errors="replace")
-            procs.append((subprocess.Popen([sys.executable, *args], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                           stderr=err, text=True, env={**os.environ, **env}), err, label))
+            try:
+                proc = subprocess.Popen([sys.executable, *args], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                        stderr=err, text=True, env={**os.environ, **env})
+            except BaseException:
+                err.close()
+                raise
+            procs.append((proc, err, label))
         starts: list[list[float]] = [[] for _ in procs]
         for proc, err, label in procs:  # they set up and warm up side by side, untimed
             _expect(proc, err, label, "ready")
