@@ -1,6 +1,7 @@
 """Shared fixtures: a tiny synthetic dataset config, isolated caches and MLflow stores."""
 
 import os
+import re
 import sys
 from pathlib import Path
 
@@ -97,3 +98,22 @@ def expect_one_line_error_after_edit(path, edit, load, message: str) -> None:
     with pytest.raises(ValueError, match=rf"^{re.escape(str(path))}: {message}") as info:
         load(path)
     assert "\n" not in str(info.value)
+
+
+def replace_dataset(key: str, value):
+    """An edit for ``expect_one_line_error_after_edit``: the HDF5 dataset ``key`` replaced by ``value``."""
+    def edit(f):
+        del f[key]
+        f[key] = value
+    return edit
+
+
+def expect_missing_and_foreign_named(tmp_path, load, suffix: str, foreign: bytes, message: str) -> None:
+    """``load`` of a missing file names it (FileNotFoundError), and of a file that is not HDF5
+    fails with a ValueError matching ``message``."""
+    with pytest.raises(FileNotFoundError, match=f"nope{re.escape(suffix)}"):
+        load(tmp_path / f"nope{suffix}")
+    bad = tmp_path / f"bad{suffix}"
+    bad.write_bytes(foreign)
+    with pytest.raises(ValueError, match=message):
+        load(bad)

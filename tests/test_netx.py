@@ -7,7 +7,13 @@ import h5py
 import numpy as np
 import pytest
 import torch
-from conftest import SMALL_TOPO, expect_one_line_error_after_edit, trained_scnn
+from conftest import (
+    SMALL_TOPO,
+    expect_missing_and_foreign_named,
+    expect_one_line_error_after_edit,
+    replace_dataset,
+    trained_scnn,
+)
 
 from snnstudy.model import CubaParams, FusionSCNN, netx
 from snnstudy.model.blocks import quantize_8bit
@@ -217,16 +223,9 @@ def test_a_net_file_declaring_a_huge_layer_is_refused_before_building_it(tmp_pat
 # 6 dense (96 -> 16), 7 dense (16 -> 5).
 
 
-def _replace(key, value):
-    def edit(f):
-        del f[key]
-        f[key] = value
-    return edit
-
-
 def _pool_kernel_0(f):
     for key in ("kernelSize", "stride"):
-        _replace(f"layer/1/{key}", np.array([0, 0], np.int64))(f)
+        replace_dataset(f"layer/1/{key}", np.array([0, 0], np.int64))(f)
 
 
 BAD_NETS = {
@@ -234,21 +233,21 @@ BAD_NETS = {
     "pool_kernel_0": (_pool_kernel_0, r"/layer/1/kernelSize must be in \[1, "),
     "layer_missing": (lambda f: f.move("layer/2", "layer/x2"), r"/layer/2 is missing"),
     "neuron_missing": (lambda f: f.__delitem__("layer/2/neuron"), r"/layer/2/neuron is missing"),
-    "kernel_3_values": (_replace("layer/2/kernelSize", np.array([3, 3, 3])), r"/layer/2/kernelSize must be 2 integers"),
+    "kernel_3_values": (replace_dataset("layer/2/kernelSize", np.array([3, 3, 3])), r"/layer/2/kernelSize must be 2 integers"),
     # a value of the wrong type, shape or range
-    "decay_out_of_range": (_replace("layer/2/neuron/iDecay", np.int64(5000)), r"/layer/2/neuron/iDecay must be in \[0, "),
-    "threshold_as_text": (_replace("layer/2/neuron/vThMant", "80"), r"/layer/2/neuron/vThMant must be an integer"),
-    "graded_spikes": (_replace("layer/2/neuron/gradedSpike", True), r"/layer/2/neuron/gradedSpike must be false"),
-    "type_as_number": (_replace("layer/3/type", np.array([3])), r"/layer/3/type must be a string"),
-    "unknown_type": (_replace("layer/3/type", np.array([b"avgpool"], "S10")), r"/layer/3/type is an unsupported layer"),
-    "input_size_0": (_replace("layer/0/shape", np.array([2, 0, 16])), r"/layer/0/shape must be in \[1, "),
-    "channels_mismatch": (_replace("layer/0/shape", np.array([3, 16, 16])), r"/layer/2/inChannels is 2 but the layer "
+    "decay_out_of_range": (replace_dataset("layer/2/neuron/iDecay", np.int64(5000)), r"/layer/2/neuron/iDecay must be in \[0, "),
+    "threshold_as_text": (replace_dataset("layer/2/neuron/vThMant", "80"), r"/layer/2/neuron/vThMant must be an integer"),
+    "graded_spikes": (replace_dataset("layer/2/neuron/gradedSpike", True), r"/layer/2/neuron/gradedSpike must be false"),
+    "type_as_number": (replace_dataset("layer/3/type", np.array([3])), r"/layer/3/type must be a string"),
+    "unknown_type": (replace_dataset("layer/3/type", np.array([b"avgpool"], "S10")), r"/layer/3/type is an unsupported layer"),
+    "input_size_0": (replace_dataset("layer/0/shape", np.array([2, 0, 16])), r"/layer/0/shape must be in \[1, "),
+    "channels_mismatch": (replace_dataset("layer/0/shape", np.array([3, 16, 16])), r"/layer/2/inChannels is 2 but the layer "
                                                                             r"before gives 3"),
-    "padding_huge": (_replace("layer/2/padding", np.array([10**6, 10**6])), r"/layer/2/padding must be in \[0, 2\]"),
-    "weight_nan": (_replace("layer/4/weight", np.full((6, 4, 3, 3), np.nan, np.float32)), r"/layer/4/weight holds NaN"),
-    "weight_beyond_float32": (_replace("layer/7/weight", np.full((5, 16), 1e300)), r"/layer/7/weight holds NaN, "
+    "padding_huge": (replace_dataset("layer/2/padding", np.array([10**6, 10**6])), r"/layer/2/padding must be in \[0, 2\]"),
+    "weight_nan": (replace_dataset("layer/4/weight", np.full((6, 4, 3, 3), np.nan, np.float32)), r"/layer/4/weight holds NaN"),
+    "weight_beyond_float32": (replace_dataset("layer/7/weight", np.full((5, 16), 1e300)), r"/layer/7/weight holds NaN, "
                                                                                   r"infinite or beyond-float32"),
-    "bias_wrong_length": (_replace("layer/2/bias", np.ones(3, np.float32)), r"/layer/2/bias must be a real array of "
+    "bias_wrong_length": (replace_dataset("layer/2/bias", np.ones(3, np.float32)), r"/layer/2/bias must be a real array of "
                                                                             r"shape \(4,\)"),
     "delay_nan": (lambda f: f["layer/6"].create_dataset("delay", data=np.full(16, np.nan, np.float32)),
                   r"/layer/6/delay holds NaN"),
@@ -262,9 +261,5 @@ def test_a_malformed_net_file_fails_in_one_line_naming_the_file_and_the_key(tmp_
 
 
 def test_a_missing_or_foreign_net_file_is_named(tmp_path):
-    with pytest.raises(FileNotFoundError, match="nope.net"):
-        netx.load(tmp_path / "nope.net")
-    bad = tmp_path / "bad.net"
-    bad.write_bytes(b"not hdf5 at all")
-    with pytest.raises(ValueError, match="bad.net: not a readable netx file"):
-        netx.load(bad)
+    expect_missing_and_foreign_named(tmp_path, netx.load, ".net", b"not hdf5 at all",
+                                     "bad.net: not a readable netx file")

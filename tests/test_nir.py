@@ -10,7 +10,13 @@ import numpy as np
 import pytest
 import snntorch
 import torch
-from conftest import SMALL_TOPO, expect_one_line_error_after_edit, trained_scnn
+from conftest import (
+    SMALL_TOPO,
+    expect_missing_and_foreign_named,
+    expect_one_line_error_after_edit,
+    replace_dataset,
+    trained_scnn,
+)
 from snntorch import import_nir
 from torch import nn
 
@@ -147,12 +153,7 @@ def test_edited_parameters_and_bad_graphs_fail_clearly(tmp_path):
     g.edges = [(a, "pool1" if b == "conv1_delay" else b) for a, b in g.edges if a != "conv1_delay"]
     with pytest.raises(ValueError, match="'conv1'.*CubaLIF and Delay"):
         snir.from_graph(g)
-    with pytest.raises(FileNotFoundError, match="nope.nir"):
-        snir.load(tmp_path / "nope.nir")
-    bad = tmp_path / "bad.nir"
-    bad.write_bytes(b"not hdf5")
-    with pytest.raises(ValueError, match="bad.nir.*not a readable NIR file"):
-        snir.load(bad)
+    expect_missing_and_foreign_named(tmp_path, snir.load, ".nir", b"not hdf5", "bad.nir.*not a readable NIR file")
 
 
 def test_what_has_no_nir_form_is_refused():
@@ -369,13 +370,6 @@ def test_the_fusion_network_exports_one_graph_with_two_inputs_and_the_same_spike
 # --- untrusted graphs: each malformed value is one line naming the file (or graph) and the node ----
 
 
-def _set(key, value):
-    def edit(f):
-        del f[key]
-        f[key] = value
-    return edit
-
-
 def _scaled(key, factor):
     def edit(f):
         value = f[key][()] * factor
@@ -386,24 +380,24 @@ def _scaled(key, factor):
 
 def _huge_v_leak(f):
     del f["node/nodes/conv1_lif/metadata"]  # no snnstudy metadata: the NIR fields alone decide
-    _set("node/nodes/conv1_lif/v_leak", np.full((4, 8, 8), 1e300))(f)
+    replace_dataset("node/nodes/conv1_lif/v_leak", np.full((4, 8, 8), 1e300))(f)
 
 
 LIF, META = "node/nodes/conv1_lif", "node/metadata"
 BAD_NIR = {
     "tau_syn_zero": (_scaled(f"{LIF}/tau_syn", 0.0), r"node 'conv1_lif': tau_syn = 0.0 and tau_mem = .* must be > 0"),
-    "dt_text": (_set(f"{META}/dt", b"abc"), r"metadata dt must be real numbers"),
-    "dt_zero": (_set(f"{META}/dt", 0.0), r"metadata dt must be > 0"),
-    "tau_grad_inf": (_set(f"{META}/tau_grad", np.inf), r"metadata tau_grad holds NaN or infinite values"),
-    "decay_metadata_vector": (_set(f"{LIF}/metadata/current_decay", np.ones(2)),
+    "dt_text": (replace_dataset(f"{META}/dt", b"abc"), r"metadata dt must be real numbers"),
+    "dt_zero": (replace_dataset(f"{META}/dt", 0.0), r"metadata dt must be > 0"),
+    "tau_grad_inf": (replace_dataset(f"{META}/tau_grad", np.inf), r"metadata tau_grad holds NaN or infinite values"),
+    "decay_metadata_vector": (replace_dataset(f"{LIF}/metadata/current_decay", np.ones(2)),
                               r"node 'conv1_lif': metadata current_decay must be one number"),
-    "decay_metadata_out_of_range": (_set(f"{LIF}/metadata/current_decay", 7.0),
+    "decay_metadata_out_of_range": (replace_dataset(f"{LIF}/metadata/current_decay", 7.0),
                                     r"node 'conv1_lif': current_decay must be in \[0, 1\]"),
     "v_threshold_negative": (_scaled(f"{LIF}/v_threshold", -1.0), r"node 'conv1_lif': threshold must be > 0"),
-    "delay_text": (_set("node/nodes/conv1_delay/delay", np.full((4, 8, 8), b"x")),
+    "delay_text": (replace_dataset("node/nodes/conv1_delay/delay", np.full((4, 8, 8), b"x")),
                    r"node 'conv1_delay': delay must be real numbers"),
     "weight_nan": (_scaled("node/nodes/conv1/weight", np.nan), r"node 'conv1': weight holds NaN or infinite values"),
-    "bias_wrong_length": (_set("node/nodes/conv1/bias", np.ones(5, np.float32)), r"node 'conv1': bias must be \(4,\)"),
+    "bias_wrong_length": (replace_dataset("node/nodes/conv1/bias", np.ones(5, np.float32)), r"node 'conv1': bias must be \(4,\)"),
     "v_leak_beyond_float32": (_huge_v_leak, r"node 'conv1': values too large for torch.float32"),
 }
 
