@@ -19,7 +19,7 @@ from pathlib import Path
 
 from snnstudy.errors import ConfigError
 from snnstudy.plain_yaml import plain_yaml
-from snnstudy.records import BEST_CONFIG_ARTIFACT, KIND_TAG, STUDY_TAG
+from snnstudy.records import BEST_CONFIG_ARTIFACT, KIND_TAG, STUDY_TAG, default_tracking_uri
 
 KEY = "best_of"
 #: A recommended config is a few KB; anything far bigger is not one.
@@ -52,7 +52,7 @@ def rewrite(argv: Sequence[str]) -> list[str]:
     if not name:
         raise ConfigError(KEY, name, "name a study, e.g. +best_of=depth_encoding")
     rest = [a for a in argv if a not in picked]
-    uri = _value(rest, "tracking.uri") or f"sqlite:///{Path.cwd()}/mlflow.db"
+    uri = _value(rest, "tracking.uri") or default_tracking_uri()
     cache = Path(_value(rest, "cache_dir") or os.environ.get("SNNSTUDY_CACHE_DIR") or "~/.cache/snnstudy").expanduser()
     folder = cache.absolute() / "best_of" / re.sub(r"[^A-Za-z0-9_.-]", "_", name)  # Hydra's compose API wants it so
     text, where = fetch(uri, name)

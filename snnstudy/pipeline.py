@@ -35,6 +35,7 @@ from snnstudy.records import (
     TEST_ACCURACY,
     TRAIN_ACCURACY,
     VAL_ACCURACY,
+    default_tracking_uri,
 )
 
 log = logging.getLogger(__name__)
@@ -153,7 +154,7 @@ def _report_command(name: str, uri: str) -> str:
     import shlex
 
     cmd = f"python -m snnstudy.report {shlex.quote(name)}"
-    if uri != f"sqlite:///{Path.cwd()}/mlflow.db":
+    if uri != default_tracking_uri():
         cmd += f" --tracking-uri {shlex.quote(tracking.redact(uri))}"
     return cmd
 

@@ -6,6 +6,8 @@ report never needs the code that wrote a record, and renaming a record is one ed
 
 from __future__ import annotations
 
+from pathlib import Path
+
 # --- MLflow tags -------------------------------------------------------------------------------
 ARM_TAG = "snnstudy.arm"
 STATE_TAG = "snnstudy.state"  # complete | pruned | failed
@@ -144,3 +146,9 @@ def confirm_text(metrics, split: str, baseline: bool = False) -> str:
     mean = metrics.get(confirm_metric(split, "mean", baseline=baseline))
     std = metrics.get(confirm_metric(split, "std", baseline=baseline))
     return "-" if mean is None else f"{100 * mean:.1f} ± {100 * (std or 0):.1f}%"
+
+
+def default_tracking_uri() -> str:
+    """The tracking store a command reads unless told another: ``mlflow.db`` in the working folder,
+    where a run writes it by default (conf/tracking/mlflow.yaml)."""
+    return f"sqlite:///{Path.cwd()}/mlflow.db"

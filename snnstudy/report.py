@@ -14,7 +14,7 @@ import sys
 from pathlib import Path
 
 from snnstudy import tracking
-from snnstudy.records import KIND_TAG, PIPELINE_TAG, STUDY_TAG
+from snnstudy.records import KIND_TAG, PIPELINE_TAG, STUDY_TAG, default_tracking_uri
 from snnstudy.report_common import ENGINES, Records, latency_table
 from snnstudy.report_pipeline import PAPER, PAPER_DEPLOYMENT, pipeline_report
 from snnstudy.report_study import study_report
@@ -47,7 +47,7 @@ def write_report(name: str, tracking_uri: str, out_root: Path, storage: str | No
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m snnstudy.report", description=__doc__.split("\n\n")[0])
     ap.add_argument("name", help="a study name (sweep.study_name) or a pipeline name (pipeline.name)")
-    ap.add_argument("--tracking-uri", default=f"sqlite:///{Path.cwd()}/mlflow.db",
+    ap.add_argument("--tracking-uri", default=default_tracking_uri(),
                     help="MLflow store (default: ./mlflow.db)")
     ap.add_argument("--storage", default=None, help="Optuna storage (default: the URL the study recorded)")
     ap.add_argument("--out", default="sweeps", type=Path, help="reports land in OUT/NAME/ (default: sweeps)")
