@@ -140,7 +140,11 @@ AVX512 static int64_t layer0_avx512(const layer_t* L, const uint8_t* x, int64_t 
                     if (f) {
                         uint64_t* w = word + (32 * blk + t) * words;
                         w[0] |= f << sh;
-                        if (sh > 32) w[1] |= f >> (64 - sh);
+                        /* the next word only when bits land there: those neurons are this part's,
+                           while a store of no bits would still rewrite a word that may be the next
+                           part's, racing with its thread */
+                        const uint64_t spill = sh > 32 ? f >> (64 - sh) : 0;
+                        if (spill) w[1] |= spill;
                         count += __builtin_popcountll(f);
                     }
                 }
